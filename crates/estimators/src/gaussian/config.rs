@@ -1,0 +1,105 @@
+use ope_core::ModelError;
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters of the Gaussian MLP dynamics model and its training run.
+///
+/// The defaults follow the Kostrikov & Nachum model-based baseline (google-research
+/// `policy_eval/model_based.py`): a 4×256 ReLU trunk trained for 10k Adam steps on mini-batches of
+/// 256 transitions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GaussianConfig {
+    /// Widths of the ReLU hidden layers of the shared trunk (default `[256, 256, 256, 256]`).
+    pub hidden_sizes: Vec<usize>,
+    /// Number of optimiser steps (default 10 000).
+    pub steps: u64,
+    /// Transitions per mini-batch, drawn uniformly with replacement (default 256).
+    pub batch_size: usize,
+    /// AdamW learning rate (default 1e-3).
+    pub learning_rate: f64,
+    /// Decoupled AdamW weight decay (default 1e-5).
+    pub weight_decay: f64,
+    /// Steps between progress reports with a validation loss (default 500).
+    pub eval_every: u64,
+    /// Steps between resumable checkpoints (default 2000).
+    pub checkpoint_every: u64,
+    /// Lower bound of the predicted log-variance, in standardised units (default -10).
+    pub min_log_var: f64,
+    /// Upper bound of the predicted log-variance, in standardised units (default 1: the residual
+    /// is never predicted to be much noisier than its marginal spread).
+    pub max_log_var: f64,
+}
+
+impl Default for GaussianConfig {
+    fn default() -> Self {
+        GaussianConfig {
+            hidden_sizes: vec![256; 4],
+            steps: 10_000,
+            batch_size: 256,
+            learning_rate: 1e-3,
+            weight_decay: 1e-5,
+            eval_every: 500,
+            checkpoint_every: 2000,
+            min_log_var: -10.0,
+            max_log_var: 1.0,
+        }
+    }
+}
+
+impl GaussianConfig {
+    /// Checks every field; the error names the first offending one.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let fail = |msg: String| Err(ModelError::InvalidConfig(msg));
+        if let Some(i) = self.hidden_sizes.iter().position(|&h| h == 0) {
+            return fail(format!("hidden_sizes[{i}] must be at least 1"));
+        }
+        if self.steps == 0 {
+            return fail("steps must be at least 1".into());
+        }
+        if self.batch_size == 0 {
+            return fail("batch_size must be at least 1".into());
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return fail(format!("learning_rate must be positive and finite (got {})", self.learning_rate));
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return fail(format!("weight_decay must be non-negative and finite (got {})", self.weight_decay));
+        }
+        if self.eval_every == 0 {
+            return fail("eval_every must be at least 1".into());
+        }
+        if self.checkpoint_every == 0 {
+            return fail("checkpoint_every must be at least 1".into());
+        }
+        if !(self.min_log_var.is_finite() && self.max_log_var.is_finite() && self.min_log_var < self.max_log_var) {
+            return fail(format!(
+                "min_log_var ({}) must be finite and below max_log_var ({})",
+                self.min_log_var, self.max_log_var
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_partial_json_fills_defaults() {
+        GaussianConfig::default().validate().unwrap();
+        let c: GaussianConfig = serde_json::from_str(r#"{"hidden_sizes":[32,32],"steps":300}"#).unwrap();
+        assert_eq!(c.hidden_sizes, vec![32, 32]);
+        assert_eq!(c.batch_size, 256);
+    }
+
+    #[test]
+    fn invalid_fields_are_named() {
+        let c = GaussianConfig { hidden_sizes: vec![8, 0], ..Default::default() };
+        assert!(matches!(c.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("hidden_sizes[1]")));
+        let c = GaussianConfig { learning_rate: -1.0, ..Default::default() };
+        assert!(matches!(c.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("learning_rate")));
+        let c = GaussianConfig { min_log_var: 2.0, ..Default::default() };
+        assert!(matches!(c.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("min_log_var")));
+    }
+}

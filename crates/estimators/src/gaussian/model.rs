@@ -1,0 +1,195 @@
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use ope_core::{ModelError, StepOutput, TransitionModel};
+use rand::RngCore;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::net::GaussianNet;
+use super::normalization::Normalization;
+use super::{backend, GaussianConfig};
+
+/// Version of the JSON half of a checkpoint; bumped when its layout changes.
+const STATE_FORMAT: u32 = 1;
+
+/// The JSON half of a checkpoint: everything but the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct GaussianModelState {
+    pub format: u32,
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub config: GaussianConfig,
+    pub normalization: Normalization,
+}
+
+impl GaussianModelState {
+    pub(crate) fn new(observation_dim: usize, action_dim: usize, config: GaussianConfig, normalization: Normalization) -> Self {
+        GaussianModelState { format: STATE_FORMAT, observation_dim, action_dim, config, normalization }
+    }
+
+    pub(crate) fn check(&self) -> Result<(), ModelError> {
+        let bad = |m: String| Err(ModelError::Checkpoint(m));
+        if self.format != STATE_FORMAT {
+            return bad(format!("state format {} is not supported (expected {STATE_FORMAT})", self.format));
+        }
+        if self.observation_dim == 0 || self.action_dim == 0 {
+            return bad("observation_dim and action_dim must be at least 1".into());
+        }
+        self.config.validate().map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        self.normalization.check(self.observation_dim, self.action_dim).map_err(ModelError::Checkpoint)
+    }
+}
+
+/// The model's prediction for a batch of `n` state-action pairs, in data units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GaussianPrediction {
+    /// `n × observation_dim` means of `s'` (before clipping to the data range).
+    pub next_observation_mean: Vec<f32>,
+    /// `n × observation_dim` standard deviations of `s'`.
+    pub next_observation_std: Vec<f32>,
+    /// `n` reward means.
+    pub reward_mean: Vec<f32>,
+    /// `n` reward standard deviations.
+    pub reward_std: Vec<f32>,
+    /// `n` probabilities that the MDP terminates after the step.
+    pub terminal_probs: Vec<f32>,
+}
+
+/// A trained Gaussian MLP dynamics model (kind `"gaussian"`).
+///
+/// `s' = s + Δ` with `Δ ~ N(μ, σ²)` and `r ~ N(μ_r, σ_r²)` (diagonal, de-standardised), both clipped to
+/// the range seen in the data; `P(terminal) = sigmoid(logit)`.
+pub struct GaussianModel {
+    state: GaussianModelState,
+    tensors: HashMap<String, Tensor>,
+    net: GaussianNet,
+    device: Device,
+}
+
+impl std::fmt::Debug for GaussianModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GaussianModel")
+            .field("observation_dim", &self.state.observation_dim)
+            .field("action_dim", &self.state.action_dim)
+            .field("hidden_sizes", &self.state.config.hidden_sizes)
+            .finish()
+    }
+}
+
+impl GaussianModel {
+    /// Builds the model from its state and (detached) weights.
+    pub(crate) fn from_parts(state: GaussianModelState, tensors: HashMap<String, Tensor>) -> Result<Self, ModelError> {
+        let device = Device::Cpu;
+        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &device);
+        let net = GaussianNet::new(&state.config, state.observation_dim + state.action_dim, state.observation_dim + 1, vb)
+            .map_err(|e| ModelError::Checkpoint(format!("weights do not fit the configuration: {e}")))?;
+        Ok(GaussianModel { state, tensors, net, device })
+    }
+
+    /// Serialises the model: a JSON document (configuration, dimensions, normalisation) and a
+    /// safetensors blob of the weights.
+    pub fn to_checkpoint(&self) -> (String, Vec<u8>) {
+        let json = serde_json::to_string(&self.state).expect("the model state is plain data");
+        let weights = safetensors::tensor::serialize(self.tensors.iter().map(|(k, v)| (k.as_str(), v)), None)
+            .expect("in-memory f32 tensors always serialise");
+        (json, weights)
+    }
+
+    /// Loads a model written by [`GaussianModel::to_checkpoint`].
+    pub fn from_checkpoint(config_json: &str, weights: &[u8]) -> Result<Self, ModelError> {
+        let state: GaussianModelState =
+            serde_json::from_str(config_json).map_err(|e| ModelError::Checkpoint(format!("model state: {e}")))?;
+        state.check()?;
+        let tensors = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
+            .map_err(|e| ModelError::Checkpoint(format!("weights: {e}")))?;
+        Self::from_parts(state, tensors)
+    }
+
+    /// The configuration the model was trained with.
+    pub fn config(&self) -> &GaussianConfig {
+        &self.state.config
+    }
+
+    fn check_batch(&self, observations: &[f32], actions: &[f32]) -> Result<usize, ModelError> {
+        let (od, ad) = (self.state.observation_dim, self.state.action_dim);
+        let n = observations.len() / od;
+        if observations.len() % od != 0 || actions.len() != n * ad {
+            return Err(ModelError::Shape(format!(
+                "{} observation values and {} action values are not n × {od} and n × {ad}",
+                observations.len(),
+                actions.len()
+            )));
+        }
+        Ok(n)
+    }
+
+    /// Predicted means, standard deviations and termination probabilities for a batch (one
+    /// forward pass).
+    pub fn predict(&self, observations: &[f32], actions: &[f32]) -> Result<GaussianPrediction, ModelError> {
+        let n = self.check_batch(observations, actions)?;
+        let (od, ad) = (self.state.observation_dim, self.state.action_dim);
+        let norm = &self.state.normalization;
+        let mut x = Vec::with_capacity(n * (od + ad));
+        for (s, a) in observations.chunks_exact(od).zip(actions.chunks_exact(ad)) {
+            norm.push_input(s, a, &mut x);
+        }
+        let forward = || -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+            let out = self.net.forward(&Tensor::from_vec(x, (n, od + ad), &self.device)?)?;
+            Ok((out.mean.flatten_all()?.to_vec1()?, out.log_var.flatten_all()?.to_vec1()?, out.terminal_logit.flatten_all()?.to_vec1()?))
+        };
+        let (mean, log_var, logit) = if n == 0 { Default::default() } else { forward().map_err(backend)? };
+
+        let td = od + 1;
+        let mut p = GaussianPrediction {
+            next_observation_mean: Vec::with_capacity(n * od),
+            next_observation_std: Vec::with_capacity(n * od),
+            reward_mean: Vec::with_capacity(n),
+            reward_std: Vec::with_capacity(n),
+            terminal_probs: logit.iter().map(|&z| 1.0 / (1.0 + (-z).exp())).collect(),
+        };
+        for ((s, m), lv) in observations.chunks_exact(od).zip(mean.chunks_exact(td)).zip(log_var.chunks_exact(td)) {
+            for j in 0..od {
+                p.next_observation_mean.push(s[j] + norm.target_mean[j] + norm.target_std[j] * m[j]);
+                p.next_observation_std.push(norm.target_std[j] * (0.5 * lv[j]).exp());
+            }
+            p.reward_mean.push(norm.target_mean[od] + norm.target_std[od] * m[od]);
+            p.reward_std.push(norm.target_std[od] * (0.5 * lv[od]).exp());
+        }
+        Ok(p)
+    }
+}
+
+impl TransitionModel for GaussianModel {
+    fn kind(&self) -> &str {
+        "gaussian"
+    }
+
+    fn observation_dim(&self) -> usize {
+        self.state.observation_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.state.action_dim
+    }
+
+    fn step(&self, observations: &[f32], actions: &[f32], rng: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+        let od = self.state.observation_dim;
+        let norm = &self.state.normalization;
+        let p = self.predict(observations, actions)?;
+        let mut next_observations = p.next_observation_mean;
+        for (row_mean, row_std) in next_observations.chunks_exact_mut(od).zip(p.next_observation_std.chunks_exact(od)) {
+            for j in 0..od {
+                let eps: f32 = StandardNormal.sample(rng);
+                row_mean[j] = (row_mean[j] + row_std[j] * eps).clamp(norm.next_observation_low[j], norm.next_observation_high[j]);
+            }
+        }
+        let mut rewards = p.reward_mean;
+        for (r, sd) in rewards.iter_mut().zip(&p.reward_std) {
+            let eps: f32 = StandardNormal.sample(rng);
+            *r = (*r + sd * eps).clamp(norm.reward_low, norm.reward_high);
+        }
+        Ok(StepOutput { next_observations, rewards, terminal_probs: p.terminal_probs })
+    }
+}
