@@ -1,0 +1,375 @@
+use std::collections::BTreeMap;
+
+use futures::TryStreamExt;
+use ope_core::{Dataset, DatasetStats, DimStats};
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, Sqlite, Transaction};
+
+use crate::codec::{
+    decode_bool, decode_f32, decode_f64, decode_str, decode_usize, encode_bool, encode_f32, encode_f64, encode_str,
+    encode_usize,
+};
+use crate::db::{now_ms, paginate, to_usize};
+use crate::{DatasetId, Store, StoreError};
+
+/// A dataset to store.
+#[derive(Debug, Clone)]
+pub struct NewDataset<'a> {
+    /// Display name.
+    pub name: String,
+    /// Free-form description.
+    pub description: String,
+    /// Free-form key/value metadata.
+    pub metadata: BTreeMap<String, String>,
+    /// The transitions.
+    pub dataset: &'a Dataset,
+    /// Statistics of `dataset`, as computed at upload.
+    pub stats: &'a DatasetStats,
+}
+
+/// A stored dataset without its data (see [`Store::load_dataset`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetRecord {
+    /// Id.
+    pub id: DatasetId,
+    /// Display name.
+    pub name: String,
+    /// Free-form description.
+    pub description: String,
+    /// Free-form key/value metadata.
+    pub metadata: BTreeMap<String, String>,
+    /// Statistics computed at upload.
+    pub stats: DatasetStats,
+    /// Bytes of stored column chunks.
+    pub size_bytes: u64,
+    /// When it was stored, unix milliseconds.
+    pub created_at: i64,
+}
+
+/// The stored columns of a dataset, one chunk series each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Column {
+    Observations,
+    Actions,
+    Rewards,
+    NextObservations,
+    Terminals,
+    Truncations,
+    BehaviorLogProbs,
+    EpisodeIds,
+    EpisodeOffsets,
+}
+
+impl Column {
+    const ALL: [Column; 9] = [
+        Column::Observations,
+        Column::Actions,
+        Column::Rewards,
+        Column::NextObservations,
+        Column::Terminals,
+        Column::Truncations,
+        Column::BehaviorLogProbs,
+        Column::EpisodeIds,
+        Column::EpisodeOffsets,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            Column::Observations => "observations",
+            Column::Actions => "actions",
+            Column::Rewards => "rewards",
+            Column::NextObservations => "next_observations",
+            Column::Terminals => "terminals",
+            Column::Truncations => "truncations",
+            Column::BehaviorLogProbs => "behavior_log_probs",
+            Column::EpisodeIds => "episode_ids",
+            Column::EpisodeOffsets => "episode_offsets",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<Column> {
+        Column::ALL.into_iter().find(|c| c.name() == name)
+    }
+}
+
+/// Checks that the column lengths agree with the dimensions, so that a load can verify them.
+fn validate(d: &Dataset) -> Result<(), StoreError> {
+    let n = d.len();
+    let times = |dim: usize| n.checked_mul(dim).unwrap_or(usize::MAX);
+    let mut expected = vec![
+        ("observations", d.observations.len(), times(d.observation_dim)),
+        ("actions", d.actions.len(), times(d.action_dim)),
+        ("next_observations", d.next_observations.len(), times(d.observation_dim)),
+        ("terminals", d.terminals.len(), n),
+        ("truncations", d.truncations.len(), n),
+        ("episode_offsets", d.episode_offsets.len(), d.episode_ids.len() + 1),
+    ];
+    if let Some(lp) = &d.behavior_log_probs {
+        expected.push(("behavior_log_probs", lp.len(), n));
+    }
+    for (column, got, want) in expected {
+        if got != want {
+            return Err(StoreError::InvalidArgument(format!("column {column} has {got} values, expected {want}")));
+        }
+    }
+    Ok(())
+}
+
+/// JSON cannot hold NaN or infinities, so statistics that have them are refused at insert.
+fn stats_are_finite(s: &DatasetStats) -> bool {
+    let finite = |d: &DimStats| [d.min, d.max, d.mean, d.std].iter().all(|v| v.is_finite());
+    s.observation.iter().chain(&s.action).chain(&s.next_observation).all(finite)
+        && [s.reward, s.episode_return, s.episode_length].iter().all(finite)
+}
+
+fn corrupt_json(what: &str, id: i64, e: serde_json::Error) -> StoreError {
+    StoreError::Corrupt(format!("{what} of dataset {id}: {e}"))
+}
+
+fn dataset_from_row(row: &SqliteRow) -> Result<DatasetRecord, StoreError> {
+    let id: i64 = row.try_get("id")?;
+    let metadata: String = row.try_get("metadata_json")?;
+    let stats: String = row.try_get("stats_json")?;
+    let size_bytes: i64 = row.try_get("size_bytes")?;
+    Ok(DatasetRecord {
+        id: DatasetId(id),
+        name: row.try_get("name")?,
+        description: row.try_get("description")?,
+        metadata: serde_json::from_str(&metadata).map_err(|e| corrupt_json("metadata", id, e))?,
+        stats: serde_json::from_str(&stats).map_err(|e| corrupt_json("statistics", id, e))?,
+        size_bytes: size_bytes as u64,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+/// Writes `values` as chunks of `elements_per_chunk` values; returns the bytes written.
+async fn insert_column<T>(
+    tx: &mut Transaction<'static, Sqlite>,
+    dataset_id: i64,
+    column: Column,
+    values: &[T],
+    elements_per_chunk: usize,
+    encode: fn(&[T]) -> Vec<u8>,
+) -> Result<u64, StoreError> {
+    let mut bytes = 0;
+    for (index, chunk) in values.chunks(elements_per_chunk).enumerate() {
+        let blob = encode(chunk);
+        bytes += blob.len() as u64;
+        sqlx::query("INSERT INTO dataset_chunks (dataset_id, column_name, chunk_index, data) VALUES (?, ?, ?, ?)")
+            .bind(dataset_id)
+            .bind(column.name())
+            .bind(index as i64)
+            .bind(blob)
+            .execute(&mut **tx)
+            .await?;
+    }
+    Ok(bytes)
+}
+
+impl Store {
+    /// Stores a dataset and its columns in one transaction: on any error nothing is left behind.
+    pub async fn insert_dataset(&self, new: NewDataset<'_>) -> Result<DatasetRecord, StoreError> {
+        let d = new.dataset;
+        validate(d)?;
+        if !stats_are_finite(new.stats) {
+            return Err(StoreError::InvalidArgument("dataset statistics must be finite".into()));
+        }
+        let metadata_json = serde_json::to_string(&new.metadata).expect("string maps serialise");
+        let stats_json = serde_json::to_string(new.stats).expect("finite statistics serialise");
+        let created_at = now_ms();
+
+        let mut tx = self.begin_write().await?;
+        // size_bytes is known only once the chunks are written; it is set at the end.
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, \
+             steps, episodes, has_behavior_log_probs, size_bytes, created_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?) RETURNING id",
+        )
+        .bind(&new.name)
+        .bind(&new.description)
+        .bind(&metadata_json)
+        .bind(&stats_json)
+        .bind(d.observation_dim as i64)
+        .bind(d.action_dim as i64)
+        .bind(d.len() as i64)
+        .bind(d.episode_count() as i64)
+        .bind(d.behavior_log_probs.is_some())
+        .bind(created_at)
+        .fetch_one(&mut *tx)
+        .await?;
+
+        // Chunk k of every step column holds rows k·chunk_rows.., so columns line up by chunk.
+        let rows = self.chunk_rows;
+        let per = |width: usize| rows.saturating_mul(width.max(1));
+        let mut size = 0;
+        size += insert_column(&mut tx, id, Column::Observations, &d.observations, per(d.observation_dim), encode_f32).await?;
+        size += insert_column(&mut tx, id, Column::Actions, &d.actions, per(d.action_dim), encode_f32).await?;
+        size += insert_column(&mut tx, id, Column::Rewards, &d.rewards, rows, encode_f32).await?;
+        size += insert_column(&mut tx, id, Column::NextObservations, &d.next_observations, per(d.observation_dim), encode_f32)
+            .await?;
+        size += insert_column(&mut tx, id, Column::Terminals, &d.terminals, rows, encode_bool).await?;
+        size += insert_column(&mut tx, id, Column::Truncations, &d.truncations, rows, encode_bool).await?;
+        if let Some(lp) = &d.behavior_log_probs {
+            size += insert_column(&mut tx, id, Column::BehaviorLogProbs, lp, rows, encode_f64).await?;
+        }
+        size += insert_column(&mut tx, id, Column::EpisodeIds, &d.episode_ids, rows, encode_str).await?;
+        size += insert_column(&mut tx, id, Column::EpisodeOffsets, &d.episode_offsets, rows, encode_usize).await?;
+
+        sqlx::query("UPDATE datasets SET size_bytes = ? WHERE id = ?")
+            .bind(size as i64)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(DatasetRecord {
+            id: DatasetId(id),
+            name: new.name,
+            description: new.description,
+            metadata: new.metadata,
+            stats: new.stats.clone(),
+            size_bytes: size,
+            created_at,
+        })
+    }
+
+    /// The dataset's description and statistics, without its data.
+    pub async fn get_dataset(&self, id: DatasetId) -> Result<DatasetRecord, StoreError> {
+        let row = sqlx::query(
+            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at FROM datasets WHERE id = ?",
+        )
+        .bind(id.0)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::not_found("dataset", id.0))?;
+        dataset_from_row(&row)
+    }
+
+    /// The dataset's transitions, exactly as stored.
+    pub async fn load_dataset(&self, id: DatasetId) -> Result<Dataset, StoreError> {
+        let header = sqlx::query(
+            "SELECT observation_dim, action_dim, steps, episodes, has_behavior_log_probs FROM datasets WHERE id = ?",
+        )
+        .bind(id.0)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::not_found("dataset", id.0))?;
+        let observation_dim = to_usize(header.try_get("observation_dim")?, "observation_dim")?;
+        let action_dim = to_usize(header.try_get("action_dim")?, "action_dim")?;
+        let steps = to_usize(header.try_get("steps")?, "steps")?;
+        let episodes = to_usize(header.try_get("episodes")?, "episodes")?;
+        let has_log_probs: bool = header.try_get("has_behavior_log_probs")?;
+
+        let mut d = Dataset {
+            observation_dim,
+            action_dim,
+            observations: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            next_observations: Vec::new(),
+            terminals: Vec::new(),
+            truncations: Vec::new(),
+            behavior_log_probs: has_log_probs.then(Vec::new),
+            episode_ids: Vec::new(),
+            episode_offsets: Vec::new(),
+        };
+        // The next chunk index expected per column, to catch missing or repeated chunks.
+        let mut next_index = [0i64; Column::ALL.len()];
+        let mut chunks = sqlx::query(
+            "SELECT column_name, chunk_index, data FROM dataset_chunks WHERE dataset_id = ? \
+             ORDER BY column_name, chunk_index",
+        )
+        .bind(id.0)
+        .fetch(&self.pool);
+        while let Some(row) = chunks.try_next().await? {
+            let name: String = row.try_get("column_name")?;
+            let index: i64 = row.try_get("chunk_index")?;
+            let column = Column::from_name(&name)
+                .ok_or_else(|| StoreError::Corrupt(format!("dataset {id} has an unknown column {name}")))?;
+            let expected = &mut next_index[column as usize];
+            if index != *expected {
+                return Err(StoreError::Corrupt(format!(
+                    "dataset {id} column {name}: chunk {index} where chunk {expected} was expected"
+                )));
+            }
+            *expected += 1;
+            let blob: &[u8] = row.try_get("data")?;
+            match column {
+                Column::Observations => decode_f32(&mut d.observations, blob, &name)?,
+                Column::Actions => decode_f32(&mut d.actions, blob, &name)?,
+                Column::Rewards => decode_f32(&mut d.rewards, blob, &name)?,
+                Column::NextObservations => decode_f32(&mut d.next_observations, blob, &name)?,
+                Column::Terminals => decode_bool(&mut d.terminals, blob, &name)?,
+                Column::Truncations => decode_bool(&mut d.truncations, blob, &name)?,
+                Column::BehaviorLogProbs => match d.behavior_log_probs.as_mut() {
+                    Some(lp) => decode_f64(lp, blob, &name)?,
+                    None => return Err(StoreError::Corrupt(format!("dataset {id} has unexpected {name}"))),
+                },
+                Column::EpisodeIds => decode_str(&mut d.episode_ids, blob, &name)?,
+                Column::EpisodeOffsets => decode_usize(&mut d.episode_offsets, blob, &name)?,
+            }
+        }
+        if d.len() != steps || d.episode_count() != episodes {
+            return Err(StoreError::Corrupt(format!(
+                "dataset {id} holds {} steps and {} episodes, its header says {steps} and {episodes}",
+                d.len(),
+                d.episode_count()
+            )));
+        }
+        validate(&d).map_err(|e| StoreError::Corrupt(format!("dataset {id}: {e}")))?;
+        Ok(d)
+    }
+
+    /// One page of datasets in id order, starting after `after`, and the cursor of the next page
+    /// (`None` on the last page). A `page_size` of 0 means [`crate::DEFAULT_PAGE_SIZE`].
+    pub async fn list_datasets(
+        &self,
+        page_size: u32,
+        after: Option<DatasetId>,
+    ) -> Result<(Vec<DatasetRecord>, Option<DatasetId>), StoreError> {
+        let size = crate::db::page_size(page_size);
+        let rows = sqlx::query(
+            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at FROM datasets \
+             WHERE id > ? ORDER BY id LIMIT ?",
+        )
+        .bind(after.map_or(0, |a| a.0))
+        .bind(size + 1)
+        .fetch_all(&self.pool)
+        .await?;
+        let records = rows.iter().map(dataset_from_row).collect::<Result<Vec<_>, _>>()?;
+        Ok(paginate(records, size, |r| r.id))
+    }
+
+    /// Deletes a dataset. While jobs or models use it this fails with
+    /// [`StoreError::FailedPrecondition`], unless `force` is set: then those jobs and models, their
+    /// checkpoints and weights, and the models' evaluations go too, all in one transaction.
+    pub async fn delete_dataset(&self, id: DatasetId, force: bool) -> Result<(), StoreError> {
+        let mut tx = self.begin_write().await?;
+        let exists: Option<i64> =
+            sqlx::query_scalar("SELECT id FROM datasets WHERE id = ?").bind(id.0).fetch_optional(&mut *tx).await?;
+        if exists.is_none() {
+            return Err(StoreError::not_found("dataset", id.0));
+        }
+        let jobs: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE dataset_id = ?").bind(id.0).fetch_one(&mut *tx).await?;
+        let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE dataset_id = ?")
+            .bind(id.0)
+            .fetch_one(&mut *tx)
+            .await?;
+        if (jobs > 0 || models > 0) && !force {
+            return Err(StoreError::FailedPrecondition(format!(
+                "dataset {id} is used by {jobs} job(s) and {models} model(s); delete them or force"
+            )));
+        }
+        // Order matters for the foreign keys: evaluations refer to models, models to jobs (and
+        // deleting a model clears jobs.model_id), jobs to the dataset.
+        sqlx::query("DELETE FROM evaluations WHERE model_id IN (SELECT id FROM models WHERE dataset_id = ?)")
+            .bind(id.0)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM models WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM jobs WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id.0).execute(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+}

@@ -1,0 +1,214 @@
+use std::path::Path;
+use std::str::FromStr;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use sqlx::migrate::{Migration, MigrationType, Migrator};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{SqlSafeStr, Sqlite, Transaction};
+
+use crate::StoreError;
+
+/// Page size used when a caller asks for 0 items.
+pub const DEFAULT_PAGE_SIZE: u32 = 50;
+/// Largest page any `list_*` call returns.
+pub const MAX_PAGE_SIZE: u32 = 1000;
+
+/// The migrations in `migrations/`, embedded at compile time. Versions and descriptions follow
+/// the sqlx file naming (`<version>_<description>.sql`), so the sqlx CLI sees the same history.
+/// (`sqlx::migrate!` would do this, but it needs sqlx's `macros` feature, which builds SQLite a
+/// second time for the proc-macro host.)
+const MIGRATIONS: &[(i64, &str, &str)] =
+    &[(1, "init", include_str!("../../../migrations/0001_init.sql"))];
+
+/// How [`Store::open`] sets up the pool.
+#[derive(Debug, Clone)]
+pub struct StoreOptions {
+    /// Most pooled connections.
+    pub max_connections: u32,
+    /// How long a statement waits for another connection's (or process's) write lock.
+    pub busy_timeout: Duration,
+    /// Rows per stored chunk of each dataset column.
+    pub chunk_rows: usize,
+}
+
+impl Default for StoreOptions {
+    fn default() -> Self {
+        StoreOptions { max_connections: 8, busy_timeout: Duration::from_secs(10), chunk_rows: 16_384 }
+    }
+}
+
+/// Handle on the database: a connection pool, cheap to clone and share between tasks.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pub(crate) pool: SqlitePool,
+    pub(crate) chunk_rows: usize,
+}
+
+impl Store {
+    /// Opens (creating it and its parent directory if missing) the SQLite database at
+    /// `path_or_url`, either a file path or a `sqlite:` URL such as `sqlite::memory:`, and brings
+    /// its schema up to date.
+    pub async fn open(path_or_url: &str, options: StoreOptions) -> Result<Store, StoreError> {
+        if options.chunk_rows == 0 {
+            return Err(StoreError::InvalidArgument("chunk_rows must be positive".into()));
+        }
+        let connect = if path_or_url.starts_with("sqlite:") {
+            SqliteConnectOptions::from_str(path_or_url)?
+        } else {
+            SqliteConnectOptions::new().filename(path_or_url)
+        };
+        let connect = connect
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // NORMAL is the documented pairing with WAL: no corruption on power loss, at most the
+            // last commits lost.
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(options.busy_timeout);
+        if let Some(parent) = Path::new(connect.get_filename()).parent() {
+            if !parent.as_os_str().is_empty() {
+                tokio::fs::create_dir_all(parent)
+                    .await
+                    .map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
+            }
+        }
+        let pool = SqlitePoolOptions::new()
+            .max_connections(options.max_connections.max(1))
+            .connect_with(connect)
+            .await?;
+        let store = Store { pool, chunk_rows: options.chunk_rows };
+        store.migrate().await?;
+        Ok(store)
+    }
+
+    async fn migrate(&self) -> Result<(), StoreError> {
+        let migrator = Migrator::with_migrations(
+            MIGRATIONS
+                .iter()
+                .map(|&(version, description, sql)| {
+                    Migration::new(version, description.into(), MigrationType::Simple, sql.into_sql_str(), false)
+                })
+                .collect(),
+        );
+        if let Err(first) = migrator.run(&self.pool).await {
+            // Two processes opening a fresh file at once both try the first migration; the loser
+            // fails on "table already exists" and, on retry, finds it applied.
+            tracing::debug!(error = %first, "migration failed, retrying once");
+            migrator.run(&self.pool).await?;
+        }
+        Ok(())
+    }
+
+    /// Checks that the database answers.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Starts a transaction that holds the write lock from its first statement, so that what it
+    /// reads stays true until it commits, across connections and processes. (A deferred SQLite
+    /// transaction that reads and then writes fails with SQLITE_BUSY instead of waiting when
+    /// another writer got in between.)
+    pub(crate) async fn begin_write(&self) -> Result<Transaction<'static, Sqlite>, StoreError> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+}
+
+/// Now, in unix milliseconds.
+pub(crate) fn now_ms() -> i64 {
+    let since = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
+    i64::try_from(since.as_millis()).unwrap_or(i64::MAX)
+}
+
+/// A duration in milliseconds, saturating.
+pub(crate) fn duration_ms(d: Duration) -> i64 {
+    i64::try_from(d.as_millis()).unwrap_or(i64::MAX)
+}
+
+/// The page size to query: `requested`, 0 meaning the default, capped at [`MAX_PAGE_SIZE`].
+pub(crate) fn page_size(requested: u32) -> i64 {
+    let n = if requested == 0 { DEFAULT_PAGE_SIZE } else { requested.min(MAX_PAGE_SIZE) };
+    i64::from(n)
+}
+
+/// Splits `rows` fetched with `LIMIT size + 1` into a page and the cursor of the next one.
+pub(crate) fn paginate<T, I>(mut rows: Vec<T>, size: i64, id: impl Fn(&T) -> I) -> (Vec<T>, Option<I>) {
+    let size = size as usize;
+    if rows.len() > size {
+        rows.truncate(size);
+        let next = rows.last().map(id);
+        (rows, next)
+    } else {
+        (rows, None)
+    }
+}
+
+/// Converts a stored non-negative integer, or reports which column was corrupt.
+pub(crate) fn to_usize(value: i64, what: &str) -> Result<usize, StoreError> {
+    usize::try_from(value).map_err(|_| StoreError::Corrupt(format!("{what} is {value}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn open_creates_parent_dir_and_pings() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nested/deeper/ope.db");
+        let store = Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        store.ping().await.unwrap();
+        assert!(path.exists());
+        let mode: String = sqlx::query_scalar("PRAGMA journal_mode").fetch_one(&store.pool).await.unwrap();
+        assert_eq!(mode, "wal");
+        let fk: i64 = sqlx::query_scalar("PRAGMA foreign_keys").fetch_one(&store.pool).await.unwrap();
+        assert_eq!(fk, 1);
+        // Reopening an up-to-date file is a no-op.
+        drop(store);
+        Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap().ping().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn concurrent_opens_of_a_fresh_file_both_succeed() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ope.db");
+        let path = path.to_str().unwrap();
+        let (a, b) = tokio::join!(
+            Store::open(path, StoreOptions::default()),
+            Store::open(path, StoreOptions::default())
+        );
+        a.unwrap().ping().await.unwrap();
+        b.unwrap().ping().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn opens_in_memory_url() {
+        Store::open("sqlite::memory:", StoreOptions::default()).await.unwrap().ping().await.unwrap();
+    }
+
+    #[test]
+    fn every_migration_file_is_embedded() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../migrations");
+        let mut files: Vec<(i64, String, String)> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "sql"))
+            .map(|p| {
+                let stem = p.file_stem().unwrap().to_str().unwrap().to_owned();
+                let (version, description) = stem.split_once('_').unwrap();
+                (version.parse().unwrap(), description.to_owned(), std::fs::read_to_string(&p).unwrap())
+            })
+            .collect();
+        files.sort();
+        let embedded: Vec<(i64, String, String)> =
+            MIGRATIONS.iter().map(|&(v, d, s)| (v, d.to_owned(), s.to_owned())).collect();
+        assert_eq!(files, embedded);
+    }
+
+    #[test]
+    fn page_sizes_are_clamped() {
+        assert_eq!(page_size(0), 50);
+        assert_eq!(page_size(7), 7);
+        assert_eq!(page_size(5000), 1000);
+    }
+}

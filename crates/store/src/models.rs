@@ -1,0 +1,110 @@
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
+
+use crate::db::{paginate, to_usize};
+use crate::{DatasetId, JobId, ModelId, Store, StoreError};
+
+/// A trained model, as a worker hands it to [`Store::complete_job`]. Its dataset is the job's.
+#[derive(Debug, Clone)]
+pub struct NewModel {
+    /// Display name.
+    pub name: String,
+    /// Model kind, e.g. `"gaussian"` or `"cdsb"`.
+    pub kind: String,
+    /// Observation dimension the model was trained on.
+    pub observation_dim: usize,
+    /// Action dimension the model was trained on.
+    pub action_dim: usize,
+    /// Hyperparameters it was trained with, JSON.
+    pub config_json: String,
+    /// The weights (a safetensors blob).
+    pub weights: Vec<u8>,
+    /// Training metrics (final losses, wall time, …), JSON.
+    pub metrics_json: String,
+}
+
+/// A stored model, without its weights (see [`Store::load_model_weights`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelRecord {
+    /// Id.
+    pub id: ModelId,
+    /// The job that trained it.
+    pub job_id: JobId,
+    /// The dataset it was trained on.
+    pub dataset_id: DatasetId,
+    /// Display name.
+    pub name: String,
+    /// Model kind.
+    pub kind: String,
+    /// Observation dimension.
+    pub observation_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Hyperparameters, JSON.
+    pub config_json: String,
+    /// Training metrics, JSON.
+    pub metrics_json: String,
+    /// When it was stored, unix milliseconds.
+    pub created_at: i64,
+}
+
+pub(crate) fn model_from_row(row: &SqliteRow) -> Result<ModelRecord, StoreError> {
+    Ok(ModelRecord {
+        id: ModelId(row.try_get("id")?),
+        job_id: JobId(row.try_get("job_id")?),
+        dataset_id: DatasetId(row.try_get("dataset_id")?),
+        name: row.try_get("name")?,
+        kind: row.try_get("kind")?,
+        observation_dim: to_usize(row.try_get("observation_dim")?, "model observation_dim")?,
+        action_dim: to_usize(row.try_get("action_dim")?, "model action_dim")?,
+        config_json: row.try_get("config_json")?,
+        metrics_json: row.try_get("metrics_json")?,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+impl Store {
+    /// A model by id, without its weights.
+    pub async fn get_model(&self, id: ModelId) -> Result<ModelRecord, StoreError> {
+        let row = sqlx::query(
+            "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
+             created_at FROM models WHERE id = ?",
+        )
+        .bind(id.0)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::not_found("model", id.0))?;
+        model_from_row(&row)
+    }
+
+    /// The model's weights, as stored by [`Store::complete_job`].
+    pub async fn load_model_weights(&self, id: ModelId) -> Result<Vec<u8>, StoreError> {
+        sqlx::query_scalar("SELECT data FROM model_weights WHERE model_id = ?")
+            .bind(id.0)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::not_found("model", id.0))
+    }
+
+    /// One page of models in id order after `after`, optionally only those trained on `dataset`,
+    /// and the cursor of the next page (`None` on the last page).
+    pub async fn list_models(
+        &self,
+        page_size: u32,
+        after: Option<ModelId>,
+        dataset: Option<DatasetId>,
+    ) -> Result<(Vec<ModelRecord>, Option<ModelId>), StoreError> {
+        let size = crate::db::page_size(page_size);
+        let rows = sqlx::query(
+            "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
+             created_at FROM models WHERE id > ?1 AND (?2 IS NULL OR dataset_id = ?2) ORDER BY id LIMIT ?3",
+        )
+        .bind(after.map_or(0, |a| a.0))
+        .bind(dataset.map(|d| d.0))
+        .bind(size + 1)
+        .fetch_all(&self.pool)
+        .await?;
+        let models = rows.iter().map(model_from_row).collect::<Result<Vec<_>, _>>()?;
+        Ok(paginate(models, size, |m| m.id))
+    }
+}
