@@ -373,3 +373,210 @@ impl Store {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE};
+    use crate::StoreOptions;
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    fn assert_bit_exact(a: &Dataset, b: &Dataset) {
+        assert_eq!(bits(&a.observations), bits(&b.observations));
+        assert_eq!(bits(&a.actions), bits(&b.actions));
+        assert_eq!(bits(&a.rewards), bits(&b.rewards));
+        assert_eq!(bits(&a.next_observations), bits(&b.next_observations));
+        let lp_bits = |d: &Dataset| d.behavior_log_probs.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(lp_bits(a), lp_bits(b));
+        assert_eq!(a, b);
+    }
+
+    #[tokio::test]
+    async fn round_trip_is_bit_exact_across_chunks_with_extremes() {
+        // Three rows per chunk, so every column spans several chunks.
+        let (_dir, store) = temp_store(StoreOptions { chunk_rows: 3, ..StoreOptions::default() }).await;
+        let mut d = sample_dataset(11, 3, 2, true);
+        let extremes = [f32::MAX, f32::MIN, f32::MIN_POSITIVE, -0.0, 1e-45, -1e-45, f32::EPSILON];
+        d.observations[..extremes.len()].copy_from_slice(&extremes);
+        d.actions[..extremes.len()].copy_from_slice(&extremes);
+        d.rewards[..extremes.len()].copy_from_slice(&extremes);
+        d.next_observations[3..3 + extremes.len()].copy_from_slice(&extremes);
+        let lp = d.behavior_log_probs.as_mut().unwrap();
+        lp[..4].copy_from_slice(&[f64::MIN, -f64::MIN_POSITIVE, -0.0, -5e-324]);
+        d.episode_ids[0] = "épisode ✓".into();
+        let stats = DatasetStats::compute(&d);
+        let metadata = BTreeMap::from([("env".to_owned(), "pendulum".to_owned()), ("rate".to_owned(), "50".to_owned())]);
+        let record = store
+            .insert_dataset(NewDataset {
+                name: "extremes".into(),
+                description: "edge values".into(),
+                metadata: metadata.clone(),
+                dataset: &d,
+                stats: &stats,
+            })
+            .await
+            .unwrap();
+
+        assert_bit_exact(&store.load_dataset(record.id).await.unwrap(), &d);
+        let got = store.get_dataset(record.id).await.unwrap();
+        assert_eq!(got, record);
+        assert_eq!((got.name.as_str(), got.description.as_str()), ("extremes", "edge values"));
+        assert_eq!(got.metadata, metadata);
+        assert_eq!(got.stats, stats);
+        // f32 columns: (11·3·2 + 11·2 + 11)·4 bytes, flags 2·11, log-probs 11·8, offsets 3·8, ids 2·4 + bytes.
+        let ids: usize = d.episode_ids.iter().map(|s| 4 + s.len()).sum();
+        assert_eq!(got.size_bytes as usize, (66 + 22 + 11) * 4 + 22 + 88 + 24 + ids);
+        // Seven step columns of 4 chunks each, then one chunk each of ids (2) and offsets (3).
+        assert_eq!(count(&store, "dataset_chunks").await, 7 * 4 + 1 + 1);
+    }
+
+    #[tokio::test]
+    async fn round_trip_beyond_one_default_chunk_without_log_probs() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let d = sample_dataset(20_000, 3, 2, false);
+        let id = insert(&store, "big", &d).await;
+        assert_bit_exact(&store.load_dataset(id).await.unwrap(), &d);
+        let chunks: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM dataset_chunks WHERE column_name = 'observations'")
+                .fetch_one(&store.pool)
+                .await
+                .unwrap();
+        assert_eq!(chunks, 2);
+        assert!(!store.get_dataset(id).await.unwrap().stats.has_behavior_log_probs);
+    }
+
+    #[tokio::test]
+    async fn empty_log_probs_stay_some() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let mut d = sample_dataset(0, 1, 1, true);
+        d.episode_offsets = vec![0];
+        let id = insert(&store, "empty", &d).await;
+        assert_eq!(store.load_dataset(id).await.unwrap(), d);
+    }
+
+    #[tokio::test]
+    async fn failed_insert_leaves_nothing() {
+        let (_dir, store) = temp_store(StoreOptions { chunk_rows: 4, ..StoreOptions::default() }).await;
+        // Fail the transaction half way: after the dataset row and its first columns are written.
+        sqlx::query(
+            "CREATE TRIGGER fail_rewards BEFORE INSERT ON dataset_chunks WHEN NEW.column_name = 'rewards' \
+             BEGIN SELECT RAISE(ABORT, 'injected failure'); END",
+        )
+        .execute(&store.pool)
+        .await
+        .unwrap();
+        let d = sample_dataset(10, 2, 1, true);
+        let stats = DatasetStats::compute(&d);
+        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        let err = store.insert_dataset(new.clone()).await.unwrap_err();
+        assert!(matches!(err, StoreError::Database(_)), "{err:?}");
+        assert_eq!(count(&store, "datasets").await, 0);
+        assert_eq!(count(&store, "dataset_chunks").await, 0);
+
+        sqlx::query("DROP TRIGGER fail_rewards").execute(&store.pool).await.unwrap();
+        let id = store.insert_dataset(new).await.unwrap().id;
+        assert_eq!(store.load_dataset(id).await.unwrap(), d);
+    }
+
+    #[tokio::test]
+    async fn inconsistent_input_is_refused() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let mut d = sample_dataset(5, 2, 1, true);
+        let stats = DatasetStats::compute(&d);
+        d.observations.pop();
+        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
+
+        let d = sample_dataset(5, 2, 1, true);
+        let mut stats = DatasetStats::compute(&d);
+        stats.reward.std = f64::INFINITY;
+        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
+        assert_eq!(count(&store, "datasets").await, 0);
+    }
+
+    #[tokio::test]
+    async fn damaged_chunks_are_reported_corrupt() {
+        let (_dir, store) = temp_store(StoreOptions { chunk_rows: 4, ..StoreOptions::default() }).await;
+        let id = insert(&store, "x", &sample_dataset(10, 2, 1, false)).await;
+        sqlx::query("UPDATE dataset_chunks SET data = X'000000' WHERE column_name = 'rewards' AND chunk_index = 1")
+            .execute(&store.pool)
+            .await
+            .unwrap();
+        assert!(matches!(store.load_dataset(id).await, Err(StoreError::Corrupt(_))));
+        sqlx::query("DELETE FROM dataset_chunks WHERE column_name = 'rewards' AND chunk_index = 1")
+            .execute(&store.pool)
+            .await
+            .unwrap();
+        assert!(matches!(store.load_dataset(id).await, Err(StoreError::Corrupt(_))));
+    }
+
+    #[tokio::test]
+    async fn missing_datasets_are_not_found() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let missing = DatasetId(42);
+        let not_found = |r: Result<(), StoreError>| matches!(r, Err(StoreError::NotFound { entity: "dataset", id: 42 }));
+        assert!(not_found(store.get_dataset(missing).await.map(drop)));
+        assert!(not_found(store.load_dataset(missing).await.map(drop)));
+        assert!(not_found(store.delete_dataset(missing, true).await));
+    }
+
+    #[tokio::test]
+    async fn list_pages_by_id() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let d = sample_dataset(3, 1, 1, false);
+        let mut ids = Vec::new();
+        for i in 0..5 {
+            ids.push(insert(&store, &format!("d{i}"), &d).await);
+        }
+        let (page, next) = store.list_datasets(2, None).await.unwrap();
+        assert_eq!(page.iter().map(|r| r.id).collect::<Vec<_>>(), ids[..2]);
+        assert_eq!(next, Some(ids[1]));
+        let (page, next) = store.list_datasets(2, next).await.unwrap();
+        assert_eq!(page.iter().map(|r| r.id).collect::<Vec<_>>(), ids[2..4]);
+        let (page, next) = store.list_datasets(2, next).await.unwrap();
+        assert_eq!(page.iter().map(|r| r.id).collect::<Vec<_>>(), ids[4..]);
+        assert_eq!(next, None);
+        // An exactly full last page has no next cursor either.
+        let (page, next) = store.list_datasets(5, None).await.unwrap();
+        assert_eq!((page.len(), next), (5, None));
+        let (page, _) = store.list_datasets(0, None).await.unwrap();
+        assert_eq!(page[0].name, "d0");
+    }
+
+    #[tokio::test]
+    async fn delete_refuses_while_used_unless_forced() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let unused = small_dataset(&store).await;
+        store.delete_dataset(unused, false).await.unwrap();
+        assert!(matches!(store.get_dataset(unused).await, Err(StoreError::NotFound { .. })));
+        assert_eq!(count(&store, "dataset_chunks").await, 0);
+
+        let used = small_dataset(&store).await;
+        let other = small_dataset(&store).await;
+        let (job, model) = trained_model(&store, used).await;
+        store.insert_evaluation(model.id, "{}", "{}").await.unwrap();
+        let running = store.create_job(new_job(used)).await.unwrap();
+        store.claim_job("w", LONG_LEASE).await.unwrap().unwrap();
+        store.save_checkpoint(running.id, "w", &ope_core::Checkpoint { step: 1, weights: vec![1], state: "{}".into() }).await.unwrap();
+        let (_, other_model) = trained_model(&store, other).await;
+        store.insert_evaluation(other_model.id, "{}", "{}").await.unwrap();
+
+        assert!(matches!(store.delete_dataset(used, false).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(store.get_job(job).await.is_ok());
+        store.delete_dataset(used, true).await.unwrap();
+        assert!(matches!(store.get_dataset(used).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(store.get_job(job).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(store.get_model(model.id).await, Err(StoreError::NotFound { .. })));
+        // Only the other dataset's job, model, weights and evaluation remain.
+        for (table, n) in [("jobs", 1), ("models", 1), ("model_weights", 1), ("evaluations", 1), ("job_checkpoints", 0)] {
+            assert_eq!(count(&store, table).await, n, "{table}");
+        }
+        assert!(store.load_dataset(other).await.is_ok());
+        // The dead job's worker learns it is gone.
+        assert!(matches!(store.heartbeat(running.id, "w", LONG_LEASE, None).await, Err(StoreError::NotFound { .. })));
+    }
+}

@@ -50,6 +50,8 @@ mod evaluations;
 mod ids;
 mod jobs;
 mod models;
+#[cfg(test)]
+mod test_support;
 
 pub use datasets::{DatasetRecord, NewDataset};
 pub use db::{Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE};
