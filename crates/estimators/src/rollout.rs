@@ -331,3 +331,238 @@ pub fn evaluate(
     };
     value_estimate_from_returns(&returns, info)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ope_core::StepOutput;
+    use rand::RngCore;
+    use rand_distr::{Distribution, Normal};
+    use std::sync::Mutex;
+
+    /// `s' = s`, reward drawn from `N(reward_mean, reward_std²)`, constant termination probability.
+    struct ConstantModel {
+        reward_mean: f32,
+        reward_std: f32,
+        terminal_prob: f32,
+    }
+
+    impl TransitionModel for ConstantModel {
+        fn kind(&self) -> &str {
+            "constant"
+        }
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(&self, obs: &[f32], _: &[f32], rng: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+            let noise = Normal::new(self.reward_mean, self.reward_std).unwrap();
+            Ok(StepOutput {
+                next_observations: obs.to_vec(),
+                rewards: obs.iter().map(|_| noise.sample(rng)).collect(),
+                terminal_probs: vec![self.terminal_prob; obs.len()],
+            })
+        }
+    }
+
+    /// `s' = s + 1`, `r = 1`, terminates surely once `s ≥ 10`; fails unless `a = s` row by row,
+    /// and records the batch size of every call.
+    struct CountingModel {
+        calls: Mutex<Vec<usize>>,
+    }
+
+    impl TransitionModel for CountingModel {
+        fn kind(&self) -> &str {
+            "counting"
+        }
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(&self, obs: &[f32], act: &[f32], _: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+            if obs != act {
+                return Err(ModelError::Shape("actions are not aligned with their observations".into()));
+            }
+            self.calls.lock().unwrap().push(obs.len());
+            Ok(StepOutput {
+                next_observations: obs.iter().map(|s| s + 1.0).collect(),
+                rewards: vec![1.0; obs.len()],
+                terminal_probs: obs.iter().map(|&s| if s >= 10.0 { 1.0 } else { 0.0 }).collect(),
+            })
+        }
+    }
+
+    /// `a = s`.
+    struct EchoPolicy;
+
+    impl Policy for EchoPolicy {
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn act(&mut self, obs: &[f32], _: &mut dyn RngCore) -> Result<Vec<f32>, PolicyError> {
+            Ok(obs.to_vec())
+        }
+    }
+
+    fn run(model: &dyn TransitionModel, config: &RolloutConfig) -> Result<ValueEstimate, EvaluationError> {
+        evaluate(model, &mut EchoPolicy, &[0.0, 1.0, 2.0], config, &mut |_| ControlFlow::Continue)
+    }
+
+    fn geometric(ratio: f64, horizon: u32) -> f64 {
+        (0..horizon).map(|t| ratio.powi(t as i32)).sum()
+    }
+
+    #[test]
+    fn deterministic_model_gives_the_exact_discounted_sum() {
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.0, terminal_prob: 0.0 };
+        let config = RolloutConfig { horizon: 30, gamma: 0.9, rollouts: 50, batch_size: 16, ..Default::default() };
+        let est = run(&model, &config).unwrap();
+        assert!((est.value - geometric(0.9, 30)).abs() < 1e-9, "{}", est.value);
+        assert_eq!(est.standard_error, 0.0);
+        assert_eq!((est.interval.low, est.interval.high), (est.value, est.value));
+        assert_eq!((est.mean_episode_length, est.termination_rate, est.rollouts), (30.0, 0.0, 50));
+        assert_eq!(est.estimator, "model-based/constant");
+        assert_eq!(est.interval.source, IntervalSource::MonteCarlo);
+    }
+
+    #[test]
+    fn constant_termination_discounts_by_survival() {
+        // The reward of step t is collected iff the rollout survived steps 0..t: Σ_t (γ(1-p))^t.
+        let (p, gamma, horizon) = (0.1f32, 0.95, 40);
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.0, terminal_prob: p };
+        let config = RolloutConfig { horizon, gamma, rollouts: 4000, seed: 3, ..Default::default() };
+        let est = run(&model, &config).unwrap();
+        let truth = geometric(gamma * (1.0 - p as f64), horizon);
+        assert!((est.value - truth).abs() < 4.0 * est.standard_error, "{} ± {} vs {truth}", est.value, est.standard_error);
+        // P(terminated within H) = 1 - (1-p)^H; mean length = Σ_t (1-p)^t.
+        let term = 1.0 - (1.0 - p as f64).powi(horizon as i32);
+        assert!((est.termination_rate - term).abs() < 0.03, "{}", est.termination_rate);
+        assert!((est.mean_episode_length - geometric(1.0 - p as f64, horizon)).abs() < 0.4);
+    }
+
+    #[test]
+    fn t_interval_covers_the_truth_at_its_level() {
+        // 200 independent evaluations of N(0.5, 1) rewards: coverage ~ Binomial(200, 0.95), sd 3.1.
+        let model = ConstantModel { reward_mean: 0.5, reward_std: 1.0, terminal_prob: 0.0 };
+        let truth = 0.5 * geometric(0.9, 10);
+        let covered = (0..200)
+            .filter(|&seed| {
+                let config = RolloutConfig { horizon: 10, gamma: 0.9, rollouts: 30, seed, ..Default::default() };
+                let i = run(&model, &config).unwrap().interval;
+                i.low <= truth && truth <= i.high
+            })
+            .count();
+        assert!((178..=200).contains(&covered), "covered {covered}/200");
+    }
+
+    #[test]
+    fn same_seed_same_estimate() {
+        let model = ConstantModel { reward_mean: 0.5, reward_std: 1.0, terminal_prob: 0.05 };
+        let config = RolloutConfig { horizon: 20, rollouts: 100, seed: 11, batch_size: 32, ..Default::default() };
+        let strip = |e: ValueEstimate| ValueEstimate { wall_time_s: 0.0, ..e };
+        let a = strip(run(&model, &config).unwrap());
+        assert_eq!(a, strip(run(&model, &config).unwrap()));
+        assert_ne!(a, strip(run(&model, &RolloutConfig { seed: 12, ..config }).unwrap()));
+    }
+
+    #[test]
+    fn terminated_rows_leave_the_batch() {
+        // Starts 9 or 10: from 10 a rollout ends after one step, from 9 after two.
+        let model = CountingModel { calls: Mutex::new(Vec::new()) };
+        let config = RolloutConfig { horizon: 5, gamma: 1.0, rollouts: 40, batch_size: 40, ..Default::default() };
+        let est = evaluate(&model, &mut EchoPolicy, &[9.0, 10.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        let calls = model.calls.lock().unwrap().clone();
+        assert_eq!(calls.len(), 2, "{calls:?}");
+        assert_eq!(calls[0], 40);
+        // The rollouts still alive at step 1 are exactly those that started at 9: length 2.
+        let from_nine = calls[1] as f64;
+        assert_eq!(est.mean_episode_length, (2.0 * from_nine + (40.0 - from_nine)) / 40.0);
+        assert!((est.value - est.mean_episode_length).abs() < 1e-12);
+        assert_eq!(est.termination_rate, 1.0);
+    }
+
+    #[test]
+    fn progress_after_each_batch_and_cancellation() {
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.0, terminal_prob: 0.0 };
+        let config = RolloutConfig { horizon: 3, rollouts: 10, batch_size: 4, ..Default::default() };
+        let mut seen = Vec::new();
+        evaluate(&model, &mut EchoPolicy, &[0.0], &config, &mut |p| {
+            seen.push((p.rollouts_done, p.rollouts_total));
+            ControlFlow::Continue
+        })
+        .unwrap();
+        assert_eq!(seen, vec![(4, 10), (8, 10), (10, 10)]);
+        let err = evaluate(&model, &mut EchoPolicy, &[0.0], &config, &mut |_| ControlFlow::Stop).unwrap_err();
+        assert!(matches!(err, EvaluationError::Cancelled));
+    }
+
+    #[test]
+    fn bad_configs_name_their_field() {
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.0, terminal_prob: 0.0 };
+        let ok = RolloutConfig::default();
+        let cases = [
+            (RolloutConfig { horizon: 0, ..ok.clone() }, "horizon"),
+            (RolloutConfig { gamma: 0.0, ..ok.clone() }, "gamma"),
+            (RolloutConfig { gamma: 1.5, ..ok.clone() }, "gamma"),
+            (RolloutConfig { gamma: f64::NAN, ..ok.clone() }, "gamma"),
+            (RolloutConfig { rollouts: 1, ..ok.clone() }, "rollouts"),
+            (RolloutConfig { confidence_level: 1.0, ..ok.clone() }, "confidence_level"),
+            (RolloutConfig { batch_size: 0, ..ok.clone() }, "batch_size"),
+        ];
+        for (config, name) in cases {
+            match run(&model, &config) {
+                Err(EvaluationError::InvalidConfig { field, .. }) => assert_eq!(field, name),
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+        let err = evaluate(&model, &mut EchoPolicy, &[], &ok, &mut |_| ControlFlow::Continue).unwrap_err();
+        assert!(matches!(err, EvaluationError::StartStates { len: 0, observation_dim: 1 }));
+
+        struct WidePolicy;
+        impl Policy for WidePolicy {
+            fn observation_dim(&self) -> usize {
+                2
+            }
+            fn action_dim(&self) -> usize {
+                1
+            }
+            fn act(&mut self, _: &[f32], _: &mut dyn RngCore) -> Result<Vec<f32>, PolicyError> {
+                unreachable!("the shape check comes first")
+            }
+        }
+        let err = evaluate(&model, &mut WidePolicy, &[0.0], &ok, &mut |_| ControlFlow::Continue).unwrap_err();
+        assert!(matches!(err, EvaluationError::Policy(PolicyError::ShapeMismatch { policy_obs: 2, model_obs: 1, .. })));
+    }
+
+    #[test]
+    fn helper_uses_the_two_sided_t_quantile() {
+        let info = EstimateInfo {
+            horizon: 1,
+            gamma: 1.0,
+            confidence_level: 0.95,
+            source: IntervalSource::MonteCarloAndEnsemble,
+            estimator: "test".into(),
+            mean_episode_length: 1.0,
+            termination_rate: 0.0,
+            wall_time_s: 0.0,
+        };
+        // Ten values 0..9: mean 4.5, sample sd √(82.5/9), se = sd/√10, t_{0.975, 9} = 2.262157.
+        let returns: Vec<f64> = (0..10).map(f64::from).collect();
+        let est = value_estimate_from_returns(&returns, info.clone()).unwrap();
+        let se = (82.5f64 / 9.0).sqrt() / 10f64.sqrt();
+        assert!((est.standard_error - se).abs() < 1e-12);
+        assert!((est.interval.high - (4.5 + 2.262157 * se)).abs() < 1e-5);
+        assert!((est.interval.low - (4.5 - 2.262157 * se)).abs() < 1e-5);
+        assert_eq!(est.interval.source, IntervalSource::MonteCarloAndEnsemble);
+        let err = value_estimate_from_returns(&[1.0, f64::NAN], info.clone()).unwrap_err();
+        assert!(matches!(err, EvaluationError::NonFiniteReturn { rollout: 1 }));
+        assert!(value_estimate_from_returns(&[1.0], info).is_err());
+    }
+}
