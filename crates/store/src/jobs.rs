@@ -451,3 +451,231 @@ impl Store {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+
+    use super::*;
+    use crate::test_support::{count, new_job, new_model, small_dataset, temp_store, LONG_LEASE};
+    use crate::StoreOptions;
+
+    const SHORT_LEASE: Duration = Duration::from_millis(100);
+    /// Long enough past SHORT_LEASE for the millisecond clock to have moved beyond it.
+    const PAST_SHORT_LEASE: Duration = Duration::from_millis(250);
+
+    fn checkpoint(step: u64) -> Checkpoint {
+        Checkpoint { step, weights: vec![step as u8; 16], state: format!(r#"{{"step":{step}}}"#) }
+    }
+
+    #[tokio::test]
+    async fn create_job_needs_the_dataset() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let err = store.create_job(new_job(DatasetId(9))).await.unwrap_err();
+        assert!(matches!(err, StoreError::NotFound { entity: "dataset", id: 9 }));
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        assert_eq!((job.state, job.attempts, job.seed, job.cancel_requested), (JobState::Queued, 0, u64::MAX - 1, false));
+        assert_eq!(job.created_at, job.updated_at);
+        assert_eq!(store.get_job(job.id).await.unwrap(), job);
+    }
+
+    #[tokio::test]
+    async fn claims_take_the_oldest_queued_job_once() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let first = store.create_job(new_job(dataset)).await.unwrap();
+        let second = store.create_job(new_job(dataset)).await.unwrap();
+        let a = store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        assert_eq!((a.id, a.state, a.attempts), (first.id, JobState::Running, 1));
+        assert_eq!(a.worker_id.as_deref(), Some("a"));
+        assert!(a.lease_expires_at.unwrap() >= a.updated_at + 600_000);
+        let b = store.claim_job("b", LONG_LEASE).await.unwrap().unwrap();
+        assert_eq!(b.id, second.id);
+        assert!(store.claim_job("c", LONG_LEASE).await.unwrap().is_none());
+    }
+
+    #[tokio::test]
+    async fn expired_lease_is_reclaimed_and_the_old_worker_is_shut_out() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", SHORT_LEASE).await.unwrap().unwrap();
+        store.save_checkpoint(job.id, "a", &checkpoint(5)).await.unwrap();
+        // Within the lease nobody else gets it.
+        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        tokio::time::sleep(PAST_SHORT_LEASE).await;
+
+        let b = store.claim_job("b", LONG_LEASE).await.unwrap().unwrap();
+        assert_eq!((b.id, b.attempts, b.worker_id.as_deref()), (job.id, 2, Some("b")));
+        // The new owner resumes from the dead worker's checkpoint.
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(checkpoint(5)));
+
+        let beat = store.heartbeat(job.id, "a", LONG_LEASE, Some(r#"{"step":9}"#)).await.unwrap();
+        assert_eq!(beat, HeartbeatOutcome { still_owner: false, cancel_requested: false });
+        assert_eq!(store.get_job(job.id).await.unwrap().progress_json, None);
+        let lost = |r: Result<(), StoreError>| matches!(r, Err(StoreError::LeaseLost { job_id }) if job_id == job.id);
+        assert!(lost(store.save_checkpoint(job.id, "a", &checkpoint(6)).await));
+        assert!(lost(store.complete_job(job.id, "a", new_model(b"a")).await.map(drop)));
+        assert!(lost(store.fail_job(job.id, "a", "late").await.map(drop)));
+        assert!(lost(store.mark_cancelled(job.id, "a").await.map(drop)));
+        assert_eq!(count(&store, "models").await, 0);
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(checkpoint(5)));
+
+        assert!(store.heartbeat(job.id, "b", LONG_LEASE, None).await.unwrap().still_owner);
+        let model = store.complete_job(job.id, "b", new_model(b"trained")).await.unwrap();
+        assert_eq!((model.job_id, model.dataset_id, model.observation_dim), (job.id, dataset, 2));
+        let done = store.get_job(job.id).await.unwrap();
+        assert_eq!((done.state, done.model_id, done.lease_expires_at), (JobState::Succeeded, Some(model.id), None));
+        assert_eq!(store.get_model(model.id).await.unwrap(), model);
+        assert_eq!(store.load_model_weights(model.id).await.unwrap(), b"trained");
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), None);
+        // A finished job cannot be completed twice.
+        assert!(lost(store.complete_job(job.id, "b", new_model(b"again")).await.map(drop)));
+    }
+
+    #[tokio::test]
+    async fn heartbeats_extend_the_lease_and_keep_progress() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", SHORT_LEASE).await.unwrap().unwrap();
+        let beat = store.heartbeat(job.id, "a", LONG_LEASE, Some(r#"{"step":1}"#)).await.unwrap();
+        assert_eq!(beat, HeartbeatOutcome { still_owner: true, cancel_requested: false });
+        tokio::time::sleep(PAST_SHORT_LEASE).await;
+        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        // No new progress keeps the last one.
+        store.heartbeat(job.id, "a", LONG_LEASE, None).await.unwrap();
+        assert_eq!(store.get_job(job.id).await.unwrap().progress_json.as_deref(), Some(r#"{"step":1}"#));
+        assert!(matches!(store.heartbeat(JobId(99), "a", LONG_LEASE, None).await, Err(StoreError::NotFound { .. })));
+    }
+
+    #[tokio::test]
+    async fn failing_records_the_error() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        assert!(matches!(store.fail_job(job.id, "a", "not claimed").await, Err(StoreError::LeaseLost { .. })));
+        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        let failed = store.fail_job(job.id, "a", "diverged").await.unwrap();
+        assert_eq!((failed.state, failed.error.as_deref(), failed.lease_expires_at), (JobState::Failed, Some("diverged"), None));
+        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert!(matches!(store.fail_job(JobId(99), "a", "x").await, Err(StoreError::NotFound { entity: "job", id: 99 })));
+    }
+
+    #[tokio::test]
+    async fn cancel_semantics() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+
+        // Queued: cancelled at once and never claimed.
+        let queued = store.create_job(new_job(dataset)).await.unwrap();
+        let cancelled = store.cancel_job(queued.id).await.unwrap();
+        assert_eq!((cancelled.state, cancelled.cancel_requested), (JobState::Cancelled, false));
+        assert!(store.claim_job("a", LONG_LEASE).await.unwrap().is_none());
+        assert!(matches!(store.cancel_job(queued.id).await, Err(StoreError::FailedPrecondition(_))));
+
+        // Running: flagged; the worker hears of it, stops and marks it cancelled.
+        let running = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        let flagged = store.cancel_job(running.id).await.unwrap();
+        assert_eq!((flagged.state, flagged.cancel_requested), (JobState::Running, true));
+        assert_eq!(store.cancel_job(running.id).await.unwrap().state, JobState::Running);
+        let beat = store.heartbeat(running.id, "a", LONG_LEASE, None).await.unwrap();
+        assert_eq!(beat, HeartbeatOutcome { still_owner: true, cancel_requested: true });
+        assert!(matches!(store.mark_cancelled(running.id, "b").await, Err(StoreError::LeaseLost { .. })));
+        assert_eq!(store.mark_cancelled(running.id, "a").await.unwrap().state, JobState::Cancelled);
+        assert!(matches!(store.cancel_job(running.id).await, Err(StoreError::FailedPrecondition(_))));
+
+        // Succeeded: refused.
+        let done = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.complete_job(done.id, "a", new_model(b"w")).await.unwrap();
+        assert!(matches!(store.cancel_job(done.id).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(matches!(store.cancel_job(JobId(99)).await, Err(StoreError::NotFound { .. })));
+    }
+
+    #[tokio::test]
+    async fn a_dead_workers_cancelled_job_is_cancelled_not_reclaimed() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("dead", SHORT_LEASE).await.unwrap().unwrap();
+        store.cancel_job(job.id).await.unwrap();
+        tokio::time::sleep(PAST_SHORT_LEASE).await;
+        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert_eq!(store.get_job(job.id).await.unwrap().state, JobState::Cancelled);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+    async fn concurrent_claimers_never_share_a_job() {
+        let (dir, first) = temp_store(StoreOptions::default()).await;
+        // A second pool on the same file stands in for a second process.
+        let second = Store::open(dir.path().join("ope.db").to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        let dataset = small_dataset(&first).await;
+        let mut created = BTreeSet::new();
+        for _ in 0..40 {
+            created.insert(first.create_job(new_job(dataset)).await.unwrap().id);
+        }
+        let mut claimers = Vec::new();
+        for worker in 0..6 {
+            let store = if worker % 2 == 0 { first.clone() } else { second.clone() };
+            claimers.push(tokio::spawn(async move {
+                let name = format!("worker-{worker}");
+                let mut mine = Vec::new();
+                while let Some(job) = store.claim_job(&name, LONG_LEASE).await.unwrap() {
+                    assert_eq!(job.worker_id.as_deref(), Some(name.as_str()));
+                    mine.push(job.id);
+                }
+                mine
+            }));
+        }
+        let mut claimed = Vec::new();
+        for claimer in claimers {
+            claimed.extend(claimer.await.unwrap());
+        }
+        let unique: BTreeSet<JobId> = claimed.iter().copied().collect();
+        assert_eq!(unique.len(), claimed.len(), "a job was claimed twice");
+        assert_eq!(unique, created);
+        let (jobs, _) = first.list_jobs(100, None, None).await.unwrap();
+        assert!(jobs.iter().all(|j| j.attempts == 1 && j.state == JobState::Running));
+    }
+
+    #[tokio::test]
+    async fn checkpoints_keep_only_the_latest() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), None);
+        assert!(matches!(store.save_checkpoint(job.id, "a", &checkpoint(1)).await, Err(StoreError::LeaseLost { .. })));
+        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.save_checkpoint(job.id, "a", &checkpoint(1)).await.unwrap();
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(checkpoint(1)));
+        let big = Checkpoint { step: u64::MAX, weights: vec![7; 1 << 20], state: "{}".into() };
+        store.save_checkpoint(job.id, "a", &big).await.unwrap();
+        assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(big));
+        assert_eq!(count(&store, "job_checkpoints").await, 1);
+        assert!(matches!(store.latest_checkpoint(JobId(99)).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(store.save_checkpoint(JobId(99), "a", &checkpoint(1)).await, Err(StoreError::NotFound { .. })));
+    }
+
+    #[tokio::test]
+    async fn list_jobs_filters_by_dataset_and_pages() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let a = small_dataset(&store).await;
+        let b = small_dataset(&store).await;
+        let mut of_a = Vec::new();
+        for i in 0..5 {
+            let job = store.create_job(new_job(if i % 2 == 0 { a } else { b })).await.unwrap();
+            if i % 2 == 0 {
+                of_a.push(job.id);
+            }
+        }
+        let (page, next) = store.list_jobs(2, None, Some(a)).await.unwrap();
+        assert_eq!(page.iter().map(|j| j.id).collect::<Vec<_>>(), of_a[..2]);
+        let (page, next) = store.list_jobs(2, next, Some(a)).await.unwrap();
+        assert_eq!((page.iter().map(|j| j.id).collect::<Vec<_>>(), next), (of_a[2..].to_vec(), None));
+        let (all, next) = store.list_jobs(0, None, None).await.unwrap();
+        assert_eq!((all.len(), next), (5, None));
+    }
+}
