@@ -85,3 +85,35 @@ impl Store {
         Ok(paginate(evaluations, size, |e| e.id))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{small_dataset, temp_store, trained_model};
+    use crate::StoreOptions;
+
+    #[tokio::test]
+    async fn evaluations_are_stored_listed_and_filtered() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let (_, a) = trained_model(&store, dataset).await;
+        let (_, b) = trained_model(&store, dataset).await;
+        assert!(matches!(
+            store.insert_evaluation(ModelId(99), "{}", "{}").await,
+            Err(StoreError::NotFound { entity: "model", id: 99 })
+        ));
+        let mut of_a = Vec::new();
+        for i in 0..3 {
+            of_a.push(store.insert_evaluation(a.id, &format!(r#"{{"seed":{i}}}"#), r#"{"value":1.5}"#).await.unwrap());
+            store.insert_evaluation(b.id, "{}", "{}").await.unwrap();
+        }
+        assert_eq!(store.get_evaluation(of_a[1].id).await.unwrap(), of_a[1]);
+        assert_eq!(of_a[1].request_json, r#"{"seed":1}"#);
+        let (page, next) = store.list_evaluations(2, None, Some(a.id)).await.unwrap();
+        assert_eq!(page, of_a[..2]);
+        let (page, next) = store.list_evaluations(2, next, Some(a.id)).await.unwrap();
+        assert_eq!((page, next), (of_a[2..].to_vec(), None));
+        assert_eq!(store.list_evaluations(0, None, None).await.unwrap().0.len(), 6);
+        assert!(matches!(store.get_evaluation(EvaluationId(99)).await, Err(StoreError::NotFound { .. })));
+    }
+}

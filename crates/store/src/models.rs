@@ -108,3 +108,30 @@ impl Store {
         Ok(paginate(models, size, |m| m.id))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{small_dataset, temp_store, trained_model};
+    use crate::StoreOptions;
+
+    #[tokio::test]
+    async fn models_are_listed_by_dataset_without_weights() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let a = small_dataset(&store).await;
+        let b = small_dataset(&store).await;
+        let (job, first) = trained_model(&store, a).await;
+        let (_, other) = trained_model(&store, b).await;
+        let (_, second) = trained_model(&store, a).await;
+        assert_eq!(first.job_id, job);
+        assert_eq!(first.metrics_json, r#"{"loss":0.5}"#);
+        let (page, next) = store.list_models(1, None, Some(a)).await.unwrap();
+        assert_eq!((page, next), (vec![first.clone()], Some(first.id)));
+        let (page, next) = store.list_models(1, next, Some(a)).await.unwrap();
+        assert_eq!((page, next), (vec![second], None));
+        assert_eq!(store.list_models(0, None, Some(b)).await.unwrap().0, vec![other]);
+        assert_eq!(store.load_model_weights(first.id).await.unwrap(), b"weights");
+        assert!(matches!(store.get_model(ModelId(99)).await, Err(StoreError::NotFound { entity: "model", id: 99 })));
+        assert!(matches!(store.load_model_weights(ModelId(99)).await, Err(StoreError::NotFound { .. })));
+    }
+}
