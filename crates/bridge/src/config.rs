@@ -1,0 +1,201 @@
+//! Hyperparameters of the CDSB transition model and its training.
+
+use serde::{Deserialize, Serialize};
+
+use crate::net::{HeadConfig, ResidualMlpConfig};
+use crate::sde::SdeConfig;
+
+/// Optimiser settings shared by every training stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct OptimConfig {
+    /// Rows per optimiser step.
+    pub batch_size: usize,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// AdamW first-moment decay.
+    pub beta1: f64,
+    /// AdamW second-moment decay.
+    pub beta2: f64,
+    /// AdamW denominator offset.
+    pub eps: f64,
+    /// Clip the global gradient norm to this value (0 disables clipping).
+    pub grad_clip: f64,
+    /// Decay of the exponential moving average of the weights used for sampling and validation.
+    pub ema_decay: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig { batch_size: 256, weight_decay: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, grad_clip: 1.0, ema_decay: 0.99 }
+    }
+}
+
+/// Stage 0: conditional denoising score matching (the bridge with `Z ≡ 0`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DsmConfig {
+    /// Maximum optimiser steps.
+    pub steps: u64,
+    /// Learning rate.
+    pub lr: f64,
+    /// Evaluate the validation loss every this many steps.
+    pub eval_every: u64,
+    /// Stop after this many evaluations without improvement (0: never stop early).
+    pub patience: u32,
+    /// At most this many validation rows enter the validation loss.
+    pub validation_rows: usize,
+}
+
+impl Default for DsmConfig {
+    fn default() -> Self {
+        DsmConfig { steps: 10_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096 }
+    }
+}
+
+/// Stages 1..K: alternating likelihood training (paper eq. 8–10) in the Stein form.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BridgeConfig {
+    /// Number of stages K (0 keeps the DSM model).
+    pub stages: usize,
+    /// Trajectory caches per direction and stage; each is followed by `steps_per_epoch` steps.
+    pub epochs: usize,
+    /// Optimiser steps per cache.
+    pub steps_per_epoch: u64,
+    /// Learning rate of both policies.
+    pub lr: f64,
+    /// Trajectories simulated per cache (all N steps, EMA weights of the frozen policy).
+    pub cache_trajectories: usize,
+    /// Keep the backward policy of the stage (DSM included) with the best validation energy
+    /// score, rather than the last.
+    pub keep_best: bool,
+}
+
+impl Default for BridgeConfig {
+    fn default() -> Self {
+        BridgeConfig { stages: 10, epochs: 2, steps_per_epoch: 100, lr: 1e-5, cache_trajectories: 1000, keep_best: true }
+    }
+}
+
+/// Training of the reward and termination heads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct HeadTrainingConfig {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Learning rate.
+    pub lr: f64,
+}
+
+impl Default for HeadTrainingConfig {
+    fn default() -> Self {
+        HeadTrainingConfig { steps: 3000, lr: 1e-3 }
+    }
+}
+
+/// The sample-based validation metric that compares DSM with the bridge stages: the energy
+/// score `E‖X − y‖ − ½ E‖X − X'‖` of model samples against held-out targets (lower is better).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MetricConfig {
+    /// Validation rows scored.
+    pub rows: usize,
+    /// Samples per row (at least 2).
+    pub samples: usize,
+}
+
+impl Default for MetricConfig {
+    fn default() -> Self {
+        MetricConfig { rows: 512, samples: 8 }
+    }
+}
+
+/// Every hyperparameter of a CDSB transition model. Defaults follow `cdsb.md` and the PyTorch
+/// Diff-MB reference (residual MLP 256 × 3, VE σ 0.01..18, N = 50, 10k DSM steps, EMA).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CdsbConfig {
+    /// The reference SDE.
+    pub sde: SdeConfig,
+    /// Smallest diffusion time `t0` (the data end of the grid).
+    pub t0: f64,
+    /// Euler–Maruyama steps N, for sampling and for the trajectory caches.
+    pub steps: usize,
+    /// Shape of both policy networks.
+    pub network: ResidualMlpConfig,
+    /// Shape of the reward and termination heads.
+    pub heads: HeadConfig,
+    /// Optimiser settings.
+    pub optim: OptimConfig,
+    /// Stage 0.
+    pub dsm: DsmConfig,
+    /// Stages 1..K.
+    pub bridge: BridgeConfig,
+    /// Head training.
+    pub head_training: HeadTrainingConfig,
+    /// Validation energy score.
+    pub metric: MetricConfig,
+    /// Report progress every this many steps.
+    pub progress_every: u64,
+    /// Hand a resumable checkpoint to the monitor every this many steps (0: only at stage ends).
+    pub checkpoint_every: u64,
+}
+
+impl Default for CdsbConfig {
+    fn default() -> Self {
+        CdsbConfig {
+            sde: SdeConfig::default(),
+            t0: 1e-3,
+            steps: 50,
+            network: ResidualMlpConfig::default(),
+            heads: HeadConfig::default(),
+            optim: OptimConfig::default(),
+            dsm: DsmConfig::default(),
+            bridge: BridgeConfig::default(),
+            head_training: HeadTrainingConfig::default(),
+            metric: MetricConfig::default(),
+            progress_every: 50,
+            checkpoint_every: 1000,
+        }
+    }
+}
+
+impl CdsbConfig {
+    /// Checks the settings, naming the first invalid one.
+    pub fn validate(&self) -> Result<(), String> {
+        self.sde.validate()?;
+        let checks: [(bool, &str); 10] = [
+            (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
+            (self.steps >= 1, "steps must be at least 1"),
+            (self.network.hidden >= 1 && self.network.time_embed >= 2, "network.hidden ≥ 1 and network.time_embed ≥ 2"),
+            (self.network.time_embed % 2 == 0, "network.time_embed must be even"),
+            (self.heads.hidden >= 1, "heads.hidden must be at least 1"),
+            (self.optim.batch_size >= 1, "optim.batch_size must be at least 1"),
+            ((0.0..1.0).contains(&self.optim.ema_decay), "optim.ema_decay must lie in [0, 1)"),
+            (self.dsm.eval_every >= 1, "dsm.eval_every must be at least 1"),
+            (self.metric.samples >= 2, "metric.samples must be at least 2"),
+            (self.bridge.cache_trajectories >= 1 || self.bridge.stages == 0, "bridge.cache_trajectories must be at least 1"),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err((*msg).to_string()),
+            None => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_partial_json_fills_defaults() {
+        let c = CdsbConfig::default();
+        assert!(c.validate().is_ok());
+        let back: CdsbConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        let partial: CdsbConfig = serde_json::from_str(r#"{"steps": 20, "dsm": {"steps": 5}}"#).unwrap();
+        assert_eq!((partial.steps, partial.dsm.steps, partial.dsm.lr), (20, 5, 1e-3));
+        assert!(CdsbConfig { t0: 0.0, ..c }.validate().is_err());
+    }
+}

@@ -1,0 +1,172 @@
+//! Standardisation of conditions, residual targets and rewards, and the training arrays.
+
+use ope_core::{Dataset, RunningMoments};
+use serde::{Deserialize, Serialize};
+
+// Columns with a smaller spread are constant in the data; they are centred but not scaled.
+const MIN_STD: f64 = 1e-6;
+
+/// Affine maps between data units and the standardised units the networks see, fitted on the
+/// training split, plus the range next states are clipped to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Normalizer {
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub cond_mean: Vec<f32>,
+    pub cond_std: Vec<f32>,
+    pub residual_mean: Vec<f32>,
+    pub residual_std: Vec<f32>,
+    pub reward_mean: f32,
+    pub reward_std: f32,
+    pub next_min: Vec<f32>,
+    pub next_max: Vec<f32>,
+}
+
+fn moments(columns: usize, rows: usize, value: impl Fn(usize, usize) -> f32) -> (Vec<f32>, Vec<f32>) {
+    let mut acc = vec![RunningMoments::default(); columns];
+    for i in 0..rows {
+        for (j, m) in acc.iter_mut().enumerate() {
+            m.push(value(i, j) as f64);
+        }
+    }
+    let mean = acc.iter().map(|m| m.mean() as f32).collect();
+    let std = acc
+        .iter()
+        .map(|m| {
+            let s = m.summary().std;
+            if s < MIN_STD { 1.0 } else { s as f32 }
+        })
+        .collect();
+    (mean, std)
+}
+
+impl Normalizer {
+    /// Fits the maps on `d`.
+    pub fn fit(d: &Dataset) -> Self {
+        let (od, ad, n) = (d.observation_dim, d.action_dim, d.len());
+        let (cond_mean, cond_std) =
+            moments(od + ad, n, |i, j| if j < od { d.observation(i)[j] } else { d.action(i)[j - od] });
+        let (residual_mean, residual_std) = moments(od, n, |i, j| d.next_observation(i)[j] - d.observation(i)[j]);
+        let (rm, rs) = moments(1, n, |i, _| d.rewards[i]);
+        let mut next_min = vec![f32::INFINITY; od];
+        let mut next_max = vec![f32::NEG_INFINITY; od];
+        for row in d.next_observations.chunks_exact(od) {
+            for (j, &v) in row.iter().enumerate() {
+                next_min[j] = next_min[j].min(v);
+                next_max[j] = next_max[j].max(v);
+            }
+        }
+        Normalizer {
+            observation_dim: od,
+            action_dim: ad,
+            cond_mean,
+            cond_std,
+            residual_mean,
+            residual_std,
+            reward_mean: rm[0],
+            reward_std: rs[0],
+            next_min,
+            next_max,
+        }
+    }
+
+    /// Dimension of the condition `c = (s, a)`.
+    pub fn condition_dim(&self) -> usize {
+        self.observation_dim + self.action_dim
+    }
+
+    /// Standardised conditions `n × (obs + act)` of `n` rows.
+    pub fn conditions(&self, observations: &[f32], actions: &[f32]) -> Vec<f32> {
+        let (od, ad) = (self.observation_dim, self.action_dim);
+        let n = observations.len() / od;
+        let mut out = Vec::with_capacity(n * (od + ad));
+        for (s, a) in observations.chunks_exact(od).zip(actions.chunks_exact(ad.max(1))) {
+            let raw = s.iter().chain(&a[..ad]);
+            out.extend(raw.zip(self.cond_mean.iter().zip(&self.cond_std)).map(|(&v, (&m, &sd))| (v - m) / sd));
+        }
+        out
+    }
+
+    /// Standardised residuals `s' − s`.
+    pub fn residuals(&self, observations: &[f32], next: &[f32]) -> Vec<f32> {
+        let od = self.observation_dim;
+        observations
+            .iter()
+            .zip(next)
+            .enumerate()
+            .map(|(i, (&s, &n))| (n - s - self.residual_mean[i % od]) / self.residual_std[i % od])
+            .collect()
+    }
+
+    /// Next states `clip(s + de-standardised residual)` to the data range.
+    pub fn next_states(&self, observations: &[f32], residuals: &[f32]) -> Vec<f32> {
+        let od = self.observation_dim;
+        observations
+            .iter()
+            .zip(residuals)
+            .enumerate()
+            .map(|(i, (&s, &y))| {
+                let j = i % od;
+                (s + y * self.residual_std[j] + self.residual_mean[j]).clamp(self.next_min[j], self.next_max[j])
+            })
+            .collect()
+    }
+}
+
+/// One split of the data in the networks' units.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Arrays {
+    pub rows: usize,
+    /// `rows × condition_dim`.
+    pub cond: Vec<f32>,
+    /// `rows × observation_dim` standardised residuals.
+    pub target: Vec<f32>,
+    /// Standardised rewards.
+    pub reward: Vec<f32>,
+    /// 1 where the MDP terminated after the step.
+    pub terminal: Vec<f32>,
+}
+
+impl Arrays {
+    pub fn new(norm: &Normalizer, d: &Dataset) -> Self {
+        Arrays {
+            rows: d.len(),
+            cond: norm.conditions(&d.observations, &d.actions),
+            target: norm.residuals(&d.observations, &d.next_observations),
+            reward: d.rewards.iter().map(|&r| (r - norm.reward_mean) / norm.reward_std).collect(),
+            terminal: d.terminals.iter().map(|&t| if t { 1.0 } else { 0.0 }).collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn maps_invert_and_clip() {
+        let d = Dataset {
+            observation_dim: 1,
+            action_dim: 1,
+            observations: vec![0.0, 1.0, 2.0, 3.0],
+            actions: vec![1.0, 1.0, 1.0, 1.0],
+            rewards: vec![1.0, 3.0, 1.0, 3.0],
+            next_observations: vec![1.0, 3.0, 3.0, 5.0],
+            terminals: vec![false, false, false, true],
+            truncations: vec![false; 4],
+            behavior_log_probs: None,
+            episode_ids: vec!["e".into()],
+            episode_offsets: vec![0, 4],
+        };
+        let n = Normalizer::fit(&d);
+        // Residuals 1, 2, 1, 2: mean 1.5, std 0.5. The constant action is centred, not scaled.
+        assert_eq!(n.residual_mean, vec![1.5]);
+        assert_eq!(n.residual_std, vec![0.5]);
+        assert_eq!(n.cond_std[1], 1.0);
+        let a = Arrays::new(&n, &d);
+        assert_eq!(a.target, vec![-1.0, 1.0, -1.0, 1.0]);
+        assert_eq!(a.reward, vec![-1.0, 1.0, -1.0, 1.0]);
+        assert_eq!(n.next_states(&d.observations, &a.target), d.next_observations);
+        assert_eq!(n.next_states(&[3.0], &[10.0]), vec![5.0]);
+    }
+}

@@ -1,0 +1,492 @@
+//! Networks for the policies `Ẑ(r, y; c)` and `Z(r, y; c)` and for the reward and termination heads.
+//!
+//! Each network exists twice: as a candle module (trained with autograd) and frozen, as plain `f32`
+//! buffers evaluated by the kernels of `fast.rs` on the sampling hot path.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Module, Result as CResult, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use ope_core::ModelError;
+use serde::{Deserialize, Serialize};
+
+use crate::fast::{fill_rows, matmul_wt, silu_inplace, silu_then_bias};
+use crate::util::backend;
+
+/// A policy network `(r, y; c) ↦ ℝ^{dim y}` trained with candle.
+pub trait PolicyNetwork {
+    /// Its frozen, fast-to-evaluate form.
+    type Frozen: FrozenPolicy;
+    /// Evaluates the network on a batch: `r` holds one diffusion time per row, `y` is
+    /// `batch × target_dim` (the diffusing block), `c` is `batch × condition_dim` (fed clean).
+    fn forward(&self, r: &[f32], y: &Tensor, c: &Tensor) -> CResult<Tensor>;
+    /// Copies the current weights into the frozen form.
+    fn freeze(&self) -> Result<Self::Frozen, ModelError>;
+}
+
+/// A frozen policy network evaluated on preallocated buffers.
+///
+/// All rows of one `evaluate` call share the diffusion time `r`, as on a simulation grid, so
+/// per-time work is done once per call; the condition's contribution is computed once per
+/// `set_condition` and reused at every time step.
+pub trait FrozenPolicy: Send + Sync {
+    /// Buffers for up to a fixed number of rows.
+    type Workspace: Send;
+    /// Dimension of the target `y`.
+    fn target_dim(&self) -> usize;
+    /// Dimension of the condition `c`.
+    fn condition_dim(&self) -> usize;
+    /// Allocates buffers for up to `rows` rows.
+    fn workspace(&self, rows: usize) -> Self::Workspace;
+    /// Sets the conditions (`rows × condition_dim`) of the next evaluations.
+    fn set_condition(&self, ws: &mut Self::Workspace, c: &[f32]);
+    /// Writes the network output at time `r` for `y` (`rows × target_dim`) into `out`.
+    fn evaluate(&self, ws: &mut Self::Workspace, r: f32, y: &[f32], out: &mut [f32]);
+}
+
+/// Shape of the residual MLP policy network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ResidualMlpConfig {
+    /// Width of the hidden layers.
+    pub hidden: usize,
+    /// Number of residual blocks.
+    pub blocks: usize,
+    /// Size of the sinusoidal time embedding (even).
+    pub time_embed: usize,
+    /// The embedding sees `r · time_scale` (DDPM's discrete times run to 1000).
+    pub time_scale: f64,
+    /// Longest period of the sinusoidal embedding.
+    pub max_period: f64,
+}
+
+impl Default for ResidualMlpConfig {
+    fn default() -> Self {
+        ResidualMlpConfig { hidden: 256, blocks: 3, time_embed: 128, time_scale: 1000.0, max_period: 10_000.0 }
+    }
+}
+
+/// Sinusoidal embedding `[sin(r' ω_i), cos(r' ω_i)]`, `ω_i = max_period^{−i/half}`, `r' = r·scale`,
+/// computed in f64 so that the candle and frozen networks see identical inputs.
+fn sinusoid(r: f32, cfg: &ResidualMlpConfig, out: &mut [f32]) {
+    let half = cfg.time_embed / 2;
+    let t = r as f64 * cfg.time_scale;
+    for i in 0..half {
+        let w = (-(cfg.max_period.ln()) * i as f64 / half as f64).exp();
+        out[i] = (t * w).sin() as f32;
+        out[half + i] = (t * w).cos() as f32;
+    }
+}
+
+/// One residual block: `h ← h + lin2(silu(lin1(silu(h)) + time(t_h)))`.
+#[derive(Debug, Clone)]
+pub struct ResidualBlock {
+    lin1: Linear,
+    time: Linear,
+    lin2: Linear,
+}
+
+impl ResidualBlock {
+    fn new(hidden: usize, vb: VarBuilder) -> CResult<Self> {
+        Ok(ResidualBlock {
+            lin1: candle_nn::linear(hidden, hidden, vb.pp("lin1"))?,
+            time: candle_nn::linear(hidden, hidden, vb.pp("time"))?,
+            lin2: candle_nn::linear(hidden, hidden, vb.pp("lin2"))?,
+        })
+    }
+}
+
+/// Residual MLP with a sinusoidal time embedding: the default policy network.
+#[derive(Debug, Clone)]
+pub struct ResidualMlp {
+    time: Linear,
+    input: Linear,
+    blocks: Vec<ResidualBlock>,
+    out: Linear,
+    cfg: ResidualMlpConfig,
+    target_dim: usize,
+    condition_dim: usize,
+}
+
+impl ResidualMlp {
+    /// Builds the network under `vb` (keys `time`, `input`, `blocks.{i}.{lin1,time,lin2}`, `out`).
+    pub fn new(cfg: &ResidualMlpConfig, target_dim: usize, condition_dim: usize, vb: VarBuilder) -> CResult<Self> {
+        let h = cfg.hidden;
+        Ok(ResidualMlp {
+            time: candle_nn::linear(cfg.time_embed, h, vb.pp("time"))?,
+            input: candle_nn::linear(target_dim + condition_dim, h, vb.pp("input"))?,
+            blocks: (0..cfg.blocks).map(|i| ResidualBlock::new(h, vb.pp(format!("blocks.{i}")))).collect::<CResult<_>>()?,
+            out: candle_nn::linear(h, target_dim, vb.pp("out"))?,
+            cfg: cfg.clone(),
+            target_dim,
+            condition_dim,
+        })
+    }
+}
+
+impl PolicyNetwork for ResidualMlp {
+    type Frozen = FrozenResidualMlp;
+
+    fn forward(&self, r: &[f32], y: &Tensor, c: &Tensor) -> CResult<Tensor> {
+        // 1. Time embedding, one row per sample.
+        let te = self.cfg.time_embed;
+        let mut emb = vec![0.0f32; r.len() * te];
+        for (row, &ri) in emb.chunks_exact_mut(te).zip(r) {
+            sinusoid(ri, &self.cfg, row);
+        }
+        let emb = Tensor::from_vec(emb, (r.len(), te), y.device())?.to_dtype(y.dtype())?;
+        let th = self.time.forward(&emb)?.silu()?;
+        // 2. Input layer on [y, c], plus the time features.
+        let mut h = (self.input.forward(&Tensor::cat(&[y, c], 1)?)? + &th)?;
+        // 3. Residual blocks.
+        for b in &self.blocks {
+            let u = (b.lin1.forward(&h.silu()?)? + b.time.forward(&th)?)?.silu()?;
+            h = (h + b.lin2.forward(&u)?)?;
+        }
+        // 4. Output layer.
+        self.out.forward(&h.silu()?)
+    }
+
+    fn freeze(&self) -> Result<FrozenResidualMlp, ModelError> {
+        let input = FrozenLinear::from_linear(&self.input)?;
+        let (dy, dc, h) = (self.target_dim, self.condition_dim, self.cfg.hidden);
+        // Split the input weight into its y and c columns: the c part is computed once per condition.
+        let (mut w_y, mut w_c) = (Vec::with_capacity(h * dy), Vec::with_capacity(h * dc));
+        for row in input.w.chunks_exact(dy + dc) {
+            w_y.extend_from_slice(&row[..dy]);
+            w_c.extend_from_slice(&row[dy..]);
+        }
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| {
+                let mut lin1 = FrozenLinear::from_linear(&b.lin1)?;
+                let time = FrozenLinear::from_linear(&b.time)?;
+                // Both biases of the first inner layer are added to the same pre-activation.
+                lin1.b.iter_mut().zip(&time.b).for_each(|(a, t)| *a += t);
+                Ok(FrozenBlock { lin1, time_w: time.w, lin2: FrozenLinear::from_linear(&b.lin2)? })
+            })
+            .collect::<Result<_, ModelError>>()?;
+        Ok(FrozenResidualMlp {
+            cfg: self.cfg.clone(),
+            target_dim: dy,
+            condition_dim: dc,
+            time: FrozenLinear::from_linear(&self.time)?,
+            w_y,
+            w_c,
+            b_in: input.b,
+            blocks,
+            out: FrozenLinear::from_linear(&self.out)?,
+            zeros: vec![0.0; h],
+        })
+    }
+}
+
+/// A linear layer as `out × in` row-major weights and a bias.
+#[derive(Debug, Clone)]
+struct FrozenLinear {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    fan_in: usize,
+}
+
+impl FrozenLinear {
+    fn from_linear(l: &Linear) -> Result<Self, ModelError> {
+        let w = l.weight();
+        let fan_in = w.dim(1).map_err(backend)?;
+        let to_vec = |t: &Tensor| t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>());
+        let b = match l.bias() {
+            Some(b) => to_vec(b).map_err(backend)?,
+            None => vec![0.0; w.dim(0).map_err(backend)?],
+        };
+        Ok(FrozenLinear { w: to_vec(w).map_err(backend)?, b, fan_in })
+    }
+
+    fn fan_out(&self) -> usize {
+        self.b.len()
+    }
+}
+
+#[derive(Debug, Clone)]
+struct FrozenBlock {
+    // Bias holds lin1.b + time.b.
+    lin1: FrozenLinear,
+    time_w: Vec<f32>,
+    lin2: FrozenLinear,
+}
+
+/// The frozen [`ResidualMlp`].
+#[derive(Debug, Clone)]
+pub struct FrozenResidualMlp {
+    cfg: ResidualMlpConfig,
+    target_dim: usize,
+    condition_dim: usize,
+    time: FrozenLinear,
+    w_y: Vec<f32>,
+    w_c: Vec<f32>,
+    b_in: Vec<f32>,
+    blocks: Vec<FrozenBlock>,
+    out: FrozenLinear,
+    zeros: Vec<f32>,
+}
+
+/// Buffers of a [`FrozenResidualMlp`] for up to `capacity` rows.
+#[derive(Debug)]
+pub struct MlpWorkspace {
+    capacity: usize,
+    rows: usize,
+    cond: Vec<f32>,
+    h: Vec<f32>,
+    a: Vec<f32>,
+    u: Vec<f32>,
+    emb: Vec<f32>,
+    th: Vec<f32>,
+    block_bias: Vec<f32>,
+}
+
+impl FrozenPolicy for FrozenResidualMlp {
+    type Workspace = MlpWorkspace;
+
+    fn target_dim(&self) -> usize {
+        self.target_dim
+    }
+
+    fn condition_dim(&self) -> usize {
+        self.condition_dim
+    }
+
+    fn workspace(&self, rows: usize) -> MlpWorkspace {
+        let h = self.cfg.hidden;
+        MlpWorkspace {
+            capacity: rows,
+            rows: 0,
+            cond: vec![0.0; rows * h],
+            h: vec![0.0; rows * h],
+            a: vec![0.0; rows * h],
+            u: vec![0.0; rows * h],
+            emb: vec![0.0; self.cfg.time_embed],
+            th: vec![0.0; h],
+            block_bias: vec![0.0; self.blocks.len() * h],
+        }
+    }
+
+    fn set_condition(&self, ws: &mut MlpWorkspace, c: &[f32]) {
+        let rows = c.len() / self.condition_dim.max(1);
+        assert!(rows <= ws.capacity, "{rows} rows exceed the workspace capacity {}", ws.capacity);
+        ws.rows = rows;
+        fill_rows(&mut ws.cond, None, &self.b_in, rows);
+        matmul_wt(c, &self.w_c, &mut ws.cond, rows, self.condition_dim, self.cfg.hidden, true);
+    }
+
+    fn evaluate(&self, ws: &mut MlpWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
+        let (h, rows, n) = (self.cfg.hidden, ws.rows, ws.rows * self.cfg.hidden);
+        // 1. Per-time work, shared by all rows: time features and the blocks' time biases.
+        sinusoid(r, &self.cfg, &mut ws.emb);
+        ws.th.copy_from_slice(&self.time.b);
+        matmul_wt(&ws.emb, &self.time.w, &mut ws.th, 1, self.time.fan_in, h, true);
+        silu_inplace(&mut ws.th);
+        for (b, bias) in self.blocks.iter().zip(ws.block_bias.chunks_exact_mut(h)) {
+            bias.copy_from_slice(&b.lin1.b);
+            matmul_wt(&ws.th, &b.time_w, bias, 1, h, h, true);
+        }
+        // 2. Input layer: cached condition part + time features + y part.
+        fill_rows(&mut ws.h, Some(&ws.cond), &ws.th, rows);
+        matmul_wt(y, &self.w_y, &mut ws.h, rows, self.target_dim, h, true);
+        // 3. Residual blocks; lin2's bias joins h in the same pass that takes silu(h).
+        for (b, bias) in self.blocks.iter().zip(ws.block_bias.chunks_exact(h)) {
+            silu_then_bias(&mut ws.h[..n], &mut ws.a[..n], &b.lin2.b);
+            fill_rows(&mut ws.u, None, bias, rows);
+            matmul_wt(&ws.a, &b.lin1.w, &mut ws.u, rows, h, h, true);
+            silu_inplace(&mut ws.u[..n]);
+            matmul_wt(&ws.u, &b.lin2.w, &mut ws.h, rows, h, h, true);
+        }
+        // 4. Output layer.
+        silu_then_bias(&mut ws.h[..n], &mut ws.a[..n], &self.zeros);
+        fill_rows(out, None, &self.out.b, rows);
+        matmul_wt(&ws.a, &self.out.w, out, rows, h, self.out.fan_out(), true);
+    }
+}
+
+/// Shape of the reward and termination heads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct HeadConfig {
+    /// Width of the hidden layers.
+    pub hidden: usize,
+    /// Number of hidden layers.
+    pub layers: usize,
+    /// Whether the heads also see the (sampled) standardised residual `s' − s`: rewards and
+    /// terminations of MuJoCo tasks depend on the next state.
+    pub use_next_state: bool,
+}
+
+impl Default for HeadConfig {
+    fn default() -> Self {
+        HeadConfig { hidden: 256, layers: 2, use_next_state: true }
+    }
+}
+
+/// A plain MLP with SiLU hidden layers and one output: the reward and termination heads.
+#[derive(Debug, Clone)]
+pub struct MlpHead {
+    layers: Vec<Linear>,
+}
+
+impl MlpHead {
+    /// Builds the head under `vb` (keys `layers.{i}`).
+    pub fn new(cfg: &HeadConfig, input_dim: usize, vb: VarBuilder) -> CResult<Self> {
+        let mut layers = Vec::with_capacity(cfg.layers + 1);
+        let mut fan_in = input_dim;
+        for i in 0..cfg.layers {
+            layers.push(candle_nn::linear(fan_in, cfg.hidden, vb.pp(format!("layers.{i}")))?);
+            fan_in = cfg.hidden;
+        }
+        layers.push(candle_nn::linear(fan_in, 1, vb.pp(format!("layers.{}", cfg.layers)))?);
+        Ok(MlpHead { layers })
+    }
+
+    /// The frozen form.
+    pub fn freeze(&self) -> Result<FrozenHead, ModelError> {
+        Ok(FrozenHead { layers: self.layers.iter().map(FrozenLinear::from_linear).collect::<Result<_, _>>()? })
+    }
+}
+
+impl Module for MlpHead {
+    /// `batch × input_dim ↦ batch × 1`.
+    fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+        let last = self.layers.len() - 1;
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i < last {
+                h = h.silu()?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// The frozen [`MlpHead`].
+#[derive(Debug, Clone)]
+pub struct FrozenHead {
+    layers: Vec<FrozenLinear>,
+}
+
+impl FrozenHead {
+    /// One output per row of `x` (`rows × input_dim`).
+    pub fn evaluate(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let last = self.layers.len() - 1;
+        let mut cur = x[..rows * self.layers[0].fan_in].to_vec();
+        for (i, l) in self.layers.iter().enumerate() {
+            let mut next = vec![0.0; rows * l.fan_out()];
+            fill_rows(&mut next, None, &l.b, rows);
+            matmul_wt(&cur, &l.w, &mut next, rows, l.fan_in, l.fan_out(), true);
+            if i < last {
+                silu_inplace(&mut next);
+            }
+            cur = next;
+        }
+        cur
+    }
+}
+
+/// Overwrites every variable of `varmap` under `prefix` with seeded values, in name order:
+/// weights and biases uniform in `±1/sqrt(fan_in)` (PyTorch's `Linear` default), or zero for the
+/// layers named in `zero_layers` (e.g. the forward policy's output, so that `Z ≡ 0` at the start).
+///
+/// candle's own initialisers draw from an unseedable CPU generator, so every trainable module is
+/// re-initialised through here.
+pub(crate) fn init_seeded(
+    varmap: &candle_nn::VarMap,
+    prefix: &str,
+    zero_layers: &[&str],
+    rng: &mut impl rand::Rng,
+) -> Result<(), ModelError> {
+    let data = varmap.data().lock().map_err(|_| ModelError::Backend("poisoned variable map".into()))?;
+    let mut names: Vec<&String> = data.keys().filter(|k| k.starts_with(prefix)).collect();
+    names.sort();
+    let fan_in: HashMap<&str, usize> = names
+        .iter()
+        .filter_map(|n| n.strip_suffix(".weight").map(|layer| (layer, data[*n].dim(1).unwrap_or(1))))
+        .collect();
+    for name in names {
+        let var = &data[name];
+        let layer = name.rsplit_once('.').map_or(name.as_str(), |(l, _)| l);
+        let count = var.elem_count();
+        let values: Vec<f64> = if zero_layers.iter().any(|z| layer == *z) {
+            vec![0.0; count]
+        } else {
+            let bound = 1.0 / (*fan_in.get(layer).unwrap_or(&1) as f64).sqrt();
+            (0..count).map(|_| rng.random_range(-bound..bound)).collect()
+        };
+        let t = Tensor::from_vec(values, var.shape(), var.device()).and_then(|t| t.to_dtype(var.dtype())).map_err(backend)?;
+        var.set(&t).map_err(backend)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+    use rand::SeedableRng;
+
+    fn tiny() -> ResidualMlpConfig {
+        ResidualMlpConfig { hidden: 16, blocks: 2, time_embed: 8, ..Default::default() }
+    }
+
+    #[test]
+    fn frozen_network_matches_candle() {
+        let (dy, dc, rows) = (3, 4, 7);
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let net = ResidualMlp::new(&tiny(), dy, dc, vb.pp("bwd")).unwrap();
+        init_seeded(&vm, "bwd.", &[], &mut rand::rngs::StdRng::seed_from_u64(1)).unwrap();
+        let y: Vec<f32> = (0..rows * dy).map(|i| (i as f32 * 0.37).sin()).collect();
+        let c: Vec<f32> = (0..rows * dc).map(|i| (i as f32 * 0.11).cos()).collect();
+        let r = 0.3f32;
+        let yt = Tensor::from_vec(y.clone(), (rows, dy), &Device::Cpu).unwrap();
+        let ct = Tensor::from_vec(c.clone(), (rows, dc), &Device::Cpu).unwrap();
+        let want: Vec<f32> = net.forward(&vec![r; rows], &yt, &ct).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let frozen = net.freeze().unwrap();
+        let mut ws = frozen.workspace(10);
+        frozen.set_condition(&mut ws, &c);
+        let mut got = vec![0.0; rows * dy];
+        frozen.evaluate(&mut ws, r, &y, &mut got);
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn zero_layers_start_at_zero_and_init_is_seeded() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let net = ResidualMlp::new(&tiny(), 2, 2, vb.pp("fwd")).unwrap();
+        init_seeded(&vm, "fwd.", &["fwd.out"], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
+        let y = Tensor::ones((5, 2), DType::F32, &Device::Cpu).unwrap();
+        let out = net.forward(&[0.5; 5], &y, &y).unwrap();
+        assert_eq!(out.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        let first = |vm: &VarMap| vm.data().lock().unwrap()["fwd.input.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let vm2 = VarMap::new();
+        let _ = ResidualMlp::new(&tiny(), 2, 2, VarBuilder::from_varmap(&vm2, DType::F32, &Device::Cpu).pp("fwd")).unwrap();
+        init_seeded(&vm2, "fwd.", &["fwd.out"], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
+        assert_eq!(first(&vm), first(&vm2));
+    }
+
+    #[test]
+    fn frozen_head_matches_candle() {
+        let vm = VarMap::new();
+        let cfg = HeadConfig { hidden: 8, layers: 2, use_next_state: true };
+        let head = MlpHead::new(&cfg, 3, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("reward")).unwrap();
+        init_seeded(&vm, "reward.", &[], &mut rand::rngs::StdRng::seed_from_u64(5)).unwrap();
+        let x: Vec<f32> = (0..12).map(|i| i as f32 * 0.1 - 0.5).collect();
+        let want: Vec<f32> =
+            head.forward(&Tensor::from_vec(x.clone(), (4, 3), &Device::Cpu).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let got = head.freeze().unwrap().evaluate(&x, 4);
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+}

@@ -1,0 +1,191 @@
+//! Euler–Maruyama simulation of the forward SDE (6) and the backward SDE (7), batched in chunks
+//! over threads, with noise from seeded generators.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rand::rngs::SmallRng;
+use rand::{Rng, RngCore, SeedableRng};
+use rand_distr::StandardNormal;
+
+use crate::net::FrozenPolicy;
+use crate::sde::{Sde, SdeConfig, TimeGrid};
+
+/// Rows per independently seeded chunk. Fixed, so that samples do not depend on the thread count.
+pub const SAMPLE_CHUNK: usize = 256;
+
+/// `Ẑ = −(g/s) · n̂`: the backward network predicts the DSM noise `ε`, whose optimum is `−s ∇log p`.
+pub(crate) fn backward_scale(sde: &SdeConfig, r: f64) -> f64 {
+    -sde.diffusion(r) / sde.marginal(r).1
+}
+
+/// Which SDE a simulation integrates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Direction {
+    /// `dX = [f + g Z] dr + g dW` from data at `r_0` up to `r_N`; the policy is `Z` (raw output).
+    Forward,
+    /// `dX = [f − g Ẑ] dr + g dW` from the prior at `r_N` down to `r_0`; the policy is `Ẑ`.
+    Backward,
+}
+
+/// Simulated trajectories, trajectory-major: row `i`, time index `k` lives at `(i (N+1) + k) · dim`.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Trajectories {
+    /// `n × (N+1) × dim` states `X_k`.
+    pub states: Vec<f32>,
+    /// `n × N × dim` standard normal draws; `ξ_k` drives the step between `r_k` and `r_{k+1}`.
+    pub noise: Vec<f32>,
+    /// `n × (N+1) × dim` values of the frozen policy (`Z` or `Ẑ`) at `(r_k, X_k)`.
+    pub policy: Vec<f32>,
+}
+
+/// Euler–Maruyama integrator of the bridge's SDEs on a fixed time grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EulerMaruyama {
+    /// The reference SDE.
+    pub sde: SdeConfig,
+    /// The time grid.
+    pub grid: TimeGrid,
+}
+
+impl EulerMaruyama {
+    /// Draws one `y ~ p(y | c)` per row of `conditions` (`n × condition_dim`) by integrating the
+    /// backward SDE with `Ẑ` from the prior at `r = 1` to `r = t0`. Returns `n × target_dim` values.
+    ///
+    /// Each chunk of [`SAMPLE_CHUNK`] rows draws its noise from its own generator, seeded from
+    /// `rng` in chunk order, and chunks run on up to `threads` threads: the result depends on
+    /// `rng` only.
+    pub fn sample<P: FrozenPolicy>(&self, policy: &P, conditions: &[f32], rng: &mut dyn RngCore, threads: usize) -> Vec<f32> {
+        let parts = self.simulate(policy, Direction::Backward, conditions, None, rng, threads, false);
+        parts.into_iter().flat_map(|(y, _)| y).collect()
+    }
+
+    /// Simulates all rows; returns per chunk the final states (at `r_0` backward, `r_N` forward)
+    /// and, with `record`, the whole trajectories.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn simulate<P: FrozenPolicy>(
+        &self,
+        policy: &P,
+        direction: Direction,
+        conditions: &[f32],
+        init: Option<&[f32]>,
+        rng: &mut dyn RngCore,
+        threads: usize,
+        record: bool,
+    ) -> Vec<(Vec<f32>, Option<Trajectories>)> {
+        let dc = policy.condition_dim();
+        let n = if dc == 0 { 0 } else { conditions.len() / dc };
+        let chunks = n.div_ceil(SAMPLE_CHUNK);
+        let seeds: Vec<u64> = (0..chunks).map(|_| rng.next_u64()).collect();
+        let next = AtomicUsize::new(0);
+        let threads = threads.clamp(1, chunks.max(1));
+        let run = || {
+            let mut ws = policy.workspace(SAMPLE_CHUNK);
+            let mut done = Vec::new();
+            loop {
+                let ci = next.fetch_add(1, Ordering::Relaxed);
+                if ci >= chunks {
+                    return done;
+                }
+                let rows = (ci * SAMPLE_CHUNK..((ci + 1) * SAMPLE_CHUNK).min(n)).len();
+                let start = ci * SAMPLE_CHUNK;
+                let c = &conditions[start * dc..(start + rows) * dc];
+                let y0 = init.map(|y| &y[start * policy.target_dim()..(start + rows) * policy.target_dim()]);
+                done.push((ci, self.chunk(policy, &mut ws, direction, c, y0, seeds[ci], record)));
+            }
+        };
+        let mut results: Vec<(usize, (Vec<f32>, Option<Trajectories>))> = if threads == 1 {
+            run()
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = (0..threads).map(|_| s.spawn(run)).collect();
+                handles.into_iter().flat_map(|h| h.join().expect("sampler thread panicked")).collect()
+            })
+        };
+        results.sort_by_key(|(ci, _)| *ci);
+        results.into_iter().map(|(_, r)| r).collect()
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn chunk<P: FrozenPolicy>(
+        &self,
+        policy: &P,
+        ws: &mut P::Workspace,
+        direction: Direction,
+        c: &[f32],
+        y0: Option<&[f32]>,
+        seed: u64,
+        record: bool,
+    ) -> (Vec<f32>, Option<Trajectories>) {
+        let (dim, steps) = (policy.target_dim(), self.grid.steps);
+        let rows = c.len() / policy.condition_dim();
+        let len = rows * dim;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let mut x: Vec<f32> = match y0 {
+            Some(y) => y.to_vec(),
+            None => {
+                let std = self.sde.prior_std() as f32;
+                (0..len).map(|_| std * rng.sample::<f32, _>(StandardNormal)).collect()
+            }
+        };
+        let (mut p, mut xi) = (vec![0.0f32; len], vec![0.0f32; len]);
+        let mut traj = record.then(|| Trajectories {
+            states: vec![0.0; len * (steps + 1)],
+            noise: vec![0.0; len * steps],
+            policy: vec![0.0; len * (steps + 1)],
+        });
+        let put = |dst: &mut Vec<f32>, per_row: usize, k: usize, src: &[f32]| {
+            for (i, row) in src.chunks_exact(dim).enumerate() {
+                let o = (i * per_row + k) * dim;
+                dst[o..o + dim].copy_from_slice(row);
+            }
+        };
+        policy.set_condition(ws, c);
+        let dt = self.grid.dt();
+        // Backward runs k = N..1 (state at r_k steps to r_{k−1}); forward runs k = 0..N−1.
+        let order: Vec<usize> = match direction {
+            Direction::Backward => (1..=steps).rev().collect(),
+            Direction::Forward => (0..steps).collect(),
+        };
+        for &k in &order {
+            let r = self.grid.time(k);
+            policy.evaluate(ws, r as f32, &x, &mut p);
+            let (a, g) = (self.sde.drift_coef(r), self.sde.diffusion(r));
+            for v in xi.iter_mut() {
+                *v = rng.sample(StandardNormal);
+            }
+            // x' = x (1 ± a dt) + c_p p + g sqrt(dt) ξ, fused in one pass.
+            let noise = (g * dt.sqrt()) as f32;
+            let (keep, coef) = match direction {
+                Direction::Forward => ((1.0 + a * dt) as f32, (g * dt) as f32),
+                Direction::Backward => {
+                    let zs = backward_scale(&self.sde, r);
+                    // Ẑ = zs · n̂, and the backward drift carries +g Ẑ dt.
+                    p.iter_mut().for_each(|v| *v *= zs as f32);
+                    ((1.0 - a * dt) as f32, (g * dt) as f32)
+                }
+            };
+            if let Some(t) = traj.as_mut() {
+                put(&mut t.states, steps + 1, k, &x);
+                put(&mut t.policy, steps + 1, k, &p);
+                let noise_index = if direction == Direction::Forward { k } else { k - 1 };
+                put(&mut t.noise, steps, noise_index, &xi);
+            }
+            for ((xv, &pv), &nv) in x.iter_mut().zip(&p).zip(&xi) {
+                *xv = *xv * keep + coef * pv + noise * nv;
+            }
+        }
+        if let Some(t) = traj.as_mut() {
+            // The policy at the last state, needed by the losses.
+            let k_end = if direction == Direction::Forward { steps } else { 0 };
+            let r = self.grid.time(k_end);
+            policy.evaluate(ws, r as f32, &x, &mut p);
+            if direction == Direction::Backward {
+                let zs = backward_scale(&self.sde, r) as f32;
+                p.iter_mut().for_each(|v| *v *= zs);
+            }
+            put(&mut t.states, steps + 1, k_end, &x);
+            put(&mut t.policy, steps + 1, k_end, &p);
+        }
+        (x, traj)
+    }
+}

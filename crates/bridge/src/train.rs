@@ -1,0 +1,673 @@
+//! Training: stage 0 (conditional DSM), stages 1..K (alternating likelihood training in the Stein
+//! form of `cdsb.md`), then the reward and termination heads; progress and resumable checkpoints
+//! go through a [`TrainingMonitor`].
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Module, VarBuilder, VarMap};
+use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::config::CdsbConfig;
+use crate::data::{Arrays, Normalizer};
+use crate::model::{model_weights, CdsbModel};
+use crate::net::{init_seeded, MlpHead, PolicyNetwork, ResidualMlp};
+use crate::optim::Trainable;
+use crate::sampler::{Direction, EulerMaruyama, Trajectories};
+use crate::sde::{Sde, TimeGrid};
+use crate::util::{backend, derive_seed};
+
+// Tags of the independent random streams (see `derive_seed`).
+const TAG_SPLIT: u64 = 1;
+const TAG_INIT: u64 = 2;
+const TAG_DSM: u64 = 3;
+const TAG_VALIDATION: u64 = 4;
+const TAG_CACHE: u64 = 5;
+const TAG_BRIDGE: u64 = 6;
+const TAG_HEADS: u64 = 7;
+const TAG_METRIC: u64 = 8;
+
+// Rows per forward pass when evaluating a validation loss.
+const EVAL_BATCH: usize = 2048;
+
+/// A trained model with what was measured while training it.
+#[derive(Debug)]
+pub struct TrainedCdsb {
+    /// The model.
+    pub model: CdsbModel,
+    /// Losses and validation metrics per stage (JSON object).
+    pub metrics: serde_json::Value,
+}
+
+/// Where a run is; saved in checkpoints.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+enum Phase {
+    /// Next DSM step.
+    Dsm(u64),
+    /// Next bridge step, counted over all stages, directions and epochs.
+    Bridge(u64),
+    /// Next head step.
+    Heads(u64),
+    Done,
+}
+
+/// One stage's validation energy score.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StageScore {
+    stage: usize,
+    energy_score: f64,
+    backward_loss: Option<f64>,
+    forward_loss: Option<f64>,
+}
+
+/// The trainer state written into checkpoints (with the weights in the safetensors blob).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunState {
+    config: CdsbConfig,
+    seed: u64,
+    validation_fraction: f64,
+    dataset_rows: usize,
+    global_step: u64,
+    phase: Phase,
+    dsm_best: f64,
+    dsm_bad_evals: u32,
+    dsm_stopped_at: Option<u64>,
+    dsm_validation: Vec<(u64, f64)>,
+    stages: Vec<StageScore>,
+    best_stage: usize,
+    adam_steps: [u64; 3],
+    head_loss: Option<f64>,
+}
+
+/// Trains a CDSB transition model on `dataset`.
+///
+/// `validation_fraction` of the episodes (chosen under `seed`) are held out for early stopping
+/// and for the energy score that compares DSM with the bridge stages. `resume` continues from a
+/// checkpoint handed to `monitor` by an earlier run with the same data, config and seed. Returns
+/// [`ModelError::Cancelled`] when the monitor says stop.
+pub fn train_cdsb(
+    dataset: &Dataset,
+    config: &CdsbConfig,
+    validation_fraction: f64,
+    seed: u64,
+    monitor: &mut dyn TrainingMonitor,
+    resume: Option<&Checkpoint>,
+) -> Result<TrainedCdsb, ModelError> {
+    config.validate().map_err(ModelError::InvalidConfig)?;
+    if !(0.0..1.0).contains(&validation_fraction) {
+        return Err(ModelError::InvalidConfig(format!("validation_fraction must lie in [0, 1), got {validation_fraction}")));
+    }
+    if dataset.is_empty() || dataset.observation_dim == 0 || dataset.action_dim == 0 {
+        return Err(ModelError::Shape("training needs a non-empty dataset with observations and actions".into()));
+    }
+    let mut t = Trainer::new(dataset, config, validation_fraction, seed)?;
+    if let Some(ck) = resume {
+        t.restore(ck)?;
+    }
+    t.run_dsm(monitor)?;
+    t.run_bridge(monitor)?;
+    t.run_heads(monitor)?;
+    t.finish()
+}
+
+struct Trainer {
+    cfg: CdsbConfig,
+    seed: u64,
+    norm: Normalizer,
+    train: Arrays,
+    val: Arrays,
+    em: EulerMaruyama,
+    dev: Device,
+    bwd: ResidualMlp,
+    fwd: ResidualMlp,
+    reward: MlpHead,
+    terminal: MlpHead,
+    opt_bwd: Trainable,
+    opt_fwd: Trainable,
+    opt_heads: Trainable,
+    // EMA snapshots: the best DSM weights and the backward policy of the best stage.
+    best_dsm: Option<HashMap<String, Tensor>>,
+    best_stage: Option<HashMap<String, Tensor>>,
+    state: RunState,
+    threads: usize,
+    recent: Vec<f64>,
+    cache: Option<BridgeCache>,
+}
+
+fn split_episodes(dataset: &Dataset, fraction: f64, seed: u64) -> (Dataset, Dataset) {
+    let mut episodes: Vec<usize> = (0..dataset.episode_count()).collect();
+    episodes.shuffle(&mut StdRng::seed_from_u64(derive_seed(seed, TAG_SPLIT, 0)));
+    let n_val = ((fraction * episodes.len() as f64).round() as usize).min(episodes.len().saturating_sub(1));
+    let (val, train) = episodes.split_at(n_val);
+    (dataset.select_episodes(train), dataset.select_episodes(val))
+}
+
+fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor, ModelError> {
+    Tensor::from_vec(v, (rows, cols), dev).map_err(backend)
+}
+
+impl Trainer {
+    fn new(dataset: &Dataset, cfg: &CdsbConfig, validation_fraction: f64, seed: u64) -> Result<Self, ModelError> {
+        let (train_d, val_d) = split_episodes(dataset, validation_fraction, seed);
+        let norm = Normalizer::fit(&train_d);
+        let (train, val) = (Arrays::new(&norm, &train_d), Arrays::new(&norm, &val_d));
+        let (dy, dc) = (norm.observation_dim, norm.condition_dim());
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let c = backend;
+        let head_in = if cfg.heads.use_next_state { dc + dy } else { dc };
+        let bwd = ResidualMlp::new(&cfg.network, dy, dc, vb.pp("bwd")).map_err(c)?;
+        let fwd = ResidualMlp::new(&cfg.network, dy, dc, vb.pp("fwd")).map_err(c)?;
+        let reward = MlpHead::new(&cfg.heads, head_in, vb.pp("reward")).map_err(c)?;
+        let terminal = MlpHead::new(&cfg.heads, head_in, vb.pp("terminal")).map_err(c)?;
+        let mut rng = StdRng::seed_from_u64(derive_seed(seed, TAG_INIT, 0));
+        // The forward policy starts at Z ≡ 0, so that stage 0 is exactly DSM.
+        init_seeded(&vm, "", &["fwd.out"], &mut rng)?;
+        let state = RunState {
+            config: cfg.clone(),
+            seed,
+            validation_fraction,
+            dataset_rows: dataset.len(),
+            global_step: 0,
+            phase: Phase::Dsm(0),
+            dsm_best: f64::INFINITY,
+            dsm_bad_evals: 0,
+            dsm_stopped_at: None,
+            dsm_validation: Vec::new(),
+            stages: Vec::new(),
+            best_stage: 0,
+            adam_steps: [0; 3],
+            head_loss: None,
+        };
+        Ok(Trainer {
+            em: EulerMaruyama { sde: cfg.sde, grid: TimeGrid { t0: cfg.t0, steps: cfg.steps } },
+            opt_bwd: Trainable::new(&vm, &["bwd."])?,
+            opt_fwd: Trainable::new(&vm, &["fwd."])?,
+            opt_heads: Trainable::new(&vm, &["reward.", "terminal."])?,
+            cfg: cfg.clone(),
+            seed,
+            norm,
+            train,
+            val,
+            dev,
+            bwd,
+            fwd,
+            reward,
+            terminal,
+            best_dsm: None,
+            best_stage: None,
+            state,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            recent: Vec::new(),
+            cache: None,
+        })
+    }
+
+    fn bridge_total(&self) -> u64 {
+        let b = &self.cfg.bridge;
+        b.stages as u64 * 2 * b.epochs as u64 * b.steps_per_epoch
+    }
+
+    fn total_steps(&self) -> u64 {
+        self.cfg.dsm.steps + self.bridge_total() + self.cfg.head_training.steps
+    }
+
+    // ---- checkpoints ----
+
+    fn checkpoint(&mut self) -> Checkpoint {
+        self.state.adam_steps = [self.opt_bwd.t, self.opt_fwd.t, self.opt_heads.t];
+        let mut all = HashMap::new();
+        self.opt_bwd.save(&mut all);
+        self.opt_fwd.save(&mut all);
+        self.opt_heads.save(&mut all);
+        for (prefix, snap) in [("best_dsm.", &self.best_dsm), ("best_stage.", &self.best_stage)] {
+            for (k, v) in snap.iter().flatten() {
+                all.insert(format!("{prefix}{k}"), v.clone());
+            }
+        }
+        let mut entries: Vec<(String, Tensor)> = all.into_iter().collect();
+        entries.sort_by(|a, b| a.0.cmp(&b.0));
+        Checkpoint {
+            step: self.state.global_step,
+            weights: safetensors::serialize(entries, None).expect("CPU tensors serialise"),
+            state: serde_json::to_string(&self.state).expect("run state serialises"),
+        }
+    }
+
+    fn restore(&mut self, ck: &Checkpoint) -> Result<(), ModelError> {
+        let state: RunState = serde_json::from_str(&ck.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        if state.config != self.cfg || state.seed != self.seed || state.dataset_rows != self.state.dataset_rows {
+            return Err(ModelError::Checkpoint("the checkpoint was taken with another config, seed or dataset".into()));
+        }
+        let all = candle_core::safetensors::load_buffer(&ck.weights, &self.dev).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        self.opt_bwd.restore(&all)?;
+        self.opt_fwd.restore(&all)?;
+        self.opt_heads.restore(&all)?;
+        [self.opt_bwd.t, self.opt_fwd.t, self.opt_heads.t] = state.adam_steps;
+        let snapshot = |prefix: &str| {
+            let m: HashMap<String, Tensor> =
+                all.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect();
+            (!m.is_empty()).then_some(m)
+        };
+        self.best_dsm = snapshot("best_dsm.");
+        self.best_stage = snapshot("best_stage.");
+        self.state = state;
+        Ok(())
+    }
+
+    // ---- reporting ----
+
+    /// Books one finished step: progress every `progress_every` steps.
+    fn tick(&mut self, stage: &str, loss: f64, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+        if !loss.is_finite() {
+            return Err(ModelError::Numeric(format!("non-finite {stage} loss at step {}", self.state.global_step)));
+        }
+        self.state.global_step += 1;
+        self.recent.push(loss);
+        if self.state.global_step % self.cfg.progress_every.max(1) == 0 {
+            self.report(stage, None, monitor)?;
+        }
+        Ok(())
+    }
+
+    fn report(&mut self, stage: &str, validation_loss: Option<f64>, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+        let train_loss = if self.recent.is_empty() { f64::NAN } else { self.recent.iter().sum::<f64>() / self.recent.len() as f64 };
+        self.recent.clear();
+        let p = TrainingProgress {
+            stage: stage.to_string(),
+            step: self.state.global_step,
+            total_steps: self.total_steps(),
+            train_loss,
+            validation_loss,
+        };
+        match monitor.progress(&p) {
+            ControlFlow::Continue => Ok(()),
+            ControlFlow::Stop => Err(ModelError::Cancelled),
+        }
+    }
+
+    fn maybe_checkpoint(&mut self, monitor: &mut dyn TrainingMonitor) {
+        let every = self.cfg.checkpoint_every;
+        if every > 0 && self.state.global_step % every == 0 {
+            let ck = self.checkpoint();
+            monitor.checkpoint(ck);
+        }
+    }
+
+    // ---- batches ----
+
+    fn gather(&self, src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
+        idx.iter().flat_map(|&i| &src[i * dim..(i + 1) * dim]).copied().collect()
+    }
+
+    /// Noised targets `y_r = m y + s ε` at random times: the DSM regression inputs.
+    fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rng: &mut StdRng) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let dy = self.norm.observation_dim;
+        let mut r = Vec::with_capacity(idx.len());
+        let mut eps = Vec::with_capacity(idx.len() * dy);
+        let mut yr = Vec::with_capacity(idx.len() * dy);
+        for &i in idx {
+            let ri = rng.random_range(self.cfg.t0..1.0);
+            let (m, s) = self.cfg.sde.marginal(ri);
+            r.push(ri as f32);
+            for &y in &arrays.target[i * dy..(i + 1) * dy] {
+                let e: f32 = rng.sample(StandardNormal);
+                eps.push(e);
+                yr.push(m as f32 * y + s as f32 * e);
+            }
+        }
+        (r, yr, eps)
+    }
+
+    fn dsm_loss(&self, net: &ResidualMlp, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
+        let (n, dy, dc) = (r.len(), self.norm.observation_dim, self.norm.condition_dim());
+        let pred = net.forward(r, &tensor(yr, n, dy, &self.dev)?, &tensor(cond, n, dc, &self.dev)?).map_err(backend)?;
+        (pred - tensor(eps, n, dy, &self.dev)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
+    }
+
+    // ---- stage 0 ----
+
+    fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<ResidualMlp, ModelError> {
+        let vb = VarBuilder::from_tensors(weights, DType::F32, &self.dev);
+        ResidualMlp::new(&self.cfg.network, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
+    }
+
+    /// DSM loss of the EMA backward policy on fixed validation noise (common random numbers).
+    fn dsm_validation(&self) -> Result<Option<f64>, ModelError> {
+        let rows = self.val.rows.min(self.cfg.dsm.validation_rows);
+        if rows == 0 {
+            return Ok(None);
+        }
+        let net = self.ema_network(self.opt_bwd.ema(), "bwd")?;
+        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_VALIDATION, 0));
+        let (mut total, dc) = (0.0, self.norm.condition_dim());
+        for start in (0..rows).step_by(EVAL_BATCH) {
+            let idx: Vec<usize> = (start..(start + EVAL_BATCH).min(rows)).collect();
+            let (r, yr, eps) = self.dsm_batch(&self.val, &idx, &mut rng);
+            let loss = self.dsm_loss(&net, &r, yr, eps, self.gather(&self.val.cond, dc, &idx))?;
+            total += loss.to_scalar::<f32>().map_err(backend)? as f64 * idx.len() as f64;
+        }
+        Ok(Some(total / rows as f64))
+    }
+
+    fn run_dsm(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+        let Phase::Dsm(start) = self.state.phase else { return Ok(()) };
+        let (dc, bs) = (self.norm.condition_dim(), self.cfg.optim.batch_size);
+        let mut step = start;
+        while step < self.cfg.dsm.steps {
+            let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_DSM, step));
+            let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
+            let (r, yr, eps) = self.dsm_batch(&self.train, &idx, &mut rng);
+            let loss = self.dsm_loss(&self.bwd, &r, yr, eps, self.gather(&self.train.cond, dc, &idx))?;
+            let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
+            self.opt_bwd.step(&loss, self.cfg.dsm.lr, &self.cfg.optim)?;
+            step += 1;
+            self.state.phase = Phase::Dsm(step);
+            self.tick("dsm", value, monitor)?;
+            if step % self.cfg.dsm.eval_every == 0 || step == self.cfg.dsm.steps {
+                if self.evaluate_dsm(step, monitor)? {
+                    self.state.dsm_stopped_at = Some(step);
+                    break;
+                }
+            }
+            self.maybe_checkpoint(monitor);
+        }
+        // Continue from the best validated weights; count skipped steps as done.
+        if let Some(best) = self.best_dsm.clone() {
+            self.opt_bwd.load_weights(&best)?;
+        }
+        self.state.global_step = self.cfg.dsm.steps;
+        let score = self.energy_score()?;
+        self.state.stages.push(StageScore { stage: 0, energy_score: score, backward_loss: None, forward_loss: None });
+        self.best_stage = Some(self.opt_bwd.ema());
+        self.state.best_stage = 0;
+        self.state.phase = if self.bridge_total() > 0 { Phase::Bridge(0) } else { Phase::Heads(0) };
+        self.report("dsm", Some(score), monitor)?;
+        let ck = self.checkpoint();
+        monitor.checkpoint(ck);
+        Ok(())
+    }
+
+    /// Validates, updates the early-stopping state; returns whether to stop.
+    fn evaluate_dsm(&mut self, step: u64, monitor: &mut dyn TrainingMonitor) -> Result<bool, ModelError> {
+        let Some(v) = self.dsm_validation()? else { return Ok(false) };
+        self.state.dsm_validation.push((step, v));
+        if v < self.state.dsm_best {
+            self.state.dsm_best = v;
+            self.state.dsm_bad_evals = 0;
+            self.best_dsm = Some(self.opt_bwd.ema());
+        } else {
+            self.state.dsm_bad_evals += 1;
+        }
+        self.report("dsm", Some(v), monitor)?;
+        let p = self.cfg.dsm.patience;
+        Ok(p > 0 && self.state.dsm_bad_evals >= p)
+    }
+
+    // ---- validation energy score ----
+
+    /// Energy score of the EMA backward policy on validation rows (training rows when there is no
+    /// validation split), in standardised residual units, with fixed sampling noise.
+    fn energy_score(&self) -> Result<f64, ModelError> {
+        let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
+        let (dy, dc, k) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.metric.samples);
+        let rows = arrays.rows.min(self.cfg.metric.rows);
+        let frozen = self.ema_network(self.opt_bwd.ema(), "bwd")?.freeze()?;
+        let mut cond = Vec::with_capacity(rows * k * dc);
+        for i in 0..rows {
+            for _ in 0..k {
+                cond.extend_from_slice(&arrays.cond[i * dc..(i + 1) * dc]);
+            }
+        }
+        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_METRIC, 0));
+        let samples = self.em.sample(&frozen, &cond, &mut rng, self.threads);
+        Ok(energy_score(&samples, &arrays.target[..rows * dy], dy, k))
+    }
+
+    // ---- stages 1..K ----
+
+    fn run_bridge(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+        let Phase::Bridge(start) = self.state.phase else { return Ok(()) };
+        let b = self.cfg.bridge.clone();
+        let per_dir = b.epochs as u64 * b.steps_per_epoch;
+        let per_stage = 2 * per_dir;
+        let (mut loss_b, mut loss_f) = (Vec::new(), Vec::new());
+        for index in start..self.bridge_total() {
+            let stage = (index / per_stage) as usize + 1;
+            let backward = index % per_stage < per_dir;
+            let cache_id = index / b.steps_per_epoch;
+            if self.cache.as_ref().map(|c| c.id) != Some(cache_id) {
+                self.cache = Some(self.simulate_cache(backward, cache_id)?);
+            }
+            let name = format!("bridge-{stage}/{}", if backward { "backward" } else { "forward" });
+            let value = self.bridge_step(backward, index)?;
+            if backward { loss_b.push(value) } else { loss_f.push(value) }
+            self.state.phase = Phase::Bridge(index + 1);
+            self.tick(&name, value, monitor)?;
+            if (index + 1) % per_stage == 0 {
+                let score = self.energy_score()?;
+                let mean = |v: &Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+                self.state.stages.push(StageScore { stage, energy_score: score, backward_loss: mean(&loss_b), forward_loss: mean(&loss_f) });
+                (loss_b, loss_f) = (Vec::new(), Vec::new());
+                let best = self.state.stages.iter().find(|s| s.stage == self.state.best_stage).map_or(f64::INFINITY, |s| s.energy_score);
+                if score < best {
+                    self.state.best_stage = stage;
+                    self.best_stage = Some(self.opt_bwd.ema());
+                }
+                self.report(&name, Some(score), monitor)?;
+            }
+            self.maybe_checkpoint(monitor);
+        }
+        self.state.phase = Phase::Heads(0);
+        let ck = self.checkpoint();
+        monitor.checkpoint(ck);
+        Ok(())
+    }
+
+    /// Simulates the frozen opposite policy (EMA weights): the forward SDE from training targets
+    /// for the backward phase, the backward SDE from the prior for the forward phase.
+    fn simulate_cache(&self, backward_phase: bool, id: u64) -> Result<BridgeCache, ModelError> {
+        let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
+        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_CACHE, id));
+        let idx: Vec<usize> = (0..self.cfg.bridge.cache_trajectories).map(|_| rng.random_range(0..self.train.rows)).collect();
+        let cond = self.gather(&self.train.cond, dc, &idx);
+        let (frozen, direction, init) = if backward_phase {
+            (self.ema_network(self.opt_fwd.ema(), "fwd")?.freeze()?, Direction::Forward, Some(self.gather(&self.train.target, dy, &idx)))
+        } else {
+            (self.ema_network(self.opt_bwd.ema(), "bwd")?.freeze()?, Direction::Backward, None)
+        };
+        let mut traj = Trajectories::default();
+        for (_, part) in self.em.simulate(&frozen, direction, &cond, init.as_deref(), &mut rng, self.threads, true) {
+            let part = part.expect("simulate records when asked to");
+            traj.states.extend(part.states);
+            traj.noise.extend(part.noise);
+            traj.policy.extend(part.policy);
+        }
+        Ok(BridgeCache { id, traj, cond, rows: idx.len() })
+    }
+
+    /// One step of eq. (10) in the Stein form on random (trajectory, time) pairs of the cache.
+    ///
+    /// Backward phase, on forward trajectories: `Ẑ(r_{k+1}, X_{k+1})` regresses on
+    /// `−Z(r_{k+1}, X_{k+1}) − ξ'_k/√dt`. Forward phase, on backward trajectories: `Z(r_k, X_k)`
+    /// regresses on `−Ẑ(r_k, X_k) − ξ'_k/√dt`. `ξ'` is the step noise rescaled by the ratio of `g`
+    /// at the loss time to `g` at the step's start, so that Stein's lemma holds exactly for the
+    /// Euler step. Both losses are weighted by `(s/g)²`, which turns the backward one into the
+    /// noise-prediction units of DSM.
+    fn bridge_step(&mut self, backward_phase: bool, index: u64) -> Result<f64, ModelError> {
+        let cache = self.cache.as_ref().expect("cache simulated before the step");
+        let (dy, dc, n_steps) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.steps);
+        let (grid, sde) = (self.em.grid, self.cfg.sde);
+        let sqrt_dt = grid.dt().sqrt();
+        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_BRIDGE, index));
+        let bs = self.cfg.optim.batch_size;
+        let (mut r, mut x, mut target, mut weight, mut cond) =
+            (Vec::with_capacity(bs), Vec::with_capacity(bs * dy), Vec::with_capacity(bs * dy), Vec::with_capacity(bs), Vec::with_capacity(bs * dc));
+        for _ in 0..bs {
+            let i = rng.random_range(0..cache.rows);
+            let k = rng.random_range(0..n_steps);
+            // The loss time index and the time at which the step that produced its noise began.
+            let (kl, ks) = if backward_phase { (k + 1, k) } else { (k, k + 1) };
+            let rl = grid.time(kl);
+            let ratio = sde.diffusion(rl) / sde.diffusion(grid.time(ks));
+            let (_, s) = sde.marginal(rl);
+            let s_over_g = s / sde.diffusion(rl);
+            let at = |per_row: usize, kk: usize| (i * per_row + kk) * dy;
+            let (xs, ns) = (at(n_steps + 1, kl), at(n_steps, k));
+            r.push(rl as f32);
+            cond.extend_from_slice(&cache.cond[i * dc..(i + 1) * dc]);
+            x.extend_from_slice(&cache.traj.states[xs..xs + dy]);
+            for j in 0..dy {
+                let opposite = cache.traj.policy[xs + j] as f64;
+                let noise = cache.traj.noise[ns + j] as f64 * ratio / sqrt_dt;
+                let t = if backward_phase {
+                    // n̂ = −(s/g) Ẑ regresses on (s/g)(Z + ξ'/√dt).
+                    s_over_g * (opposite + noise)
+                } else {
+                    -(opposite + noise)
+                };
+                target.push(t as f32);
+            }
+            weight.push(if backward_phase { 1.0 } else { (s_over_g * s_over_g) as f32 });
+        }
+        let n = r.len();
+        let (xt, ct) = (tensor(x, n, dy, &self.dev)?, tensor(cond, n, dc, &self.dev)?);
+        let net = if backward_phase { &self.bwd } else { &self.fwd };
+        let pred = net.forward(&r, &xt, &ct).map_err(backend)?;
+        let loss = (pred - tensor(target, n, dy, &self.dev)?)
+            .and_then(|d| d.sqr())
+            .and_then(|d| d.broadcast_mul(&Tensor::from_vec(weight, (n, 1), &self.dev)?))
+            .and_then(|d| d.mean_all())
+            .map_err(backend)?;
+        let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
+        let opt = if backward_phase { &mut self.opt_bwd } else { &mut self.opt_fwd };
+        opt.step(&loss, self.cfg.bridge.lr, &self.cfg.optim)?;
+        Ok(value)
+    }
+
+    // ---- heads ----
+
+    /// Head inputs `[c, y]` (or `c`) of rows `idx`.
+    fn head_input(&self, arrays: &Arrays, idx: &[usize]) -> (Vec<f32>, usize) {
+        let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
+        let with_y = self.cfg.heads.use_next_state;
+        let mut x = Vec::with_capacity(idx.len() * (dc + dy));
+        for &i in idx {
+            x.extend_from_slice(&arrays.cond[i * dc..(i + 1) * dc]);
+            if with_y {
+                x.extend_from_slice(&arrays.target[i * dy..(i + 1) * dy]);
+            }
+        }
+        (x, if with_y { dc + dy } else { dc })
+    }
+
+    /// Mean squared error of the reward head plus the binary cross-entropy of the termination head.
+    fn head_loss(&self, reward: &MlpHead, terminal: &MlpHead, arrays: &Arrays, idx: &[usize]) -> Result<Tensor, ModelError> {
+        let (x, dim) = self.head_input(arrays, idx);
+        let n = idx.len();
+        let x = tensor(x, n, dim, &self.dev)?;
+        let r = tensor(idx.iter().map(|&i| arrays.reward[i]).collect(), n, 1, &self.dev)?;
+        let t = tensor(idx.iter().map(|&i| arrays.terminal[i]).collect(), n, 1, &self.dev)?;
+        let go = || -> candle_core::Result<Tensor> {
+            let mse = (reward.forward(&x)? - r)?.sqr()?.mean_all()?;
+            mse + bce_with_logits(&terminal.forward(&x)?, &t)?
+        };
+        go().map_err(backend)
+    }
+
+    fn run_heads(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+        let Phase::Heads(start) = self.state.phase else { return Ok(()) };
+        let bs = self.cfg.optim.batch_size;
+        for step in start..self.cfg.head_training.steps {
+            let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_HEADS, step));
+            let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
+            let loss = self.head_loss(&self.reward, &self.terminal, &self.train, &idx)?;
+            let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
+            self.opt_heads.step(&loss, self.cfg.head_training.lr, &self.cfg.optim)?;
+            self.state.phase = Phase::Heads(step + 1);
+            self.tick("heads", value, monitor)?;
+            self.maybe_checkpoint(monitor);
+        }
+        // Validation loss of the EMA heads.
+        let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
+        let vb = VarBuilder::from_tensors(self.opt_heads.ema(), DType::F32, &self.dev);
+        let (_, dim) = self.head_input(arrays, &[]);
+        let reward = MlpHead::new(&self.cfg.heads, dim, vb.pp("reward")).map_err(backend)?;
+        let terminal = MlpHead::new(&self.cfg.heads, dim, vb.pp("terminal")).map_err(backend)?;
+        let idx: Vec<usize> = (0..arrays.rows.min(self.cfg.dsm.validation_rows)).collect();
+        let v = self.head_loss(&reward, &terminal, arrays, &idx)?.to_scalar::<f32>().map_err(backend)? as f64;
+        self.state.head_loss = Some(v);
+        self.state.phase = Phase::Done;
+        self.report("heads", Some(v), monitor)?;
+        let ck = self.checkpoint();
+        monitor.checkpoint(ck);
+        Ok(())
+    }
+
+    fn finish(self) -> Result<TrainedCdsb, ModelError> {
+        let mut weights = self.opt_heads.ema();
+        let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
+        weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.ema()));
+        let model = CdsbModel::from_parts(self.cfg.clone(), self.norm.clone(), model_weights(&weights)?)?;
+        let s = &self.state;
+        let dsm_score = s.stages.first().map(|x| x.energy_score);
+        let best_bridge = s.stages.iter().skip(1).map(|x| x.energy_score).fold(None, |a: Option<f64>, b| Some(a.map_or(b, |a| a.min(b))));
+        let metrics = serde_json::json!({
+            "train_rows": self.train.rows,
+            "validation_rows": self.val.rows,
+            "metric_split": if self.val.rows > 0 { "validation" } else { "train" },
+            "dsm_validation_loss": s.dsm_validation,
+            "dsm_best_validation_loss": s.dsm_best.is_finite().then_some(s.dsm_best),
+            "dsm_stopped_at": s.dsm_stopped_at,
+            "stages": s.stages,
+            "dsm_energy_score": dsm_score,
+            "best_bridge_energy_score": best_bridge,
+            "bridge_improved": match (dsm_score, best_bridge) { (Some(d), Some(b)) => Some(b < d), _ => None },
+            "selected_stage": if self.cfg.bridge.keep_best { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
+            "head_validation_loss": s.head_loss,
+        });
+        Ok(TrainedCdsb { model, metrics })
+    }
+}
+
+/// The trajectories the current bridge phase trains on.
+struct BridgeCache {
+    id: u64,
+    traj: Trajectories,
+    cond: Vec<f32>,
+    rows: usize,
+}
+
+/// Numerically stable `mean(softplus(z) − t z)`, the binary cross-entropy of logits `z`.
+pub(crate) fn bce_with_logits(z: &Tensor, t: &Tensor) -> candle_core::Result<Tensor> {
+    // softplus(z) = max(z, 0) + ln(1 + e^{−|z|}).
+    let softplus = (z.relu()? + ((z.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
+    (softplus - (t * z)?)?.mean_all()
+}
+
+/// Mean energy score `(1/K) Σ‖X_k − y‖ − (1/(K(K−1))) Σ_{k<l} ‖X_k − X_l‖` over rows, with `samples`
+/// holding K consecutive draws per row of `targets`.
+pub(crate) fn energy_score(samples: &[f32], targets: &[f32], dim: usize, k: usize) -> f64 {
+    let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
+    let rows = targets.len() / dim;
+    let mut total = 0.0;
+    for i in 0..rows {
+        let y = &targets[i * dim..(i + 1) * dim];
+        let xs: Vec<&[f32]> = (0..k).map(|j| &samples[(i * k + j) * dim..(i * k + j + 1) * dim]).collect();
+        let fit: f64 = xs.iter().map(|x| dist(x, y)).sum::<f64>() / k as f64;
+        let mut spread = 0.0;
+        for a in 0..k {
+            for b in a + 1..k {
+                spread += dist(xs[a], xs[b]);
+            }
+        }
+        total += fit - spread / (k * (k - 1)) as f64;
+    }
+    total / rows.max(1) as f64
+}
