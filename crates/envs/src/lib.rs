@@ -5,6 +5,9 @@
 //! - [`LinearGaussian`]: linear dynamics, Gaussian noise, quadratic cost, whose linear-Gaussian
 //!   policies ([`LinearPolicy`]) have a closed-form value ([`LinearGaussian::exact_value`]); it is
 //!   also a [`ope_core::TransitionModel`] (the exact sampler), to check rollout engines;
+//! - [`Pendulum`] and [`MountainCar`]: gymnasium's `Pendulum-v1` and `MountainCarContinuous-v0`,
+//!   step for step;
+//! - [`BimodalWalk`]: transitions with two modes, where a Gaussian transition model is wrong.
 //!
 //! ```
 //! use ope_envs::{generate_dataset, monte_carlo_value, LinearGaussian};
@@ -23,11 +26,17 @@
 //! ```
 #![deny(missing_docs)]
 
+mod bimodal;
 mod environment;
 mod error;
 mod linalg;
 mod linear_gaussian;
+mod mountain_car;
+mod pendulum;
 
 pub use environment::{generate_dataset, monte_carlo_value, EnvStep, Environment};
 pub use error::EnvError;
+pub use bimodal::BimodalWalk;
 pub use linear_gaussian::{DemoPolicies, LinearGaussian, LinearPolicy};
+pub use mountain_car::MountainCar;
+pub use pendulum::Pendulum;
