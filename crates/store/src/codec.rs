@@ -92,12 +92,18 @@ mod tests {
         let f = [f32::MAX, f32::MIN, f32::MIN_POSITIVE, -0.0, 1e-45, f32::INFINITY];
         let mut back = Vec::new();
         decode_f32(&mut back, &encode_f32(&f), "f").unwrap();
-        assert_eq!(back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), f.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            f.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
 
         let d = [f64::MAX, -f64::MIN_POSITIVE, -0.0, 5e-324];
         let mut back = Vec::new();
         decode_f64(&mut back, &encode_f64(&d), "d").unwrap();
-        assert_eq!(back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), d.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            d.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
 
         let s = vec![String::new(), "épisode-1".to_owned(), "x".repeat(300)];
         let mut back = Vec::new();

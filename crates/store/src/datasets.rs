@@ -95,7 +95,7 @@ impl Column {
 /// Checks that the column lengths agree with the dimensions, so that a load can verify them.
 fn validate(d: &Dataset) -> Result<(), StoreError> {
     let n = d.len();
-    let times = |dim: usize| n.checked_mul(dim).unwrap_or(usize::MAX);
+    let times = |dim: usize| n.saturating_mul(dim);
     let mut expected = vec![
         ("observations", d.observations.len(), times(d.observation_dim)),
         ("actions", d.actions.len(), times(d.action_dim)),
@@ -202,11 +202,19 @@ impl Store {
         let rows = self.chunk_rows;
         let per = |width: usize| rows.saturating_mul(width.max(1));
         let mut size = 0;
-        size += insert_column(&mut tx, id, Column::Observations, &d.observations, per(d.observation_dim), encode_f32).await?;
+        size += insert_column(&mut tx, id, Column::Observations, &d.observations, per(d.observation_dim), encode_f32)
+            .await?;
         size += insert_column(&mut tx, id, Column::Actions, &d.actions, per(d.action_dim), encode_f32).await?;
         size += insert_column(&mut tx, id, Column::Rewards, &d.rewards, rows, encode_f32).await?;
-        size += insert_column(&mut tx, id, Column::NextObservations, &d.next_observations, per(d.observation_dim), encode_f32)
-            .await?;
+        size += insert_column(
+            &mut tx,
+            id,
+            Column::NextObservations,
+            &d.next_observations,
+            per(d.observation_dim),
+            encode_f32,
+        )
+        .await?;
         size += insert_column(&mut tx, id, Column::Terminals, &d.terminals, rows, encode_bool).await?;
         size += insert_column(&mut tx, id, Column::Truncations, &d.truncations, rows, encode_bool).await?;
         if let Some(lp) = &d.behavior_log_probs {
@@ -377,7 +385,9 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE};
+    use crate::test_support::{
+        count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE,
+    };
     use crate::StoreOptions;
 
     fn bits(v: &[f32]) -> Vec<u32> {
@@ -389,7 +399,8 @@ mod tests {
         assert_eq!(bits(&a.actions), bits(&b.actions));
         assert_eq!(bits(&a.rewards), bits(&b.rewards));
         assert_eq!(bits(&a.next_observations), bits(&b.next_observations));
-        let lp_bits = |d: &Dataset| d.behavior_log_probs.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        let lp_bits =
+            |d: &Dataset| d.behavior_log_probs.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
         assert_eq!(lp_bits(a), lp_bits(b));
         assert_eq!(a, b);
     }
@@ -408,7 +419,8 @@ mod tests {
         lp[..4].copy_from_slice(&[f64::MIN, -f64::MIN_POSITIVE, -0.0, -5e-324]);
         d.episode_ids[0] = "épisode ✓".into();
         let stats = DatasetStats::compute(&d);
-        let metadata = BTreeMap::from([("env".to_owned(), "pendulum".to_owned()), ("rate".to_owned(), "50".to_owned())]);
+        let metadata =
+            BTreeMap::from([("env".to_owned(), "pendulum".to_owned()), ("rate".to_owned(), "50".to_owned())]);
         let record = store
             .insert_dataset(NewDataset {
                 name: "extremes".into(),
@@ -439,11 +451,10 @@ mod tests {
         let d = sample_dataset(20_000, 3, 2, false);
         let id = insert(&store, "big", &d).await;
         assert_bit_exact(&store.load_dataset(id).await.unwrap(), &d);
-        let chunks: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM dataset_chunks WHERE column_name = 'observations'")
-                .fetch_one(&store.pool)
-                .await
-                .unwrap();
+        let chunks: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM dataset_chunks WHERE column_name = 'observations'")
+            .fetch_one(&store.pool)
+            .await
+            .unwrap();
         assert_eq!(chunks, 2);
         assert!(!store.get_dataset(id).await.unwrap().stats.has_behavior_log_probs);
     }
@@ -470,7 +481,13 @@ mod tests {
         .unwrap();
         let d = sample_dataset(10, 2, 1, true);
         let stats = DatasetStats::compute(&d);
-        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        let new = NewDataset {
+            name: "x".into(),
+            description: String::new(),
+            metadata: BTreeMap::new(),
+            dataset: &d,
+            stats: &stats,
+        };
         let err = store.insert_dataset(new.clone()).await.unwrap_err();
         assert!(matches!(err, StoreError::Database(_)), "{err:?}");
         assert_eq!(count(&store, "datasets").await, 0);
@@ -487,13 +504,25 @@ mod tests {
         let mut d = sample_dataset(5, 2, 1, true);
         let stats = DatasetStats::compute(&d);
         d.observations.pop();
-        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        let new = NewDataset {
+            name: "x".into(),
+            description: String::new(),
+            metadata: BTreeMap::new(),
+            dataset: &d,
+            stats: &stats,
+        };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
 
         let d = sample_dataset(5, 2, 1, true);
         let mut stats = DatasetStats::compute(&d);
         stats.reward.std = f64::INFINITY;
-        let new = NewDataset { name: "x".into(), description: String::new(), metadata: BTreeMap::new(), dataset: &d, stats: &stats };
+        let new = NewDataset {
+            name: "x".into(),
+            description: String::new(),
+            metadata: BTreeMap::new(),
+            dataset: &d,
+            stats: &stats,
+        };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
         assert_eq!(count(&store, "datasets").await, 0);
     }
@@ -518,7 +547,8 @@ mod tests {
     async fn missing_datasets_are_not_found() {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let missing = DatasetId(42);
-        let not_found = |r: Result<(), StoreError>| matches!(r, Err(StoreError::NotFound { entity: "dataset", id: 42 }));
+        let not_found =
+            |r: Result<(), StoreError>| matches!(r, Err(StoreError::NotFound { entity: "dataset", id: 42 }));
         assert!(not_found(store.get_dataset(missing).await.map(drop)));
         assert!(not_found(store.load_dataset(missing).await.map(drop)));
         assert!(not_found(store.delete_dataset(missing, true).await));
@@ -561,7 +591,10 @@ mod tests {
         store.insert_evaluation(model.id, "{}", "{}").await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
         store.claim_job("w", LONG_LEASE).await.unwrap().unwrap();
-        store.save_checkpoint(running.id, "w", &ope_core::Checkpoint { step: 1, weights: vec![1], state: "{}".into() }).await.unwrap();
+        store
+            .save_checkpoint(running.id, "w", &ope_core::Checkpoint { step: 1, weights: vec![1], state: "{}".into() })
+            .await
+            .unwrap();
         let (_, other_model) = trained_model(&store, other).await;
         store.insert_evaluation(other_model.id, "{}", "{}").await.unwrap();
 
@@ -572,7 +605,8 @@ mod tests {
         assert!(matches!(store.get_job(job).await, Err(StoreError::NotFound { .. })));
         assert!(matches!(store.get_model(model.id).await, Err(StoreError::NotFound { .. })));
         // Only the other dataset's job, model, weights and evaluation remain.
-        for (table, n) in [("jobs", 1), ("models", 1), ("model_weights", 1), ("evaluations", 1), ("job_checkpoints", 0)] {
+        for (table, n) in [("jobs", 1), ("models", 1), ("model_weights", 1), ("evaluations", 1), ("job_checkpoints", 0)]
+        {
             assert_eq!(count(&store, table).await, n, "{table}");
         }
         assert!(store.load_dataset(other).await.is_ok());

@@ -17,8 +17,7 @@ pub const MAX_PAGE_SIZE: u32 = 1000;
 /// the sqlx file naming (`<version>_<description>.sql`), so the sqlx CLI sees the same history.
 /// (`sqlx::migrate!` would do this, but it needs sqlx's `macros` feature, which builds SQLite a
 /// second time for the proc-macro host.)
-const MIGRATIONS: &[(i64, &str, &str)] =
-    &[(1, "init", include_str!("../../../migrations/0001_init.sql"))];
+const MIGRATIONS: &[(i64, &str, &str)] = &[(1, "init", include_str!("../../../migrations/0001_init.sql"))];
 
 /// How [`Store::open`] sets up the pool.
 #[derive(Debug, Clone)]
@@ -67,15 +66,11 @@ impl Store {
             .busy_timeout(options.busy_timeout);
         if let Some(parent) = Path::new(connect.get_filename()).parent() {
             if !parent.as_os_str().is_empty() {
-                tokio::fs::create_dir_all(parent)
-                    .await
-                    .map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
+                tokio::fs::create_dir_all(parent).await.map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
             }
         }
-        let pool = SqlitePoolOptions::new()
-            .max_connections(options.max_connections.max(1))
-            .connect_with(connect)
-            .await?;
+        let pool =
+            SqlitePoolOptions::new().max_connections(options.max_connections.max(1)).connect_with(connect).await?;
         let store = Store { pool, chunk_rows: options.chunk_rows };
         store.migrate().await?;
         Ok(store)
@@ -173,10 +168,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ope.db");
         let path = path.to_str().unwrap();
-        let (a, b) = tokio::join!(
-            Store::open(path, StoreOptions::default()),
-            Store::open(path, StoreOptions::default())
-        );
+        let (a, b) =
+            tokio::join!(Store::open(path, StoreOptions::default()), Store::open(path, StoreOptions::default()));
         a.unwrap().ping().await.unwrap();
         b.unwrap().ping().await.unwrap();
     }

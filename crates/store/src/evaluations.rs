@@ -55,11 +55,12 @@ impl Store {
 
     /// An evaluation by id.
     pub async fn get_evaluation(&self, id: EvaluationId) -> Result<EvaluationRecord, StoreError> {
-        let row = sqlx::query("SELECT id, model_id, request_json, result_json, created_at FROM evaluations WHERE id = ?")
-            .bind(id.0)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::not_found("evaluation", id.0))?;
+        let row =
+            sqlx::query("SELECT id, model_id, request_json, result_json, created_at FROM evaluations WHERE id = ?")
+                .bind(id.0)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or_else(|| StoreError::not_found("evaluation", id.0))?;
         evaluation_from_row(&row)
     }
 

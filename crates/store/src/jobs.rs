@@ -222,7 +222,8 @@ impl Store {
 
     /// Extends `worker_id`'s lease on a running job to `lease` from now and, when given, stores
     /// `progress_json` as the job's latest progress. A worker that no longer owns the job learns
-    /// so through [`HeartbeatOutcome::still_owner`]; nothing is written then.
+    /// so through [`HeartbeatOutcome::still_owner`]; nothing is written then. A lease that ran out
+    /// but that no other worker has claimed yet is simply extended.
     pub async fn heartbeat(
         &self,
         job_id: JobId,
@@ -255,7 +256,12 @@ impl Store {
 
     /// Stores `checkpoint` as the job's latest, replacing any earlier one; fails with
     /// [`StoreError::LeaseLost`] unless `worker_id` owns the running job.
-    pub async fn save_checkpoint(&self, job_id: JobId, worker_id: &str, checkpoint: &Checkpoint) -> Result<(), StoreError> {
+    pub async fn save_checkpoint(
+        &self,
+        job_id: JobId,
+        worker_id: &str,
+        checkpoint: &Checkpoint,
+    ) -> Result<(), StoreError> {
         // The WHERE clause also resolves SQLite's INSERT … SELECT … ON CONFLICT parsing ambiguity.
         let done = sqlx::query(
             "INSERT INTO job_checkpoints (job_id, step, weights, state, created_at) \
@@ -296,8 +302,13 @@ impl Store {
     /// Stores the trained model and marks the job succeeded with it, in one transaction; fails
     /// with [`StoreError::LeaseLost`] (storing nothing) unless `worker_id` owns the running job.
     /// The model belongs to the job's dataset; the job's checkpoint is dropped, as a finished job
-    /// never resumes.
-    pub async fn complete_job(&self, job_id: JobId, worker_id: &str, model: NewModel) -> Result<ModelRecord, StoreError> {
+    /// never resumes. A cancellation requested meanwhile does not stop it: the model exists.
+    pub async fn complete_job(
+        &self,
+        job_id: JobId,
+        worker_id: &str,
+        model: NewModel,
+    ) -> Result<ModelRecord, StoreError> {
         let now = now_ms();
         let mut tx = self.begin_write().await?;
         let dataset_id: Option<i64> =
@@ -475,7 +486,10 @@ mod tests {
         assert!(matches!(err, StoreError::NotFound { entity: "dataset", id: 9 }));
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
-        assert_eq!((job.state, job.attempts, job.seed, job.cancel_requested), (JobState::Queued, 0, u64::MAX - 1, false));
+        assert_eq!(
+            (job.state, job.attempts, job.seed, job.cancel_requested),
+            (JobState::Queued, 0, u64::MAX - 1, false)
+        );
         assert_eq!(job.created_at, job.updated_at);
         assert_eq!(store.get_job(job.id).await.unwrap(), job);
     }
@@ -558,9 +572,15 @@ mod tests {
         assert!(matches!(store.fail_job(job.id, "a", "not claimed").await, Err(StoreError::LeaseLost { .. })));
         store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
         let failed = store.fail_job(job.id, "a", "diverged").await.unwrap();
-        assert_eq!((failed.state, failed.error.as_deref(), failed.lease_expires_at), (JobState::Failed, Some("diverged"), None));
+        assert_eq!(
+            (failed.state, failed.error.as_deref(), failed.lease_expires_at),
+            (JobState::Failed, Some("diverged"), None)
+        );
         assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
-        assert!(matches!(store.fail_job(JobId(99), "a", "x").await, Err(StoreError::NotFound { entity: "job", id: 99 })));
+        assert!(matches!(
+            store.fail_job(JobId(99), "a", "x").await,
+            Err(StoreError::NotFound { entity: "job", id: 99 })
+        ));
     }
 
     #[tokio::test]
@@ -656,7 +676,10 @@ mod tests {
         assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(big));
         assert_eq!(count(&store, "job_checkpoints").await, 1);
         assert!(matches!(store.latest_checkpoint(JobId(99)).await, Err(StoreError::NotFound { .. })));
-        assert!(matches!(store.save_checkpoint(JobId(99), "a", &checkpoint(1)).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(
+            store.save_checkpoint(JobId(99), "a", &checkpoint(1)).await,
+            Err(StoreError::NotFound { .. })
+        ));
     }
 
     #[tokio::test]

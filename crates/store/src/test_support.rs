@@ -47,13 +47,8 @@ pub(crate) fn sample_dataset(rows: usize, observation_dim: usize, action_dim: us
 /// Stores `dataset` under `name` with its computed statistics.
 pub(crate) async fn insert(store: &Store, name: &str, dataset: &Dataset) -> DatasetId {
     let stats = DatasetStats::compute(dataset);
-    let new = NewDataset {
-        name: name.into(),
-        description: String::new(),
-        metadata: BTreeMap::new(),
-        dataset,
-        stats: &stats,
-    };
+    let new =
+        NewDataset { name: name.into(), description: String::new(), metadata: BTreeMap::new(), dataset, stats: &stats };
     store.insert_dataset(new).await.unwrap().id
 }
 
