@@ -56,6 +56,7 @@
 #![deny(missing_docs)]
 
 mod gaussian;
+mod optim;
 mod rollout;
 mod seeding;
 

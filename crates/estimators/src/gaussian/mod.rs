@@ -1,6 +1,7 @@
 //! The Kostrikov & Nachum Gaussian MLP dynamics model: training and sampling.
 
 mod config;
+mod dense;
 mod model;
 mod net;
 mod normalization;

@@ -1,15 +1,14 @@
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::VarBuilder;
+use candle_core::{Device, Tensor};
 use ope_core::{ModelError, StepOutput, TransitionModel};
 use rand::RngCore;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::net::GaussianNet;
+use super::dense::DenseNet;
 use super::normalization::Normalization;
-use super::{backend, GaussianConfig};
+use super::GaussianConfig;
 
 /// Version of the JSON half of a checkpoint; bumped when its layout changes.
 const STATE_FORMAT: u32 = 1;
@@ -43,7 +42,7 @@ impl GaussianModelState {
 }
 
 /// The model's prediction for a batch of `n` state-action pairs, in data units.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct GaussianPrediction {
     /// `n × observation_dim` means of `s'` (before clipping to the data range).
     pub next_observation_mean: Vec<f32>,
@@ -64,8 +63,7 @@ pub struct GaussianPrediction {
 pub struct GaussianModel {
     state: GaussianModelState,
     tensors: HashMap<String, Tensor>,
-    net: GaussianNet,
-    device: Device,
+    net: DenseNet,
 }
 
 impl std::fmt::Debug for GaussianModel {
@@ -81,11 +79,9 @@ impl std::fmt::Debug for GaussianModel {
 impl GaussianModel {
     /// Builds the model from its state and (detached) weights.
     pub(crate) fn from_parts(state: GaussianModelState, tensors: HashMap<String, Tensor>) -> Result<Self, ModelError> {
-        let device = Device::Cpu;
-        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &device);
-        let net = GaussianNet::new(&state.config, state.observation_dim + state.action_dim, state.observation_dim + 1, vb)
+        let net = DenseNet::new(&state.config, state.observation_dim + state.action_dim, state.observation_dim + 1, &tensors)
             .map_err(|e| ModelError::Checkpoint(format!("weights do not fit the configuration: {e}")))?;
-        Ok(GaussianModel { state, tensors, net, device })
+        Ok(GaussianModel { state, tensors, net })
     }
 
     /// Serialises the model: a JSON document (configuration, dimensions, normalisation) and a
@@ -129,17 +125,16 @@ impl GaussianModel {
     /// forward pass).
     pub fn predict(&self, observations: &[f32], actions: &[f32]) -> Result<GaussianPrediction, ModelError> {
         let n = self.check_batch(observations, actions)?;
+        if n == 0 {
+            return Ok(GaussianPrediction::default());
+        }
         let (od, ad) = (self.state.observation_dim, self.state.action_dim);
         let norm = &self.state.normalization;
         let mut x = Vec::with_capacity(n * (od + ad));
         for (s, a) in observations.chunks_exact(od).zip(actions.chunks_exact(ad)) {
             norm.push_input(s, a, &mut x);
         }
-        let forward = || -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
-            let out = self.net.forward(&Tensor::from_vec(x, (n, od + ad), &self.device)?)?;
-            Ok((out.mean.flatten_all()?.to_vec1()?, out.log_var.flatten_all()?.to_vec1()?, out.terminal_logit.flatten_all()?.to_vec1()?))
-        };
-        let (mean, log_var, logit) = if n == 0 { Default::default() } else { forward().map_err(backend)? };
+        let out = self.net.forward(&x, n);
 
         let td = od + 1;
         let mut p = GaussianPrediction {
@@ -147,9 +142,12 @@ impl GaussianModel {
             next_observation_std: Vec::with_capacity(n * od),
             reward_mean: Vec::with_capacity(n),
             reward_std: Vec::with_capacity(n),
-            terminal_probs: logit.iter().map(|&z| 1.0 / (1.0 + (-z).exp())).collect(),
+            terminal_probs: Vec::with_capacity(n),
         };
-        for ((s, m), lv) in observations.chunks_exact(od).zip(mean.chunks_exact(td)).zip(log_var.chunks_exact(td)) {
+        for (s, row) in observations.chunks_exact(od).zip(out.rows.chunks_exact(out.width)) {
+            // Row layout: mean (td), log-variance (td), termination logit.
+            let (m, lv, logit) = (&row[..td], &row[td..2 * td], row[2 * td]);
+            p.terminal_probs.push(1.0 / (1.0 + (-logit).exp()));
             for j in 0..od {
                 p.next_observation_mean.push(s[j] + norm.target_mean[j] + norm.target_std[j] * m[j]);
                 p.next_observation_std.push(norm.target_std[j] * (0.5 * lv[j]).exp());

@@ -2,7 +2,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress};
 use rand::seq::SliceRandom;
 use rand::Rng;
@@ -12,6 +12,7 @@ use super::model::{GaussianModel, GaussianModelState};
 use super::net::{bce_with_logits, gaussian_nll, GaussianNet};
 use super::normalization::Normalization;
 use super::{backend, GaussianConfig};
+use crate::optim::{AdamWParams, FusedAdamW};
 use crate::seeding::{init_linear_layers, stream_rng, Stream};
 
 /// Stage name in progress reports.
@@ -176,8 +177,8 @@ pub fn train_gaussian(
             0
         }
     };
-    let params = ParamsAdamW { lr: config.learning_rate, weight_decay: config.weight_decay, ..Default::default() };
-    let mut optimizer = AdamW::new(varmap.all_vars(), params).map_err(backend)?;
+    let params = AdamWParams::new(config.learning_rate, config.weight_decay);
+    let mut optimizer = FusedAdamW::new(varmap.all_vars(), params).map_err(backend)?;
     let train_t = SplitTensors::new(&train, &model_state.normalization, &device).map_err(backend)?;
     let val_t = match validation.is_empty() {
         true => None,
