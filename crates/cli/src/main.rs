@@ -1,1 +1,175 @@
-fn main() {}
+//! `bridge-ope`: the service (`serve`, `worker`), an end-to-end `demo`, and client commands.
+
+mod client;
+mod demo;
+mod policy_file;
+
+use std::{net::SocketAddr, path::PathBuf, time::Duration};
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+/// Off-policy evaluation as a service: learn a transition model from logged data, then estimate
+/// what a new policy would return, with error bars.
+#[derive(Parser)]
+#[command(name = "bridge-ope", version)]
+struct Cli {
+    /// Log as JSON lines instead of text.
+    #[arg(long, global = true, env = "OPE_LOG_JSON")]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the gRPC server with an in-process training worker.
+    Serve(ServeArgs),
+    /// Run a training worker alone against the same database as a server.
+    Worker(WorkerArgs),
+    /// Start a service on a fresh database, upload a generated linear-Gaussian dataset, train,
+    /// evaluate two policies and print each estimate beside its true value.
+    Demo(demo::DemoArgs),
+    /// Write a linear-Gaussian dataset as MCAP (the reference environment with a known answer).
+    Generate(client::GenerateArgs),
+    /// Upload an MCAP dataset.
+    Upload(client::UploadArgs),
+    /// Queue a training job (and follow it with --watch).
+    Train(client::TrainArgs),
+    /// Follow a training job until it ends.
+    Watch(client::WatchArgs),
+    /// Evaluate a policy (JSON file) with a trained model.
+    Evaluate(client::EvaluateArgs),
+    /// List datasets.
+    Datasets(client::ServerArg),
+    /// List models.
+    Models(client::ServerArg),
+}
+
+#[derive(Args)]
+struct StoreArgs {
+    /// SQLite database file (created with its folder if missing).
+    #[arg(long, env = "OPE_DATABASE", default_value = "data/bridge-ope.db")]
+    database: PathBuf,
+}
+
+#[derive(Args)]
+struct WorkerArgs {
+    #[command(flatten)]
+    store: StoreArgs,
+    /// Seconds a claimed job stays owned without a heartbeat.
+    #[arg(long, env = "OPE_LEASE_SECONDS", default_value_t = 30)]
+    lease_seconds: u64,
+    /// Name of this worker (default: host and process id).
+    #[arg(long, env = "OPE_WORKER_ID")]
+    worker_id: Option<String>,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "OPE_LISTEN", default_value = "127.0.0.1:50051")]
+    listen: SocketAddr,
+    #[command(flatten)]
+    worker: WorkerArgs,
+    /// Do not run a worker in this process (run `bridge-ope worker` separately).
+    #[arg(long, env = "OPE_NO_WORKER")]
+    no_worker: bool,
+    /// Largest gRPC message, in MiB.
+    #[arg(long, env = "OPE_MAX_MESSAGE_MIB", default_value_t = 64)]
+    max_message_mib: usize,
+    /// Largest MCAP upload, in MiB.
+    #[arg(long, env = "OPE_MAX_UPLOAD_MIB", default_value_t = 2048)]
+    max_upload_mib: usize,
+    /// Largest dataset, in steps.
+    #[arg(long, env = "OPE_MAX_DATASET_STEPS", default_value_t = 20_000_000)]
+    max_dataset_steps: usize,
+    /// Evaluations that run at once.
+    #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
+    max_concurrent_evaluations: usize,
+}
+
+impl WorkerArgs {
+    fn config(&self) -> ope_worker::WorkerConfig {
+        let mut config = ope_worker::WorkerConfig { lease: Duration::from_secs(self.lease_seconds.max(1)), ..Default::default() };
+        config.heartbeat_interval = (config.lease / 4).max(Duration::from_millis(100));
+        if let Some(id) = &self.worker_id {
+            config.worker_id = id.clone();
+        }
+        config
+    }
+}
+
+fn init_logging(json: bool) {
+    let filter = EnvFilter::try_from_env("OPE_LOG").or_else(|_| EnvFilter::try_from_default_env()).unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if json {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+    tracing::info!("shutting down");
+}
+
+async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let store = ope_store::Store::open(&args.worker.store.database.to_string_lossy(), Default::default())
+        .await
+        .with_context(|| format!("opening database {}", args.worker.store.database.display()))?;
+    let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+    let options = ope_server::ServeOptions {
+        limits: ope_server::Limits {
+            max_message_bytes: args.max_message_mib << 20,
+            max_upload_bytes: args.max_upload_mib << 20,
+            max_dataset_steps: args.max_dataset_steps,
+            max_concurrent_evaluations: args.max_concurrent_evaluations,
+            ..Default::default()
+        },
+        worker: (!args.no_worker).then(|| args.worker.config()),
+    };
+    ope_server::serve(listener, store, options, shutdown_signal()).await?;
+    Ok(())
+}
+
+async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
+    let store = ope_store::Store::open(&args.store.database.to_string_lossy(), Default::default())
+        .await
+        .with_context(|| format!("opening database {}", args.store.database.display()))?;
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let run = tokio::spawn(ope_worker::run(store, args.config(), stopped));
+    shutdown_signal().await;
+    let _ = stop.send(true);
+    run.await?;
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    init_logging(cli.log_json);
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        match cli.command {
+            Command::Serve(a) => serve(a).await,
+            Command::Worker(a) => worker(a).await,
+            Command::Demo(a) => demo::run(a).await,
+            Command::Generate(a) => client::generate(a),
+            Command::Upload(a) => client::upload(a).await,
+            Command::Train(a) => client::train(a).await,
+            Command::Watch(a) => client::watch(a).await,
+            Command::Evaluate(a) => client::evaluate(a).await,
+            Command::Datasets(a) => client::datasets(a).await,
+            Command::Models(a) => client::models(a).await,
+        }
+    })
+}

@@ -1,1 +1,150 @@
+//! The gRPC face of bridge-ope: thin tonic services over the store, the ingest crate, the model
+//! registry and the rollout engine, plus the standard health and reflection services.
+//!
+//! Handlers validate, convert to domain types, call the domain and convert back; domain errors
+//! become statuses in one place ([`ApiError`]). CPU-heavy work (MCAP decoding, rollouts) runs on
+//! the blocking pool behind a semaphore, never on the async workers.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! let store = ope_store::Store::open("data/bridge-ope.db", Default::default()).await?;
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:50051").await?;
+//! let options = ope_server::ServeOptions { worker: Some(Default::default()), ..Default::default() };
+//! ope_server::serve(listener, store, options, async { let _ = tokio::signal::ctrl_c().await; }).await?;
+//! # Ok(()) }
+//! ```
+#![deny(missing_docs)]
 
+mod convert;
+mod datasets;
+mod error;
+mod evaluation;
+mod state;
+mod training;
+
+use std::{future::Future, time::Duration};
+
+use ope_proto::v1::{
+    dataset_service_server::DatasetServiceServer, evaluation_service_server::EvaluationServiceServer,
+    training_service_server::TrainingServiceServer,
+};
+use ope_store::Store;
+use ope_worker::WorkerConfig;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::ServingStatus;
+
+pub use convert::policy_message;
+pub use error::ApiError;
+pub(crate) use state::AppState;
+
+/// Configurable limits on requests.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Largest gRPC message accepted, in bytes.
+    pub max_message_bytes: usize,
+    /// Largest MCAP upload, in bytes.
+    pub max_upload_bytes: usize,
+    /// Largest dataset, in steps.
+    pub max_dataset_steps: usize,
+    /// Largest horizon of an evaluation.
+    pub max_horizon: u32,
+    /// Most rollouts of one evaluation.
+    pub max_rollouts: u64,
+    /// Evaluations that run at the same time; more wait for a slot.
+    pub max_concurrent_evaluations: usize,
+    /// How long a remote policy may take to answer one batch of observations.
+    pub remote_policy_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_message_bytes: 64 << 20,
+            max_upload_bytes: 2 << 30,
+            max_dataset_steps: 20_000_000,
+            max_horizon: 10_000,
+            max_rollouts: 1_000_000,
+            max_concurrent_evaluations: 2,
+            remote_policy_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+/// How [`serve`] runs.
+#[derive(Debug, Clone, Default)]
+pub struct ServeOptions {
+    /// Request limits.
+    pub limits: Limits,
+    /// Run a training worker in this process too (the default deployment).
+    pub worker: Option<WorkerConfig>,
+}
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServeError {
+    /// The transport failed.
+    #[error("gRPC transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The reflection service could not be built from the descriptors.
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+}
+
+/// Serves the API on `listener` until `shutdown` completes, with an in-process worker when
+/// `options.worker` is set. Health reports NOT_SERVING until the store answers and the worker
+/// (if any) runs; the store's migrations already ran when it was opened.
+pub async fn serve(listener: TcpListener, store: Store, options: ServeOptions, shutdown: impl Future<Output = ()>) -> Result<(), ServeError> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let names = [
+        <DatasetServiceServer<datasets::Datasets> as tonic::server::NamedService>::NAME,
+        <TrainingServiceServer<training::Training> as tonic::server::NamedService>::NAME,
+        <EvaluationServiceServer<evaluation::Evaluations> as tonic::server::NamedService>::NAME,
+    ];
+    for name in ["".to_string()].into_iter().chain(names.iter().map(|n| n.to_string())) {
+        health.set_service_status(name, ServingStatus::NotServing).await;
+    }
+
+    let state = AppState::new(store.clone(), options.limits.clone());
+    let max = options.limits.max_message_bytes;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(ope_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let router = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection().build_v1()?)
+        .add_service(reflection().build_v1alpha()?)
+        .add_service(DatasetServiceServer::new(datasets::Datasets { state: state.clone() }).max_decoding_message_size(max).max_encoding_message_size(max))
+        .add_service(TrainingServiceServer::new(training::Training { state: state.clone() }).max_decoding_message_size(max).max_encoding_message_size(max))
+        .add_service(EvaluationServiceServer::new(evaluation::Evaluations { state }).max_decoding_message_size(max).max_encoding_message_size(max));
+
+    let (stop_worker, worker_stopped) = tokio::sync::watch::channel(false);
+    let worker = options.worker.map(|config| tokio::spawn(ope_worker::run(store.clone(), config, worker_stopped)));
+
+    let readiness = {
+        let health = health.clone();
+        async move {
+            match store.ping().await {
+                Ok(()) => {
+                    for name in ["".to_string()].into_iter().chain(names.iter().map(|n| n.to_string())) {
+                        health.set_service_status(name, ServingStatus::Serving).await;
+                    }
+                    tracing::info!("ready");
+                }
+                Err(e) => tracing::error!(error = %e, "the store does not answer; staying NOT_SERVING"),
+            }
+        }
+    };
+    tokio::spawn(readiness);
+
+    tracing::info!(address = ?listener.local_addr().ok(), "serving");
+    let result = router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown).await;
+    let _ = stop_worker.send(true);
+    if let Some(worker) = worker {
+        let _ = worker.await;
+    }
+    result.map_err(ServeError::from)
+}

@@ -1,0 +1,303 @@
+//! Conversions between `ope.v1` messages and domain types. Validation of request fields happens
+//! here, once, so handlers work with checked domain values.
+
+use ope_core::{Activation, DatasetStats, DenseLayer, DimStats, Interval, IntervalSource, MlpPolicy, OutputTransform, ValueEstimate};
+use ope_proto::v1 as pb;
+use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
+use ope_worker::JobProgressReport;
+use serde::{Deserialize, Serialize};
+
+use crate::ApiError;
+
+pub(crate) fn timestamp(unix_ms: i64) -> prost_types::Timestamp {
+    prost_types::Timestamp { seconds: unix_ms.div_euclid(1000), nanos: (unix_ms.rem_euclid(1000) * 1_000_000) as i32 }
+}
+
+fn column(s: &DimStats) -> pb::ColumnStats {
+    pb::ColumnStats { min: s.min, max: s.max, mean: s.mean, std: s.std }
+}
+
+fn statistics(s: &DatasetStats) -> pb::DatasetStatistics {
+    pb::DatasetStatistics {
+        steps: s.steps as u64,
+        episodes: s.episodes as u64,
+        observation_dim: s.observation_dim as u32,
+        action_dim: s.action_dim as u32,
+        observation: s.observation.iter().map(column).collect(),
+        action: s.action.iter().map(column).collect(),
+        next_observation: s.next_observation.iter().map(column).collect(),
+        reward: Some(column(&s.reward)),
+        episode_return: Some(column(&s.episode_return)),
+        episode_length: Some(column(&s.episode_length)),
+        terminal_episodes: s.terminal_episodes as u64,
+        truncated_episodes: s.truncated_episodes as u64,
+        has_behavior_log_probs: s.has_behavior_log_probs,
+    }
+}
+
+pub(crate) fn dataset(r: &DatasetRecord) -> pb::Dataset {
+    pb::Dataset {
+        id: r.id.0,
+        name: r.name.clone(),
+        description: r.description.clone(),
+        metadata: r.metadata.clone().into_iter().collect(),
+        statistics: Some(statistics(&r.stats)),
+        created_at: Some(timestamp(r.created_at)),
+        size_bytes: r.size_bytes,
+    }
+}
+
+pub(crate) fn model_kind(kind: &str) -> pb::ModelKind {
+    match kind {
+        "gaussian" => pb::ModelKind::Gaussian,
+        _ => pb::ModelKind::Unspecified,
+    }
+}
+
+pub(crate) fn job_state(s: JobState) -> pb::JobState {
+    match s {
+        JobState::Queued => pb::JobState::Queued,
+        JobState::Running => pb::JobState::Running,
+        JobState::Succeeded => pb::JobState::Succeeded,
+        JobState::Failed => pb::JobState::Failed,
+        JobState::Cancelled => pb::JobState::Cancelled,
+    }
+}
+
+pub(crate) fn job(r: &JobRecord) -> pb::Job {
+    let progress: JobProgressReport = r.progress_json.as_deref().and_then(|j| serde_json::from_str(j).ok()).unwrap_or_default();
+    pb::Job {
+        id: r.id.0,
+        dataset_id: r.dataset_id.0,
+        kind: model_kind(&r.kind) as i32,
+        state: job_state(r.state) as i32,
+        progress: Some(pb::JobProgress {
+            stage: progress.stage,
+            step: progress.step,
+            total_steps: progress.total_steps,
+            train_loss: progress.train_loss,
+            validation_loss: progress.validation_loss,
+            eta_seconds: progress.eta_seconds,
+        }),
+        error: r.error.clone().unwrap_or_default(),
+        model_id: r.model_id.map(|m| m.0),
+        attempts: r.attempts,
+        created_at: Some(timestamp(r.created_at)),
+        updated_at: Some(timestamp(r.updated_at)),
+        config_json: r.config_json.clone(),
+        seed: r.seed,
+    }
+}
+
+pub(crate) fn model(r: &ModelRecord) -> pb::Model {
+    pb::Model {
+        id: r.id.0,
+        name: r.name.clone(),
+        kind: model_kind(&r.kind) as i32,
+        dataset_id: r.dataset_id.0,
+        job_id: r.job_id.0,
+        observation_dim: r.observation_dim as u32,
+        action_dim: r.action_dim as u32,
+        config_json: r.config_json.clone(),
+        metrics_json: r.metrics_json.clone(),
+        created_at: Some(timestamp(r.created_at)),
+    }
+}
+
+fn activation(a: i32, layer: usize) -> Result<Activation, ApiError> {
+    Ok(match pb::ActivationFunction::try_from(a) {
+        Ok(pb::ActivationFunction::Unspecified | pb::ActivationFunction::Identity) => Activation::Identity,
+        Ok(pb::ActivationFunction::Relu) => Activation::Relu,
+        Ok(pb::ActivationFunction::Tanh) => Activation::Tanh,
+        Ok(pb::ActivationFunction::Sigmoid) => Activation::Sigmoid,
+        Ok(pb::ActivationFunction::Silu) => Activation::Silu,
+        Ok(pb::ActivationFunction::Elu) => Activation::Elu,
+        Err(_) => return Err(ApiError::invalid(&format!("policy.mlp.layers[{layer}].activation"), format!("unknown value {a}"))),
+    })
+}
+
+/// Builds the domain policy from an inline policy message, filling the documented defaults.
+pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
+    let Some(pb::policy::Kind::Mlp(mlp)) = &p.kind else {
+        return Err(ApiError::invalid("policy.kind", "an inline policy (policy.mlp) is required"));
+    };
+    let Some(first) = mlp.layers.first() else {
+        return Err(ApiError::invalid("policy.mlp.layers", "at least one layer is required"));
+    };
+    let obs_dim = if !mlp.obs_mean.is_empty() {
+        mlp.obs_mean.len()
+    } else if !mlp.obs_std.is_empty() {
+        mlp.obs_std.len()
+    } else if first.bias.is_empty() {
+        return Err(ApiError::invalid("policy.mlp.layers[0].bias", "must not be empty"));
+    } else {
+        first.weights.len() / first.bias.len()
+    };
+    let act_dim = mlp.layers.last().map(|l| l.bias.len()).unwrap_or(0);
+    let or = |v: &Vec<f64>, fill: f64, n: usize| if v.is_empty() { vec![fill; n] } else { v.clone() };
+    let layers = mlp
+        .layers
+        .iter()
+        .enumerate()
+        .map(|(i, l)| Ok(DenseLayer { weights: l.weights.clone(), bias: l.bias.clone(), activation: activation(l.activation, i)? }))
+        .collect::<Result<Vec<_>, ApiError>>()?;
+    let output = match pb::OutputTransform::try_from(mlp.output) {
+        Ok(pb::OutputTransform::Unspecified | pb::OutputTransform::Identity) => OutputTransform::Identity,
+        Ok(pb::OutputTransform::TanhToBounds) => OutputTransform::TanhToBounds,
+        Err(_) => return Err(ApiError::invalid("policy.mlp.output", format!("unknown value {}", mlp.output))),
+    };
+    MlpPolicy::new(
+        or(&mlp.obs_mean, 0.0, obs_dim),
+        or(&mlp.obs_std, 1.0, obs_dim),
+        layers,
+        output,
+        or(&mlp.noise_std, 0.0, act_dim),
+        or(&mlp.action_low, f64::NEG_INFINITY, act_dim),
+        or(&mlp.action_high, f64::INFINITY, act_dim),
+    )
+    .map_err(|e| ApiError::invalid("policy.mlp", e))
+}
+
+/// The inverse of [`policy`], for clients that build requests from domain policies.
+pub fn policy_message(name: &str, p: &MlpPolicy) -> pb::Policy {
+    let act = |a: Activation| match a {
+        Activation::Identity => pb::ActivationFunction::Identity,
+        Activation::Relu => pb::ActivationFunction::Relu,
+        Activation::Tanh => pb::ActivationFunction::Tanh,
+        Activation::Sigmoid => pb::ActivationFunction::Sigmoid,
+        Activation::Silu => pb::ActivationFunction::Silu,
+        Activation::Elu => pb::ActivationFunction::Elu,
+    };
+    pb::Policy {
+        name: name.to_string(),
+        kind: Some(pb::policy::Kind::Mlp(pb::MlpPolicy {
+            obs_mean: p.obs_mean.clone(),
+            obs_std: p.obs_std.clone(),
+            layers: p
+                .layers
+                .iter()
+                .map(|l| pb::DenseLayer { weights: l.weights.clone(), bias: l.bias.clone(), activation: act(l.activation) as i32 })
+                .collect(),
+            output: match p.output {
+                OutputTransform::Identity => pb::OutputTransform::Identity,
+                OutputTransform::TanhToBounds => pb::OutputTransform::TanhToBounds,
+            } as i32,
+            noise_std: p.noise_std.clone(),
+            action_low: p.action_low.clone(),
+            action_high: p.action_high.clone(),
+        })),
+    }
+}
+
+fn interval(i: &Interval, scale: f64) -> pb::Interval {
+    pb::Interval {
+        low: i.low * scale,
+        high: i.high * scale,
+        level: i.level,
+        accounts_for: match i.source {
+            IntervalSource::MonteCarlo => pb::IntervalSource::MonteCarlo,
+            IntervalSource::MonteCarloAndEnsemble => pb::IntervalSource::MonteCarloAndEnsemble,
+        } as i32,
+    }
+}
+
+/// What is stored as the result of an evaluation.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct StoredResult {
+    pub estimate: ValueEstimate,
+    pub model_id: i64,
+    pub policy_name: String,
+}
+
+pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
+    let e = &r.estimate;
+    let k = e.normalization_factor();
+    pb::ValueEstimate {
+        value: e.value,
+        standard_error: e.standard_error,
+        interval: Some(interval(&e.interval, 1.0)),
+        normalized_value: e.value * k,
+        normalized_interval: Some(interval(&e.interval, k)),
+        normalized_standard_error: e.standard_error * k,
+        horizon: e.horizon,
+        gamma: e.gamma,
+        estimator: e.estimator.clone(),
+        model_id: r.model_id,
+        rollouts: e.rollouts,
+        mean_episode_length: e.mean_episode_length,
+        termination_rate: e.termination_rate,
+        wall_time_seconds: e.wall_time_s,
+        policy_name: r.policy_name.clone(),
+    }
+}
+
+pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiError> {
+    let result: StoredResult = serde_json::from_str(&r.result_json)
+        .map_err(|e| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id)))?;
+    Ok(pb::Evaluation {
+        id: r.id.0,
+        model_id: r.model_id.0,
+        request_json: r.request_json.clone(),
+        estimate: Some(estimate(&result)),
+        created_at: Some(timestamp(r.created_at)),
+    })
+}
+
+/// Page size with the documented default (50) and cap (1000).
+pub(crate) fn page_size(requested: u32) -> u32 {
+    match requested {
+        0 => 50,
+        n => n.min(1000),
+    }
+}
+
+/// Page tokens are the last id of the previous page, as decimal text.
+pub(crate) fn page_token(token: &str) -> Result<Option<i64>, ApiError> {
+    if token.is_empty() {
+        return Ok(None);
+    }
+    token.parse::<i64>().map(Some).map_err(|_| ApiError::invalid("page_token", "not a token returned by a previous page"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timestamps_split_milliseconds() {
+        let t = timestamp(1_700_000_000_123);
+        assert_eq!((t.seconds, t.nanos), (1_700_000_000, 123_000_000));
+        let t = timestamp(-1);
+        assert_eq!((t.seconds, t.nanos), (-1, 999_000_000));
+    }
+
+    #[test]
+    fn policy_round_trip_and_defaults() {
+        let p = MlpPolicy::linear(vec![0.5], vec![2.0], vec![vec![1.5]], vec![0.1], vec![0.2], vec![-1.0], vec![1.0]).unwrap();
+        assert_eq!(policy(&policy_message("p", &p)).unwrap(), p);
+        // Empty normalisation, noise and bounds read as identity, deterministic, unbounded.
+        let bare = pb::Policy {
+            name: "bare".into(),
+            kind: Some(pb::policy::Kind::Mlp(pb::MlpPolicy {
+                layers: vec![pb::DenseLayer { weights: vec![1.0, 2.0], bias: vec![0.0], activation: 0 }],
+                ..Default::default()
+            })),
+        };
+        let d = policy(&bare).unwrap();
+        assert_eq!((d.obs_mean.len(), d.noise_std, d.action_high), (2, vec![0.0], vec![f64::INFINITY]));
+    }
+
+    #[test]
+    fn bad_policies_name_the_field() {
+        let no_kind = pb::Policy { name: "x".into(), kind: None };
+        assert!(policy(&no_kind).unwrap_err().to_string().contains("policy.kind"));
+        let bad_act = pb::Policy {
+            name: "x".into(),
+            kind: Some(pb::policy::Kind::Mlp(pb::MlpPolicy {
+                layers: vec![pb::DenseLayer { weights: vec![1.0], bias: vec![0.0], activation: 99 }],
+                ..Default::default()
+            })),
+        };
+        assert!(policy(&bad_act).unwrap_err().to_string().contains("layers[0].activation"));
+    }
+}

@@ -1,0 +1,129 @@
+//! `ope.v1.DatasetService`: upload, inspect and delete logged datasets.
+
+use std::collections::BTreeMap;
+
+use futures::StreamExt;
+use ope_core::DatasetStats;
+use ope_ingest::StepsBuilder;
+use ope_proto::v1::{self as pb, dataset_service_server::DatasetService, upload_dataset_request::Payload};
+use ope_store::{DatasetId, NewDataset};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::{convert, ApiError, AppState};
+
+/// The dataset service over the shared application state.
+pub struct Datasets {
+    pub(crate) state: AppState,
+}
+
+/// The payload of an upload, decoded as it arrives.
+enum Body {
+    Mcap(Vec<u8>),
+    Steps(StepsBuilder),
+}
+
+impl Datasets {
+    async fn upload(&self, mut stream: Streaming<pb::UploadDatasetRequest>) -> Result<pb::Dataset, ApiError> {
+        let limits = &self.state.limits;
+        let header = match stream.next().await {
+            Some(Ok(pb::UploadDatasetRequest { payload: Some(Payload::Header(h)) })) => h,
+            Some(Ok(_)) => return Err(ApiError::invalid("payload", "the first message of an upload must be a header")),
+            Some(Err(status)) => return Err(ApiError::Cancelled(format!("upload stream failed: {}", status.message()))),
+            None => return Err(ApiError::invalid("payload", "the upload stream is empty; send a header first")),
+        };
+        let mut body = match pb::DatasetFormat::try_from(header.format) {
+            Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
+            Ok(pb::DatasetFormat::Steps) => Body::Steps(StepsBuilder::new(limits.max_dataset_steps)),
+            _ => return Err(ApiError::invalid("header.format", "must be DATASET_FORMAT_MCAP or DATASET_FORMAT_STEPS")),
+        };
+        let mut message_index = 0usize;
+        while let Some(message) = stream.next().await {
+            message_index += 1;
+            let message = message.map_err(|s| ApiError::Cancelled(format!("upload stream failed: {}", s.message())))?;
+            match (&mut body, message.payload) {
+                (Body::Mcap(bytes), Some(Payload::McapChunk(chunk))) => {
+                    if bytes.len() + chunk.len() > limits.max_upload_bytes {
+                        return Err(ApiError::ResourceExhausted(format!(
+                            "the upload exceeds the limit of {} bytes (at message {message_index})",
+                            limits.max_upload_bytes
+                        )));
+                    }
+                    bytes.extend_from_slice(&chunk);
+                }
+                (Body::Steps(builder), Some(Payload::Steps(batch))) => {
+                    for step in batch.steps {
+                        builder.push(step)?;
+                    }
+                }
+                (_, Some(Payload::Header(_))) => {
+                    return Err(ApiError::invalid("payload", format!("message {message_index}: a second header")));
+                }
+                (Body::Mcap(_), _) => {
+                    return Err(ApiError::invalid("payload", format!("message {message_index}: expected mcap_chunk for DATASET_FORMAT_MCAP")));
+                }
+                (Body::Steps(_), _) => {
+                    return Err(ApiError::invalid("payload", format!("message {message_index}: expected steps for DATASET_FORMAT_STEPS")));
+                }
+            }
+        }
+
+        let max_steps = limits.max_dataset_steps;
+        let (dataset, mut metadata) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
+            match body {
+                Body::Mcap(bytes) => {
+                    let limits = ope_ingest::McapLimits { max_steps, ..Default::default() };
+                    let ingested = ope_ingest::read_mcap(&bytes, limits)?;
+                    Ok((ingested.dataset, ingested.metadata))
+                }
+                Body::Steps(builder) => Ok((builder.finish()?, BTreeMap::new())),
+            }
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("decoding task failed: {e}")))??;
+
+        metadata.extend(header.metadata);
+        let name = non_empty(header.name).or_else(|| metadata.get("name").cloned()).unwrap_or_else(|| "unnamed".to_string());
+        let description = non_empty(header.description).or_else(|| metadata.get("description").cloned()).unwrap_or_default();
+        let stats = DatasetStats::compute(&dataset);
+        let record = self
+            .state
+            .store
+            .insert_dataset(NewDataset { name, description, metadata, dataset: &dataset, stats: &stats })
+            .await?;
+        tracing::info!(dataset = %record.id, steps = stats.steps, episodes = stats.episodes, "dataset stored");
+        Ok(convert::dataset(&record))
+    }
+}
+
+fn non_empty(s: String) -> Option<String> {
+    (!s.trim().is_empty()).then_some(s)
+}
+
+#[tonic::async_trait]
+impl DatasetService for Datasets {
+    async fn upload_dataset(&self, request: Request<Streaming<pb::UploadDatasetRequest>>) -> Result<Response<pb::Dataset>, Status> {
+        Ok(Response::new(self.upload(request.into_inner()).await?))
+    }
+
+    async fn get_dataset(&self, request: Request<pb::GetDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
+        let record = self.state.store.get_dataset(DatasetId(request.into_inner().id)).await.map_err(ApiError::from)?;
+        Ok(Response::new(convert::dataset(&record)))
+    }
+
+    async fn list_datasets(&self, request: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsResponse>, Status> {
+        let r = request.into_inner();
+        let after = convert::page_token(&r.page_token)?.map(DatasetId);
+        let (records, next) = self.state.store.list_datasets(convert::page_size(r.page_size), after).await.map_err(ApiError::from)?;
+        Ok(Response::new(pb::ListDatasetsResponse {
+            datasets: records.iter().map(convert::dataset).collect(),
+            next_page_token: next.map(|id| id.0.to_string()).unwrap_or_default(),
+        }))
+    }
+
+    async fn delete_dataset(&self, request: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+        let r = request.into_inner();
+        self.state.store.delete_dataset(DatasetId(r.id), r.force).await.map_err(ApiError::from)?;
+        self.state.forget_dataset(DatasetId(r.id));
+        Ok(Response::new(pb::DeleteDatasetResponse {}))
+    }
+}

@@ -1,0 +1,336 @@
+//! `ope.v1.EvaluationService`: Monte Carlo policy evaluation through a learned model, for inline
+//! policies (server streaming) and for policies that live with the client (bidirectional).
+
+use std::{pin::Pin, sync::Arc, time::Duration};
+
+use futures::{Stream, StreamExt};
+use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
+use ope_estimators::{RolloutConfig, RolloutProgress};
+use ope_proto::v1::{
+    self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
+    remote_policy_message::Message as RemoteMessage,
+};
+use ope_store::{EvaluationId, ModelId};
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::{convert, ApiError, AppState};
+
+/// The evaluation service over the shared application state.
+pub struct Evaluations {
+    pub(crate) state: AppState,
+}
+
+/// A validated evaluation request.
+struct Plan {
+    model_id: ModelId,
+    model: Arc<dyn TransitionModel>,
+    config: RolloutConfig,
+    start_states: Arc<Vec<f32>>,
+    start_states_given: bool,
+}
+
+/// The request as stored beside the result.
+#[derive(Serialize)]
+struct StoredRequest<'a> {
+    model_id: i64,
+    policy_name: &'a str,
+    policy: Option<&'a MlpPolicy>,
+    remote_policy: bool,
+    horizon: u32,
+    gamma: f64,
+    rollouts: u64,
+    seed: u64,
+    confidence_level: f64,
+    batch_size: usize,
+    start_states_given: bool,
+    start_state_count: usize,
+}
+
+impl Evaluations {
+    async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
+        let limits = &self.state.limits;
+        if r.horizon == 0 || r.horizon > limits.max_horizon {
+            return Err(ApiError::invalid("horizon", format!("{} is outside [1, {}]", r.horizon, limits.max_horizon)));
+        }
+        let gamma = if r.gamma == 0.0 { 1.0 } else { r.gamma };
+        if !(gamma > 0.0 && gamma <= 1.0) {
+            return Err(ApiError::invalid("gamma", format!("{gamma} is outside (0, 1]")));
+        }
+        let rollouts = if r.rollouts == 0 { 1000 } else { r.rollouts as u64 };
+        if rollouts < 2 || rollouts > limits.max_rollouts {
+            return Err(ApiError::invalid("rollouts", format!("{rollouts} is outside [2, {}]", limits.max_rollouts)));
+        }
+        let level = if r.confidence_level == 0.0 { 0.95 } else { r.confidence_level };
+        if !(level > 0.0 && level < 1.0) {
+            return Err(ApiError::invalid("confidence_level", format!("{level} is outside (0, 1)")));
+        }
+        let batch_size = if r.batch_size == 0 { rollouts.min(4096) as usize } else { r.batch_size as usize };
+        if batch_size > 65_536 {
+            return Err(ApiError::invalid("batch_size", format!("{batch_size} exceeds 65536")));
+        }
+        let model_id = ModelId(r.model_id);
+        let (record, model) = self.state.model(model_id).await?;
+        let obs_dim = model.observation_dim();
+        let (start_states, start_states_given) = match &r.start_states {
+            Some(s) if !s.observations.is_empty() => {
+                if s.observations.len() % obs_dim != 0 {
+                    return Err(ApiError::invalid(
+                        "start_states.observations",
+                        format!("{} values are not a whole number of observations of dimension {obs_dim}", s.observations.len()),
+                    ));
+                }
+                if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
+                    return Err(ApiError::invalid("start_states.observations", format!("value {i} is not finite")));
+                }
+                (Arc::new(s.observations.clone()), true)
+            }
+            _ => (self.state.start_states(record.dataset_id).await?, false),
+        };
+        let config = RolloutConfig { horizon: r.horizon, gamma, rollouts, seed: r.seed, confidence_level: level, batch_size };
+        Ok(Plan { model_id, model, config, start_states, start_states_given })
+    }
+
+    /// Runs a planned evaluation on the compute pool, reporting progress through `progress`
+    /// (which returns false once nobody listens), and stores the result.
+    async fn run(
+        &self,
+        plan: Plan,
+        policy_name: String,
+        inline_policy: Option<MlpPolicy>,
+        mut policy: Box<dyn Policy>,
+        progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
+    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+        let permit = self.state.compute.clone().acquire_owned().await.map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
+        let Plan { model_id, model, config, start_states, start_states_given } = plan;
+        let job_config = config.clone();
+        let observation_dim = model.observation_dim();
+        let starts = start_states.clone();
+        let mut progress = progress;
+        let estimate = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let mut on_progress = |p: &RolloutProgress| {
+                let message = pb::EvaluationProgress {
+                    rollouts_done: p.rollouts_done,
+                    rollouts_total: p.rollouts_total,
+                    running_estimate: p.mean,
+                    running_standard_error: p.standard_error,
+                };
+                if progress(message) {
+                    ControlFlow::Continue
+                } else {
+                    ControlFlow::Stop
+                }
+            };
+            ope_estimators::evaluate(model.as_ref(), policy.as_mut(), &starts, &job_config, &mut on_progress)
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
+
+        let result = convert::StoredResult { estimate, model_id: model_id.0, policy_name: policy_name.clone() };
+        let request = StoredRequest {
+            model_id: model_id.0,
+            policy_name: &policy_name,
+            policy: inline_policy.as_ref(),
+            remote_policy: inline_policy.is_none(),
+            horizon: config.horizon,
+            gamma: config.gamma,
+            rollouts: config.rollouts,
+            seed: config.seed,
+            confidence_level: config.confidence_level,
+            batch_size: config.batch_size,
+            start_states_given,
+            start_state_count: start_states.len() / observation_dim,
+        };
+        let record = self
+            .state
+            .store
+            .insert_evaluation(model_id, &serde_json::to_string(&request).expect("request serialises"), &serde_json::to_string(&result).expect("result serialises"))
+            .await?;
+        tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
+        Ok((convert::estimate(&result), record.id))
+    }
+}
+
+fn check_policy_shape(policy: &dyn Policy, model: &dyn TransitionModel) -> Result<(), ApiError> {
+    if policy.observation_dim() != model.observation_dim() || policy.action_dim() != model.action_dim() {
+        return Err(ApiError::Policy(PolicyError::ShapeMismatch {
+            policy_obs: policy.observation_dim(),
+            policy_act: policy.action_dim(),
+            model_obs: model.observation_dim(),
+            model_act: model.action_dim(),
+        }));
+    }
+    Ok(())
+}
+
+/// A policy that lives with the client: every call sends the observations down the response
+/// stream and waits for the client's actions on the request stream.
+struct RemotePolicy {
+    observation_dim: usize,
+    action_dim: usize,
+    events: mpsc::Sender<Result<pb::RemoteEvaluationEvent, Status>>,
+    actions: std::sync::mpsc::Receiver<pb::ActionBatch>,
+    next_batch_id: u64,
+    timeout: Duration,
+}
+
+impl Policy for RemotePolicy {
+    fn observation_dim(&self) -> usize {
+        self.observation_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    fn act(&mut self, observations: &[f32], _rng: &mut dyn rand::RngCore) -> Result<Vec<f32>, PolicyError> {
+        let rows = observations.len() / self.observation_dim;
+        let batch_id = self.next_batch_id;
+        self.next_batch_id += 1;
+        let event = pb::RemoteEvaluationEvent {
+            event: Some(RemoteEvent::Observations(pb::ObservationBatch { batch_id, rows: rows as u32, observations: observations.to_vec() })),
+            evaluation_id: 0,
+        };
+        self.events.blocking_send(Ok(event)).map_err(|_| PolicyError::Failed("the client closed the stream".into()))?;
+        let answer = self.actions.recv_timeout(self.timeout).map_err(|e| match e {
+            std::sync::mpsc::RecvTimeoutError::Timeout => {
+                PolicyError::Failed(format!("no actions for batch {batch_id} within {} s", self.timeout.as_secs()))
+            }
+            std::sync::mpsc::RecvTimeoutError::Disconnected => PolicyError::Failed("the client closed the stream".into()),
+        })?;
+        if answer.batch_id != batch_id {
+            return Err(PolicyError::Failed(format!("actions answer batch {}, expected batch {batch_id}", answer.batch_id)));
+        }
+        if answer.actions.len() != rows * self.action_dim {
+            return Err(PolicyError::Failed(format!(
+                "batch {batch_id}: {} action values, expected {rows} rows × {} = {}",
+                answer.actions.len(),
+                self.action_dim,
+                rows * self.action_dim
+            )));
+        }
+        if let Some(i) = answer.actions.iter().position(|a| !a.is_finite()) {
+            return Err(PolicyError::Failed(format!("batch {batch_id}: action value {i} is not finite")));
+        }
+        Ok(answer.actions)
+    }
+}
+
+type EvaluateStream = Pin<Box<dyn Stream<Item = Result<pb::EvaluatePolicyResponse, Status>> + Send>>;
+type RemoteStream = Pin<Box<dyn Stream<Item = Result<pb::RemoteEvaluationEvent, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl EvaluationService for Evaluations {
+    type EvaluatePolicyStream = EvaluateStream;
+
+    async fn evaluate_policy(&self, request: Request<pb::EvaluatePolicyRequest>) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
+        let r = request.into_inner();
+        let Some(policy_message) = r.policy.as_ref() else {
+            return Err(ApiError::invalid("policy", "an inline policy is required (use EvaluateRemotePolicy for client-side policies)").into());
+        };
+        let policy = convert::policy(policy_message)?;
+        let plan = self.plan(&r).await?;
+        check_policy_shape(&policy, plan.model.as_ref())?;
+
+        let (tx, rx) = mpsc::channel(64);
+        let this = Evaluations { state: self.state.clone() };
+        let name = policy_message.name.clone();
+        tokio::spawn(async move {
+            let progress_tx = tx.clone();
+            let progress = move |p: pb::EvaluationProgress| {
+                let message = pb::EvaluatePolicyResponse { event: Some(pb::evaluate_policy_response::Event::Progress(p)), evaluation_id: 0 };
+                progress_tx.blocking_send(Ok(message)).is_ok()
+            };
+            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), progress).await;
+            let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
+                event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
+                evaluation_id: id.0,
+            });
+            let _ = tx.send(last.map_err(Status::from)).await;
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    type EvaluateRemotePolicyStream = RemoteStream;
+
+    async fn evaluate_remote_policy(
+        &self,
+        request: Request<Streaming<pb::RemotePolicyMessage>>,
+    ) -> Result<Response<Self::EvaluateRemotePolicyStream>, Status> {
+        let mut inbound = request.into_inner();
+        let r = match inbound.next().await {
+            Some(Ok(pb::RemotePolicyMessage { message: Some(RemoteMessage::Request(r)) })) => r,
+            Some(Ok(_)) => return Err(ApiError::invalid("message", "the first message must be the evaluation request").into()),
+            Some(Err(s)) => return Err(s),
+            None => return Err(ApiError::invalid("message", "the stream is empty; send the evaluation request first").into()),
+        };
+        if r.policy.is_some() {
+            return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
+        }
+        let plan = self.plan(&r).await?;
+        let (events_tx, events_rx) = mpsc::channel(4);
+        let (actions_tx, actions_rx) = std::sync::mpsc::channel();
+        // Forward the client's action batches to the policy; anything else ends the evaluation.
+        let protocol_tx = events_tx.clone();
+        tokio::spawn(async move {
+            while let Some(message) = inbound.next().await {
+                match message {
+                    Ok(pb::RemotePolicyMessage { message: Some(RemoteMessage::Actions(batch)) }) => {
+                        if actions_tx.send(batch).is_err() {
+                            return;
+                        }
+                    }
+                    Ok(_) => {
+                        let status = ApiError::invalid("message", "after the request only action batches may be sent").into();
+                        let _ = protocol_tx.send(Err(status)).await;
+                        return;
+                    }
+                    Err(_) => return,
+                }
+            }
+        });
+        let policy = RemotePolicy {
+            observation_dim: plan.model.observation_dim(),
+            action_dim: plan.model.action_dim(),
+            events: events_tx.clone(),
+            actions: actions_rx,
+            next_batch_id: 0,
+            timeout: self.state.limits.remote_policy_timeout,
+        };
+        let this = Evaluations { state: self.state.clone() };
+        tokio::spawn(async move {
+            let progress_tx = events_tx.clone();
+            let progress = move |p: pb::EvaluationProgress| {
+                let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
+                progress_tx.blocking_send(Ok(event)).is_ok()
+            };
+            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), progress).await;
+            let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Estimate(estimate)), evaluation_id: id.0 });
+            let _ = events_tx.send(last.map_err(Status::from)).await;
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(events_rx))))
+    }
+
+    async fn get_evaluation(&self, request: Request<pb::GetEvaluationRequest>) -> Result<Response<pb::Evaluation>, Status> {
+        let record = self.state.store.get_evaluation(EvaluationId(request.into_inner().id)).await.map_err(ApiError::from)?;
+        Ok(Response::new(convert::evaluation(&record)?))
+    }
+
+    async fn list_evaluations(&self, request: Request<pb::ListEvaluationsRequest>) -> Result<Response<pb::ListEvaluationsResponse>, Status> {
+        let r = request.into_inner();
+        let after = convert::page_token(&r.page_token)?.map(EvaluationId);
+        let (records, next) = self
+            .state
+            .store
+            .list_evaluations(convert::page_size(r.page_size), after, r.model_id.map(ModelId))
+            .await
+            .map_err(ApiError::from)?;
+        Ok(Response::new(pb::ListEvaluationsResponse {
+            evaluations: records.iter().map(convert::evaluation).collect::<Result<_, _>>()?,
+            next_page_token: next.map(|id| id.0.to_string()).unwrap_or_default(),
+        }))
+    }
+}

@@ -1,0 +1,72 @@
+//! State shared by the services: the store, limits, the compute semaphore and caches of
+//! immutable things (loaded models, dataset start states).
+
+use std::{
+    collections::HashMap,
+    str::FromStr,
+    sync::{Arc, Mutex},
+};
+
+use ope_core::TransitionModel;
+use ope_models::ModelKind;
+use ope_store::{DatasetId, ModelId, ModelRecord, Store};
+use tokio::sync::Semaphore;
+
+use crate::{ApiError, Limits};
+
+/// Cheap to clone; every service holds one.
+#[derive(Clone)]
+pub(crate) struct AppState {
+    pub store: Store,
+    pub limits: Limits,
+    pub compute: Arc<Semaphore>,
+    models: Arc<Mutex<HashMap<ModelId, (ModelRecord, Arc<dyn TransitionModel>)>>>,
+    start_states: Arc<Mutex<HashMap<DatasetId, Arc<Vec<f32>>>>>,
+}
+
+impl AppState {
+    pub fn new(store: Store, limits: Limits) -> Self {
+        AppState {
+            store,
+            compute: Arc::new(Semaphore::new(limits.max_concurrent_evaluations.max(1))),
+            limits,
+            models: Default::default(),
+            start_states: Default::default(),
+        }
+    }
+
+    /// A loaded model; model ids name immutable checkpoints, so loading once is enough.
+    pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, Arc<dyn TransitionModel>), ApiError> {
+        if let Some(hit) = self.models.lock().expect("model cache lock").get(&id) {
+            return Ok(hit.clone());
+        }
+        let record = self.store.get_model(id).await?;
+        let weights = self.store.load_model_weights(id).await?;
+        let kind = ModelKind::from_str(&record.kind)
+            .map_err(|e| ApiError::FailedPrecondition(format!("model {id} cannot be loaded by this build: {e}")))?;
+        let config = record.config_json.clone();
+        let model = tokio::task::spawn_blocking(move || ope_models::load(kind, &config, &weights))
+            .await
+            .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))??;
+        let entry = (record, model);
+        self.models.lock().expect("model cache lock").insert(id, entry.clone());
+        Ok(entry)
+    }
+
+    /// The first observation of every episode of a dataset: the default start states.
+    pub async fn start_states(&self, id: DatasetId) -> Result<Arc<Vec<f32>>, ApiError> {
+        if let Some(hit) = self.start_states.lock().expect("start state cache lock").get(&id) {
+            return Ok(hit.clone());
+        }
+        let dataset = self.store.load_dataset(id).await?;
+        let starts = Arc::new(dataset.start_observations());
+        self.start_states.lock().expect("start state cache lock").insert(id, starts.clone());
+        Ok(starts)
+    }
+
+    /// Drops cached data of a deleted dataset and its models.
+    pub fn forget_dataset(&self, id: DatasetId) {
+        self.start_states.lock().expect("start state cache lock").remove(&id);
+        self.models.lock().expect("model cache lock").retain(|_, (record, _)| record.dataset_id != id);
+    }
+}

@@ -1,0 +1,81 @@
+//! The whole path on the reference system with a known answer: an MCAP file written by the
+//! generator is uploaded over gRPC, the worker trains the Gaussian model, and two target
+//! policies are evaluated through `EvaluatePolicy`; each closed-form true value must lie in the
+//! returned interval (widened by a stated model-error allowance) and the better policy must get
+//! the higher estimate.
+
+use ope_envs::LinearGaussian;
+use ope_integration_tests as common;
+use ope_proto::v1 as pb;
+
+const HORIZON: u32 = 20;
+
+/// The interval counts Monte Carlo noise only; the model itself is fit on 10,000 noisy
+/// transitions, so its one-step mean carries an estimation error that compounds over the
+/// horizon. We allow 5% of the true value's magnitude (plus 0.05 absolute) on each side for it.
+fn allowance(truth: f64) -> f64 {
+    0.05 * truth.abs() + 0.05
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
+    let service = common::start_with_worker().await;
+    let dataset = common::demo_dataset(200, 11);
+    let uploaded = common::upload_mcap(&service, "", &common::mcap_bytes(&dataset)).await.expect("upload");
+    let stats = uploaded.statistics.clone().expect("statistics");
+    assert_eq!(stats.steps as usize, dataset.len());
+    assert_eq!(stats.episodes, 200);
+    assert_eq!((stats.observation_dim, stats.action_dim), (2, 1));
+    assert!(stats.has_behavior_log_probs);
+    assert_eq!(stats.truncated_episodes, 200);
+    // The MCAP metadata record's keys are kept; the header gave no name, so the metadata's is used.
+    assert_eq!(uploaded.name, "lg-test");
+    assert_eq!(uploaded.metadata.get("origin").map(String::as_str), Some("tests"));
+
+    let job = service.training().create_training_job(common::gaussian_job(uploaded.id, 2000, 3)).await.expect("create job").into_inner();
+    assert_eq!(job.state, pb::JobState::Queued as i32);
+    let events = common::watch(&service, job.id).await;
+    let last = events.last().expect("events").job.clone().expect("job");
+    assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
+    assert!(events.iter().any(|e| e.job.as_ref().is_some_and(|j| j.progress.as_ref().is_some_and(|p| p.step > 0 && p.step < p.total_steps))), "WatchJob streamed intermediate progress");
+    let model_id = last.model_id.expect("model id");
+    let model = service.training().get_model(pb::GetModelRequest { id: model_id }).await.expect("get model").into_inner();
+    assert_eq!((model.observation_dim, model.action_dim, model.dataset_id), (2, 1, uploaded.id));
+
+    let system = LinearGaussian::demo();
+    let policies = LinearGaussian::demo_policies();
+    let mut results = Vec::new();
+    for name in ["strong", "passive"] {
+        let linear = &policies.targets.iter().find(|(n, _)| *n == name).expect("demo policy").1;
+        let truth = system.exact_value(linear, HORIZON as usize, 1.0).expect("closed form");
+        let request = common::request(model_id, name, &linear.to_mlp().expect("mlp"), HORIZON, 2000, 5);
+        let (progress, estimate, evaluation_id) = common::evaluate(&service, request).await.expect("evaluate");
+        assert!(!progress.is_empty(), "progress messages before the estimate");
+        let interval = estimate.interval.expect("interval");
+        let a = allowance(truth);
+        assert!(
+            interval.low - a <= truth && truth <= interval.high + a,
+            "{name}: true value {truth:.4} outside [{:.4}, {:.4}] ± {a:.4} (estimate {:.4})",
+            interval.low,
+            interval.high,
+            estimate.value
+        );
+        assert_eq!(interval.level, 0.95);
+        assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarlo as i32);
+        assert_eq!((estimate.horizon, estimate.gamma, estimate.rollouts), (HORIZON, 1.0, 2000));
+        assert!((estimate.normalized_value - estimate.value / HORIZON as f64).abs() < 1e-9);
+        assert_eq!(estimate.mean_episode_length, HORIZON as f64, "the system never terminates");
+        let stored = service.evaluation().get_evaluation(pb::GetEvaluationRequest { id: evaluation_id }).await.expect("stored").into_inner();
+        assert_eq!(stored.estimate.expect("stored estimate").value, estimate.value);
+        results.push((name, truth, estimate.value));
+    }
+    let (strong, passive) = (results[0], results[1]);
+    assert!(strong.1 > passive.1, "the test assumes strong is the better policy");
+    assert!(strong.2 > passive.2, "the better policy gets the higher estimate: {results:?}");
+
+    // Same seed, same answer.
+    let linear = &policies.targets[0].1;
+    let again = common::evaluate(&service, common::request(model_id, "strong", &linear.to_mlp().unwrap(), HORIZON, 2000, 5)).await.unwrap();
+    assert_eq!(again.1.value, strong.2);
+    service.shutdown().await;
+}

@@ -1,0 +1,56 @@
+//! A worker that dies mid-job leaves the job to be claimed again once its lease expires; the next
+//! worker resumes from the latest checkpoint and the job finishes.
+
+use std::time::{Duration, Instant};
+
+use ope_integration_tests as common;
+use ope_proto::v1 as pb;
+use ope_server::ServeOptions;
+
+async fn job(service: &common::TestService, id: i64) -> pb::Job {
+    service.training().get_job(pb::GetJobRequest { id }).await.expect("get job").into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_worker_leaves_its_job_to_the_next_one() {
+    // No in-process worker: the workers below share the server's database, as separate
+    // `bridge-ope worker` processes would.
+    let service = common::start(ServeOptions { worker: None, ..Default::default() }).await;
+    let dataset = common::upload_mcap(&service, "restart", &common::mcap_bytes(&common::demo_dataset(40, 2))).await.expect("upload");
+    let created = service.training().create_training_job(common::gaussian_job(dataset.id, 4000, 9)).await.expect("job").into_inner();
+
+    let store = ope_store::Store::open(&service.database.to_string_lossy(), Default::default()).await.expect("store");
+    let (_keep_a, stop_a) = tokio::sync::watch::channel(false);
+    let first = tokio::spawn(ope_worker::run(store.clone(), common::fast_worker("doomed"), stop_a));
+
+    // Wait until the first worker has trained past a checkpoint.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let j = job(&service, created.id).await;
+        let step = j.progress.as_ref().map(|p| p.step).unwrap_or(0);
+        if j.state == pb::JobState::Running as i32 && step >= 600 {
+            break;
+        }
+        assert!(j.state != pb::JobState::Succeeded as i32, "the job finished before the worker could be killed; make it longer");
+        assert!(Instant::now() < deadline, "the first worker made no progress");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Kill it: no clean shutdown, no release of the job; its heartbeats just stop.
+    first.abort();
+    let killed_at = job(&service, created.id).await;
+    assert_eq!(killed_at.state, pb::JobState::Running as i32);
+    assert_eq!(killed_at.attempts, 1);
+
+    let (_keep_b, stop_b) = tokio::sync::watch::channel(false);
+    let second = tokio::spawn(ope_worker::run(store.clone(), common::fast_worker("successor"), stop_b));
+    let events = common::watch(&service, created.id).await;
+    let done = events.last().and_then(|e| e.job.clone()).expect("final job");
+    assert_eq!(done.state, pb::JobState::Succeeded as i32, "error: {}", done.error);
+    assert_eq!(done.attempts, 2, "claimed once by each worker");
+    let model = service.training().get_model(pb::GetModelRequest { id: done.model_id.expect("model") }).await.expect("model").into_inner();
+    let metrics: serde_json::Value = serde_json::from_str(&model.metrics_json).expect("metrics JSON");
+    let resumed = metrics["resumed_from_step"].as_u64().expect("metrics record the resume step");
+    assert!(resumed >= 200, "the second attempt continued from a checkpoint (resumed at step {resumed})");
+    second.abort();
+    service.shutdown().await;
+}
