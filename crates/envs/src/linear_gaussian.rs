@@ -237,7 +237,7 @@ impl LinearGaussian {
     fn check_batch(&self, observations: &[f32], actions: &[f32]) -> Result<usize, ModelError> {
         let (n, m) = (self.state_dim(), self.b.cols);
         let rows = observations.len() / n;
-        if observations.len() % n != 0 || actions.len() != rows * m {
+        if rows * n != observations.len() || actions.len() != rows * m {
             return Err(ModelError::Shape(format!(
                 "{} observation values and {} action values do not form rows of {n} and {m}",
                 observations.len(),

@@ -64,11 +64,16 @@ mod tests {
     use rand::rngs::SmallRng;
     use rand::SeedableRng;
 
-    /// Expected values from gymnasium's step code run in NumPy 2.4.
+    /// State, action, next state, reward, terminal.
+    type Case = ([f32; 2], f32, [f32; 2], f64, bool);
+
+    /// Expected values from gymnasium's step code run in NumPy 2.4 (printed as float64, hence
+    /// the long float32 literals).
     #[test]
+    #[allow(clippy::excessive_precision)]
     fn steps_match_the_reference() {
         let mut rng = SmallRng::seed_from_u64(0);
-        let cases: [([f32; 2], f32, [f32; 2], f64, bool); 3] = [
+        let cases: [Case; 3] = [
             ([-0.5, 0.01], 0.7, [-0.4891268312931061, 0.010873156599700451], -0.048999998331069966, false),
             // Reaches the goal; the reward charges the unclipped action.
             ([0.44, 0.02], 1.5, [0.4608795642852783, 0.020879561081528664], 99.775, true),

@@ -66,8 +66,10 @@ mod tests {
     use rand::rngs::SmallRng;
     use rand::SeedableRng;
 
-    /// Expected values come from gymnasium's step formula run in NumPy 2.4 on float64 states.
+    /// Expected values come from gymnasium's step formula run in NumPy 2.4 on float64 states
+    /// (observations printed as float64, hence the long float32 literals).
     #[test]
+    #[allow(clippy::excessive_precision)]
     fn steps_match_the_reference() {
         let mut rng = SmallRng::seed_from_u64(0);
         let cases: [([f64; 2], f32, [f64; 2], f64); 3] = [
