@@ -68,12 +68,30 @@ fn dataset() -> Dataset {
     d
 }
 
+/// Single-thread GFLOP/s of a 4096×256·256×256 f32 gemm, to tell a slow build from a busy machine
+/// (`shared/guides/rust-build.md` measured 155 on an idle core of the development machine).
+fn calibration_gflops() -> f64 {
+    let (m, k, n, reps) = (4096, 256, 256, 20);
+    let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+    let mut c = vec![0.0f32; m * n];
+    let start = Instant::now();
+    for _ in 0..reps {
+        // SAFETY: row-major buffers of the stated sizes, alive for the call.
+        unsafe {
+            gemm::gemm(m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize, b.as_ptr(), 1, n as isize,
+                0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None);
+        }
+    }
+    2.0 * (m * k * n * reps) as f64 / start.elapsed().as_secs_f64() / 1e9
+}
+
 fn main() {
     let steps: u64 = std::env::var("BENCH_TRAIN_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(500);
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());
     let data = dataset();
     let config = GaussianConfig { steps, eval_every: steps, checkpoint_every: steps, ..Default::default() };
     println!("config: hidden {:?}, batch {}, RAYON_NUM_THREADS={threads}", config.hidden_sizes, config.batch_size);
+    println!("calibration: 4096x256x256 gemm, one thread: {:.0} GFLOP/s (idle reference 155)", calibration_gflops());
 
     let start = Instant::now();
     let trained = train_gaussian(&data, &config, 0.0, 0, &mut Quiet, None).expect("training");

@@ -67,11 +67,12 @@ impl FusedAdamW {
         for slot in &mut self.slots {
             let Some(g) = grads.get(&slot.var) else { continue };
             let g: Vec<f32> = g.flatten_all()?.to_vec1()?;
-            for i in 0..g.len() {
-                slot.m[i] = b1 * slot.m[i] + (1.0 - b1) * g[i];
-                slot.v[i] = b2 * slot.v[i] + (1.0 - b2) * g[i] * g[i];
-                let denom = (slot.v[i] * v_scale).sqrt() + eps;
-                slot.value[i] = slot.value[i] * decay - step_size * slot.m[i] / denom;
+            // Zipped iterators (no bounds checks) so that the loop vectorises.
+            let moments = slot.m.iter_mut().zip(slot.v.iter_mut());
+            for ((theta, (m, v)), &g) in slot.value.iter_mut().zip(moments).zip(&g) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *theta = *theta * decay - step_size * *m / ((*v * v_scale).sqrt() + eps);
             }
             let shape = slot.var.shape().clone();
             slot.var.set(&Tensor::from_slice(&slot.value, shape, slot.var.device())?)?;

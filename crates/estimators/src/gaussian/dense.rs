@@ -121,12 +121,13 @@ impl DenseNet {
     pub(crate) fn forward(&self, x: &[f32], n: usize) -> DenseOutput {
         let threads = candle_core::utils::get_num_threads();
         let parallelism = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
-        let mut h = x.to_vec();
+        let mut hidden: Option<Vec<f32>> = None;
         for layer in &self.trunk {
-            h = layer.forward(&h, n, parallelism);
+            let mut h = layer.forward(hidden.as_deref().unwrap_or(x), n, parallelism);
             h.iter_mut().for_each(|v| *v = v.max(0.0));
+            hidden = Some(h);
         }
-        let mut rows = self.heads.forward(&h, n, parallelism);
+        let mut rows = self.heads.forward(hidden.as_deref().unwrap_or(x), n, parallelism);
         let width = self.heads.out_dim;
         let span = self.max_log_var - self.min_log_var;
         for row in rows.chunks_exact_mut(width) {
