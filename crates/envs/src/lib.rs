@@ -34,9 +34,9 @@ mod linear_gaussian;
 mod mountain_car;
 mod pendulum;
 
+pub use bimodal::BimodalWalk;
 pub use environment::{generate_dataset, monte_carlo_value, EnvStep, Environment};
 pub use error::EnvError;
-pub use bimodal::BimodalWalk;
 pub use linear_gaussian::{DemoPolicies, LinearGaussian, LinearPolicy};
 pub use mountain_car::MountainCar;
 pub use pendulum::Pendulum;

@@ -59,7 +59,9 @@ mod tests {
 
     #[test]
     fn rejects_wrong_types_and_missing_message() {
-        assert!(check_step_descriptor(b"\xff\xff").unwrap_err().contains("not a FileDescriptorSet"));
+        assert!(check_step_descriptor(b"\xff\xff")
+            .unwrap_err()
+            .contains("not a FileDescriptorSet"));
         assert!(check_step_descriptor(&[]).unwrap_err().contains("does not define"));
         let field = FieldDescriptorProto {
             name: Some("reward".into()),
@@ -71,7 +73,11 @@ mod tests {
         let set = FileDescriptorSet {
             file: vec![FileDescriptorProto {
                 package: Some("ope.v1".into()),
-                message_type: vec![DescriptorProto { name: Some("Step".into()), field: vec![field], ..Default::default() }],
+                message_type: vec![DescriptorProto {
+                    name: Some("Step".into()),
+                    field: vec![field],
+                    ..Default::default()
+                }],
                 ..Default::default()
             }],
         };
