@@ -490,3 +490,75 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod gradient_tests {
+    //! Autograd against central finite differences in f64, once per trained module: candle has
+    //! fused ops that silently drop gradients, so every module's backward pass is checked.
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+    use rand::SeedableRng;
+
+    fn check(vm: &VarMap, loss: impl Fn() -> Tensor) {
+        let grads = loss().backward().unwrap();
+        let vars: Vec<(String, Var)> = {
+            let data = vm.data().lock().unwrap();
+            let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let h = 1e-6;
+        for (name, var) in vars {
+            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}")).flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.flatten_all().unwrap().to_vec1().unwrap();
+            // A few entries per variable, spread over it.
+            for j in [0, base.len() / 2, base.len() - 1] {
+                let eval = |delta: f64| {
+                    let mut w = base.clone();
+                    w[j] += delta;
+                    var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu).unwrap()).unwrap();
+                    let l = loss().to_scalar::<f64>().unwrap();
+                    var.set(&Tensor::from_vec(base.clone(), var.shape(), &Device::Cpu).unwrap()).unwrap();
+                    l
+                };
+                let fd = (eval(h) - eval(-h)) / (2.0 * h);
+                assert!((fd - g[j]).abs() <= 1e-6 + 1e-5 * fd.abs().max(g[j].abs()), "{name}[{j}]: autograd {} vs finite difference {fd}", g[j]);
+            }
+        }
+    }
+
+    #[test]
+    fn residual_mlp_gradients_match_finite_differences() {
+        let vm = VarMap::new();
+        let cfg = ResidualMlpConfig { hidden: 6, blocks: 2, time_embed: 4, ..Default::default() };
+        let net = ResidualMlp::new(&cfg, 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd")).unwrap();
+        init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
+        let y = Tensor::from_vec((0..8).map(|i| (i as f64 * 0.7).sin()).collect::<Vec<_>>(), (4, 2), &Device::Cpu).unwrap();
+        let c = Tensor::from_vec((0..12).map(|i| (i as f64 * 0.3).cos()).collect::<Vec<_>>(), (4, 3), &Device::Cpu).unwrap();
+        let target = (&y * 0.5).unwrap();
+        // The weighted squared error of the DSM and bridge losses.
+        let w = Tensor::from_vec(vec![1.0f64, 0.5, 2.0, 0.1], (4, 1), &Device::Cpu).unwrap();
+        check(&vm, || {
+            let d = (net.forward(&[0.1, 0.4, 0.7, 0.95], &y, &c).unwrap() - &target).unwrap();
+            d.sqr().unwrap().broadcast_mul(&w).unwrap().mean_all().unwrap()
+        });
+    }
+
+    #[test]
+    fn head_gradients_match_finite_differences() {
+        let vm = VarMap::new();
+        let cfg = HeadConfig { hidden: 5, layers: 2, use_next_state: true };
+        let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+        let reward = MlpHead::new(&cfg, 3, vb.pp("reward")).unwrap();
+        let terminal = MlpHead::new(&cfg, 3, vb.pp("terminal")).unwrap();
+        init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(4)).unwrap();
+        let x = Tensor::from_vec((0..15).map(|i| (i as f64 * 0.9).sin() * 2.0).collect::<Vec<_>>(), (5, 3), &Device::Cpu).unwrap();
+        let r = Tensor::from_vec(vec![0.5f64, -1.0, 0.0, 2.0, 1.0], (5, 1), &Device::Cpu).unwrap();
+        let t = Tensor::from_vec(vec![0.0f64, 1.0, 0.0, 0.0, 1.0], (5, 1), &Device::Cpu).unwrap();
+        check(&vm, || {
+            let mse = (reward.forward(&x).unwrap() - &r).unwrap().sqr().unwrap().mean_all().unwrap();
+            (mse + crate::train::bce_with_logits(&terminal.forward(&x).unwrap(), &t).unwrap()).unwrap()
+        });
+    }
+}

@@ -74,7 +74,7 @@ struct RunState {
     dataset_rows: usize,
     global_step: u64,
     phase: Phase,
-    dsm_best: f64,
+    dsm_best: Option<f64>,
     dsm_bad_evals: u32,
     dsm_stopped_at: Option<u64>,
     dsm_validation: Vec<(u64, f64)>,
@@ -176,7 +176,7 @@ impl Trainer {
             dataset_rows: dataset.len(),
             global_step: 0,
             phase: Phase::Dsm(0),
-            dsm_best: f64::INFINITY,
+            dsm_best: None,
             dsm_bad_evals: 0,
             dsm_stopped_at: None,
             dsm_validation: Vec::new(),
@@ -398,8 +398,8 @@ impl Trainer {
     fn evaluate_dsm(&mut self, step: u64, monitor: &mut dyn TrainingMonitor) -> Result<bool, ModelError> {
         let Some(v) = self.dsm_validation()? else { return Ok(false) };
         self.state.dsm_validation.push((step, v));
-        if v < self.state.dsm_best {
-            self.state.dsm_best = v;
+        if self.state.dsm_best.is_none_or(|best| v < best) {
+            self.state.dsm_best = Some(v);
             self.state.dsm_bad_evals = 0;
             self.best_dsm = Some(self.opt_bwd.ema());
         } else {
@@ -623,7 +623,7 @@ impl Trainer {
             "validation_rows": self.val.rows,
             "metric_split": if self.val.rows > 0 { "validation" } else { "train" },
             "dsm_validation_loss": s.dsm_validation,
-            "dsm_best_validation_loss": s.dsm_best.is_finite().then_some(s.dsm_best),
+            "dsm_best_validation_loss": s.dsm_best,
             "dsm_stopped_at": s.dsm_stopped_at,
             "stages": s.stages,
             "dsm_energy_score": dsm_score,

@@ -1,0 +1,216 @@
+//! End-to-end tests: the model learns transitions whose answer is known, its checkpoints
+//! round-trip bit for bit, and training cancels and resumes through the monitor.
+
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, HeadConfig, ResidualMlpConfig, SdeConfig, TrainedCdsb, VeSde, VpSde};
+use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+#[derive(Default)]
+struct Recorder {
+    progress: Vec<TrainingProgress>,
+    checkpoints: Vec<Checkpoint>,
+    stop_after: Option<usize>,
+}
+
+impl TrainingMonitor for Recorder {
+    fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
+        self.progress.push(p.clone());
+        match self.stop_after {
+            Some(n) if self.progress.len() >= n => ControlFlow::Stop,
+            _ => ControlFlow::Continue,
+        }
+    }
+    fn checkpoint(&mut self, c: Checkpoint) {
+        self.checkpoints.push(c);
+    }
+}
+
+/// A tiny model that trains in seconds.
+fn tiny() -> CdsbConfig {
+    let mut c = CdsbConfig::default();
+    c.sde = SdeConfig::Vp(VpSde { beta_min: 0.1, beta_max: 20.0 });
+    c.network = ResidualMlpConfig { hidden: 64, blocks: 2, time_embed: 16, ..Default::default() };
+    c.heads = HeadConfig { hidden: 32, layers: 2, use_next_state: true };
+    c.steps = 40;
+    c.dsm.steps = 2000;
+    c.dsm.lr = 2e-3;
+    c.dsm.eval_every = 250;
+    c.optim.ema_decay = 0.995;
+    c.bridge.stages = 0;
+    c.head_training.steps = 600;
+    c.metric.rows = 128;
+    c.progress_every = 100;
+    c.checkpoint_every = 0;
+    c
+}
+
+/// 40 episodes of 100 steps, `s, a ~ U(−1, 1)` i.i.d. per step, `s' = next(s, a, rng)`, reward `s + a`.
+fn dataset(seed: u64, next: impl Fn(f32, f32, &mut StdRng) -> f32) -> Dataset {
+    let (episodes, len) = (40, 100);
+    let n = episodes * len;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let (mut s, mut a, mut sn) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for _ in 0..n {
+        let (si, ai) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
+        s.push(si);
+        a.push(ai);
+        sn.push(next(si, ai, &mut rng));
+    }
+    Dataset {
+        observation_dim: 1,
+        action_dim: 1,
+        rewards: s.iter().zip(&a).map(|(s, a)| s + a).collect(),
+        observations: s,
+        actions: a,
+        next_observations: sn,
+        terminals: vec![false; n],
+        truncations: (0..n).map(|i| i % len == len - 1).collect(),
+        behavior_log_probs: None,
+        episode_ids: (0..episodes).map(|e| format!("e{e}")).collect(),
+        episode_offsets: (0..=episodes).map(|e| e * len).collect(),
+    }
+}
+
+fn train(d: &Dataset, c: &CdsbConfig) -> TrainedCdsb {
+    train_cdsb(d, c, 0.2, 11, &mut Recorder::default(), None).unwrap()
+}
+
+/// `k` samples of s' at `(s, a)`.
+fn samples(m: &CdsbModel, s: f32, a: f32, k: usize, seed: u64) -> Vec<f32> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    m.step(&vec![s; k], &vec![a; k], &mut rng).unwrap().next_observations
+}
+
+fn mean_std(x: &[f32]) -> (f64, f64) {
+    let n = x.len() as f64;
+    let m = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    (m, (x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+#[test]
+fn learns_a_linear_gaussian_transition() {
+    let sigma = 0.1;
+    let d = dataset(1, |s, a, r| 0.8 * s + 0.5 * a + 0.2 + sigma * r.sample::<f32, _>(StandardNormal));
+    let t = train(&d, &tiny());
+    for s in [-0.5f32, 0.0, 0.5] {
+        for a in [-0.5f32, 0.0, 0.5] {
+            let (m, sd) = mean_std(&samples(&t.model, s, a, 2000, 3));
+            let want = 0.8 * s as f64 + 0.5 * a as f64 + 0.2;
+            // Sampling error of the mean is 0.1/√2000 ≈ 0.002; the rest is model error.
+            assert!((m - want).abs() < 0.03, "mean at ({s}, {a}): {m} vs {want}");
+            assert!((sd / sigma as f64 - 1.0).abs() < 0.25, "std at ({s}, {a}): {sd} vs {sigma}");
+        }
+    }
+    // The reward head learns r = s + a.
+    let mut rng = StdRng::seed_from_u64(5);
+    let out = t.model.step(&[0.5, -0.3], &[0.2, -0.4], &mut rng).unwrap();
+    assert!((out.rewards[0] - 0.7).abs() < 0.1 && (out.rewards[1] + 0.7).abs() < 0.1, "{:?}", out.rewards);
+    assert!(out.terminal_probs.iter().all(|&p| p < 0.05), "{:?}", out.terminal_probs);
+}
+
+#[test]
+fn learns_a_bimodal_transition() {
+    let d = dataset(2, |s, a, r| s + a + if r.random_bool(0.5) { 1.0 } else { -1.0 });
+    let t = train(&d, &tiny());
+    for (s, a) in [(0.0f32, 0.0f32), (0.5, -0.5), (-0.5, 0.8)] {
+        let x = samples(&t.model, s, a, 2000, 4);
+        let centre = s + a;
+        let upper = x.iter().filter(|&&v| v > centre).count() as f64 / x.len() as f64;
+        let near = x.iter().filter(|&&v| ((v - centre).abs() - 1.0).abs() < 0.25).count() as f64 / x.len() as f64;
+        // Binomial error of the fraction is 0.011; allow for model error.
+        assert!((upper - 0.5).abs() < 0.1, "upper-mode fraction at ({s}, {a}): {upper}");
+        assert!(near > 0.85, "mass near the modes at ({s}, {a}): {near}");
+    }
+}
+
+#[test]
+fn learns_heteroscedastic_noise() {
+    let sd = |s: f32| 0.05 + 0.25 * s * s;
+    let d = dataset(3, move |s, _a, r| s + sd(s) * r.sample::<f32, _>(StandardNormal));
+    let mut c = tiny();
+    c.sde = SdeConfig::Vp(VpSde { beta_min: 0.1, beta_max: 20.0 });
+    let t = train(&d, &c);
+    for s in [-0.8f32, -0.3, 0.4, 0.8, 0.0] {
+        let (m, got) = mean_std(&samples(&t.model, s, 0.0, 2000, 6));
+        let want = sd(s) as f64;
+        assert!((m - s as f64).abs() < 0.03 + 0.1 * want, "mean at {s}: {m}");
+        assert!((got / want - 1.0).abs() < 0.3, "std at {s}: {got} vs {want}");
+    }
+}
+
+#[test]
+fn bridge_stages_run_and_are_scored() {
+    let d = dataset(2, |s, a, r| s + a + if r.random_bool(0.5) { 1.0 } else { -1.0 });
+    let mut c = tiny();
+    c.dsm.steps = 800;
+    c.head_training.steps = 50;
+    c.bridge.stages = 2;
+    c.bridge.epochs = 1;
+    c.bridge.steps_per_epoch = 40;
+    c.bridge.cache_trajectories = 256;
+    c.bridge.lr = 3e-5;
+    c.progress_every = 20;
+    let mut rec = Recorder::default();
+    let t = train_cdsb(&d, &c, 0.2, 11, &mut rec, None).unwrap();
+    let stages: Vec<&str> = rec.progress.iter().map(|p| p.stage.as_str()).collect();
+    for s in ["dsm", "bridge-1/backward", "bridge-1/forward", "bridge-2/backward", "bridge-2/forward", "heads"] {
+        assert!(stages.contains(&s), "no progress from stage {s}: {stages:?}");
+    }
+    assert!(rec.progress.windows(2).all(|w| w[0].step <= w[1].step));
+    assert_eq!(rec.progress.last().unwrap().step, 800 + 2 * 2 * 40 + 50);
+    let scores = t.metrics["stages"].as_array().unwrap();
+    assert_eq!(scores.len(), 3);
+    assert!(scores.iter().all(|s| s["energy_score"].as_f64().unwrap().is_finite()));
+    assert!(t.metrics["bridge_improved"].is_boolean());
+}
+
+#[test]
+fn checkpoints_round_trip_bit_for_bit() {
+    let d = dataset(1, |s, a, r| s + a + 0.1 * r.sample::<f32, _>(StandardNormal));
+    let mut c = tiny();
+    (c.dsm.steps, c.head_training.steps) = (30, 10);
+    let t = train(&d, &c);
+    let (json, weights) = t.model.to_checkpoint();
+    let back = CdsbModel::from_checkpoint(&json, &weights).unwrap().with_threads(1);
+    let obs: Vec<f32> = (0..600).map(|i| (i as f32 * 0.01).sin()).collect();
+    let act: Vec<f32> = (0..600).map(|i| (i as f32 * 0.02).cos()).collect();
+    let a = t.model.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
+    let b = back.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
+    assert_eq!(a, b, "samples differ after save and load (or across thread counts)");
+    assert!(CdsbModel::from_checkpoint("{}", &weights).is_err());
+    assert!(CdsbModel::from_checkpoint(&json, &weights[..10]).is_err());
+    let shape = t.model.step(&[0.0, 1.0], &[0.0], &mut StdRng::seed_from_u64(1));
+    assert!(matches!(shape, Err(ModelError::Shape(_))));
+}
+
+#[test]
+fn cancels_and_resumes_to_the_same_model() {
+    let d = dataset(1, |s, a, r| s + a + 0.1 * r.sample::<f32, _>(StandardNormal));
+    let mut c = tiny();
+    (c.dsm.steps, c.dsm.eval_every, c.head_training.steps) = (120, 40, 40);
+    (c.bridge.stages, c.bridge.epochs, c.bridge.steps_per_epoch, c.bridge.cache_trajectories) = (1, 1, 20, 64);
+    (c.progress_every, c.checkpoint_every) = (10, 30);
+    let full = train_cdsb(&d, &c, 0.2, 5, &mut Recorder::default(), None).unwrap();
+
+    // 16 reports in DSM, 5 in the bridge stage: the 23rd comes from the heads.
+    let mut stopped = Recorder { stop_after: Some(23), ..Default::default() };
+    let err = train_cdsb(&d, &c, 0.2, 5, &mut stopped, None).unwrap_err();
+    assert!(matches!(err, ModelError::Cancelled));
+    // Resume from a checkpoint inside the bridge stage, and from one inside DSM.
+    let steps: Vec<u64> = stopped.checkpoints.iter().map(|c| c.step).collect();
+    let in_bridge = stopped.checkpoints.iter().find(|c| c.step > 120 && c.step < 160).unwrap_or_else(|| panic!("no checkpoint inside the bridge stage: {steps:?} {:?}", stopped.progress));
+    for ck in [in_bridge.clone(), stopped.checkpoints[0].clone()] {
+        let resumed = train_cdsb(&d, &c, 0.2, 5, &mut Recorder::default(), Some(&ck)).unwrap();
+        let obs = vec![0.3f32; 300];
+        let (x, y) = (
+            full.model.step(&obs, &obs, &mut StdRng::seed_from_u64(2)).unwrap(),
+            resumed.model.step(&obs, &obs, &mut StdRng::seed_from_u64(2)).unwrap(),
+        );
+        assert_eq!(x, y, "resumed from step {} differs", ck.step);
+    }
+    let mut other = c.clone();
+    other.dsm.lr *= 2.0;
+    assert!(train_cdsb(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
+}
