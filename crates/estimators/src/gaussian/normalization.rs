@@ -101,10 +101,10 @@ impl Normalization {
             }
         }
         let mut ranges = self.next_observation_low.iter().zip(&self.next_observation_high);
-        if let Some(j) = ranges.position(|(lo, hi)| !(lo <= hi)) {
+        if let Some(j) = ranges.position(|(lo, hi)| lo.is_nan() || hi.is_nan() || lo > hi) {
             return Err(format!("normalization.next_observation_low[{j}] is not below next_observation_high[{j}]"));
         }
-        if !(self.reward_low <= self.reward_high) {
+        if self.reward_low.is_nan() || self.reward_high.is_nan() || self.reward_low > self.reward_high {
             return Err("normalization.reward_low is not below reward_high".into());
         }
         Ok(())

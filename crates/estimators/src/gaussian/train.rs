@@ -144,6 +144,9 @@ pub fn train_gaussian(
     let (train_eps, val_eps) = split_episodes(dataset.episode_count(), validation_fraction, seed);
     let train = dataset.select_episodes(&train_eps);
     let validation = dataset.select_episodes(&val_eps);
+    if train.is_empty() {
+        return Err(ModelError::Shape("the training split holds no steps (its episodes are empty)".into()));
+    }
 
     let resumed = resume.map(|cp| -> Result<TrainingState, ModelError> {
         let state: TrainingState =
