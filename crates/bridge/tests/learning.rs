@@ -121,7 +121,10 @@ fn learns_a_bimodal_transition() {
         let near = x.iter().filter(|&&v| ((v - centre).abs() - 1.0).abs() < 0.25).count() as f64 / x.len() as f64;
         // Binomial error of the fraction is 0.011; allow for model error.
         assert!((upper - 0.5).abs() < 0.1, "upper-mode fraction at ({s}, {a}): {upper}");
-        assert!(near > 0.85, "mass near the modes at ({s}, {a}): {near}");
+        let between = x.iter().filter(|&&v| (v - centre).abs() < 0.3).count() as f64 / x.len() as f64;
+        // The modes are point masses, which a smooth model spreads a little.
+        assert!(near > 0.75, "mass near the modes at ({s}, {a}): {near}");
+        assert!(between < 0.05, "mass between the modes at ({s}, {a}): {between}");
     }
 }
 

@@ -1,0 +1,123 @@
+//! Throughput of the CDSB model: training (examples/s), sampling (next states/s at batch 4096 with
+//! the default N), and the sampler's achieved GFLOP/s beside a plain large f32 matmul's.
+//!
+//! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
+//! both the sampler and candle's matmuls.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use ope_bridge::{train_cdsb, CdsbConfig};
+use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+// Hopper-v5 sizes.
+const OBS: usize = 11;
+const ACT: usize = 3;
+const ROWS: usize = 20_000;
+const EPISODE: usize = 200;
+const BATCH: usize = 4096;
+const TRAIN_STEPS: u64 = 200;
+
+/// Remembers when each DSM step was reported.
+#[derive(Default)]
+struct Clock {
+    marks: Vec<(u64, Instant)>,
+}
+
+impl TrainingMonitor for Clock {
+    fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
+        if p.stage == "dsm" && p.validation_loss.is_none() {
+            self.marks.push((p.step, Instant::now()));
+        }
+        ControlFlow::Continue
+    }
+    fn checkpoint(&mut self, _: Checkpoint) {}
+}
+
+fn dataset() -> Dataset {
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut normal = move || rng.sample::<f32, _>(StandardNormal);
+    let observations: Vec<f32> = (0..ROWS * OBS).map(|_| normal()).collect();
+    let actions: Vec<f32> = (0..ROWS * ACT).map(|_| normal()).collect();
+    let next_observations = (0..ROWS * OBS)
+        .map(|i| {
+            let (row, j) = (i / OBS, i % OBS);
+            observations[i] + 0.1 * actions[row * ACT + j % ACT] + 0.05 * (observations[row * OBS + (j + 1) % OBS]).sin() + 0.02 * normal()
+        })
+        .collect();
+    let episodes = ROWS / EPISODE;
+    Dataset {
+        observation_dim: OBS,
+        action_dim: ACT,
+        observations,
+        actions,
+        rewards: vec![1.0; ROWS],
+        next_observations,
+        terminals: vec![false; ROWS],
+        truncations: (0..ROWS).map(|i| i % EPISODE == EPISODE - 1).collect(),
+        behavior_log_probs: None,
+        episode_ids: (0..episodes).map(|e| e.to_string()).collect(),
+        episode_offsets: (0..=episodes).map(|e| e * EPISODE).collect(),
+    }
+}
+
+fn matmul_gflops(m: usize, k: usize, n: usize) -> f64 {
+    let a = Tensor::ones((m, k), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let b = Tensor::ones((k, n), candle_core::DType::F32, &Device::Cpu).unwrap();
+    a.matmul(&b).unwrap();
+    let reps = 10;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(a.matmul(&b).unwrap());
+    }
+    2.0 * (m * k * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+fn main() {
+    let threads: usize = std::env::var("BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+    // candle's CPU matmuls run on the global rayon pool, sized from this variable at first use.
+    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    println!("threads: {threads}");
+
+    let data = dataset();
+    let mut config = CdsbConfig::default();
+    config.dsm.steps = TRAIN_STEPS;
+    config.dsm.eval_every = TRAIN_STEPS;
+    (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 0, 10);
+    let mut clock = Clock::default();
+    let trained = train_cdsb(&data, &config, 0.1, 1, &mut clock, None).expect("training");
+    let ((s0, t0), (s1, t1)) = (clock.marks[0], *clock.marks.last().unwrap());
+    let examples = (s1 - s0) as f64 * config.optim.batch_size as f64;
+    println!(
+        "training (DSM, hidden {} x {} blocks, batch {}): {:.0} examples/s ({:.1} ms/step)",
+        config.network.hidden,
+        config.network.blocks,
+        config.optim.batch_size,
+        examples / (t1 - t0).as_secs_f64(),
+        (t1 - t0).as_secs_f64() * 1e3 / (s1 - s0) as f64
+    );
+
+    let model = trained.model.with_threads(threads);
+    let obs = &data.observations[..BATCH * OBS];
+    let act = &data.actions[..BATCH * ACT];
+    let mut rng = StdRng::seed_from_u64(2);
+    model.step(obs, act, &mut rng).unwrap();
+    let reps = 3;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
+    }
+    let secs = t.elapsed().as_secs_f64() / reps as f64;
+    let (h, blocks, n) = (config.network.hidden, config.network.blocks, config.steps);
+    // Multiply-adds per row: input y part and output layer per step, 2 h×h layers per block per
+    // step, and the condition part once.
+    let per_row = n * (2 * OBS * h + blocks * 2 * h * h) + (OBS + ACT) * h;
+    let gflops = 2.0 * (per_row * BATCH) as f64 / secs / 1e9;
+    println!("sampling (batch {BATCH}, N = {n}): {:.0} next states/s ({:.0} ms per step call)", BATCH as f64 / secs, secs * 1e3);
+    let plain = matmul_gflops(2048, 1024, 1024);
+    let layer = matmul_gflops(4096, 256, 256);
+    println!("sampler: {gflops:.1} GFLOP/s; plain f32 matmul 2048x1024x1024: {plain:.1} GFLOP/s (4096x256x256: {layer:.1}); ratio {:.2}", gflops / plain);
+}
