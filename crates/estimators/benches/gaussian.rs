@@ -3,7 +3,8 @@
 //! 1000 × 200 evaluation.
 //!
 //! `cargo bench -p ope-estimators --bench gaussian`; `BENCH_TRAIN_STEPS` (default 500) sets the
-//! number of timed training steps, `RAYON_NUM_THREADS` the matmul threads.
+//! number of timed training steps, `RAYON_NUM_THREADS` the matmul threads. The calibration line
+//! says how busy the machine was: figures scale roughly with it.
 
 use std::time::Instant;
 

@@ -13,8 +13,9 @@
 //!   are dropped from the batch) and returns a [`ope_core::ValueEstimate`] with a two-sided
 //!   Monte Carlo t-interval ([`value_estimate_from_returns`], reusable by other estimators).
 //!
-//! The tensor code runs on candle's CPU backend; its matmuls use as many threads as
-//! `RAYON_NUM_THREADS` allows.
+//! Training runs on candle's CPU backend, sampling on plain gemm calls; both use as many threads
+//! as `RAYON_NUM_THREADS` allows. On a loaded 2-core machine set it to 1: with 2 threads candle's
+//! spinning thread pool made training 4× slower there (see `benches/gaussian.rs`).
 //!
 //! ```
 //! use ope_core::{Checkpoint, ControlFlow, Dataset, MlpPolicy, TrainingMonitor, TrainingProgress};
