@@ -10,7 +10,7 @@ use candle_nn::{Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
-use crate::fast::{fill_rows, matmul_wt, silu_inplace, silu_then_bias};
+use crate::fast::{fill_rows, matmul, silu_inplace, silu_then_bias};
 use crate::util::backend;
 
 /// A policy network `(r, y; c) ↦ ℝ^{dim y}` trained with candle.
@@ -150,12 +150,10 @@ impl PolicyNetwork for ResidualMlp {
     fn freeze(&self) -> Result<FrozenResidualMlp, ModelError> {
         let input = FrozenLinear::from_linear(&self.input)?;
         let (dy, dc, h) = (self.target_dim, self.condition_dim, self.cfg.hidden);
-        // Split the input weight into its y and c columns: the c part is computed once per condition.
-        let (mut w_y, mut w_c) = (Vec::with_capacity(h * dy), Vec::with_capacity(h * dc));
-        for row in input.w.chunks_exact(dy + dc) {
-            w_y.extend_from_slice(&row[..dy]);
-            w_c.extend_from_slice(&row[dy..]);
-        }
+        // Split the (transposed) input weight into its y and c rows: the c part is computed once
+        // per condition.
+        let (w_y, w_c) = (input.w[..dy * h].to_vec(), input.w[dy * h..].to_vec());
+        debug_assert_eq!(w_c.len(), dc * h);
         let blocks = self
             .blocks
             .iter()
@@ -182,7 +180,7 @@ impl PolicyNetwork for ResidualMlp {
     }
 }
 
-/// A linear layer as `out × in` row-major weights and a bias.
+/// A linear layer as `in × out` row-major weights (transposed from candle's layout) and a bias.
 #[derive(Debug, Clone)]
 struct FrozenLinear {
     w: Vec<f32>,
@@ -199,7 +197,8 @@ impl FrozenLinear {
             Some(b) => to_vec(b).map_err(backend)?,
             None => vec![0.0; w.dim(0).map_err(backend)?],
         };
-        Ok(FrozenLinear { w: to_vec(w).map_err(backend)?, b, fan_in })
+        let wt = w.t().and_then(|t| t.contiguous()).map_err(backend)?;
+        Ok(FrozenLinear { w: to_vec(&wt).map_err(backend)?, b, fan_in })
     }
 
     fn fan_out(&self) -> usize {
@@ -275,7 +274,7 @@ impl FrozenPolicy for FrozenResidualMlp {
         assert!(rows <= ws.capacity, "{rows} rows exceed the workspace capacity {}", ws.capacity);
         ws.rows = rows;
         fill_rows(&mut ws.cond, None, &self.b_in, rows);
-        matmul_wt(c, &self.w_c, &mut ws.cond, rows, self.condition_dim, self.cfg.hidden, true);
+        matmul(c, &self.w_c, &mut ws.cond, rows, self.condition_dim, self.cfg.hidden, true);
     }
 
     fn evaluate(&self, ws: &mut MlpWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
@@ -283,27 +282,27 @@ impl FrozenPolicy for FrozenResidualMlp {
         // 1. Per-time work, shared by all rows: time features and the blocks' time biases.
         sinusoid(r, &self.cfg, &mut ws.emb);
         ws.th.copy_from_slice(&self.time.b);
-        matmul_wt(&ws.emb, &self.time.w, &mut ws.th, 1, self.time.fan_in, h, true);
+        matmul(&ws.emb, &self.time.w, &mut ws.th, 1, self.time.fan_in, h, true);
         silu_inplace(&mut ws.th);
         for (b, bias) in self.blocks.iter().zip(ws.block_bias.chunks_exact_mut(h)) {
             bias.copy_from_slice(&b.lin1.b);
-            matmul_wt(&ws.th, &b.time_w, bias, 1, h, h, true);
+            matmul(&ws.th, &b.time_w, bias, 1, h, h, true);
         }
         // 2. Input layer: cached condition part + time features + y part.
         fill_rows(&mut ws.h, Some(&ws.cond), &ws.th, rows);
-        matmul_wt(y, &self.w_y, &mut ws.h, rows, self.target_dim, h, true);
+        matmul(y, &self.w_y, &mut ws.h, rows, self.target_dim, h, true);
         // 3. Residual blocks; lin2's bias joins h in the same pass that takes silu(h).
         for (b, bias) in self.blocks.iter().zip(ws.block_bias.chunks_exact(h)) {
             silu_then_bias(&mut ws.h[..n], &mut ws.a[..n], &b.lin2.b);
             fill_rows(&mut ws.u, None, bias, rows);
-            matmul_wt(&ws.a, &b.lin1.w, &mut ws.u, rows, h, h, true);
+            matmul(&ws.a, &b.lin1.w, &mut ws.u, rows, h, h, true);
             silu_inplace(&mut ws.u[..n]);
-            matmul_wt(&ws.u, &b.lin2.w, &mut ws.h, rows, h, h, true);
+            matmul(&ws.u, &b.lin2.w, &mut ws.h, rows, h, h, true);
         }
         // 4. Output layer.
         silu_then_bias(&mut ws.h[..n], &mut ws.a[..n], &self.zeros);
         fill_rows(out, None, &self.out.b, rows);
-        matmul_wt(&ws.a, &self.out.w, out, rows, h, self.out.fan_out(), true);
+        matmul(&ws.a, &self.out.w, out, rows, h, self.out.fan_out(), true);
     }
 }
 
@@ -380,7 +379,7 @@ impl FrozenHead {
         for (i, l) in self.layers.iter().enumerate() {
             let mut next = vec![0.0; rows * l.fan_out()];
             fill_rows(&mut next, None, &l.b, rows);
-            matmul_wt(&cur, &l.w, &mut next, rows, l.fan_in, l.fan_out(), true);
+            matmul(&cur, &l.w, &mut next, rows, l.fan_in, l.fan_out(), true);
             if i < last {
                 silu_inplace(&mut next);
             }

@@ -217,3 +217,4 @@ fn cancels_and_resumes_to_the_same_model() {
     other.dsm.lr *= 2.0;
     assert!(train_cdsb(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
 }
+
