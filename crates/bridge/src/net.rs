@@ -412,7 +412,7 @@ pub(crate) fn init_seeded(
         let var = &data[name];
         let layer = name.rsplit_once('.').map_or(name.as_str(), |(l, _)| l);
         let count = var.elem_count();
-        let values: Vec<f64> = if zero_layers.iter().any(|z| layer == *z) {
+        let values: Vec<f64> = if zero_layers.contains(&layer) {
             vec![0.0; count]
         } else {
             let bound = 1.0 / (*fan_in.get(layer).unwrap_or(&1) as f64).sqrt();

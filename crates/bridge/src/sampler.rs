@@ -38,6 +38,9 @@ pub(crate) struct Trajectories {
     pub policy: Vec<f32>,
 }
 
+/// A chunk's final states and, when recorded, its trajectories.
+pub(crate) type ChunkResult = (Vec<f32>, Option<Trajectories>);
+
 /// Euler–Maruyama integrator of the bridge's SDEs on a fixed time grid.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EulerMaruyama {
@@ -71,9 +74,9 @@ impl EulerMaruyama {
         rng: &mut dyn RngCore,
         threads: usize,
         record: bool,
-    ) -> Vec<(Vec<f32>, Option<Trajectories>)> {
+    ) -> Vec<ChunkResult> {
         let dc = policy.condition_dim();
-        let n = if dc == 0 { 0 } else { conditions.len() / dc };
+        let n = conditions.len().checked_div(dc).unwrap_or(0);
         let chunks = n.div_ceil(SAMPLE_CHUNK);
         let seeds: Vec<u64> = (0..chunks).map(|_| rng.next_u64()).collect();
         let next = AtomicUsize::new(0);
@@ -93,7 +96,7 @@ impl EulerMaruyama {
                 done.push((ci, self.chunk(policy, &mut ws, direction, c, y0, seeds[ci], record)));
             }
         };
-        let mut results: Vec<(usize, (Vec<f32>, Option<Trajectories>))> = if threads == 1 {
+        let mut results: Vec<(usize, ChunkResult)> = if threads == 1 {
             run()
         } else {
             std::thread::scope(|s| {
@@ -115,7 +118,7 @@ impl EulerMaruyama {
         y0: Option<&[f32]>,
         seed: u64,
         record: bool,
-    ) -> (Vec<f32>, Option<Trajectories>) {
+    ) -> ChunkResult {
         let (dim, steps) = (policy.target_dim(), self.grid.steps);
         let rows = c.len() / policy.condition_dim();
         let len = rows * dim;

@@ -370,11 +370,10 @@ impl Trainer {
             step += 1;
             self.state.phase = Phase::Dsm(step);
             self.tick("dsm", value, monitor)?;
-            if step % self.cfg.dsm.eval_every == 0 || step == self.cfg.dsm.steps {
-                if self.evaluate_dsm(step, monitor)? {
-                    self.state.dsm_stopped_at = Some(step);
-                    break;
-                }
+            let validate = step % self.cfg.dsm.eval_every == 0 || step == self.cfg.dsm.steps;
+            if validate && self.evaluate_dsm(step, monitor)? {
+                self.state.dsm_stopped_at = Some(step);
+                break;
             }
             self.maybe_checkpoint(monitor);
         }

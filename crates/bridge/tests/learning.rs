@@ -30,7 +30,7 @@ impl TrainingMonitor for Recorder {
 /// A tiny model that trains in seconds.
 fn tiny() -> CdsbConfig {
     let mut c = CdsbConfig::default();
-    c.sde = SdeConfig::Vp(VpSde { beta_min: 0.1, beta_max: 20.0 });
+    c.sde = SdeConfig::Ve(VeSde { sigma_min: 0.01, sigma_max: 5.0 });
     c.network = ResidualMlpConfig { hidden: 64, blocks: 2, time_embed: 16, ..Default::default() };
     c.heads = HeadConfig { hidden: 32, layers: 2, use_next_state: true };
     c.steps = 40;
