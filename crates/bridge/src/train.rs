@@ -220,12 +220,12 @@ impl Trainer {
 
     // ---- checkpoints ----
 
-    fn checkpoint(&mut self) -> Checkpoint {
+    fn checkpoint(&mut self) -> Result<Checkpoint, ModelError> {
         self.state.adam_steps = [self.opt_bwd.t, self.opt_fwd.t, self.opt_heads.t];
         let mut all = HashMap::new();
-        self.opt_bwd.save(&mut all);
-        self.opt_fwd.save(&mut all);
-        self.opt_heads.save(&mut all);
+        self.opt_bwd.save(&mut all)?;
+        self.opt_fwd.save(&mut all)?;
+        self.opt_heads.save(&mut all)?;
         for (prefix, snap) in [("best_dsm.", &self.best_dsm), ("best_stage.", &self.best_stage)] {
             for (k, v) in snap.iter().flatten() {
                 all.insert(format!("{prefix}{k}"), v.clone());
@@ -233,11 +233,11 @@ impl Trainer {
         }
         let mut entries: Vec<(String, Tensor)> = all.into_iter().collect();
         entries.sort_by(|a, b| a.0.cmp(&b.0));
-        Checkpoint {
+        Ok(Checkpoint {
             step: self.state.global_step,
-            weights: safetensors::serialize(entries, None).expect("CPU tensors serialise"),
-            state: serde_json::to_string(&self.state).expect("run state serialises"),
-        }
+            weights: safetensors::serialize(entries, None).map_err(|e| ModelError::Checkpoint(e.to_string()))?,
+            state: serde_json::to_string(&self.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?,
+        })
     }
 
     fn restore(&mut self, ck: &Checkpoint) -> Result<(), ModelError> {
@@ -292,12 +292,12 @@ impl Trainer {
         }
     }
 
-    fn maybe_checkpoint(&mut self, monitor: &mut dyn TrainingMonitor) {
+    fn maybe_checkpoint(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         let every = self.cfg.checkpoint_every;
         if every > 0 && self.state.global_step % every == 0 {
-            let ck = self.checkpoint();
-            monitor.checkpoint(ck);
+            monitor.checkpoint(self.checkpoint()?);
         }
+        Ok(())
     }
 
     // ---- batches ----
@@ -375,7 +375,7 @@ impl Trainer {
                 self.state.dsm_stopped_at = Some(step);
                 break;
             }
-            self.maybe_checkpoint(monitor);
+            self.maybe_checkpoint(monitor)?;
         }
         // Continue from the best validated weights; count skipped steps as done.
         if let Some(best) = self.best_dsm.clone() {
@@ -388,8 +388,7 @@ impl Trainer {
         self.state.best_stage = 0;
         self.state.phase = if self.bridge_total() > 0 { Phase::Bridge(0) } else { Phase::Heads(0) };
         self.report("dsm", Some(score), monitor)?;
-        let ck = self.checkpoint();
-        monitor.checkpoint(ck);
+        monitor.checkpoint(self.checkpoint()?);
         Ok(())
     }
 
@@ -461,11 +460,10 @@ impl Trainer {
                 }
                 self.report(&name, Some(score), monitor)?;
             }
-            self.maybe_checkpoint(monitor);
+            self.maybe_checkpoint(monitor)?;
         }
         self.state.phase = Phase::Heads(0);
-        let ck = self.checkpoint();
-        monitor.checkpoint(ck);
+        monitor.checkpoint(self.checkpoint()?);
         Ok(())
     }
 
@@ -591,7 +589,7 @@ impl Trainer {
             self.opt_heads.step(&loss, self.cfg.head_training.lr, &self.cfg.optim)?;
             self.state.phase = Phase::Heads(step + 1);
             self.tick("heads", value, monitor)?;
-            self.maybe_checkpoint(monitor);
+            self.maybe_checkpoint(monitor)?;
         }
         // Validation loss of the EMA heads.
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
@@ -604,8 +602,7 @@ impl Trainer {
         self.state.head_loss = Some(v);
         self.state.phase = Phase::Done;
         self.report("heads", Some(v), monitor)?;
-        let ck = self.checkpoint();
-        monitor.checkpoint(ck);
+        monitor.checkpoint(self.checkpoint()?);
         Ok(())
     }
 
