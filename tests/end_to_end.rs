@@ -79,3 +79,59 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     assert_eq!(again.1.value, strong.2);
     service.shutdown().await;
 }
+
+/// A policy that lives with the client gives the same answer as the same policy sent inline
+/// (deterministic, so neither consumes the engine's random numbers).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_side_policy_matches_the_same_policy_inline() {
+    use futures::StreamExt;
+    use ope_core::Policy;
+    use pb::{remote_evaluation_event::Event, remote_policy_message::Message};
+
+    let service = common::start_with_worker().await;
+    let uploaded = common::upload_mcap(&service, "remote", &common::mcap_bytes(&common::demo_dataset(50, 4))).await.expect("upload");
+    let job = service.training().create_training_job(common::gaussian_job(uploaded.id, 300, 1)).await.expect("job").into_inner();
+    let model_id = common::watch(&service, job.id).await.pop().and_then(|e| e.job).and_then(|j| j.model_id).expect("model");
+
+    let mut linear = LinearGaussian::demo_policies().targets[0].1.clone();
+    linear.noise_std = vec![0.0];
+    let mut policy = linear.to_mlp().expect("mlp");
+    let inline = common::request(model_id, "deterministic", &policy, 15, 300, 21);
+    let (_, inline_estimate, _) = common::evaluate(&service, inline.clone()).await.expect("inline evaluation");
+
+    let mut remote_request = inline;
+    remote_request.policy = None;
+    let (to_server, outbound) = tokio::sync::mpsc::channel(4);
+    to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(remote_request)) }).await.unwrap();
+    let mut events = service
+        .evaluation()
+        .evaluate_remote_policy(tokio_stream::wrappers::ReceiverStream::new(outbound))
+        .await
+        .expect("remote evaluation")
+        .into_inner();
+    let mut rng = rand::rngs::mock::StepRng::new(0, 1);
+    let (mut batches, mut estimate) = (0, None);
+    while let Some(event) = events.next().await {
+        match event.expect("event").event {
+            Some(Event::Observations(batch)) => {
+                assert_eq!(batch.observations.len(), batch.rows as usize * 2);
+                let actions = policy.act(&batch.observations, &mut rng).expect("act");
+                batches += 1;
+                to_server.send(pb::RemotePolicyMessage { message: Some(Message::Actions(pb::ActionBatch { batch_id: batch.batch_id, actions })) }).await.unwrap();
+            }
+            Some(Event::Estimate(e)) => {
+                estimate = Some(e);
+                // The estimate is the last message; closing our side lets the call complete.
+                break;
+            }
+            Some(Event::Progress(_)) | None => {}
+        }
+    }
+    drop(to_server);
+    assert!(events.next().await.is_none(), "nothing follows the estimate");
+    let estimate = estimate.expect("final estimate");
+    assert!(batches >= 15, "one observation batch per step at least ({batches})");
+    assert_eq!(estimate.value, inline_estimate.value);
+    assert_eq!(estimate.standard_error, inline_estimate.standard_error);
+    service.shutdown().await;
+}

@@ -214,8 +214,10 @@ fn evaluates_a_policy_close_to_the_analytic_value() {
     let truth: f64 = (0..horizon).map(|t| gamma.powi(t) * (R0 as f64 + C as f64 * (A as f64).powi(t) * s0)).sum();
     let config = RolloutConfig { horizon: horizon as u32, gamma, rollouts: 500, seed: 1, ..Default::default() };
     let est = evaluate(&trained.model, &mut zero, &[s0 as f32], &config, &mut |_| ControlFlow::Continue).unwrap();
-    // Monte Carlo noise (4 s.e.) plus 0.05 (under 1% of V ≈ 7.0) for the learned model's bias.
-    let allowed = 4.0 * est.standard_error + 0.05;
+    // Monte Carlo noise (4 s.e.) plus the model's bias: the one-step test above holds the learned
+    // reward mean to within 0.05, so over the horizon the bias is at most 0.05 · Σ_t γ^t.
+    let discounted_steps: f64 = (0..horizon).map(|t| gamma.powi(t)).sum();
+    let allowed = 4.0 * est.standard_error + 0.05 * discounted_steps;
     assert!((est.value - truth).abs() < allowed, "{} ± {} vs {truth}", est.value, est.standard_error);
     assert_eq!(est.estimator, "model-based/gaussian");
 }

@@ -274,7 +274,9 @@ impl EvaluationService for Evaluations {
         let (events_tx, events_rx) = mpsc::channel(4);
         let (actions_tx, actions_rx) = std::sync::mpsc::channel();
         // Forward the client's action batches to the policy; anything else ends the evaluation.
-        let protocol_tx = events_tx.clone();
+        // The forwarder holds only a weak sender, so the response stream ends with the estimate
+        // even while the client keeps its side open.
+        let protocol_tx = events_tx.downgrade();
         tokio::spawn(async move {
             while let Some(message) = inbound.next().await {
                 match message {
@@ -285,7 +287,9 @@ impl EvaluationService for Evaluations {
                     }
                     Ok(_) => {
                         let status = ApiError::invalid("message", "after the request only action batches may be sent").into();
-                        let _ = protocol_tx.send(Err(status)).await;
+                        if let Some(tx) = protocol_tx.upgrade() {
+                            let _ = tx.send(Err(status)).await;
+                        }
                         return;
                     }
                     Err(_) => return,

@@ -21,6 +21,10 @@ pub(crate) struct Normalization {
     /// Range of the rewards in the data; samples are clipped to it.
     pub reward_low: f32,
     pub reward_high: f32,
+    /// Whether any logged transition is terminal. When none is, the MDP is taken never to
+    /// terminate: a classifier trained on negatives only still leaks a small probability that
+    /// would cut rollouts short.
+    pub terminal_seen: bool,
 }
 
 /// Builds `[s, a]` (and, with `target`, `[s' - s, r]`) rows of `data` without standardising.
@@ -73,6 +77,7 @@ impl Normalization {
         let reward_low = all.rewards.iter().copied().fold(f32::INFINITY, f32::min);
         let reward_high = all.rewards.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         Normalization {
+            terminal_seen: all.terminals.iter().any(|&t| t),
             input_mean,
             input_std,
             target_mean,
