@@ -70,7 +70,7 @@ pub struct TrainArgs {
     /// Model kind.
     #[arg(long, default_value = "gaussian")]
     pub kind: String,
-    /// Optimiser steps (default: the kind's default).
+    /// Optimiser steps (Gaussian) or DSM steps (CDSB); default: the kind's default.
     #[arg(long)]
     pub steps: Option<u32>,
     /// Hidden layer sizes, comma separated (Gaussian model).
@@ -187,7 +187,11 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             steps: args.steps,
             ..Default::default()
         })),
-        _ => None,
+        pb::ModelKind::Cdsb => Some(pb::create_training_job_request::Hyperparameters::Cdsb(pb::CdsbHyperparameters {
+            dsm_steps: args.steps,
+            ..Default::default()
+        })),
+        pb::ModelKind::Unspecified => None,
     };
     let job = TrainingServiceClient::new(channel.clone())
         .create_training_job(pb::CreateTrainingJobRequest {

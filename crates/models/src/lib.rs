@@ -14,6 +14,7 @@
 use std::{fmt, str::FromStr, sync::Arc};
 
 use ope_core::{Checkpoint, Dataset, ModelError, TrainingMonitor, TransitionModel};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel};
 use ope_estimators::{train_gaussian, GaussianConfig, GaussianModel};
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +24,8 @@ use serde::{Deserialize, Serialize};
 pub enum ModelKind {
     /// Gaussian MLP dynamics (residual next state, reward, termination classifier).
     Gaussian,
+    /// Conditional diffusion Schrödinger bridge transition model with reward and termination heads.
+    Cdsb,
 }
 
 impl ModelKind {
@@ -30,6 +33,7 @@ impl ModelKind {
     pub fn as_str(self) -> &'static str {
         match self {
             ModelKind::Gaussian => "gaussian",
+            ModelKind::Cdsb => ope_bridge::KIND,
         }
     }
 }
@@ -51,6 +55,7 @@ impl FromStr for ModelKind {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "gaussian" => Ok(ModelKind::Gaussian),
+            "cdsb" => Ok(ModelKind::Cdsb),
             other => Err(UnknownModelKind(other.to_string())),
         }
     }
@@ -61,6 +66,8 @@ impl FromStr for ModelKind {
 pub enum ModelConfig {
     /// Gaussian MLP dynamics.
     Gaussian(GaussianConfig),
+    /// Conditional diffusion Schrödinger bridge.
+    Cdsb(CdsbConfig),
 }
 
 impl ModelConfig {
@@ -68,6 +75,7 @@ impl ModelConfig {
     pub fn default_for(kind: ModelKind) -> Self {
         match kind {
             ModelKind::Gaussian => ModelConfig::Gaussian(GaussianConfig::default()),
+            ModelKind::Cdsb => ModelConfig::Cdsb(CdsbConfig::default()),
         }
     }
 
@@ -75,6 +83,15 @@ impl ModelConfig {
     pub fn kind(&self) -> ModelKind {
         match self {
             ModelConfig::Gaussian(_) => ModelKind::Gaussian,
+            ModelConfig::Cdsb(_) => ModelKind::Cdsb,
+        }
+    }
+
+    /// Checks the hyperparameters before a job is queued, so a bad value fails the request, not the job.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        match self {
+            ModelConfig::Gaussian(c) => c.validate(),
+            ModelConfig::Cdsb(c) => c.validate().map_err(ModelError::InvalidConfig),
         }
     }
 
@@ -82,6 +99,7 @@ impl ModelConfig {
     pub fn to_json(&self) -> String {
         match self {
             ModelConfig::Gaussian(c) => serde_json::to_string(c),
+            ModelConfig::Cdsb(c) => serde_json::to_string(c),
         }
         .expect("model configs serialise to JSON")
     }
@@ -91,6 +109,7 @@ impl ModelConfig {
         let invalid = |e: serde_json::Error| ModelError::InvalidConfig(format!("{kind} config: {e}"));
         Ok(match kind {
             ModelKind::Gaussian => ModelConfig::Gaussian(serde_json::from_str(json).map_err(invalid)?),
+            ModelKind::Cdsb => ModelConfig::Cdsb(serde_json::from_str(json).map_err(invalid)?),
         })
     }
 }
@@ -133,12 +152,34 @@ pub fn train(
                 action_dim: dataset.action_dim,
             })
         }
+        ModelConfig::Cdsb(c) => {
+            let trained = train_cdsb(dataset, c, validation_fraction, seed, monitor, resume)?;
+            let (config_json, weights) = trained.model.to_checkpoint();
+            Ok(TrainedModel {
+                kind: ModelKind::Cdsb,
+                config_json,
+                weights,
+                metrics: trained.metrics,
+                observation_dim: dataset.observation_dim,
+                action_dim: dataset.action_dim,
+            })
+        }
     }
+}
+
+/// Threads of the CDSB sampler: `OPE_SAMPLER_THREADS`, else every core. Samples do not depend on it.
+fn sampling_threads() -> usize {
+    std::env::var("OPE_SAMPLER_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
 /// Loads a stored model for sampling.
 pub fn load(kind: ModelKind, config_json: &str, weights: &[u8]) -> Result<Arc<dyn TransitionModel>, ModelError> {
     Ok(match kind {
         ModelKind::Gaussian => Arc::new(GaussianModel::from_checkpoint(config_json, weights)?),
+        ModelKind::Cdsb => Arc::new(CdsbModel::from_checkpoint(config_json, weights)?.with_threads(sampling_threads())),
     })
 }

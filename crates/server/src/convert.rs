@@ -50,6 +50,7 @@ pub(crate) fn dataset(r: &DatasetRecord) -> pb::Dataset {
 pub(crate) fn model_kind(kind: &str) -> pb::ModelKind {
     match kind {
         "gaussian" => pb::ModelKind::Gaussian,
+        "cdsb" => pb::ModelKind::Cdsb,
         _ => pb::ModelKind::Unspecified,
     }
 }

@@ -60,17 +60,58 @@ pub(crate) fn model_config(kind: ModelKind, hyper: Option<&Hyperparameters>) -> 
                 c.checkpoint_every = check_range("gaussian.checkpoint_every", v, 1, 10_000_000)? as u64;
             }
         }
+        (ModelConfig::Cdsb(c), Some(Hyperparameters::Cdsb(h))) => {
+            if let Some(v) = h.hidden_size {
+                c.network.hidden = check_range("cdsb.hidden_size", v, 1, 4096)? as usize;
+            }
+            if let Some(v) = h.blocks {
+                c.network.blocks = check_range("cdsb.blocks", v, 1, 64)? as usize;
+            }
+            if let Some(v) = h.dsm_steps {
+                c.dsm.steps = check_range("cdsb.dsm_steps", v, 1, 10_000_000)? as u64;
+            }
+            if let Some(v) = h.bridge_stages {
+                c.bridge.stages = check_range("cdsb.bridge_stages", v, 0, 1000)? as usize;
+            }
+            if let Some(v) = h.bridge_steps {
+                c.bridge.steps_per_epoch = check_range("cdsb.bridge_steps", v, 1, 1_000_000)? as u64;
+            }
+            if let Some(v) = h.sampling_steps {
+                c.steps = check_range("cdsb.sampling_steps", v, 1, 10_000)? as usize;
+            }
+            if let Some(v) = h.batch_size {
+                c.optim.batch_size = check_range("cdsb.batch_size", v, 1, 65_536)? as usize;
+            }
+            if let Some(v) = h.learning_rate {
+                c.dsm.lr = check_range("cdsb.learning_rate", v, 1e-8, 1.0)?;
+            }
+            if let Some(v) = h.head_steps {
+                c.head_training.steps = check_range("cdsb.head_steps", v, 1, 10_000_000)? as u64;
+            }
+            if h.sigma_min.is_some() || h.sigma_max.is_some() {
+                let ope_bridge::SdeConfig::Ve(ve) = &mut c.sde else {
+                    return Err(ApiError::invalid("cdsb.sigma_max", "σ settings apply to the VE schedule only"));
+                };
+                if let Some(v) = h.sigma_min {
+                    ve.sigma_min = check_range("cdsb.sigma_min", v, 1e-6, 1e3)?;
+                }
+                if let Some(v) = h.sigma_max {
+                    ve.sigma_max = check_range("cdsb.sigma_max", v, 1e-3, 1e4)?;
+                }
+            }
+        }
         (config, Some(_)) => {
             return Err(ApiError::invalid("hyperparameters", format!("the hyperparameters given do not belong to model kind {}", config.kind())));
         }
     }
+    config.validate().map_err(|e| ApiError::invalid("hyperparameters", e))?;
     Ok(config)
 }
 
 fn kind_from_proto(kind: i32) -> Result<ModelKind, ApiError> {
     match pb::ModelKind::try_from(kind) {
         Ok(pb::ModelKind::Gaussian) => Ok(ModelKind::Gaussian),
-        Ok(pb::ModelKind::Cdsb) => Err(ApiError::FailedPrecondition("model kind MODEL_KIND_CDSB is not available in this build yet".into())),
+        Ok(pb::ModelKind::Cdsb) => Ok(ModelKind::Cdsb),
         _ => Err(ApiError::invalid("kind", "must be a model kind such as MODEL_KIND_GAUSSIAN")),
     }
 }
