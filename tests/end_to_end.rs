@@ -109,7 +109,8 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
         .await
         .expect("remote evaluation")
         .into_inner();
-    let mut rng = rand::rngs::mock::StepRng::new(0, 1);
+    // The policy is deterministic, so the generator is never drawn from.
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
     let (mut batches, mut estimate) = (0, None);
     while let Some(event) = events.next().await {
         match event.expect("event").event {
@@ -133,5 +134,51 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
     assert!(batches >= 15, "one observation batch per step at least ({batches})");
     assert_eq!(estimate.value, inline_estimate.value);
     assert_eq!(estimate.standard_error, inline_estimate.standard_error);
+    service.shutdown().await;
+}
+
+/// The CDSB model kind goes through the same path: trained by the worker from typed
+/// hyperparameters, streamed progress by stage, loaded for `EvaluatePolicy`. The model is tiny
+/// (a smoke test of the plumbing, not of accuracy), so only the ranking and a loose error bound
+/// are checked: 15% of the true value, several times what the Gaussian test allows.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_bridge_model_trains_and_evaluates_through_the_service() {
+    let service = common::start_with_worker().await;
+    let uploaded = common::upload_mcap(&service, "cdsb", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let request = pb::CreateTrainingJobRequest {
+        dataset_id: uploaded.id,
+        kind: pb::ModelKind::Cdsb as i32,
+        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Cdsb(pb::CdsbHyperparameters {
+            hidden_size: Some(64),
+            blocks: Some(2),
+            dsm_steps: Some(1500),
+            bridge_stages: Some(0),
+            sampling_steps: Some(20),
+            head_steps: Some(600),
+            ..Default::default()
+        })),
+        seed: 2,
+        ..Default::default()
+    };
+    let job = service.training().create_training_job(request).await.expect("create job").into_inner();
+    assert_eq!(job.kind, pb::ModelKind::Cdsb as i32);
+    let events = common::watch(&service, job.id).await;
+    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
+    let stages: Vec<String> = events.iter().filter_map(|e| e.job.as_ref()?.progress.as_ref().map(|p| p.stage.clone())).collect();
+    assert!(stages.iter().any(|s| s == "dsm"), "stages seen: {stages:?}");
+    let model_id = last.model_id.expect("model");
+
+    let system = LinearGaussian::demo();
+    let mut estimates = Vec::new();
+    for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
+        let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
+        let (_, e, _) = common::evaluate(&service, common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 500, 3)).await.expect("evaluate");
+        assert!(e.value.is_finite() && e.standard_error > 0.0);
+        assert!((e.value - truth).abs() <= 0.15 * truth.abs(), "{name}: estimate {:.3} vs truth {truth:.3}", e.value);
+        assert_eq!(e.estimator, "model-based/cdsb");
+        estimates.push(e.value);
+    }
+    assert!(estimates[0] > estimates[1], "strong is estimated above passive: {estimates:?}");
     service.shutdown().await;
 }
