@@ -29,7 +29,7 @@ enum Command {
     /// Run a training worker alone against the same database as a server.
     Worker(WorkerArgs),
     /// Start a service on a fresh database, upload a generated linear-Gaussian dataset, train,
-    /// evaluate two policies and print each estimate beside its true value.
+    /// evaluate the target policies and print each estimate beside its true value.
     Demo(demo::DemoArgs),
     /// Write a linear-Gaussian dataset as MCAP (the reference environment with a known answer).
     Generate(client::GenerateArgs),
@@ -101,8 +101,11 @@ impl WorkerArgs {
     }
 }
 
-fn init_logging(json: bool) {
-    let filter = EnvFilter::try_from_env("OPE_LOG").or_else(|_| EnvFilter::try_from_default_env()).unwrap_or_else(|_| EnvFilter::new("info"));
+/// Logs go to stderr, filtered by `OPE_LOG` (or `RUST_LOG`); `default_level` applies otherwise.
+fn init_logging(json: bool, default_level: &str) {
+    let filter = EnvFilter::try_from_env("OPE_LOG")
+        .or_else(|_| EnvFilter::try_from_default_env())
+        .unwrap_or_else(|_| EnvFilter::new(default_level));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     if json {
         builder.json().init();
@@ -156,7 +159,9 @@ async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    init_logging(cli.log_json);
+    // The service logs what it does; the demo and client commands print results and keep quiet.
+    let default_level = if matches!(cli.command, Command::Serve(_) | Command::Worker(_)) { "info" } else { "warn" };
+    init_logging(cli.log_json, default_level);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async move {
         match cli.command {

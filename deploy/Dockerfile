@@ -1,0 +1,23 @@
+# Multi-stage build of the bridge-ope binary. Build from the repository root:
+#   docker build -f deploy/Dockerfile -t bridge-ope .
+# Run (the database lives in the /data volume):
+#   docker run -p 50051:50051 -v bridge-ope-data:/data bridge-ope
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+COPY . .
+# protoc comes from the protoc-bin-vendored crate; nothing else is needed to build.
+RUN cargo build --release --locked -p bridge-ope && strip target/release/bridge-ope
+
+FROM debian:bookworm-slim
+RUN useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin bridge-ope \
+    && mkdir -p /data && chown bridge-ope /data
+COPY --from=build /src/target/release/bridge-ope /usr/local/bin/bridge-ope
+USER bridge-ope
+WORKDIR /data
+ENV OPE_LISTEN=0.0.0.0:50051 \
+    OPE_DATABASE=/data/bridge-ope.db \
+    OPE_LOG_JSON=true
+EXPOSE 50051
+VOLUME ["/data"]
+ENTRYPOINT ["/usr/local/bin/bridge-ope"]
+CMD ["serve"]
