@@ -182,3 +182,30 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
     assert!(estimates[0] > estimates[1], "strong is estimated above passive: {estimates:?}");
     service.shutdown().await;
 }
+
+/// The same steps streamed as Step messages or sent as an MCAP file make the same dataset, and
+/// the listing pages through everything stored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all() {
+    let service = common::start(ope_server::ServeOptions::default()).await;
+    let dataset = common::demo_dataset(30, 8);
+    let from_mcap = common::upload_mcap(&service, "mcap", &common::mcap_bytes(&dataset)).await.expect("mcap upload");
+    let from_steps = common::upload_steps(&service, "steps", ope_ingest::steps_from_dataset(&dataset)).await.expect("steps upload");
+    assert_eq!(from_mcap.statistics, from_steps.statistics);
+    assert_eq!(from_steps.name, "steps");
+    for i in 0..3 {
+        common::upload_steps(&service, &format!("extra-{i}"), ope_ingest::steps_from_dataset(&dataset)).await.expect("upload");
+    }
+    let (mut token, mut names) = (String::new(), Vec::new());
+    loop {
+        let page = service.datasets().list_datasets(pb::ListDatasetsRequest { page_size: 2, page_token: token }).await.expect("page").into_inner();
+        assert!(page.datasets.len() <= 2);
+        names.extend(page.datasets.into_iter().map(|d| d.name));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(names, vec!["mcap", "steps", "extra-0", "extra-1", "extra-2"]);
+    service.shutdown().await;
+}

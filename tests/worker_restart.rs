@@ -54,3 +54,34 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
     second.abort();
     service.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancelling_a_queued_or_running_job_stops_it() {
+    let service = common::start(ServeOptions { worker: None, ..Default::default() }).await;
+    let dataset = common::upload_mcap(&service, "cancel", &common::mcap_bytes(&common::demo_dataset(20, 3))).await.expect("upload");
+
+    // Queued: cancelled at once.
+    let queued = service.training().create_training_job(common::gaussian_job(dataset.id, 100, 0)).await.expect("job").into_inner();
+    let cancelled = service.training().cancel_job(pb::CancelJobRequest { id: queued.id }).await.expect("cancel").into_inner();
+    assert_eq!(cancelled.state, pb::JobState::Cancelled as i32);
+    let again = service.training().cancel_job(pb::CancelJobRequest { id: queued.id }).await;
+    assert_eq!(again.expect_err("already final").code(), tonic::Code::FailedPrecondition);
+
+    // Running: the worker sees the request at its next heartbeat and stops training.
+    let running = service.training().create_training_job(common::gaussian_job(dataset.id, 1_000_000, 0)).await.expect("job").into_inner();
+    let store = ope_store::Store::open(&service.database.to_string_lossy(), Default::default()).await.expect("store");
+    let (_keep, stop) = tokio::sync::watch::channel(false);
+    let worker = tokio::spawn(ope_worker::run(store, common::fast_worker("canceller"), stop));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while job(&service, running.id).await.state != pb::JobState::Running as i32 {
+        assert!(Instant::now() < deadline, "the worker never claimed the job");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    service.training().cancel_job(pb::CancelJobRequest { id: running.id }).await.expect("cancel running");
+    let events = common::watch(&service, running.id).await;
+    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    assert_eq!(last.state, pb::JobState::Cancelled as i32);
+    assert!(last.model_id.is_none());
+    worker.abort();
+    service.shutdown().await;
+}
