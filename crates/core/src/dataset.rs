@@ -41,6 +41,23 @@ pub struct Dataset {
 }
 
 impl Dataset {
+    /// A dataset with no steps yet, to be filled by appending episodes.
+    pub fn empty(observation_dim: usize, action_dim: usize, with_behavior_log_probs: bool) -> Dataset {
+        Dataset {
+            observation_dim,
+            action_dim,
+            observations: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            next_observations: Vec::new(),
+            terminals: Vec::new(),
+            truncations: Vec::new(),
+            behavior_log_probs: with_behavior_log_probs.then(Vec::new),
+            episode_ids: Vec::new(),
+            episode_offsets: vec![0],
+        }
+    }
+
     /// Number of steps (transitions).
     pub fn len(&self) -> usize {
         self.rewards.len()
@@ -101,19 +118,7 @@ impl Dataset {
     /// A dataset made of the episodes `episodes` (in that order), e.g. for a train/validation split.
     pub fn select_episodes(&self, episodes: &[usize]) -> Dataset {
         let (od, ad) = (self.observation_dim, self.action_dim);
-        let mut out = Dataset {
-            observation_dim: od,
-            action_dim: ad,
-            observations: Vec::new(),
-            actions: Vec::new(),
-            rewards: Vec::new(),
-            next_observations: Vec::new(),
-            terminals: Vec::new(),
-            truncations: Vec::new(),
-            behavior_log_probs: self.behavior_log_probs.as_ref().map(|_| Vec::new()),
-            episode_ids: Vec::with_capacity(episodes.len()),
-            episode_offsets: vec![0],
-        };
+        let mut out = Dataset::empty(od, ad, self.behavior_log_probs.is_some());
         for &e in episodes {
             let r = self.episode_range(e);
             out.observations.extend_from_slice(&self.observations[r.start * od..r.end * od]);

@@ -73,19 +73,7 @@ pub fn generate_dataset<E: Environment + ?Sized>(
         return Err(invalid("time_limit", "an episode needs at least one step"));
     }
     let mut rng = SmallRng::seed_from_u64(seed);
-    let mut d = Dataset {
-        observation_dim: env.observation_dim(),
-        action_dim: env.action_dim(),
-        observations: Vec::new(),
-        actions: Vec::new(),
-        rewards: Vec::new(),
-        next_observations: Vec::new(),
-        terminals: Vec::new(),
-        truncations: Vec::new(),
-        behavior_log_probs: None,
-        episode_ids: Vec::with_capacity(episodes),
-        episode_offsets: vec![0],
-    };
+    let mut d = Dataset::empty(env.observation_dim(), env.action_dim(), false);
     let mut log_probs = Vec::new();
     for e in 0..episodes {
         let mut state = env.reset(&mut rng);

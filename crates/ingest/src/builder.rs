@@ -28,19 +28,7 @@ impl StepsBuilder {
     pub fn new(max_steps: usize) -> Self {
         StepsBuilder {
             max_steps,
-            data: Dataset {
-                observation_dim: 0,
-                action_dim: 0,
-                observations: Vec::new(),
-                actions: Vec::new(),
-                rewards: Vec::new(),
-                next_observations: Vec::new(),
-                terminals: Vec::new(),
-                truncations: Vec::new(),
-                behavior_log_probs: None,
-                episode_ids: Vec::new(),
-                episode_offsets: vec![0],
-            },
+            data: Dataset::empty(0, 0, false),
             log_probs: None,
             seen_episodes: HashSet::new(),
             last_t: 0,

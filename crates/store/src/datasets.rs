@@ -267,19 +267,9 @@ impl Store {
         let episodes = to_usize(header.try_get("episodes")?, "episodes")?;
         let has_log_probs: bool = header.try_get("has_behavior_log_probs")?;
 
-        let mut d = Dataset {
-            observation_dim,
-            action_dim,
-            observations: Vec::new(),
-            actions: Vec::new(),
-            rewards: Vec::new(),
-            next_observations: Vec::new(),
-            terminals: Vec::new(),
-            truncations: Vec::new(),
-            behavior_log_probs: has_log_probs.then(Vec::new),
-            episode_ids: Vec::new(),
-            episode_offsets: Vec::new(),
-        };
+        let mut d = Dataset::empty(observation_dim, action_dim, has_log_probs);
+        // The stored offsets column starts with its own 0.
+        d.episode_offsets.clear();
         // The next chunk index expected per column, to catch missing or repeated chunks.
         let mut next_index = [0i64; Column::ALL.len()];
         let mut chunks = sqlx::query(
