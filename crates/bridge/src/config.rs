@@ -3,7 +3,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::net::{HeadConfig, ResidualMlpConfig};
+use crate::policy::NetworkKind;
 use crate::sde::SdeConfig;
+use crate::transformer::TransformerConfig;
 
 /// Optimiser settings shared by every training stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,8 +124,12 @@ pub struct CdsbConfig {
     pub t0: f64,
     /// Euler–Maruyama steps N, for sampling and for the trajectory caches.
     pub steps: usize,
-    /// Shape of both policy networks.
+    /// Which network both policies use.
+    pub network_kind: NetworkKind,
+    /// Shape of both policy networks when `network_kind` is `residual_mlp`.
     pub network: ResidualMlpConfig,
+    /// Shape of both policy networks when `network_kind` is `transformer`.
+    pub transformer: TransformerConfig,
     /// Shape of the reward and termination heads.
     pub heads: HeadConfig,
     /// Optimiser settings.
@@ -148,7 +154,9 @@ impl Default for CdsbConfig {
             sde: SdeConfig::default(),
             t0: 1e-3,
             steps: 50,
+            network_kind: NetworkKind::default(),
             network: ResidualMlpConfig::default(),
+            transformer: TransformerConfig::default(),
             heads: HeadConfig::default(),
             optim: OptimConfig::default(),
             dsm: DsmConfig::default(),
@@ -165,6 +173,9 @@ impl CdsbConfig {
     /// Checks the settings, naming the first invalid one.
     pub fn validate(&self) -> Result<(), String> {
         self.sde.validate()?;
+        if self.network_kind == NetworkKind::Transformer {
+            self.transformer.validate()?;
+        }
         let checks: [(bool, &str); 10] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
             (self.steps >= 1, "steps must be at least 1"),
@@ -196,6 +207,12 @@ mod tests {
         assert_eq!(back, c);
         let partial: CdsbConfig = serde_json::from_str(r#"{"steps": 20, "dsm": {"steps": 5}}"#).unwrap();
         assert_eq!((partial.steps, partial.dsm.steps, partial.dsm.lr), (20, 5, 1e-3));
-        assert!(CdsbConfig { t0: 0.0, ..c }.validate().is_err());
+        assert!(CdsbConfig { t0: 0.0, ..c.clone() }.validate().is_err());
+        // Configs from before the transformer select the residual MLP; the kind is snake_case.
+        assert_eq!(partial.network_kind, NetworkKind::ResidualMlp);
+        let t: CdsbConfig = serde_json::from_str(r#"{"network_kind": "transformer", "transformer": {"layers": 2}}"#).unwrap();
+        assert_eq!((t.network_kind, t.transformer.layers, t.transformer.channels), (NetworkKind::Transformer, 2, 64));
+        let bad = TransformerConfig { heads: 5, ..Default::default() };
+        assert!(CdsbConfig { network_kind: NetworkKind::Transformer, transformer: bad, ..c }.validate().is_err());
     }
 }

@@ -58,14 +58,18 @@ mod fast;
 mod model;
 mod net;
 mod optim;
+mod policy;
 mod sampler;
 mod sde;
 mod train;
+mod transformer;
 mod util;
 
 pub use config::{BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig};
 pub use model::{CdsbModel, KIND};
 pub use net::{FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock, ResidualMlp, ResidualMlpConfig};
+pub use policy::{FrozenPolicyNet, NetworkKind, Policy, PolicyWorkspace};
 pub use sampler::{EulerMaruyama, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};
 pub use train::{train_cdsb, TrainedCdsb};
+pub use transformer::{FeatureTransformer, FrozenTransformer, TransformerConfig, TransformerLayer, TransformerWorkspace};

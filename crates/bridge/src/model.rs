@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::CdsbConfig;
 use crate::data::Normalizer;
 use crate::fast::sigmoid;
-use crate::net::{FrozenHead, FrozenResidualMlp, MlpHead, PolicyNetwork, ResidualMlp};
+use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
+use crate::policy::{FrozenPolicyNet, Policy};
 use crate::sampler::EulerMaruyama;
 use crate::sde::TimeGrid;
 use crate::util::backend;
@@ -36,7 +37,7 @@ pub struct CdsbModel {
     config: CdsbConfig,
     norm: Normalizer,
     weights: HashMap<String, Tensor>,
-    backward: FrozenResidualMlp,
+    backward: FrozenPolicyNet,
     reward: FrozenHead,
     terminal: FrozenHead,
     threads: usize,
@@ -55,7 +56,7 @@ impl CdsbModel {
         let head_in = if config.heads.use_next_state { dc + dy } else { dc };
         let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, &Device::Cpu);
         let check = |e: candle_core::Error| ModelError::Checkpoint(e.to_string());
-        let backward = ResidualMlp::new(&config.network, dy, dc, vb.pp("bwd")).map_err(check)?.freeze()?;
+        let backward = Policy::new(&config, dy, dc, vb.pp("bwd")).map_err(check)?.freeze()?;
         let reward = MlpHead::new(&config.heads, head_in, vb.pp("reward")).map_err(check)?.freeze()?;
         let terminal = MlpHead::new(&config.heads, head_in, vb.pp("terminal")).map_err(check)?.freeze()?;
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());

@@ -68,11 +68,12 @@ impl Default for ResidualMlpConfig {
 
 /// Sinusoidal embedding `[sin(r' ω_i), cos(r' ω_i)]`, `ω_i = max_period^{−i/half}`, `r' = r·scale`,
 /// computed in f64 so that the candle and frozen networks see identical inputs.
-fn sinusoid(r: f32, cfg: &ResidualMlpConfig, out: &mut [f32]) {
-    let half = cfg.time_embed / 2;
-    let t = r as f64 * cfg.time_scale;
+/// `out.len()` is the embedding size.
+pub(crate) fn sinusoid(r: f32, time_scale: f64, max_period: f64, out: &mut [f32]) {
+    let half = out.len() / 2;
+    let t = r as f64 * time_scale;
     for i in 0..half {
-        let w = (-(cfg.max_period.ln()) * i as f64 / half as f64).exp();
+        let w = (-(max_period.ln()) * i as f64 / half as f64).exp();
         out[i] = (t * w).sin() as f32;
         out[half + i] = (t * w).cos() as f32;
     }
@@ -132,7 +133,7 @@ impl PolicyNetwork for ResidualMlp {
         let te = self.cfg.time_embed;
         let mut emb = vec![0.0f32; r.len() * te];
         for (row, &ri) in emb.chunks_exact_mut(te).zip(r) {
-            sinusoid(ri, &self.cfg, row);
+            sinusoid(ri, self.cfg.time_scale, self.cfg.max_period, row);
         }
         let emb = Tensor::from_vec(emb, (r.len(), te), y.device())?.to_dtype(y.dtype())?;
         let th = self.time.forward(&emb)?.silu()?;
@@ -280,7 +281,7 @@ impl FrozenPolicy for FrozenResidualMlp {
     fn evaluate(&self, ws: &mut MlpWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
         let (h, rows, n) = (self.cfg.hidden, ws.rows, ws.rows * self.cfg.hidden);
         // 1. Per-time work, shared by all rows: time features and the blocks' time biases.
-        sinusoid(r, &self.cfg, &mut ws.emb);
+        sinusoid(r, self.cfg.time_scale, self.cfg.max_period, &mut ws.emb);
         ws.th.copy_from_slice(&self.time.b);
         matmul(&ws.emb, &self.time.w, &mut ws.th, 1, self.time.fan_in, h, true);
         silu_inplace(&mut ws.th);
@@ -392,6 +393,7 @@ impl FrozenHead {
 /// Overwrites every variable of `varmap` under `prefix` with seeded values, in name order:
 /// weights and biases uniform in `±1/sqrt(fan_in)` (PyTorch's `Linear` default), or zero for the
 /// layers named in `zero_layers` (e.g. the forward policy's output, so that `Z ≡ 0` at the start).
+/// Normalisation layers (a one-dimensional `weight`) start as the identity: gain 1, bias 0.
 ///
 /// candle's own initialisers draw from an unseedable CPU generator, so every trainable module is
 /// re-initialised through here.
@@ -408,11 +410,14 @@ pub(crate) fn init_seeded(
         .iter()
         .filter_map(|n| n.strip_suffix(".weight").map(|layer| (layer, data[*n].dim(1).unwrap_or(1))))
         .collect();
-    for name in names {
-        let var = &data[name];
+    let norms: Vec<&str> = names.iter().filter_map(|n| n.strip_suffix(".weight").filter(|_| data[*n].rank() == 1)).collect();
+    for name in &names {
+        let var = &data[*name];
         let layer = name.rsplit_once('.').map_or(name.as_str(), |(l, _)| l);
         let count = var.elem_count();
-        let values: Vec<f64> = if zero_layers.contains(&layer) {
+        let values: Vec<f64> = if norms.contains(&layer) {
+            vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; count]
+        } else if zero_layers.contains(&layer) {
             vec![0.0; count]
         } else {
             let bound = 1.0 / (*fan_in.get(layer).unwrap_or(&1) as f64).sqrt();
@@ -491,7 +496,7 @@ mod tests {
 }
 
 #[cfg(test)]
-mod gradient_tests {
+pub(crate) mod gradient_tests {
     //! Autograd against central finite differences in f64, once per trained module: candle has
     //! fused ops that silently drop gradients, so every module's backward pass is checked.
     use super::*;
@@ -499,7 +504,9 @@ mod gradient_tests {
     use candle_nn::VarMap;
     use rand::SeedableRng;
 
-    fn check(vm: &VarMap, loss: impl Fn() -> Tensor) {
+    /// Compares the gradient of `loss` with central finite differences at a few entries of every
+    /// variable of `vm` (which must be `f64`).
+    pub(crate) fn check(vm: &VarMap, loss: impl Fn() -> Tensor) {
         let grads = loss().backward().unwrap();
         let vars: Vec<(String, Var)> = {
             let data = vm.data().lock().unwrap();

@@ -16,7 +16,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::CdsbConfig;
 use crate::data::{Arrays, Normalizer};
 use crate::model::{model_weights, CdsbModel};
-use crate::net::{init_seeded, MlpHead, PolicyNetwork, ResidualMlp};
+use crate::net::{init_seeded, MlpHead, PolicyNetwork};
+use crate::policy::Policy;
 use crate::optim::Trainable;
 use crate::sampler::{Direction, EulerMaruyama, Trajectories};
 use crate::sde::{Sde, TimeGrid};
@@ -123,8 +124,8 @@ struct Trainer {
     val: Arrays,
     em: EulerMaruyama,
     dev: Device,
-    bwd: ResidualMlp,
-    fwd: ResidualMlp,
+    bwd: Policy,
+    fwd: Policy,
     reward: MlpHead,
     terminal: MlpHead,
     opt_bwd: Trainable,
@@ -162,13 +163,14 @@ impl Trainer {
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let c = backend;
         let head_in = if cfg.heads.use_next_state { dc + dy } else { dc };
-        let bwd = ResidualMlp::new(&cfg.network, dy, dc, vb.pp("bwd")).map_err(c)?;
-        let fwd = ResidualMlp::new(&cfg.network, dy, dc, vb.pp("fwd")).map_err(c)?;
+        let bwd = Policy::new(cfg, dy, dc, vb.pp("bwd")).map_err(c)?;
+        let fwd = Policy::new(cfg, dy, dc, vb.pp("fwd")).map_err(c)?;
         let reward = MlpHead::new(&cfg.heads, head_in, vb.pp("reward")).map_err(c)?;
         let terminal = MlpHead::new(&cfg.heads, head_in, vb.pp("terminal")).map_err(c)?;
         let mut rng = StdRng::seed_from_u64(derive_seed(seed, TAG_INIT, 0));
         // The forward policy starts at Z ≡ 0, so that stage 0 is exactly DSM.
-        init_seeded(&vm, "", &["fwd.out"], &mut rng)?;
+        let zero: &[&str] = if cfg.network_kind.zero_head() { &["fwd.out", "bwd.out"] } else { &["fwd.out"] };
+        init_seeded(&vm, "", zero, &mut rng)?;
         let state = RunState {
             config: cfg.clone(),
             seed,
@@ -325,7 +327,7 @@ impl Trainer {
         (r, yr, eps)
     }
 
-    fn dsm_loss(&self, net: &ResidualMlp, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
+    fn dsm_loss(&self, net: &Policy, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
         let (n, dy, dc) = (r.len(), self.norm.observation_dim, self.norm.condition_dim());
         let pred = net.forward(r, &tensor(yr, n, dy, &self.dev)?, &tensor(cond, n, dc, &self.dev)?).map_err(backend)?;
         (pred - tensor(eps, n, dy, &self.dev)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
@@ -333,9 +335,9 @@ impl Trainer {
 
     // ---- stage 0 ----
 
-    fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<ResidualMlp, ModelError> {
+    fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<Policy, ModelError> {
         let vb = VarBuilder::from_tensors(weights, DType::F32, &self.dev);
-        ResidualMlp::new(&self.cfg.network, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
+        Policy::new(&self.cfg, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
     }
 
     /// DSM loss of the EMA backward policy on fixed validation noise (common random numbers).

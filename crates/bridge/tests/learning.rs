@@ -1,7 +1,7 @@
 //! End-to-end tests: the model learns transitions whose answer is known, its checkpoints
 //! round-trip bit for bit, and training cancels and resumes through the monitor.
 
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, HeadConfig, ResidualMlpConfig, SdeConfig, TrainedCdsb, VeSde, VpSde};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ResidualMlpConfig, SdeConfig, TrainedCdsb, TransformerConfig, VeSde, VpSde};
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -43,6 +43,14 @@ fn tiny() -> CdsbConfig {
     c.metric.rows = 128;
     c.progress_every = 100;
     c.checkpoint_every = 0;
+    c
+}
+
+/// [`tiny`] with a small feature-token transformer for both policies.
+fn tiny_transformer() -> CdsbConfig {
+    let mut c = tiny();
+    c.network_kind = NetworkKind::Transformer;
+    c.transformer = TransformerConfig { channels: 16, heads: 2, layers: 2, feedforward: 16, time_embed: 16, feature_embed: 4, ..Default::default() };
     c
 }
 
@@ -89,11 +97,10 @@ fn mean_std(x: &[f32]) -> (f64, f64) {
     (m, (x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n).sqrt())
 }
 
-#[test]
-fn learns_a_linear_gaussian_transition() {
+fn check_linear_gaussian(c: &CdsbConfig) -> TrainedCdsb {
     let sigma = 0.1;
     let d = dataset(1, |s, a, r| 0.8 * s + 0.5 * a + 0.2 + sigma * r.sample::<f32, _>(StandardNormal));
-    let t = train(&d, &tiny());
+    let t = train(&d, c);
     for s in [-0.5f32, 0.0, 0.5] {
         for a in [-0.5f32, 0.0, 0.5] {
             let (m, sd) = mean_std(&samples(&t.model, s, a, 2000, 3));
@@ -103,11 +110,30 @@ fn learns_a_linear_gaussian_transition() {
             assert!((sd / sigma as f64 - 1.0).abs() < 0.25, "std at ({s}, {a}): {sd} vs {sigma}");
         }
     }
+    t
+}
+
+#[test]
+fn learns_a_linear_gaussian_transition() {
+    let t = check_linear_gaussian(&tiny());
     // The reward head learns r = s + a.
     let mut rng = StdRng::seed_from_u64(5);
     let out = t.model.step(&[0.5, -0.3], &[0.2, -0.4], &mut rng).unwrap();
     assert!((out.rewards[0] - 0.7).abs() < 0.1 && (out.rewards[1] + 0.7).abs() < 0.1, "{:?}", out.rewards);
     assert!(out.terminal_probs.iter().all(|&p| p < 0.05), "{:?}", out.terminal_probs);
+}
+
+#[test]
+fn transformer_learns_a_linear_gaussian_transition_and_round_trips() {
+    let t = check_linear_gaussian(&tiny_transformer());
+    let (json, weights) = t.model.to_checkpoint();
+    assert!(json.contains(r#""network_kind":"transformer""#), "{json}");
+    let back = CdsbModel::from_checkpoint(&json, &weights).unwrap().with_threads(1);
+    let obs: Vec<f32> = (0..600).map(|i| (i as f32 * 0.01).sin()).collect();
+    let act: Vec<f32> = (0..600).map(|i| (i as f32 * 0.02).cos()).collect();
+    let a = t.model.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
+    let b = back.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
+    assert_eq!(a, b, "transformer samples differ after save and load (or across thread counts)");
 }
 
 #[test]
@@ -182,6 +208,12 @@ fn checkpoints_round_trip_bit_for_bit() {
     let a = t.model.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
     let b = back.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
     assert_eq!(a, b, "samples differ after save and load (or across thread counts)");
+    // A checkpoint written before the network kind existed loads as the same residual MLP.
+    let mut old: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let config = old["config"].as_object_mut().unwrap();
+    assert!(config.remove("network_kind").is_some() && config.remove("transformer").is_some());
+    let legacy = CdsbModel::from_checkpoint(&old.to_string(), &weights).unwrap();
+    assert_eq!(legacy.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap(), a);
     assert!(CdsbModel::from_checkpoint("{}", &weights).is_err());
     assert!(CdsbModel::from_checkpoint(&json, &weights[..10]).is_err());
     let shape = t.model.step(&[0.0, 1.0], &[0.0], &mut StdRng::seed_from_u64(1));

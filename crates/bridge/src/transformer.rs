@@ -1,0 +1,410 @@
+//! The CSDI-style transformer over feature tokens, the backward network of the paper.
+//!
+//! Every entry of `x0 = [c, y]` is a token with two input channels (its condition value, zero on
+//! target tokens, and its noisy value, zero on condition tokens) and side information: a learned
+//! feature-index embedding and the mask channel (1 on target tokens). Attention across tokens
+//! conditions every target entry on all of `c`. Each residual layer adds the diffusion-time
+//! embedding, runs one post-norm transformer encoder layer over the tokens, adds the projected
+//! side information and applies the gated `sigmoid · tanh` unit; the skip outputs are summed,
+//! scaled by `1/sqrt(layers)`, and a zero-initialised head reads one value per target token.
+
+use candle_core::{DType, Module, Result as CResult, Tensor, D};
+use candle_nn::{Embedding, Init, Linear, VarBuilder};
+use ope_core::ModelError;
+use serde::{Deserialize, Serialize};
+
+use crate::net::{sinusoid, FrozenPolicy, PolicyNetwork};
+use crate::util::backend;
+
+// PyTorch's `LayerNorm` default, used by CSDI's encoder layers.
+const LAYER_NORM_EPS: f32 = 1e-5;
+// The two input channels of a token: condition value and noisy target value.
+const INPUT_CHANNELS: usize = 2;
+
+/// Shape of the feature-token transformer policy network (CSDI's defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TransformerConfig {
+    /// Channels per token (the model width).
+    pub channels: usize,
+    /// Attention heads; must divide `channels`.
+    pub heads: usize,
+    /// Residual layers.
+    pub layers: usize,
+    /// Width of the feed-forward sublayer of each encoder layer.
+    pub feedforward: usize,
+    /// Size of the sinusoidal diffusion-time embedding and of its projection (even).
+    pub time_embed: usize,
+    /// Size of the learned feature-index embedding.
+    pub feature_embed: usize,
+    /// The embedding sees `r · time_scale`.
+    pub time_scale: f64,
+    /// Longest period of the sinusoidal embedding.
+    pub max_period: f64,
+}
+
+impl Default for TransformerConfig {
+    fn default() -> Self {
+        TransformerConfig {
+            channels: 64,
+            heads: 8,
+            layers: 4,
+            feedforward: 64,
+            time_embed: 128,
+            feature_embed: 16,
+            time_scale: 1000.0,
+            max_period: 10_000.0,
+        }
+    }
+}
+
+impl TransformerConfig {
+    /// Checks the shape, naming the first invalid setting.
+    pub fn validate(&self) -> Result<(), String> {
+        let checks: [(bool, &str); 5] = [
+            (self.channels >= 1 && self.heads >= 1, "transformer.channels and transformer.heads must be at least 1"),
+            (self.channels % self.heads.max(1) == 0, "transformer.heads must divide transformer.channels"),
+            (self.layers >= 1 && self.feedforward >= 1, "transformer.layers and transformer.feedforward must be at least 1"),
+            (self.time_embed >= 2 && self.time_embed % 2 == 0, "transformer.time_embed must be even and at least 2"),
+            (self.feature_embed >= 1, "transformer.feature_embed must be at least 1"),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err((*msg).to_string()),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A detached `f32` copy, so that a frozen network does not follow later updates of the variables.
+fn copy_f32(t: &Tensor) -> CResult<Tensor> {
+    t.to_dtype(DType::F32)?.copy()
+}
+
+fn copy_linear(l: &Linear) -> CResult<Linear> {
+    Ok(Linear::new(copy_f32(l.weight())?, l.bias().map(copy_f32).transpose()?))
+}
+
+/// Layer normalisation over the last dimension with `layer_norm_slow`: candle's fused kernel
+/// drops gradients.
+#[derive(Debug, Clone)]
+struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    fn new(size: usize, vb: VarBuilder) -> CResult<Self> {
+        Ok(Norm { weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", Init::Const(0.0))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, LAYER_NORM_EPS)
+    }
+
+    fn frozen(&self) -> CResult<Self> {
+        Ok(Norm { weight: copy_f32(&self.weight)?, bias: copy_f32(&self.bias)? })
+    }
+}
+
+/// One residual layer (keys `time`, `attn_in`, `attn_out`, `norm1`, `ff1`, `ff2`, `norm2`, `mid`,
+/// `side`, `output`).
+#[derive(Debug, Clone)]
+pub struct TransformerLayer {
+    time: Linear,
+    attn_in: Linear,
+    attn_out: Linear,
+    norm1: Norm,
+    ff1: Linear,
+    ff2: Linear,
+    norm2: Norm,
+    mid: Linear,
+    side: Linear,
+    output: Linear,
+    heads: usize,
+}
+
+impl TransformerLayer {
+    fn new(cfg: &TransformerConfig, vb: VarBuilder) -> CResult<Self> {
+        let ch = cfg.channels;
+        Ok(TransformerLayer {
+            time: candle_nn::linear(cfg.time_embed, ch, vb.pp("time"))?,
+            attn_in: candle_nn::linear(ch, 3 * ch, vb.pp("attn_in"))?,
+            attn_out: candle_nn::linear(ch, ch, vb.pp("attn_out"))?,
+            norm1: Norm::new(ch, vb.pp("norm1"))?,
+            ff1: candle_nn::linear(ch, cfg.feedforward, vb.pp("ff1"))?,
+            ff2: candle_nn::linear(cfg.feedforward, ch, vb.pp("ff2"))?,
+            norm2: Norm::new(ch, vb.pp("norm2"))?,
+            mid: candle_nn::linear(ch, 2 * ch, vb.pp("mid"))?,
+            side: candle_nn::linear(cfg.feature_embed + 1, 2 * ch, vb.pp("side"))?,
+            output: candle_nn::linear(ch, 2 * ch, vb.pp("output"))?,
+            heads: cfg.heads,
+        })
+    }
+
+    fn frozen(&self) -> CResult<Self> {
+        Ok(TransformerLayer {
+            time: copy_linear(&self.time)?,
+            attn_in: copy_linear(&self.attn_in)?,
+            attn_out: copy_linear(&self.attn_out)?,
+            norm1: self.norm1.frozen()?,
+            ff1: copy_linear(&self.ff1)?,
+            ff2: copy_linear(&self.ff2)?,
+            norm2: self.norm2.frozen()?,
+            mid: copy_linear(&self.mid)?,
+            side: copy_linear(&self.side)?,
+            output: copy_linear(&self.output)?,
+            heads: self.heads,
+        })
+    }
+
+    /// A post-norm encoder layer (PyTorch's `TransformerEncoderLayer`, GELU) over the `k` tokens
+    /// of each of `b` rows; `x` is `(b k) × ch`.
+    fn encoder(&self, x: &Tensor, b: usize, k: usize) -> CResult<Tensor> {
+        let ch = x.dim(1)?;
+        let hd = ch / self.heads;
+        // (b k) × 3ch → 3 × b × heads × k × hd, in PyTorch's [q; k; v] order.
+        let qkv = self.attn_in.forward(x)?.reshape((b, k, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let (q, kt, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.t()?.contiguous()?, qkv.get(2)?.contiguous()?);
+        let att = (q.matmul(&kt)? / (hd as f64).sqrt())?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b * k, ch))?;
+        let x = self.norm1.forward(&(x + self.attn_out.forward(&o)?)?)?;
+        let f = self.ff2.forward(&self.ff1.forward(&x)?.gelu_erf()?)?;
+        self.norm2.forward(&(x + f)?)
+    }
+
+    /// Returns the layer's residual output and skip output, both `(b k) × ch`.
+    fn forward(&self, x: &Tensor, temb: &Tensor, side: &Tensor, b: usize, k: usize) -> CResult<(Tensor, Tensor)> {
+        let ch = x.dim(1)?;
+        let t = self.time.forward(temb)?.unsqueeze(1)?;
+        let y = x.reshape((b, k, ch))?.broadcast_add(&t)?.reshape((b * k, ch))?;
+        let y = self.encoder(&y, b, k)?;
+        // The side information does not depend on the row: projected once, broadcast over rows.
+        let y = self.mid.forward(&y)?.reshape((b, k, 2 * ch))?.broadcast_add(&self.side.forward(side)?.unsqueeze(0)?)?;
+        let (gate, filter) = (y.narrow(2, 0, ch)?, y.narrow(2, ch, ch)?);
+        let y = (candle_nn::ops::sigmoid(&gate)? * filter.tanh()?)?.reshape((b * k, ch))?;
+        let y = self.output.forward(&y)?;
+        let residual = ((x + y.narrow(1, 0, ch)?)? / std::f64::consts::SQRT_2)?;
+        Ok((residual, y.narrow(1, ch, ch)?))
+    }
+}
+
+/// The feature-token transformer policy network (keys `features`, `time1`, `time2`, `input`,
+/// `layers.{i}.*`, `hidden`, `out`).
+#[derive(Debug, Clone)]
+pub struct FeatureTransformer {
+    features: Embedding,
+    time1: Linear,
+    time2: Linear,
+    input: Linear,
+    layers: Vec<TransformerLayer>,
+    hidden: Linear,
+    out: Linear,
+    cfg: TransformerConfig,
+    target_dim: usize,
+    condition_dim: usize,
+}
+
+impl FeatureTransformer {
+    /// Builds the network under `vb` for `condition_dim + target_dim` tokens.
+    pub fn new(cfg: &TransformerConfig, target_dim: usize, condition_dim: usize, vb: VarBuilder) -> CResult<Self> {
+        let (ch, te) = (cfg.channels, cfg.time_embed);
+        Ok(FeatureTransformer {
+            features: candle_nn::embedding(condition_dim + target_dim, cfg.feature_embed, vb.pp("features"))?,
+            time1: candle_nn::linear(te, te, vb.pp("time1"))?,
+            time2: candle_nn::linear(te, te, vb.pp("time2"))?,
+            input: candle_nn::linear(INPUT_CHANNELS, ch, vb.pp("input"))?,
+            layers: (0..cfg.layers).map(|i| TransformerLayer::new(cfg, vb.pp(format!("layers.{i}")))).collect::<CResult<_>>()?,
+            hidden: candle_nn::linear(ch, ch, vb.pp("hidden"))?,
+            out: candle_nn::linear(ch, 1, vb.pp("out"))?,
+            cfg: cfg.clone(),
+            target_dim,
+            condition_dim,
+        })
+    }
+
+    fn frozen(&self) -> CResult<Self> {
+        Ok(FeatureTransformer {
+            features: Embedding::new(copy_f32(self.features.embeddings())?, self.cfg.feature_embed),
+            time1: copy_linear(&self.time1)?,
+            time2: copy_linear(&self.time2)?,
+            input: copy_linear(&self.input)?,
+            layers: self.layers.iter().map(TransformerLayer::frozen).collect::<CResult<_>>()?,
+            hidden: copy_linear(&self.hidden)?,
+            out: copy_linear(&self.out)?,
+            cfg: self.cfg.clone(),
+            target_dim: self.target_dim,
+            condition_dim: self.condition_dim,
+        })
+    }
+}
+
+impl PolicyNetwork for FeatureTransformer {
+    type Frozen = FrozenTransformer;
+
+    fn forward(&self, r: &[f32], y: &Tensor, c: &Tensor) -> CResult<Tensor> {
+        let (b, dy) = y.dims2()?;
+        let dc = c.dim(1)?;
+        let k = dc + dy;
+        let (dtype, dev) = (y.dtype(), y.device());
+        // 1. Token inputs, b × k × 2: the condition value and the noisy target value.
+        let cond_values = Tensor::cat(&[c, &Tensor::zeros((b, dy), dtype, dev)?], 1)?;
+        let noisy_values = Tensor::cat(&[&Tensor::zeros((b, dc), dtype, dev)?, y], 1)?;
+        let tokens = Tensor::stack(&[cond_values, noisy_values], 2)?.reshape((b * k, INPUT_CHANNELS))?;
+        let mut x = self.input.forward(&tokens)?.relu()?;
+        // 2. Side information per token: feature-index embedding and the mask (1 on targets).
+        let mask = Tensor::cat(&[Tensor::zeros((dc, 1), dtype, dev)?, Tensor::ones((dy, 1), dtype, dev)?], 0)?;
+        let side = Tensor::cat(&[self.features.embeddings(), &mask], 1)?;
+        // 3. Diffusion-time embedding, one row per sample.
+        let te = self.cfg.time_embed;
+        let mut emb = vec![0.0f32; b * te];
+        for (row, &ri) in emb.chunks_exact_mut(te).zip(r) {
+            sinusoid(ri, self.cfg.time_scale, self.cfg.max_period, row);
+        }
+        let emb = Tensor::from_vec(emb, (b, te), dev)?.to_dtype(dtype)?;
+        let temb = self.time2.forward(&self.time1.forward(&emb)?.silu()?)?.silu()?;
+        // 4. Residual layers; the skip outputs are summed.
+        let mut skip: Option<Tensor> = None;
+        for layer in &self.layers {
+            let (next, s) = layer.forward(&x, &temb, &side, b, k)?;
+            x = next;
+            skip = Some(match skip {
+                Some(acc) => (acc + s)?,
+                None => s,
+            });
+        }
+        let skip = skip.ok_or_else(|| candle_core::Error::Msg("a transformer needs at least one layer".into()))?;
+        let h = self.hidden.forward(&(skip / (self.layers.len() as f64).sqrt())?.contiguous()?)?.relu()?;
+        // 5. One output per token; the target tokens are the last dy.
+        self.out.forward(&h)?.reshape((b, k))?.narrow(1, dc, dy)?.contiguous()
+    }
+
+    fn freeze(&self) -> Result<FrozenTransformer, ModelError> {
+        Ok(FrozenTransformer { net: self.frozen().map_err(backend)? })
+    }
+}
+
+/// The frozen [`FeatureTransformer`]: a detached `f32` copy evaluated with candle.
+#[derive(Debug, Clone)]
+pub struct FrozenTransformer {
+    net: FeatureTransformer,
+}
+
+/// Buffers of a [`FrozenTransformer`]: the conditions of the current rows.
+#[derive(Debug)]
+pub struct TransformerWorkspace {
+    capacity: usize,
+    rows: usize,
+    cond: Option<Tensor>,
+    times: Vec<f32>,
+}
+
+impl FrozenPolicy for FrozenTransformer {
+    type Workspace = TransformerWorkspace;
+
+    fn target_dim(&self) -> usize {
+        self.net.target_dim
+    }
+
+    fn condition_dim(&self) -> usize {
+        self.net.condition_dim
+    }
+
+    fn workspace(&self, rows: usize) -> TransformerWorkspace {
+        TransformerWorkspace { capacity: rows, rows: 0, cond: None, times: Vec::with_capacity(rows) }
+    }
+
+    fn set_condition(&self, ws: &mut TransformerWorkspace, c: &[f32]) {
+        let dc = self.net.condition_dim;
+        let rows = c.len() / dc.max(1);
+        assert!(rows <= ws.capacity, "{rows} rows exceed the workspace capacity {}", ws.capacity);
+        ws.rows = rows;
+        ws.cond = Some(Tensor::from_slice(c, (rows, dc), &candle_core::Device::Cpu).expect("condition rows × condition_dim"));
+    }
+
+    fn evaluate(&self, ws: &mut TransformerWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
+        let cond = ws.cond.as_ref().expect("set_condition before evaluate");
+        ws.times.clear();
+        ws.times.resize(ws.rows, r);
+        let go = || -> CResult<Vec<f32>> {
+            let y = Tensor::from_slice(y, (ws.rows, self.net.target_dim), cond.device())?;
+            self.net.forward(&ws.times, &y, cond)?.flatten_all()?.to_vec1::<f32>()
+        };
+        // Shapes are fixed by construction, so the CPU forward pass cannot fail.
+        out.copy_from_slice(&go().expect("frozen transformer forward pass"));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::gradient_tests::check;
+    use crate::net::init_seeded;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+    use rand::SeedableRng;
+
+    fn tiny() -> TransformerConfig {
+        TransformerConfig { channels: 8, heads: 2, layers: 2, feedforward: 6, time_embed: 6, feature_embed: 3, ..Default::default() }
+    }
+
+    fn inputs(rows: usize, dy: usize, dc: usize, dtype: DType) -> (Tensor, Tensor) {
+        let y: Vec<f64> = (0..rows * dy).map(|i| (i as f64 * 0.37).sin()).collect();
+        let c: Vec<f64> = (0..rows * dc).map(|i| (i as f64 * 0.11).cos()).collect();
+        let t = |v: Vec<f64>, cols: usize| Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+        (t(y, dy), t(c, dc))
+    }
+
+    #[test]
+    fn frozen_transformer_matches_candle_and_is_detached() {
+        let (dy, dc, rows) = (2, 3, 7);
+        let vm = VarMap::new();
+        let net = FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("bwd")).unwrap();
+        init_seeded(&vm, "bwd.", &[], &mut rand::rngs::StdRng::seed_from_u64(1)).unwrap();
+        let (yt, ct) = inputs(rows, dy, dc, DType::F32);
+        let r = 0.3f32;
+        let want: Vec<f32> = net.forward(&vec![r; rows], &yt, &ct).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let frozen = net.freeze().unwrap();
+        // Later updates of the variables do not reach the frozen copy.
+        init_seeded(&vm, "bwd.", &[], &mut rand::rngs::StdRng::seed_from_u64(2)).unwrap();
+        let mut ws = frozen.workspace(10);
+        frozen.set_condition(&mut ws, &ct.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let mut got = vec![0.0; rows * dy];
+        frozen.evaluate(&mut ws, r, &yt.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &mut got);
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn zero_head_gives_zero_output_and_every_token_sees_the_condition() {
+        let (dy, dc, rows) = (2, 3, 4);
+        let vm = VarMap::new();
+        let net = FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("fwd")).unwrap();
+        init_seeded(&vm, "fwd.", &["fwd.out"], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
+        let (y, c) = inputs(rows, dy, dc, DType::F32);
+        let out = net.forward(&[0.5; 4], &y, &c).unwrap();
+        assert_eq!(out.dims(), &[rows, dy]);
+        assert_eq!(out.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        // With a live head, changing one condition entry moves both target outputs.
+        init_seeded(&vm, "fwd.", &[], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
+        let base: Vec<Vec<f32>> = net.forward(&[0.5; 4], &y, &c).unwrap().to_vec2().unwrap();
+        let moved = c.slice_assign(&[0..rows, 2..3], &Tensor::full(3.0f32, (rows, 1), &Device::Cpu).unwrap()).unwrap();
+        let other: Vec<Vec<f32>> = net.forward(&[0.5; 4], &y, &moved).unwrap().to_vec2().unwrap();
+        for j in 0..dy {
+            assert_ne!(base[0][j], other[0][j], "target {j} ignores the last condition entry");
+        }
+    }
+
+    #[test]
+    fn transformer_gradients_match_finite_differences() {
+        let vm = VarMap::new();
+        let net = FeatureTransformer::new(&tiny(), 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd")).unwrap();
+        init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
+        let (y, c) = inputs(4, 2, 3, DType::F64);
+        let target = (&y * 0.5).unwrap();
+        let w = Tensor::from_vec(vec![1.0f64, 0.5, 2.0, 0.1], (4, 1), &Device::Cpu).unwrap();
+        check(&vm, || {
+            let d = (net.forward(&[0.1, 0.4, 0.7, 0.95], &y, &c).unwrap() - &target).unwrap();
+            d.sqr().unwrap().broadcast_mul(&w).unwrap().mean_all().unwrap()
+        });
+    }
+}
