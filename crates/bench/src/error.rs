@@ -1,0 +1,111 @@
+//! The one error type of the benchmark crate.
+
+use std::path::PathBuf;
+
+/// Why a benchmark step failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BenchError {
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A JSON file did not parse or does not have the expected shape.
+    #[error("{}: {source}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The parse error.
+        source: serde_json::Error,
+    },
+    /// A task folder is incomplete or inconsistent (missing truth, no targets, …).
+    #[error("task {task}: {message}")]
+    Task {
+        /// The task folder's name.
+        task: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A policy file describes no valid policy.
+    #[error("{}: {source}", path.display())]
+    Policy {
+        /// The policy file.
+        path: PathBuf,
+        /// Why the policy is invalid.
+        source: ope_core::PolicyError,
+    },
+    /// The service answered a call with an error.
+    #[error("{call}: {status}")]
+    Rpc {
+        /// The call that failed.
+        call: &'static str,
+        /// The status the service returned.
+        status: Box<tonic::Status>,
+    },
+    /// The service could not be reached.
+    #[error("connecting to {url}: {source}")]
+    Connect {
+        /// The address.
+        url: String,
+        /// The transport error.
+        source: tonic::transport::Error,
+    },
+    /// The in-process service could not be started or stopped cleanly.
+    #[error("in-process service: {0}")]
+    Service(String),
+    /// A training job ended without a model.
+    #[error("training job {job} ({kind}) ended {state}: {message}")]
+    Job {
+        /// The job id.
+        job: i64,
+        /// The model kind.
+        kind: String,
+        /// The final state.
+        state: String,
+        /// The job's error message.
+        message: String,
+    },
+    /// A response stream ended early or carried something unexpected.
+    #[error("{0}")]
+    Protocol(String),
+    /// An estimator name is not a model kind of the service.
+    #[error("unknown estimator {0:?} (gaussian, cdsb)")]
+    UnknownEstimator(String),
+    /// A set of estimates cannot be scored.
+    #[error("scoring: {0}")]
+    Score(String),
+    /// A reference environment failed to generate data or ground truth.
+    #[error("environment: {0}")]
+    Env(#[from] ope_envs::EnvError),
+    /// A dataset could not be encoded as MCAP.
+    #[error("MCAP: {0}")]
+    Ingest(#[from] ope_ingest::IngestError),
+    /// A plot could not be drawn.
+    #[error("plot {}: {message}", path.display())]
+    Plot {
+        /// The SVG file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+impl BenchError {
+    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> BenchError {
+        let path = path.into();
+        move |source| BenchError::Io { path, source }
+    }
+
+    pub(crate) fn json(path: impl Into<PathBuf>) -> impl FnOnce(serde_json::Error) -> BenchError {
+        let path = path.into();
+        move |source| BenchError::Json { path, source }
+    }
+
+    pub(crate) fn rpc(call: &'static str) -> impl FnOnce(tonic::Status) -> BenchError {
+        move |status| BenchError::Rpc { call, status: Box::new(status) }
+    }
+}

@@ -1,0 +1,258 @@
+//! The Markdown report: per run (mode), the median over tasks, per-task tables and plots, the
+//! CDSB-versus-Gaussian verdict and the sampler speed checks.
+
+use std::{fmt::Write, path::Path};
+
+use crate::{plot_task, score::median, BenchError, BenchResults, EstimatorResult, Metrics, SettingResult, SpeedResult};
+
+fn opt(x: Option<f64>, digits: usize) -> String {
+    x.map_or("n/a".into(), |v| format!("{v:.digits$}"))
+}
+
+/// The file name of a task's plot for one run.
+fn plot_name(task: &str, run: &BenchResults) -> String {
+    let safe: String = task.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' { c } else { '_' }).collect();
+    format!("{safe}-{}.svg", run.mode.as_str())
+}
+
+fn metrics_header(out: &mut String) {
+    out.push_str("| estimator | NAE mean | NAE median | clipped AE | abs. error mean | abs. error median | Spearman | regret@1 | regret@5 | coverage | width / R |\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+}
+
+fn metrics_row(out: &mut String, name: &str, m: &Metrics) {
+    let _ = writeln!(
+        out,
+        "| {name} | {:.3} | {:.3} | {:.3} | {:.4} | {:.4} | {} | {:.3} | {:.3} | {:.2} | {:.3} |",
+        m.nae_mean,
+        m.nae_median,
+        m.nae_clipped_mean,
+        m.abs_error_mean,
+        m.abs_error_median,
+        opt(m.spearman, 2),
+        m.regret_at_1,
+        m.regret_at_5,
+        m.coverage,
+        m.mean_normalised_width
+    );
+}
+
+/// The median over tasks of each metric, per estimator, for the primary or the secondary setting.
+fn median_table(out: &mut String, run: &BenchResults, pick: fn(&EstimatorResult) -> Option<&SettingResult>) {
+    let mut names: Vec<&str> = Vec::new();
+    for e in run.tasks.iter().flat_map(|t| &t.estimators) {
+        if !names.contains(&e.estimator.as_str()) {
+            names.push(&e.estimator);
+        }
+    }
+    metrics_header(out);
+    for name in names {
+        let ms: Vec<&Metrics> = run.tasks.iter().flat_map(|t| &t.estimators).filter(|e| e.estimator == name).filter_map(|e| pick(e).map(|s| &s.metrics)).collect();
+        if ms.is_empty() {
+            continue;
+        }
+        let med = |f: fn(&Metrics) -> f64| median(&ms.iter().map(|m| f(m)).collect::<Vec<_>>());
+        let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
+        let m = Metrics {
+            n: ms.len(),
+            value_range: f64::NAN,
+            abs_error_mean: f64::NAN,
+            abs_error_median: f64::NAN,
+            nae_mean: med(|m| m.nae_mean),
+            nae_median: med(|m| m.nae_median),
+            nae_clipped_mean: med(|m| m.nae_clipped_mean),
+            spearman: (!rhos.is_empty()).then(|| median(&rhos)),
+            regret_at_1: med(|m| m.regret_at_1),
+            regret_at_5: med(|m| m.regret_at_5),
+            coverage: med(|m| m.coverage),
+            mean_normalised_width: med(|m| m.mean_normalised_width),
+        };
+        metrics_row(out, &format!("{name} ({} tasks)", ms.len()), &m);
+    }
+    out.push_str("\nAbsolute errors are in each task's own unit, so their median over tasks is not shown.\n\n");
+}
+
+/// Says, per task, whether CDSB beat the Gaussian model on NAE and Spearman, with the figures.
+fn verdict(out: &mut String, run: &BenchResults) {
+    let mut lines = Vec::new();
+    for t in &run.tasks {
+        let find = |k: &str| t.estimators.iter().find(|e| e.estimator == k);
+        let (Some(g), Some(c)) = (find("gaussian"), find("cdsb")) else { continue };
+        let (gm, cm) = (&g.primary.metrics, &c.primary.metrics);
+        let better_nae = cm.nae_mean < gm.nae_mean;
+        let better_rank = match (cm.spearman, gm.spearman) {
+            (Some(c), Some(g)) => c > g,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        let verdict = match (better_nae, better_rank) {
+            (true, true) => "CDSB is better than Gaussian",
+            (true, false) => "CDSB has the lower error but **does not rank better** than Gaussian",
+            (false, true) => "CDSB ranks better but **does not have a lower error** than Gaussian",
+            (false, false) => "**CDSB is not better than Gaussian**",
+        };
+        lines.push(format!(
+            "- {}: {verdict}: NAE {:.3} vs {:.3}, Spearman {} vs {}, coverage {:.2} vs {:.2} (CDSB vs Gaussian).",
+            t.task,
+            cm.nae_mean,
+            gm.nae_mean,
+            opt(cm.spearman, 2),
+            opt(gm.spearman, 2),
+            cm.coverage,
+            gm.coverage
+        ));
+    }
+    if !lines.is_empty() {
+        out.push_str("### CDSB against Gaussian (primary setting)\n\n");
+        for l in lines {
+            out.push_str(&l);
+            out.push('\n');
+        }
+        out.push('\n');
+    }
+}
+
+fn run_section(out: &mut String, run: &BenchResults) {
+    let m = &run.machine;
+    let _ = writeln!(out, "## {} mode ({})\n", run.mode.as_str(), run.date);
+    let _ = writeln!(out, "- command: `{}`", run.command);
+    let _ = writeln!(out, "- machine: {} ({} cores, {} GiB memory); {}", m.cpu, m.cores, opt(m.memory_gib, 1), run.threads);
+    let _ = writeln!(out, "- service: {}; whole run {:.0} s", run.server, run.wall_s);
+    if let Some(e) = run.tasks.first().and_then(|t| t.estimators.first()) {
+        let _ = writeln!(out, "- {} rollouts per policy; primary setting H = min(200, time limit), γ = 1, return units", e.primary.rollouts);
+    }
+    out.push('\n');
+    out.push_str("### Median over tasks (primary setting)\n\n");
+    median_table(out, run, |e| Some(&e.primary));
+    if run.tasks.iter().flat_map(|t| &t.estimators).any(|e| e.secondary.is_some()) {
+        out.push_str("### Median over tasks (paper unit: per-step (1 − γ) Σ γ^t r_t, γ = 0.99, H = time limit)\n\n");
+        median_table(out, run, |e| e.secondary.as_ref());
+    } else {
+        out.push_str("The paper-unit metric (γ = 0.99 over the time limit) was skipped in this mode.\n\n");
+    }
+    verdict(out, run);
+
+    for t in &run.tasks {
+        let d = &t.dataset;
+        let _ = writeln!(
+            out,
+            "### {} ({}, time limit {})\n\nDataset: {} steps, {} episodes ({} terminal, {} truncated), observation/action dims {}/{}, uploaded in {:.1} s.\n",
+            t.task, t.env_id, t.time_limit, d.steps, d.episodes, d.terminal_episodes, d.truncated_episodes, d.observation_dim, d.action_dim, d.upload_wall_s
+        );
+        if let Some(e) = t.estimators.first() {
+            let _ = writeln!(out, "Primary setting: H = {}, γ = {}, {} units.\n", e.primary.horizon, e.primary.gamma, e.primary.unit);
+        }
+        metrics_header(out);
+        for e in &t.estimators {
+            metrics_row(out, &e.estimator, &e.primary.metrics);
+        }
+        if t.estimators.iter().any(|e| e.secondary.is_some()) {
+            out.push_str("\nPaper unit (per-step, γ = 0.99, H = time limit; truth = 0.01 × values[time limit][0.99]):\n\n");
+            metrics_header(out);
+            for e in &t.estimators {
+                if let Some(s) = &e.secondary {
+                    metrics_row(out, &e.estimator, &s.metrics);
+                }
+            }
+        }
+        out.push_str("\nCost:\n\n| estimator | training wall s | examples/s | evaluation wall s (primary, all targets) | transitions/s | peak memory MiB |\n|---|---|---|---|---|---|\n");
+        for e in &t.estimators {
+            let _ = writeln!(
+                out,
+                "| {} | {:.1} | {:.0} | {:.1} | {:.0} | {} |",
+                e.estimator,
+                e.training.wall_s,
+                e.training.examples_per_s,
+                e.primary.evaluation.server_wall_s,
+                e.primary.evaluation.transitions_per_s,
+                opt(e.peak_memory_mib, 0)
+            );
+        }
+        out.push_str("\nPer policy (estimate [95% interval]; the interval's source in the JSON):\n\n| policy | true ± se |");
+        for e in &t.estimators {
+            let _ = write!(out, " {} |", e.estimator);
+        }
+        out.push_str("\n|---|---|");
+        out.push_str(&"---|".repeat(t.estimators.len()));
+        out.push('\n');
+        if let Some(first) = t.estimators.first() {
+            for (i, p) in first.primary.policies.iter().enumerate() {
+                let _ = write!(out, "| {} | {:.3} ± {:.3} |", p.policy, p.truth, p.truth_se);
+                for e in &t.estimators {
+                    let q = &e.primary.policies[i];
+                    let _ = write!(out, " {:.3} [{:.3}, {:.3}] |", q.estimate, q.ci_low, q.ci_high);
+                }
+                out.push('\n');
+            }
+        }
+        let _ = writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));
+    }
+}
+
+fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
+    if speeds.is_empty() {
+        return;
+    }
+    out.push_str("## Sampler speed\n\n| task | model | rollouts × H | evaluation s | mean rollout length | transitions/s | projected s for rollouts × H | target s | machine | command |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for s in speeds {
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} × {} | {:.1} | {:.1} | {:.0} | {:.1} | {:.0} | {} ({} cores), {} | `{}` |",
+            s.task, s.estimator, s.rollouts, s.horizon, s.server_wall_s, s.mean_episode_length, s.transitions_per_s, s.projected_full_s, s.target_s, s.machine.cpu, s.machine.cores, s.threads, s.command
+        );
+    }
+    out.push('\n');
+    for s in speeds {
+        let verdict = if s.projected_full_s <= s.target_s { "meets" } else { "misses" };
+        let _ = writeln!(out, "- {} {}: {verdict} the {:.0} s target ({:.1} s projected). {}", s.task, s.estimator, s.target_s, s.projected_full_s, s.note);
+    }
+    out.push('\n');
+}
+
+/// The whole report as Markdown; `report_command` is the command that writes it.
+pub fn markdown(runs: &[BenchResults], speeds: &[SpeedResult], report_command: &str) -> String {
+    let mut out = String::new();
+    out.push_str("# Benchmarks\n\n");
+    out.push_str(
+        "Accuracy and cost of the service's estimators on logged datasets, measured end to end: each task's MCAP is \
+uploaded over gRPC to a service on a fresh database, each model kind is trained through `CreateTrainingJob` / \
+`WatchJob`, and every target policy is evaluated with `EvaluatePolicy`. Scores follow `shared/data/README.md` and \
+`shared/guides/ope-protocol.md`, with `R = max V − min V` over the task's targets: NAE = mean |V̂ − V| / R (and its \
+median); clipped AE = Deep OPE's mean |p − g| with p = min((V̂ − min V)/R, 2); Spearman ρ of V̂ and V (average ranks \
+for ties); regret@k = 1 − the best normalised true value among the k highest estimates; coverage = share of true \
+values inside the 95 % interval; width / R = mean interval width over R. Ground-truth means count as exact.\n\n",
+    );
+    let _ = writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
+    out.push_str(
+        "```sh\ncargo build --release -p ope-bench\n\
+target/release/bench-ope run --data ../shared/data --estimators gaussian,cdsb --mode quick --out benchmarks/quick\n\
+target/release/bench-ope run --data ../shared/data --estimators gaussian --mode full --out benchmarks/full\n\
+target/release/bench-ope speed --task ../shared/data/Hopper-v5 --out benchmarks/speed-hopper-cdsb.json\n\
+target/release/bench-ope report --json benchmarks/quick/results.json --json benchmarks/full/results.json \\\n    \
+--speed benchmarks/speed-hopper-cdsb.json --out BENCHMARKS.md\n```\n\n",
+    );
+    out.push_str(
+        "The data is not part of the repository: `shared/data` holds datasets logged from gymnasium simulators (its README \
+gives their origin and format). `bench-ope generate --env pendulum|linear-gaussian|bimodal --out DIR` writes more tasks \
+in the same format from the reference environments of `crates/envs` (Monte Carlo ground truth, or the closed form for \
+the linear-Gaussian system); CI runs the quick pipeline on such a task (`crates/bench/tests/smoke.rs`).\n\n",
+    );
+    for run in runs {
+        run_section(&mut out, run);
+    }
+    speed_section(&mut out, speeds);
+    out
+}
+
+/// Writes the report to `out` and one plot per task and run into `benchmarks/` beside it.
+pub fn write_report(runs: &[BenchResults], speeds: &[SpeedResult], report_command: &str, out: &Path) -> Result<(), BenchError> {
+    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).join("benchmarks");
+    std::fs::create_dir_all(&dir).map_err(BenchError::io(&dir))?;
+    for run in runs {
+        for t in &run.tasks {
+            let title = format!("{} ({} mode): estimates and 95% intervals against the true value", t.task, run.mode.as_str());
+            plot_task(t, &title, &dir.join(plot_name(&t.task, run)))?;
+        }
+    }
+    std::fs::write(out, markdown(runs, speeds, report_command)).map_err(BenchError::io(out))
+}
