@@ -209,3 +209,35 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
     assert_eq!(names, vec!["mcap", "steps", "extra-0", "extra-1", "extra-2"]);
     service.shutdown().await;
 }
+
+/// A bootstrap ensemble puts model uncertainty into the interval: the closed-form true values
+/// lie inside it with no extra allowance, and the interval says what it accounts for.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
+    let service = common::start_with_worker().await;
+    let uploaded = common::upload_mcap(&service, "ensemble", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let mut request = common::gaussian_job(uploaded.id, 1500, 4);
+    request.ensemble_size = Some(4);
+    let job = service.training().create_training_job(request).await.expect("job").into_inner();
+    let events = common::watch(&service, job.id).await;
+    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
+    assert!(events.iter().any(|e| e.job.as_ref().and_then(|j| j.progress.as_ref()).is_some_and(|p| p.stage.starts_with("member 4/4"))));
+    let model_id = last.model_id.expect("model");
+
+    let system = LinearGaussian::demo();
+    for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
+        let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
+        let (_, e, _) = common::evaluate(&service, common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)).await.expect("evaluate");
+        let i = e.interval.expect("interval");
+        assert_eq!(i.accounts_for, pb::IntervalSource::MonteCarloAndEnsemble as i32);
+        assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");
+        assert!(i.low <= truth && truth <= i.high, "{name}: {truth:.3} outside [{:.3}, {:.3}]", i.low, i.high);
+    }
+    let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
+    too_big.ensemble_size = Some(100);
+    let err = service.training().create_training_job(too_big).await.expect_err("too many members");
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(err.message().contains("ensemble_size"), "{}", err.message());
+    service.shutdown().await;
+}

@@ -79,6 +79,9 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Members of a bootstrap ensemble (intervals then include model uncertainty).
+    #[arg(long, default_value_t = 1)]
+    pub ensemble: u32,
     /// Follow the job until it ends.
     #[arg(long)]
     pub watch: bool,
@@ -199,6 +202,7 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             kind: kind as i32,
             hyperparameters,
             seed: args.seed,
+            ensemble_size: Some(args.ensemble),
             ..Default::default()
         })
         .await?

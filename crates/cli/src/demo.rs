@@ -30,6 +30,9 @@ pub struct DemoArgs {
     /// Optimiser steps of the Gaussian model.
     #[arg(long, default_value_t = 3000)]
     steps: u32,
+    /// Members of the bootstrap ensemble (1: a single model, intervals count Monte Carlo noise only).
+    #[arg(long, default_value_t = 5)]
+    ensemble: u32,
     /// Monte Carlo rollouts per evaluation.
     #[arg(long, default_value_t = 2000)]
     rollouts: u32,
@@ -100,13 +103,19 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
                 ..Default::default()
             })),
             seed: args.seed,
+            ensemble_size: Some(args.ensemble),
             ..Default::default()
         })
         .await?
         .into_inner();
     let done = client::watch_job(channel.clone(), job.id).await?;
     let model_id = done.model_id.with_context(|| format!("training job {} ended without a model: {}", job.id, done.error))?;
-    println!("trained Gaussian model {model_id} (job {}, {:.1}s so far)", job.id, started.elapsed().as_secs_f64());
+    println!(
+        "trained Gaussian model {model_id}: a bootstrap ensemble of {} (job {}, {:.1}s so far)",
+        args.ensemble,
+        job.id,
+        started.elapsed().as_secs_f64()
+    );
 
     println!();
     println!("{:<10} {:>10} {:>10} {:>24} {:>8}", "policy", "true", "estimate", "95% interval", "covered");
@@ -127,7 +136,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         println!("{name:<10} {truth:>10.3} {:>10.3} {:>24} {covered:>8}", e.value, format!("[{:.3}, {:.3}]", i.low, i.high));
     }
     println!();
-    println!("values are returns Σ r_t over H = {HORIZON} steps (γ = 1); intervals count Monte Carlo noise only.");
+    let accounts_for = if args.ensemble > 1 { "Monte Carlo noise and model uncertainty (the ensemble's spread)" } else { "Monte Carlo noise only" };
+    println!("values are returns Σ r_t over H = {HORIZON} steps (γ = 1); intervals count {accounts_for}.");
     println!("demo finished in {:.1}s", started.elapsed().as_secs_f64());
 
     let _ = stop.send(());

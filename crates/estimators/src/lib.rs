@@ -62,4 +62,4 @@ mod rollout;
 mod seeding;
 
 pub use gaussian::{train_gaussian, GaussianConfig, GaussianModel, GaussianPrediction, TrainedGaussian};
-pub use rollout::{evaluate, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig, RolloutProgress};
+pub use rollout::{evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig, RolloutProgress};

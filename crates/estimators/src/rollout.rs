@@ -332,6 +332,83 @@ pub fn evaluate(
     value_estimate_from_returns(&returns, info)
 }
 
+/// Estimates the value with a bootstrap ensemble of models, so that the interval accounts for
+/// model uncertainty as well as Monte Carlo noise.
+///
+/// The rollouts are split evenly between the members (each gets at least 2 and its own seed).
+/// With member means `m_k`, the estimate is their mean and the standard error is
+/// `sqrt(B · (1 + 1/K))` with `B` the sample variance of the `m_k`: the spread of a further
+/// bootstrap replicate around the ensemble mean, which is how far the truth may sit from it when
+/// the members are plausible models of the data. `B` already contains each member's Monte Carlo
+/// noise. The interval uses Student's t with `K - 1` degrees of freedom. One member falls back to
+/// [`evaluate`].
+pub fn evaluate_ensemble(
+    members: &[&dyn TransitionModel],
+    policy: &mut dyn Policy,
+    start_states: &[f32],
+    config: &RolloutConfig,
+    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
+) -> Result<ValueEstimate, EvaluationError> {
+    let started = Instant::now();
+    let k = members.len();
+    match members {
+        [] => return Err(EvaluationError::InvalidConfig { field: "members", reason: "an ensemble needs at least one model".into() }),
+        [single] => return evaluate(*single, policy, start_states, config, on_progress),
+        _ => {}
+    }
+    config.validate()?;
+    check_level(config.confidence_level)?;
+    let per_member = config.rollouts.div_ceil(k as u64).max(2);
+    let total = per_member * k as u64;
+    let (mut member_means, mut done, mut sum, mut steps_weighted, mut terminated_weighted) = (Vec::with_capacity(k), 0u64, 0.0, 0.0, 0.0);
+    for (index, model) in members.iter().enumerate() {
+        let member_config = RolloutConfig {
+            rollouts: per_member,
+            // Distinct, reproducible streams per member.
+            seed: config.seed.wrapping_add((index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+            ..config.clone()
+        };
+        let mut member_progress = |p: &RolloutProgress| {
+            let n = done + p.rollouts_done;
+            let progress = RolloutProgress {
+                rollouts_done: n,
+                rollouts_total: total,
+                mean: (sum + p.mean * p.rollouts_done as f64) / n as f64,
+                standard_error: p.standard_error,
+            };
+            on_progress(&progress)
+        };
+        let e = evaluate(*model, policy, start_states, &member_config, &mut member_progress)?;
+        member_means.push(e.value);
+        done += e.rollouts;
+        sum += e.value * e.rollouts as f64;
+        steps_weighted += e.mean_episode_length;
+        terminated_weighted += e.termination_rate;
+    }
+    let mut moments = RunningMoments::default();
+    member_means.iter().for_each(|&m| moments.push(m));
+    let mean = moments.mean();
+    let se = (moments.sample_variance() * (1.0 + 1.0 / k as f64)).sqrt();
+    let half_width = student_t_quantile((1.0 + config.confidence_level) / 2.0, (k - 1) as f64) * se;
+    Ok(ValueEstimate {
+        value: mean,
+        standard_error: se,
+        interval: Interval {
+            low: mean - half_width,
+            high: mean + half_width,
+            level: config.confidence_level,
+            source: IntervalSource::MonteCarloAndEnsemble,
+        },
+        horizon: config.horizon,
+        gamma: config.gamma,
+        estimator: format!("model-based/{}-ensemble-{k}", members[0].kind()),
+        rollouts: done,
+        mean_episode_length: steps_weighted / k as f64,
+        termination_rate: terminated_weighted / k as f64,
+        wall_time_s: started.elapsed().as_secs_f64(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -564,5 +641,26 @@ mod tests {
         let err = value_estimate_from_returns(&[1.0, f64::NAN], info.clone()).unwrap_err();
         assert!(matches!(err, EvaluationError::NonFiniteReturn { rollout: 1 }));
         assert!(value_estimate_from_returns(&[1.0], info).is_err());
+    }
+
+    #[test]
+    fn ensemble_intervals_widen_with_the_spread_between_members() {
+        // Deterministic members that disagree: rewards 1.0, 1.2, 1.4 per step, H = 10.
+        let members: Vec<ConstantModel> =
+            [1.0f32, 1.2, 1.4].iter().map(|&r| ConstantModel { reward_mean: r, reward_std: 0.0, terminal_prob: 0.0 }).collect();
+        let refs: Vec<&dyn TransitionModel> = members.iter().map(|m| m as &dyn TransitionModel).collect();
+        let mut policy = EchoPolicy;
+        let config = RolloutConfig { horizon: 10, gamma: 1.0, rollouts: 30, ..Default::default() };
+        let e = evaluate_ensemble(&refs, &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        // Member values 10, 12, 14: mean 12, sample variance 4, se = sqrt(4 · 4/3).
+        assert!((e.value - 12.0).abs() < 1e-6);
+        assert!((e.standard_error - (16.0f64 / 3.0).sqrt()).abs() < 1e-6);
+        let half = student_t_quantile(0.975, 2.0) * e.standard_error;
+        assert!((e.interval.high - (12.0 + half)).abs() < 1e-6);
+        assert_eq!(e.interval.source, IntervalSource::MonteCarloAndEnsemble);
+        assert_eq!(e.rollouts, 30);
+        // One member is plain Monte Carlo.
+        let single = evaluate_ensemble(&refs[..1], &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        assert_eq!(single.interval.source, IntervalSource::MonteCarlo);
     }
 }

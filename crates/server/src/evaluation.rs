@@ -5,6 +5,7 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
+use ope_models::LoadedModel;
 use ope_estimators::{RolloutConfig, RolloutProgress};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -26,7 +27,7 @@ pub struct Evaluations {
 /// A validated evaluation request.
 struct Plan {
     model_id: ModelId,
-    model: Arc<dyn TransitionModel>,
+    model: LoadedModel,
     config: RolloutConfig,
     start_states: Arc<Vec<f32>>,
     start_states_given: bool,
@@ -124,7 +125,8 @@ impl Evaluations {
                     ControlFlow::Stop
                 }
             };
-            ope_estimators::evaluate(model.as_ref(), policy.as_mut(), &starts, &job_config, &mut on_progress)
+            let members: Vec<&dyn TransitionModel> = model.members().iter().map(|m| m.as_ref()).collect();
+            ope_estimators::evaluate_ensemble(&members, policy.as_mut(), &starts, &job_config, &mut on_progress)
         })
         .await
         .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
@@ -154,7 +156,7 @@ impl Evaluations {
     }
 }
 
-fn check_policy_shape(policy: &dyn Policy, model: &dyn TransitionModel) -> Result<(), ApiError> {
+fn check_policy_shape(policy: &dyn Policy, model: &LoadedModel) -> Result<(), ApiError> {
     if policy.observation_dim() != model.observation_dim() || policy.action_dim() != model.action_dim() {
         return Err(ApiError::Policy(PolicyError::ShapeMismatch {
             policy_obs: policy.observation_dim(),
@@ -233,7 +235,7 @@ impl EvaluationService for Evaluations {
         };
         let policy = convert::policy(policy_message)?;
         let plan = self.plan(&r).await?;
-        check_policy_shape(&policy, plan.model.as_ref())?;
+        check_policy_shape(&policy, &plan.model)?;
 
         let (tx, rx) = mpsc::channel(64);
         let this = Evaluations { state: self.state.clone() };

@@ -7,8 +7,7 @@ use std::{
     sync::{Arc, Mutex},
 };
 
-use ope_core::TransitionModel;
-use ope_models::ModelKind;
+use ope_models::{LoadedModel, ModelKind};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::Semaphore;
 
@@ -20,7 +19,7 @@ pub(crate) struct AppState {
     pub store: Store,
     pub limits: Limits,
     pub compute: Arc<Semaphore>,
-    models: Arc<Mutex<HashMap<ModelId, (ModelRecord, Arc<dyn TransitionModel>)>>>,
+    models: Arc<Mutex<HashMap<ModelId, (ModelRecord, LoadedModel)>>>,
     start_states: Arc<Mutex<HashMap<DatasetId, Arc<Vec<f32>>>>>,
 }
 
@@ -36,7 +35,7 @@ impl AppState {
     }
 
     /// A loaded model; model ids name immutable checkpoints, so loading once is enough.
-    pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, Arc<dyn TransitionModel>), ApiError> {
+    pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, LoadedModel), ApiError> {
         if let Some(hit) = self.models.lock().expect("model cache lock").get(&id) {
             return Ok(hit.clone());
         }

@@ -3,7 +3,7 @@
 use std::{pin::Pin, time::Duration};
 
 use futures::Stream;
-use ope_models::{ModelConfig, ModelKind};
+use ope_models::{ModelConfig, ModelKind, TrainingSpec};
 use ope_proto::v1::{self as pb, create_training_job_request::Hyperparameters, training_service_server::TrainingService};
 use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob};
 use tokio_stream::wrappers::ReceiverStream;
@@ -120,6 +120,8 @@ impl Training {
     async fn create(&self, r: pb::CreateTrainingJobRequest) -> Result<pb::Job, ApiError> {
         let kind = kind_from_proto(r.kind)?;
         let config = model_config(kind, r.hyperparameters.as_ref())?;
+        let spec = TrainingSpec { config, ensemble_size: r.ensemble_size.unwrap_or(1) as usize };
+        spec.validate().map_err(|e| ApiError::invalid("ensemble_size", e))?;
         let validation_fraction = r.validation_fraction.unwrap_or(0.1);
         if !(0.0..=0.5).contains(&validation_fraction) {
             return Err(ApiError::invalid("validation_fraction", format!("{validation_fraction} is outside [0, 0.5]")));
@@ -130,7 +132,7 @@ impl Training {
             .create_job(NewJob {
                 dataset_id: DatasetId(r.dataset_id),
                 kind: kind.as_str().to_string(),
-                config_json: config.to_json(),
+                config_json: spec.to_json(),
                 seed: r.seed,
                 validation_fraction,
                 name: r.name,

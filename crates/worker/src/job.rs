@@ -10,7 +10,7 @@ use std::{
 };
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
-use ope_models::{ModelConfig, ModelKind, TrainedModel};
+use ope_models::{ModelKind, TrainedModel, TrainingSpec};
 use ope_store::{JobRecord, NewModel, Store};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, watch};
@@ -189,9 +189,9 @@ async fn send_heartbeat(
     true
 }
 
-async fn prepare(store: &Store, job: &JobRecord) -> Result<(ModelConfig, ope_core::Dataset, Option<Checkpoint>), String> {
+async fn prepare(store: &Store, job: &JobRecord) -> Result<(TrainingSpec, ope_core::Dataset, Option<Checkpoint>), String> {
     let kind = ModelKind::from_str(&job.kind).map_err(|e| e.to_string())?;
-    let config = ModelConfig::from_json(kind, &job.config_json).map_err(|e| e.to_string())?;
+    let config = TrainingSpec::from_json(kind, &job.config_json).map_err(|e| e.to_string())?;
     let dataset = store.load_dataset(job.dataset_id).await.map_err(|e| format!("loading dataset {}: {e}", job.dataset_id))?;
     let resume = store.latest_checkpoint(job.id).await.map_err(|e| format!("loading checkpoint: {e}"))?;
     Ok((config, dataset, resume))
