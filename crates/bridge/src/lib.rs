@@ -7,14 +7,33 @@
 //! - [`Sde`]: reference SDEs behind a trait ([`VeSde`], [`VpSde`], stored as [`SdeConfig`]) and the
 //!   [`TimeGrid`] they are integrated on;
 //! - [`PolicyNetwork`] / [`FrozenPolicy`]: the backward policy `Ẑ(r, y; c)` and forward policy
-//!   `Z(r, y; c)`, a [`ResidualMlp`] trained with candle and evaluated frozen on preallocated
-//!   buffers;
+//!   `Z(r, y; c)`, either a [`ResidualMlp`] (the default, evaluated frozen on preallocated
+//!   buffers) or the paper's CSDI-style [`FeatureTransformer`] over feature tokens, chosen by
+//!   [`CdsbConfig::network_kind`] ([`NetworkKind`]) for both policies and dispatched by [`Policy`];
 //! - [`EulerMaruyama`]: batched, seeded sampling of the backward SDE — the evaluation hot path;
 //! - [`train_cdsb`]: stage 0 (conditional denoising score matching, `Z ≡ 0`), stages 1..K
 //!   (alternating likelihood training, eq. 8–10, in the Stein form that needs no second
 //!   derivatives), then the reward and termination heads ([`MlpHead`]);
 //! - [`CdsbModel`]: the trained model as an [`ope_core::TransitionModel`] of kind `"cdsb"`, with a
 //!   safetensors checkpoint format.
+//!
+//! # Residual MLP or transformer
+//!
+//! The [`FeatureTransformer`] makes one token of every entry of `[c, y]` (two value channels:
+//! the condition value and the noisy target value), adds a learned feature-index embedding and
+//! the mask channel as side information and the sinusoidal diffusion-time embedding in every
+//! layer, attends across tokens (post-norm encoder layer), and uses CSDI's gated
+//! `sigmoid · tanh` residual layers with skip sum `/ sqrt(layers)` and a zero-initialised head
+//! (in both directions). Its frozen form runs the candle forward pass on a detached copy.
+//!
+//! Measured on the three synthetic tasks of `tests/learning.rs` (2000 DSM steps at batch 256,
+//! no bridge stages, VE σ 0.01..5 (VP for the heteroscedastic task), N = 40, one thread, a
+//! shared 2-core machine; `compare_networks` in that file), the transformer does not clearly
+//! beat the residual MLP: validation energy scores agree within 0.011 (better on the bimodal
+//! task, worse on the other two), errors against the known answer pass the same tolerances
+//! either way (the transformer is closer on the heteroscedastic mean and spread, further on the
+//! linear-Gaussian ones), and it trains 3 to 9 times slower and samples 20 to 80 times slower.
+//! The residual MLP stays the default; see `README.md` for the figures.
 //!
 //! ```
 //! use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, ResidualMlpConfig};

@@ -250,3 +250,75 @@ fn cancels_and_resumes_to_the_same_model() {
     assert!(train_cdsb(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
 }
 
+
+/// Residual MLP against feature-token transformers on the three synthetic tasks above, with
+/// the same data, SDE, grid and DSM budget. Prints validation energy score, error against the
+/// known answer, training time and sampling throughput (one thread):
+/// `RAYON_NUM_THREADS=1 cargo test -p ope-bridge --release --test learning compare_networks -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement; run in release"]
+fn compare_networks() {
+    let small = tiny_transformer();
+    let mut medium = tiny_transformer();
+    medium.transformer = TransformerConfig { channels: 32, heads: 4, layers: 3, feedforward: 32, time_embed: 32, feature_embed: 8, ..Default::default() };
+    let networks = [("residual MLP 64x2", tiny()), ("transformer 16ch x2", small), ("transformer 32ch x3", medium)];
+    let sd_h = |s: f32| 0.05 + 0.25 * s * s;
+    type Next = Box<dyn Fn(f32, f32, &mut StdRng) -> f32>;
+    let tasks: [(&str, Next, bool); 3] = [
+        ("linear-Gaussian", Box::new(|s, a, r| 0.8 * s + 0.5 * a + 0.2 + 0.1 * r.sample::<f32, _>(StandardNormal)), false),
+        ("bimodal", Box::new(|s, a, r| s + a + if r.random_bool(0.5) { 1.0 } else { -1.0 }), false),
+        ("heteroscedastic", Box::new(move |s, _a, r| s + sd_h(s) * r.sample::<f32, _>(StandardNormal)), true),
+    ];
+    println!("task | network | val energy score | error vs truth | train s | samples/s");
+    for (ti, (task, next, vp)) in tasks.iter().enumerate() {
+        let d = dataset(1 + ti as u64, next);
+        for (name, base) in &networks {
+            let mut c = base.clone();
+            if *vp {
+                c.sde = SdeConfig::Vp(VpSde { beta_min: 0.1, beta_max: 20.0 });
+            }
+            let start = std::time::Instant::now();
+            let t = train_cdsb(&d, &c, 0.2, 11, &mut Recorder::default(), None).unwrap();
+            let train_s = start.elapsed().as_secs_f64();
+            let m = t.model.with_threads(1);
+            let error = match ti {
+                0 => {
+                    let (mut mean_err, mut std_err) = (0.0f64, 0.0f64);
+                    for s in [-0.5f32, 0.0, 0.5] {
+                        for a in [-0.5f32, 0.0, 0.5] {
+                            let (mu, sd) = mean_std(&samples(&m, s, a, 2000, 3));
+                            mean_err = mean_err.max((mu - (0.8 * s as f64 + 0.5 * a as f64 + 0.2)).abs());
+                            std_err = std_err.max((sd / 0.1 - 1.0).abs());
+                        }
+                    }
+                    format!("max |mean err| {mean_err:.4}, max |std/true-1| {std_err:.3}")
+                }
+                1 => {
+                    let (mut frac_err, mut between) = (0.0f64, 0.0f64);
+                    for (s, a) in [(0.0f32, 0.0f32), (0.5, -0.5), (-0.5, 0.8)] {
+                        let x = samples(&m, s, a, 2000, 4);
+                        let n = x.len() as f64;
+                        frac_err = frac_err.max((x.iter().filter(|&&v| v > s + a).count() as f64 / n - 0.5).abs());
+                        between = between.max(x.iter().filter(|&&v| (v - s - a).abs() < 0.3).count() as f64 / n);
+                    }
+                    format!("max |upper frac-0.5| {frac_err:.3}, max mass between {between:.3}")
+                }
+                _ => {
+                    let (mut mean_err, mut std_err) = (0.0f64, 0.0f64);
+                    for s in [-0.8f32, -0.3, 0.4, 0.8, 0.0] {
+                        let (mu, sd) = mean_std(&samples(&m, s, 0.0, 2000, 6));
+                        mean_err = mean_err.max((mu - s as f64).abs());
+                        std_err = std_err.max((sd / sd_h(s) as f64 - 1.0).abs());
+                    }
+                    format!("max |mean err| {mean_err:.4}, max |std/true-1| {std_err:.3}")
+                }
+            };
+            let (obs, act) = (vec![0.1f32; 4096], vec![-0.2f32; 4096]);
+            let start = std::time::Instant::now();
+            m.step(&obs, &act, &mut StdRng::seed_from_u64(9)).unwrap();
+            let rate = 4096.0 / start.elapsed().as_secs_f64();
+            let es = t.metrics["dsm_energy_score"].as_f64().unwrap();
+            println!("{task} | {name} | {es:.4} | {error} | {train_s:.1} | {rate:.0}");
+        }
+    }
+}
