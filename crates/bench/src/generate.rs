@@ -54,7 +54,9 @@ struct Spec {
 #[allow(clippy::too_many_arguments)]
 fn policy(env_id: &str, name: &str, role: &str, description: &str, w: Vec<Vec<f64>>, b: Vec<f64>, noise: Vec<f64>, low: Vec<f64>, high: Vec<f64>) -> PolicyFile {
     let n = w.first().map_or(0, Vec::len);
-    let noise_scale = low.iter().zip(&high).zip(&noise).map(|((l, h), s)| s / ((h - l) / 2.0)).collect();
+    let scales: Vec<f64> = low.iter().zip(&high).zip(&noise).map(|((l, h), s)| s / ((h - l) / 2.0)).collect();
+    // The shared format states one scale for all coordinates.
+    let noise_scale = scales.first().copied().filter(|s| scales.iter().all(|x| x == s));
     PolicyFile {
         task: env_id.to_string(),
         env_id: env_id.to_string(),
@@ -69,7 +71,7 @@ fn policy(env_id: &str, name: &str, role: &str, description: &str, w: Vec<Vec<f6
         noise_std: noise,
         action_low: low,
         action_high: high,
-        noise_scale: Some(noise_scale),
+        noise_scale,
     }
 }
 

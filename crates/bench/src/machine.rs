@@ -11,6 +11,10 @@ pub struct Machine {
     pub cores: usize,
     /// Total memory in GiB, from `/proc/meminfo`.
     pub memory_gib: Option<f64>,
+    /// Load average over 1, 5 and 15 minutes when the run started (other work on the machine
+    /// slows the timings).
+    #[serde(default)]
+    pub load_average: Option<[f64; 3]>,
 }
 
 impl Machine {
@@ -25,7 +29,10 @@ impl Machine {
         let cores = if processors > 0 { processors } else { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) };
         let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
         let memory_gib = kib_field(&meminfo, "MemTotal:").map(|k| k / (1024.0 * 1024.0));
-        Machine { cpu, cores, memory_gib }
+        let loadavg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+        let loads: Vec<f64> = loadavg.split_whitespace().take(3).filter_map(|v| v.parse().ok()).collect();
+        let load_average = <[f64; 3]>::try_from(loads).ok();
+        Machine { cpu, cores, memory_gib, load_average }
     }
 }
 

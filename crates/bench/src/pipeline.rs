@@ -297,7 +297,7 @@ pub async fn run_task(service: &Service, task: &Task, settings: &RunSettings, lo
         let request = settings.training_request(estimator, dataset.id)?;
         let mut last_stage = String::new();
         let trained = client::train(service.channel.clone(), request, &mut |p| {
-            if p.stage != last_stage {
+            if !p.stage.is_empty() && p.stage != last_stage {
                 last_stage = p.stage.clone();
                 eprintln!("  {estimator}: {} ({} steps)", p.stage, p.total_steps);
             }

@@ -18,7 +18,8 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
     let values = task.estimators.iter().flat_map(|e| e.primary.policies.iter().flat_map(|p| [p.truth, p.estimate, p.ci_low, p.ci_high]));
     let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
     let pad = ((hi - lo) * 0.05).max(1e-9);
-    let (lo, hi) = (lo - pad, hi + pad);
+    // Headroom at the top keeps the legend off the points.
+    let (lo, hi) = (lo - pad, hi + 4.0 * pad);
 
     let root = SVGBackend::new(path, (1100, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;

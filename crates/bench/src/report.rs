@@ -5,6 +5,11 @@ use std::{fmt::Write, path::Path};
 
 use crate::{plot_task, score::median, BenchError, BenchResults, EstimatorResult, Metrics, SettingResult, SpeedResult};
 
+/// The load average at the start, as text.
+fn load(m: &crate::Machine) -> String {
+    m.load_average.map_or(String::new(), |[a, b, c]| format!(", load average {a:.2} / {b:.2} / {c:.2} at the start"))
+}
+
 fn opt(x: Option<f64>, digits: usize) -> String {
     x.map_or("n/a".into(), |v| format!("{v:.digits$}"))
 }
@@ -45,7 +50,8 @@ fn median_table(out: &mut String, run: &BenchResults, pick: fn(&EstimatorResult)
             names.push(&e.estimator);
         }
     }
-    metrics_header(out);
+    out.push_str("| estimator | NAE mean | NAE median | clipped AE | Spearman | regret@1 | regret@5 | coverage | width / R |\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|\n");
     for name in names {
         let ms: Vec<&Metrics> = run.tasks.iter().flat_map(|t| &t.estimators).filter(|e| e.estimator == name).filter_map(|e| pick(e).map(|s| &s.metrics)).collect();
         if ms.is_empty() {
@@ -53,23 +59,21 @@ fn median_table(out: &mut String, run: &BenchResults, pick: fn(&EstimatorResult)
         }
         let med = |f: fn(&Metrics) -> f64| median(&ms.iter().map(|m| f(m)).collect::<Vec<_>>());
         let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
-        let m = Metrics {
-            n: ms.len(),
-            value_range: f64::NAN,
-            abs_error_mean: f64::NAN,
-            abs_error_median: f64::NAN,
-            nae_mean: med(|m| m.nae_mean),
-            nae_median: med(|m| m.nae_median),
-            nae_clipped_mean: med(|m| m.nae_clipped_mean),
-            spearman: (!rhos.is_empty()).then(|| median(&rhos)),
-            regret_at_1: med(|m| m.regret_at_1),
-            regret_at_5: med(|m| m.regret_at_5),
-            coverage: med(|m| m.coverage),
-            mean_normalised_width: med(|m| m.mean_normalised_width),
-        };
-        metrics_row(out, &format!("{name} ({} tasks)", ms.len()), &m);
+        let _ = writeln!(
+            out,
+            "| {name} ({} tasks) | {:.3} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.2} | {:.3} |",
+            ms.len(),
+            med(|m| m.nae_mean),
+            med(|m| m.nae_median),
+            med(|m| m.nae_clipped_mean),
+            opt((!rhos.is_empty()).then(|| median(&rhos)), 2),
+            med(|m| m.regret_at_1),
+            med(|m| m.regret_at_5),
+            med(|m| m.coverage),
+            med(|m| m.mean_normalised_width)
+        );
     }
-    out.push_str("\nAbsolute errors are in each task's own unit, so their median over tasks is not shown.\n\n");
+    out.push_str("\nEach column is the median of the per-task figures; absolute errors are in each task's own unit and are given per task only.\n\n");
 }
 
 /// Says, per task, whether CDSB beat the Gaussian model on NAE and Spearman, with the figures.
@@ -112,15 +116,35 @@ fn verdict(out: &mut String, run: &BenchResults) {
     }
 }
 
+/// The resolved configuration of each estimator in a run, from its first task.
+fn estimator_configs(run: &BenchResults) -> Vec<(String, String)> {
+    let mut seen: Vec<(String, String)> = Vec::new();
+    for e in run.tasks.iter().flat_map(|t| &t.estimators) {
+        if !seen.iter().any(|(n, _)| n == &e.estimator) {
+            seen.push((e.estimator.clone(), e.training.config.to_string()));
+        }
+    }
+    seen
+}
+
 fn run_section(out: &mut String, run: &BenchResults) {
     let m = &run.machine;
     let _ = writeln!(out, "## {} mode ({})\n", run.mode.as_str(), run.date);
     let _ = writeln!(out, "- command: `{}`", run.command);
-    let _ = writeln!(out, "- machine: {} ({} cores, {} GiB memory); {}", m.cpu, m.cores, opt(m.memory_gib, 1), run.threads);
+    let _ = writeln!(out, "- machine: {} ({} cores, {} GiB memory){}; {}", m.cpu, m.cores, opt(m.memory_gib, 1), load(m), run.threads);
     let _ = writeln!(out, "- service: {}; whole run {:.0} s", run.server, run.wall_s);
     if let Some(e) = run.tasks.first().and_then(|t| t.estimators.first()) {
         let _ = writeln!(out, "- {} rollouts per policy; primary setting H = min(200, time limit), γ = 1, return units", e.primary.rollouts);
     }
+    let mut sources: Vec<&str> = run.tasks.iter().flat_map(|t| &t.estimators).flat_map(|e| &e.primary.policies).map(|p| p.interval_source.as_str()).collect();
+    sources.sort_unstable();
+    sources.dedup();
+    let _ = writeln!(out, "- intervals account for: {}", sources.join(", "));
+    out.push_str("\n<details><summary>Model configurations as the service resolved them</summary>\n\n");
+    for (name, config) in estimator_configs(run) {
+        let _ = writeln!(out, "{name}:\n\n```json\n{config}\n```\n");
+    }
+    out.push_str("</details>\n");
     out.push('\n');
     out.push_str("### Median over tasks (primary setting)\n\n");
     median_table(out, run, |e| Some(&e.primary));
@@ -136,8 +160,11 @@ fn run_section(out: &mut String, run: &BenchResults) {
         let d = &t.dataset;
         let _ = writeln!(
             out,
-            "### {} ({}, time limit {})\n\nDataset: {} steps, {} episodes ({} terminal, {} truncated), observation/action dims {}/{}, uploaded in {:.1} s.\n",
-            t.task, t.env_id, t.time_limit, d.steps, d.episodes, d.terminal_episodes, d.truncated_episodes, d.observation_dim, d.action_dim, d.upload_wall_s
+            "### {}{} (time limit {})\n\nDataset: {} steps, {} episodes ({} terminal, {} truncated), observation/action dims {}/{}, uploaded in {:.1} s.\n",
+            t.task,
+            if t.env_id == t.task { String::new() } else { format!(" ({})", t.env_id) },
+            t.time_limit,
+            d.steps, d.episodes, d.terminal_episodes, d.truncated_episodes, d.observation_dim, d.action_dim, d.upload_wall_s
         );
         if let Some(e) = t.estimators.first() {
             let _ = writeln!(out, "Primary setting: H = {}, γ = {}, {} units.\n", e.primary.horizon, e.primary.gamma, e.primary.unit);
@@ -197,14 +224,32 @@ fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
     for s in speeds {
         let _ = writeln!(
             out,
-            "| {} | {} | {} × {} | {:.1} | {:.1} | {:.0} | {:.1} | {:.0} | {} ({} cores), {} | `{}` |",
-            s.task, s.estimator, s.rollouts, s.horizon, s.server_wall_s, s.mean_episode_length, s.transitions_per_s, s.projected_full_s, s.target_s, s.machine.cpu, s.machine.cores, s.threads, s.command
+            "| {} | {} | {} × {} | {:.1} | {:.1} | {:.0} | {:.1} | {:.0} | {} ({} cores{}), {} | `{}` |",
+            s.task,
+            s.estimator,
+            s.rollouts,
+            s.horizon,
+            s.server_wall_s,
+            s.mean_episode_length,
+            s.transitions_per_s,
+            s.projected_full_s,
+            s.target_s,
+            s.machine.cpu,
+            s.machine.cores,
+            load(&s.machine),
+            s.threads,
+            s.command
         );
     }
     out.push('\n');
     for s in speeds {
         let verdict = if s.projected_full_s <= s.target_s { "meets" } else { "misses" };
-        let _ = writeln!(out, "- {} {}: {verdict} the {:.0} s target ({:.1} s projected). {}", s.task, s.estimator, s.target_s, s.projected_full_s, s.note);
+        let arch = ["network", "steps"].iter().filter_map(|k| s.config.get(*k).map(|v| format!("{k} = {v}"))).collect::<Vec<_>>().join(", ");
+        let _ = writeln!(
+            out,
+            "- {} {}: {verdict} the {:.0} s target ({:.1} s projected, {:.1} s measured for rollouts of mean length {:.1}). {} Model: {arch}.",
+            s.task, s.estimator, s.target_s, s.projected_full_s, s.server_wall_s, s.mean_episode_length, s.note
+        );
     }
     out.push('\n');
 }

@@ -46,9 +46,9 @@ pub struct PolicyFile {
     pub action_low: Vec<f64>,
     /// Upper action bounds.
     pub action_high: Vec<f64>,
-    /// `noise_std / ((high − low)/2)`, where the data states it.
+    /// `noise_std / ((high − low)/2)`, one scale for every coordinate, where the file states it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub noise_scale: Option<Vec<f64>>,
+    pub noise_scale: Option<f64>,
 }
 
 impl PolicyFile {
@@ -224,7 +224,7 @@ mod tests {
     fn reads_the_shared_policy_format() {
         let text = r#"{"task":"T","name":"p","role":"target","obs_mean":[0.0,1.0],"obs_std":[1.0,2.0],
             "W":[[1.0,0.5]],"b":[0.1],"noise_std":[0.2],"action_low":[-1.0],"action_high":[1.0],
-            "test_vectors":[]}"#;
+            "noise_scale":0.1,"checkpoint":{"fraction":1.0},"test_vectors":[]}"#;
         let file: PolicyFile = serde_json::from_str(text).unwrap();
         // z = [0.4, (3 - 1)/2] = [0.4, 1]; m = 0.4 + 0.5 + 0.1
         assert!((file.to_mlp().unwrap().mean_action(&[0.4, 3.0])[0] - 1.0).abs() < 1e-6);
