@@ -24,7 +24,8 @@
 //! the mask channel as side information and the sinusoidal diffusion-time embedding in every
 //! layer, attends across tokens (post-norm encoder layer), and uses CSDI's gated
 //! `sigmoid · tanh` residual layers with skip sum `/ sqrt(layers)` and a zero-initialised head
-//! (in both directions). Its frozen form runs the candle forward pass on a detached copy.
+//! (in both directions). Its frozen form runs on plain `f32` buffers with the residual MLP's
+//! `gemm` kernels, attention, layer norm and the gated unit as loops over tokens.
 //!
 //! Measured on the three synthetic tasks of `tests/learning.rs` (2000 DSM steps at batch 256,
 //! no bridge stages, VE σ 0.01..5 (VP for the heteroscedastic task), N = 40, one thread, a

@@ -183,14 +183,14 @@ impl PolicyNetwork for ResidualMlp {
 
 /// A linear layer as `in × out` row-major weights (transposed from candle's layout) and a bias.
 #[derive(Debug, Clone)]
-struct FrozenLinear {
-    w: Vec<f32>,
-    b: Vec<f32>,
-    fan_in: usize,
+pub(crate) struct FrozenLinear {
+    pub(crate) w: Vec<f32>,
+    pub(crate) b: Vec<f32>,
+    pub(crate) fan_in: usize,
 }
 
 impl FrozenLinear {
-    fn from_linear(l: &Linear) -> Result<Self, ModelError> {
+    pub(crate) fn from_linear(l: &Linear) -> Result<Self, ModelError> {
         let w = l.weight();
         let fan_in = w.dim(1).map_err(backend)?;
         let to_vec = |t: &Tensor| t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>());
@@ -202,8 +202,14 @@ impl FrozenLinear {
         Ok(FrozenLinear { w: to_vec(&wt).map_err(backend)?, b, fan_in })
     }
 
-    fn fan_out(&self) -> usize {
+    pub(crate) fn fan_out(&self) -> usize {
         self.b.len()
+    }
+
+    /// `out (rows × fan_out) = x (rows × fan_in) · W + b`.
+    pub(crate) fn apply(&self, x: &[f32], out: &mut [f32], rows: usize) {
+        fill_rows(out, None, &self.b, rows);
+        matmul(x, &self.w, out, rows, self.fan_in, self.fan_out(), true);
     }
 }
 

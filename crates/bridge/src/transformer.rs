@@ -13,7 +13,8 @@ use candle_nn::{Embedding, Init, Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
-use crate::net::{sinusoid, FrozenPolicy, PolicyNetwork};
+use crate::fast::{exp_approx, fill_rows, sigmoid, silu_inplace};
+use crate::net::{sinusoid, FrozenLinear, FrozenPolicy, PolicyNetwork};
 use crate::util::backend;
 
 // PyTorch's `LayerNorm` default, used by CSDI's encoder layers.
@@ -75,15 +76,6 @@ impl TransformerConfig {
     }
 }
 
-/// A detached `f32` copy, so that a frozen network does not follow later updates of the variables.
-fn copy_f32(t: &Tensor) -> CResult<Tensor> {
-    t.to_dtype(DType::F32)?.copy()
-}
-
-fn copy_linear(l: &Linear) -> CResult<Linear> {
-    Ok(Linear::new(copy_f32(l.weight())?, l.bias().map(copy_f32).transpose()?))
-}
-
 /// Layer normalisation over the last dimension with `layer_norm_slow`: candle's fused kernel
 /// drops gradients.
 #[derive(Debug, Clone)]
@@ -99,10 +91,6 @@ impl Norm {
 
     fn forward(&self, x: &Tensor) -> CResult<Tensor> {
         candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, LAYER_NORM_EPS)
-    }
-
-    fn frozen(&self) -> CResult<Self> {
-        Ok(Norm { weight: copy_f32(&self.weight)?, bias: copy_f32(&self.bias)? })
     }
 }
 
@@ -138,22 +126,6 @@ impl TransformerLayer {
             side: candle_nn::linear(cfg.feature_embed + 1, 2 * ch, vb.pp("side"))?,
             output: candle_nn::linear(ch, 2 * ch, vb.pp("output"))?,
             heads: cfg.heads,
-        })
-    }
-
-    fn frozen(&self) -> CResult<Self> {
-        Ok(TransformerLayer {
-            time: copy_linear(&self.time)?,
-            attn_in: copy_linear(&self.attn_in)?,
-            attn_out: copy_linear(&self.attn_out)?,
-            norm1: self.norm1.frozen()?,
-            ff1: copy_linear(&self.ff1)?,
-            ff2: copy_linear(&self.ff2)?,
-            norm2: self.norm2.frozen()?,
-            mid: copy_linear(&self.mid)?,
-            side: copy_linear(&self.side)?,
-            output: copy_linear(&self.output)?,
-            heads: self.heads,
         })
     }
 
@@ -222,21 +194,6 @@ impl FeatureTransformer {
             condition_dim,
         })
     }
-
-    fn frozen(&self) -> CResult<Self> {
-        Ok(FeatureTransformer {
-            features: Embedding::new(copy_f32(self.features.embeddings())?, self.cfg.feature_embed),
-            time1: copy_linear(&self.time1)?,
-            time2: copy_linear(&self.time2)?,
-            input: copy_linear(&self.input)?,
-            layers: self.layers.iter().map(TransformerLayer::frozen).collect::<CResult<_>>()?,
-            hidden: copy_linear(&self.hidden)?,
-            out: copy_linear(&self.out)?,
-            cfg: self.cfg.clone(),
-            target_dim: self.target_dim,
-            condition_dim: self.condition_dim,
-        })
-    }
 }
 
 impl PolicyNetwork for FeatureTransformer {
@@ -280,58 +237,294 @@ impl PolicyNetwork for FeatureTransformer {
     }
 
     fn freeze(&self) -> Result<FrozenTransformer, ModelError> {
-        Ok(FrozenTransformer { net: self.frozen().map_err(backend)? })
+        FrozenTransformer::new(self)
     }
 }
 
-/// The frozen [`FeatureTransformer`]: a detached `f32` copy evaluated with candle.
+/// The frozen [`FeatureTransformer`]: plain `f32` buffers evaluated by the `gemm` kernels of the
+/// residual MLP, with attention, normalisation and the gated unit as loops over tokens.
 #[derive(Debug, Clone)]
 pub struct FrozenTransformer {
-    net: FeatureTransformer,
+    cfg: TransformerConfig,
+    target_dim: usize,
+    condition_dim: usize,
+    input: FrozenLinear,
+    time1: FrozenLinear,
+    time2: FrozenLinear,
+    layers: Vec<FrozenLayer>,
+    hidden: FrozenLinear,
+    out: FrozenLinear,
 }
 
-/// Buffers of a [`FrozenTransformer`]: the conditions of the current rows.
+#[derive(Debug, Clone)]
+struct FrozenNorm {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+struct FrozenLayer {
+    time: FrozenLinear,
+    attn_in: FrozenLinear,
+    attn_out: FrozenLinear,
+    norm1: FrozenNorm,
+    ff1: FrozenLinear,
+    ff2: FrozenLinear,
+    norm2: FrozenNorm,
+    // `mid` without bias; its bias and the projected side information, `tokens × 2ch`, are added
+    // per token.
+    mid: FrozenLinear,
+    token_bias: Vec<f32>,
+    output: FrozenLinear,
+}
+
+fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
+    t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>()).map_err(backend)
+}
+
+impl FrozenNorm {
+    fn new(n: &Norm) -> Result<Self, ModelError> {
+        Ok(FrozenNorm { weight: host(&n.weight)?, bias: host(&n.bias)? })
+    }
+
+    /// Normalises every row of `x` in place.
+    fn apply(&self, x: &mut [f32]) {
+        let n = self.weight.len();
+        for row in x.chunks_exact_mut(n) {
+            let mean = row.iter().sum::<f32>() / n as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+            let inv = 1.0 / (var + LAYER_NORM_EPS).sqrt();
+            for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
+                *v = (*v - mean) * inv * w + b;
+            }
+        }
+    }
+}
+
+// Abramowitz & Stegun 7.1.26: erf to 1.5e-7 absolute error.
+const ERF_P: f32 = 0.327_591_1;
+const ERF_A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152_1, 1.061_405_4];
+
+fn erf(x: f32) -> f32 {
+    let t = 1.0 / (1.0 + ERF_P * x.abs());
+    let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
+    (1.0 - poly * exp_approx(-x * x)).copysign(x)
+}
+
+fn gelu_erf(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// Buffers of a [`FrozenTransformer`] for up to `capacity` rows.
 #[derive(Debug)]
 pub struct TransformerWorkspace {
     capacity: usize,
     rows: usize,
-    cond: Option<Tensor>,
-    times: Vec<f32>,
+    cond: Vec<f32>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    qkv: Vec<f32>,
+    attn: Vec<f32>,
+    tmp: Vec<f32>,
+    ff: Vec<f32>,
+    wide: Vec<f32>,
+    skip: Vec<f32>,
+    scores: Vec<f32>,
+    emb: Vec<f32>,
+    temb: Vec<f32>,
+    th: Vec<f32>,
+}
+
+impl FrozenTransformer {
+    fn new(net: &FeatureTransformer) -> Result<Self, ModelError> {
+        let lin = FrozenLinear::from_linear;
+        let (dy, dc) = (net.target_dim, net.condition_dim);
+        let (k, fe) = (dy + dc, net.cfg.feature_embed);
+        // Side information as in `forward`: each token's feature embedding, then its mask value.
+        let features = host(net.features.embeddings())?;
+        let side: Vec<f32> = (0..k)
+            .flat_map(|j| features[j * fe..(j + 1) * fe].iter().copied().chain([if j < dc { 0.0 } else { 1.0 }]))
+            .collect();
+        let layers = net
+            .layers
+            .iter()
+            .map(|l| {
+                let mut mid = lin(&l.mid)?;
+                let side_proj = lin(&l.side)?;
+                let mut token_bias = vec![0.0; k * side_proj.fan_out()];
+                side_proj.apply(&side, &mut token_bias, k);
+                for row in token_bias.chunks_exact_mut(mid.fan_out()) {
+                    row.iter_mut().zip(&mid.b).for_each(|(t, b)| *t += b);
+                }
+                mid.b.iter_mut().for_each(|b| *b = 0.0);
+                Ok(FrozenLayer {
+                    time: lin(&l.time)?,
+                    attn_in: lin(&l.attn_in)?,
+                    attn_out: lin(&l.attn_out)?,
+                    norm1: FrozenNorm::new(&l.norm1)?,
+                    ff1: lin(&l.ff1)?,
+                    ff2: lin(&l.ff2)?,
+                    norm2: FrozenNorm::new(&l.norm2)?,
+                    mid,
+                    token_bias,
+                    output: lin(&l.output)?,
+                })
+            })
+            .collect::<Result<_, ModelError>>()?;
+        Ok(FrozenTransformer {
+            cfg: net.cfg.clone(),
+            target_dim: dy,
+            condition_dim: dc,
+            input: lin(&net.input)?,
+            time1: lin(&net.time1)?,
+            time2: lin(&net.time2)?,
+            layers,
+            hidden: lin(&net.hidden)?,
+            out: lin(&net.out)?,
+        })
+    }
+}
+
+impl FrozenTransformer {
+    fn tokens(&self) -> usize {
+        self.target_dim + self.condition_dim
+    }
+
+    /// Multi-head self-attention over the tokens of each row: `qkv` is `(rows k) × 3ch` in
+    /// `[q; k; v]` order; writes `(rows k) × ch` into `out`.
+    fn attention(&self, qkv: &[f32], out: &mut [f32], scores: &mut [f32], rows: usize) {
+        let (k, ch, heads) = (self.tokens(), self.cfg.channels, self.cfg.heads);
+        let hd = ch / heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        for i in 0..rows {
+            let row = &qkv[i * k * 3 * ch..(i + 1) * k * 3 * ch];
+            for h in 0..heads {
+                for a in 0..k {
+                    let q = &row[a * 3 * ch + h * hd..][..hd];
+                    let mut max = f32::NEG_INFINITY;
+                    for (b, s) in scores.iter_mut().enumerate() {
+                        let key = &row[b * 3 * ch + ch + h * hd..][..hd];
+                        *s = q.iter().zip(key).map(|(x, y)| x * y).sum::<f32>() * scale;
+                        max = max.max(*s);
+                    }
+                    let mut total = 0.0;
+                    for s in scores.iter_mut() {
+                        *s = exp_approx(*s - max);
+                        total += *s;
+                    }
+                    let o = &mut out[(i * k + a) * ch + h * hd..][..hd];
+                    o.fill(0.0);
+                    for (b, &s) in scores.iter().enumerate() {
+                        let v = &row[b * 3 * ch + 2 * ch + h * hd..][..hd];
+                        o.iter_mut().zip(v).for_each(|(o, v)| *o += s / total * v);
+                    }
+                }
+            }
+        }
+    }
 }
 
 impl FrozenPolicy for FrozenTransformer {
     type Workspace = TransformerWorkspace;
 
     fn target_dim(&self) -> usize {
-        self.net.target_dim
+        self.target_dim
     }
 
     fn condition_dim(&self) -> usize {
-        self.net.condition_dim
+        self.condition_dim
     }
 
     fn workspace(&self, rows: usize) -> TransformerWorkspace {
-        TransformerWorkspace { capacity: rows, rows: 0, cond: None, times: Vec::with_capacity(rows) }
+        let (n, ch, te) = (rows * self.tokens(), self.cfg.channels, self.cfg.time_embed);
+        TransformerWorkspace {
+            capacity: rows,
+            rows: 0,
+            cond: vec![0.0; rows * self.condition_dim],
+            x: vec![0.0; n * ch],
+            y: vec![0.0; n * ch],
+            qkv: vec![0.0; n * 3 * ch],
+            attn: vec![0.0; n * ch],
+            tmp: vec![0.0; n * ch],
+            ff: vec![0.0; n * self.cfg.feedforward],
+            wide: vec![0.0; n * 2 * ch],
+            skip: vec![0.0; n * ch],
+            scores: vec![0.0; self.tokens()],
+            emb: vec![0.0; te],
+            temb: vec![0.0; te],
+            th: vec![0.0; ch],
+        }
     }
 
     fn set_condition(&self, ws: &mut TransformerWorkspace, c: &[f32]) {
-        let dc = self.net.condition_dim;
-        let rows = c.len() / dc.max(1);
+        let rows = c.len() / self.condition_dim.max(1);
         assert!(rows <= ws.capacity, "{rows} rows exceed the workspace capacity {}", ws.capacity);
         ws.rows = rows;
-        ws.cond = Some(Tensor::from_slice(c, (rows, dc), &candle_core::Device::Cpu).expect("condition rows × condition_dim"));
+        ws.cond[..c.len()].copy_from_slice(c);
     }
 
     fn evaluate(&self, ws: &mut TransformerWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
-        let cond = ws.cond.as_ref().expect("set_condition before evaluate");
-        ws.times.clear();
-        ws.times.resize(ws.rows, r);
-        let go = || -> CResult<Vec<f32>> {
-            let y = Tensor::from_slice(y, (ws.rows, self.net.target_dim), cond.device())?;
-            self.net.forward(&ws.times, &y, cond)?.flatten_all()?.to_vec1::<f32>()
-        };
-        // Shapes are fixed by construction, so the CPU forward pass cannot fail.
-        out.copy_from_slice(&go().expect("frozen transformer forward pass"));
+        let (dy, dc, k, ch, rows) = (self.target_dim, self.condition_dim, self.tokens(), self.cfg.channels, ws.rows);
+        let n = rows * k;
+        // 1. Token inputs through the 2 → ch input layer, then ReLU.
+        let (w, b) = (&self.input.w, &self.input.b);
+        for i in 0..rows {
+            for j in 0..k {
+                let (wi, v) = if j < dc { (0, ws.cond[i * dc + j]) } else { (1, y[i * dy + j - dc]) };
+                let x = &mut ws.x[(i * k + j) * ch..][..ch];
+                for ((x, b), w) in x.iter_mut().zip(b).zip(&w[wi * ch..(wi + 1) * ch]) {
+                    *x = (b + v * w).max(0.0);
+                }
+            }
+        }
+        // 2. Diffusion-time embedding, shared by all rows.
+        sinusoid(r, self.cfg.time_scale, self.cfg.max_period, &mut ws.emb);
+        self.time1.apply(&ws.emb, &mut ws.temb, 1);
+        silu_inplace(&mut ws.temb);
+        // `emb` now holds the projected embedding the layers read.
+        self.time2.apply(&ws.temb, &mut ws.emb, 1);
+        silu_inplace(&mut ws.emb);
+        // 3. Residual layers.
+        ws.skip[..n * ch].fill(0.0);
+        for l in &self.layers {
+            l.time.apply(&ws.emb, &mut ws.th, 1);
+            fill_rows(&mut ws.y, Some(&ws.x), &ws.th, n);
+            l.attn_in.apply(&ws.y, &mut ws.qkv, n);
+            self.attention(&ws.qkv, &mut ws.attn, &mut ws.scores, rows);
+            l.attn_out.apply(&ws.attn, &mut ws.tmp, n);
+            ws.y[..n * ch].iter_mut().zip(&ws.tmp).for_each(|(y, a)| *y += a);
+            l.norm1.apply(&mut ws.y[..n * ch]);
+            l.ff1.apply(&ws.y, &mut ws.ff, n);
+            ws.ff[..n * self.cfg.feedforward].iter_mut().for_each(|v| *v = gelu_erf(*v));
+            l.ff2.apply(&ws.ff, &mut ws.tmp, n);
+            ws.y[..n * ch].iter_mut().zip(&ws.tmp).for_each(|(y, f)| *y += f);
+            l.norm2.apply(&mut ws.y[..n * ch]);
+            l.mid.apply(&ws.y, &mut ws.wide, n);
+            for (row, bias) in ws.wide[..n * 2 * ch].chunks_exact_mut(2 * ch).zip(l.token_bias.chunks_exact(2 * ch).cycle()) {
+                row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+            }
+            for (g, m) in ws.tmp[..n * ch].chunks_exact_mut(ch).zip(ws.wide.chunks_exact(2 * ch)) {
+                for (j, g) in g.iter_mut().enumerate() {
+                    *g = sigmoid(m[j]) * m[ch + j].tanh();
+                }
+            }
+            l.output.apply(&ws.tmp, &mut ws.wide, n);
+            for ((x, s), o) in ws.x[..n * ch].chunks_exact_mut(ch).zip(ws.skip.chunks_exact_mut(ch)).zip(ws.wide.chunks_exact(2 * ch)) {
+                for j in 0..ch {
+                    x[j] = (x[j] + o[j]) * std::f32::consts::FRAC_1_SQRT_2;
+                    s[j] += o[ch + j];
+                }
+            }
+        }
+        // 4. Head on the scaled skip sum; keep the target tokens.
+        let scale = 1.0 / (self.layers.len() as f32).sqrt();
+        ws.skip[..n * ch].iter_mut().for_each(|v| *v *= scale);
+        self.hidden.apply(&ws.skip, &mut ws.tmp, n);
+        ws.tmp[..n * ch].iter_mut().for_each(|v| *v = v.max(0.0));
+        self.out.apply(&ws.tmp, &mut ws.attn, n);
+        for i in 0..rows {
+            out[i * dy..(i + 1) * dy].copy_from_slice(&ws.attn[i * k + dc..(i + 1) * k]);
+        }
     }
 }
 
@@ -371,7 +564,9 @@ mod tests {
         frozen.set_condition(&mut ws, &ct.flatten_all().unwrap().to_vec1::<f32>().unwrap());
         let mut got = vec![0.0; rows * dy];
         frozen.evaluate(&mut ws, r, &yt.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &mut got);
-        assert_eq!(got, want);
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+        }
     }
 
     #[test]

@@ -254,14 +254,23 @@ fn cancels_and_resumes_to_the_same_model() {
 /// Residual MLP against feature-token transformers on the three synthetic tasks above, with
 /// the same data, SDE, grid and DSM budget. Prints validation energy score, error against the
 /// known answer, training time and sampling throughput (one thread):
-/// `RAYON_NUM_THREADS=1 cargo test -p ope-bridge --release --test learning compare_networks -- --ignored --nocapture`.
+/// `RAYON_NUM_THREADS=1 cargo test -p ope-bridge --release --test learning compare_networks -- --ignored --nocapture`
+/// (`COMPARE_ONLY=<substring of a network name>` runs a subset).
 #[test]
 #[ignore = "measurement; run in release"]
 fn compare_networks() {
     let small = tiny_transformer();
     let mut medium = tiny_transformer();
     medium.transformer = TransformerConfig { channels: 32, heads: 4, layers: 3, feedforward: 32, time_embed: 32, feature_embed: 8, ..Default::default() };
-    let networks = [("residual MLP 64x2", tiny()), ("transformer 16ch x2", small), ("transformer 32ch x3", medium)];
+    let mut paper = tiny_transformer();
+    paper.transformer = TransformerConfig::default();
+    // COMPARE_ONLY=<substring> keeps the networks whose name contains it.
+    let only = std::env::var("COMPARE_ONLY").unwrap_or_default();
+    let networks: Vec<(&str, CdsbConfig)> =
+        [("residual MLP 64x2", tiny()), ("transformer 16ch x2", small), ("transformer 32ch x3", medium), ("transformer 64ch x4 (paper)", paper)]
+            .into_iter()
+            .filter(|(name, _)| name.contains(&only))
+            .collect();
     let sd_h = |s: f32| 0.05 + 0.25 * s * s;
     type Next = Box<dyn Fn(f32, f32, &mut StdRng) -> f32>;
     let tasks: [(&str, Next, bool); 3] = [
