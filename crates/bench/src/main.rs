@@ -53,7 +53,7 @@ struct RunArgs {
     data: PathBuf,
     #[command(flatten)]
     service: ServiceArgs,
-    /// Model kinds to benchmark, comma separated.
+    /// Model kinds to benchmark, comma separated; `KIND-ensembleK` trains a bootstrap ensemble of K.
     #[arg(long, value_delimiter = ',', default_value = "gaussian,cdsb")]
     estimators: Vec<String>,
     /// Quick (small models, 200 rollouts) or full (each kind's defaults, 1000 rollouts).

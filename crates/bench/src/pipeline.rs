@@ -109,8 +109,15 @@ pub struct RunSettings {
 
 impl RunSettings {
     /// The training request of `estimator` on `dataset_id`.
+    ///
+    /// `estimator` is a model kind (`gaussian`, `cdsb`), optionally with a bootstrap ensemble
+    /// size, as in `gaussian-ensemble5`: its intervals then include model uncertainty.
     pub fn training_request(&self, estimator: &str, dataset_id: i64) -> Result<pb::CreateTrainingJobRequest, BenchError> {
-        let (kind, hyperparameters) = match estimator {
+        let (base, ensemble_size) = match estimator.split_once("-ensemble") {
+            Some((base, k)) => (base, Some(k.parse::<u32>().map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?)),
+            None => (estimator, None),
+        };
+        let (kind, hyperparameters) = match base {
             "gaussian" => (
                 pb::ModelKind::Gaussian,
                 Hyperparameters::Gaussian(pb::GaussianHyperparameters {
@@ -139,6 +146,7 @@ impl RunSettings {
             hyperparameters: Some(hyperparameters),
             seed: self.seed,
             name: format!("bench-{}-{estimator}", self.mode.as_str()),
+            ensemble_size,
             ..Default::default()
         })
     }
@@ -152,9 +160,20 @@ fn number(v: &serde_json::Value, path: &[&str]) -> Option<f64> {
     path.iter().try_fold(v, |v, k| v.get(k))?.as_f64()
 }
 
-/// Training examples (optimiser steps × batch) from a job's resolved config and the model's metrics.
+/// Training examples (optimiser steps × batch) from a job's resolved config
+/// (`{"ensemble_size", "hyperparameters"}`) and the model's metrics (per member for an ensemble).
 fn training_examples(estimator: &str, config: &serde_json::Value, metrics: &serde_json::Value) -> f64 {
-    match estimator {
+    let kind = estimator.split("-ensemble").next().unwrap_or(estimator);
+    let hyperparameters = config.get("hyperparameters").unwrap_or(config);
+    match metrics.get("members").and_then(|m| m.as_array()) {
+        Some(members) => members.iter().map(|m| member_examples(kind, hyperparameters, m)).sum(),
+        None => member_examples(kind, hyperparameters, metrics),
+    }
+}
+
+/// Training examples of one model.
+fn member_examples(kind: &str, config: &serde_json::Value, metrics: &serde_json::Value) -> f64 {
+    match kind {
         "gaussian" => {
             let steps = number(config, &["steps"]).unwrap_or(0.0) - number(metrics, &["resumed_from_step"]).unwrap_or(0.0);
             steps * number(config, &["batch_size"]).unwrap_or(0.0)
@@ -384,6 +403,18 @@ mod tests {
         let cdsb = serde_json::json!({"dsm": {"steps": 800}, "bridge": {"stages": 2, "epochs": 2, "steps_per_epoch": 10},
             "head_training": {"steps": 100}, "optim": {"batch_size": 10}});
         assert_eq!(training_examples("cdsb", &cdsb, &serde_json::json!({"dsm_stopped_at": 500})), (500.0 + 80.0 + 100.0) * 10.0);
+        // The job's stored form, and an ensemble whose metrics are per member.
+        let spec = serde_json::json!({"ensemble_size": 2, "hyperparameters": gaussian});
+        let members = serde_json::json!({"members": [{"resumed_from_step": 0}, {"resumed_from_step": 500}]});
+        assert_eq!(training_examples("gaussian-ensemble2", &spec, &members), (1500.0 + 1000.0) * 256.0);
+    }
+
+    #[test]
+    fn ensemble_estimators_ask_for_an_ensemble() {
+        let settings = Mode::Quick.settings(vec![]);
+        assert_eq!(settings.training_request("gaussian-ensemble5", 1).unwrap().ensemble_size, Some(5));
+        assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, None);
+        assert!(settings.training_request("gaussian-ensembleX", 1).is_err());
     }
 
     #[test]
