@@ -106,6 +106,9 @@ impl BenchError {
     }
 
     pub(crate) fn rpc(call: &'static str) -> impl FnOnce(tonic::Status) -> BenchError {
-        move |status| BenchError::Rpc { call, status: Box::new(status) }
+        move |status| BenchError::Rpc {
+            call,
+            status: Box::new(status),
+        }
     }
 }

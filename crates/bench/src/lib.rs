@@ -46,8 +46,12 @@ pub use pipeline::{run_task, speed_check, CdsbSettings, GaussianSettings, Mode, 
 pub use plot::plot_task;
 pub use report::{markdown, write_report};
 pub use results::{
-    BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, PolicyEstimate, SettingResult, SpeedResult, TaskResult, TrainingCost,
+    BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, PolicyEstimate, SettingResult, SpeedResult,
+    TaskResult, TrainingCost,
 };
 pub use score::{score, Metrics};
 pub use service::Service;
-pub use task::{gamma_key, load_task, primary_horizon, load_tasks, GroundTruth, PolicyFile, PolicyTruth, Task, TaskPolicy, TruthValue};
+pub use task::{
+    gamma_key, load_task, load_tasks, primary_horizon, GroundTruth, PolicyFile, PolicyTruth, Task, TaskPolicy,
+    TruthValue,
+};

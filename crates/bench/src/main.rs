@@ -5,8 +5,8 @@ use std::{path::PathBuf, time::Instant};
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 use ope_bench::{
-    command_line, generate_task, load_task, load_tasks, run_task, speed_check, thread_settings, today_utc, write_report, BenchResults, EnvKind,
-    GenerateSettings, Machine, Mode, Service, SpeedResult,
+    command_line, generate_task, load_task, load_tasks, run_task, speed_check, thread_settings, today_utc,
+    write_report, BenchResults, EnvKind, GenerateSettings, Machine, Mode, Service, SpeedResult,
 };
 
 /// The OPE benchmark: upload logged datasets, train each model kind, evaluate every target policy
@@ -181,7 +181,9 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     let path = args.out.join("results.json");
     for task in &tasks {
-        let result = run_task(&service, task, &settings, &mut |line| eprintln!("{line}")).await.with_context(|| format!("task {}", task.name))?;
+        let result = run_task(&service, task, &settings, &mut |line| eprintln!("{line}"))
+            .await
+            .with_context(|| format!("task {}", task.name))?;
         results.tasks.push(result);
         results.wall_s = started.elapsed().as_secs_f64();
         // Written after every task, so a long run that stops keeps what it measured.
@@ -205,10 +207,20 @@ fn report(args: ReportArgs) -> anyhow::Result<()> {
 }
 
 fn generate(args: GenerateArgs) -> anyhow::Result<()> {
-    let settings = GenerateSettings { env: args.env, episodes: args.episodes, truth_episodes: args.truth_episodes, seed: args.seed };
+    let settings = GenerateSettings {
+        env: args.env,
+        episodes: args.episodes,
+        truth_episodes: args.truth_episodes,
+        seed: args.seed,
+    };
     let truth = generate_task(&args.out, &settings)?;
     let targets = truth.policies.values().filter(|p| p.role == "target").count();
-    eprintln!("wrote {} ({} episodes, {targets} targets, {})", args.out.display(), args.episodes, truth.protocol);
+    eprintln!(
+        "wrote {} ({} episodes, {targets} targets, {})",
+        args.out.display(),
+        args.episodes,
+        truth.protocol
+    );
     Ok(())
 }
 

@@ -4,8 +4,8 @@ use ope_proto::v1::{self as pb, create_training_job_request::Hyperparameters};
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    client, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost, PolicyEstimate, Service,
-    SettingResult, SpeedResult, Task, TaskResult, TrainingCost,
+    client, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
+    PolicyEstimate, Service, SettingResult, SpeedResult, Task, TaskResult, TrainingCost,
 };
 
 /// Discount of the paper's per-step unit.
@@ -36,7 +36,10 @@ impl Mode {
             Mode::Quick => RunSettings {
                 mode: self,
                 estimators,
-                gaussian: GaussianSettings { hidden: vec![64, 64], steps: Some(1500) },
+                gaussian: GaussianSettings {
+                    hidden: vec![64, 64],
+                    steps: Some(1500),
+                },
                 cdsb: CdsbSettings {
                     hidden_size: Some(64),
                     blocks: Some(2),
@@ -112,9 +115,19 @@ impl RunSettings {
     ///
     /// `estimator` is a model kind (`gaussian`, `cdsb`), optionally with a bootstrap ensemble
     /// size, as in `gaussian-ensemble5`: its intervals then include model uncertainty.
-    pub fn training_request(&self, estimator: &str, dataset_id: i64) -> Result<pb::CreateTrainingJobRequest, BenchError> {
+    pub fn training_request(
+        &self,
+        estimator: &str,
+        dataset_id: i64,
+    ) -> Result<pb::CreateTrainingJobRequest, BenchError> {
         let (base, ensemble_size) = match estimator.split_once("-ensemble") {
-            Some((base, k)) => (base, Some(k.parse::<u32>().map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?)),
+            Some((base, k)) => (
+                base,
+                Some(
+                    k.parse::<u32>()
+                        .map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?,
+                ),
+            ),
             None => (estimator, None),
         };
         let (kind, hyperparameters) = match base {
@@ -175,12 +188,15 @@ fn training_examples(estimator: &str, config: &serde_json::Value, metrics: &serd
 fn member_examples(kind: &str, config: &serde_json::Value, metrics: &serde_json::Value) -> f64 {
     match kind {
         "gaussian" => {
-            let steps = number(config, &["steps"]).unwrap_or(0.0) - number(metrics, &["resumed_from_step"]).unwrap_or(0.0);
+            let steps =
+                number(config, &["steps"]).unwrap_or(0.0) - number(metrics, &["resumed_from_step"]).unwrap_or(0.0);
             steps * number(config, &["batch_size"]).unwrap_or(0.0)
         }
         _ => {
             // DSM may stop early; each bridge stage trains both directions for `epochs` caches.
-            let dsm = number(metrics, &["dsm_stopped_at"]).or_else(|| number(config, &["dsm", "steps"])).unwrap_or(0.0);
+            let dsm = number(metrics, &["dsm_stopped_at"])
+                .or_else(|| number(config, &["dsm", "steps"]))
+                .unwrap_or(0.0);
             let bridge = number(config, &["bridge", "stages"]).unwrap_or(0.0)
                 * number(config, &["bridge", "epochs"]).unwrap_or(0.0)
                 * number(config, &["bridge", "steps_per_epoch"]).unwrap_or(0.0)
@@ -197,7 +213,14 @@ fn training_cost(estimator: &str, trained: &client::Trained) -> TrainingCost {
     let examples = training_examples(estimator, &config, &metrics);
     let reported_wall_s = number(&metrics, &["wall_time_s"]);
     let examples_per_s = number(&metrics, &["examples_per_second"]).unwrap_or(examples / trained.wall_s);
-    TrainingCost { wall_s: trained.wall_s, reported_wall_s, examples, examples_per_s, config, metrics }
+    TrainingCost {
+        wall_s: trained.wall_s,
+        reported_wall_s,
+        examples,
+        examples_per_s,
+        config,
+        metrics,
+    }
 }
 
 /// One evaluation setting.
@@ -218,7 +241,12 @@ async fn evaluate_setting(
 ) -> Result<SettingResult, BenchError> {
     let scale = if setting.per_step { 1.0 - setting.gamma } else { 1.0 };
     let mut policies = Vec::with_capacity(task.targets.len());
-    let mut cost = EvaluationCost { wall_s: 0.0, server_wall_s: 0.0, transitions: 0.0, transitions_per_s: 0.0 };
+    let mut cost = EvaluationCost {
+        wall_s: 0.0,
+        server_wall_s: 0.0,
+        transitions: 0.0,
+        transitions_per_s: 0.0,
+    };
     for target in &task.targets {
         let truth = task
             .truth
@@ -227,7 +255,10 @@ async fn evaluate_setting(
             .and_then(|p| p.value(setting.horizon as usize, setting.gamma))
             .ok_or_else(|| BenchError::Task {
                 task: task.name.clone(),
-                message: format!("no true value of {} at H = {}, γ = {}", target.name, setting.horizon, setting.gamma),
+                message: format!(
+                    "no true value of {} at H = {}, γ = {}",
+                    target.name, setting.horizon, setting.gamma
+                ),
             })?;
         let request = pb::EvaluatePolicyRequest {
             model_id,
@@ -241,11 +272,17 @@ async fn evaluate_setting(
         };
         let (e, wall_s) = client::evaluate(service.channel.clone(), request).await?;
         let (value, se, interval) = if setting.per_step {
-            (e.normalized_value, e.normalized_standard_error, e.normalized_interval.unwrap_or_default())
+            (
+                e.normalized_value,
+                e.normalized_standard_error,
+                e.normalized_interval.unwrap_or_default(),
+            )
         } else {
             (e.value, e.standard_error, e.interval.unwrap_or_default())
         };
-        let source = pb::IntervalSource::try_from(interval.accounts_for).map(|s| s.as_str_name().to_string()).unwrap_or_default();
+        let source = pb::IntervalSource::try_from(interval.accounts_for)
+            .map(|s| s.as_str_name().to_string())
+            .unwrap_or_default();
         let transitions = e.rollouts as f64 * e.mean_episode_length;
         cost.wall_s += wall_s;
         cost.server_wall_s += e.wall_time_seconds;
@@ -275,7 +312,11 @@ async fn evaluate_setting(
             server_wall_s: e.wall_time_seconds,
         });
     }
-    cost.transitions_per_s = if cost.server_wall_s > 0.0 { cost.transitions / cost.server_wall_s } else { 0.0 };
+    cost.transitions_per_s = if cost.server_wall_s > 0.0 {
+        cost.transitions / cost.server_wall_s
+    } else {
+        0.0
+    };
     let truths: Vec<f64> = policies.iter().map(|p| p.truth).collect();
     let estimates: Vec<f64> = policies.iter().map(|p| p.estimate).collect();
     let intervals: Vec<(f64, f64)> = policies.iter().map(|p| (p.ci_low, p.ci_high)).collect();
@@ -293,11 +334,19 @@ async fn evaluate_setting(
 
 /// Uploads `task`'s dataset, trains each estimator of `settings` and evaluates every target with
 /// it at the primary setting (and the paper's unit when `settings.secondary`), scored.
-pub async fn run_task(service: &Service, task: &Task, settings: &RunSettings, log: &mut dyn FnMut(&str)) -> Result<TaskResult, BenchError> {
+pub async fn run_task(
+    service: &Service,
+    task: &Task,
+    settings: &RunSettings,
+    log: &mut dyn FnMut(&str),
+) -> Result<TaskResult, BenchError> {
     let bytes = std::fs::read(&task.dataset).map_err(BenchError::io(&task.dataset))?;
     let (dataset, upload_wall_s) = client::upload(service.channel.clone(), &task.name, bytes).await?;
     let stats = dataset.statistics.clone().unwrap_or_default();
-    log(&format!("{}: uploaded dataset {} ({} steps, {} episodes) in {upload_wall_s:.1}s", task.name, dataset.id, stats.steps, stats.episodes));
+    log(&format!(
+        "{}: uploaded dataset {} ({} steps, {} episodes) in {upload_wall_s:.1}s",
+        task.name, dataset.id, stats.steps, stats.episodes
+    ));
     let summary = DatasetSummary {
         id: dataset.id,
         steps: stats.steps,
@@ -309,8 +358,16 @@ pub async fn run_task(service: &Service, task: &Task, settings: &RunSettings, lo
         upload_wall_s,
     };
     let time_limit = task.truth.time_limit;
-    let primary = Setting { horizon: primary_horizon(time_limit) as u32, gamma: 1.0, per_step: false };
-    let secondary = Setting { horizon: time_limit as u32, gamma: PAPER_GAMMA, per_step: true };
+    let primary = Setting {
+        horizon: primary_horizon(time_limit) as u32,
+        gamma: 1.0,
+        per_step: false,
+    };
+    let secondary = Setting {
+        horizon: time_limit as u32,
+        gamma: PAPER_GAMMA,
+        per_step: true,
+    };
     let mut estimators = Vec::new();
     for estimator in &settings.estimators {
         let request = settings.training_request(estimator, dataset.id)?;
@@ -328,7 +385,11 @@ pub async fn run_task(service: &Service, task: &Task, settings: &RunSettings, lo
             task.name, trained.model.id, training.wall_s, training.examples_per_s
         ));
         let primary = evaluate_setting(service, task, trained.model.id, &primary, settings, log).await?;
-        let secondary = if settings.secondary { Some(evaluate_setting(service, task, trained.model.id, &secondary, settings, log).await?) } else { None };
+        let secondary = if settings.secondary {
+            Some(evaluate_setting(service, task, trained.model.id, &secondary, settings, log).await?)
+        } else {
+            None
+        };
         let m = &primary.metrics;
         log(&format!(
             "{}: {estimator} NAE {:.3}, Spearman {}, coverage {:.2}",
@@ -346,17 +407,38 @@ pub async fn run_task(service: &Service, task: &Task, settings: &RunSettings, lo
             peak_memory_mib: service.in_process().then(machine::peak_memory_mib).flatten(),
         });
     }
-    Ok(TaskResult { task: task.name.clone(), env_id: task.truth.env_id.clone(), time_limit, dataset: summary, estimators })
+    Ok(TaskResult {
+        task: task.name.clone(),
+        env_id: task.truth.env_id.clone(),
+        time_limit,
+        dataset: summary,
+        estimators,
+    })
 }
 
 /// Times one evaluation of `rollouts` × `horizon` steps of `task`'s first target with a model of
 /// `settings`' first estimator trained on the task. The sampler's cost depends on the architecture
 /// and the number of sampling steps, not on how long the weights were trained.
-pub async fn speed_check(service: &Service, task: &Task, settings: &RunSettings, horizon: u32, target_s: f64, note: String) -> Result<SpeedResult, BenchError> {
+pub async fn speed_check(
+    service: &Service,
+    task: &Task,
+    settings: &RunSettings,
+    horizon: u32,
+    target_s: f64,
+    note: String,
+) -> Result<SpeedResult, BenchError> {
     let bytes = std::fs::read(&task.dataset).map_err(BenchError::io(&task.dataset))?;
     let (dataset, _) = client::upload(service.channel.clone(), &task.name, bytes).await?;
-    let estimator = settings.estimators.first().ok_or_else(|| BenchError::UnknownEstimator(String::new()))?;
-    let trained = client::train(service.channel.clone(), settings.training_request(estimator, dataset.id)?, &mut |_| {}).await?;
+    let estimator = settings
+        .estimators
+        .first()
+        .ok_or_else(|| BenchError::UnknownEstimator(String::new()))?;
+    let trained = client::train(
+        service.channel.clone(),
+        settings.training_request(estimator, dataset.id)?,
+        &mut |_| {},
+    )
+    .await?;
     let target = &task.targets[0];
     let request = pb::EvaluatePolicyRequest {
         model_id: trained.model.id,
@@ -399,31 +481,57 @@ mod tests {
     #[test]
     fn counts_training_examples() {
         let gaussian = serde_json::json!({"steps": 1500, "batch_size": 256});
-        assert_eq!(training_examples("gaussian", &gaussian, &serde_json::json!({"resumed_from_step": 500})), 1000.0 * 256.0);
+        assert_eq!(
+            training_examples("gaussian", &gaussian, &serde_json::json!({"resumed_from_step": 500})),
+            1000.0 * 256.0
+        );
         let cdsb = serde_json::json!({"dsm": {"steps": 800}, "bridge": {"stages": 2, "epochs": 2, "steps_per_epoch": 10},
             "head_training": {"steps": 100}, "optim": {"batch_size": 10}});
-        assert_eq!(training_examples("cdsb", &cdsb, &serde_json::json!({"dsm_stopped_at": 500})), (500.0 + 80.0 + 100.0) * 10.0);
+        assert_eq!(
+            training_examples("cdsb", &cdsb, &serde_json::json!({"dsm_stopped_at": 500})),
+            (500.0 + 80.0 + 100.0) * 10.0
+        );
         // The job's stored form, and an ensemble whose metrics are per member.
         let spec = serde_json::json!({"ensemble_size": 2, "hyperparameters": gaussian});
         let members = serde_json::json!({"members": [{"resumed_from_step": 0}, {"resumed_from_step": 500}]});
-        assert_eq!(training_examples("gaussian-ensemble2", &spec, &members), (1500.0 + 1000.0) * 256.0);
+        assert_eq!(
+            training_examples("gaussian-ensemble2", &spec, &members),
+            (1500.0 + 1000.0) * 256.0
+        );
     }
 
     #[test]
     fn ensemble_estimators_ask_for_an_ensemble() {
         let settings = Mode::Quick.settings(vec![]);
-        assert_eq!(settings.training_request("gaussian-ensemble5", 1).unwrap().ensemble_size, Some(5));
+        assert_eq!(
+            settings
+                .training_request("gaussian-ensemble5", 1)
+                .unwrap()
+                .ensemble_size,
+            Some(5)
+        );
         assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, None);
         assert!(settings.training_request("gaussian-ensembleX", 1).is_err());
     }
 
     #[test]
     fn quick_and_full_requests() {
-        let quick = Mode::Quick.settings(vec!["cdsb".into()]).training_request("cdsb", 3).unwrap();
-        let Some(Hyperparameters::Cdsb(h)) = quick.hyperparameters else { panic!("cdsb hyperparameters") };
-        assert_eq!((h.hidden_size, h.bridge_stages, h.sampling_steps), (Some(64), Some(0), Some(20)));
+        let quick = Mode::Quick
+            .settings(vec!["cdsb".into()])
+            .training_request("cdsb", 3)
+            .unwrap();
+        let Some(Hyperparameters::Cdsb(h)) = quick.hyperparameters else {
+            panic!("cdsb hyperparameters")
+        };
+        assert_eq!(
+            (h.hidden_size, h.bridge_stages, h.sampling_steps),
+            (Some(64), Some(0), Some(20))
+        );
         let full = Mode::Full.settings(vec![]).training_request("gaussian", 3).unwrap();
-        assert_eq!(full.hyperparameters, Some(Hyperparameters::Gaussian(Default::default())));
+        assert_eq!(
+            full.hyperparameters,
+            Some(Hyperparameters::Gaussian(Default::default()))
+        );
         assert!(Mode::Full.settings(vec![]).training_request("fqe", 3).is_err());
     }
 }

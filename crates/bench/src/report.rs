@@ -7,7 +7,9 @@ use crate::{plot_task, score::median, BenchError, BenchResults, EstimatorResult,
 
 /// The load average at the start, as text.
 fn load(m: &crate::Machine) -> String {
-    m.load_average.map_or(String::new(), |[a, b, c]| format!(", load average {a:.2} / {b:.2} / {c:.2} at the start"))
+    m.load_average.map_or(String::new(), |[a, b, c]| {
+        format!(", load average {a:.2} / {b:.2} / {c:.2} at the start")
+    })
 }
 
 fn opt(x: Option<f64>, digits: usize) -> String {
@@ -16,7 +18,16 @@ fn opt(x: Option<f64>, digits: usize) -> String {
 
 /// The file name of a task's plot for one run.
 fn plot_name(task: &str, run: &BenchResults) -> String {
-    let safe: String = task.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' { c } else { '_' }).collect();
+    let safe: String = task
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
     format!("{safe}-{}.svg", run.mode.as_str())
 }
 
@@ -50,10 +61,18 @@ fn median_table(out: &mut String, run: &BenchResults, pick: fn(&EstimatorResult)
             names.push(&e.estimator);
         }
     }
-    out.push_str("| estimator | NAE mean | NAE median | clipped AE | Spearman | regret@1 | regret@5 | coverage | width / R |\n");
+    out.push_str(
+        "| estimator | NAE mean | NAE median | clipped AE | Spearman | regret@1 | regret@5 | coverage | width / R |\n",
+    );
     out.push_str("|---|---|---|---|---|---|---|---|---|\n");
     for name in names {
-        let ms: Vec<&Metrics> = run.tasks.iter().flat_map(|t| &t.estimators).filter(|e| e.estimator == name).filter_map(|e| pick(e).map(|s| &s.metrics)).collect();
+        let ms: Vec<&Metrics> = run
+            .tasks
+            .iter()
+            .flat_map(|t| &t.estimators)
+            .filter(|e| e.estimator == name)
+            .filter_map(|e| pick(e).map(|s| &s.metrics))
+            .collect();
         if ms.is_empty() {
             continue;
         }
@@ -81,7 +100,9 @@ fn verdict(out: &mut String, run: &BenchResults) {
     let mut lines = Vec::new();
     for t in &run.tasks {
         let find = |k: &str| t.estimators.iter().find(|e| e.estimator == k);
-        let (Some(g), Some(c)) = (find("gaussian"), find("cdsb")) else { continue };
+        let (Some(g), Some(c)) = (find("gaussian"), find("cdsb")) else {
+            continue;
+        };
         let (gm, cm) = (&g.primary.metrics, &c.primary.metrics);
         let better_nae = cm.nae_mean < gm.nae_mean;
         let better_rank = match (cm.spearman, gm.spearman) {
@@ -131,12 +152,30 @@ fn run_section(out: &mut String, run: &BenchResults) {
     let m = &run.machine;
     let _ = writeln!(out, "## {} mode ({})\n", run.mode.as_str(), run.date);
     let _ = writeln!(out, "- command: `{}`", run.command);
-    let _ = writeln!(out, "- machine: {} ({} cores, {} GiB memory){}; {}", m.cpu, m.cores, opt(m.memory_gib, 1), load(m), run.threads);
+    let _ = writeln!(
+        out,
+        "- machine: {} ({} cores, {} GiB memory){}; {}",
+        m.cpu,
+        m.cores,
+        opt(m.memory_gib, 1),
+        load(m),
+        run.threads
+    );
     let _ = writeln!(out, "- service: {}; whole run {:.0} s", run.server, run.wall_s);
     if let Some(e) = run.tasks.first().and_then(|t| t.estimators.first()) {
-        let _ = writeln!(out, "- {} rollouts per policy; primary setting H = min(200, time limit), γ = 1, return units", e.primary.rollouts);
+        let _ = writeln!(
+            out,
+            "- {} rollouts per policy; primary setting H = min(200, time limit), γ = 1, return units",
+            e.primary.rollouts
+        );
     }
-    let mut sources: Vec<&str> = run.tasks.iter().flat_map(|t| &t.estimators).flat_map(|e| &e.primary.policies).map(|p| p.interval_source.as_str()).collect();
+    let mut sources: Vec<&str> = run
+        .tasks
+        .iter()
+        .flat_map(|t| &t.estimators)
+        .flat_map(|e| &e.primary.policies)
+        .map(|p| p.interval_source.as_str())
+        .collect();
     sources.sort_unstable();
     sources.dedup();
     let _ = writeln!(out, "- intervals account for: {}", sources.join(", "));
@@ -148,7 +187,12 @@ fn run_section(out: &mut String, run: &BenchResults) {
     out.push('\n');
     out.push_str("### Median over tasks (primary setting)\n\n");
     median_table(out, run, |e| Some(&e.primary));
-    if run.tasks.iter().flat_map(|t| &t.estimators).any(|e| e.secondary.is_some()) {
+    if run
+        .tasks
+        .iter()
+        .flat_map(|t| &t.estimators)
+        .any(|e| e.secondary.is_some())
+    {
         out.push_str("### Median over tasks (paper unit: per-step (1 − γ) Σ γ^t r_t, γ = 0.99, H = time limit)\n\n");
         median_table(out, run, |e| e.secondary.as_ref());
     } else {
@@ -167,14 +211,20 @@ fn run_section(out: &mut String, run: &BenchResults) {
             d.steps, d.episodes, d.terminal_episodes, d.truncated_episodes, d.observation_dim, d.action_dim, d.upload_wall_s
         );
         if let Some(e) = t.estimators.first() {
-            let _ = writeln!(out, "Primary setting: H = {}, γ = {}, {} units.\n", e.primary.horizon, e.primary.gamma, e.primary.unit);
+            let _ = writeln!(
+                out,
+                "Primary setting: H = {}, γ = {}, {} units.\n",
+                e.primary.horizon, e.primary.gamma, e.primary.unit
+            );
         }
         metrics_header(out);
         for e in &t.estimators {
             metrics_row(out, &e.estimator, &e.primary.metrics);
         }
         if t.estimators.iter().any(|e| e.secondary.is_some()) {
-            out.push_str("\nPaper unit (per-step, γ = 0.99, H = time limit; truth = 0.01 × values[time limit][0.99]):\n\n");
+            out.push_str(
+                "\nPaper unit (per-step, γ = 0.99, H = time limit; truth = 0.01 × values[time limit][0.99]):\n\n",
+            );
             metrics_header(out);
             for e in &t.estimators {
                 if let Some(s) = &e.secondary {
@@ -195,7 +245,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
                 opt(e.peak_memory_mib, 0)
             );
         }
-        out.push_str("\nPer policy (estimate [95% interval]; the interval's source in the JSON):\n\n| policy | true ± se |");
+        out.push_str("\nPer policy (estimate [95% interval], and the share of model rollouts that the model terminated where any did):\n\n| policy | true ± se |");
         for e in &t.estimators {
             let _ = write!(out, " {} |", e.estimator);
         }
@@ -207,12 +257,22 @@ fn run_section(out: &mut String, run: &BenchResults) {
                 let _ = write!(out, "| {} | {:.3} ± {:.3} |", p.policy, p.truth, p.truth_se);
                 for e in &t.estimators {
                     let q = &e.primary.policies[i];
-                    let _ = write!(out, " {:.3} [{:.3}, {:.3}] |", q.estimate, q.ci_low, q.ci_high);
+                    let ends = if q.termination_rate > 0.0 {
+                        format!(" · {:.0}% of rollouts terminated", 100.0 * q.termination_rate)
+                    } else {
+                        String::new()
+                    };
+                    let _ = write!(out, " {:.3} [{:.3}, {:.3}]{ends} |", q.estimate, q.ci_low, q.ci_high);
                 }
                 out.push('\n');
             }
         }
-        let _ = writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));
+        let _ = writeln!(
+            out,
+            "\n![{} estimates against true values](benchmarks/{})\n",
+            t.task,
+            plot_name(&t.task, run)
+        );
     }
 }
 
@@ -243,8 +303,16 @@ fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
     }
     out.push('\n');
     for s in speeds {
-        let verdict = if s.projected_full_s <= s.target_s { "meets" } else { "misses" };
-        let arch = ["network", "steps"].iter().filter_map(|k| s.config.get(*k).map(|v| format!("{k} = {v}"))).collect::<Vec<_>>().join(", ");
+        let verdict = if s.projected_full_s <= s.target_s {
+            "meets"
+        } else {
+            "misses"
+        };
+        let arch = ["network", "steps"]
+            .iter()
+            .filter_map(|k| s.config.get(*k).map(|v| format!("{k} = {v}")))
+            .collect::<Vec<_>>()
+            .join(", ");
         let _ = writeln!(
             out,
             "- {} {}: {verdict} the {:.0} s target ({:.1} s projected, {:.1} s measured for rollouts of mean length {:.1}). {} Model: {arch}.",
@@ -267,7 +335,10 @@ median); clipped AE = Deep OPE's mean |p − g| with p = min((V̂ − min V)/R, 
 for ties); regret@k = 1 − the best normalised true value among the k highest estimates; coverage = share of true \
 values inside the 95 % interval; width / R = mean interval width over R. Ground-truth means count as exact.\n\n",
     );
-    let _ = writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
+    let _ = writeln!(
+        out,
+        "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n"
+    );
     out.push_str(
         "```sh\ncargo build --release -p ope-bench\n\
 target/release/bench-ope run --data ../shared/data --estimators gaussian,cdsb --mode quick --out benchmarks/quick\n\
@@ -290,12 +361,25 @@ the linear-Gaussian system); CI runs the quick pipeline on such a task (`crates/
 }
 
 /// Writes the report to `out` and one plot per task and run into `benchmarks/` beside it.
-pub fn write_report(runs: &[BenchResults], speeds: &[SpeedResult], report_command: &str, out: &Path) -> Result<(), BenchError> {
-    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).join("benchmarks");
+pub fn write_report(
+    runs: &[BenchResults],
+    speeds: &[SpeedResult],
+    report_command: &str,
+    out: &Path,
+) -> Result<(), BenchError> {
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+        .join("benchmarks");
     std::fs::create_dir_all(&dir).map_err(BenchError::io(&dir))?;
     for run in runs {
         for t in &run.tasks {
-            let title = format!("{} ({} mode): estimates and 95% intervals against the true value", t.task, run.mode.as_str());
+            let title = format!(
+                "{} ({} mode): estimates and 95% intervals against the true value",
+                t.task,
+                run.mode.as_str()
+            );
             plot_task(t, &title, &dir.join(plot_name(&t.task, run)))?;
         }
     }

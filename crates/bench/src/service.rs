@@ -27,13 +27,20 @@ pub struct Service {
 impl Service {
     /// Connects to a running service.
     pub async fn connect(url: &str) -> Result<Service, BenchError> {
-        let connect = |source| BenchError::Connect { url: url.to_string(), source };
+        let connect = |source| BenchError::Connect {
+            url: url.to_string(),
+            source,
+        };
         let channel = Channel::from_shared(url.to_string())
             .map_err(|e| BenchError::Service(format!("bad URL {url:?}: {e}")))?
             .connect()
             .await
             .map_err(connect)?;
-        Ok(Service { channel, description: url.to_string(), local: None })
+        Ok(Service {
+            channel,
+            description: url.to_string(),
+            local: None,
+        })
     }
 
     /// Starts the service with its training worker on a fresh SQLite file in a temporary folder,
@@ -44,12 +51,20 @@ impl Service {
         let store = ope_store::Store::open(&database.to_string_lossy(), Default::default())
             .await
             .map_err(|e| BenchError::Service(format!("opening {}: {e}", database.display())))?;
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(BenchError::io("127.0.0.1:0"))?;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .map_err(BenchError::io("127.0.0.1:0"))?;
         let address = listener.local_addr().map_err(BenchError::io("127.0.0.1:0"))?;
         let (stop, stopped) = oneshot::channel::<()>();
         // A short poll interval: the worker otherwise idles half a second before each job.
-        let worker = ope_worker::WorkerConfig { poll_interval: Duration::from_millis(50), ..Default::default() };
-        let options = ope_server::ServeOptions { worker: Some(worker), ..Default::default() };
+        let worker = ope_worker::WorkerConfig {
+            poll_interval: Duration::from_millis(50),
+            ..Default::default()
+        };
+        let options = ope_server::ServeOptions {
+            worker: Some(worker),
+            ..Default::default()
+        };
         let handle = tokio::spawn(ope_server::serve(listener, store, options, async move {
             let _ = stopped.await;
         }));
@@ -59,7 +74,15 @@ impl Service {
             .connect()
             .await
             .map_err(|source| BenchError::Connect { url, source })?;
-        Ok(Service { channel, description: "in-process".into(), local: Some(InProcess { stop: Some(stop), handle, _dir: dir }) })
+        Ok(Service {
+            channel,
+            description: "in-process".into(),
+            local: Some(InProcess {
+                stop: Some(stop),
+                handle,
+                _dir: dir,
+            }),
+        })
     }
 
     /// Whether this process runs the service (so its peak memory is the service's).
@@ -82,7 +105,6 @@ impl Service {
         Ok(())
     }
 }
-
 
 impl Drop for Service {
     fn drop(&mut self) {
