@@ -29,11 +29,12 @@
 //!
 //! Measured on the three synthetic tasks of `tests/learning.rs` (2000 DSM steps at batch 256,
 //! no bridge stages, VE σ 0.01..5 (VP for the heteroscedastic task), N = 40, one thread, a
-//! shared 2-core machine; `compare_networks` in that file), the transformer does not clearly
-//! beat the residual MLP: validation energy scores agree within 0.011 (better on the bimodal
+//! shared 2-core machine; `compare_networks` in that file) with transformers of 16 ch × 2,
+//! 32 ch × 3 and the paper's 64 ch × 4 layers, the transformer does not clearly beat the
+//! residual MLP 64 × 2: validation energy scores agree within 0.011 (better on the bimodal
 //! task, worse on the other two), errors against the known answer pass the same tolerances
-//! either way (the transformer is closer on the heteroscedastic mean and spread, further on the
-//! linear-Gaussian ones), and it trains 3 to 9 times slower and samples 20 to 80 times slower.
+//! either way (closer on the heteroscedastic spread, further on the linear-Gaussian one), and
+//! it trains 2.5 to 32 times slower and samples 6 to 75 times slower.
 //! The residual MLP stays the default; see `README.md` for the figures.
 //!
 //! ```
