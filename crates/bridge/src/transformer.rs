@@ -64,9 +64,9 @@ impl TransformerConfig {
     pub fn validate(&self) -> Result<(), String> {
         let checks: [(bool, &str); 5] = [
             (self.channels >= 1 && self.heads >= 1, "transformer.channels and transformer.heads must be at least 1"),
-            (self.channels % self.heads.max(1) == 0, "transformer.heads must divide transformer.channels"),
+            (self.channels.is_multiple_of(self.heads.max(1)), "transformer.heads must divide transformer.channels"),
             (self.layers >= 1 && self.feedforward >= 1, "transformer.layers and transformer.feedforward must be at least 1"),
-            (self.time_embed >= 2 && self.time_embed % 2 == 0, "transformer.time_embed must be even and at least 2"),
+            (self.time_embed >= 2 && self.time_embed.is_multiple_of(2), "transformer.time_embed must be even and at least 2"),
             (self.feature_embed >= 1, "transformer.feature_embed must be at least 1"),
         ];
         match checks.iter().find(|(ok, _)| !ok) {

@@ -125,7 +125,10 @@ fn learns_a_linear_gaussian_transition() {
 
 #[test]
 fn transformer_learns_a_linear_gaussian_transition_and_round_trips() {
-    let t = check_linear_gaussian(&tiny_transformer());
+    let mut c = tiny_transformer();
+    // Half the MLP's batch keeps a debug build of this test well under a minute.
+    c.optim.batch_size = 128;
+    let t = check_linear_gaussian(&c);
     let (json, weights) = t.model.to_checkpoint();
     assert!(json.contains(r#""network_kind":"transformer""#), "{json}");
     let back = CdsbModel::from_checkpoint(&json, &weights).unwrap().with_threads(1);
