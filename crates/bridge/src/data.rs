@@ -20,6 +20,15 @@ pub(crate) struct Normalizer {
     pub reward_std: f32,
     pub next_min: Vec<f32>,
     pub next_max: Vec<f32>,
+    /// Whether any training transition is terminal. Without one, the MDP is taken never to end:
+    /// a classifier fitted on negatives only still leaks a probability that cuts rollouts short.
+    #[serde(default = "terminal_seen_by_default")]
+    pub terminal_seen: bool,
+}
+
+/// Checkpoints written before `terminal_seen` existed keep using their termination head.
+fn terminal_seen_by_default() -> bool {
+    true
 }
 
 fn moments(columns: usize, rows: usize, value: impl Fn(usize, usize) -> f32) -> (Vec<f32>, Vec<f32>) {
@@ -67,6 +76,7 @@ impl Normalizer {
             reward_std: rs[0],
             next_min,
             next_max,
+            terminal_seen: d.terminals.iter().any(|&t| t),
         }
     }
 

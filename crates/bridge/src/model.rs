@@ -146,7 +146,11 @@ impl TransitionModel for CdsbModel {
             cond
         };
         let rewards = self.reward.evaluate(&head_input, n).iter().map(|&r| r * self.norm.reward_std + self.norm.reward_mean).collect();
-        let terminal_probs = self.terminal.evaluate(&head_input, n).into_iter().map(sigmoid).collect();
+        let terminal_probs = if self.norm.terminal_seen {
+            self.terminal.evaluate(&head_input, n).into_iter().map(sigmoid).collect()
+        } else {
+            vec![0.0; n]
+        };
         Ok(StepOutput { next_observations, rewards, terminal_probs })
     }
 }

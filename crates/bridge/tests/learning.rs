@@ -334,3 +334,17 @@ fn compare_networks() {
         }
     }
 }
+
+/// Data without a single terminal step makes a model that never terminates: a classifier fitted
+/// on negatives only would still leak a small probability that cuts rollouts short.
+#[test]
+fn no_terminal_in_the_data_means_no_termination() {
+    let d = dataset(9, |s, a, rng| 0.8 * s + 0.5 * a + 0.1 * rng.random_range(-1.0f32..1.0));
+    assert!(d.terminals.iter().all(|&t| !t));
+    let mut c = tiny();
+    c.dsm.steps = 50;
+    c.head_training.steps = 20;
+    let trained = train_cdsb(&d, &c, 0.1, 1, &mut Recorder::default(), None).unwrap();
+    let out = trained.model.step(&[0.0, 0.5], &[0.1, -0.1], &mut StdRng::seed_from_u64(0)).unwrap();
+    assert_eq!(out.terminal_probs, vec![0.0, 0.0]);
+}

@@ -69,8 +69,8 @@ impl FromStr for ModelKind {
 pub enum ModelConfig {
     /// Gaussian MLP dynamics.
     Gaussian(GaussianConfig),
-    /// Conditional diffusion Schrödinger bridge.
-    Cdsb(CdsbConfig),
+    /// Conditional diffusion Schrödinger bridge (boxed: its config is much larger).
+    Cdsb(Box<CdsbConfig>),
 }
 
 impl ModelConfig {
@@ -78,7 +78,7 @@ impl ModelConfig {
     pub fn default_for(kind: ModelKind) -> Self {
         match kind {
             ModelKind::Gaussian => ModelConfig::Gaussian(GaussianConfig::default()),
-            ModelKind::Cdsb => ModelConfig::Cdsb(CdsbConfig::default()),
+            ModelKind::Cdsb => ModelConfig::Cdsb(Box::default()),
         }
     }
 
@@ -225,7 +225,8 @@ fn train_one(
     monitor: &mut dyn TrainingMonitor,
     resume: Option<&Checkpoint>,
 ) -> Result<(String, Vec<u8>, serde_json::Value), ModelError> {
-    Ok(match config {
+    let started = std::time::Instant::now();
+    let (config_json, weights, mut metrics) = match config {
         ModelConfig::Gaussian(c) => {
             let trained = train_gaussian(dataset, c, validation_fraction, seed, monitor, resume)?;
             let (config_json, weights) = trained.model.to_checkpoint();
@@ -236,7 +237,12 @@ fn train_one(
             let (config_json, weights) = trained.model.to_checkpoint();
             (config_json, weights, trained.metrics)
         }
-    })
+    };
+    // Every kind reports the wall time of this attempt, whatever its trainer records.
+    if let Some(m) = metrics.as_object_mut() {
+        m.entry("wall_time_s").or_insert(serde_json::json!(started.elapsed().as_secs_f64()));
+    }
+    Ok((config_json, weights, metrics))
 }
 
 /// Threads of the CDSB sampler: `OPE_SAMPLER_THREADS`, else every core. Samples do not depend on it.

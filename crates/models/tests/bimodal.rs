@@ -52,7 +52,7 @@ fn cdsb() -> ModelConfig {
     c.head_training.steps = 300;
     c.metric.rows = 128;
     c.checkpoint_every = 0;
-    ModelConfig::Cdsb(c)
+    ModelConfig::Cdsb(Box::new(c))
 }
 
 fn gaussian() -> ModelConfig {

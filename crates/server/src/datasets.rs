@@ -19,7 +19,7 @@ pub struct Datasets {
 /// The payload of an upload, decoded as it arrives.
 enum Body {
     Mcap(Vec<u8>),
-    Steps(StepsBuilder),
+    Steps(Box<StepsBuilder>),
 }
 
 impl Datasets {
@@ -33,7 +33,7 @@ impl Datasets {
         };
         let mut body = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
-            Ok(pb::DatasetFormat::Steps) => Body::Steps(StepsBuilder::new(limits.max_dataset_steps)),
+            Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(StepsBuilder::new(limits.max_dataset_steps))),
             _ => return Err(ApiError::invalid("header.format", "must be DATASET_FORMAT_MCAP or DATASET_FORMAT_STEPS")),
         };
         let mut message_index = 0usize;

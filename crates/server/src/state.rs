@@ -13,13 +13,16 @@ use tokio::sync::Semaphore;
 
 use crate::{ApiError, Limits};
 
+/// Loaded models by id, with their records.
+type ModelCache = HashMap<ModelId, (ModelRecord, LoadedModel)>;
+
 /// Cheap to clone; every service holds one.
 #[derive(Clone)]
 pub(crate) struct AppState {
     pub store: Store,
     pub limits: Limits,
     pub compute: Arc<Semaphore>,
-    models: Arc<Mutex<HashMap<ModelId, (ModelRecord, LoadedModel)>>>,
+    models: Arc<Mutex<ModelCache>>,
     start_states: Arc<Mutex<HashMap<DatasetId, Arc<Vec<f32>>>>>,
 }
 
