@@ -28,7 +28,10 @@ fn plot_name(task: &str, run: &BenchResults) -> String {
             }
         })
         .collect();
-    format!("{safe}-{}.svg", run.mode.as_str())
+    // Runs of one mode with different estimators must not overwrite each other's plots.
+    let estimators: Vec<&str> =
+        run.tasks.iter().filter(|t| t.task == task).flat_map(|t| t.estimators.iter().map(|e| e.estimator.as_str())).collect();
+    format!("{safe}-{}-{}.svg", run.mode.as_str(), estimators.join("_"))
 }
 
 fn metrics_header(out: &mut String) {
@@ -339,14 +342,13 @@ values inside the 95 % interval; width / R = mean interval width over R. Ground-
         out,
         "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n"
     );
-    out.push_str(
-        "```sh\ncargo build --release -p ope-bench\n\
-target/release/bench-ope run --data ../shared/data --estimators gaussian,cdsb --mode quick --out benchmarks/quick\n\
-target/release/bench-ope run --data ../shared/data --estimators gaussian --mode full --out benchmarks/full\n\
-target/release/bench-ope speed --task ../shared/data/Hopper-v5 --out benchmarks/speed-hopper-cdsb.json\n\
-target/release/bench-ope report --json benchmarks/quick/results.json --json benchmarks/full/results.json \\\n    \
---speed benchmarks/speed-hopper-cdsb.json --out BENCHMARKS.md\n```\n\n",
-    );
+    // The commands that made the runs, as they recorded them, then this report's own.
+    out.push_str("```sh\ncargo build --release -p ope-bench\n");
+    for command in runs.iter().map(|r| &r.command).chain(speeds.iter().map(|s| &s.command)) {
+        let _ = writeln!(out, "{command}");
+    }
+    let _ = writeln!(out, "{report_command}\n```\n");
+
     out.push_str(
         "The data is not part of the repository: `shared/data` holds datasets logged from gymnasium simulators (its README \
 gives their origin and format). `bench-ope generate --env pendulum|linear-gaussian|bimodal --out DIR` writes more tasks \

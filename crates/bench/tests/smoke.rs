@@ -123,9 +123,9 @@ async fn quick_pipeline_on_a_generated_task() {
     write_report(&[back], &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(
-        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick.svg"),
+        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb.svg"),
         "{text}"
     );
-    let svg = std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick.svg")).unwrap();
+    let svg = std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
 }
