@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use ope_bridge::{train_cdsb, CdsbConfig};
+use ope_nn::EpisodeSplit;
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -88,7 +89,8 @@ fn main() {
     config.dsm.eval_every = TRAIN_STEPS;
     (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 0, 10);
     let mut clock = Clock::default();
-    let trained = train_cdsb(&data, &config, 0.1, 1, &mut clock, None).expect("training");
+    let split = EpisodeSplit::new(data.episode_count(), 0.1, 1).expect("split");
+    let trained = train_cdsb(&split.select(&data), &config, 1, &mut clock, None).expect("training");
     let ((s0, t0), (s1, t1)) = (clock.marks[0], *clock.marks.last().unwrap());
     let examples = (s1 - s0) as f64 * config.optim.batch_size as f64;
     println!(

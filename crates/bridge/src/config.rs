@@ -1,11 +1,19 @@
 //! Hyperparameters of the CDSB transition model and its training.
 
+use ope_core::check_range;
 use serde::{Deserialize, Serialize};
 
 use crate::net::{HeadConfig, ResidualMlpConfig};
 use crate::policy::NetworkKind;
 use crate::sde::SdeConfig;
 use crate::transformer::TransformerConfig;
+
+/// Widest network layer.
+const MAX_WIDTH: usize = 4096;
+/// Most optimiser steps of a stage.
+const MAX_STEPS: u64 = 10_000_000;
+/// Largest mini-batch.
+const MAX_BATCH: usize = 65_536;
 
 /// Optimiser settings shared by every training stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,7 +121,7 @@ impl Default for MetricConfig {
     }
 }
 
-/// Every hyperparameter of a CDSB transition model. Defaults follow `cdsb.md` and the PyTorch
+/// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
 /// Diff-MB reference (residual MLP 256 × 3, VE σ 0.01..18, N = 50, 10k DSM steps, EMA).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -173,16 +181,27 @@ impl CdsbConfig {
     /// Checks the settings, naming the first invalid one.
     pub fn validate(&self) -> Result<(), String> {
         self.sde.validate()?;
+        if let SdeConfig::Ve(ve) = &self.sde {
+            check_range("sde.sigma_min", ve.sigma_min, 1e-6, 1e3)?;
+            check_range("sde.sigma_max", ve.sigma_max, 1e-3, 1e4)?;
+        }
         if self.network_kind == NetworkKind::Transformer {
             self.transformer.validate()?;
         }
-        let checks: [(bool, &str); 10] = [
+        check_range("network.hidden", self.network.hidden, 1, MAX_WIDTH)?;
+        check_range("network.blocks", self.network.blocks, 1, 64)?;
+        check_range("steps", self.steps, 1, 10_000)?;
+        check_range("optim.batch_size", self.optim.batch_size, 1, MAX_BATCH)?;
+        check_range("dsm.steps", self.dsm.steps, 1, MAX_STEPS)?;
+        check_range("dsm.lr", self.dsm.lr, 1e-8, 1.0)?;
+        check_range("bridge.stages", self.bridge.stages, 0, 1000)?;
+        check_range("bridge.steps_per_epoch", self.bridge.steps_per_epoch, 1, 1_000_000)?;
+        check_range("head_training.steps", self.head_training.steps, 1, MAX_STEPS)?;
+        let checks: [(bool, &str); 8] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
-            (self.steps >= 1, "steps must be at least 1"),
-            (self.network.hidden >= 1 && self.network.time_embed >= 2, "network.hidden ≥ 1 and network.time_embed ≥ 2"),
+            (self.network.time_embed >= 2, "network.time_embed must be at least 2"),
             (self.network.time_embed % 2 == 0, "network.time_embed must be even"),
             (self.heads.hidden >= 1, "heads.hidden must be at least 1"),
-            (self.optim.batch_size >= 1, "optim.batch_size must be at least 1"),
             ((0.0..1.0).contains(&self.optim.ema_decay), "optim.ema_decay must lie in [0, 1)"),
             (self.dsm.eval_every >= 1, "dsm.eval_every must be at least 1"),
             (self.metric.samples >= 2, "metric.samples must be at least 2"),

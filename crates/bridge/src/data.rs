@@ -1,10 +1,8 @@
 //! Standardisation of conditions, residual targets and rewards, and the training arrays.
 
-use ope_core::{Dataset, RunningMoments};
+use ope_core::Dataset;
+use ope_nn::{column_moments, column_range};
 use serde::{Deserialize, Serialize};
-
-// Columns with a smaller spread are constant in the data; they are centred but not scaled.
-const MIN_STD: f64 = 1e-6;
 
 /// Affine maps between data units and the standardised units the networks see, fitted on the
 /// training split, plus the range next states are clipped to.
@@ -31,40 +29,15 @@ fn terminal_seen_by_default() -> bool {
     true
 }
 
-fn moments(columns: usize, rows: usize, value: impl Fn(usize, usize) -> f32) -> (Vec<f32>, Vec<f32>) {
-    let mut acc = vec![RunningMoments::default(); columns];
-    for i in 0..rows {
-        for (j, m) in acc.iter_mut().enumerate() {
-            m.push(value(i, j) as f64);
-        }
-    }
-    let mean = acc.iter().map(|m| m.mean() as f32).collect();
-    let std = acc
-        .iter()
-        .map(|m| {
-            let s = m.summary().std;
-            if s < MIN_STD { 1.0 } else { s as f32 }
-        })
-        .collect();
-    (mean, std)
-}
-
 impl Normalizer {
     /// Fits the maps on `d`.
     pub fn fit(d: &Dataset) -> Self {
         let (od, ad, n) = (d.observation_dim, d.action_dim, d.len());
         let (cond_mean, cond_std) =
-            moments(od + ad, n, |i, j| if j < od { d.observation(i)[j] } else { d.action(i)[j - od] });
-        let (residual_mean, residual_std) = moments(od, n, |i, j| d.next_observation(i)[j] - d.observation(i)[j]);
-        let (rm, rs) = moments(1, n, |i, _| d.rewards[i]);
-        let mut next_min = vec![f32::INFINITY; od];
-        let mut next_max = vec![f32::NEG_INFINITY; od];
-        for row in d.next_observations.chunks_exact(od) {
-            for (j, &v) in row.iter().enumerate() {
-                next_min[j] = next_min[j].min(v);
-                next_max[j] = next_max[j].max(v);
-            }
-        }
+            column_moments(od + ad, n, |i, j| if j < od { d.observation(i)[j] } else { d.action(i)[j - od] });
+        let (residual_mean, residual_std) = column_moments(od, n, |i, j| d.next_observation(i)[j] - d.observation(i)[j]);
+        let (rm, rs) = column_moments(1, n, |i, _| d.rewards[i]);
+        let (next_min, next_max) = column_range(&d.next_observations, od);
         Normalizer {
             observation_dim: od,
             action_dim: ad,

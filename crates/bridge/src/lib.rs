@@ -9,7 +9,7 @@
 //! - [`PolicyNetwork`] / [`FrozenPolicy`]: the backward policy `Ẑ(r, y; c)` and forward policy
 //!   `Z(r, y; c)`, either a [`ResidualMlp`] (the default, evaluated frozen on preallocated
 //!   buffers) or the paper's CSDI-style [`FeatureTransformer`] over feature tokens, chosen by
-//!   [`CdsbConfig::network_kind`] ([`NetworkKind`]) for both policies and dispatched by [`Policy`];
+//!   [`CdsbConfig::network_kind`] ([`NetworkKind`]) for both policies and dispatched by [`BridgeNetwork`];
 //! - [`EulerMaruyama`]: batched, seeded sampling of the backward SDE — the evaluation hot path;
 //! - [`train_cdsb`]: stage 0 (conditional denoising score matching, `Z ≡ 0`), stages 1..K
 //!   (alternating likelihood training, eq. 8–10, in the Stein form that needs no second
@@ -40,6 +40,7 @@
 //! ```
 //! use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, ResidualMlpConfig};
 //! use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
+//! use ope_nn::EpisodeSplit;
 //! use rand::SeedableRng;
 //!
 //! struct Quiet;
@@ -63,7 +64,8 @@
 //! config.network = ResidualMlpConfig { hidden: 16, blocks: 1, time_embed: 8, ..Default::default() };
 //! config.heads.hidden = 8;
 //! (config.dsm.steps, config.bridge.stages, config.head_training.steps, config.steps) = (20, 0, 10, 10);
-//! let trained = train_cdsb(&data, &config, 0.0, 7, &mut Quiet, None).unwrap();
+//! let split = EpisodeSplit::new(data.episode_count(), 0.0, 7).unwrap();
+//! let trained = train_cdsb(&split.select(&data), &config, 7, &mut Quiet, None).unwrap();
 //!
 //! let mut rng = rand::rngs::StdRng::seed_from_u64(1);
 //! let out = trained.model.step(&[0.5, 0.5], &[0.1, -0.1], &mut rng).unwrap();
@@ -75,21 +77,18 @@
 
 mod config;
 mod data;
-mod fast;
 mod model;
 mod net;
-mod optim;
 mod policy;
 mod sampler;
 mod sde;
 mod train;
 mod transformer;
-mod util;
 
 pub use config::{BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig};
 pub use model::{CdsbModel, KIND};
 pub use net::{FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock, ResidualMlp, ResidualMlpConfig};
-pub use policy::{FrozenPolicyNet, NetworkKind, Policy, PolicyWorkspace};
+pub use policy::{BridgeNetwork, BridgeWorkspace, FrozenBridgeNetwork, NetworkKind};
 pub use sampler::{EulerMaruyama, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};
 pub use train::{train_cdsb, TrainedCdsb};

@@ -10,12 +10,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::CdsbConfig;
 use crate::data::Normalizer;
-use crate::fast::sigmoid;
+use ope_nn::kernels::sigmoid;
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
-use crate::policy::{FrozenPolicyNet, Policy};
+use crate::policy::{FrozenBridgeNetwork, BridgeNetwork};
 use crate::sampler::EulerMaruyama;
 use crate::sde::TimeGrid;
-use crate::util::backend;
+use ope_nn::backend;
 
 /// The model kind reported through [`TransitionModel::kind`] and stored in checkpoints.
 pub const KIND: &str = "cdsb";
@@ -37,7 +37,7 @@ pub struct CdsbModel {
     config: CdsbConfig,
     norm: Normalizer,
     weights: HashMap<String, Tensor>,
-    backward: FrozenPolicyNet,
+    backward: FrozenBridgeNetwork,
     reward: FrozenHead,
     terminal: FrozenHead,
     threads: usize,
@@ -56,7 +56,7 @@ impl CdsbModel {
         let head_in = if config.heads.use_next_state { dc + dy } else { dc };
         let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, &Device::Cpu);
         let check = |e: candle_core::Error| ModelError::Checkpoint(e.to_string());
-        let backward = Policy::new(&config, dy, dc, vb.pp("bwd")).map_err(check)?.freeze()?;
+        let backward = BridgeNetwork::new(&config, dy, dc, vb.pp("bwd")).map_err(check)?.freeze()?;
         let reward = MlpHead::new(&config.heads, head_in, vb.pp("reward")).map_err(check)?.freeze()?;
         let terminal = MlpHead::new(&config.heads, head_in, vb.pp("terminal")).map_err(check)?.freeze()?;
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -70,7 +70,7 @@ impl CdsbModel {
             return Err(ModelError::Checkpoint(format!("expected a {KIND:?} model, found {:?}", meta.kind)));
         }
         meta.config.validate().map_err(ModelError::Checkpoint)?;
-        let tensors = candle_core::safetensors::load_buffer(weights, &Device::Cpu).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        let tensors = ope_nn::load_tensors(weights)?;
         Self::from_parts(meta.config, meta.normalizer, tensors)
     }
 
@@ -78,10 +78,7 @@ impl CdsbModel {
     pub fn to_checkpoint(&self) -> (String, Vec<u8>) {
         let meta = ModelMeta { kind: KIND.into(), config: self.config.clone(), normalizer: self.norm.clone() };
         let json = serde_json::to_string(&meta).expect("model metadata serialises");
-        let mut entries: Vec<(&String, &Tensor)> = self.weights.iter().collect();
-        entries.sort_by_key(|(k, _)| *k);
-        let blob = safetensors::serialize(entries, None).expect("f32 CPU tensors serialise");
-        (json, blob)
+        (json, ope_nn::save_tensors(&self.weights).expect("f32 CPU tensors serialise"))
     }
 
     /// Uses up to `threads` threads per `step` (default: the available parallelism). Samples do

@@ -3,15 +3,13 @@
 //! Each network exists twice: as a candle module (trained with autograd) and frozen, as plain `f32`
 //! buffers evaluated by the kernels of `fast.rs` on the sampling hot path.
 
-use std::collections::HashMap;
-
-use candle_core::{DType, Module, Result as CResult, Tensor};
+use candle_core::{Module, Result as CResult, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
-use crate::fast::{fill_rows, matmul, silu_inplace, silu_then_bias};
-use crate::util::backend;
+use ope_nn::kernels::{fill_rows, matmul, silu_inplace, silu_then_bias};
+use ope_nn::FrozenLinear;
 
 /// A policy network `(r, y; c) ↦ ℝ^{dim y}` trained with candle.
 pub trait PolicyNetwork {
@@ -178,38 +176,6 @@ impl PolicyNetwork for ResidualMlp {
             out: FrozenLinear::from_linear(&self.out)?,
             zeros: vec![0.0; h],
         })
-    }
-}
-
-/// A linear layer as `in × out` row-major weights (transposed from candle's layout) and a bias.
-#[derive(Debug, Clone)]
-pub(crate) struct FrozenLinear {
-    pub(crate) w: Vec<f32>,
-    pub(crate) b: Vec<f32>,
-    pub(crate) fan_in: usize,
-}
-
-impl FrozenLinear {
-    pub(crate) fn from_linear(l: &Linear) -> Result<Self, ModelError> {
-        let w = l.weight();
-        let fan_in = w.dim(1).map_err(backend)?;
-        let to_vec = |t: &Tensor| t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>());
-        let b = match l.bias() {
-            Some(b) => to_vec(b).map_err(backend)?,
-            None => vec![0.0; w.dim(0).map_err(backend)?],
-        };
-        let wt = w.t().and_then(|t| t.contiguous()).map_err(backend)?;
-        Ok(FrozenLinear { w: to_vec(&wt).map_err(backend)?, b, fan_in })
-    }
-
-    pub(crate) fn fan_out(&self) -> usize {
-        self.b.len()
-    }
-
-    /// `out (rows × fan_out) = x (rows × fan_in) · W + b`.
-    pub(crate) fn apply(&self, x: &[f32], out: &mut [f32], rows: usize) {
-        fill_rows(out, None, &self.b, rows);
-        matmul(x, &self.w, out, rows, self.fan_in, self.fan_out(), true);
     }
 }
 
@@ -396,50 +362,12 @@ impl FrozenHead {
     }
 }
 
-/// Overwrites every variable of `varmap` under `prefix` with seeded values, in name order:
-/// weights and biases uniform in `±1/sqrt(fan_in)` (PyTorch's `Linear` default), or zero for the
-/// layers named in `zero_layers` (e.g. the forward policy's output, so that `Z ≡ 0` at the start).
-/// Normalisation layers (a one-dimensional `weight`) start as the identity: gain 1, bias 0.
-///
-/// candle's own initialisers draw from an unseedable CPU generator, so every trainable module is
-/// re-initialised through here.
-pub(crate) fn init_seeded(
-    varmap: &candle_nn::VarMap,
-    prefix: &str,
-    zero_layers: &[&str],
-    rng: &mut impl rand::Rng,
-) -> Result<(), ModelError> {
-    let data = varmap.data().lock().map_err(|_| ModelError::Backend("poisoned variable map".into()))?;
-    let mut names: Vec<&String> = data.keys().filter(|k| k.starts_with(prefix)).collect();
-    names.sort();
-    let fan_in: HashMap<&str, usize> = names
-        .iter()
-        .filter_map(|n| n.strip_suffix(".weight").map(|layer| (layer, data[*n].dim(1).unwrap_or(1))))
-        .collect();
-    let norms: Vec<&str> = names.iter().filter_map(|n| n.strip_suffix(".weight").filter(|_| data[*n].rank() == 1)).collect();
-    for name in &names {
-        let var = &data[*name];
-        let layer = name.rsplit_once('.').map_or(name.as_str(), |(l, _)| l);
-        let count = var.elem_count();
-        let values: Vec<f64> = if norms.contains(&layer) {
-            vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; count]
-        } else if zero_layers.contains(&layer) {
-            vec![0.0; count]
-        } else {
-            let bound = 1.0 / (*fan_in.get(layer).unwrap_or(&1) as f64).sqrt();
-            (0..count).map(|_| rng.random_range(-bound..bound)).collect()
-        };
-        let t = Tensor::from_vec(values, var.shape(), var.device()).and_then(|t| t.to_dtype(var.dtype())).map_err(backend)?;
-        var.set(&t).map_err(backend)?;
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use ope_nn::init_seeded;
     use rand::SeedableRng;
 
     fn tiny() -> ResidualMlpConfig {
@@ -506,8 +434,9 @@ pub(crate) mod gradient_tests {
     //! Autograd against central finite differences in f64, once per trained module: candle has
     //! fused ops that silently drop gradients, so every module's backward pass is checked.
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
     use candle_nn::VarMap;
+    use ope_nn::init_seeded;
     use rand::SeedableRng;
 
     /// Compares the gradient of `loss` with central finite differences at a few entries of every
@@ -570,7 +499,7 @@ pub(crate) mod gradient_tests {
         let t = Tensor::from_vec(vec![0.0f64, 1.0, 0.0, 0.0, 1.0], (5, 1), &Device::Cpu).unwrap();
         check(&vm, || {
             let mse = (reward.forward(&x).unwrap() - &r).unwrap().sqr().unwrap().mean_all().unwrap();
-            (mse + crate::train::bce_with_logits(&terminal.forward(&x).unwrap(), &t).unwrap()).unwrap()
+            (mse + ope_nn::bce_with_logits(&terminal.forward(&x).unwrap(), &t).unwrap()).unwrap()
         });
     }
 }

@@ -31,53 +31,53 @@ impl NetworkKind {
 
 /// A policy network of the kind a config selects.
 #[derive(Debug, Clone)]
-pub enum Policy {
+pub enum BridgeNetwork {
     /// A residual MLP.
     ResidualMlp(ResidualMlp),
     /// A feature-token transformer.
     Transformer(FeatureTransformer),
 }
 
-impl Policy {
+impl BridgeNetwork {
     /// Builds the network `config.network_kind` names under `vb`.
     pub fn new(config: &CdsbConfig, target_dim: usize, condition_dim: usize, vb: VarBuilder) -> CResult<Self> {
         Ok(match config.network_kind {
-            NetworkKind::ResidualMlp => Policy::ResidualMlp(ResidualMlp::new(&config.network, target_dim, condition_dim, vb)?),
-            NetworkKind::Transformer => Policy::Transformer(FeatureTransformer::new(&config.transformer, target_dim, condition_dim, vb)?),
+            NetworkKind::ResidualMlp => BridgeNetwork::ResidualMlp(ResidualMlp::new(&config.network, target_dim, condition_dim, vb)?),
+            NetworkKind::Transformer => BridgeNetwork::Transformer(FeatureTransformer::new(&config.transformer, target_dim, condition_dim, vb)?),
         })
     }
 }
 
-impl PolicyNetwork for Policy {
-    type Frozen = FrozenPolicyNet;
+impl PolicyNetwork for BridgeNetwork {
+    type Frozen = FrozenBridgeNetwork;
 
     fn forward(&self, r: &[f32], y: &Tensor, c: &Tensor) -> CResult<Tensor> {
         match self {
-            Policy::ResidualMlp(n) => n.forward(r, y, c),
-            Policy::Transformer(n) => n.forward(r, y, c),
+            BridgeNetwork::ResidualMlp(n) => n.forward(r, y, c),
+            BridgeNetwork::Transformer(n) => n.forward(r, y, c),
         }
     }
 
-    fn freeze(&self) -> Result<FrozenPolicyNet, ModelError> {
+    fn freeze(&self) -> Result<FrozenBridgeNetwork, ModelError> {
         Ok(match self {
-            Policy::ResidualMlp(n) => FrozenPolicyNet::ResidualMlp(n.freeze()?),
-            Policy::Transformer(n) => FrozenPolicyNet::Transformer(n.freeze()?),
+            BridgeNetwork::ResidualMlp(n) => FrozenBridgeNetwork::ResidualMlp(n.freeze()?),
+            BridgeNetwork::Transformer(n) => FrozenBridgeNetwork::Transformer(n.freeze()?),
         })
     }
 }
 
-/// The frozen [`Policy`].
+/// The frozen [`BridgeNetwork`].
 #[derive(Debug, Clone)]
-pub enum FrozenPolicyNet {
+pub enum FrozenBridgeNetwork {
     /// A frozen residual MLP.
     ResidualMlp(FrozenResidualMlp),
     /// A frozen feature-token transformer.
     Transformer(FrozenTransformer),
 }
 
-/// Buffers of a [`FrozenPolicyNet`].
+/// Buffers of a [`FrozenBridgeNetwork`].
 #[derive(Debug)]
-pub enum PolicyWorkspace {
+pub enum BridgeWorkspace {
     /// Of a residual MLP.
     ResidualMlp(MlpWorkspace),
     /// Of a feature-token transformer.
@@ -86,42 +86,42 @@ pub enum PolicyWorkspace {
 
 const WRONG_WORKSPACE: &str = "a workspace is used with the network that allocated it";
 
-impl FrozenPolicy for FrozenPolicyNet {
-    type Workspace = PolicyWorkspace;
+impl FrozenPolicy for FrozenBridgeNetwork {
+    type Workspace = BridgeWorkspace;
 
     fn target_dim(&self) -> usize {
         match self {
-            FrozenPolicyNet::ResidualMlp(n) => n.target_dim(),
-            FrozenPolicyNet::Transformer(n) => n.target_dim(),
+            FrozenBridgeNetwork::ResidualMlp(n) => n.target_dim(),
+            FrozenBridgeNetwork::Transformer(n) => n.target_dim(),
         }
     }
 
     fn condition_dim(&self) -> usize {
         match self {
-            FrozenPolicyNet::ResidualMlp(n) => n.condition_dim(),
-            FrozenPolicyNet::Transformer(n) => n.condition_dim(),
+            FrozenBridgeNetwork::ResidualMlp(n) => n.condition_dim(),
+            FrozenBridgeNetwork::Transformer(n) => n.condition_dim(),
         }
     }
 
-    fn workspace(&self, rows: usize) -> PolicyWorkspace {
+    fn workspace(&self, rows: usize) -> BridgeWorkspace {
         match self {
-            FrozenPolicyNet::ResidualMlp(n) => PolicyWorkspace::ResidualMlp(n.workspace(rows)),
-            FrozenPolicyNet::Transformer(n) => PolicyWorkspace::Transformer(n.workspace(rows)),
+            FrozenBridgeNetwork::ResidualMlp(n) => BridgeWorkspace::ResidualMlp(n.workspace(rows)),
+            FrozenBridgeNetwork::Transformer(n) => BridgeWorkspace::Transformer(n.workspace(rows)),
         }
     }
 
-    fn set_condition(&self, ws: &mut PolicyWorkspace, c: &[f32]) {
+    fn set_condition(&self, ws: &mut BridgeWorkspace, c: &[f32]) {
         match (self, ws) {
-            (FrozenPolicyNet::ResidualMlp(n), PolicyWorkspace::ResidualMlp(w)) => n.set_condition(w, c),
-            (FrozenPolicyNet::Transformer(n), PolicyWorkspace::Transformer(w)) => n.set_condition(w, c),
+            (FrozenBridgeNetwork::ResidualMlp(n), BridgeWorkspace::ResidualMlp(w)) => n.set_condition(w, c),
+            (FrozenBridgeNetwork::Transformer(n), BridgeWorkspace::Transformer(w)) => n.set_condition(w, c),
             _ => panic!("{WRONG_WORKSPACE}"),
         }
     }
 
-    fn evaluate(&self, ws: &mut PolicyWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
+    fn evaluate(&self, ws: &mut BridgeWorkspace, r: f32, y: &[f32], out: &mut [f32]) {
         match (self, ws) {
-            (FrozenPolicyNet::ResidualMlp(n), PolicyWorkspace::ResidualMlp(w)) => n.evaluate(w, r, y, out),
-            (FrozenPolicyNet::Transformer(n), PolicyWorkspace::Transformer(w)) => n.evaluate(w, r, y, out),
+            (FrozenBridgeNetwork::ResidualMlp(n), BridgeWorkspace::ResidualMlp(w)) => n.evaluate(w, r, y, out),
+            (FrozenBridgeNetwork::Transformer(n), BridgeWorkspace::Transformer(w)) => n.evaluate(w, r, y, out),
             _ => panic!("{WRONG_WORKSPACE}"),
         }
     }

@@ -6,32 +6,21 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
-use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress};
+use ope_core::seeding::{stream_rng, Stream};
+use ope_core::{Checkpoint, ModelError, TrainingMonitor};
+use ope_nn::{backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, ProgressLog, Trainable, TrainingData};
 use rand::rngs::StdRng;
-use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::config::CdsbConfig;
 use crate::data::{Arrays, Normalizer};
 use crate::model::{model_weights, CdsbModel};
-use crate::net::{init_seeded, MlpHead, PolicyNetwork};
-use crate::policy::Policy;
-use crate::optim::Trainable;
+use crate::net::{MlpHead, PolicyNetwork};
+use crate::policy::BridgeNetwork;
 use crate::sampler::{Direction, EulerMaruyama, Trajectories};
 use crate::sde::{Sde, TimeGrid};
-use crate::util::{backend, derive_seed};
-
-// Tags of the independent random streams (see `derive_seed`).
-const TAG_SPLIT: u64 = 1;
-const TAG_INIT: u64 = 2;
-const TAG_DSM: u64 = 3;
-const TAG_VALIDATION: u64 = 4;
-const TAG_CACHE: u64 = 5;
-const TAG_BRIDGE: u64 = 6;
-const TAG_HEADS: u64 = 7;
-const TAG_METRIC: u64 = 8;
 
 // Rows per forward pass when evaluating a validation loss.
 const EVAL_BATCH: usize = 2048;
@@ -71,8 +60,8 @@ struct StageScore {
 struct RunState {
     config: CdsbConfig,
     seed: u64,
-    validation_fraction: f64,
-    dataset_rows: usize,
+    train_rows: usize,
+    validation_rows: usize,
     global_step: u64,
     phase: Phase,
     dsm_best: Option<f64>,
@@ -85,28 +74,25 @@ struct RunState {
     head_loss: Option<f64>,
 }
 
-/// Trains a CDSB transition model on `dataset`.
+/// Trains a CDSB transition model on `data.train`.
 ///
-/// `validation_fraction` of the episodes (chosen under `seed`) are held out for early stopping
-/// and for the energy score that compares DSM with the bridge stages. `resume` continues from a
-/// checkpoint handed to `monitor` by an earlier run with the same data, config and seed. Returns
-/// [`ModelError::Cancelled`] when the monitor says stop.
+/// `data.validation` (the episodes held out by the caller's [`ope_nn::EpisodeSplit`]) serves early
+/// stopping and the energy score that compares DSM with the bridge stages. `resume` continues
+/// from a checkpoint handed to `monitor` by an earlier run with the same data, config and seed.
+/// Returns [`ModelError::Cancelled`] when the monitor says stop.
 pub fn train_cdsb(
-    dataset: &Dataset,
+    data: &TrainingData,
     config: &CdsbConfig,
-    validation_fraction: f64,
     seed: u64,
     monitor: &mut dyn TrainingMonitor,
     resume: Option<&Checkpoint>,
 ) -> Result<TrainedCdsb, ModelError> {
     config.validate().map_err(ModelError::InvalidConfig)?;
-    if !(0.0..1.0).contains(&validation_fraction) {
-        return Err(ModelError::InvalidConfig(format!("validation_fraction must lie in [0, 1), got {validation_fraction}")));
+    let train = &data.train;
+    if train.is_empty() || train.observation_dim == 0 || train.action_dim == 0 {
+        return Err(ModelError::Shape("training needs a non-empty training split with observations and actions".into()));
     }
-    if dataset.is_empty() || dataset.observation_dim == 0 || dataset.action_dim == 0 {
-        return Err(ModelError::Shape("training needs a non-empty dataset with observations and actions".into()));
-    }
-    let mut t = Trainer::new(dataset, config, validation_fraction, seed)?;
+    let mut t = Trainer::new(data, config, seed)?;
     if let Some(ck) = resume {
         t.restore(ck)?;
     }
@@ -124,8 +110,8 @@ struct Trainer {
     val: Arrays,
     em: EulerMaruyama,
     dev: Device,
-    bwd: Policy,
-    fwd: Policy,
+    bwd: BridgeNetwork,
+    fwd: BridgeNetwork,
     reward: MlpHead,
     terminal: MlpHead,
     opt_bwd: Trainable,
@@ -136,16 +122,8 @@ struct Trainer {
     best_stage: Option<HashMap<String, Tensor>>,
     state: RunState,
     threads: usize,
-    recent: Vec<f64>,
+    log: ProgressLog,
     cache: Option<BridgeCache>,
-}
-
-fn split_episodes(dataset: &Dataset, fraction: f64, seed: u64) -> (Dataset, Dataset) {
-    let mut episodes: Vec<usize> = (0..dataset.episode_count()).collect();
-    episodes.shuffle(&mut StdRng::seed_from_u64(derive_seed(seed, TAG_SPLIT, 0)));
-    let n_val = ((fraction * episodes.len() as f64).round() as usize).min(episodes.len().saturating_sub(1));
-    let (val, train) = episodes.split_at(n_val);
-    (dataset.select_episodes(train), dataset.select_episodes(val))
 }
 
 fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor, ModelError> {
@@ -153,29 +131,28 @@ fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor,
 }
 
 impl Trainer {
-    fn new(dataset: &Dataset, cfg: &CdsbConfig, validation_fraction: f64, seed: u64) -> Result<Self, ModelError> {
-        let (train_d, val_d) = split_episodes(dataset, validation_fraction, seed);
-        let norm = Normalizer::fit(&train_d);
-        let (train, val) = (Arrays::new(&norm, &train_d), Arrays::new(&norm, &val_d));
+    fn new(data: &TrainingData, cfg: &CdsbConfig, seed: u64) -> Result<Self, ModelError> {
+        let norm = Normalizer::fit(&data.train);
+        let (train, val) = (Arrays::new(&norm, &data.train), Arrays::new(&norm, &data.validation));
         let (dy, dc) = (norm.observation_dim, norm.condition_dim());
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let c = backend;
         let head_in = if cfg.heads.use_next_state { dc + dy } else { dc };
-        let bwd = Policy::new(cfg, dy, dc, vb.pp("bwd")).map_err(c)?;
-        let fwd = Policy::new(cfg, dy, dc, vb.pp("fwd")).map_err(c)?;
+        let bwd = BridgeNetwork::new(cfg, dy, dc, vb.pp("bwd")).map_err(c)?;
+        let fwd = BridgeNetwork::new(cfg, dy, dc, vb.pp("fwd")).map_err(c)?;
         let reward = MlpHead::new(&cfg.heads, head_in, vb.pp("reward")).map_err(c)?;
         let terminal = MlpHead::new(&cfg.heads, head_in, vb.pp("terminal")).map_err(c)?;
-        let mut rng = StdRng::seed_from_u64(derive_seed(seed, TAG_INIT, 0));
+        let mut rng = stream_rng(seed, Stream::Init, 0);
         // The forward policy starts at Z ≡ 0, so that stage 0 is exactly DSM.
         let zero: &[&str] = if cfg.network_kind.zero_head() { &["fwd.out", "bwd.out"] } else { &["fwd.out"] };
         init_seeded(&vm, "", zero, &mut rng)?;
         let state = RunState {
             config: cfg.clone(),
             seed,
-            validation_fraction,
-            dataset_rows: dataset.len(),
+            train_rows: train.rows,
+            validation_rows: val.rows,
             global_step: 0,
             phase: Phase::Dsm(0),
             dsm_best: None,
@@ -187,11 +164,13 @@ impl Trainer {
             adam_steps: [0; 3],
             head_loss: None,
         };
-        Ok(Trainer {
+        let o = &cfg.optim;
+        let adamw = AdamW { weight_decay: o.weight_decay, beta1: o.beta1, beta2: o.beta2, eps: o.eps, grad_clip: o.grad_clip, ema_decay: o.ema_decay };
+        let mut trainer = Trainer {
             em: EulerMaruyama { sde: cfg.sde, grid: TimeGrid { t0: cfg.t0, steps: cfg.steps } },
-            opt_bwd: Trainable::new(&vm, &["bwd."])?,
-            opt_fwd: Trainable::new(&vm, &["fwd."])?,
-            opt_heads: Trainable::new(&vm, &["reward.", "terminal."])?,
+            opt_bwd: Trainable::new(&vm, &["bwd."], adamw)?,
+            opt_fwd: Trainable::new(&vm, &["fwd."], adamw)?,
+            opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
             cfg: cfg.clone(),
             seed,
             norm,
@@ -206,9 +185,11 @@ impl Trainer {
             best_stage: None,
             state,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            recent: Vec::new(),
+            log: ProgressLog::default(),
             cache: None,
-        })
+        };
+        trainer.log = ProgressLog::new(trainer.total_steps());
+        Ok(trainer)
     }
 
     fn bridge_total(&self) -> u64 {
@@ -223,7 +204,7 @@ impl Trainer {
     // ---- checkpoints ----
 
     fn checkpoint(&mut self) -> Result<Checkpoint, ModelError> {
-        self.state.adam_steps = [self.opt_bwd.t, self.opt_fwd.t, self.opt_heads.t];
+        self.state.adam_steps = [self.opt_bwd.steps, self.opt_fwd.steps, self.opt_heads.steps];
         let mut all = HashMap::new();
         self.opt_bwd.save(&mut all)?;
         self.opt_fwd.save(&mut all)?;
@@ -233,25 +214,24 @@ impl Trainer {
                 all.insert(format!("{prefix}{k}"), v.clone());
             }
         }
-        let mut entries: Vec<(String, Tensor)> = all.into_iter().collect();
-        entries.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(Checkpoint {
             step: self.state.global_step,
-            weights: safetensors::serialize(entries, None).map_err(|e| ModelError::Checkpoint(e.to_string()))?,
+            weights: save_tensors(&all)?,
             state: serde_json::to_string(&self.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?,
         })
     }
 
     fn restore(&mut self, ck: &Checkpoint) -> Result<(), ModelError> {
         let state: RunState = serde_json::from_str(&ck.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
-        if state.config != self.cfg || state.seed != self.seed || state.dataset_rows != self.state.dataset_rows {
+        let same_rows = (state.train_rows, state.validation_rows) == (self.state.train_rows, self.state.validation_rows);
+        if state.config != self.cfg || state.seed != self.seed || !same_rows {
             return Err(ModelError::Checkpoint("the checkpoint was taken with another config, seed or dataset".into()));
         }
-        let all = candle_core::safetensors::load_buffer(&ck.weights, &self.dev).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        let all = load_tensors(&ck.weights)?;
         self.opt_bwd.restore(&all)?;
         self.opt_fwd.restore(&all)?;
         self.opt_heads.restore(&all)?;
-        [self.opt_bwd.t, self.opt_fwd.t, self.opt_heads.t] = state.adam_steps;
+        [self.opt_bwd.steps, self.opt_fwd.steps, self.opt_heads.steps] = state.adam_steps;
         let snapshot = |prefix: &str| {
             let m: HashMap<String, Tensor> =
                 all.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect();
@@ -267,36 +247,20 @@ impl Trainer {
 
     /// Books one finished step: progress every `progress_every` steps.
     fn tick(&mut self, stage: &str, loss: f64, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
-        if !loss.is_finite() {
-            return Err(ModelError::Numeric(format!("non-finite {stage} loss at step {}", self.state.global_step)));
-        }
         self.state.global_step += 1;
-        self.recent.push(loss);
-        if self.state.global_step % self.cfg.progress_every.max(1) == 0 {
+        self.log.record(stage, self.state.global_step, loss, self.cfg.optim.batch_size)?;
+        if due(self.state.global_step, self.cfg.progress_every.max(1)) {
             self.report(stage, None, monitor)?;
         }
         Ok(())
     }
 
     fn report(&mut self, stage: &str, validation_loss: Option<f64>, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
-        let train_loss = if self.recent.is_empty() { f64::NAN } else { self.recent.iter().sum::<f64>() / self.recent.len() as f64 };
-        self.recent.clear();
-        let p = TrainingProgress {
-            stage: stage.to_string(),
-            step: self.state.global_step,
-            total_steps: self.total_steps(),
-            train_loss,
-            validation_loss,
-        };
-        match monitor.progress(&p) {
-            ControlFlow::Continue => Ok(()),
-            ControlFlow::Stop => Err(ModelError::Cancelled),
-        }
+        self.log.report(monitor, stage, self.state.global_step, validation_loss)
     }
 
     fn maybe_checkpoint(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
-        let every = self.cfg.checkpoint_every;
-        if every > 0 && self.state.global_step % every == 0 {
+        if due(self.state.global_step, self.cfg.checkpoint_every) {
             monitor.checkpoint(self.checkpoint()?);
         }
         Ok(())
@@ -327,7 +291,7 @@ impl Trainer {
         (r, yr, eps)
     }
 
-    fn dsm_loss(&self, net: &Policy, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
+    fn dsm_loss(&self, net: &BridgeNetwork, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
         let (n, dy, dc) = (r.len(), self.norm.observation_dim, self.norm.condition_dim());
         let pred = net.forward(r, &tensor(yr, n, dy, &self.dev)?, &tensor(cond, n, dc, &self.dev)?).map_err(backend)?;
         (pred - tensor(eps, n, dy, &self.dev)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
@@ -335,9 +299,9 @@ impl Trainer {
 
     // ---- stage 0 ----
 
-    fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<Policy, ModelError> {
+    fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<BridgeNetwork, ModelError> {
         let vb = VarBuilder::from_tensors(weights, DType::F32, &self.dev);
-        Policy::new(&self.cfg, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
+        BridgeNetwork::new(&self.cfg, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
     }
 
     /// DSM loss of the EMA backward policy on fixed validation noise (common random numbers).
@@ -346,8 +310,8 @@ impl Trainer {
         if rows == 0 {
             return Ok(None);
         }
-        let net = self.ema_network(self.opt_bwd.ema(), "bwd")?;
-        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_VALIDATION, 0));
+        let net = self.ema_network(self.opt_bwd.averaged(), "bwd")?;
+        let mut rng = stream_rng(self.seed, Stream::Validation, 0);
         let (mut total, dc) = (0.0, self.norm.condition_dim());
         for start in (0..rows).step_by(EVAL_BATCH) {
             let idx: Vec<usize> = (start..(start + EVAL_BATCH).min(rows)).collect();
@@ -363,12 +327,12 @@ impl Trainer {
         let (dc, bs) = (self.norm.condition_dim(), self.cfg.optim.batch_size);
         let mut step = start;
         while step < self.cfg.dsm.steps {
-            let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_DSM, step));
+            let mut rng = stream_rng(self.seed, Stream::Batch, step);
             let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
             let (r, yr, eps) = self.dsm_batch(&self.train, &idx, &mut rng);
             let loss = self.dsm_loss(&self.bwd, &r, yr, eps, self.gather(&self.train.cond, dc, &idx))?;
             let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
-            self.opt_bwd.step(&loss, self.cfg.dsm.lr, &self.cfg.optim)?;
+            self.opt_bwd.step(&loss, self.cfg.dsm.lr)?;
             step += 1;
             self.state.phase = Phase::Dsm(step);
             self.tick("dsm", value, monitor)?;
@@ -386,7 +350,7 @@ impl Trainer {
         self.state.global_step = self.cfg.dsm.steps;
         let score = self.energy_score()?;
         self.state.stages.push(StageScore { stage: 0, energy_score: score, backward_loss: None, forward_loss: None });
-        self.best_stage = Some(self.opt_bwd.ema());
+        self.best_stage = Some(self.opt_bwd.averaged());
         self.state.best_stage = 0;
         self.state.phase = if self.bridge_total() > 0 { Phase::Bridge(0) } else { Phase::Heads(0) };
         self.report("dsm", Some(score), monitor)?;
@@ -401,7 +365,7 @@ impl Trainer {
         if self.state.dsm_best.is_none_or(|best| v < best) {
             self.state.dsm_best = Some(v);
             self.state.dsm_bad_evals = 0;
-            self.best_dsm = Some(self.opt_bwd.ema());
+            self.best_dsm = Some(self.opt_bwd.averaged());
         } else {
             self.state.dsm_bad_evals += 1;
         }
@@ -418,14 +382,14 @@ impl Trainer {
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
         let (dy, dc, k) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.metric.samples);
         let rows = arrays.rows.min(self.cfg.metric.rows);
-        let frozen = self.ema_network(self.opt_bwd.ema(), "bwd")?.freeze()?;
+        let frozen = self.ema_network(self.opt_bwd.averaged(), "bwd")?.freeze()?;
         let mut cond = Vec::with_capacity(rows * k * dc);
         for i in 0..rows {
             for _ in 0..k {
                 cond.extend_from_slice(&arrays.cond[i * dc..(i + 1) * dc]);
             }
         }
-        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_METRIC, 0));
+        let mut rng = stream_rng(self.seed, Stream::Metric, 0);
         let samples = self.em.sample(&frozen, &cond, &mut rng, self.threads);
         Ok(energy_score(&samples, &arrays.target[..rows * dy], dy, k))
     }
@@ -458,7 +422,7 @@ impl Trainer {
                 let best = self.state.stages.iter().find(|s| s.stage == self.state.best_stage).map_or(f64::INFINITY, |s| s.energy_score);
                 if score < best {
                     self.state.best_stage = stage;
-                    self.best_stage = Some(self.opt_bwd.ema());
+                    self.best_stage = Some(self.opt_bwd.averaged());
                 }
                 self.report(&name, Some(score), monitor)?;
             }
@@ -473,13 +437,13 @@ impl Trainer {
     /// for the backward phase, the backward SDE from the prior for the forward phase.
     fn simulate_cache(&self, backward_phase: bool, id: u64) -> Result<BridgeCache, ModelError> {
         let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
-        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_CACHE, id));
+        let mut rng = stream_rng(self.seed, Stream::Cache, id);
         let idx: Vec<usize> = (0..self.cfg.bridge.cache_trajectories).map(|_| rng.random_range(0..self.train.rows)).collect();
         let cond = self.gather(&self.train.cond, dc, &idx);
         let (frozen, direction, init) = if backward_phase {
-            (self.ema_network(self.opt_fwd.ema(), "fwd")?.freeze()?, Direction::Forward, Some(self.gather(&self.train.target, dy, &idx)))
+            (self.ema_network(self.opt_fwd.averaged(), "fwd")?.freeze()?, Direction::Forward, Some(self.gather(&self.train.target, dy, &idx)))
         } else {
-            (self.ema_network(self.opt_bwd.ema(), "bwd")?.freeze()?, Direction::Backward, None)
+            (self.ema_network(self.opt_bwd.averaged(), "bwd")?.freeze()?, Direction::Backward, None)
         };
         let mut traj = Trajectories::default();
         for (_, part) in self.em.simulate(&frozen, direction, &cond, init.as_deref(), &mut rng, self.threads, true) {
@@ -504,7 +468,7 @@ impl Trainer {
         let (dy, dc, n_steps) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.steps);
         let (grid, sde) = (self.em.grid, self.cfg.sde);
         let sqrt_dt = grid.dt().sqrt();
-        let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_BRIDGE, index));
+        let mut rng = stream_rng(self.seed, Stream::SecondaryBatch, index);
         let bs = self.cfg.optim.batch_size;
         let (mut r, mut x, mut target, mut weight, mut cond) =
             (Vec::with_capacity(bs), Vec::with_capacity(bs * dy), Vec::with_capacity(bs * dy), Vec::with_capacity(bs), Vec::with_capacity(bs * dc));
@@ -546,7 +510,7 @@ impl Trainer {
             .map_err(backend)?;
         let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
         let opt = if backward_phase { &mut self.opt_bwd } else { &mut self.opt_fwd };
-        opt.step(&loss, self.cfg.bridge.lr, &self.cfg.optim)?;
+        opt.step(&loss, self.cfg.bridge.lr)?;
         Ok(value)
     }
 
@@ -584,18 +548,18 @@ impl Trainer {
         let Phase::Heads(start) = self.state.phase else { return Ok(()) };
         let bs = self.cfg.optim.batch_size;
         for step in start..self.cfg.head_training.steps {
-            let mut rng = StdRng::seed_from_u64(derive_seed(self.seed, TAG_HEADS, step));
+            let mut rng = stream_rng(self.seed, Stream::HeadBatch, step);
             let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
             let loss = self.head_loss(&self.reward, &self.terminal, &self.train, &idx)?;
             let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
-            self.opt_heads.step(&loss, self.cfg.head_training.lr, &self.cfg.optim)?;
+            self.opt_heads.step(&loss, self.cfg.head_training.lr)?;
             self.state.phase = Phase::Heads(step + 1);
             self.tick("heads", value, monitor)?;
             self.maybe_checkpoint(monitor)?;
         }
         // Validation loss of the EMA heads.
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
-        let vb = VarBuilder::from_tensors(self.opt_heads.ema(), DType::F32, &self.dev);
+        let vb = VarBuilder::from_tensors(self.opt_heads.averaged(), DType::F32, &self.dev);
         let (_, dim) = self.head_input(arrays, &[]);
         let reward = MlpHead::new(&self.cfg.heads, dim, vb.pp("reward")).map_err(backend)?;
         let terminal = MlpHead::new(&self.cfg.heads, dim, vb.pp("terminal")).map_err(backend)?;
@@ -609,9 +573,9 @@ impl Trainer {
     }
 
     fn finish(self) -> Result<TrainedCdsb, ModelError> {
-        let mut weights = self.opt_heads.ema();
+        let mut weights = self.opt_heads.averaged();
         let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
-        weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.ema()));
+        weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.averaged()));
         let model = CdsbModel::from_parts(self.cfg.clone(), self.norm.clone(), model_weights(&weights)?)?;
         let s = &self.state;
         let dsm_score = s.stages.first().map(|x| x.energy_score);
@@ -629,6 +593,7 @@ impl Trainer {
             "bridge_improved": match (dsm_score, best_bridge) { (Some(d), Some(b)) => Some(b < d), _ => None },
             "selected_stage": if self.cfg.bridge.keep_best { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
             "head_validation_loss": s.head_loss,
+            "training_examples": self.log.examples(),
         });
         Ok(TrainedCdsb { model, metrics })
     }
@@ -640,13 +605,6 @@ struct BridgeCache {
     traj: Trajectories,
     cond: Vec<f32>,
     rows: usize,
-}
-
-/// Numerically stable `mean(softplus(z) − t z)`, the binary cross-entropy of logits `z`.
-pub(crate) fn bce_with_logits(z: &Tensor, t: &Tensor) -> candle_core::Result<Tensor> {
-    // softplus(z) = max(z, 0) + ln(1 + e^{−|z|}).
-    let softplus = (z.relu()? + ((z.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
-    (softplus - (t * z)?)?.mean_all()
 }
 
 /// Mean energy score `(1/K) Σ‖X_k − y‖ − (1/(K(K−1))) Σ_{k<l} ‖X_k − X_l‖` over rows, with `samples`

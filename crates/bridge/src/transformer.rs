@@ -13,9 +13,10 @@ use candle_nn::{Embedding, Init, Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
-use crate::fast::{exp_approx, fill_rows, sigmoid, silu_inplace};
-use crate::net::{sinusoid, FrozenLinear, FrozenPolicy, PolicyNetwork};
-use crate::util::backend;
+use ope_nn::kernels::{exp_approx, fill_rows, sigmoid, silu_inplace};
+use crate::net::{sinusoid, FrozenPolicy, PolicyNetwork};
+use ope_nn::FrozenLinear;
+use ope_nn::backend;
 
 // PyTorch's `LayerNorm` default, used by CSDI's encoder layers.
 const LAYER_NORM_EPS: f32 = 1e-5;
@@ -532,7 +533,7 @@ impl FrozenPolicy for FrozenTransformer {
 mod tests {
     use super::*;
     use crate::net::gradient_tests::check;
-    use crate::net::init_seeded;
+    use ope_nn::init_seeded;
     use candle_core::Device;
     use candle_nn::VarMap;
     use rand::SeedableRng;

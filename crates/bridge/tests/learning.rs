@@ -3,9 +3,23 @@
 
 use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ResidualMlpConfig, SdeConfig, TrainedCdsb, TransformerConfig, VeSde, VpSde};
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
+use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
+
+/// Trains on the episode split the service would draw for `validation_fraction` and `seed`.
+fn fit(
+    d: &Dataset,
+    c: &CdsbConfig,
+    validation_fraction: f64,
+    seed: u64,
+    monitor: &mut dyn TrainingMonitor,
+    resume: Option<&Checkpoint>,
+) -> Result<TrainedCdsb, ModelError> {
+    let split = EpisodeSplit::new(d.episode_count(), validation_fraction, seed)?;
+    train_cdsb(&split.select(d), c, seed, monitor, resume)
+}
 
 #[derive(Default)]
 struct Recorder {
@@ -82,7 +96,7 @@ fn dataset(seed: u64, next: impl Fn(f32, f32, &mut StdRng) -> f32) -> Dataset {
 }
 
 fn train(d: &Dataset, c: &CdsbConfig) -> TrainedCdsb {
-    train_cdsb(d, c, 0.2, 11, &mut Recorder::default(), None).unwrap()
+    fit(d, c, 0.2, 11, &mut Recorder::default(), None).unwrap()
 }
 
 /// `k` samples of s' at `(s, a)`.
@@ -185,7 +199,7 @@ fn bridge_stages_run_and_are_scored() {
     c.bridge.lr = 3e-5;
     c.progress_every = 20;
     let mut rec = Recorder::default();
-    let t = train_cdsb(&d, &c, 0.2, 11, &mut rec, None).unwrap();
+    let t = fit(&d, &c, 0.2, 11, &mut rec, None).unwrap();
     let stages: Vec<&str> = rec.progress.iter().map(|p| p.stage.as_str()).collect();
     for s in ["dsm", "bridge-1/backward", "bridge-1/forward", "bridge-2/backward", "bridge-2/forward", "heads"] {
         assert!(stages.contains(&s), "no progress from stage {s}: {stages:?}");
@@ -230,17 +244,17 @@ fn cancels_and_resumes_to_the_same_model() {
     (c.dsm.steps, c.dsm.eval_every, c.head_training.steps) = (120, 40, 40);
     (c.bridge.stages, c.bridge.epochs, c.bridge.steps_per_epoch, c.bridge.cache_trajectories) = (1, 1, 20, 64);
     (c.progress_every, c.checkpoint_every) = (10, 30);
-    let full = train_cdsb(&d, &c, 0.2, 5, &mut Recorder::default(), None).unwrap();
+    let full = fit(&d, &c, 0.2, 5, &mut Recorder::default(), None).unwrap();
 
     // 16 reports in DSM, 5 in the bridge stage: the 23rd comes from the heads.
     let mut stopped = Recorder { stop_after: Some(23), ..Default::default() };
-    let err = train_cdsb(&d, &c, 0.2, 5, &mut stopped, None).unwrap_err();
+    let err = fit(&d, &c, 0.2, 5, &mut stopped, None).unwrap_err();
     assert!(matches!(err, ModelError::Cancelled));
     // Resume from a checkpoint inside the bridge stage, and from one inside DSM.
     let steps: Vec<u64> = stopped.checkpoints.iter().map(|c| c.step).collect();
     let in_bridge = stopped.checkpoints.iter().find(|c| c.step > 120 && c.step < 160).unwrap_or_else(|| panic!("no checkpoint inside the bridge stage: {steps:?} {:?}", stopped.progress));
     for ck in [in_bridge.clone(), stopped.checkpoints[0].clone()] {
-        let resumed = train_cdsb(&d, &c, 0.2, 5, &mut Recorder::default(), Some(&ck)).unwrap();
+        let resumed = fit(&d, &c, 0.2, 5, &mut Recorder::default(), Some(&ck)).unwrap();
         let obs = vec![0.3f32; 300];
         let (x, y) = (
             full.model.step(&obs, &obs, &mut StdRng::seed_from_u64(2)).unwrap(),
@@ -250,7 +264,7 @@ fn cancels_and_resumes_to_the_same_model() {
     }
     let mut other = c.clone();
     other.dsm.lr *= 2.0;
-    assert!(train_cdsb(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
+    assert!(fit(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
 }
 
 
@@ -290,7 +304,7 @@ fn compare_networks() {
                 c.sde = SdeConfig::Vp(VpSde { beta_min: 0.1, beta_max: 20.0 });
             }
             let start = std::time::Instant::now();
-            let t = train_cdsb(&d, &c, 0.2, 11, &mut Recorder::default(), None).unwrap();
+            let t = fit(&d, &c, 0.2, 11, &mut Recorder::default(), None).unwrap();
             let train_s = start.elapsed().as_secs_f64();
             let m = t.model.with_threads(1);
             let error = match ti {
@@ -344,7 +358,7 @@ fn no_terminal_in_the_data_means_no_termination() {
     let mut c = tiny();
     c.dsm.steps = 50;
     c.head_training.steps = 20;
-    let trained = train_cdsb(&d, &c, 0.1, 1, &mut Recorder::default(), None).unwrap();
+    let trained = fit(&d, &c, 0.1, 1, &mut Recorder::default(), None).unwrap();
     let out = trained.model.step(&[0.0, 0.5], &[0.1, -0.1], &mut StdRng::seed_from_u64(0)).unwrap();
     assert_eq!(out.terminal_probs, vec![0.0, 0.0]);
 }

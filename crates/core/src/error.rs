@@ -152,3 +152,13 @@ pub enum ModelError {
     #[error("training was cancelled")]
     Cancelled,
 }
+
+/// `Err("field: v is outside [lo, hi]")` unless `lo ≤ v ≤ hi` (NaN is outside): the one form of
+/// a range rule on a hyperparameter, so that every model kind's validation reads alike.
+pub fn check_range<T: PartialOrd + std::fmt::Display>(field: &str, v: T, lo: T, hi: T) -> Result<(), String> {
+    if v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(format!("{field}: {v} is outside [{lo}, {hi}]"))
+    }
+}

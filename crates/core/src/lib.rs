@@ -26,11 +26,12 @@ mod error;
 mod estimate;
 mod model;
 mod policy;
+pub mod seeding;
 mod stats;
 mod training;
 
 pub use dataset::{Dataset, EpisodeEnd};
-pub use error::{DatasetError, ModelError, PolicyError};
+pub use error::{check_range, DatasetError, ModelError, PolicyError};
 pub use estimate::{Interval, IntervalSource, ValueEstimate, ValueUnit};
 pub use model::{StepOutput, TransitionModel};
 pub use policy::{Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};

@@ -6,8 +6,9 @@ use ope_core::{
     student_t_quantile, ControlFlow, Interval, IntervalSource, ModelError, Policy, PolicyError, RunningMoments,
     TransitionModel, ValueEstimate,
 };
+use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -294,7 +295,7 @@ pub fn evaluate(
         return Err(EvaluationError::StartStates { len: start_states.len(), observation_dim: od });
     }
 
-    let mut rng = StdRng::seed_from_u64(config.seed);
+    let mut rng = stream_rng(config.seed, Stream::Rollout, 0);
     let mut returns = Vec::with_capacity(config.rollouts as usize);
     let mut moments = RunningMoments::default();
     let (mut steps, mut terminated) = (0u64, 0u64);
@@ -365,7 +366,7 @@ pub fn evaluate_ensemble(
         let member_config = RolloutConfig {
             rollouts: per_member,
             // Distinct, reproducible streams per member.
-            seed: config.seed.wrapping_add((index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+            seed: stream_seed(config.seed, Stream::Member, index as u64),
             ..config.clone()
         };
         let mut member_progress = |p: &RolloutProgress| {

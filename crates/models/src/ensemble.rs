@@ -1,12 +1,14 @@
-//! Bootstrap ensembles: `K` members of one kind, each trained on a resample of the episodes, so
-//! that an evaluation can measure how much the answer depends on the particular data.
-//!
-//! Stored form: the config JSON is `{"ensemble": [member config JSON, …]}` and the weights are
-//! the members' weights in a small length-prefixed container.
+//! Bootstrap ensembles: `K` members of one kind, each trained on a resample of the training
+//! episodes (the validation episodes are held out first, the same for every member), so that an
+//! evaluation can measure how much the answer depends on the particular data; and the
+//! length-prefixed container that holds several weight blobs in one.
 
+use ope_core::seeding::{stream_seed, Stream};
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress};
-use rand::{rngs::StdRng, Rng, SeedableRng};
+use ope_nn::{EpisodeSplit, TrainingData};
 use serde::{Deserialize, Serialize};
+
+use crate::TrainedMember;
 
 const CONTAINER_MAGIC: &[u8; 8] = b"OPEENS01";
 
@@ -47,12 +49,6 @@ pub(crate) fn unpack(bytes: &[u8]) -> Result<Vec<&[u8]>, ModelError> {
     Ok(blobs)
 }
 
-/// The config JSON of a stored ensemble.
-#[derive(Debug, Serialize, Deserialize)]
-pub(crate) struct EnsembleConfig {
-    pub ensemble: Vec<String>,
-}
-
 /// Where an interrupted ensemble training stood (the JSON state of its checkpoints).
 #[derive(Debug, Serialize, Deserialize)]
 struct EnsembleProgress {
@@ -64,29 +60,13 @@ struct EnsembleProgress {
     inner: Option<(u64, String)>,
 }
 
-/// A finished member.
-pub(crate) struct Member {
-    pub config_json: String,
-    pub weights: Vec<u8>,
-    pub metrics: serde_json::Value,
-}
-
-/// The bootstrap resample of member `index`: as many episodes as the data has, drawn with
-/// replacement.
-fn resample(dataset: &Dataset, seed: u64, index: usize) -> Dataset {
-    let mut rng = StdRng::seed_from_u64(seed ^ (index as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
-    let n = dataset.episode_count();
-    let episodes: Vec<usize> = (0..n).map(|_| rng.random_range(0..n)).collect();
-    dataset.select_episodes(&episodes)
-}
-
 /// Reports a member's progress as part of the whole ensemble and wraps its checkpoints.
 struct MemberMonitor<'a> {
     outer: &'a mut dyn TrainingMonitor,
     member: usize,
     members: usize,
     member_total: u64,
-    completed: &'a [Member],
+    completed: &'a [TrainedMember],
 }
 
 impl MemberMonitor<'_> {
@@ -121,17 +101,18 @@ impl TrainingMonitor for MemberMonitor<'_> {
     }
 }
 
-/// Trains `members` members with `train_one(data, seed, monitor, resume)`, resuming from an
-/// ensemble checkpoint when given.
+/// Trains `members` members with `train_one(data, seed, monitor, resume)`: member `k` on
+/// `split.bootstrap(seed, k)` with its own seed, resuming from an ensemble checkpoint when given.
 pub(crate) fn train(
     members: usize,
+    split: &EpisodeSplit,
     dataset: &Dataset,
     seed: u64,
     monitor: &mut dyn TrainingMonitor,
     resume: Option<&Checkpoint>,
-    mut train_one: impl FnMut(&Dataset, u64, &mut dyn TrainingMonitor, Option<&Checkpoint>) -> Result<Member, ModelError>,
-) -> Result<Vec<Member>, ModelError> {
-    let mut completed: Vec<Member> = Vec::with_capacity(members);
+    mut train_one: impl FnMut(&TrainingData, u64, &mut dyn TrainingMonitor, Option<&Checkpoint>) -> Result<TrainedMember, ModelError>,
+) -> Result<Vec<TrainedMember>, ModelError> {
+    let mut completed: Vec<TrainedMember> = Vec::with_capacity(members);
     let mut inner_resume = None;
     let mut start = 0;
     if let Some(c) = resume {
@@ -142,7 +123,7 @@ pub(crate) fn train(
             return Err(ModelError::Checkpoint("ensemble checkpoint does not fit this job".into()));
         }
         for (config_json, weights) in progress.completed.iter().zip(&blobs) {
-            completed.push(Member { config_json: config_json.clone(), weights: weights.to_vec(), metrics: serde_json::Value::Null });
+            completed.push(TrainedMember { config_json: config_json.clone(), weights: weights.to_vec(), metrics: serde_json::Value::Null });
         }
         if let Some((step, state)) = progress.inner {
             inner_resume = Some(Checkpoint { step, weights: blobs[blobs.len() - 1].to_vec(), state });
@@ -150,10 +131,11 @@ pub(crate) fn train(
         start = progress.member;
     }
     for index in start..members {
-        let data = resample(dataset, seed, index);
+        let data = split.bootstrap(seed, index).select(dataset);
         let trained = {
             let mut wrapped = MemberMonitor { outer: &mut *monitor, member: index, members, member_total: 0, completed: &completed };
-            train_one(&data, seed.wrapping_add(index as u64), &mut wrapped, inner_resume.take().as_ref())?
+            let member_seed = stream_seed(seed, Stream::Member, index as u64);
+            train_one(&data, member_seed, &mut wrapped, inner_resume.take().as_ref())?
         };
         completed.push(trained);
         // A checkpoint between members: a crash now does not train the finished ones again.
@@ -175,26 +157,5 @@ mod tests {
         assert!(unpack(&packed[..packed.len() - 1]).is_err());
         assert!(unpack(&[packed.as_slice(), b"x"].concat()).is_err());
         assert!(unpack(b"garbage").is_err());
-    }
-
-    #[test]
-    fn resamples_are_reproducible_bootstrap_draws() {
-        let mut d = Dataset::empty(1, 1, false);
-        for e in 0..20 {
-            d.observations.push(e as f32);
-            d.actions.push(0.0);
-            d.rewards.push(0.0);
-            d.next_observations.push(0.0);
-            d.terminals.push(false);
-            d.truncations.push(true);
-            d.episode_ids.push(e.to_string());
-            d.episode_offsets.push(d.rewards.len());
-        }
-        let a = resample(&d, 3, 0);
-        assert_eq!(a.episode_count(), 20);
-        assert_eq!(a, resample(&d, 3, 0));
-        assert_ne!(a.episode_ids, resample(&d, 3, 1).episode_ids);
-        let distinct: std::collections::HashSet<_> = a.episode_ids.iter().collect();
-        assert!(distinct.len() < 20, "a bootstrap draw repeats some episodes");
     }
 }

@@ -4,8 +4,8 @@
 
 use ope_bridge::{CdsbConfig, HeadConfig, ResidualMlpConfig, SdeConfig, VeSde};
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
-use ope_estimators::GaussianConfig;
-use ope_models::{ModelConfig, ModelKind, TrainingSpec};
+use ope_gaussian::GaussianConfig;
+use ope_models::{Kind, LoadOptions, TrainingSpec};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 struct Quiet;
@@ -38,7 +38,7 @@ fn bimodal_data() -> Dataset {
     d
 }
 
-fn cdsb() -> ModelConfig {
+fn cdsb() -> TrainingSpec {
     let mut c = CdsbConfig::default();
     c.sde = SdeConfig::Ve(VeSde { sigma_min: 0.01, sigma_max: 5.0 });
     c.network = ResidualMlpConfig { hidden: 64, blocks: 2, time_embed: 16, ..Default::default() };
@@ -52,11 +52,12 @@ fn cdsb() -> ModelConfig {
     c.head_training.steps = 300;
     c.metric.rows = 128;
     c.checkpoint_every = 0;
-    ModelConfig::Cdsb(Box::new(c))
+    TrainingSpec::new(Kind::from_name("cdsb").unwrap(), &c, 1).unwrap()
 }
 
-fn gaussian() -> ModelConfig {
-    ModelConfig::Gaussian(GaussianConfig { hidden_sizes: vec![64, 64], steps: 1500, ..Default::default() })
+fn gaussian() -> TrainingSpec {
+    let c = GaussianConfig { hidden_sizes: vec![64, 64], steps: 1500, ..Default::default() };
+    TrainingSpec::new(Kind::from_name("gaussian").unwrap(), &c, 1).unwrap()
 }
 
 /// Share of sampled `s'` within 0.25 of a mode `s + a ± 1`, over a grid of conditions.
@@ -84,10 +85,9 @@ fn near_mode_share(model: &dyn TransitionModel) -> f64 {
 fn the_bridge_samples_both_modes_and_the_gaussian_cannot() {
     let data = bimodal_data();
     let mut shares = Vec::new();
-    for (kind, config) in [(ModelKind::Cdsb, cdsb()), (ModelKind::Gaussian, gaussian())] {
-        let spec = TrainingSpec { config, ensemble_size: 1 };
+    for spec in [cdsb(), gaussian()] {
         let trained = ope_models::train(&spec, &data, 0.1, 1, &mut Quiet, None).expect("train");
-        let model = ope_models::load(kind, &trained.config_json, &trained.weights).expect("load");
+        let model = ope_models::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default()).expect("load");
         shares.push(near_mode_share(model.members()[0].as_ref()));
     }
     let (bridge, gauss) = (shares[0], shares[1]);

@@ -3,11 +3,10 @@
 
 use std::{
     collections::HashMap,
-    str::FromStr,
     sync::{Arc, Mutex},
 };
 
-use ope_models::{LoadedModel, ModelKind};
+use ope_models::{Kind, LoadOptions, LoadedModel};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::Semaphore;
 
@@ -44,10 +43,11 @@ impl AppState {
         }
         let record = self.store.get_model(id).await?;
         let weights = self.store.load_model_weights(id).await?;
-        let kind = ModelKind::from_str(&record.kind)
+        let kind = Kind::from_name(&record.kind)
             .map_err(|e| ApiError::FailedPrecondition(format!("model {id} cannot be loaded by this build: {e}")))?;
         let config = record.config_json.clone();
-        let model = tokio::task::spawn_blocking(move || ope_models::load(kind, &config, &weights))
+        let options = LoadOptions { sampler_threads: self.limits.sampler_threads };
+        let model = tokio::task::spawn_blocking(move || ope_models::load(kind, &config, &weights, &options))
             .await
             .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))??;
         let entry = (record, model);

@@ -1,7 +1,6 @@
 //! Running one claimed job: the training thread and the async heartbeat loop beside it.
 
 use std::{
-    str::FromStr,
     sync::{
         atomic::{AtomicBool, Ordering},
         Arc,
@@ -10,7 +9,7 @@ use std::{
 };
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
-use ope_models::{ModelKind, TrainedModel, TrainingSpec};
+use ope_models::{Kind, TrainedModel, TrainingSpec};
 use ope_store::{JobRecord, NewModel, Store};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, watch};
@@ -190,7 +189,7 @@ async fn send_heartbeat(
 }
 
 async fn prepare(store: &Store, job: &JobRecord) -> Result<(TrainingSpec, ope_core::Dataset, Option<Checkpoint>), String> {
-    let kind = ModelKind::from_str(&job.kind).map_err(|e| e.to_string())?;
+    let kind = Kind::from_name(&job.kind).map_err(|e| e.to_string())?;
     let config = TrainingSpec::from_json(kind, &job.config_json).map_err(|e| e.to_string())?;
     let dataset = store.load_dataset(job.dataset_id).await.map_err(|e| format!("loading dataset {}: {e}", job.dataset_id))?;
     let resume = store.latest_checkpoint(job.id).await.map_err(|e| format!("loading checkpoint: {e}"))?;
@@ -218,7 +217,7 @@ fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> J
 async fn finish(store: &Store, worker: &str, job: &JobRecord, trained: TrainedModel) -> JobOutcome {
     let model = NewModel {
         name: if job.name.is_empty() { format!("{}-job{}", trained.kind, job.id) } else { job.name.clone() },
-        kind: trained.kind.as_str().to_string(),
+        kind: trained.kind.name().to_string(),
         observation_dim: trained.observation_dim,
         action_dim: trained.action_dim,
         config_json: trained.config_json,

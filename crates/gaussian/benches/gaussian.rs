@@ -2,14 +2,16 @@
 //! problem (11-D observations, 3-D actions): training examples/s and sampled transitions/s of a
 //! 1000 × 200 evaluation.
 //!
-//! `cargo bench -p ope-estimators --bench gaussian`; `BENCH_TRAIN_STEPS` (default 500) sets the
+//! `cargo bench -p ope-gaussian --bench gaussian`; `BENCH_TRAIN_STEPS` (default 500) sets the
 //! number of timed training steps, `RAYON_NUM_THREADS` the matmul threads. The calibration line
 //! says how busy the machine was: figures scale roughly with it.
 
 use std::time::Instant;
 
 use ope_core::{Checkpoint, ControlFlow, Dataset, MlpPolicy, TrainingMonitor, TrainingProgress, TransitionModel};
-use ope_estimators::{evaluate, train_gaussian, GaussianConfig, RolloutConfig};
+use ope_estimators::{evaluate, RolloutConfig};
+use ope_gaussian::{train_gaussian, GaussianConfig};
+use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -95,7 +97,8 @@ fn main() {
     println!("calibration: 4096x256x256 gemm, one thread: {:.0} GFLOP/s (idle reference 155)", calibration_gflops());
 
     let start = Instant::now();
-    let trained = train_gaussian(&data, &config, 0.0, 0, &mut Quiet, None).expect("training");
+    let split = EpisodeSplit::new(data.episode_count(), 0.0, 0).expect("split");
+    let trained = train_gaussian(&split.select(&data), &config, 0, &mut Quiet, None).expect("training");
     let train_s = start.elapsed().as_secs_f64();
     let examples = steps as f64 * config.batch_size as f64;
     println!(

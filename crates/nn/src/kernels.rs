@@ -1,4 +1,4 @@
-//! Inference kernels for the sampling hot path: `gemm` matmuls on preallocated row-major buffers
+//! Inference kernels for the sampling hot paths of every model kind: `gemm` matmuls on preallocated row-major buffers
 //! and vectorised elementwise passes.
 //!
 //! candle evaluates `exp`/SiLU one element at a time (about 2.7 ms per million floats), which would
@@ -8,7 +8,23 @@
 /// `out (rows × n) (+)= x (rows × k) · w`, with `w` a `k × n` row-major matrix (the transpose of
 /// candle's `Linear` layout, which gemm reads about 20% faster). With `accumulate` the product is
 /// added to `out`, otherwise it replaces it.
-pub(crate) fn matmul(x: &[f32], w: &[f32], out: &mut [f32], rows: usize, k: usize, n: usize, accumulate: bool) {
+pub fn matmul(x: &[f32], w: &[f32], out: &mut [f32], rows: usize, k: usize, n: usize, accumulate: bool) {
+    matmul_parallel(x, w, out, rows, k, n, accumulate, gemm::Parallelism::None)
+}
+
+/// [`matmul`] on gemm's threads: for one large product (a batch of rows through one layer);
+/// callers that already run on several threads use [`matmul`].
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_parallel(
+    x: &[f32],
+    w: &[f32],
+    out: &mut [f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+    accumulate: bool,
+    parallelism: gemm::Parallelism,
+) {
     assert!(x.len() >= rows * k && w.len() == n * k && out.len() >= rows * n);
     if rows == 0 || n == 0 {
         return;
@@ -41,14 +57,14 @@ pub(crate) fn matmul(x: &[f32], w: &[f32], out: &mut [f32], rows: usize, k: usiz
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            parallelism,
         )
     }
 }
 
 /// Fills each of the `rows` rows of `out` (row length `bias.len()`) with `base_row + bias`, where
 /// `base` is either one row per output row or absent.
-pub(crate) fn fill_rows(out: &mut [f32], base: Option<&[f32]>, bias: &[f32], rows: usize) {
+pub fn fill_rows(out: &mut [f32], base: Option<&[f32]>, bias: &[f32], rows: usize) {
     let n = bias.len();
     for i in 0..rows {
         let dst = &mut out[i * n..(i + 1) * n];
@@ -76,7 +92,7 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 
 /// `exp(x)` to about 2e-7 relative error, branch-free so that loops over it vectorise.
 #[inline(always)]
-pub(crate) fn exp_approx(x: f32) -> f32 {
+pub fn exp_approx(x: f32) -> f32 {
     let x = x.clamp(EXP_MIN, EXP_MAX);
     let t = x * LOG2E + ROUND_MAGIC;
     let n = t - ROUND_MAGIC;
@@ -98,7 +114,7 @@ fn silu_scalar(x: f32) -> f32 {
 
 /// Logistic sigmoid `1 / (1 + e^{−x})`.
 #[inline(always)]
-pub(crate) fn sigmoid(x: f32) -> f32 {
+pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp_approx(-x))
 }
 
@@ -162,7 +178,7 @@ fn isa() -> Isa {
 }
 
 /// `x ← silu(x)` elementwise.
-pub(crate) fn silu_inplace(x: &mut [f32]) {
+pub fn silu_inplace(x: &mut [f32]) {
     match isa() {
         // SAFETY: the feature was detected at run time.
         #[cfg(target_arch = "x86_64")]
@@ -174,7 +190,7 @@ pub(crate) fn silu_inplace(x: &mut [f32]) {
 }
 
 /// `a ← silu(h)`, then `h ← h + bias` (bias broadcast over rows of length `bias.len()`).
-pub(crate) fn silu_then_bias(h: &mut [f32], a: &mut [f32], bias: &[f32]) {
+pub fn silu_then_bias(h: &mut [f32], a: &mut [f32], bias: &[f32]) {
     match isa() {
         // SAFETY: the feature was detected at run time.
         #[cfg(target_arch = "x86_64")]

@@ -2,7 +2,9 @@
 //! a termination rule, round-trip through checkpoints, resume, and evaluate a policy.
 
 use ope_core::{Checkpoint, ControlFlow, Dataset, MlpPolicy, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
-use ope_estimators::{evaluate, train_gaussian, GaussianConfig, GaussianModel, RolloutConfig, TrainedGaussian};
+use ope_estimators::{evaluate, RolloutConfig};
+use ope_gaussian::{train_gaussian, GaussianConfig, GaussianModel, TrainedGaussian};
+use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -96,8 +98,20 @@ fn tiny_config(steps: u64) -> GaussianConfig {
     }
 }
 
+/// Trains on the episode split the service would use (validation fraction 0.1).
+fn fit(
+    data: &Dataset,
+    config: &GaussianConfig,
+    seed: u64,
+    monitor: &mut Recorder,
+    resume: Option<&Checkpoint>,
+) -> Result<TrainedGaussian, ModelError> {
+    let split = EpisodeSplit::new(data.episode_count(), 0.1, seed)?;
+    train_gaussian(&split.select(data), config, seed, monitor, resume)
+}
+
 fn train(data: &Dataset, config: &GaussianConfig) -> TrainedGaussian {
-    train_gaussian(data, config, 0.1, 5, &mut Recorder::default(), None).unwrap()
+    fit(data, config, 5, &mut Recorder::default(), None).unwrap()
 }
 
 #[test]
@@ -170,7 +184,7 @@ fn training_is_deterministic_under_the_seed() {
     let config = tiny_config(30);
     let a = train(&data, &config).model.to_checkpoint();
     assert_eq!(a, train(&data, &config).model.to_checkpoint());
-    let other = train_gaussian(&data, &config, 0.1, 6, &mut Recorder::default(), None).unwrap();
+    let other = fit(&data, &config, 6, &mut Recorder::default(), None).unwrap();
     assert_ne!(a.1, other.model.to_checkpoint().1);
 }
 
@@ -179,29 +193,25 @@ fn reports_checkpoints_resumes_and_cancels() {
     let data = linear_dataset(5);
     let config = GaussianConfig { eval_every: 50, ..tiny_config(300) };
     let mut full = Recorder::default();
-    let uninterrupted = train_gaussian(&data, &config, 0.1, 5, &mut full, None).unwrap();
+    let uninterrupted = fit(&data, &config, 5, &mut full, None).unwrap();
     let steps: Vec<u64> = full.progress.iter().map(|p| p.step).collect();
     assert_eq!(steps, vec![50, 100, 150, 200, 250, 300]);
     assert!(full.progress.iter().all(|p| p.stage == "dynamics" && p.total_steps == 300 && p.validation_loss.is_some()));
     assert_eq!(full.checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(), vec![100, 200, 300]);
 
-    // Resume from step 100: it continues there, not from scratch.
+    // Resume from step 100: it continues there, exactly as the uninterrupted run (the optimiser
+    // moments are in the checkpoint).
     let mut resumed_log = Recorder::default();
-    let resumed = train_gaussian(&data, &config, 0.1, 5, &mut resumed_log, Some(&full.checkpoints[0])).unwrap();
+    let resumed = fit(&data, &config, 5, &mut resumed_log, Some(&full.checkpoints[0])).unwrap();
     assert_eq!(resumed_log.progress.first().map(|p| p.step), Some(150));
     assert_eq!(resumed.metrics["resumed_from_step"], 100);
-    let loss = |r: &TrainedGaussian| r.metrics["validation_nll"].as_f64().unwrap();
-    let first = full.progress[0].validation_loss.unwrap();
-    assert!(loss(&resumed) < first, "resumed {} vs first report {first}", loss(&resumed));
-    assert!((loss(&resumed) - loss(&uninterrupted)).abs() < 0.3, "{} {}", loss(&resumed), loss(&uninterrupted));
+    assert_eq!(resumed.model.to_checkpoint(), uninterrupted.model.to_checkpoint());
+    assert_eq!(resumed.metrics["training_examples"], 200 * config.batch_size as u64);
 
     let mut stopper = Recorder { stop: true, ..Default::default() };
-    let err = train_gaussian(&data, &config, 0.1, 5, &mut stopper, None).unwrap_err();
+    let err = fit(&data, &config, 5, &mut stopper, None).unwrap_err();
     assert!(matches!(err, ModelError::Cancelled));
     assert_eq!(stopper.progress.len(), 1);
-
-    let bad = train_gaussian(&data, &config, 1.0, 5, &mut Recorder::default(), None).unwrap_err();
-    assert!(matches!(bad, ModelError::InvalidConfig(m) if m.contains("validation_fraction")));
 }
 
 #[test]

@@ -1,14 +1,14 @@
 use std::collections::HashMap;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use ope_core::{ModelError, StepOutput, TransitionModel};
 use rand::RngCore;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::dense::DenseNet;
-use super::normalization::Normalization;
-use super::GaussianConfig;
+use crate::dense::DenseNet;
+use crate::normalization::Normalization;
+use crate::GaussianConfig;
 
 /// Version of the JSON half of a checkpoint; bumped when its layout changes.
 const STATE_FORMAT: u32 = 1;
@@ -88,8 +88,7 @@ impl GaussianModel {
     /// safetensors blob of the weights.
     pub fn to_checkpoint(&self) -> (String, Vec<u8>) {
         let json = serde_json::to_string(&self.state).expect("the model state is plain data");
-        let weights = safetensors::tensor::serialize(self.tensors.iter().map(|(k, v)| (k.as_str(), v)), None)
-            .expect("in-memory f32 tensors always serialise");
+        let weights = ope_nn::save_tensors(&self.tensors).expect("in-memory f32 tensors always serialise");
         (json, weights)
     }
 
@@ -98,9 +97,7 @@ impl GaussianModel {
         let state: GaussianModelState =
             serde_json::from_str(config_json).map_err(|e| ModelError::Checkpoint(format!("model state: {e}")))?;
         state.check()?;
-        let tensors = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
-            .map_err(|e| ModelError::Checkpoint(format!("weights: {e}")))?;
-        Self::from_parts(state, tensors)
+        Self::from_parts(state, ope_nn::load_tensors(weights)?)
     }
 
     /// The configuration the model was trained with.
@@ -162,7 +159,7 @@ impl GaussianModel {
 
 impl TransitionModel for GaussianModel {
     fn kind(&self) -> &str {
-        "gaussian"
+        crate::KIND
     }
 
     fn observation_dim(&self) -> usize {

@@ -1,4 +1,11 @@
-use ope_core::ModelError;
+use ope_core::{check_range, ModelError};
+
+/// Widest hidden layer.
+const MAX_WIDTH: usize = 4096;
+/// Most optimiser steps (and the longest report or checkpoint interval).
+const MAX_STEPS: u64 = 10_000_000;
+/// Largest mini-batch.
+const MAX_BATCH: usize = 65_536;
 use serde::{Deserialize, Serialize};
 
 /// Hyperparameters of the Gaussian MLP dynamics model and its training run.
@@ -47,35 +54,23 @@ impl Default for GaussianConfig {
 }
 
 impl GaussianConfig {
-    /// Checks every field; the error names the first offending one.
+    /// Checks every field against its range; the error names the first offending one.
     pub fn validate(&self) -> Result<(), ModelError> {
-        let fail = |msg: String| Err(ModelError::InvalidConfig(msg));
-        if let Some(i) = self.hidden_sizes.iter().position(|&h| h == 0) {
-            return fail(format!("hidden_sizes[{i}] must be at least 1"));
+        self.check().map_err(ModelError::InvalidConfig)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        for (i, &h) in self.hidden_sizes.iter().enumerate() {
+            check_range(&format!("hidden_sizes[{i}]"), h, 1, MAX_WIDTH)?;
         }
-        if self.steps == 0 {
-            return fail("steps must be at least 1".into());
-        }
-        if self.batch_size == 0 {
-            return fail("batch_size must be at least 1".into());
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return fail(format!("learning_rate must be positive and finite (got {})", self.learning_rate));
-        }
-        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
-            return fail(format!("weight_decay must be non-negative and finite (got {})", self.weight_decay));
-        }
-        if self.eval_every == 0 {
-            return fail("eval_every must be at least 1".into());
-        }
-        if self.checkpoint_every == 0 {
-            return fail("checkpoint_every must be at least 1".into());
-        }
+        check_range("steps", self.steps, 1, MAX_STEPS)?;
+        check_range("batch_size", self.batch_size, 1, MAX_BATCH)?;
+        check_range("learning_rate", self.learning_rate, 1e-8, 1.0)?;
+        check_range("weight_decay", self.weight_decay, 0.0, 1.0)?;
+        check_range("eval_every", self.eval_every, 1, MAX_STEPS)?;
+        check_range("checkpoint_every", self.checkpoint_every, 1, MAX_STEPS)?;
         if !(self.min_log_var.is_finite() && self.max_log_var.is_finite() && self.min_log_var < self.max_log_var) {
-            return fail(format!(
-                "min_log_var ({}) must be finite and below max_log_var ({})",
-                self.min_log_var, self.max_log_var
-            ));
+            return Err(format!("min_log_var ({}) must be finite and below max_log_var ({})", self.min_log_var, self.max_log_var));
         }
         Ok(())
     }

@@ -1,9 +1,6 @@
-use ope_core::{Dataset, RunningMoments};
+use ope_core::Dataset;
+use ope_nn::{column_moments, column_range};
 use serde::{Deserialize, Serialize};
-
-/// Below this spread a column is treated as constant and left unscaled: dividing by a tiny standard
-/// deviation would turn float noise (or any off-data input) into huge network inputs.
-const CONSTANT_COLUMN_STD: f64 = 1e-6;
 
 /// Standardisation constants and clipping ranges, fitted on the training data.
 ///
@@ -36,44 +33,17 @@ fn columns(data: &Dataset, mut input: impl FnMut(&[f32], &[f32]), mut target: im
     }
 }
 
-fn mean_std(moments: &[RunningMoments]) -> (Vec<f32>, Vec<f32>) {
-    moments
-        .iter()
-        .map(|m| {
-            let s = m.summary();
-            let std = if s.std < CONSTANT_COLUMN_STD { 1.0 } else { s.std };
-            (s.mean as f32, std as f32)
-        })
-        .unzip()
-}
-
 impl Normalization {
     /// Fits the standardisation on `train` and the clipping ranges on `all` (every logged
     /// transition is evidence of where the MDP can go).
     pub(crate) fn fit(train: &Dataset, all: &Dataset) -> Self {
         let (od, ad) = (train.observation_dim, train.action_dim);
-        let mut input = vec![RunningMoments::default(); od + ad];
-        let mut target = vec![RunningMoments::default(); od + 1];
-        columns(
-            train,
-            |s, a| s.iter().chain(a).zip(input.iter_mut()).for_each(|(&v, m)| m.push(v as f64)),
-            |s, s2, r| {
-                for j in 0..od {
-                    target[j].push((s2[j] - s[j]) as f64);
-                }
-                target[od].push(r as f64);
-            },
-        );
-        let (input_mean, input_std) = mean_std(&input);
-        let (target_mean, target_std) = mean_std(&target);
-        let mut low = vec![f32::INFINITY; od];
-        let mut high = vec![f32::NEG_INFINITY; od];
-        for row in all.next_observations.chunks_exact(od) {
-            for j in 0..od {
-                low[j] = low[j].min(row[j]);
-                high[j] = high[j].max(row[j]);
-            }
-        }
+        let (input_mean, input_std) =
+            column_moments(od + ad, train.len(), |i, j| if j < od { train.observation(i)[j] } else { train.action(i)[j - od] });
+        let (target_mean, target_std) = column_moments(od + 1, train.len(), |i, j| {
+            if j < od { train.next_observation(i)[j] - train.observation(i)[j] } else { train.rewards[i] }
+        });
+        let (low, high) = column_range(&all.next_observations, od);
         let reward_low = all.rewards.iter().copied().fold(f32::INFINITY, f32::min);
         let reward_high = all.rewards.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         Normalization {

@@ -3,7 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{linear, Linear, VarBuilder};
 
-use super::GaussianConfig;
+use crate::GaussianConfig;
 
 /// `½ ln 2π`: the constant of the Gaussian NLL, kept so that the reported loss is a true NLL.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
@@ -70,20 +70,13 @@ pub(crate) fn gaussian_nll(mean: &Tensor, log_var: &Tensor, target: &Tensor) -> 
     per_value.mean_all()?.affine(0.5, HALF_LN_2PI)
 }
 
-/// Mean binary cross-entropy of `logit` against 0/1 `label`, in the overflow-free form
-/// `max(z, 0) - y z + ln(1 + e^{-|z|})`.
-pub(crate) fn bce_with_logits(logit: &Tensor, label: &Tensor) -> Result<Tensor> {
-    let softplus_tail = (logit.abs()?.neg()?.exp()? + 1.0)?.log()?;
-    ((logit.relu()? - (label * logit)?)? + softplus_tail)?.mean_all()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
     #[test]
-    fn nll_and_bce_match_closed_forms() {
+    fn nll_matches_the_closed_form() {
         let dev = Device::Cpu;
         let mean = Tensor::new(&[[0.0f32, 1.0]], &dev).unwrap();
         let log_var = Tensor::new(&[[0.0f32, 2.0f32.ln()]], &dev).unwrap();
@@ -92,12 +85,6 @@ mod tests {
         // N(1; 0, 1): ½ + ½ln2π; N(1; 1, 2): ½ ln 2 + ½ln2π; mean of the two.
         let expected = 0.5 * (0.5 + 0.5 * 2.0f64.ln()) + HALF_LN_2PI;
         assert!((nll as f64 - expected).abs() < 1e-6, "{nll} {expected}");
-
-        let logit = Tensor::new(&[[30.0f32], [-2.0]], &dev).unwrap();
-        let label = Tensor::new(&[[1.0f32], [0.0]], &dev).unwrap();
-        let bce: f32 = bce_with_logits(&logit, &label).unwrap().to_scalar().unwrap();
-        let expected = 0.5 * ((1.0 + (-30.0f64).exp()).ln() + (1.0 + 2.0f64.exp()).ln() - 2.0);
-        assert!((bce as f64 - expected).abs() < 1e-6, "{bce} {expected}");
     }
 
     #[test]

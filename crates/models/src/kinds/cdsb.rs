@@ -1,0 +1,99 @@
+//! `cdsb`: the conditional diffusion Schrödinger bridge model of `ope-bridge`.
+
+use std::sync::Arc;
+
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SdeConfig};
+use ope_core::{Checkpoint, ModelError, TrainingMonitor, TransitionModel};
+use ope_nn::TrainingData;
+use ope_proto::v1 as pb;
+use ope_proto::v1::create_training_job_request::Hyperparameters;
+
+use crate::{LoadOptions, ModelKind, TrainedMember};
+
+/// The CDSB transition model.
+pub(crate) struct CdsbKind;
+
+/// Config paths of the fields `ope.v1.CdsbHyperparameters` sets, with their proto names, so that
+/// a validation error names the field the client sent.
+const PROTO_FIELDS: &[(&str, &str)] = &[
+    ("network.hidden", "hidden_size"),
+    ("network.blocks", "blocks"),
+    ("dsm.steps", "dsm_steps"),
+    ("bridge.stages", "bridge_stages"),
+    ("bridge.steps_per_epoch", "bridge_steps"),
+    ("steps", "sampling_steps"),
+    ("optim.batch_size", "batch_size"),
+    ("dsm.lr", "learning_rate"),
+    ("sde.sigma_max", "sigma_max"),
+    ("sde.sigma_min", "sigma_min"),
+    ("head_training.steps", "head_steps"),
+];
+
+impl ModelKind for CdsbKind {
+    type Config = CdsbConfig;
+    const NAME: &'static str = ope_bridge::KIND;
+    const PROTO: pb::ModelKind = pb::ModelKind::Cdsb;
+
+    fn apply_hyperparameters(c: &mut CdsbConfig, h: &Hyperparameters) -> Result<(), String> {
+        let Hyperparameters::Cdsb(h) = h else { return Err(super::foreign(Self::NAME)) };
+        let widen = |v: Option<u32>| v.map(|v| v as usize);
+        c.network.hidden = widen(h.hidden_size).unwrap_or(c.network.hidden);
+        c.network.blocks = widen(h.blocks).unwrap_or(c.network.blocks);
+        c.dsm.steps = h.dsm_steps.map_or(c.dsm.steps, u64::from);
+        c.bridge.stages = widen(h.bridge_stages).unwrap_or(c.bridge.stages);
+        c.bridge.steps_per_epoch = h.bridge_steps.map_or(c.bridge.steps_per_epoch, u64::from);
+        c.steps = widen(h.sampling_steps).unwrap_or(c.steps);
+        c.optim.batch_size = widen(h.batch_size).unwrap_or(c.optim.batch_size);
+        c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
+        c.head_training.steps = h.head_steps.map_or(c.head_training.steps, u64::from);
+        if h.sigma_min.is_some() || h.sigma_max.is_some() {
+            let SdeConfig::Ve(ve) = &mut c.sde else {
+                return Err("cdsb.sigma_max: σ settings apply to the VE schedule only".into());
+            };
+            ve.sigma_min = h.sigma_min.unwrap_or(ve.sigma_min);
+            ve.sigma_max = h.sigma_max.unwrap_or(ve.sigma_max);
+        }
+        Ok(())
+    }
+
+    fn validate(c: &CdsbConfig) -> Result<(), String> {
+        c.validate().map_err(|message| {
+            let proto = PROTO_FIELDS.iter().find_map(|(path, name)| message.strip_prefix(&format!("{path}:")).map(|rest| (name, rest)));
+            match proto {
+                Some((name, rest)) => format!("cdsb.{name}:{rest}"),
+                None => format!("cdsb: {message}"),
+            }
+        })
+    }
+
+    fn train(
+        c: &CdsbConfig,
+        data: &TrainingData,
+        seed: u64,
+        monitor: &mut dyn TrainingMonitor,
+        resume: Option<&Checkpoint>,
+    ) -> Result<TrainedMember, ModelError> {
+        let trained = train_cdsb(data, c, seed, monitor, resume)?;
+        let (config_json, weights) = trained.model.to_checkpoint();
+        Ok(TrainedMember { config_json, weights, metrics: trained.metrics })
+    }
+
+    fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError> {
+        Ok(Arc::new(CdsbModel::from_checkpoint(config_json, weights)?.with_threads(options.sampler_threads)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validation_errors_name_the_proto_field() {
+        let mut c = CdsbConfig::default();
+        c.network.hidden = 5000;
+        assert_eq!(CdsbKind::validate(&c).unwrap_err(), "cdsb.hidden_size: 5000 is outside [1, 4096]");
+        let mut c = CdsbConfig::default();
+        c.t0 = 2.0;
+        assert!(CdsbKind::validate(&c).unwrap_err().starts_with("cdsb: t0"));
+    }
+}

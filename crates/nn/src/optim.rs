@@ -1,0 +1,241 @@
+//! AdamW (decoupled weight decay, as PyTorch's `AdamW`) with optional global-norm gradient
+//! clipping and an optional exponential moving average (EMA) of the weights, whose whole state
+//! can be saved and restored exactly.
+//!
+//! The update is one fused host loop per variable over host copies of the weights, moments and
+//! shadows: candle's `AdamW` runs a dozen allocating tensor ops per variable and step (more than
+//! the matmuls of a small MLP cost) and keeps its moments private, so a resumed run could not
+//! continue where it stopped.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Tensor, Var};
+use candle_nn::VarMap;
+use ope_core::ModelError;
+
+use crate::backend;
+
+/// AdamW hyperparameters (the learning rate is given per step, so schedules stay with the caller).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamW {
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator offset.
+    pub eps: f64,
+    /// Clip the global gradient norm to this value (0 disables clipping).
+    pub grad_clip: f64,
+    /// Decay of the weight EMA (0 keeps no EMA).
+    pub ema_decay: f64,
+}
+
+impl AdamW {
+    /// PyTorch's defaults (β = 0.9, 0.999, ε = 1e-8) with `weight_decay`, no clipping, no EMA.
+    pub fn new(weight_decay: f64) -> Self {
+        AdamW { weight_decay, beta1: 0.9, beta2: 0.999, eps: 1e-8, grad_clip: 0.0, ema_decay: 0.0 }
+    }
+}
+
+fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
+    t.flatten_all().and_then(|t| t.to_dtype(DType::F32)).and_then(|t| t.to_vec1::<f32>()).map_err(backend)
+}
+
+/// The variables of one or more modules with their optimiser state.
+pub struct Trainable {
+    names: Vec<String>,
+    vars: Vec<Var>,
+    /// Host copies of the weights: the optimiser is their only writer.
+    values: Vec<Vec<f32>>,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    /// EMA shadows (empty without an EMA).
+    ema: Vec<Vec<f32>>,
+    params: AdamW,
+    /// Optimiser steps taken.
+    pub steps: u64,
+}
+
+impl Trainable {
+    /// The variables of `varmap` whose names start with one of `prefixes` (all with `&[""]`),
+    /// in name order, as they are now.
+    pub fn new(varmap: &VarMap, prefixes: &[&str], params: AdamW) -> Result<Self, ModelError> {
+        let data = varmap.data().lock().map_err(|_| ModelError::Backend("poisoned variable map".into()))?;
+        let mut names: Vec<String> = data.keys().filter(|k| prefixes.iter().any(|p| k.starts_with(p))).cloned().collect();
+        names.sort();
+        let vars: Vec<Var> = names.iter().map(|n| data[n].clone()).collect();
+        let values: Vec<Vec<f32>> = vars.iter().map(|v| host(v.as_tensor())).collect::<Result<_, _>>()?;
+        Ok(Trainable {
+            m: values.iter().map(|v| vec![0.0; v.len()]).collect(),
+            v: values.iter().map(|v| vec![0.0; v.len()]).collect(),
+            ema: if params.ema_decay > 0.0 { values.clone() } else { Vec::new() },
+            values,
+            names,
+            vars,
+            params,
+            steps: 0,
+        })
+    }
+
+    fn tensor(&self, i: usize, values: &[f32]) -> Result<Tensor, ModelError> {
+        let var = &self.vars[i];
+        Tensor::from_slice(values, var.shape(), var.device()).and_then(|t| t.to_dtype(var.dtype())).map_err(backend)
+    }
+
+    fn write_back(&self, i: usize) -> Result<(), ModelError> {
+        self.vars[i].set(&self.tensor(i, &self.values[i])?).map_err(backend)
+    }
+
+    /// Back-propagates `loss`, applies one AdamW step at learning rate `lr` (then the EMA
+    /// update) and returns the gradient norm before clipping.
+    pub fn step(&mut self, loss: &Tensor, lr: f64) -> Result<f64, ModelError> {
+        let grads = loss.backward().map_err(backend)?;
+        let gs: Vec<Option<Vec<f32>>> =
+            self.vars.iter().map(|v| grads.get(v.as_tensor()).map(host).transpose()).collect::<Result<_, _>>()?;
+        let norm = gs.iter().flatten().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+        if !norm.is_finite() {
+            return Err(ModelError::Numeric(format!("non-finite gradient norm {norm}")));
+        }
+        let p = self.params;
+        let scale = if p.grad_clip > 0.0 && norm > p.grad_clip { p.grad_clip / norm } else { 1.0 };
+        self.steps += 1;
+        let t = self.steps.min(i32::MAX as u64) as i32;
+        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
+        // Bias corrections folded into the step size and the denominator.
+        let step_size = (lr / (1.0 - p.beta1.powi(t))) as f32;
+        let sqrt_c2 = (1.0 - p.beta2.powi(t)).sqrt() as f32;
+        let (decay, eps, scale) = ((1.0 - lr * p.weight_decay) as f32, p.eps as f32, scale as f32);
+        let ema = p.ema_decay as f32;
+        for (i, g) in gs.iter().enumerate() {
+            let Some(g) = g else { continue };
+            // Zipped iterators (no bounds checks) so that the loop vectorises.
+            let moments = self.m[i].iter_mut().zip(self.v[i].iter_mut());
+            for ((w, (m, v)), &g) in self.values[i].iter_mut().zip(moments).zip(g) {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *w = *w * decay - step_size * *m / (v.sqrt() / sqrt_c2 + eps);
+            }
+            if let Some(shadow) = self.ema.get_mut(i) {
+                for (e, &w) in shadow.iter_mut().zip(&self.values[i]) {
+                    *e = ema * *e + (1.0 - ema) * w;
+                }
+            }
+            self.write_back(i)?;
+        }
+        Ok(norm)
+    }
+
+    /// The weights used for sampling and validation by variable name: the EMA shadows, or the
+    /// live weights without an EMA.
+    pub fn averaged(&self) -> HashMap<String, Tensor> {
+        let source = if self.ema.is_empty() { &self.values } else { &self.ema };
+        (0..self.names.len())
+            .map(|i| (self.names[i].clone(), self.tensor(i, &source[i]).expect("host buffer matches its variable")))
+            .collect()
+    }
+
+    /// Sets the live weights (and the EMA shadows) to `weights`, e.g. the best early-stopping
+    /// snapshot; the moments are kept.
+    pub fn load_weights(&mut self, weights: &HashMap<String, Tensor>) -> Result<(), ModelError> {
+        for i in 0..self.names.len() {
+            let w = weights.get(&self.names[i]).ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {}", self.names[i])))?;
+            self.values[i] = host(w)?;
+            if let Some(shadow) = self.ema.get_mut(i) {
+                shadow.clone_from(&self.values[i]);
+            }
+            self.write_back(i)?;
+        }
+        Ok(())
+    }
+
+    /// Adds the full state under the `param.`, `ema.`, `adam_m.` and `adam_v.` prefixes.
+    pub fn save(&self, out: &mut HashMap<String, Tensor>) -> Result<(), ModelError> {
+        for (i, n) in self.names.iter().enumerate() {
+            out.insert(format!("param.{n}"), self.tensor(i, &self.values[i])?);
+            if let Some(shadow) = self.ema.get(i) {
+                out.insert(format!("ema.{n}"), self.tensor(i, shadow)?);
+            }
+            out.insert(format!("adam_m.{n}"), self.tensor(i, &self.m[i])?);
+            out.insert(format!("adam_v.{n}"), self.tensor(i, &self.v[i])?);
+        }
+        Ok(())
+    }
+
+    /// Restores the state written by [`Trainable::save`] (the caller restores [`Trainable::steps`]).
+    pub fn restore(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), ModelError> {
+        let get = |key: String| saved.get(&key).ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {key}")));
+        for i in 0..self.names.len() {
+            let n = &self.names[i];
+            let values = host(get(format!("param.{n}"))?)?;
+            if values.len() != self.values[i].len() {
+                return Err(ModelError::Checkpoint(format!("tensor param.{n} has {} values, expected {}", values.len(), self.values[i].len())));
+            }
+            self.values[i] = values;
+            if !self.ema.is_empty() {
+                self.ema[i] = host(get(format!("ema.{n}"))?)?;
+            }
+            self.m[i] = host(get(format!("adam_m.{n}"))?)?;
+            self.v[i] = host(get(format!("adam_v.{n}"))?)?;
+            self.write_back(i)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use candle_nn::{Optimizer, VarBuilder};
+
+    fn quadratic(params: AdamW) -> (VarMap, Trainable, Var) {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let _ = vb.get_with_hints(3, "x", candle_nn::Init::Const(0.0)).unwrap();
+        let var = vm.data().lock().unwrap()["x"].clone();
+        var.set(&Tensor::new(&[1.0f32, -2.0, 0.5], &Device::Cpu).unwrap()).unwrap();
+        let opt = Trainable::new(&vm, &[""], params).unwrap();
+        (vm, opt, var)
+    }
+
+    #[test]
+    fn matches_candle_adamw() {
+        let (_vm, mut ours, a) = quadratic(AdamW::new(0.1));
+        let b = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 0.5], &Device::Cpu).unwrap()).unwrap();
+        let candle_params = candle_nn::ParamsAdamW { lr: 0.05, weight_decay: 0.1, ..Default::default() };
+        let mut theirs = candle_nn::AdamW::new(vec![b.clone()], candle_params).unwrap();
+        for _ in 0..5 {
+            ours.step(&a.sqr().unwrap().sum_all().unwrap(), 0.05).unwrap();
+            theirs.backward_step(&b.sqr().unwrap().sum_all().unwrap()).unwrap();
+        }
+        let (x, y): (Vec<f32>, Vec<f32>) = (a.to_vec1().unwrap(), b.to_vec1().unwrap());
+        for (u, w) in x.iter().zip(&y) {
+            assert!((u - w).abs() < 1e-5, "{x:?} {y:?}");
+        }
+    }
+
+    #[test]
+    fn save_and_restore_continue_exactly() {
+        let params = AdamW { grad_clip: 1.0, ema_decay: 0.9, ..AdamW::new(0.01) };
+        let (_vm, mut first, a) = quadratic(params);
+        let loss = |v: &Var| v.sqr().unwrap().sum_all().unwrap();
+        for _ in 0..3 {
+            first.step(&loss(&a), 0.1).unwrap();
+        }
+        let mut saved = HashMap::new();
+        first.save(&mut saved).unwrap();
+        first.step(&loss(&a), 0.1).unwrap();
+        let want: Vec<f32> = a.to_vec1().unwrap();
+
+        let (_vm2, mut second, b) = quadratic(params);
+        second.restore(&saved).unwrap();
+        second.steps = 3;
+        second.step(&loss(&b), 0.1).unwrap();
+        assert_eq!(b.to_vec1::<f32>().unwrap(), want);
+        let ema: Vec<f32> = second.averaged()["x"].to_vec1().unwrap();
+        assert_ne!(ema, want, "the EMA lags the live weights");
+    }
+}
