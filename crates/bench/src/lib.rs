@@ -7,7 +7,7 @@
 //! 1. uploads the MCAP over gRPC ([`client`]),
 //! 2. trains every requested model kind through `CreateTrainingJob` and `WatchJob`,
 //! 3. evaluates every target policy with `EvaluatePolicy` ([`run_task`]),
-//! 4. scores the estimates as the data README and `ope-protocol.md` say ([`score`]),
+//! 4. scores the estimates as `docs/scoring.md` says ([`score`]),
 //!
 //! and [`write_report`] turns the results into a Markdown report with one SVG plot per task.
 //! [`generate_task`] writes new task folders from the reference environments of `ope-envs`.

@@ -332,8 +332,7 @@ pub fn markdown(runs: &[BenchResults], speeds: &[SpeedResult], report_command: &
     out.push_str(
         "Accuracy and cost of the service's estimators on logged datasets, measured end to end: each task's MCAP is \
 uploaded over gRPC to a service on a fresh database, each model kind is trained through `CreateTrainingJob` / \
-`WatchJob`, and every target policy is evaluated with `EvaluatePolicy`. Scores follow `shared/data/README.md` and \
-`shared/guides/ope-protocol.md`, with `R = max V − min V` over the task's targets: NAE = mean |V̂ − V| / R (and its \
+`WatchJob`, and every target policy is evaluated with `EvaluatePolicy`. Scores follow `docs/scoring.md`, with `R = max V − min V` over the task's targets: NAE = mean |V̂ − V| / R (and its \
 median); clipped AE = Deep OPE's mean |p − g| with p = min((V̂ − min V)/R, 2); Spearman ρ of V̂ and V (average ranks \
 for ties); regret@k = 1 − the best normalised true value among the k highest estimates; coverage = share of true \
 values inside the 95 % interval; width / R = mean interval width over R. Ground-truth means count as exact.\n\n",
@@ -350,8 +349,8 @@ values inside the 95 % interval; width / R = mean interval width over R. Ground-
     let _ = writeln!(out, "{report_command}\n```\n");
 
     out.push_str(
-        "The data is not part of the repository: `shared/data` holds datasets logged from gymnasium simulators (its README \
-gives their origin and format). `bench-ope generate --env pendulum|linear-gaussian|bimodal --out DIR` writes more tasks \
+        "The data is not part of the repository: the development data folder holds datasets logged from gymnasium \
+simulators (`docs/data-format.md` gives their origin and format). `bench-ope generate --env pendulum|linear-gaussian|bimodal --out DIR` writes more tasks \
 in the same format from the reference environments of `crates/envs` (Monte Carlo ground truth, or the closed form for \
 the linear-Gaussian system); CI runs the quick pipeline on such a task (`crates/bench/tests/smoke.rs`).\n\n",
     );

@@ -1,4 +1,4 @@
-//! Scoring a set of estimates against true values, as the data README and `ope-protocol.md` define it.
+//! Scoring a set of estimates against true values, as `docs/scoring.md#metrics` defines it.
 
 use serde::{Deserialize, Serialize};
 

@@ -1,6 +1,7 @@
 //! Hyperparameters of the CDSB transition model and its training.
 
 use ope_core::check_range;
+use ope_nn::AdamW;
 use serde::{Deserialize, Serialize};
 
 use crate::net::{HeadConfig, ResidualMlpConfig};
@@ -21,23 +22,13 @@ const MAX_BATCH: usize = 65_536;
 pub struct OptimConfig {
     /// Rows per optimiser step.
     pub batch_size: usize,
-    /// AdamW decoupled weight decay.
-    pub weight_decay: f64,
-    /// AdamW first-moment decay.
-    pub beta1: f64,
-    /// AdamW second-moment decay.
-    pub beta2: f64,
-    /// AdamW denominator offset.
-    pub eps: f64,
-    /// Clip the global gradient norm to this value (0 disables clipping).
-    pub grad_clip: f64,
-    /// Decay of the exponential moving average of the weights used for sampling and validation.
-    pub ema_decay: f64,
+    /// AdamW with global-norm clipping and the weight EMA used for sampling and validation.
+    pub adamw: AdamW,
 }
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        OptimConfig { batch_size: 256, weight_decay: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, grad_clip: 1.0, ema_decay: 0.99 }
+        OptimConfig { batch_size: 256, adamw: AdamW { grad_clip: 1.0, ema_decay: 0.99, ..AdamW::new(1e-4) } }
     }
 }
 
@@ -197,12 +188,12 @@ impl CdsbConfig {
         check_range("bridge.stages", self.bridge.stages, 0, 1000)?;
         check_range("bridge.steps_per_epoch", self.bridge.steps_per_epoch, 1, 1_000_000)?;
         check_range("head_training.steps", self.head_training.steps, 1, MAX_STEPS)?;
-        let checks: [(bool, &str); 8] = [
+        self.optim.adamw.validate().map_err(|e| format!("optim.adamw.{e}"))?;
+        let checks: [(bool, &str); 7] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
             (self.network.time_embed >= 2, "network.time_embed must be at least 2"),
             (self.network.time_embed % 2 == 0, "network.time_embed must be even"),
             (self.heads.hidden >= 1, "heads.hidden must be at least 1"),
-            ((0.0..1.0).contains(&self.optim.ema_decay), "optim.ema_decay must lie in [0, 1)"),
             (self.dsm.eval_every >= 1, "dsm.eval_every must be at least 1"),
             (self.metric.samples >= 2, "metric.samples must be at least 2"),
             (self.bridge.cache_trajectories >= 1 || self.bridge.stages == 0, "bridge.cache_trajectories must be at least 1"),

@@ -1,5 +1,5 @@
 //! Training: stage 0 (conditional DSM), stages 1..K (alternating likelihood training in the Stein
-//! form of `cdsb.md`), then the reward and termination heads; progress and resumable checkpoints
+//! form of `docs/bridge-method.md#stein-form`), then the reward and termination heads; progress and resumable checkpoints
 //! go through a [`TrainingMonitor`].
 
 use std::collections::HashMap;
@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
-use ope_nn::{backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, ProgressLog, Trainable, TrainingData};
+use ope_nn::{backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, ProgressLog, Trainable, TrainingData};
 use rand::rngs::StdRng;
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -164,8 +164,7 @@ impl Trainer {
             adam_steps: [0; 3],
             head_loss: None,
         };
-        let o = &cfg.optim;
-        let adamw = AdamW { weight_decay: o.weight_decay, beta1: o.beta1, beta2: o.beta2, eps: o.eps, grad_clip: o.grad_clip, ema_decay: o.ema_decay };
+        let adamw = cfg.optim.adamw;
         let mut trainer = Trainer {
             em: EulerMaruyama { sde: cfg.sde, grid: TimeGrid { t0: cfg.t0, steps: cfg.steps } },
             opt_bwd: Trainable::new(&vm, &["bwd."], adamw)?,

@@ -51,7 +51,7 @@ fn tiny() -> CdsbConfig {
     c.dsm.steps = 2000;
     c.dsm.lr = 2e-3;
     c.dsm.eval_every = 250;
-    c.optim.ema_decay = 0.995;
+    c.optim.adamw.ema_decay = 0.995;
     c.bridge.stages = 0;
     c.head_training.steps = 600;
     c.metric.rows = 128;

@@ -88,6 +88,9 @@ struct ServeArgs {
     /// Evaluations that run at once.
     #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
     max_concurrent_evaluations: usize,
+    /// Threads of one evaluation's sampler (default: every core); samples do not depend on it.
+    #[arg(long, env = "OPE_SAMPLER_THREADS")]
+    sampler_threads: Option<usize>,
 }
 
 impl WorkerArgs {
@@ -137,6 +140,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_upload_bytes: args.max_upload_mib << 20,
             max_dataset_steps: args.max_dataset_steps,
             max_concurrent_evaluations: args.max_concurrent_evaluations,
+            sampler_threads: args.sampler_threads.unwrap_or(ope_server::Limits::default().sampler_threads).max(1),
             ..Default::default()
         },
         worker: (!args.no_worker).then(|| args.worker.config()),

@@ -276,7 +276,7 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    /// The worked vector of `shared/data/README.md` (Pendulum-v1, base_noise0.3, test_vectors[0]).
+    /// The worked vector of `docs/data-format.md#worked-test-vector` (Pendulum-v1, base_noise0.3, test_vectors[0]).
     fn pendulum_policy() -> MlpPolicy {
         MlpPolicy::linear(
             vec![-0.2568097578488634, -0.0008825708243123518, 0.04760397449213963],

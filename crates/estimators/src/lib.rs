@@ -1,7 +1,7 @@
 //! Off-policy estimators over learned models: a Monte Carlo rollout engine over any
 //! [`ope_core::TransitionModel`], and its intervals. This crate holds estimator arithmetic only
 //! (no tensors, no networks): the model kinds live in their own crates (`ope-gaussian`,
-//! `ope-bridge`) and are trained through the registry (`ope-models`).
+//! `ope-bridge`) and are trained through the registry (`ope-registry`).
 //!
 //! - [`evaluate`] runs batched rollouts of a [`ope_core::Policy`] in a model (terminated rollouts
 //!   are dropped from the batch) and returns a [`ope_core::ValueEstimate`] with a two-sided

@@ -72,7 +72,7 @@ fn dataset() -> Dataset {
 }
 
 /// Single-thread GFLOP/s of a 4096×256·256×256 f32 gemm, to tell a slow build from a busy machine
-/// (`shared/guides/rust-build.md` measured 155 on an idle core of the development machine).
+/// (`docs/build.md#matrix-multiply-speed`: 155 on an idle core of the development machine).
 fn calibration_gflops() -> f64 {
     let (m, k, n, reps) = (4096, 256, 256, 20);
     let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);

@@ -274,7 +274,7 @@ fn check_columns(d: &Dataset) -> Result<(), IngestError> {
     Ok(())
 }
 
-/// Writes `dataset` as an MCAP file by the convention of `shared/data/README.md`: one channel
+/// Writes `dataset` as an MCAP file by the convention of `docs/data-format.md#dataset-file`: one channel
 /// `/ope/steps` of protobuf `ope.v1.Step` messages (schema data: the `FileDescriptorSet` of
 /// `step.proto`), one message per step by episode then `t`, `log_time = publish_time =
 /// sequence =` message index, zstd chunks, a summary, and `metadata` as the `ope.dataset`
@@ -572,7 +572,8 @@ mod tests {
         std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
     }
 
-    /// The development datasets of `shared/data` (see its README for the expected counts).
+    /// The development datasets (`OPE_SHARED_DATA`, by default the `shared/data` folder beside the checkout;
+    /// `docs/data-format.md#development-tasks` lists them).
     #[test]
     #[ignore = "reads the shared development datasets (about 20 MB)"]
     fn reads_the_shared_datasets() {

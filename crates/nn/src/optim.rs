@@ -12,11 +12,14 @@ use std::collections::HashMap;
 use candle_core::{DType, Tensor, Var};
 use candle_nn::VarMap;
 use ope_core::ModelError;
+use serde::{Deserialize, Serialize};
 
 use crate::backend;
 
 /// AdamW hyperparameters (the learning rate is given per step, so schedules stay with the caller).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Missing fields of a serialised one take [`AdamW::default`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct AdamW {
     /// Decoupled weight decay.
     pub weight_decay: f64,
@@ -36,6 +39,23 @@ impl AdamW {
     /// PyTorch's defaults (β = 0.9, 0.999, ε = 1e-8) with `weight_decay`, no clipping, no EMA.
     pub fn new(weight_decay: f64) -> Self {
         AdamW { weight_decay, beta1: 0.9, beta2: 0.999, eps: 1e-8, grad_clip: 0.0, ema_decay: 0.0 }
+    }
+
+    /// Checks the ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        ope_core::check_range("weight_decay", self.weight_decay, 0.0, 1.0)?;
+        ope_core::check_range("beta1", self.beta1, 0.0, 0.999_999)?;
+        ope_core::check_range("beta2", self.beta2, 0.0, 0.999_999_999)?;
+        ope_core::check_range("eps", self.eps, 0.0, 1.0)?;
+        ope_core::check_range("grad_clip", self.grad_clip, 0.0, f64::MAX)?;
+        ope_core::check_range("ema_decay", self.ema_decay, 0.0, 0.999_999)
+    }
+}
+
+impl Default for AdamW {
+    /// PyTorch's `AdamW` defaults (weight decay 0.01), no clipping, no EMA.
+    fn default() -> Self {
+        AdamW::new(0.01)
     }
 }
 

@@ -49,7 +49,7 @@ pub(crate) fn dataset(r: &DatasetRecord) -> pb::Dataset {
 
 /// The proto value of a stored kind name (unspecified for a kind this build does not know).
 pub(crate) fn model_kind(kind: &str) -> pb::ModelKind {
-    ope_models::Kind::from_name(kind).map_or(pb::ModelKind::Unspecified, |k| k.proto())
+    ope_registry::Kind::from_name(kind).map_or(pb::ModelKind::Unspecified, |k| k.proto())
 }
 
 pub(crate) fn job_state(s: JobState) -> pb::JobState {

@@ -5,7 +5,7 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
-use ope_models::LoadedModel;
+use ope_registry::LoadedModel;
 use ope_estimators::{RolloutConfig, RolloutProgress};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,

@@ -6,7 +6,7 @@ use std::{
     sync::{Arc, Mutex},
 };
 
-use ope_models::{Kind, LoadOptions, LoadedModel};
+use ope_registry::{Kind, LoadOptions, LoadedModel};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::Semaphore;
 
@@ -47,7 +47,7 @@ impl AppState {
             .map_err(|e| ApiError::FailedPrecondition(format!("model {id} cannot be loaded by this build: {e}")))?;
         let config = record.config_json.clone();
         let options = LoadOptions { sampler_threads: self.limits.sampler_threads };
-        let model = tokio::task::spawn_blocking(move || ope_models::load(kind, &config, &weights, &options))
+        let model = tokio::task::spawn_blocking(move || ope_registry::load(kind, &config, &weights, &options))
             .await
             .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))??;
         let entry = (record, model);

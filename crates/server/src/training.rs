@@ -3,7 +3,7 @@
 use std::{pin::Pin, time::Duration};
 
 use futures::Stream;
-use ope_models::{Kind, TrainingSpec};
+use ope_registry::{Kind, TrainingSpec};
 use ope_proto::v1::{self as pb, training_service_server::TrainingService};
 use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob};
 use tokio_stream::wrappers::ReceiverStream;

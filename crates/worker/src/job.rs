@@ -9,7 +9,7 @@ use std::{
 };
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
-use ope_models::{Kind, TrainedModel, TrainingSpec};
+use ope_registry::{Kind, TrainedModel, TrainingSpec};
 use ope_store::{JobRecord, NewModel, Store};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, watch};
@@ -95,7 +95,7 @@ pub(crate) async fn run_job(store: &Store, config: &WorkerConfig, job: JobRecord
     let mut monitor = ChannelMonitor { reports: reports_tx, stop: stop.clone() };
     let (validation_fraction, seed) = (job.validation_fraction, job.seed);
     let mut training = tokio::task::spawn_blocking(move || {
-        ope_models::train(&model_config, &dataset, validation_fraction, seed, &mut monitor, resume.as_ref())
+        ope_registry::train(&model_config, &dataset, validation_fraction, seed, &mut monitor, resume.as_ref())
     });
 
     let started = Instant::now();

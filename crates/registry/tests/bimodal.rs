@@ -5,7 +5,7 @@
 use ope_bridge::{CdsbConfig, HeadConfig, ResidualMlpConfig, SdeConfig, VeSde};
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_gaussian::GaussianConfig;
-use ope_models::{Kind, LoadOptions, TrainingSpec};
+use ope_registry::{Kind, LoadOptions, TrainingSpec};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 struct Quiet;
@@ -47,7 +47,7 @@ fn cdsb() -> TrainingSpec {
     c.dsm.steps = 2000;
     c.dsm.lr = 2e-3;
     c.dsm.eval_every = 250;
-    c.optim.ema_decay = 0.995;
+    c.optim.adamw.ema_decay = 0.995;
     c.bridge.stages = 0;
     c.head_training.steps = 300;
     c.metric.rows = 128;
@@ -86,8 +86,8 @@ fn the_bridge_samples_both_modes_and_the_gaussian_cannot() {
     let data = bimodal_data();
     let mut shares = Vec::new();
     for spec in [cdsb(), gaussian()] {
-        let trained = ope_models::train(&spec, &data, 0.1, 1, &mut Quiet, None).expect("train");
-        let model = ope_models::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default()).expect("load");
+        let trained = ope_registry::train(&spec, &data, 0.1, 1, &mut Quiet, None).expect("train");
+        let model = ope_registry::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default()).expect("load");
         shares.push(near_mode_share(model.members()[0].as_ref()));
     }
     let (bridge, gauss) = (shares[0], shares[1]);

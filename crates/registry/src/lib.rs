@@ -19,7 +19,7 @@
 //! resample the training episodes only. Models are stored in one tagged format (see `stored.rs`).
 //!
 //! ```
-//! use ope_models::{Kind, TrainingSpec};
+//! use ope_registry::{Kind, TrainingSpec};
 //! let kind = Kind::from_name("gaussian").unwrap();
 //! let spec = TrainingSpec::from_request(kind, None, 5).unwrap();
 //! assert_eq!(TrainingSpec::from_json(kind, &spec.to_json()).unwrap(), spec);
