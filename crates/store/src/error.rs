@@ -38,8 +38,53 @@ pub enum StoreError {
     Migrate(#[from] sqlx::migrate::MigrateError),
 }
 
+/// SQLite's primary result codes for "another connection holds the lock"; extended codes
+/// (such as `SQLITE_BUSY_SNAPSHOT`) carry them in their low byte.
+const SQLITE_BUSY: i64 = 5;
+const SQLITE_LOCKED: i64 = 6;
+
 impl StoreError {
+    /// Whether the failure is contention that goes away on its own: the database was busy or
+    /// locked by another writer beyond the busy timeout, or no pooled connection came free in
+    /// time (or the pool is closing). Retrying later can succeed; for every other error it cannot.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed) => true,
+            StoreError::Database(sqlx::Error::Database(e)) => e
+                .code()
+                .and_then(|code| code.parse::<i64>().ok())
+                .is_some_and(|code| matches!(code & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+            _ => false,
+        }
+    }
+
     pub(crate) fn not_found(entity: &'static str, id: i64) -> Self {
         StoreError::NotFound { entity, id }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use crate::{Store, StoreError, StoreOptions};
+
+    #[tokio::test]
+    async fn a_held_write_lock_is_transient_other_faults_are_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ope.db");
+        let path = path.to_str().unwrap();
+        let holder = Store::open(path, StoreOptions::default()).await.unwrap();
+        let impatient = Store::open(path, StoreOptions { busy_timeout: Duration::ZERO, ..Default::default() }).await.unwrap();
+        let held = holder.begin_write().await.unwrap();
+        let busy = impatient.begin_write().await.expect_err("the write lock is held");
+        assert!(busy.is_transient(), "{busy}");
+        drop(held);
+        impatient.begin_write().await.expect("free again");
+
+        let syntax = StoreError::from(sqlx::query("SELEC 1").execute(&impatient.pool).await.unwrap_err());
+        assert!(!syntax.is_transient(), "{syntax}");
+        assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_transient());
+        assert!(!StoreError::Corrupt("blob".into()).is_transient());
     }
 }
