@@ -1,4 +1,11 @@
 //! One place where domain errors become gRPC statuses.
+//!
+//! What the request got wrong is answered with its code and a message that says what and where.
+//! What the service got wrong (store faults, models that fail to load or run) is `INTERNAL`, and
+//! contention that passes (a busy or locked database, no free connection) is `UNAVAILABLE`, so
+//! that clients retry only what can succeed. Those two answer with a generic message and a
+//! reference; the full error is logged under the same reference, since database and internal error
+//! text is not for clients.
 
 use ope_core::{DatasetError, ModelError, PolicyError};
 use ope_estimators::EvaluationError;
@@ -27,9 +34,18 @@ pub enum ApiError {
     /// The storage layer failed or refused.
     #[error(transparent)]
     Store(#[from] StoreError),
-    /// A model could not be loaded or run.
+    /// A model configuration is invalid (the hyperparameters of a training job, the only one a
+    /// request supplies), or a model failed.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// A stored model could not be loaded: whatever the cause, the service's fault.
+    #[error("model {model} could not be loaded: {source}")]
+    StoredModel {
+        /// The model id.
+        model: i64,
+        /// Why loading failed.
+        source: ModelError,
+    },
     /// An inline policy is invalid or does not fit the model.
     #[error(transparent)]
     Policy(#[from] PolicyError),
@@ -50,6 +66,14 @@ impl ApiError {
         ApiError::InvalidArgument(format!("{field}: {why}"))
     }
 
+    /// Treats a model error of loading stored model `model` as [`ApiError::StoredModel`].
+    pub(crate) fn loading_model(self, model: i64) -> Self {
+        match self {
+            ApiError::Model(source) => ApiError::StoredModel { model, source },
+            other => other,
+        }
+    }
+
     fn code(&self) -> Code {
         match self {
             ApiError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
@@ -59,9 +83,9 @@ impl ApiError {
             ApiError::Ingest(e) => ingest_code(e),
             ApiError::Store(e) => store_code(e),
             ApiError::Model(e) => model_code(e),
+            ApiError::StoredModel { .. } | ApiError::Internal(_) => Code::Internal,
             ApiError::Evaluation(e) => evaluation_code(e),
             ApiError::Cancelled(_) => Code::Cancelled,
-            ApiError::Internal(_) => Code::Internal,
         }
     }
 }
@@ -79,35 +103,129 @@ fn store_code(e: &StoreError) -> Code {
         StoreError::FailedPrecondition(_) => Code::FailedPrecondition,
         StoreError::InvalidArgument(_) => Code::InvalidArgument,
         StoreError::LeaseLost { .. } => Code::Aborted,
-        StoreError::Corrupt(_) => Code::DataLoss,
-        _ => Code::Unavailable,
+        e if e.is_transient() => Code::Unavailable,
+        // Database and migration failures, corrupt rows: retrying will not help.
+        _ => Code::Internal,
     }
 }
 
 fn model_code(e: &ModelError) -> Code {
     match e {
-        ModelError::InvalidConfig(_) | ModelError::Shape(_) => Code::InvalidArgument,
-        ModelError::Checkpoint(_) => Code::DataLoss,
+        ModelError::InvalidConfig(_) => Code::InvalidArgument,
         ModelError::Cancelled => Code::Cancelled,
+        // Inputs were checked against the request before the model ran, so a shape error is the
+        // service's, as are checkpoint, numeric and backend failures.
         _ => Code::Internal,
     }
 }
 
 fn evaluation_code(e: &EvaluationError) -> Code {
     match e {
-        EvaluationError::Cancelled => Code::Cancelled,
-        EvaluationError::Model(m) => model_code(m),
+        EvaluationError::Cancelled | EvaluationError::Model(ModelError::Cancelled) => Code::Cancelled,
+        // The model failing mid-rollout, or producing wrong shapes or a non-finite reward.
+        EvaluationError::Model(_) | EvaluationError::ModelOutput { .. } | EvaluationError::NonFiniteReturn { .. } => {
+            Code::Internal
+        }
         EvaluationError::Policy(PolicyError::Failed(_)) => Code::Aborted,
         _ => Code::InvalidArgument,
     }
 }
 
+/// A reference that ties a generic answer to its log line.
+fn reference() -> String {
+    format!("{:016x}", rand::random::<u64>())
+}
+
 impl From<ApiError> for Status {
     fn from(e: ApiError) -> Self {
         let code = e.code();
-        if matches!(code, Code::Internal | Code::Unavailable | Code::DataLoss) {
-            tracing::error!(error = %e, "request failed");
+        match code {
+            Code::Internal => {
+                let reference = reference();
+                tracing::error!(%reference, error = %e, "request failed");
+                Status::new(code, format!("internal error; reference {reference}"))
+            }
+            Code::Unavailable => {
+                let reference = reference();
+                tracing::warn!(%reference, error = %e, "request failed; the client may retry");
+                Status::new(code, format!("the service is busy; retry later (reference {reference})"))
+            }
+            _ => Status::new(code, e.to_string()),
         }
-        Status::new(code, e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(e: impl Into<ApiError>) -> Status {
+        Status::from(e.into())
+    }
+
+    /// The code, and that the message is generic: it shows none of `hidden`.
+    fn assert_generic(s: &Status, code: Code, hidden: &str) {
+        assert_eq!(s.code(), code, "{}", s.message());
+        assert!(!s.message().contains(hidden), "{}", s.message());
+        let reference = s.message().rsplit("reference ").next().unwrap().trim_end_matches(')');
+        assert!(reference.len() == 16 && reference.chars().all(|c| c.is_ascii_hexdigit()), "{}", s.message());
+    }
+
+    #[test]
+    fn store_contention_is_unavailable_and_other_faults_internal() {
+        assert_generic(&status(StoreError::Database(sqlx::Error::PoolTimedOut)), Code::Unavailable, "pool");
+        let s = status(StoreError::Database(sqlx::Error::Protocol("secret detail".into())));
+        assert_generic(&s, Code::Internal, "secret detail");
+        assert!(s.message().starts_with("internal error; reference "), "{}", s.message());
+        assert_generic(&status(StoreError::Corrupt("blob of 3 bytes".into())), Code::Internal, "blob");
+        let migration = sqlx::migrate::MigrateError::VersionMissing(7);
+        assert_generic(&status(StoreError::Migrate(migration)), Code::Internal, "previously applied");
+    }
+
+    #[test]
+    fn what_the_request_got_wrong_keeps_its_message() {
+        let s = status(StoreError::NotFound { entity: "model", id: 42 });
+        assert_eq!((s.code(), s.message()), (Code::NotFound, "model 42 not found"));
+        assert_eq!(status(StoreError::FailedPrecondition("in use".into())).code(), Code::FailedPrecondition);
+        assert_eq!(status(StoreError::InvalidArgument("columns".into())).code(), Code::InvalidArgument);
+        let s = status(ModelError::InvalidConfig("hidden_sizes[0] must be positive".into()));
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert!(s.message().contains("hidden_sizes[0]"), "{}", s.message());
+        let shape = PolicyError::ShapeMismatch { policy_obs: 3, policy_act: 1, model_obs: 2, model_act: 1 };
+        assert_eq!(status(shape).code(), Code::InvalidArgument);
+        let s = status(EvaluationError::InvalidConfig { field: "horizon", reason: "must be at least 1".into() });
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert!(s.message().contains("horizon"), "{}", s.message());
+        assert_eq!(status(DatasetError::TooLarge { limit: 30 }).code(), Code::ResourceExhausted);
+    }
+
+    #[test]
+    fn model_faults_are_internal() {
+        for e in [
+            ModelError::Shape("3 columns".into()),
+            ModelError::Checkpoint("truncated".into()),
+            ModelError::Numeric("NaN loss".into()),
+            ModelError::Backend("cuda".into()),
+        ] {
+            let hidden = e.to_string();
+            assert_generic(&status(e), Code::Internal, &hidden);
+        }
+        assert_eq!(status(ModelError::Cancelled).code(), Code::Cancelled);
+        // Even an invalid configuration is the service's fault when it was stored.
+        let loading = ApiError::from(ModelError::InvalidConfig("stored JSON".into())).loading_model(3);
+        assert_generic(&Status::from(loading), Code::Internal, "stored JSON");
+        let not_found = ApiError::from(StoreError::NotFound { entity: "model", id: 3 }).loading_model(3);
+        assert_eq!(Status::from(not_found).code(), Code::NotFound);
+        assert_generic(&status(EvaluationError::Model(ModelError::Backend("oom".into()))), Code::Internal, "oom");
+        assert_generic(&status(EvaluationError::NonFiniteReturn { rollout: 5 }), Code::Internal, "rollout 5");
+        assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("timeout".into()))).code(), Code::Aborted);
+        assert_eq!(status(EvaluationError::Cancelled).code(), Code::Cancelled);
+    }
+
+    #[test]
+    fn references_differ_between_failures() {
+        let a = status(ApiError::Internal("a".into()));
+        let b = status(ApiError::Internal("a".into()));
+        assert_ne!(a.message(), b.message());
     }
 }

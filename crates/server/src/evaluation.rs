@@ -73,7 +73,7 @@ impl Evaluations {
             return Err(ApiError::invalid("batch_size", format!("{batch_size} exceeds 65536")));
         }
         let model_id = ModelId(r.model_id);
-        let (record, model) = self.state.model(model_id).await?;
+        let (record, model) = self.state.model(model_id).await.map_err(|e| e.loading_model(model_id.0))?;
         let obs_dim = model.observation_dim();
         let (start_states, start_states_given) = match &r.start_states {
             Some(s) if !s.observations.is_empty() => {
