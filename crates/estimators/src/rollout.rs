@@ -86,17 +86,29 @@ pub struct RolloutConfig {
     pub seed: u64,
     /// Level of the two-sided interval, in (0, 1) (default 0.95).
     pub confidence_level: f64,
-    /// Rollouts simulated together; one model call per step and batch (default 1000).
+    /// Rollouts simulated together; one model call per step and batch (default
+    /// [`RolloutConfig::DEFAULT_BATCH_SIZE`]).
     pub batch_size: usize,
 }
 
 impl Default for RolloutConfig {
     fn default() -> Self {
-        RolloutConfig { horizon: 200, gamma: 0.99, rollouts: 1000, seed: 0, confidence_level: 0.95, batch_size: 1000 }
+        RolloutConfig {
+            horizon: 200,
+            gamma: 0.99,
+            rollouts: 1000,
+            seed: 0,
+            confidence_level: 0.95,
+            batch_size: Self::DEFAULT_BATCH_SIZE,
+        }
     }
 }
 
 impl RolloutConfig {
+    /// The batch size when none is given: large enough that the model's per-call overhead is
+    /// small, small enough that a batch's states fit in cache-sized buffers.
+    pub const DEFAULT_BATCH_SIZE: usize = 4096;
+
     /// Checks every field; the error names the first offending one.
     pub fn validate(&self) -> Result<(), EvaluationError> {
         let bad = |field, reason: String| Err(EvaluationError::InvalidConfig { field, reason });

@@ -24,6 +24,9 @@ pub struct Evaluations {
     pub(crate) state: AppState,
 }
 
+/// Most rollouts simulated together: bounds the memory one evaluation takes.
+const MAX_BATCH_SIZE: usize = 65_536;
+
 /// A validated evaluation request.
 struct Plan {
     model_id: ModelId,
@@ -52,25 +55,28 @@ struct StoredRequest<'a> {
 
 impl Evaluations {
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
+        // Unset (zero) fields take the API's defaults: those of the rollout engine, except that γ
+        // defaults to 1 (undiscounted returns).
+        let defaults = RolloutConfig::default();
+        let rollouts = if r.rollouts == 0 { defaults.rollouts } else { u64::from(r.rollouts) };
+        let config = RolloutConfig {
+            horizon: r.horizon,
+            gamma: if r.gamma == 0.0 { 1.0 } else { r.gamma },
+            rollouts,
+            seed: r.seed,
+            confidence_level: if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level },
+            batch_size: if r.batch_size == 0 { defaults.batch_size.min(rollouts as usize) } else { r.batch_size as usize },
+        };
+        config.validate()?;
         let limits = &self.state.limits;
-        if r.horizon == 0 || r.horizon > limits.max_horizon {
-            return Err(ApiError::invalid("horizon", format!("{} is outside [1, {}]", r.horizon, limits.max_horizon)));
+        if config.horizon > limits.max_horizon {
+            return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {}", config.horizon, limits.max_horizon)));
         }
-        let gamma = if r.gamma == 0.0 { 1.0 } else { r.gamma };
-        if !(gamma > 0.0 && gamma <= 1.0) {
-            return Err(ApiError::invalid("gamma", format!("{gamma} is outside (0, 1]")));
+        if config.rollouts > limits.max_rollouts {
+            return Err(ApiError::invalid("rollouts", format!("{} exceeds the limit of {}", config.rollouts, limits.max_rollouts)));
         }
-        let rollouts = if r.rollouts == 0 { 1000 } else { r.rollouts as u64 };
-        if rollouts < 2 || rollouts > limits.max_rollouts {
-            return Err(ApiError::invalid("rollouts", format!("{rollouts} is outside [2, {}]", limits.max_rollouts)));
-        }
-        let level = if r.confidence_level == 0.0 { 0.95 } else { r.confidence_level };
-        if !(level > 0.0 && level < 1.0) {
-            return Err(ApiError::invalid("confidence_level", format!("{level} is outside (0, 1)")));
-        }
-        let batch_size = if r.batch_size == 0 { rollouts.min(4096) as usize } else { r.batch_size as usize };
-        if batch_size > 65_536 {
-            return Err(ApiError::invalid("batch_size", format!("{batch_size} exceeds 65536")));
+        if config.batch_size > MAX_BATCH_SIZE {
+            return Err(ApiError::invalid("batch_size", format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size)));
         }
         let model_id = ModelId(r.model_id);
         let (record, model) = self.state.model(model_id).await.map_err(|e| e.loading_model(model_id.0))?;
@@ -90,7 +96,6 @@ impl Evaluations {
             }
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        let config = RolloutConfig { horizon: r.horizon, gamma, rollouts, seed: r.seed, confidence_level: level, batch_size };
         Ok(Plan { model_id, model, config, start_states, start_states_given })
     }
 
