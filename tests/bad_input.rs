@@ -3,7 +3,7 @@
 
 use ope_integration_tests as common;
 use ope_proto::v1 as pb;
-use ope_server::{Limits, ServeOptions};
+use ope_service::Limits;
 use tonic::Code;
 
 fn step(episode: &str, t: u32, obs: Vec<f32>, reward: f32) -> pb::Step {
@@ -20,8 +20,9 @@ fn step(episode: &str, t: u32, obs: Vec<f32>, reward: f32) -> pb::Step {
     }
 }
 
-fn assert_status<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Code, needles: &[&str]) {
-    let status = result.expect_err("the request must fail");
+fn assert_status<T: std::fmt::Debug>(result: Result<T, impl common::Failure>, code: Code, needles: &[&str]) {
+    let failure = result.expect_err("the request must fail");
+    let status = failure.status();
     assert_eq!(status.code(), code, "unexpected code for: {}", status.message());
     for needle in needles {
         assert!(status.message().contains(needle), "message {:?} should mention {needle:?}", status.message());
@@ -48,101 +49,101 @@ async fn bad_uploads_are_rejected_and_leave_stored_data_intact() {
     let service = common::start_with_worker().await;
     let dataset = common::demo_dataset(20, 1);
     let bytes = common::mcap_bytes(&dataset);
-    let good = common::upload_mcap(&service, "good", &bytes).await.expect("valid upload");
+    let good = service.client().upload_mcap("good", "", &bytes).await.expect("valid upload");
 
     // Truncated and corrupt MCAP files.
-    assert_status(common::upload_mcap(&service, "cut", &bytes[..bytes.len() / 2]).await, Code::InvalidArgument, &["MCAP"]);
+    assert_status(service.client().upload_mcap("cut", "", &bytes[..bytes.len() / 2]).await, Code::InvalidArgument, &["MCAP"]);
     let mut flipped = bytes.clone();
     for b in &mut flipped[200..260] {
         *b ^= 0x5a;
     }
-    assert_status(common::upload_mcap(&service, "flipped", &flipped).await, Code::InvalidArgument, &[]);
-    assert_status(common::upload_mcap(&service, "foreign", &foreign_mcap()).await, Code::InvalidArgument, &["ope.v1.Step"]);
+    assert_status(service.client().upload_mcap("flipped", "", &flipped).await, Code::InvalidArgument, &[]);
+    assert_status(service.client().upload_mcap("foreign", "", &foreign_mcap()).await, Code::InvalidArgument, &["ope.v1.Step"]);
 
     // Step streams: dimensions, NaN, contiguity, emptiness.
     let mismatched = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 1, vec![0.0, 0.0, 0.0], 1.0)];
-    assert_status(common::upload_steps(&service, "dims", mismatched).await, Code::InvalidArgument, &["step 1", "observation"]);
+    assert_status(service.client().upload_steps("dims", "", mismatched).await, Code::InvalidArgument, &["step 1", "observation"]);
     let nan = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 1, vec![0.0, 0.0], f32::NAN)];
-    assert_status(common::upload_steps(&service, "nan", nan).await, Code::InvalidArgument, &["step 1", "reward"]);
+    assert_status(service.client().upload_steps("nan", "", nan).await, Code::InvalidArgument, &["step 1", "reward"]);
     let gap = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 2, vec![0.0, 0.0], 1.0)];
-    assert_status(common::upload_steps(&service, "gap", gap).await, Code::InvalidArgument, &["t=1", "t=2"]);
-    assert_status(common::upload_steps(&service, "empty", vec![]).await, Code::InvalidArgument, &["empty"]);
+    assert_status(service.client().upload_steps("gap", "", gap).await, Code::InvalidArgument, &["t=1", "t=2"]);
+    assert_status(service.client().upload_steps("empty", "", vec![]).await, Code::InvalidArgument, &["empty"]);
     let no_header = vec![pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::McapChunk(bytes.clone())) }];
-    assert_status(service.datasets().upload_dataset(tokio_stream::iter(no_header)).await, Code::InvalidArgument, &["header"]);
+    assert_status(service.client().datasets().upload_dataset(tokio_stream::iter(no_header)).await, Code::InvalidArgument, &["header"]);
 
     // Lookups and paging.
-    assert_status(service.datasets().get_dataset(pb::GetDatasetRequest { id: 999 }).await, Code::NotFound, &["999"]);
+    assert_status(service.client().datasets().get_dataset(pb::GetDatasetRequest { id: 999 }).await, Code::NotFound, &["999"]);
     assert_status(
-        service.datasets().list_datasets(pb::ListDatasetsRequest { page_size: 10, page_token: "garbage".into() }).await,
+        service.client().datasets().list_datasets(pb::ListDatasetsRequest { page_size: 10, page_token: "garbage".into() }).await,
         Code::InvalidArgument,
         &["page_token"],
     );
 
     // Only the good dataset exists, unchanged.
-    let listed = service.datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list").into_inner();
+    let listed = service.client().datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list").into_inner();
     assert_eq!(listed.datasets.len(), 1);
-    let again = service.datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("get").into_inner();
+    let again = service.client().datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("get").into_inner();
     assert_eq!(again, good);
 
     // Training requests.
-    assert_status(service.training().create_training_job(common::gaussian_job(999, 10, 0)).await, Code::NotFound, &["999"]);
+    assert_status(service.client().training().create_training_job(common::gaussian_job(999, 10, 0)).await, Code::NotFound, &["999"]);
     let mut bad_fraction = common::gaussian_job(good.id, 10, 0);
     bad_fraction.validation_fraction = Some(0.9);
-    assert_status(service.training().create_training_job(bad_fraction).await, Code::InvalidArgument, &["validation_fraction"]);
+    assert_status(service.client().training().create_training_job(bad_fraction).await, Code::InvalidArgument, &["validation_fraction"]);
     let mut zero_width = common::gaussian_job(good.id, 10, 0);
     if let Some(pb::create_training_job_request::Hyperparameters::Gaussian(h)) = &mut zero_width.hyperparameters {
         h.hidden_sizes = vec![0];
     }
-    assert_status(service.training().create_training_job(zero_width).await, Code::InvalidArgument, &["hidden_sizes[0]"]);
+    assert_status(service.client().training().create_training_job(zero_width).await, Code::InvalidArgument, &["hidden_sizes[0]"]);
     let mut no_kind = common::gaussian_job(good.id, 10, 0);
     no_kind.kind = 0;
-    assert_status(service.training().create_training_job(no_kind).await, Code::InvalidArgument, &["kind"]);
+    assert_status(service.client().training().create_training_job(no_kind).await, Code::InvalidArgument, &["kind"]);
 
     // A real (tiny) model for the evaluation cases.
-    let job = service.training().create_training_job(common::gaussian_job(good.id, 50, 0)).await.expect("job").into_inner();
-    let done = common::watch(&service, job.id).await.pop().and_then(|e| e.job).expect("final job");
+    let job = service.client().training().create_training_job(common::gaussian_job(good.id, 50, 0)).await.expect("job").into_inner();
+    let done = common::watch(service.client(), job.id).await.pop().expect("final job");
     let model_id = done.model_id.expect("model");
     let policy = ope_envs::LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
     let ok = common::request(model_id, "p", &policy, 10, 100, 0);
 
     let mut r = ok.clone();
     r.model_id = 12345;
-    assert_status(common::evaluate(&service, r).await, Code::NotFound, &["12345"]);
+    assert_status(common::evaluate(service.client(), r).await, Code::NotFound, &["12345"]);
     let mut r = ok.clone();
     r.horizon = 0;
-    assert_status(common::evaluate(&service, r).await, Code::InvalidArgument, &["horizon"]);
+    assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["horizon"]);
     let mut r = ok.clone();
     r.rollouts = 1;
-    assert_status(common::evaluate(&service, r).await, Code::InvalidArgument, &["rollouts"]);
+    assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["rollouts"]);
     let mut r = ok.clone();
     r.gamma = 1.5;
-    assert_status(common::evaluate(&service, r).await, Code::InvalidArgument, &["gamma"]);
+    assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["gamma"]);
     let mut r = ok.clone();
     r.start_states = Some(pb::StartStates { observations: vec![0.0, 0.0, 0.0] });
-    assert_status(common::evaluate(&service, r).await, Code::InvalidArgument, &["start_states"]);
+    assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["start_states"]);
     let wide = ope_core::MlpPolicy::linear(vec![0.0; 3], vec![1.0; 3], vec![vec![0.1; 3]], vec![0.0], vec![0.1], vec![-1.0], vec![1.0]).unwrap();
-    assert_status(common::evaluate(&service, common::request(model_id, "wide", &wide, 10, 100, 0)).await, Code::InvalidArgument, &["3 observation"]);
+    assert_status(common::evaluate(service.client(), common::request(model_id, "wide", &wide, 10, 100, 0)).await, Code::InvalidArgument, &["3 observation"]);
     let mut r = ok.clone();
     r.policy = None;
-    assert_status(common::evaluate(&service, r).await, Code::InvalidArgument, &["policy"]);
-    assert!(common::evaluate(&service, ok).await.is_ok(), "the unmodified request works");
+    assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["policy"]);
+    assert!(common::evaluate(service.client(), ok).await.is_ok(), "the unmodified request works");
 
     // Deleting a dataset that a model refers to needs force; without it nothing changes.
-    assert_status(service.datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: false }).await, Code::FailedPrecondition, &[]);
-    assert_eq!(service.datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("still there").into_inner(), good);
-    assert!(service.training().get_model(pb::GetModelRequest { id: model_id }).await.is_ok());
-    service.datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: true }).await.expect("forced delete");
-    assert_status(service.training().get_model(pb::GetModelRequest { id: model_id }).await, Code::NotFound, &[]);
-    service.shutdown().await;
+    assert_status(service.client().datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: false }).await, Code::FailedPrecondition, &[]);
+    assert_eq!(service.client().datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("still there").into_inner(), good);
+    assert!(service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.is_ok());
+    service.client().datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: true }).await.expect("forced delete");
+    assert_status(service.client().training().get_model(pb::GetModelRequest { id: model_id }).await, Code::NotFound, &[]);
+    service.shutdown().await.expect("shutdown");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn configured_limits_give_resource_exhausted() {
     let limits = Limits { max_upload_bytes: 4096, max_dataset_steps: 30, ..Default::default() };
-    let service = common::start(ServeOptions { limits, worker: None }).await;
+    let service = common::start(limits, None).await;
     let bytes = common::mcap_bytes(&common::demo_dataset(20, 1));
-    assert_status(common::upload_mcap(&service, "big", &bytes).await, Code::ResourceExhausted, &["4096"]);
+    assert_status(service.client().upload_mcap("big", "", &bytes).await, Code::ResourceExhausted, &["4096"]);
     let steps: Vec<pb::Step> = (0..40).map(|t| step("0", t, vec![0.0, 0.0], 0.0)).collect();
-    assert_status(common::upload_steps(&service, "long", steps).await, Code::ResourceExhausted, &["30"]);
-    service.shutdown().await;
+    assert_status(service.client().upload_steps("long", "", steps).await, Code::ResourceExhausted, &["30"]);
+    service.shutdown().await.expect("shutdown");
 }

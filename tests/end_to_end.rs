@@ -21,7 +21,7 @@ fn allowance(truth: f64) -> f64 {
 async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let service = common::start_with_worker().await;
     let dataset = common::demo_dataset(200, 11);
-    let uploaded = common::upload_mcap(&service, "", &common::mcap_bytes(&dataset)).await.expect("upload");
+    let uploaded = service.client().upload_mcap("", "", &common::mcap_bytes(&dataset)).await.expect("upload");
     let stats = uploaded.statistics.clone().expect("statistics");
     assert_eq!(stats.steps as usize, dataset.len());
     assert_eq!(stats.episodes, 200);
@@ -32,14 +32,14 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     assert_eq!(uploaded.name, "lg-test");
     assert_eq!(uploaded.metadata.get("origin").map(String::as_str), Some("tests"));
 
-    let job = service.training().create_training_job(common::gaussian_job(uploaded.id, 2000, 3)).await.expect("create job").into_inner();
+    let job = service.client().training().create_training_job(common::gaussian_job(uploaded.id, 2000, 3)).await.expect("create job").into_inner();
     assert_eq!(job.state, pb::JobState::Queued as i32);
-    let events = common::watch(&service, job.id).await;
-    let last = events.last().expect("events").job.clone().expect("job");
+    let events = common::watch(service.client(), job.id).await;
+    let last = events.last().cloned().expect("final job");
     assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
-    assert!(events.iter().any(|e| e.job.as_ref().is_some_and(|j| j.progress.as_ref().is_some_and(|p| p.step > 0 && p.step < p.total_steps))), "WatchJob streamed intermediate progress");
+    assert!(events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.step > 0 && p.step < p.total_steps)), "WatchJob streamed intermediate progress");
     let model_id = last.model_id.expect("model id");
-    let model = service.training().get_model(pb::GetModelRequest { id: model_id }).await.expect("get model").into_inner();
+    let model = service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.expect("get model").into_inner();
     assert_eq!((model.observation_dim, model.action_dim, model.dataset_id), (2, 1, uploaded.id));
 
     let system = LinearGaussian::demo();
@@ -49,7 +49,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         let linear = &policies.targets.iter().find(|(n, _)| *n == name).expect("demo policy").1;
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).expect("closed form");
         let request = common::request(model_id, name, &linear.to_mlp().expect("mlp"), HORIZON, 2000, 5);
-        let (progress, estimate, evaluation_id) = common::evaluate(&service, request).await.expect("evaluate");
+        let (progress, estimate, evaluation_id) = common::evaluate(service.client(), request).await.expect("evaluate");
         assert!(!progress.is_empty(), "progress messages before the estimate");
         let interval = estimate.interval.expect("interval");
         let a = allowance(truth);
@@ -65,7 +65,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         assert_eq!((estimate.horizon, estimate.gamma, estimate.rollouts), (HORIZON, 1.0, 2000));
         assert!((estimate.normalized_value - estimate.value / HORIZON as f64).abs() < 1e-9);
         assert_eq!(estimate.mean_episode_length, HORIZON as f64, "the system never terminates");
-        let stored = service.evaluation().get_evaluation(pb::GetEvaluationRequest { id: evaluation_id }).await.expect("stored").into_inner();
+        let stored = service.client().evaluation().get_evaluation(pb::GetEvaluationRequest { id: evaluation_id }).await.expect("stored").into_inner();
         assert_eq!(stored.estimate.expect("stored estimate").value, estimate.value);
         results.push((name, truth, estimate.value));
     }
@@ -75,9 +75,9 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
 
     // Same seed, same answer.
     let linear = &policies.targets[0].1;
-    let again = common::evaluate(&service, common::request(model_id, "strong", &linear.to_mlp().unwrap(), HORIZON, 2000, 5)).await.unwrap();
+    let again = common::evaluate(service.client(), common::request(model_id, "strong", &linear.to_mlp().unwrap(), HORIZON, 2000, 5)).await.unwrap();
     assert_eq!(again.1.value, strong.2);
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 /// A policy that lives with the client gives the same answer as the same policy sent inline
@@ -89,21 +89,22 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
     use pb::{remote_evaluation_event::Event, remote_policy_message::Message};
 
     let service = common::start_with_worker().await;
-    let uploaded = common::upload_mcap(&service, "remote", &common::mcap_bytes(&common::demo_dataset(50, 4))).await.expect("upload");
-    let job = service.training().create_training_job(common::gaussian_job(uploaded.id, 300, 1)).await.expect("job").into_inner();
-    let model_id = common::watch(&service, job.id).await.pop().and_then(|e| e.job).and_then(|j| j.model_id).expect("model");
+    let uploaded = service.client().upload_mcap("remote", "", &common::mcap_bytes(&common::demo_dataset(50, 4))).await.expect("upload");
+    let job = service.client().training().create_training_job(common::gaussian_job(uploaded.id, 300, 1)).await.expect("job").into_inner();
+    let model_id = common::watch(service.client(), job.id).await.pop().and_then(|j| j.model_id).expect("model");
 
     let mut linear = LinearGaussian::demo_policies().targets[0].1.clone();
     linear.noise_std = vec![0.0];
     let mut policy = linear.to_mlp().expect("mlp");
     let inline = common::request(model_id, "deterministic", &policy, 15, 300, 21);
-    let (_, inline_estimate, _) = common::evaluate(&service, inline.clone()).await.expect("inline evaluation");
+    let (_, inline_estimate, _) = common::evaluate(service.client(), inline.clone()).await.expect("inline evaluation");
 
     let mut remote_request = inline;
     remote_request.policy = None;
     let (to_server, outbound) = tokio::sync::mpsc::channel(4);
     to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(remote_request)) }).await.unwrap();
     let mut events = service
+        .client()
         .evaluation()
         .evaluate_remote_policy(tokio_stream::wrappers::ReceiverStream::new(outbound))
         .await
@@ -134,7 +135,7 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
     assert!(batches >= 15, "one observation batch per step at least ({batches})");
     assert_eq!(estimate.value, inline_estimate.value);
     assert_eq!(estimate.standard_error, inline_estimate.standard_error);
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 /// The CDSB model kind goes through the same path: trained by the worker from typed
@@ -146,7 +147,7 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_bridge_model_trains_and_evaluates_through_the_service() {
     let service = common::start_with_worker().await;
-    let uploaded = common::upload_mcap(&service, "cdsb", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let uploaded = service.client().upload_mcap("cdsb", "", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
     let request = pb::CreateTrainingJobRequest {
         dataset_id: uploaded.id,
         kind: pb::ModelKind::Cdsb as i32,
@@ -162,12 +163,12 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
         seed: 2,
         ..Default::default()
     };
-    let job = service.training().create_training_job(request).await.expect("create job").into_inner();
+    let job = service.client().training().create_training_job(request).await.expect("create job").into_inner();
     assert_eq!(job.kind, pb::ModelKind::Cdsb as i32);
-    let events = common::watch(&service, job.id).await;
-    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    let events = common::watch(service.client(), job.id).await;
+    let last = events.last().cloned().expect("final job");
     assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
-    let stages: Vec<String> = events.iter().filter_map(|e| e.job.as_ref()?.progress.as_ref().map(|p| p.stage.clone())).collect();
+    let stages: Vec<String> = events.iter().filter_map(|j| j.progress.as_ref().map(|p| p.stage.clone())).collect();
     assert!(stages.iter().any(|s| s == "dsm"), "stages seen: {stages:?}");
     let model_id = last.model_id.expect("model");
 
@@ -175,32 +176,32 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
     let mut estimates = Vec::new();
     for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
-        let (_, e, _) = common::evaluate(&service, common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 500, 3)).await.expect("evaluate");
+        let (_, e, _) = common::evaluate(service.client(), common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 500, 3)).await.expect("evaluate");
         assert!(e.value.is_finite() && e.standard_error > 0.0);
         assert!((e.value - truth).abs() <= 0.25 * truth.abs(), "{name}: estimate {:.3} vs truth {truth:.3}", e.value);
         assert_eq!(e.estimator, "model-based/cdsb");
         estimates.push(e.value);
     }
     assert!(estimates[0] > estimates[1], "strong is estimated above passive: {estimates:?}");
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 /// The same steps streamed as Step messages or sent as an MCAP file make the same dataset, and
 /// the listing pages through everything stored.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all() {
-    let service = common::start(ope_server::ServeOptions::default()).await;
+    let service = common::start(Default::default(), None).await;
     let dataset = common::demo_dataset(30, 8);
-    let from_mcap = common::upload_mcap(&service, "mcap", &common::mcap_bytes(&dataset)).await.expect("mcap upload");
-    let from_steps = common::upload_steps(&service, "steps", ope_ingest::steps_from_dataset(&dataset)).await.expect("steps upload");
+    let from_mcap = service.client().upload_mcap("mcap", "", &common::mcap_bytes(&dataset)).await.expect("mcap upload");
+    let from_steps = service.client().upload_steps("steps", "", ope_ingest::steps_from_dataset(&dataset)).await.expect("steps upload");
     assert_eq!(from_mcap.statistics, from_steps.statistics);
     assert_eq!(from_steps.name, "steps");
     for i in 0..3 {
-        common::upload_steps(&service, &format!("extra-{i}"), ope_ingest::steps_from_dataset(&dataset)).await.expect("upload");
+        service.client().upload_steps(&format!("extra-{i}"), "", ope_ingest::steps_from_dataset(&dataset)).await.expect("upload");
     }
     let (mut token, mut names) = (String::new(), Vec::new());
     loop {
-        let page = service.datasets().list_datasets(pb::ListDatasetsRequest { page_size: 2, page_token: token }).await.expect("page").into_inner();
+        let page = service.client().datasets().list_datasets(pb::ListDatasetsRequest { page_size: 2, page_token: token }).await.expect("page").into_inner();
         assert!(page.datasets.len() <= 2);
         names.extend(page.datasets.into_iter().map(|d| d.name));
         if page.next_page_token.is_empty() {
@@ -209,7 +210,7 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
         token = page.next_page_token;
     }
     assert_eq!(names, vec!["mcap", "steps", "extra-0", "extra-1", "extra-2"]);
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 /// A bootstrap ensemble puts model uncertainty into the interval: the closed-form true values
@@ -217,20 +218,20 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     let service = common::start_with_worker().await;
-    let uploaded = common::upload_mcap(&service, "ensemble", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let uploaded = service.client().upload_mcap("ensemble", "", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
     let mut request = common::gaussian_job(uploaded.id, 1500, 4);
     request.ensemble_size = Some(4);
-    let job = service.training().create_training_job(request).await.expect("job").into_inner();
-    let events = common::watch(&service, job.id).await;
-    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    let job = service.client().training().create_training_job(request).await.expect("job").into_inner();
+    let events = common::watch(service.client(), job.id).await;
+    let last = events.last().cloned().expect("final job");
     assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
-    assert!(events.iter().any(|e| e.job.as_ref().and_then(|j| j.progress.as_ref()).is_some_and(|p| p.stage.starts_with("member 4/4"))));
+    assert!(events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.stage.starts_with("member 4/4"))));
     let model_id = last.model_id.expect("model");
 
     let system = LinearGaussian::demo();
     for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
-        let (_, e, _) = common::evaluate(&service, common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)).await.expect("evaluate");
+        let (_, e, _) = common::evaluate(service.client(), common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)).await.expect("evaluate");
         let i = e.interval.expect("interval");
         assert_eq!(i.accounts_for, pb::IntervalSource::MonteCarloAndEnsemble as i32);
         assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");
@@ -238,8 +239,8 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     }
     let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
     too_big.ensemble_size = Some(100);
-    let err = service.training().create_training_job(too_big).await.expect_err("too many members");
+    let err = service.client().training().create_training_job(too_big).await.expect_err("too many members");
     assert_eq!(err.code(), tonic::Code::InvalidArgument);
     assert!(err.message().contains("ensemble_size"), "{}", err.message());
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }

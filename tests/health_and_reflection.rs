@@ -9,7 +9,7 @@ use tonic_health::pb::{health_check_response::ServingStatus, health_client::Heal
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_reports_serving_for_the_server_and_each_service() {
     let service = common::start_with_worker().await;
-    let mut health = HealthClient::new(service.channel.clone());
+    let mut health = HealthClient::new(service.client().channel().clone());
     for name in ["", "ope.v1.DatasetService", "ope.v1.TrainingService", "ope.v1.EvaluationService"] {
         let mut status = ServingStatus::Unknown;
         for _ in 0..100 {
@@ -24,7 +24,7 @@ async fn health_reports_serving_for_the_server_and_each_service() {
     }
     let unknown = health.check(HealthCheckRequest { service: "no.such.Service".into() }).await;
     assert_eq!(unknown.expect_err("unknown service").code(), tonic::Code::NotFound);
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 /// Runs `tests/reflection_client.py` (Python grpcio + grpcio-reflection, installed from
@@ -34,7 +34,7 @@ async fn health_reports_serving_for_the_server_and_each_service() {
 async fn a_reflection_client_lists_resolves_and_calls() {
     let service = common::start_with_worker().await;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/reflection_client.py");
-    let address = service.address.to_string();
+    let address = service.address().to_string();
     let output = tokio::task::spawn_blocking(move || Command::new("python3").arg(script).arg(address).output())
         .await
         .expect("join")
@@ -45,5 +45,5 @@ async fn a_reflection_client_lists_resolves_and_calls() {
     for needle in ["ope.v1.DatasetService", "ope.v1.TrainingService", "ope.v1.EvaluationService", "grpc.health.v1.Health", "EvaluatePolicy", "ListEvaluations ok"] {
         assert!(stdout.contains(needle), "missing {needle:?} in:\n{stdout}");
     }
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }

@@ -5,21 +5,21 @@ use std::time::{Duration, Instant};
 
 use ope_integration_tests as common;
 use ope_proto::v1 as pb;
-use ope_server::ServeOptions;
+use ope_service::{Limits, RunningService};
 
-async fn job(service: &common::TestService, id: i64) -> pb::Job {
-    service.training().get_job(pb::GetJobRequest { id }).await.expect("get job").into_inner()
+async fn job(service: &RunningService, id: i64) -> pb::Job {
+    service.client().training().get_job(pb::GetJobRequest { id }).await.expect("get job").into_inner()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_worker_leaves_its_job_to_the_next_one() {
     // No in-process worker: the workers below share the server's database, as separate
     // `bridge-ope worker` processes would.
-    let service = common::start(ServeOptions { worker: None, ..Default::default() }).await;
-    let dataset = common::upload_mcap(&service, "restart", &common::mcap_bytes(&common::demo_dataset(40, 2))).await.expect("upload");
-    let created = service.training().create_training_job(common::gaussian_job(dataset.id, 4000, 9)).await.expect("job").into_inner();
+    let service = common::start(Limits::default(), None).await;
+    let dataset = service.client().upload_mcap("restart", "", &common::mcap_bytes(&common::demo_dataset(40, 2))).await.expect("upload");
+    let created = service.client().training().create_training_job(common::gaussian_job(dataset.id, 4000, 9)).await.expect("job").into_inner();
 
-    let store = ope_store::Store::open(&service.database.to_string_lossy(), Default::default()).await.expect("store");
+    let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
     let (_keep_a, stop_a) = tokio::sync::watch::channel(false);
     let first = tokio::spawn(ope_worker::run(store.clone(), common::fast_worker("doomed"), stop_a));
 
@@ -43,33 +43,33 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
 
     let (_keep_b, stop_b) = tokio::sync::watch::channel(false);
     let second = tokio::spawn(ope_worker::run(store.clone(), common::fast_worker("successor"), stop_b));
-    let events = common::watch(&service, created.id).await;
-    let done = events.last().and_then(|e| e.job.clone()).expect("final job");
+    let events = common::watch(service.client(), created.id).await;
+    let done = events.last().cloned().expect("final job");
     assert_eq!(done.state, pb::JobState::Succeeded as i32, "error: {}", done.error);
     assert_eq!(done.attempts, 2, "claimed once by each worker");
-    let model = service.training().get_model(pb::GetModelRequest { id: done.model_id.expect("model") }).await.expect("model").into_inner();
+    let model = service.client().training().get_model(pb::GetModelRequest { id: done.model_id.expect("model") }).await.expect("model").into_inner();
     let metrics: serde_json::Value = serde_json::from_str(&model.metrics_json).expect("metrics JSON");
     let resumed = metrics["resumed_from_step"].as_u64().expect("metrics record the resume step");
     assert!(resumed >= 200, "the second attempt continued from a checkpoint (resumed at step {resumed})");
     second.abort();
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancelling_a_queued_or_running_job_stops_it() {
-    let service = common::start(ServeOptions { worker: None, ..Default::default() }).await;
-    let dataset = common::upload_mcap(&service, "cancel", &common::mcap_bytes(&common::demo_dataset(20, 3))).await.expect("upload");
+    let service = common::start(Limits::default(), None).await;
+    let dataset = service.client().upload_mcap("cancel", "", &common::mcap_bytes(&common::demo_dataset(20, 3))).await.expect("upload");
 
     // Queued: cancelled at once.
-    let queued = service.training().create_training_job(common::gaussian_job(dataset.id, 100, 0)).await.expect("job").into_inner();
-    let cancelled = service.training().cancel_job(pb::CancelJobRequest { id: queued.id }).await.expect("cancel").into_inner();
+    let queued = service.client().training().create_training_job(common::gaussian_job(dataset.id, 100, 0)).await.expect("job").into_inner();
+    let cancelled = service.client().training().cancel_job(pb::CancelJobRequest { id: queued.id }).await.expect("cancel").into_inner();
     assert_eq!(cancelled.state, pb::JobState::Cancelled as i32);
-    let again = service.training().cancel_job(pb::CancelJobRequest { id: queued.id }).await;
+    let again = service.client().training().cancel_job(pb::CancelJobRequest { id: queued.id }).await;
     assert_eq!(again.expect_err("already final").code(), tonic::Code::FailedPrecondition);
 
     // Running: the worker sees the request at its next heartbeat and stops training.
-    let running = service.training().create_training_job(common::gaussian_job(dataset.id, 1_000_000, 0)).await.expect("job").into_inner();
-    let store = ope_store::Store::open(&service.database.to_string_lossy(), Default::default()).await.expect("store");
+    let running = service.client().training().create_training_job(common::gaussian_job(dataset.id, 1_000_000, 0)).await.expect("job").into_inner();
+    let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
     let (_keep, stop) = tokio::sync::watch::channel(false);
     let worker = tokio::spawn(ope_worker::run(store, common::fast_worker("canceller"), stop));
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -77,11 +77,11 @@ async fn cancelling_a_queued_or_running_job_stops_it() {
         assert!(Instant::now() < deadline, "the worker never claimed the job");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    service.training().cancel_job(pb::CancelJobRequest { id: running.id }).await.expect("cancel running");
-    let events = common::watch(&service, running.id).await;
-    let last = events.last().and_then(|e| e.job.clone()).expect("final job");
+    service.client().training().cancel_job(pb::CancelJobRequest { id: running.id }).await.expect("cancel running");
+    let events = common::watch(service.client(), running.id).await;
+    let last = events.last().cloned().expect("final job");
     assert_eq!(last.state, pb::JobState::Cancelled as i32);
     assert!(last.model_id.is_none());
     worker.abort();
-    service.shutdown().await;
+    service.shutdown().await.expect("shutdown");
 }

@@ -1,29 +1,15 @@
-//! Shared helpers of the end-to-end tests: a real server on port 0 over a temporary database,
-//! and thin wrappers over the generated gRPC clients.
+//! Shared helpers of the end-to-end tests: the real service (`ope-service`) on port 0 over a
+//! temporary database, called through the real client (`ope-client`).
 #![allow(missing_docs)]
 
-use std::{collections::BTreeMap, io::Cursor, net::SocketAddr, path::PathBuf, time::Duration};
+use std::{collections::BTreeMap, time::Duration};
 
-use futures::StreamExt;
+use ope_client::{ClientError, Client};
 use ope_core::{Dataset, MlpPolicy};
 use ope_envs::LinearGaussian;
-use ope_proto::v1::{
-    self as pb, dataset_service_client::DatasetServiceClient, evaluation_service_client::EvaluationServiceClient,
-    training_service_client::TrainingServiceClient,
-};
-use ope_server::ServeOptions;
-use ope_worker::WorkerConfig;
-use tonic::{transport::Channel, Status};
-
-/// A running service; dropping it stops the server.
-pub struct TestService {
-    pub address: SocketAddr,
-    pub channel: Channel,
-    pub database: PathBuf,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: Option<tokio::task::JoinHandle<Result<(), ope_server::ServeError>>>,
-    _dir: tempfile::TempDir,
-}
+use ope_proto::v1 as pb;
+use ope_service::{Limits, RunningService, ServiceConfig, WorkerConfig};
+use tonic::Status;
 
 /// A worker that claims fast and gives up a dead owner's job after two seconds.
 pub fn fast_worker(id: &str) -> WorkerConfig {
@@ -35,54 +21,30 @@ pub fn fast_worker(id: &str) -> WorkerConfig {
     }
 }
 
-pub async fn start(options: ServeOptions) -> TestService {
-    let dir = tempfile::tempdir().expect("temporary folder");
-    let database = dir.path().join("test.db");
-    let store = ope_store::Store::open(&database.to_string_lossy(), Default::default()).await.expect("open store");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind port 0");
-    let address = listener.local_addr().expect("local address");
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(ope_server::serve(listener, store, options, async move {
-        let _ = stopped.await;
-    }));
-    let channel = Channel::from_shared(format!("http://{address}")).expect("uri").connect().await.expect("connect");
-    TestService { address, channel, database, stop: Some(stop), handle: Some(handle), _dir: dir }
+/// A service on a fresh temporary database; dropping it stops the server.
+pub async fn start(limits: Limits, worker: Option<WorkerConfig>) -> RunningService {
+    ope_service::start(ServiceConfig { limits, worker, ..Default::default() }).await.expect("start the service")
 }
 
 /// A service with an in-process worker.
-pub async fn start_with_worker() -> TestService {
-    start(ServeOptions { worker: Some(fast_worker("test-worker")), ..Default::default() }).await
+pub async fn start_with_worker() -> RunningService {
+    start(Limits::default(), Some(fast_worker("test-worker"))).await
 }
 
-impl TestService {
-    pub fn datasets(&self) -> DatasetServiceClient<Channel> {
-        DatasetServiceClient::new(self.channel.clone())
-    }
+/// The status a failed call answered with, from the client or from a generated stub.
+pub trait Failure: std::fmt::Debug {
+    fn status(&self) -> &Status;
+}
 
-    pub fn training(&self) -> TrainingServiceClient<Channel> {
-        TrainingServiceClient::new(self.channel.clone())
-    }
-
-    pub fn evaluation(&self) -> EvaluationServiceClient<Channel> {
-        EvaluationServiceClient::new(self.channel.clone())
-    }
-
-    /// Stops the server and waits for it (and its worker) to finish.
-    pub async fn shutdown(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        if let Some(handle) = self.handle.take() {
-            handle.await.expect("server task").expect("server result");
-        }
+impl Failure for Status {
+    fn status(&self) -> &Status {
+        self
     }
 }
 
-impl Drop for TestService {
-    fn drop(&mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
+impl Failure for ClientError {
+    fn status(&self) -> &Status {
+        ClientError::status(self).unwrap_or_else(|| panic!("the call failed without a status: {self}"))
     }
 }
 
@@ -94,36 +56,7 @@ pub fn demo_dataset(episodes: usize, seed: u64) -> Dataset {
 
 pub fn mcap_bytes(dataset: &Dataset) -> Vec<u8> {
     let metadata = BTreeMap::from([("name".to_string(), "lg-test".to_string()), ("origin".to_string(), "tests".to_string())]);
-    let mut out = Cursor::new(Vec::new());
-    ope_ingest::write_mcap(dataset, &metadata, &mut out).expect("write mcap");
-    out.into_inner()
-}
-
-fn header(format: pb::DatasetFormat, name: &str) -> pb::UploadDatasetRequest {
-    pb::UploadDatasetRequest {
-        payload: Some(pb::upload_dataset_request::Payload::Header(pb::DatasetHeader {
-            name: name.to_string(),
-            description: String::new(),
-            format: format as i32,
-            metadata: Default::default(),
-        })),
-    }
-}
-
-pub async fn upload_mcap(service: &TestService, name: &str, bytes: &[u8]) -> Result<pb::Dataset, Status> {
-    let mut messages = vec![header(pb::DatasetFormat::Mcap, name)];
-    messages.extend(
-        bytes.chunks(64 * 1024).map(|c| pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::McapChunk(c.to_vec())) }),
-    );
-    service.datasets().upload_dataset(tokio_stream::iter(messages)).await.map(|r| r.into_inner())
-}
-
-pub async fn upload_steps(service: &TestService, name: &str, steps: Vec<pb::Step>) -> Result<pb::Dataset, Status> {
-    let messages = vec![
-        header(pb::DatasetFormat::Steps, name),
-        pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::Steps(pb::StepBatch { steps })) },
-    ];
-    service.datasets().upload_dataset(tokio_stream::iter(messages)).await.map(|r| r.into_inner())
+    ope_client::mcap_bytes(dataset, &metadata).expect("write mcap")
 }
 
 pub fn gaussian_job(dataset_id: i64, steps: u32, seed: u64) -> pb::CreateTrainingJobRequest {
@@ -142,25 +75,17 @@ pub fn gaussian_job(dataset_id: i64, steps: u32, seed: u64) -> pb::CreateTrainin
     }
 }
 
-/// Follows a job through `WatchJob` and returns every event.
-pub async fn watch(service: &TestService, job: i64) -> Vec<pb::JobEvent> {
-    let mut stream = service.training().watch_job(pb::WatchJobRequest { id: job }).await.expect("watch").into_inner();
-    let mut events = Vec::new();
-    while let Some(event) = stream.next().await {
-        let event = event.expect("watch event");
-        let done = event.r#final;
-        events.push(event);
-        if done {
-            break;
-        }
-    }
-    events
+/// Follows a job through `WatchJob` and returns every state it reported, the final one last.
+pub async fn watch(client: &Client, job: i64) -> Vec<pb::Job> {
+    let mut seen = Vec::new();
+    client.watch_job(job, |j| seen.push(j.clone())).await.expect("watch");
+    seen
 }
 
 pub fn request(model_id: i64, name: &str, policy: &MlpPolicy, horizon: u32, rollouts: u32, seed: u64) -> pb::EvaluatePolicyRequest {
     pb::EvaluatePolicyRequest {
         model_id,
-        policy: Some(ope_server::policy_message(name, policy)),
+        policy: Some(ope_client::policy_message(name, policy)),
         horizon,
         gamma: 1.0,
         rollouts,
@@ -170,17 +95,10 @@ pub fn request(model_id: i64, name: &str, policy: &MlpPolicy, horizon: u32, roll
     }
 }
 
-/// Runs `EvaluatePolicy` to the end; returns the progress messages seen and the final estimate.
-pub async fn evaluate(service: &TestService, request: pb::EvaluatePolicyRequest) -> Result<(Vec<pb::EvaluationProgress>, pb::ValueEstimate, i64), Status> {
-    let mut stream = service.evaluation().evaluate_policy(request).await?.into_inner();
+/// Runs `EvaluatePolicy` to the end; returns the progress messages seen, the final estimate and
+/// the evaluation id.
+pub async fn evaluate(client: &Client, request: pb::EvaluatePolicyRequest) -> Result<(Vec<pb::EvaluationProgress>, pb::ValueEstimate, i64), ClientError> {
     let mut progress = Vec::new();
-    while let Some(message) = stream.next().await {
-        let message = message?;
-        match message.event {
-            Some(pb::evaluate_policy_response::Event::Progress(p)) => progress.push(p),
-            Some(pb::evaluate_policy_response::Event::Estimate(e)) => return Ok((progress, e, message.evaluation_id)),
-            None => {}
-        }
-    }
-    Err(Status::internal("the stream ended without an estimate"))
+    let evaluated = client.evaluate(request, |p| progress.push(*p)).await?;
+    Ok((progress, evaluated.estimate, evaluated.evaluation_id))
 }

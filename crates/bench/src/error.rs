@@ -38,40 +38,20 @@ pub enum BenchError {
         /// Why the policy is invalid.
         source: ope_core::PolicyError,
     },
-    /// The service answered a call with an error.
-    #[error("{call}: {status}")]
-    Rpc {
-        /// The call that failed.
-        call: &'static str,
-        /// The status the service returned.
-        status: Box<tonic::Status>,
-    },
-    /// The service could not be reached.
-    #[error("connecting to {url}: {source}")]
-    Connect {
-        /// The address.
-        url: String,
-        /// The transport error.
-        source: tonic::transport::Error,
-    },
+    /// A call to the service failed, or a training job ended without a model.
+    #[error(transparent)]
+    Client(#[from] ope_client::ClientError),
     /// The in-process service could not be started or stopped cleanly.
     #[error("in-process service: {0}")]
-    Service(String),
-    /// A training job ended without a model.
-    #[error("training job {job} ({kind}) ended {state}: {message}")]
-    Job {
-        /// The job id.
-        job: i64,
-        /// The model kind.
-        kind: String,
-        /// The final state.
-        state: String,
-        /// The job's error message.
+    Service(#[from] ope_service::ServiceError),
+    /// A model's metrics lack what the harness reads from them.
+    #[error("model {model}: {message}")]
+    Metrics {
+        /// The model id.
+        model: i64,
+        /// What is missing or malformed.
         message: String,
     },
-    /// A response stream ended early or carried something unexpected.
-    #[error("{0}")]
-    Protocol(String),
     /// An estimator name is not a model kind of the service.
     #[error("unknown estimator {0:?} (gaussian, cdsb)")]
     UnknownEstimator(String),
@@ -103,12 +83,5 @@ impl BenchError {
     pub(crate) fn json(path: impl Into<PathBuf>) -> impl FnOnce(serde_json::Error) -> BenchError {
         let path = path.into();
         move |source| BenchError::Json { path, source }
-    }
-
-    pub(crate) fn rpc(call: &'static str) -> impl FnOnce(tonic::Status) -> BenchError {
-        move |status| BenchError::Rpc {
-            call,
-            status: Box::new(status),
-        }
     }
 }

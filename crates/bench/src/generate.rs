@@ -8,10 +8,11 @@ use std::{
     path::{Path, PathBuf},
 };
 
+use ope_client::LinearPolicyFile;
 use ope_envs::{BimodalWalk, Environment, LinearGaussian, LinearPolicy, Pendulum};
 use serde::{Deserialize, Serialize};
 
-use crate::{gamma_key, task::primary_horizon, BenchError, GroundTruth, PolicyFile, PolicyTruth, TruthValue};
+use crate::{gamma_key, task::primary_horizon, BenchError, GroundTruth, PolicyTruth, TruthValue};
 
 /// The reference environments a task can be generated from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -47,7 +48,7 @@ const FAR_BOUND: f64 = 1000.0;
 
 /// One policy of a task: its file and, for the linear-Gaussian system, its closed-form parameters.
 struct Spec {
-    file: PolicyFile,
+    file: LinearPolicyFile,
     linear: Option<LinearPolicy>,
 }
 
@@ -62,7 +63,7 @@ fn policy(
     noise: Vec<f64>,
     low: Vec<f64>,
     high: Vec<f64>,
-) -> PolicyFile {
+) -> LinearPolicyFile {
     let n = w.first().map_or(0, Vec::len);
     let scales: Vec<f64> = low
         .iter()
@@ -72,7 +73,7 @@ fn policy(
         .collect();
     // The shared format states one scale for all coordinates.
     let noise_scale = scales.first().copied().filter(|s| scales.iter().all(|x| x == s));
-    PolicyFile {
+    LinearPolicyFile {
         task: env_id.to_string(),
         env_id: env_id.to_string(),
         name: name.to_string(),

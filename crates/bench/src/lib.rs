@@ -4,7 +4,8 @@
 //! (linear policies; one `behavior`, the rest `target`) and `ground_truth.json` (true values by
 //! simulation or in closed form). For each task the harness
 //!
-//! 1. uploads the MCAP over gRPC ([`client`]),
+//! 1. uploads the MCAP over gRPC (through [`ope_client`], against a [`Service`] that is remote or
+//!    started in this process by `ope-service`),
 //! 2. trains every requested model kind through `CreateTrainingJob` and `WatchJob`,
 //! 3. evaluates every target policy with `EvaluatePolicy` ([`run_task`]),
 //! 4. scores the estimates as `docs/scoring.md` says ([`score`]),
@@ -26,23 +27,25 @@
 //! ```
 #![deny(missing_docs)]
 
-mod client;
+mod cost;
 mod error;
 mod generate;
 mod machine;
+mod modes;
 mod pipeline;
 mod plot;
 mod report;
+mod request;
 mod results;
 mod score;
 mod service;
 mod task;
 
-pub use client::{evaluate, train, upload};
 pub use error::BenchError;
 pub use generate::{generate_task, EnvKind, GenerateSettings};
 pub use machine::{command_line, peak_memory_mib, thread_settings, today_utc, Machine};
-pub use pipeline::{run_task, speed_check, CdsbSettings, GaussianSettings, Mode, RunSettings};
+pub use modes::{CdsbSettings, GaussianSettings, Mode, RunSettings};
+pub use pipeline::{run_task, speed_check};
 pub use plot::plot_task;
 pub use report::{markdown, write_report};
 pub use results::{
@@ -52,6 +55,5 @@ pub use results::{
 pub use score::{score, Metrics};
 pub use service::Service;
 pub use task::{
-    gamma_key, load_task, load_tasks, primary_horizon, GroundTruth, PolicyFile, PolicyTruth, Task, TaskPolicy,
-    TruthValue,
+    gamma_key, load_task, load_tasks, primary_horizon, GroundTruth, PolicyTruth, Task, TaskPolicy, TruthValue,
 };

@@ -85,7 +85,8 @@ pub struct TrainingCost {
     pub wall_s: f64,
     /// The training loop's own wall time from the model's metrics, where it reports one.
     pub reported_wall_s: Option<f64>,
-    /// Training examples seen (optimiser steps × batch size over every stage).
+    /// Training examples seen (optimiser steps × batch size over every stage), as the model's
+    /// metrics report them (`training_examples`).
     pub examples: f64,
     /// `examples` per second of training wall time (the metrics' figure where it reports one).
     pub examples_per_s: f64,
@@ -96,7 +97,7 @@ pub struct TrainingCost {
 }
 
 /// What evaluation cost, over all target policies of one setting.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct EvaluationCost {
     /// Client wall time of all `EvaluatePolicy` calls, in seconds.
     pub wall_s: f64,

@@ -5,66 +5,11 @@ use std::{
     path::{Path, PathBuf},
 };
 
+use ope_client::LinearPolicyFile;
 use ope_core::MlpPolicy;
 use serde::{Deserialize, Serialize};
 
 use crate::BenchError;
-
-/// A linear policy file as the shared data writes it (extra fields such as `test_vectors` are
-/// ignored on reading). Acting: `a = clip(W (s − obs_mean)/obs_std + b + noise_std · ε, low, high)`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyFile {
-    /// The task the policy belongs to.
-    #[serde(default)]
-    pub task: String,
-    /// The simulator id.
-    #[serde(default)]
-    pub env_id: String,
-    /// The policy's name (the file stem).
-    #[serde(default)]
-    pub name: String,
-    /// `behavior` or `target`.
-    pub role: String,
-    /// What the policy is.
-    #[serde(default)]
-    pub description: String,
-    /// How it acts, as text.
-    #[serde(default)]
-    pub formula: String,
-    /// Observation normalisation offsets.
-    pub obs_mean: Vec<f64>,
-    /// Observation normalisation scales (positive).
-    pub obs_std: Vec<f64>,
-    /// `action_dim` rows of `obs_dim` weights on the normalised observation.
-    #[serde(rename = "W")]
-    pub w: Vec<Vec<f64>>,
-    /// Bias of the pre-clip mean.
-    pub b: Vec<f64>,
-    /// Standard deviation of the Gaussian noise before clipping.
-    pub noise_std: Vec<f64>,
-    /// Lower action bounds.
-    pub action_low: Vec<f64>,
-    /// Upper action bounds.
-    pub action_high: Vec<f64>,
-    /// `noise_std / ((high − low)/2)`, one scale for every coordinate, where the file states it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub noise_scale: Option<f64>,
-}
-
-impl PolicyFile {
-    /// The policy as the service's [`MlpPolicy`].
-    pub fn to_mlp(&self) -> Result<MlpPolicy, ope_core::PolicyError> {
-        MlpPolicy::linear(
-            self.obs_mean.clone(),
-            self.obs_std.clone(),
-            self.w.clone(),
-            self.b.clone(),
-            self.noise_std.clone(),
-            self.action_low.clone(),
-            self.action_high.clone(),
-        )
-    }
-}
 
 /// One true value: the mean over on-policy episodes and its standard error (0 for a closed form).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -122,7 +67,7 @@ pub struct TaskPolicy {
     /// The file stem.
     pub name: String,
     /// The policy file as read.
-    pub file: PolicyFile,
+    pub file: LinearPolicyFile,
     /// The policy, validated.
     pub policy: MlpPolicy,
 }
@@ -178,7 +123,10 @@ pub fn load_task(dir: &Path) -> Result<Task, BenchError> {
     files.sort();
     let mut targets = Vec::new();
     for path in files {
-        let file: PolicyFile = read_json(&path)?;
+        let file: LinearPolicyFile = read_json(&path)?;
+        if file.role.is_empty() {
+            return Err(bad(format!("{} has no role (behavior or target)", path.display())));
+        }
         if file.role != "target" {
             continue;
         }
@@ -245,15 +193,5 @@ mod tests {
     fn gamma_keys_match_python() {
         assert_eq!(gamma_key(1.0), "1.0");
         assert_eq!(gamma_key(0.99), "0.99");
-    }
-
-    #[test]
-    fn reads_the_shared_policy_format() {
-        let text = r#"{"task":"T","name":"p","role":"target","obs_mean":[0.0,1.0],"obs_std":[1.0,2.0],
-            "W":[[1.0,0.5]],"b":[0.1],"noise_std":[0.2],"action_low":[-1.0],"action_high":[1.0],
-            "noise_scale":0.1,"checkpoint":{"fraction":1.0},"test_vectors":[]}"#;
-        let file: PolicyFile = serde_json::from_str(text).unwrap();
-        // z = [0.4, (3 - 1)/2] = [0.4, 1]; m = 0.4 + 0.5 + 0.1
-        assert!((file.to_mlp().unwrap().mean_action(&[0.4, 3.0])[0] - 1.0).abs() < 1e-6);
     }
 }

@@ -1,21 +1,13 @@
-//! Client commands: they talk to a running service over gRPC, exactly as any other client would.
+//! Client commands: they talk to a running service over gRPC through `ope-client`, exactly as
+//! any other client would.
 
 use std::{path::PathBuf, time::Duration};
 
 use anyhow::{bail, Context};
 use clap::Args;
-use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
-use ope_proto::v1::{
-    self as pb, dataset_service_client::DatasetServiceClient, evaluation_service_client::EvaluationServiceClient,
-    training_service_client::TrainingServiceClient,
-};
-use tonic::transport::Channel;
-
-use crate::policy_file;
-
-/// Bytes per upload message; well under the default message limit.
-const UPLOAD_CHUNK: usize = 1 << 20;
+use ope_client::Client;
+use ope_proto::v1 as pb;
 
 #[derive(Args)]
 pub struct ServerArg {
@@ -25,8 +17,8 @@ pub struct ServerArg {
 }
 
 impl ServerArg {
-    pub async fn connect(&self) -> anyhow::Result<Channel> {
-        Channel::from_shared(self.server.clone())?.connect().await.with_context(|| format!("connecting to {}", self.server))
+    pub async fn connect(&self) -> anyhow::Result<Client> {
+        Ok(Client::connect(&self.server).await?)
     }
 }
 
@@ -125,7 +117,7 @@ pub struct EvaluateArgs {
 pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     let demo = ope_envs::LinearGaussian::demo();
     let dataset = crate::demo::generate_dataset(&demo, args.episodes, args.seed);
-    let bytes = crate::demo::to_mcap(&dataset, "linear-gaussian")?;
+    let bytes = ope_client::mcap_bytes(&dataset, &crate::demo::metadata("linear-gaussian"))?;
     std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
     println!("wrote {} ({} steps, {} episodes, {} bytes)", args.out.display(), dataset.len(), dataset.episode_count(), bytes.len());
     if let Some(folder) = args.policies {
@@ -139,28 +131,10 @@ pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Uploads MCAP bytes in chunks and returns the stored dataset.
-pub async fn upload_bytes(channel: Channel, name: String, description: String, bytes: Vec<u8>) -> anyhow::Result<pb::Dataset> {
-    let header = pb::UploadDatasetRequest {
-        payload: Some(pb::upload_dataset_request::Payload::Header(pb::DatasetHeader {
-            name,
-            description,
-            format: pb::DatasetFormat::Mcap as i32,
-            metadata: Default::default(),
-        })),
-    };
-    let chunks: Vec<pb::UploadDatasetRequest> = bytes
-        .chunks(UPLOAD_CHUNK)
-        .map(|c| pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::McapChunk(c.to_vec())) })
-        .collect();
-    let stream = tokio_stream::iter(std::iter::once(header).chain(chunks));
-    Ok(DatasetServiceClient::new(channel).upload_dataset(stream).await?.into_inner())
-}
-
 pub async fn upload(args: UploadArgs) -> anyhow::Result<()> {
     let bytes = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let name = args.name.unwrap_or_default();
-    let dataset = upload_bytes(args.server.connect().await?, name, args.description, bytes).await?;
+    let dataset = args.server.connect().await?.upload_mcap(&name, &args.description, &bytes).await?;
     print_dataset(&dataset);
     Ok(())
 }
@@ -182,7 +156,7 @@ fn kind(name: &str) -> anyhow::Result<pb::ModelKind> {
 }
 
 pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
-    let channel = args.server.connect().await?;
+    let client = args.server.connect().await?;
     let kind = kind(&args.kind)?;
     let hyperparameters = match kind {
         pb::ModelKind::Gaussian => Some(pb::create_training_job_request::Hyperparameters::Gaussian(pb::GaussianHyperparameters {
@@ -196,7 +170,7 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
         })),
         pb::ModelKind::Unspecified => None,
     };
-    let job = TrainingServiceClient::new(channel.clone())
+    let job = client
         .create_training_job(pb::CreateTrainingJobRequest {
             dataset_id: args.dataset,
             kind: kind as i32,
@@ -205,87 +179,65 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             ensemble_size: Some(args.ensemble),
             ..Default::default()
         })
-        .await?
-        .into_inner();
+        .await?;
     println!("job {} queued", job.id);
     if args.watch {
-        let done = watch_job(channel, job.id).await?;
+        let done = watch_job(&client, job.id).await?;
         report_job(&done)?;
     }
     Ok(())
 }
 
-/// Follows a job with a progress bar and returns its final state.
-pub async fn watch_job(channel: Channel, job: i64) -> anyhow::Result<pb::Job> {
-    let mut events = TrainingServiceClient::new(channel).watch_job(pb::WatchJobRequest { id: job }).await?.into_inner();
-    let bar = ProgressBar::new(1);
-    bar.set_style(ProgressStyle::with_template("{spinner} job {prefix} [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
-    bar.set_prefix(job.to_string());
-    bar.enable_steady_tick(Duration::from_millis(200));
-    let mut last = None;
-    while let Some(event) = events.next().await {
-        let event = event?;
-        let Some(j) = event.job else { continue };
-        if let Some(p) = &j.progress {
-            bar.set_length(p.total_steps.max(1));
-            bar.set_position(p.step);
+/// A progress bar for training; `update` shows a job's reported progress on it.
+pub struct JobBar(ProgressBar);
+
+impl JobBar {
+    pub fn new(job: i64) -> JobBar {
+        let bar = ProgressBar::new(1);
+        bar.set_style(ProgressStyle::with_template("{spinner} job {prefix} [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
+        bar.set_prefix(job.to_string());
+        bar.enable_steady_tick(Duration::from_millis(200));
+        JobBar(bar)
+    }
+
+    pub fn update(&self, job: &pb::Job) {
+        if let Some(p) = &job.progress {
+            self.0.set_length(p.total_steps.max(1));
+            self.0.set_position(p.step);
             let val = p.validation_loss.map(|v| format!(" val {v:.4}")).unwrap_or_default();
-            bar.set_message(format!("{} loss {:.4}{val} eta {:.0}s", p.stage, p.train_loss, p.eta_seconds));
-        }
-        let done = event.r#final;
-        last = Some(j);
-        if done {
-            break;
+            self.0.set_message(format!("{} loss {:.4}{val} eta {:.0}s", p.stage, p.train_loss, p.eta_seconds));
         }
     }
-    bar.finish_and_clear();
-    last.context("the watch stream ended without a final event")
+}
+
+impl Drop for JobBar {
+    fn drop(&mut self) {
+        self.0.finish_and_clear();
+    }
+}
+
+/// Follows a job with a progress bar and returns its final state.
+async fn watch_job(client: &Client, job: i64) -> anyhow::Result<pb::Job> {
+    let bar = JobBar::new(job);
+    Ok(client.watch_job(job, |j| bar.update(j)).await?)
 }
 
 fn report_job(job: &pb::Job) -> anyhow::Result<()> {
-    match pb::JobState::try_from(job.state) {
-        Ok(pb::JobState::Succeeded) => {
-            println!("job {} succeeded: model {}", job.id, job.model_id.unwrap_or_default());
-            Ok(())
-        }
-        Ok(state) => bail!("job {} ended {:?}: {}", job.id, state, job.error),
-        Err(_) => bail!("job {} is in an unknown state {}", job.id, job.state),
-    }
+    let model = ope_client::model_of(job)?;
+    println!("job {} succeeded: model {model}", job.id);
+    Ok(())
 }
 
 pub async fn watch(args: WatchArgs) -> anyhow::Result<()> {
-    let job = watch_job(args.server.connect().await?, args.job).await?;
+    let job = watch_job(&args.server.connect().await?, args.job).await?;
     report_job(&job)
 }
 
-/// Runs an evaluation with a progress bar and returns the final estimate and evaluation id.
-pub async fn evaluate_request(channel: Channel, request: pb::EvaluatePolicyRequest, show_progress: bool) -> anyhow::Result<(pb::ValueEstimate, i64)> {
-    let mut stream = EvaluationServiceClient::new(channel).evaluate_policy(request).await?.into_inner();
-    let bar = if show_progress { ProgressBar::new(1) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
-    while let Some(message) = stream.next().await {
-        let message = message?;
-        match message.event {
-            Some(pb::evaluate_policy_response::Event::Progress(p)) => {
-                bar.set_length(p.rollouts_total);
-                bar.set_position(p.rollouts_done);
-                bar.set_message(format!("{:.4} ± {:.4}", p.running_estimate, p.running_standard_error));
-            }
-            Some(pb::evaluate_policy_response::Event::Estimate(e)) => {
-                bar.finish_and_clear();
-                return Ok((e, message.evaluation_id));
-            }
-            None => {}
-        }
-    }
-    bail!("the evaluation stream ended without an estimate")
-}
-
 pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
-    let policy = policy_file::read(&args.policy)?;
+    let policy = ope_client::read_policy(&args.policy)?;
     let request = pb::EvaluatePolicyRequest {
         model_id: args.model,
-        policy: Some(ope_server::policy_message(&policy.name, &policy.policy)),
+        policy: Some(ope_client::policy_message(&policy.name, &policy.policy)),
         horizon: args.horizon,
         gamma: args.gamma,
         rollouts: args.rollouts,
@@ -293,7 +245,21 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         confidence_level: args.level,
         ..Default::default()
     };
-    let (e, id) = evaluate_request(args.server.connect().await?, request, true).await?;
+    let bar = ProgressBar::new(1);
+    bar.set_style(ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
+    let evaluated = args
+        .server
+        .connect()
+        .await?
+        .evaluate(request, |p| {
+            bar.set_length(p.rollouts_total);
+            bar.set_position(p.rollouts_done);
+            bar.set_message(format!("{:.4} ± {:.4}", p.running_estimate, p.running_standard_error));
+        })
+        .await;
+    bar.finish_and_clear();
+    let evaluated = evaluated?;
+    let (e, id) = (evaluated.estimate, evaluated.evaluation_id);
     let i = e.interval.unwrap_or_default();
     println!(
         "evaluation {id}: {} = {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}] (H = {}, γ = {}, {} rollouts, {}; per-step {:.5}); {:.2}s",
@@ -303,29 +269,13 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
 }
 
 pub async fn datasets(args: ServerArg) -> anyhow::Result<()> {
-    let mut client = DatasetServiceClient::new(args.connect().await?);
-    let mut token = String::new();
-    loop {
-        let page = client.list_datasets(pb::ListDatasetsRequest { page_size: 100, page_token: token }).await?.into_inner();
-        page.datasets.iter().for_each(print_dataset);
-        if page.next_page_token.is_empty() {
-            return Ok(());
-        }
-        token = page.next_page_token;
-    }
+    args.connect().await?.list_datasets().await?.iter().for_each(print_dataset);
+    Ok(())
 }
 
 pub async fn models(args: ServerArg) -> anyhow::Result<()> {
-    let mut client = TrainingServiceClient::new(args.connect().await?);
-    let mut token = String::new();
-    loop {
-        let page = client.list_models(pb::ListModelsRequest { page_size: 100, page_token: token, dataset_id: None }).await?.into_inner();
-        for m in &page.models {
-            println!("model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}", m.id, m.name, pb::ModelKind::try_from(m.kind).unwrap_or_default(), m.dataset_id, m.job_id, m.observation_dim, m.action_dim);
-        }
-        if page.next_page_token.is_empty() {
-            return Ok(());
-        }
-        token = page.next_page_token;
+    for m in args.connect().await?.list_models().await? {
+        println!("model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}", m.id, m.name, pb::ModelKind::try_from(m.kind).unwrap_or_default(), m.dataset_id, m.job_id, m.observation_dim, m.action_dim);
     }
+    Ok(())
 }

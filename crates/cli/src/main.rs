@@ -2,12 +2,11 @@
 
 mod client;
 mod demo;
-mod policy_file;
 
 use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
-use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use ope_service::{Limits, ServiceConfig, WorkerConfig};
 use tracing_subscriber::EnvFilter;
 
 /// Off-policy evaluation as a service: learn a transition model from logged data, then estimate
@@ -94,8 +93,8 @@ struct ServeArgs {
 }
 
 impl WorkerArgs {
-    fn config(&self) -> ope_worker::WorkerConfig {
-        let mut config = ope_worker::WorkerConfig { lease: Duration::from_secs(self.lease_seconds.max(1)), ..Default::default() };
+    fn config(&self) -> WorkerConfig {
+        let mut config = WorkerConfig { lease: Duration::from_secs(self.lease_seconds.max(1)), ..Default::default() };
         config.heartbeat_interval = (config.lease / 4).max(Duration::from_millis(100));
         if let Some(id) = &self.worker_id {
             config.worker_id = id.clone();
@@ -130,34 +129,26 @@ async fn shutdown_signal() {
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let store = ope_store::Store::open(&args.worker.store.database.to_string_lossy(), Default::default())
-        .await
-        .with_context(|| format!("opening database {}", args.worker.store.database.display()))?;
-    let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
-    let options = ope_server::ServeOptions {
-        limits: ope_server::Limits {
+    let config = ServiceConfig {
+        database: Some(args.worker.store.database.clone()),
+        listen: args.listen,
+        limits: Limits {
             max_message_bytes: args.max_message_mib << 20,
             max_upload_bytes: args.max_upload_mib << 20,
             max_dataset_steps: args.max_dataset_steps,
             max_concurrent_evaluations: args.max_concurrent_evaluations,
-            sampler_threads: args.sampler_threads.unwrap_or(ope_server::Limits::default().sampler_threads).max(1),
+            sampler_threads: args.sampler_threads.unwrap_or(Limits::default().sampler_threads).max(1),
             ..Default::default()
         },
         worker: (!args.no_worker).then(|| args.worker.config()),
+        ..Default::default()
     };
-    ope_server::serve(listener, store, options, shutdown_signal()).await?;
+    ope_service::serve(config, shutdown_signal()).await?;
     Ok(())
 }
 
 async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
-    let store = ope_store::Store::open(&args.store.database.to_string_lossy(), Default::default())
-        .await
-        .with_context(|| format!("opening database {}", args.store.database.display()))?;
-    let (stop, stopped) = tokio::sync::watch::channel(false);
-    let run = tokio::spawn(ope_worker::run(store, args.config(), stopped));
-    shutdown_signal().await;
-    let _ = stop.send(true);
-    run.await?;
+    ope_service::serve_worker(&args.store.database, Default::default(), args.config(), shutdown_signal()).await?;
     Ok(())
 }
 

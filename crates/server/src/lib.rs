@@ -5,12 +5,15 @@
 //! become statuses in one place ([`ApiError`]). CPU-heavy work (MCAP decoding, rollouts) runs on
 //! the blocking pool behind a semaphore, never on the async workers.
 //!
+//! Training workers are not part of the server: the service assembly (`ope-service`) runs one
+//! beside it and says through the `ready` future of [`serve`] when it has started.
+//!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
 //! let store = ope_store::Store::open("data/bridge-ope.db", Default::default()).await?;
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:50051").await?;
-//! let options = ope_server::ServeOptions { worker: Some(Default::default()), ..Default::default() };
-//! ope_server::serve(listener, store, options, async { let _ = tokio::signal::ctrl_c().await; }).await?;
+//! let shutdown = async { let _ = tokio::signal::ctrl_c().await; };
+//! ope_server::serve(listener, store, ope_server::Limits::default(), async {}, shutdown).await?;
 //! # Ok(()) }
 //! ```
 #![deny(missing_docs)]
@@ -29,7 +32,6 @@ use ope_proto::v1::{
     training_service_server::TrainingServiceServer,
 };
 use ope_store::Store;
-use ope_worker::WorkerConfig;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
@@ -74,15 +76,6 @@ impl Default for Limits {
     }
 }
 
-/// How [`serve`] runs.
-#[derive(Debug, Clone, Default)]
-pub struct ServeOptions {
-    /// Request limits.
-    pub limits: Limits,
-    /// Run a training worker in this process too (the default deployment).
-    pub worker: Option<WorkerConfig>,
-}
-
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -95,10 +88,16 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
 }
 
-/// Serves the API on `listener` until `shutdown` completes, with an in-process worker when
-/// `options.worker` is set. Health reports NOT_SERVING until the store answers and the worker
-/// (if any) runs; the store's migrations already ran when it was opened.
-pub async fn serve(listener: TcpListener, store: Store, options: ServeOptions, shutdown: impl Future<Output = ()>) -> Result<(), ServeError> {
+/// Serves the API on `listener` until `shutdown` completes. Health reports NOT_SERVING until
+/// `ready` completes (the assembly's signal that what runs beside the server, such as a worker,
+/// has started) and the store answers; the store's migrations already ran when it was opened.
+pub async fn serve(
+    listener: TcpListener,
+    store: Store,
+    limits: Limits,
+    ready: impl Future<Output = ()> + Send + 'static,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServeError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     let names = [
         <DatasetServiceServer<datasets::Datasets> as tonic::server::NamedService>::NAME,
@@ -109,8 +108,8 @@ pub async fn serve(listener: TcpListener, store: Store, options: ServeOptions, s
         health.set_service_status(name, ServingStatus::NotServing).await;
     }
 
-    let state = AppState::new(store.clone(), options.limits.clone());
-    let max = options.limits.max_message_bytes;
+    let max = limits.max_message_bytes;
+    let state = AppState::new(store.clone(), limits);
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(ope_proto::FILE_DESCRIPTOR_SET)
@@ -124,12 +123,10 @@ pub async fn serve(listener: TcpListener, store: Store, options: ServeOptions, s
         .add_service(TrainingServiceServer::new(training::Training { state: state.clone() }).max_decoding_message_size(max).max_encoding_message_size(max))
         .add_service(EvaluationServiceServer::new(evaluation::Evaluations { state }).max_decoding_message_size(max).max_encoding_message_size(max));
 
-    let (stop_worker, worker_stopped) = tokio::sync::watch::channel(false);
-    let worker = options.worker.map(|config| tokio::spawn(ope_worker::run(store.clone(), config, worker_stopped)));
-
     let readiness = {
         let health = health.clone();
         async move {
+            ready.await;
             match store.ping().await {
                 Ok(()) => {
                     for name in ["".to_string()].into_iter().chain(names.iter().map(|n| n.to_string())) {
@@ -145,9 +142,5 @@ pub async fn serve(listener: TcpListener, store: Store, options: ServeOptions, s
 
     tracing::info!(address = ?listener.local_addr().ok(), "serving");
     let result = router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown).await;
-    let _ = stop_worker.send(true);
-    if let Some(worker) = worker {
-        let _ = worker.await;
-    }
     result.map_err(ServeError::from)
 }

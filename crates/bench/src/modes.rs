@@ -1,0 +1,102 @@
+//! The run presets: quick and full mode, and the settings a run trains and evaluates with.
+
+use serde::{Deserialize, Serialize};
+
+/// Quick (small models, few rollouts: minutes on two cores) or full (each kind's defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Small models and 200 rollouts; the secondary metric is skipped.
+    Quick,
+    /// The service's default hyperparameters and 1000 rollouts.
+    Full,
+}
+
+impl Mode {
+    /// `quick` or `full`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Quick => "quick",
+            Mode::Full => "full",
+        }
+    }
+
+    /// The settings of this mode for `estimators` (model kind names).
+    pub fn settings(self, estimators: Vec<String>) -> RunSettings {
+        match self {
+            Mode::Quick => RunSettings {
+                mode: self,
+                estimators,
+                gaussian: GaussianSettings {
+                    hidden: vec![64, 64],
+                    steps: Some(1500),
+                },
+                cdsb: CdsbSettings {
+                    hidden_size: Some(64),
+                    blocks: Some(2),
+                    dsm_steps: Some(800),
+                    bridge_stages: Some(0),
+                    sampling_steps: Some(20),
+                    head_steps: Some(800),
+                },
+                rollouts: 200,
+                secondary: false,
+                seed: 0,
+            },
+            Mode::Full => RunSettings {
+                mode: self,
+                estimators,
+                gaussian: GaussianSettings::default(),
+                cdsb: CdsbSettings::default(),
+                rollouts: 1000,
+                secondary: true,
+                seed: 0,
+            },
+        }
+    }
+}
+
+/// Gaussian model settings sent with the job; `None`/empty takes the service's default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GaussianSettings {
+    /// Hidden layer sizes.
+    pub hidden: Vec<u32>,
+    /// Optimiser steps.
+    pub steps: Option<u32>,
+}
+
+/// CDSB model settings sent with the job; `None` takes the service's default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CdsbSettings {
+    /// Residual MLP width.
+    pub hidden_size: Option<u32>,
+    /// Residual blocks.
+    pub blocks: Option<u32>,
+    /// Denoising score matching steps.
+    pub dsm_steps: Option<u32>,
+    /// Bridge stages after DSM.
+    pub bridge_stages: Option<u32>,
+    /// Euler–Maruyama steps of the sampler.
+    pub sampling_steps: Option<u32>,
+    /// Reward and termination head steps.
+    pub head_steps: Option<u32>,
+}
+
+/// How a run trains and evaluates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSettings {
+    /// The mode these settings came from.
+    pub mode: Mode,
+    /// Model kinds to train and evaluate, in order.
+    pub estimators: Vec<String>,
+    /// Gaussian hyperparameters.
+    pub gaussian: GaussianSettings,
+    /// CDSB hyperparameters.
+    pub cdsb: CdsbSettings,
+    /// Monte Carlo rollouts per evaluation.
+    pub rollouts: u32,
+    /// Also evaluate in the paper's unit (γ = 0.99 over the time limit).
+    pub secondary: bool,
+    /// Seed of training and evaluation.
+    pub seed: u64,
+}

@@ -1,0 +1,267 @@
+//! [`Client`]: the calls the commands, the benchmark and the tests make.
+
+use std::future::Future;
+
+use futures::StreamExt;
+use ope_proto::v1::{
+    self as pb, dataset_service_client::DatasetServiceClient, evaluation_service_client::EvaluationServiceClient,
+    training_service_client::TrainingServiceClient, upload_dataset_request::Payload,
+};
+use tonic::transport::Channel;
+
+use crate::ClientError;
+
+/// Bytes per MCAP upload message; well under the service's default message limit (64 MiB).
+const UPLOAD_CHUNK: usize = 1 << 20;
+/// Steps per `StepBatch` message: a few MiB even for large observations.
+const UPLOAD_STEPS: usize = 10_000;
+
+/// Items per page when listing everything.
+const PAGE_SIZE: u32 = 100;
+
+/// Follows page tokens from the first page to the last; `page` fetches the page of a token and
+/// returns its items with the next token (empty after the last page).
+async fn all_pages<T, F, Fut>(mut page: F) -> Result<Vec<T>, ClientError>
+where
+    F: FnMut(String) -> Fut,
+    Fut: Future<Output = Result<(Vec<T>, String), ClientError>>,
+{
+    let (mut all, mut token) = (Vec::new(), String::new());
+    loop {
+        let (items, next) = page(token).await?;
+        all.extend(items);
+        if next.is_empty() {
+            return Ok(all);
+        }
+        token = next;
+    }
+}
+
+/// A connection to the service; cheap to clone (the channel multiplexes calls).
+#[derive(Debug, Clone)]
+pub struct Client {
+    channel: Channel,
+}
+
+/// A training job that succeeded, with its model.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    /// The job's final state.
+    pub job: pb::Job,
+    /// The model it produced.
+    pub model: pb::Model,
+}
+
+/// The end of an evaluation.
+#[derive(Debug, Clone)]
+pub struct Evaluated {
+    /// The final estimate.
+    pub estimate: pb::ValueEstimate,
+    /// The id under which the service stored the evaluation.
+    pub evaluation_id: i64,
+}
+
+/// The model of a finished job, or why there is none.
+pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
+    match job.model_id.filter(|_| job.state == pb::JobState::Succeeded as i32) {
+        Some(model) => Ok(model),
+        None => Err(ClientError::JobEnded {
+            job: job.id,
+            kind: pb::ModelKind::try_from(job.kind)
+                .map(|k| k.as_str_name().to_string())
+                .unwrap_or_default(),
+            state: pb::JobState::try_from(job.state)
+                .map(|s| s.as_str_name().to_string())
+                .unwrap_or_else(|_| job.state.to_string()),
+            message: job.error.clone(),
+        }),
+    }
+}
+
+impl Client {
+    /// Connects to the service at `url` (`http://HOST:PORT`).
+    pub async fn connect(url: &str) -> Result<Client, ClientError> {
+        let endpoint = Channel::from_shared(url.to_string()).map_err(|e| ClientError::Url {
+            url: url.to_string(),
+            message: e.to_string(),
+        })?;
+        let channel = endpoint.connect().await.map_err(|source| ClientError::Connect {
+            url: url.to_string(),
+            source,
+        })?;
+        Ok(Client { channel })
+    }
+
+    /// The channel, for services this client does not wrap (health, reflection).
+    pub fn channel(&self) -> &Channel {
+        &self.channel
+    }
+
+    /// The generated stub of `DatasetService`, for calls this client does not wrap.
+    pub fn datasets(&self) -> DatasetServiceClient<Channel> {
+        DatasetServiceClient::new(self.channel.clone())
+    }
+
+    /// The generated stub of `TrainingService`.
+    pub fn training(&self) -> TrainingServiceClient<Channel> {
+        TrainingServiceClient::new(self.channel.clone())
+    }
+
+    /// The generated stub of `EvaluationService`.
+    pub fn evaluation(&self) -> EvaluationServiceClient<Channel> {
+        EvaluationServiceClient::new(self.channel.clone())
+    }
+
+    /// Uploads an MCAP file in chunks. An empty `name` takes the file's metadata name.
+    pub async fn upload_mcap(&self, name: &str, description: &str, bytes: &[u8]) -> Result<pb::Dataset, ClientError> {
+        let chunks = bytes.chunks(UPLOAD_CHUNK).map(|c| Payload::McapChunk(c.to_vec()));
+        self.upload(pb::DatasetFormat::Mcap, name, description, chunks.collect())
+            .await
+    }
+
+    /// Uploads logged steps as `Step` messages, in batches.
+    pub async fn upload_steps(
+        &self,
+        name: &str,
+        description: &str,
+        steps: Vec<pb::Step>,
+    ) -> Result<pb::Dataset, ClientError> {
+        let batches = steps
+            .chunks(UPLOAD_STEPS)
+            .map(|c| Payload::Steps(pb::StepBatch { steps: c.to_vec() }));
+        self.upload(pb::DatasetFormat::Steps, name, description, batches.collect())
+            .await
+    }
+
+    async fn upload(
+        &self,
+        format: pb::DatasetFormat,
+        name: &str,
+        description: &str,
+        body: Vec<Payload>,
+    ) -> Result<pb::Dataset, ClientError> {
+        let header = Payload::Header(pb::DatasetHeader {
+            name: name.to_string(),
+            description: description.to_string(),
+            format: format as i32,
+            metadata: Default::default(),
+        });
+        let messages = std::iter::once(header)
+            .chain(body)
+            .map(|p| pb::UploadDatasetRequest { payload: Some(p) });
+        let response = self.datasets().upload_dataset(tokio_stream::iter(messages)).await;
+        Ok(response.map_err(ClientError::rpc("UploadDataset"))?.into_inner())
+    }
+
+    /// Every dataset, all pages.
+    pub async fn list_datasets(&self) -> Result<Vec<pb::Dataset>, ClientError> {
+        all_pages(|page_token| async move {
+            let request = pb::ListDatasetsRequest {
+                page_size: PAGE_SIZE,
+                page_token,
+            };
+            let page = self
+                .datasets()
+                .list_datasets(request)
+                .await
+                .map_err(ClientError::rpc("ListDatasets"))?;
+            let page = page.into_inner();
+            Ok((page.datasets, page.next_page_token))
+        })
+        .await
+    }
+
+    /// Every model, all pages.
+    pub async fn list_models(&self) -> Result<Vec<pb::Model>, ClientError> {
+        all_pages(|page_token| async move {
+            let request = pb::ListModelsRequest {
+                page_size: PAGE_SIZE,
+                page_token,
+                dataset_id: None,
+            };
+            let page = self
+                .training()
+                .list_models(request)
+                .await
+                .map_err(ClientError::rpc("ListModels"))?;
+            let page = page.into_inner();
+            Ok((page.models, page.next_page_token))
+        })
+        .await
+    }
+
+    /// Queues a training job.
+    pub async fn create_training_job(&self, request: pb::CreateTrainingJobRequest) -> Result<pb::Job, ClientError> {
+        let job = self
+            .training()
+            .create_training_job(request)
+            .await
+            .map_err(ClientError::rpc("CreateTrainingJob"))?;
+        Ok(job.into_inner())
+    }
+
+    /// Follows a job through `WatchJob` until its final state, which it returns; `on_update`
+    /// sees every state the service reports, the final one included.
+    pub async fn watch_job(&self, id: i64, mut on_update: impl FnMut(&pb::Job)) -> Result<pb::Job, ClientError> {
+        let watch = self.training().watch_job(pb::WatchJobRequest { id }).await;
+        let mut events = watch.map_err(ClientError::rpc("WatchJob"))?.into_inner();
+        while let Some(event) = events.next().await {
+            let event = event.map_err(ClientError::rpc("WatchJob"))?;
+            let Some(job) = event.job else { continue };
+            on_update(&job);
+            if event.r#final {
+                return Ok(job);
+            }
+        }
+        Err(ClientError::Protocol(format!(
+            "the watch stream of job {id} ended without a final event"
+        )))
+    }
+
+    /// Queues a training job, follows it to its end and fetches its model; a job that ends
+    /// without a model is a [`ClientError::JobEnded`].
+    pub async fn train(
+        &self,
+        request: pb::CreateTrainingJobRequest,
+        on_update: impl FnMut(&pb::Job),
+    ) -> Result<Trained, ClientError> {
+        let queued = self.create_training_job(request).await?;
+        let job = self.watch_job(queued.id, on_update).await?;
+        let id = model_of(&job)?;
+        let model = self
+            .training()
+            .get_model(pb::GetModelRequest { id })
+            .await
+            .map_err(ClientError::rpc("GetModel"))?;
+        Ok(Trained {
+            job,
+            model: model.into_inner(),
+        })
+    }
+
+    /// Runs `EvaluatePolicy` to its end; `on_progress` sees each progress report.
+    pub async fn evaluate(
+        &self,
+        request: pb::EvaluatePolicyRequest,
+        mut on_progress: impl FnMut(&pb::EvaluationProgress),
+    ) -> Result<Evaluated, ClientError> {
+        let call = self.evaluation().evaluate_policy(request).await;
+        let mut stream = call.map_err(ClientError::rpc("EvaluatePolicy"))?.into_inner();
+        while let Some(message) = stream.next().await {
+            let message = message.map_err(ClientError::rpc("EvaluatePolicy"))?;
+            match message.event {
+                Some(pb::evaluate_policy_response::Event::Progress(p)) => on_progress(&p),
+                Some(pb::evaluate_policy_response::Event::Estimate(estimate)) => {
+                    return Ok(Evaluated {
+                        estimate,
+                        evaluation_id: message.evaluation_id,
+                    });
+                }
+                None => {}
+            }
+        }
+        Err(ClientError::Protocol(
+            "the evaluation stream ended without an estimate".into(),
+        ))
+    }
+}

@@ -1,0 +1,338 @@
+//! The bridge-ope service assembled in one place: the store, the gRPC server and a training
+//! worker beside it. `bridge-ope serve` runs it as a process ([`serve`]); the demo, the benchmark
+//! and the end-to-end tests start it inside their own process ([`start`]), on a fresh database in
+//! a temporary folder or on a given file, and talk to it through [`ope_client`].
+//!
+//! Health stays NOT_SERVING until the worker (when there is one) has started and the store
+//! answers.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), ope_service::ServiceError> {
+//! // A fresh temporary database, a free loopback port, the default worker.
+//! let service = ope_service::start(ope_service::ServiceConfig::default()).await?;
+//! let datasets = service.client().list_datasets().await?;
+//! println!("{} datasets at {}", datasets.len(), service.address());
+//! service.shutdown().await?;
+//! # Ok(()) }
+//! ```
+#![deny(missing_docs)]
+
+use std::{
+    future::Future,
+    net::SocketAddr,
+    path::{Path, PathBuf},
+};
+
+use ope_client::{Client, ClientError};
+use ope_server::ServeError;
+use ope_store::{Store, StoreError};
+use tokio::{
+    net::TcpListener,
+    sync::{oneshot, watch},
+    task::JoinHandle,
+};
+
+pub use ope_server::Limits;
+pub use ope_store::StoreOptions;
+pub use ope_worker::WorkerConfig;
+
+/// How the service is assembled.
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    /// The SQLite file (created with its folder if missing); `None`: a fresh file in a temporary
+    /// folder, removed when the service is dropped.
+    pub database: Option<PathBuf>,
+    /// The address to listen on; port 0 picks a free one.
+    pub listen: SocketAddr,
+    /// The store's connection pool.
+    pub store: StoreOptions,
+    /// Request limits of the server.
+    pub limits: Limits,
+    /// The training worker run beside the server; `None` serves only (workers then run as
+    /// separate processes on the same database).
+    pub worker: Option<WorkerConfig>,
+}
+
+impl Default for ServiceConfig {
+    /// A fresh temporary database, a free loopback port, default limits and the default worker.
+    fn default() -> Self {
+        ServiceConfig {
+            database: None,
+            listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            store: StoreOptions::default(),
+            limits: Limits::default(),
+            worker: Some(WorkerConfig::default()),
+        }
+    }
+}
+
+/// Why the service could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServiceError {
+    /// The temporary folder for a fresh database could not be created.
+    #[error("creating a temporary folder: {0}")]
+    TempDir(std::io::Error),
+    /// The database could not be opened or migrated.
+    #[error("opening database {}: {source}", database.display())]
+    Store {
+        /// The SQLite file.
+        database: PathBuf,
+        /// The store's error.
+        source: StoreError,
+    },
+    /// The listen address could not be bound.
+    #[error("binding {address}: {source}")]
+    Bind {
+        /// The address.
+        address: SocketAddr,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The server failed.
+    #[error(transparent)]
+    Serve(#[from] ServeError),
+    /// The in-process service could not be reached.
+    #[error(transparent)]
+    Connect(#[from] ClientError),
+    /// The server or worker task panicked.
+    #[error("service task: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
+
+/// The database of a service: a given file, or a fresh one in a temporary folder kept alive here.
+struct Database {
+    path: PathBuf,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl Database {
+    fn new(given: Option<&Path>) -> Result<Database, ServiceError> {
+        Ok(match given {
+            Some(path) => Database {
+                path: path.to_path_buf(),
+                _dir: None,
+            },
+            None => {
+                let dir = tempfile::tempdir().map_err(ServiceError::TempDir)?;
+                Database {
+                    path: dir.path().join("bridge-ope.db"),
+                    _dir: Some(dir),
+                }
+            }
+        })
+    }
+}
+
+async fn open_store(database: &Path, options: StoreOptions) -> Result<Store, ServiceError> {
+    Store::open(&database.to_string_lossy(), options)
+        .await
+        .map_err(|source| ServiceError::Store {
+            database: database.to_path_buf(),
+            source,
+        })
+}
+
+async fn open(config: &ServiceConfig) -> Result<(Database, Store, TcpListener), ServiceError> {
+    let database = Database::new(config.database.as_deref())?;
+    let store = open_store(&database.path, config.store.clone()).await?;
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .map_err(|source| ServiceError::Bind {
+            address: config.listen,
+            source,
+        })?;
+    Ok((database, store, listener))
+}
+
+/// Runs the server until `shutdown`, with the worker (if any) beside it; then stops the worker
+/// and waits for it (a job in progress is left to its lease).
+async fn run(
+    listener: TcpListener,
+    store: Store,
+    limits: Limits,
+    worker: Option<WorkerConfig>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServiceError> {
+    let (stop_worker, worker_stopped) = watch::channel(false);
+    let (started, worker_started) = oneshot::channel::<()>();
+    // Without a worker the closure, and with it `started`, is dropped unused, which completes
+    // `worker_started` at once: readiness then waits for the store alone.
+    let worker = worker.map(|config| {
+        let store = store.clone();
+        tokio::spawn(async move {
+            let _ = started.send(());
+            ope_worker::run(store, config, worker_stopped).await
+        })
+    });
+    let ready = async move {
+        let _ = worker_started.await;
+    };
+    let served = ope_server::serve(listener, store, limits, ready, shutdown).await;
+    let _ = stop_worker.send(true);
+    if let Some(worker) = worker {
+        worker.await?;
+    }
+    Ok(served?)
+}
+
+/// Runs the service in this task until `shutdown` completes: the `bridge-ope serve` process.
+pub async fn serve(config: ServiceConfig, shutdown: impl Future<Output = ()>) -> Result<(), ServiceError> {
+    let (_database, store, listener) = open(&config).await?;
+    run(listener, store, config.limits, config.worker, shutdown).await
+}
+
+/// Runs a training worker alone on `database` until `shutdown` completes: the
+/// `bridge-ope worker` process, beside a server on the same file.
+pub async fn serve_worker(
+    database: &Path,
+    store: StoreOptions,
+    worker: WorkerConfig,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServiceError> {
+    let store = open_store(database, store).await?;
+    let (stop, stopped) = watch::channel(false);
+    let run = tokio::spawn(ope_worker::run(store, worker, stopped));
+    shutdown.await;
+    let _ = stop.send(true);
+    Ok(run.await?)
+}
+
+/// Starts the service on its own tasks in this process and connects to it.
+pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError> {
+    let (database, store, listener) = open(&config).await?;
+    let address = listener.local_addr().map_err(|source| ServiceError::Bind {
+        address: config.listen,
+        source,
+    })?;
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(run(listener, store, config.limits, config.worker, async move {
+        let _ = stopped.await;
+    }));
+    let client = Client::connect(&format!("http://{address}")).await?;
+    Ok(RunningService {
+        client,
+        address,
+        database,
+        stop: Some(stop),
+        task: Some(task),
+    })
+}
+
+/// A service started by [`start`]; it stops when [`RunningService::shutdown`] is called or it is
+/// dropped.
+pub struct RunningService {
+    client: Client,
+    address: SocketAddr,
+    database: Database,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<JoinHandle<Result<(), ServiceError>>>,
+}
+
+impl RunningService {
+    /// A client connected to the service.
+    pub fn client(&self) -> &Client {
+        &self.client
+    }
+
+    /// The address it listens on.
+    pub fn address(&self) -> SocketAddr {
+        self.address
+    }
+
+    /// Its SQLite file (other processes' workers may open it too).
+    pub fn database(&self) -> &Path {
+        &self.database.path
+    }
+
+    /// Stops the server, then the worker, and waits for both.
+    pub async fn shutdown(mut self) -> Result<(), ServiceError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match self.task.take() {
+            Some(task) => task.await?,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for RunningService {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+
+    use super::*;
+
+    async fn wait_until_serving(service: &RunningService) {
+        let mut health = HealthClient::new(service.client().channel().clone());
+        for _ in 0..200 {
+            let status = health
+                .check(HealthCheckRequest { service: String::new() })
+                .await
+                .unwrap()
+                .into_inner();
+            if status.status() == ServingStatus::Serving {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        panic!("the service never reported SERVING");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn starts_on_a_temporary_database_and_stops() {
+        let service = start(ServiceConfig::default()).await.unwrap();
+        assert_ne!(service.address().port(), 0);
+        wait_until_serving(&service).await;
+        assert!(service.client().list_datasets().await.unwrap().is_empty());
+        let database = service.database().to_path_buf();
+        assert!(database.exists());
+        service.shutdown().await.unwrap();
+        assert!(!database.exists(), "the temporary database goes with the service");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn serves_without_a_worker_on_a_given_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nested/given.db");
+        let config = ServiceConfig {
+            database: Some(path.clone()),
+            worker: None,
+            ..Default::default()
+        };
+        let service = start(config).await.unwrap();
+        assert_eq!(service.database(), path);
+        wait_until_serving(&service).await;
+        service.shutdown().await.unwrap();
+        assert!(path.exists(), "a given database is kept");
+    }
+
+    #[tokio::test]
+    async fn reports_what_failed_to_open() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("file");
+        std::fs::write(&file, "").unwrap();
+        let config = ServiceConfig {
+            database: Some(file.join("db")),
+            ..Default::default()
+        };
+        let err = start(config)
+            .await
+            .err()
+            .expect("a database under a file cannot be created");
+        assert!(
+            matches!(err, ServiceError::Store { .. }) && err.to_string().contains("file/db"),
+            "{err}"
+        );
+    }
+}
