@@ -37,7 +37,10 @@ fn foreign_mcap() -> Vec<u8> {
         let schema = writer.add_schema("foo.Bar", "protobuf", b"not a descriptor").expect("schema");
         let channel = writer.add_channel(schema, "/other", "protobuf", &Default::default()).expect("channel");
         writer
-            .write_to_known_channel(&mcap::records::MessageHeader { channel_id: channel, sequence: 0, log_time: 0, publish_time: 0 }, b"\x08\x01")
+            .write_to_known_channel(
+                &mcap::records::MessageHeader { channel_id: channel, sequence: 0, log_time: 0, publish_time: 0 },
+                b"\x08\x01",
+            )
             .expect("message");
         writer.finish().expect("finish");
     }
@@ -52,55 +55,100 @@ async fn bad_uploads_are_rejected_and_leave_stored_data_intact() {
     let good = service.client().upload_mcap("good", "", &bytes).await.expect("valid upload");
 
     // Truncated and corrupt MCAP files.
-    assert_status(service.client().upload_mcap("cut", "", &bytes[..bytes.len() / 2]).await, Code::InvalidArgument, &["MCAP"]);
+    assert_status(
+        service.client().upload_mcap("cut", "", &bytes[..bytes.len() / 2]).await,
+        Code::InvalidArgument,
+        &["MCAP"],
+    );
     let mut flipped = bytes.clone();
     for b in &mut flipped[200..260] {
         *b ^= 0x5a;
     }
     assert_status(service.client().upload_mcap("flipped", "", &flipped).await, Code::InvalidArgument, &[]);
-    assert_status(service.client().upload_mcap("foreign", "", &foreign_mcap()).await, Code::InvalidArgument, &["ope.v1.Step"]);
+    assert_status(
+        service.client().upload_mcap("foreign", "", &foreign_mcap()).await,
+        Code::InvalidArgument,
+        &["ope.v1.Step"],
+    );
 
     // Step streams: dimensions, NaN, contiguity, emptiness.
     let mismatched = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 1, vec![0.0, 0.0, 0.0], 1.0)];
-    assert_status(service.client().upload_steps("dims", "", mismatched).await, Code::InvalidArgument, &["step 1", "observation"]);
+    assert_status(
+        service.client().upload_steps("dims", "", mismatched).await,
+        Code::InvalidArgument,
+        &["step 1", "observation"],
+    );
     let nan = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 1, vec![0.0, 0.0], f32::NAN)];
     assert_status(service.client().upload_steps("nan", "", nan).await, Code::InvalidArgument, &["step 1", "reward"]);
     let gap = vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 2, vec![0.0, 0.0], 1.0)];
     assert_status(service.client().upload_steps("gap", "", gap).await, Code::InvalidArgument, &["t=1", "t=2"]);
     assert_status(service.client().upload_steps("empty", "", vec![]).await, Code::InvalidArgument, &["empty"]);
-    let no_header = vec![pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::McapChunk(bytes.clone())) }];
-    assert_status(service.client().datasets().upload_dataset(tokio_stream::iter(no_header)).await, Code::InvalidArgument, &["header"]);
+    let no_header =
+        vec![pb::UploadDatasetRequest { payload: Some(pb::upload_dataset_request::Payload::McapChunk(bytes.clone())) }];
+    assert_status(
+        service.client().datasets().upload_dataset(tokio_stream::iter(no_header)).await,
+        Code::InvalidArgument,
+        &["header"],
+    );
 
     // Lookups and paging.
-    assert_status(service.client().datasets().get_dataset(pb::GetDatasetRequest { id: 999 }).await, Code::NotFound, &["999"]);
     assert_status(
-        service.client().datasets().list_datasets(pb::ListDatasetsRequest { page_size: 10, page_token: "garbage".into() }).await,
+        service.client().datasets().get_dataset(pb::GetDatasetRequest { id: 999 }).await,
+        Code::NotFound,
+        &["999"],
+    );
+    assert_status(
+        service
+            .client()
+            .datasets()
+            .list_datasets(pb::ListDatasetsRequest { page_size: 10, page_token: "garbage".into() })
+            .await,
         Code::InvalidArgument,
         &["page_token"],
     );
 
     // Only the good dataset exists, unchanged.
-    let listed = service.client().datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list").into_inner();
+    let listed =
+        service.client().datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list").into_inner();
     assert_eq!(listed.datasets.len(), 1);
-    let again = service.client().datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("get").into_inner();
+    let again =
+        service.client().datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("get").into_inner();
     assert_eq!(again, good);
 
     // Training requests.
-    assert_status(service.client().training().create_training_job(common::gaussian_job(999, 10, 0)).await, Code::NotFound, &["999"]);
+    assert_status(
+        service.client().training().create_training_job(common::gaussian_job(999, 10, 0)).await,
+        Code::NotFound,
+        &["999"],
+    );
     let mut bad_fraction = common::gaussian_job(good.id, 10, 0);
     bad_fraction.validation_fraction = Some(0.9);
-    assert_status(service.client().training().create_training_job(bad_fraction).await, Code::InvalidArgument, &["validation_fraction"]);
+    assert_status(
+        service.client().training().create_training_job(bad_fraction).await,
+        Code::InvalidArgument,
+        &["validation_fraction"],
+    );
     let mut zero_width = common::gaussian_job(good.id, 10, 0);
     if let Some(pb::create_training_job_request::Hyperparameters::Gaussian(h)) = &mut zero_width.hyperparameters {
         h.hidden_sizes = vec![0];
     }
-    assert_status(service.client().training().create_training_job(zero_width).await, Code::InvalidArgument, &["hidden_sizes[0]"]);
+    assert_status(
+        service.client().training().create_training_job(zero_width).await,
+        Code::InvalidArgument,
+        &["hidden_sizes[0]"],
+    );
     let mut no_kind = common::gaussian_job(good.id, 10, 0);
     no_kind.kind = 0;
     assert_status(service.client().training().create_training_job(no_kind).await, Code::InvalidArgument, &["kind"]);
 
     // A real (tiny) model for the evaluation cases.
-    let job = service.client().training().create_training_job(common::gaussian_job(good.id, 50, 0)).await.expect("job").into_inner();
+    let job = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(good.id, 50, 0))
+        .await
+        .expect("job")
+        .into_inner();
     let done = common::watch(service.client(), job.id).await.pop().expect("final job");
     let model_id = done.model_id.expect("model");
     let policy = ope_envs::LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
@@ -121,19 +169,54 @@ async fn bad_uploads_are_rejected_and_leave_stored_data_intact() {
     let mut r = ok.clone();
     r.start_states = Some(pb::StartStates { observations: vec![0.0, 0.0, 0.0] });
     assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["start_states"]);
-    let wide = ope_core::MlpPolicy::linear(vec![0.0; 3], vec![1.0; 3], vec![vec![0.1; 3]], vec![0.0], vec![0.1], vec![-1.0], vec![1.0]).unwrap();
-    assert_status(common::evaluate(service.client(), common::request(model_id, "wide", &wide, 10, 100, 0)).await, Code::InvalidArgument, &["3 observation"]);
+    let wide = ope_core::MlpPolicy::linear(
+        vec![0.0; 3],
+        vec![1.0; 3],
+        vec![vec![0.1; 3]],
+        vec![0.0],
+        vec![0.1],
+        vec![-1.0],
+        vec![1.0],
+    )
+    .unwrap();
+    assert_status(
+        common::evaluate(service.client(), common::request(model_id, "wide", &wide, 10, 100, 0)).await,
+        Code::InvalidArgument,
+        &["3 observation"],
+    );
     let mut r = ok.clone();
     r.policy = None;
     assert_status(common::evaluate(service.client(), r).await, Code::InvalidArgument, &["policy"]);
     assert!(common::evaluate(service.client(), ok).await.is_ok(), "the unmodified request works");
 
     // Deleting a dataset that a model refers to needs force; without it nothing changes.
-    assert_status(service.client().datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: false }).await, Code::FailedPrecondition, &[]);
-    assert_eq!(service.client().datasets().get_dataset(pb::GetDatasetRequest { id: good.id }).await.expect("still there").into_inner(), good);
+    assert_status(
+        service.client().datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: false }).await,
+        Code::FailedPrecondition,
+        &[],
+    );
+    assert_eq!(
+        service
+            .client()
+            .datasets()
+            .get_dataset(pb::GetDatasetRequest { id: good.id })
+            .await
+            .expect("still there")
+            .into_inner(),
+        good
+    );
     assert!(service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.is_ok());
-    service.client().datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: true }).await.expect("forced delete");
-    assert_status(service.client().training().get_model(pb::GetModelRequest { id: model_id }).await, Code::NotFound, &[]);
+    service
+        .client()
+        .datasets()
+        .delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: true })
+        .await
+        .expect("forced delete");
+    assert_status(
+        service.client().training().get_model(pb::GetModelRequest { id: model_id }).await,
+        Code::NotFound,
+        &[],
+    );
     service.shutdown().await.expect("shutdown");
 }
 

@@ -32,14 +32,29 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     assert_eq!(uploaded.name, "lg-test");
     assert_eq!(uploaded.metadata.get("origin").map(String::as_str), Some("tests"));
 
-    let job = service.client().training().create_training_job(common::gaussian_job(uploaded.id, 2000, 3)).await.expect("create job").into_inner();
+    let job = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(uploaded.id, 2000, 3))
+        .await
+        .expect("create job")
+        .into_inner();
     assert_eq!(job.state, pb::JobState::Queued as i32);
     let events = common::watch(service.client(), job.id).await;
     let last = events.last().cloned().expect("final job");
     assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
-    assert!(events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.step > 0 && p.step < p.total_steps)), "WatchJob streamed intermediate progress");
+    assert!(
+        events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.step > 0 && p.step < p.total_steps)),
+        "WatchJob streamed intermediate progress"
+    );
     let model_id = last.model_id.expect("model id");
-    let model = service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.expect("get model").into_inner();
+    let model = service
+        .client()
+        .training()
+        .get_model(pb::GetModelRequest { id: model_id })
+        .await
+        .expect("get model")
+        .into_inner();
     assert_eq!((model.observation_dim, model.action_dim, model.dataset_id), (2, 1, uploaded.id));
 
     let system = LinearGaussian::demo();
@@ -65,7 +80,13 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         assert_eq!((estimate.horizon, estimate.gamma, estimate.rollouts), (HORIZON, 1.0, 2000));
         assert!((estimate.normalized_value - estimate.value / HORIZON as f64).abs() < 1e-9);
         assert_eq!(estimate.mean_episode_length, HORIZON as f64, "the system never terminates");
-        let stored = service.client().evaluation().get_evaluation(pb::GetEvaluationRequest { id: evaluation_id }).await.expect("stored").into_inner();
+        let stored = service
+            .client()
+            .evaluation()
+            .get_evaluation(pb::GetEvaluationRequest { id: evaluation_id })
+            .await
+            .expect("stored")
+            .into_inner();
         assert_eq!(stored.estimate.expect("stored estimate").value, estimate.value);
         results.push((name, truth, estimate.value));
     }
@@ -75,7 +96,12 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
 
     // Same seed, same answer.
     let linear = &policies.targets[0].1;
-    let again = common::evaluate(service.client(), common::request(model_id, "strong", &linear.to_mlp().unwrap(), HORIZON, 2000, 5)).await.unwrap();
+    let again = common::evaluate(
+        service.client(),
+        common::request(model_id, "strong", &linear.to_mlp().unwrap(), HORIZON, 2000, 5),
+    )
+    .await
+    .unwrap();
     assert_eq!(again.1.value, strong.2);
     service.shutdown().await.expect("shutdown");
 }
@@ -89,8 +115,18 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
     use pb::{remote_evaluation_event::Event, remote_policy_message::Message};
 
     let service = common::start_with_worker().await;
-    let uploaded = service.client().upload_mcap("remote", "", &common::mcap_bytes(&common::demo_dataset(50, 4))).await.expect("upload");
-    let job = service.client().training().create_training_job(common::gaussian_job(uploaded.id, 300, 1)).await.expect("job").into_inner();
+    let uploaded = service
+        .client()
+        .upload_mcap("remote", "", &common::mcap_bytes(&common::demo_dataset(50, 4)))
+        .await
+        .expect("upload");
+    let job = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(uploaded.id, 300, 1))
+        .await
+        .expect("job")
+        .into_inner();
     let model_id = common::watch(service.client(), job.id).await.pop().and_then(|j| j.model_id).expect("model");
 
     let mut linear = LinearGaussian::demo_policies().targets[0].1.clone();
@@ -119,7 +155,12 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
                 assert_eq!(batch.observations.len(), batch.rows as usize * 2);
                 let actions = policy.act(&batch.observations, &mut rng).expect("act");
                 batches += 1;
-                to_server.send(pb::RemotePolicyMessage { message: Some(Message::Actions(pb::ActionBatch { batch_id: batch.batch_id, actions })) }).await.unwrap();
+                to_server
+                    .send(pb::RemotePolicyMessage {
+                        message: Some(Message::Actions(pb::ActionBatch { batch_id: batch.batch_id, actions })),
+                    })
+                    .await
+                    .unwrap();
             }
             Some(Event::Estimate(e)) => {
                 estimate = Some(e);
@@ -147,7 +188,11 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_bridge_model_trains_and_evaluates_through_the_service() {
     let service = common::start_with_worker().await;
-    let uploaded = service.client().upload_mcap("cdsb", "", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let uploaded = service
+        .client()
+        .upload_mcap("cdsb", "", &common::mcap_bytes(&common::demo_dataset(200, 11)))
+        .await
+        .expect("upload");
     let request = pb::CreateTrainingJobRequest {
         dataset_id: uploaded.id,
         kind: pb::ModelKind::Cdsb as i32,
@@ -174,9 +219,16 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
 
     let system = LinearGaussian::demo();
     let mut estimates = Vec::new();
-    for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
+    for (name, linear) in
+        LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive")
+    {
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
-        let (_, e, _) = common::evaluate(service.client(), common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 500, 3)).await.expect("evaluate");
+        let (_, e, _) = common::evaluate(
+            service.client(),
+            common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 500, 3),
+        )
+        .await
+        .expect("evaluate");
         assert!(e.value.is_finite() && e.standard_error > 0.0);
         assert!((e.value - truth).abs() <= 0.25 * truth.abs(), "{name}: estimate {:.3} vs truth {truth:.3}", e.value);
         assert_eq!(e.estimator, "model-based/cdsb");
@@ -193,15 +245,29 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
     let service = common::start(Default::default(), None).await;
     let dataset = common::demo_dataset(30, 8);
     let from_mcap = service.client().upload_mcap("mcap", "", &common::mcap_bytes(&dataset)).await.expect("mcap upload");
-    let from_steps = service.client().upload_steps("steps", "", ope_ingest::steps_from_dataset(&dataset)).await.expect("steps upload");
+    let from_steps = service
+        .client()
+        .upload_steps("steps", "", ope_ingest::steps_from_dataset(&dataset))
+        .await
+        .expect("steps upload");
     assert_eq!(from_mcap.statistics, from_steps.statistics);
     assert_eq!(from_steps.name, "steps");
     for i in 0..3 {
-        service.client().upload_steps(&format!("extra-{i}"), "", ope_ingest::steps_from_dataset(&dataset)).await.expect("upload");
+        service
+            .client()
+            .upload_steps(&format!("extra-{i}"), "", ope_ingest::steps_from_dataset(&dataset))
+            .await
+            .expect("upload");
     }
     let (mut token, mut names) = (String::new(), Vec::new());
     loop {
-        let page = service.client().datasets().list_datasets(pb::ListDatasetsRequest { page_size: 2, page_token: token }).await.expect("page").into_inner();
+        let page = service
+            .client()
+            .datasets()
+            .list_datasets(pb::ListDatasetsRequest { page_size: 2, page_token: token })
+            .await
+            .expect("page")
+            .into_inner();
         assert!(page.datasets.len() <= 2);
         names.extend(page.datasets.into_iter().map(|d| d.name));
         if page.next_page_token.is_empty() {
@@ -218,7 +284,11 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     let service = common::start_with_worker().await;
-    let uploaded = service.client().upload_mcap("ensemble", "", &common::mcap_bytes(&common::demo_dataset(200, 11))).await.expect("upload");
+    let uploaded = service
+        .client()
+        .upload_mcap("ensemble", "", &common::mcap_bytes(&common::demo_dataset(200, 11)))
+        .await
+        .expect("upload");
     let mut request = common::gaussian_job(uploaded.id, 1500, 4);
     request.ensemble_size = Some(4);
     let job = service.client().training().create_training_job(request).await.expect("job").into_inner();
@@ -229,9 +299,16 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     let model_id = last.model_id.expect("model");
 
     let system = LinearGaussian::demo();
-    for (name, linear) in LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive") {
+    for (name, linear) in
+        LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive")
+    {
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
-        let (_, e, _) = common::evaluate(service.client(), common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)).await.expect("evaluate");
+        let (_, e, _) = common::evaluate(
+            service.client(),
+            common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6),
+        )
+        .await
+        .expect("evaluate");
         let i = e.interval.expect("interval");
         assert_eq!(i.accounts_for, pb::IntervalSource::MonteCarloAndEnsemble as i32);
         assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");

@@ -13,7 +13,11 @@ async fn health_reports_serving_for_the_server_and_each_service() {
     for name in ["", "ope.v1.DatasetService", "ope.v1.TrainingService", "ope.v1.EvaluationService"] {
         let mut status = ServingStatus::Unknown;
         for _ in 0..100 {
-            let r = health.check(HealthCheckRequest { service: name.to_string() }).await.expect("health check").into_inner();
+            let r = health
+                .check(HealthCheckRequest { service: name.to_string() })
+                .await
+                .expect("health check")
+                .into_inner();
             status = r.status();
             if status == ServingStatus::Serving {
                 break;
@@ -42,7 +46,14 @@ async fn a_reflection_client_lists_resolves_and_calls() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "reflection client failed:\n{stdout}\n{stderr}");
-    for needle in ["ope.v1.DatasetService", "ope.v1.TrainingService", "ope.v1.EvaluationService", "grpc.health.v1.Health", "EvaluatePolicy", "ListEvaluations ok"] {
+    for needle in [
+        "ope.v1.DatasetService",
+        "ope.v1.TrainingService",
+        "ope.v1.EvaluationService",
+        "grpc.health.v1.Health",
+        "EvaluatePolicy",
+        "ListEvaluations ok",
+    ] {
         assert!(stdout.contains(needle), "missing {needle:?} in:\n{stdout}");
     }
     service.shutdown().await.expect("shutdown");

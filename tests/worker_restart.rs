@@ -16,8 +16,18 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
     // No in-process worker: the workers below share the server's database, as separate
     // `bridge-ope worker` processes would.
     let service = common::start(Limits::default(), None).await;
-    let dataset = service.client().upload_mcap("restart", "", &common::mcap_bytes(&common::demo_dataset(40, 2))).await.expect("upload");
-    let created = service.client().training().create_training_job(common::gaussian_job(dataset.id, 4000, 9)).await.expect("job").into_inner();
+    let dataset = service
+        .client()
+        .upload_mcap("restart", "", &common::mcap_bytes(&common::demo_dataset(40, 2)))
+        .await
+        .expect("upload");
+    let created = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(dataset.id, 4000, 9))
+        .await
+        .expect("job")
+        .into_inner();
 
     let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
     let (_keep_a, stop_a) = tokio::sync::watch::channel(false);
@@ -31,7 +41,10 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
         if j.state == pb::JobState::Running as i32 && step >= 600 {
             break;
         }
-        assert!(j.state != pb::JobState::Succeeded as i32, "the job finished before the worker could be killed; make it longer");
+        assert!(
+            j.state != pb::JobState::Succeeded as i32,
+            "the job finished before the worker could be killed; make it longer"
+        );
         assert!(Instant::now() < deadline, "the first worker made no progress");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -47,7 +60,13 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
     let done = events.last().cloned().expect("final job");
     assert_eq!(done.state, pb::JobState::Succeeded as i32, "error: {}", done.error);
     assert_eq!(done.attempts, 2, "claimed once by each worker");
-    let model = service.client().training().get_model(pb::GetModelRequest { id: done.model_id.expect("model") }).await.expect("model").into_inner();
+    let model = service
+        .client()
+        .training()
+        .get_model(pb::GetModelRequest { id: done.model_id.expect("model") })
+        .await
+        .expect("model")
+        .into_inner();
     let metrics: serde_json::Value = serde_json::from_str(&model.metrics_json).expect("metrics JSON");
     let resumed = metrics["resumed_from_step"].as_u64().expect("metrics record the resume step");
     assert!(resumed >= 200, "the second attempt continued from a checkpoint (resumed at step {resumed})");
@@ -58,17 +77,39 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancelling_a_queued_or_running_job_stops_it() {
     let service = common::start(Limits::default(), None).await;
-    let dataset = service.client().upload_mcap("cancel", "", &common::mcap_bytes(&common::demo_dataset(20, 3))).await.expect("upload");
+    let dataset = service
+        .client()
+        .upload_mcap("cancel", "", &common::mcap_bytes(&common::demo_dataset(20, 3)))
+        .await
+        .expect("upload");
 
     // Queued: cancelled at once.
-    let queued = service.client().training().create_training_job(common::gaussian_job(dataset.id, 100, 0)).await.expect("job").into_inner();
-    let cancelled = service.client().training().cancel_job(pb::CancelJobRequest { id: queued.id }).await.expect("cancel").into_inner();
+    let queued = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(dataset.id, 100, 0))
+        .await
+        .expect("job")
+        .into_inner();
+    let cancelled = service
+        .client()
+        .training()
+        .cancel_job(pb::CancelJobRequest { id: queued.id })
+        .await
+        .expect("cancel")
+        .into_inner();
     assert_eq!(cancelled.state, pb::JobState::Cancelled as i32);
     let again = service.client().training().cancel_job(pb::CancelJobRequest { id: queued.id }).await;
     assert_eq!(again.expect_err("already final").code(), tonic::Code::FailedPrecondition);
 
     // Running: the worker sees the request at its next heartbeat and stops training.
-    let running = service.client().training().create_training_job(common::gaussian_job(dataset.id, 1_000_000, 0)).await.expect("job").into_inner();
+    let running = service
+        .client()
+        .training()
+        .create_training_job(common::gaussian_job(dataset.id, 1_000_000, 0))
+        .await
+        .expect("job")
+        .into_inner();
     let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
     let (_keep, stop) = tokio::sync::watch::channel(false);
     let worker = tokio::spawn(ope_worker::run(store, common::fast_worker("canceller"), stop));

@@ -10,8 +10,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../proto");
     let out = PathBuf::from(env::var("OUT_DIR")?);
-    let files = ["step", "common", "dataset", "training", "evaluation"]
-        .map(|f| root.join(format!("ope/v1/{f}.proto")));
+    let files = ["step", "common", "dataset", "training", "evaluation"].map(|f| root.join(format!("ope/v1/{f}.proto")));
 
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("ope_descriptor.bin"))

@@ -4,7 +4,7 @@
 
 use std::{collections::BTreeMap, time::Duration};
 
-use ope_client::{ClientError, Client};
+use ope_client::{Client, ClientError};
 use ope_core::{Dataset, MlpPolicy};
 use ope_envs::LinearGaussian;
 use ope_proto::v1 as pb;
@@ -55,7 +55,8 @@ pub fn demo_dataset(episodes: usize, seed: u64) -> Dataset {
 }
 
 pub fn mcap_bytes(dataset: &Dataset) -> Vec<u8> {
-    let metadata = BTreeMap::from([("name".to_string(), "lg-test".to_string()), ("origin".to_string(), "tests".to_string())]);
+    let metadata =
+        BTreeMap::from([("name".to_string(), "lg-test".to_string()), ("origin".to_string(), "tests".to_string())]);
     ope_client::mcap_bytes(dataset, &metadata).expect("write mcap")
 }
 
@@ -63,13 +64,15 @@ pub fn gaussian_job(dataset_id: i64, steps: u32, seed: u64) -> pb::CreateTrainin
     pb::CreateTrainingJobRequest {
         dataset_id,
         kind: pb::ModelKind::Gaussian as i32,
-        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Gaussian(pb::GaussianHyperparameters {
-            hidden_sizes: vec![64, 64],
-            steps: Some(steps),
-            eval_every: Some(100),
-            checkpoint_every: Some(200),
-            ..Default::default()
-        })),
+        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Gaussian(
+            pb::GaussianHyperparameters {
+                hidden_sizes: vec![64, 64],
+                steps: Some(steps),
+                eval_every: Some(100),
+                checkpoint_every: Some(200),
+                ..Default::default()
+            },
+        )),
         seed,
         ..Default::default()
     }
@@ -82,7 +85,14 @@ pub async fn watch(client: &Client, job: i64) -> Vec<pb::Job> {
     seen
 }
 
-pub fn request(model_id: i64, name: &str, policy: &MlpPolicy, horizon: u32, rollouts: u32, seed: u64) -> pb::EvaluatePolicyRequest {
+pub fn request(
+    model_id: i64,
+    name: &str,
+    policy: &MlpPolicy,
+    horizon: u32,
+    rollouts: u32,
+    seed: u64,
+) -> pb::EvaluatePolicyRequest {
     pb::EvaluatePolicyRequest {
         model_id,
         policy: Some(ope_client::policy_message(name, policy)),
@@ -97,7 +107,10 @@ pub fn request(model_id: i64, name: &str, policy: &MlpPolicy, horizon: u32, roll
 
 /// Runs `EvaluatePolicy` to the end; returns the progress messages seen, the final estimate and
 /// the evaluation id.
-pub async fn evaluate(client: &Client, request: pb::EvaluatePolicyRequest) -> Result<(Vec<pb::EvaluationProgress>, pb::ValueEstimate, i64), ClientError> {
+pub async fn evaluate(
+    client: &Client,
+    request: pb::EvaluatePolicyRequest,
+) -> Result<(Vec<pb::EvaluationProgress>, pb::ValueEstimate, i64), ClientError> {
     let mut progress = Vec::new();
     let evaluated = client.evaluate(request, |p| progress.push(*p)).await?;
     Ok((progress, evaluated.estimate, evaluated.evaluation_id))

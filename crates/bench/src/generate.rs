@@ -65,12 +65,7 @@ fn policy(
     high: Vec<f64>,
 ) -> LinearPolicyFile {
     let n = w.first().map_or(0, Vec::len);
-    let scales: Vec<f64> = low
-        .iter()
-        .zip(&high)
-        .zip(&noise)
-        .map(|((l, h), s)| s / ((h - l) / 2.0))
-        .collect();
+    let scales: Vec<f64> = low.iter().zip(&high).zip(&noise).map(|((l, h), s)| s / ((h - l) / 2.0)).collect();
     // The shared format states one scale for all coordinates.
     let noise_scale = scales.first().copied().filter(|s| scales.iter().all(|x| x == s));
     LinearPolicyFile {
@@ -95,26 +90,10 @@ fn policy(
 fn pendulum_specs() -> Vec<Spec> {
     let pd = |f: f64| vec![vec![0.0, -4.0 * f, -f]];
     let mk = |name: &str, role: &str, description: &str, w, noise: f64| Spec {
-        file: policy(
-            "Pendulum-v1",
-            name,
-            role,
-            description,
-            w,
-            vec![0.0],
-            vec![noise],
-            vec![-2.0],
-            vec![2.0],
-        ),
+        file: policy("Pendulum-v1", name, role, description, w, vec![0.0], vec![noise], vec![-2.0], vec![2.0]),
         linear: None,
     };
-    let mut specs = vec![mk(
-        "behavior",
-        "behavior",
-        "PD controller, gain 1, noise 0.4",
-        pd(1.0),
-        0.4,
-    )];
+    let mut specs = vec![mk("behavior", "behavior", "PD controller, gain 1, noise 0.4", pd(1.0), 0.4)];
     for f in [0.0, 0.5, 1.0, 2.0] {
         specs.push(mk(
             &format!("gain{f:.1}_noise0.2"),
@@ -133,20 +112,8 @@ fn pendulum_specs() -> Vec<Spec> {
             noise,
         ));
     }
-    specs.push(mk(
-        "reversed_noise0.2",
-        "target",
-        "PD controller with the sign reversed, noise 0.2",
-        pd(-1.0),
-        0.2,
-    ));
-    specs.push(mk(
-        "damping_noise0.2",
-        "target",
-        "damping only, u = -θ̇, noise 0.2",
-        vec![vec![0.0, 0.0, -1.0]],
-        0.2,
-    ));
+    specs.push(mk("reversed_noise0.2", "target", "PD controller with the sign reversed, noise 0.2", pd(-1.0), 0.2));
+    specs.push(mk("damping_noise0.2", "target", "damping only, u = -θ̇, noise 0.2", vec![vec![0.0, 0.0, -1.0]], 0.2));
     specs
 }
 
@@ -166,10 +133,8 @@ fn linear_gaussian_specs() -> Vec<Spec> {
     all.push(("noisy".into(), "target", lin([-0.4, -0.8], 0.0, 0.8)));
     all.into_iter()
         .map(|(name, role, p)| {
-            let description = format!(
-                "a = K s + k + σ ε with K = {:?}, k = {:?}, σ = {:?}",
-                p.gain, p.offset, p.noise_std
-            );
+            let description =
+                format!("a = K s + k + σ ε with K = {:?}, k = {:?}, σ = {:?}", p.gain, p.offset, p.noise_std);
             let file = policy(
                 "linear-gaussian",
                 &name,
@@ -218,10 +183,8 @@ fn write_json(path: &Path, value: &impl Serialize) -> Result<(), BenchError> {
 
 /// Horizons with true values: 50, 100, 200 and the time limit, those within the time limit.
 fn horizons(time_limit: usize) -> Vec<usize> {
-    let mut h: Vec<usize> = [50, 100, 200, time_limit, primary_horizon(time_limit)]
-        .into_iter()
-        .filter(|&h| h <= time_limit)
-        .collect();
+    let mut h: Vec<usize> =
+        [50, 100, 200, time_limit, primary_horizon(time_limit)].into_iter().filter(|&h| h <= time_limit).collect();
     h.sort_unstable();
     h.dedup();
     h
@@ -237,14 +200,11 @@ fn generate_with<E: Environment>(
 ) -> Result<GroundTruth, BenchError> {
     let policy_dir = out.join("policies");
     fs::create_dir_all(&policy_dir).map_err(BenchError::io(&policy_dir))?;
-    let behavior = specs
-        .iter()
-        .find(|s| s.file.role == "behavior")
-        .expect("every spec list has a behaviour policy");
-    let mut behavior_policy = behavior.file.to_mlp().map_err(|source| BenchError::Policy {
-        path: policy_dir.join("behavior.json"),
-        source,
-    })?;
+    let behavior = specs.iter().find(|s| s.file.role == "behavior").expect("every spec list has a behaviour policy");
+    let mut behavior_policy = behavior
+        .file
+        .to_mlp()
+        .map_err(|source| BenchError::Policy { path: policy_dir.join("behavior.json"), source })?;
     let dataset = ope_envs::generate_dataset(env, &mut behavior_policy, settings.episodes, settings.seed)?;
 
     let seeds = serde_json::json!({"dataset": settings.seed, "ground_truth": settings.seed + 1_000_000});
@@ -257,14 +217,8 @@ fn generate_with<E: Environment>(
         ("steps".to_string(), dataset.len().to_string()),
         ("time_limit".to_string(), env.time_limit().to_string()),
         ("behavior_policy".to_string(), "behavior".to_string()),
-        (
-            "behavior_log_prob".to_string(),
-            "censored Gaussian log-density of the executed action".to_string(),
-        ),
-        (
-            "source".to_string(),
-            "bench-ope generate (ope-envs reference environments)".to_string(),
-        ),
+        ("behavior_log_prob".to_string(), "censored Gaussian log-density of the executed action".to_string()),
+        ("source".to_string(), "bench-ope generate (ope-envs reference environments)".to_string()),
         ("seeds".to_string(), seeds.to_string()),
     ]);
     let mcap = out.join("dataset.mcap");
@@ -276,20 +230,15 @@ fn generate_with<E: Environment>(
     for spec in &specs {
         let path = policy_dir.join(format!("{}.json", spec.file.name));
         write_json(&path, &spec.file)?;
-        let mut mlp = spec.file.to_mlp().map_err(|source| BenchError::Policy {
-            path: path.clone(),
-            source,
-        })?;
+        let mut mlp = spec.file.to_mlp().map_err(|source| BenchError::Policy { path: path.clone(), source })?;
         let mut values = BTreeMap::new();
         for h in horizons(time_limit) {
             let mut by_gamma = BTreeMap::new();
             for gamma in GAMMAS {
                 let value = match (exact, &spec.linear) {
-                    (Some(system), Some(p)) => TruthValue {
-                        mean: system.exact_value(p, h, gamma)?,
-                        se: 0.0,
-                        n_episodes: 0,
-                    },
+                    (Some(system), Some(p)) => {
+                        TruthValue { mean: system.exact_value(p, h, gamma)?, se: 0.0, n_episodes: 0 }
+                    }
                     _ => {
                         let (mean, se) = ope_envs::monte_carlo_value(
                             env,
@@ -299,11 +248,7 @@ fn generate_with<E: Environment>(
                             gamma,
                             settings.seed + 1_000_000,
                         )?;
-                        TruthValue {
-                            mean,
-                            se,
-                            n_episodes: settings.truth_episodes as u64,
-                        }
+                        TruthValue { mean, se, n_episodes: settings.truth_episodes as u64 }
                     }
                 };
                 by_gamma.insert(gamma_key(gamma), value);
@@ -312,11 +257,7 @@ fn generate_with<E: Environment>(
         }
         policies.insert(
             spec.file.name.clone(),
-            PolicyTruth {
-                role: spec.file.role.clone(),
-                description: spec.file.description.clone(),
-                values,
-            },
+            PolicyTruth { role: spec.file.role.clone(), description: spec.file.description.clone(), values },
         );
     }
     let protocol = if exact.is_some() {
@@ -346,23 +287,11 @@ pub fn generate_task(out: &Path, settings: &GenerateSettings) -> Result<GroundTr
         EnvKind::Pendulum => generate_with(&Pendulum, "Pendulum-v1", pendulum_specs(), None, settings, out),
         EnvKind::LinearGaussian => {
             let system = LinearGaussian::demo();
-            generate_with(
-                &system,
-                "linear-gaussian",
-                linear_gaussian_specs(),
-                Some(&system),
-                settings,
-                out,
-            )
+            generate_with(&system, "linear-gaussian", linear_gaussian_specs(), Some(&system), settings, out)
         }
-        EnvKind::Bimodal => generate_with(
-            &BimodalWalk::default(),
-            "bimodal-walk",
-            bimodal_specs(),
-            None,
-            settings,
-            out,
-        ),
+        EnvKind::Bimodal => {
+            generate_with(&BimodalWalk::default(), "bimodal-walk", bimodal_specs(), None, settings, out)
+        }
     }
 }
 
@@ -375,12 +304,7 @@ mod tests {
     fn generated_tasks_load_back() {
         for env in [EnvKind::LinearGaussian, EnvKind::Bimodal] {
             let dir = tempfile::tempdir().unwrap();
-            let settings = GenerateSettings {
-                env,
-                episodes: 3,
-                truth_episodes: 20,
-                seed: 5,
-            };
+            let settings = GenerateSettings { env, episodes: 3, truth_episodes: 20, seed: 5 };
             let truth = generate_task(dir.path(), &settings).unwrap();
             let task = load_task(dir.path()).unwrap();
             assert!(task.targets.len() >= 5, "{env:?}");
@@ -395,12 +319,7 @@ mod tests {
     #[test]
     fn linear_gaussian_truth_is_the_closed_form() {
         let dir = tempfile::tempdir().unwrap();
-        let settings = GenerateSettings {
-            env: EnvKind::LinearGaussian,
-            episodes: 2,
-            truth_episodes: 2,
-            seed: 0,
-        };
+        let settings = GenerateSettings { env: EnvKind::LinearGaussian, episodes: 2, truth_episodes: 2, seed: 0 };
         let truth = generate_task(dir.path(), &settings).unwrap();
         let strong = &LinearGaussian::demo_policies().targets[0].1;
         let exact = LinearGaussian::demo().exact_value(strong, 50, 0.99).unwrap();

@@ -24,9 +24,7 @@ impl Machine {
         let cpu = cpuinfo
             .lines()
             .find_map(|l| {
-                l.strip_prefix("model name")
-                    .and_then(|r| r.split_once(':'))
-                    .map(|(_, v)| v.trim().to_string())
+                l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, v)| v.trim().to_string())
             })
             .unwrap_or_else(|| "unknown".into());
         let processors = cpuinfo.lines().filter(|l| l.starts_with("processor")).count();
@@ -38,18 +36,9 @@ impl Machine {
         let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
         let memory_gib = kib_field(&meminfo, "MemTotal:").map(|k| k / (1024.0 * 1024.0));
         let loadavg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-        let loads: Vec<f64> = loadavg
-            .split_whitespace()
-            .take(3)
-            .filter_map(|v| v.parse().ok())
-            .collect();
+        let loads: Vec<f64> = loadavg.split_whitespace().take(3).filter_map(|v| v.parse().ok()).collect();
         let load_average = <[f64; 3]>::try_from(loads).ok();
-        Machine {
-            cpu,
-            cores,
-            memory_gib,
-            load_average,
-        }
+        Machine { cpu, cores, memory_gib, load_average }
     }
 }
 
@@ -83,9 +72,7 @@ pub fn thread_settings() -> String {
 
 /// Today's date in UTC as `YYYY-MM-DD`.
 pub fn today_utc() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
     let (y, m, d) = civil_from_days((secs / 86_400) as i64);
     format!("{y:04}-{m:02}-{d:02}")
 }
@@ -116,10 +103,7 @@ mod tests {
 
     #[test]
     fn reads_proc_fields() {
-        assert_eq!(
-            kib_field("VmPeak:\t  100 kB\nVmHWM:\t   2048 kB\n", "VmHWM:"),
-            Some(2048.0)
-        );
+        assert_eq!(kib_field("VmPeak:\t  100 kB\nVmHWM:\t   2048 kB\n", "VmHWM:"), Some(2048.0));
         assert!(peak_memory_mib().is_some_and(|m| m > 0.0));
         assert!(Machine::detect().cores >= 1);
     }

@@ -215,12 +215,7 @@ fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     };
     let truth = generate_task(&args.out, &settings)?;
     let targets = truth.policies.values().filter(|p| p.role == "target").count();
-    eprintln!(
-        "wrote {} ({} episodes, {targets} targets, {})",
-        args.out.display(),
-        args.episodes,
-        truth.protocol
-    );
+    eprintln!("wrote {} ({} episodes, {targets} targets, {})", args.out.display(), args.episodes, truth.protocol);
     Ok(())
 }
 

@@ -27,10 +27,7 @@ impl Mode {
             Mode::Quick => RunSettings {
                 mode: self,
                 estimators,
-                gaussian: GaussianSettings {
-                    hidden: vec![64, 64],
-                    steps: Some(1500),
-                },
+                gaussian: GaussianSettings { hidden: vec![64, 64], steps: Some(1500) },
                 cdsb: CdsbSettings {
                     hidden_size: Some(64),
                     blocks: Some(2),

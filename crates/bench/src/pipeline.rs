@@ -16,10 +16,7 @@ const PAPER_GAMMA: f64 = 0.99;
 async fn upload(service: &Service, task: &Task) -> Result<(pb::Dataset, f64), BenchError> {
     let bytes = std::fs::read(&task.dataset).map_err(BenchError::io(&task.dataset))?;
     let started = Instant::now();
-    let dataset = service
-        .client
-        .upload_mcap(&task.name, "uploaded by bench-ope", &bytes)
-        .await?;
+    let dataset = service.client.upload_mcap(&task.name, "uploaded by bench-ope", &bytes).await?;
     Ok((dataset, started.elapsed().as_secs_f64()))
 }
 
@@ -60,19 +57,12 @@ async fn evaluate_setting(
             .and_then(|p| p.value(setting.horizon as usize, setting.gamma))
             .ok_or_else(|| BenchError::Task {
                 task: task.name.clone(),
-                message: format!(
-                    "no true value of {} at H = {}, γ = {}",
-                    target.name, setting.horizon, setting.gamma
-                ),
+                message: format!("no true value of {} at H = {}, γ = {}", target.name, setting.horizon, setting.gamma),
             })?;
         let request = settings.evaluation_request(model_id, target, setting.horizon, setting.gamma);
         let (e, wall_s) = evaluate(service, request).await?;
         let (value, se, interval) = if setting.per_step {
-            (
-                e.normalized_value,
-                e.normalized_standard_error,
-                e.normalized_interval.unwrap_or_default(),
-            )
+            (e.normalized_value, e.normalized_standard_error, e.normalized_interval.unwrap_or_default())
         } else {
             (e.value, e.standard_error, e.interval.unwrap_or_default())
         };
@@ -145,16 +135,8 @@ pub async fn run_task(
         upload_wall_s,
     };
     let time_limit = task.truth.time_limit;
-    let primary = Setting {
-        horizon: primary_horizon(time_limit) as u32,
-        gamma: 1.0,
-        per_step: false,
-    };
-    let secondary = Setting {
-        horizon: time_limit as u32,
-        gamma: PAPER_GAMMA,
-        per_step: true,
-    };
+    let primary = Setting { horizon: primary_horizon(time_limit) as u32, gamma: 1.0, per_step: false };
+    let secondary = Setting { horizon: time_limit as u32, gamma: PAPER_GAMMA, per_step: true };
     let mut estimators = Vec::new();
     for estimator in &settings.estimators {
         let request = settings.training_request(estimator, dataset.id)?;
@@ -219,15 +201,9 @@ pub async fn speed_check(
     note: String,
 ) -> Result<SpeedResult, BenchError> {
     let (dataset, _) = upload(service, task).await?;
-    let estimator = settings
-        .estimators
-        .first()
-        .ok_or_else(|| BenchError::UnknownEstimator(String::new()))?;
+    let estimator = settings.estimators.first().ok_or_else(|| BenchError::UnknownEstimator(String::new()))?;
     let started = Instant::now();
-    let trained = service
-        .client
-        .train(settings.training_request(estimator, dataset.id)?, |_| {})
-        .await?;
+    let trained = service.client.train(settings.training_request(estimator, dataset.id)?, |_| {}).await?;
     let training_wall_s = started.elapsed().as_secs_f64();
     let target = &task.targets[0];
     let request = settings.evaluation_request(trained.model.id, target, horizon, 1.0);

@@ -7,31 +7,21 @@ use plotters::prelude::*;
 use crate::{BenchError, TaskResult};
 
 /// Colours of the estimators, in the order they were run.
-const COLOURS: [RGBColor; 4] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(148, 103, 189),
-];
+const COLOURS: [RGBColor; 4] =
+    [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
 
 /// Draws the primary setting of `task` into the SVG file `path`, titled with `title`.
 pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), BenchError> {
-    let fail = |e: &dyn std::fmt::Display| BenchError::Plot {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
+    let fail = |e: &dyn std::fmt::Display| BenchError::Plot { path: path.to_path_buf(), message: e.to_string() };
     let first = task.estimators.first().ok_or_else(|| fail(&"no estimator to plot"))?;
     let names: Vec<String> = first.primary.policies.iter().map(|p| p.policy.clone()).collect();
     let n = names.len();
-    let values = task.estimators.iter().flat_map(|e| {
-        e.primary
-            .policies
-            .iter()
-            .flat_map(|p| [p.truth, p.estimate, p.ci_low, p.ci_high])
-    });
-    let (lo, hi) = values
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    let values = task
+        .estimators
+        .iter()
+        .flat_map(|e| e.primary.policies.iter().flat_map(|p| [p.truth, p.estimate, p.ci_low, p.ci_high]));
+    let (lo, hi) =
+        values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
     let pad = ((hi - lo) * 0.05).max(1e-9);
     // Headroom at the top keeps the legend off the points.
     let (lo, hi) = (lo - pad, hi + 4.0 * pad);
@@ -59,19 +49,13 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
         .x_labels(n + 1)
         .x_label_formatter(&label)
         .x_label_style(("sans-serif", 11))
-        .y_desc(format!(
-            "value (H = {}, γ = {}, {})",
-            first.primary.horizon, first.primary.gamma, first.primary.unit
-        ))
+        .y_desc(format!("value (H = {}, γ = {}, {})", first.primary.horizon, first.primary.gamma, first.primary.unit))
         .draw()
         .map_err(|e| fail(&e))?;
 
     let truth = first.primary.policies.iter().enumerate().flat_map(|(i, p)| {
         let x = i as f64;
-        [PathElement::new(
-            vec![(x - 0.4, p.truth), (x + 0.4, p.truth)],
-            BLACK.stroke_width(2),
-        )]
+        [PathElement::new(vec![(x - 0.4, p.truth), (x + 0.4, p.truth)], BLACK.stroke_width(2))]
     });
     chart
         .draw_series(truth)
@@ -88,10 +72,7 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
             [
                 PathElement::new(vec![(x, p.ci_low), (x, p.ci_high)], colour.stroke_width(2)),
                 PathElement::new(vec![(x - 0.04, p.ci_low), (x + 0.04, p.ci_low)], colour.stroke_width(2)),
-                PathElement::new(
-                    vec![(x - 0.04, p.ci_high), (x + 0.04, p.ci_high)],
-                    colour.stroke_width(2),
-                ),
+                PathElement::new(vec![(x - 0.04, p.ci_high), (x + 0.04, p.ci_high)], colour.stroke_width(2)),
             ]
         });
         chart.draw_series(bars).map_err(|e| fail(&e))?;

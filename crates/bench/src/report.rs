@@ -7,9 +7,7 @@ use crate::{plot_task, score::median, BenchError, BenchResults, EstimatorResult,
 
 /// The load average at the start, as text.
 fn load(m: &crate::Machine) -> String {
-    m.load_average.map_or(String::new(), |[a, b, c]| {
-        format!(", load average {a:.2} / {b:.2} / {c:.2} at the start")
-    })
+    m.load_average.map_or(String::new(), |[a, b, c]| format!(", load average {a:.2} / {b:.2} / {c:.2} at the start"))
 }
 
 fn opt(x: Option<f64>, digits: usize) -> String {
@@ -20,17 +18,15 @@ fn opt(x: Option<f64>, digits: usize) -> String {
 fn plot_name(task: &str, run: &BenchResults) -> String {
     let safe: String = task
         .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
-                c
-            } else {
-                '_'
-            }
-        })
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' { c } else { '_' })
         .collect();
     // Runs of one mode with different estimators must not overwrite each other's plots.
-    let estimators: Vec<&str> =
-        run.tasks.iter().filter(|t| t.task == task).flat_map(|t| t.estimators.iter().map(|e| e.estimator.as_str())).collect();
+    let estimators: Vec<&str> = run
+        .tasks
+        .iter()
+        .filter(|t| t.task == task)
+        .flat_map(|t| t.estimators.iter().map(|e| e.estimator.as_str()))
+        .collect();
     format!("{safe}-{}-{}.svg", run.mode.as_str(), estimators.join("_"))
 }
 
@@ -190,12 +186,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
     out.push('\n');
     out.push_str("### Median over tasks (primary setting)\n\n");
     median_table(out, run, |e| Some(&e.primary));
-    if run
-        .tasks
-        .iter()
-        .flat_map(|t| &t.estimators)
-        .any(|e| e.secondary.is_some())
-    {
+    if run.tasks.iter().flat_map(|t| &t.estimators).any(|e| e.secondary.is_some()) {
         out.push_str("### Median over tasks (paper unit: per-step (1 − γ) Σ γ^t r_t, γ = 0.99, H = time limit)\n\n");
         median_table(out, run, |e| e.secondary.as_ref());
     } else {
@@ -270,12 +261,8 @@ fn run_section(out: &mut String, run: &BenchResults) {
                 out.push('\n');
             }
         }
-        let _ = writeln!(
-            out,
-            "\n![{} estimates against true values](benchmarks/{})\n",
-            t.task,
-            plot_name(&t.task, run)
-        );
+        let _ =
+            writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));
     }
 }
 
@@ -306,11 +293,7 @@ fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
     }
     out.push('\n');
     for s in speeds {
-        let verdict = if s.projected_full_s <= s.target_s {
-            "meets"
-        } else {
-            "misses"
-        };
+        let verdict = if s.projected_full_s <= s.target_s { "meets" } else { "misses" };
         let arch = ["network", "steps"]
             .iter()
             .filter_map(|k| s.config.get(*k).map(|v| format!("{k} = {v}")))
@@ -337,10 +320,8 @@ median); clipped AE = Deep OPE's mean |p − g| with p = min((V̂ − min V)/R, 
 for ties); regret@k = 1 − the best normalised true value among the k highest estimates; coverage = share of true \
 values inside the 95 % interval; width / R = mean interval width over R. Ground-truth means count as exact.\n\n",
     );
-    let _ = writeln!(
-        out,
-        "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n"
-    );
+    let _ =
+        writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
     // The commands that made the runs, as they recorded them, then this report's own.
     out.push_str("```sh\ncargo build --release -p ope-bench\n");
     for command in runs.iter().map(|r| &r.command).chain(speeds.iter().map(|s| &s.command)) {
@@ -368,19 +349,12 @@ pub fn write_report(
     report_command: &str,
     out: &Path,
 ) -> Result<(), BenchError> {
-    let dir = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."))
-        .join("benchmarks");
+    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).join("benchmarks");
     std::fs::create_dir_all(&dir).map_err(BenchError::io(&dir))?;
     for run in runs {
         for t in &run.tasks {
-            let title = format!(
-                "{} ({} mode): estimates and 95% intervals against the true value",
-                t.task,
-                run.mode.as_str()
-            );
+            let title =
+                format!("{} ({} mode): estimates and 95% intervals against the true value", t.task, run.mode.as_str());
             plot_task(t, &title, &dir.join(plot_name(&t.task, run)))?;
         }
     }

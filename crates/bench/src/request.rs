@@ -15,13 +15,9 @@ impl RunSettings {
         dataset_id: i64,
     ) -> Result<pb::CreateTrainingJobRequest, BenchError> {
         let (base, ensemble_size) = match estimator.split_once("-ensemble") {
-            Some((base, k)) => (
-                base,
-                Some(
-                    k.parse::<u32>()
-                        .map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?,
-                ),
-            ),
+            Some((base, k)) => {
+                (base, Some(k.parse::<u32>().map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?))
+            }
             None => (estimator, None),
         };
         let (kind, hyperparameters) = match base {
@@ -89,35 +85,18 @@ mod tests {
     #[test]
     fn ensemble_estimators_ask_for_an_ensemble() {
         let settings = Mode::Quick.settings(vec![]);
-        assert_eq!(
-            settings
-                .training_request("gaussian-ensemble5", 1)
-                .unwrap()
-                .ensemble_size,
-            Some(5)
-        );
+        assert_eq!(settings.training_request("gaussian-ensemble5", 1).unwrap().ensemble_size, Some(5));
         assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, None);
         assert!(settings.training_request("gaussian-ensembleX", 1).is_err());
     }
 
     #[test]
     fn quick_and_full_requests() {
-        let quick = Mode::Quick
-            .settings(vec!["cdsb".into()])
-            .training_request("cdsb", 3)
-            .unwrap();
-        let Some(Hyperparameters::Cdsb(h)) = quick.hyperparameters else {
-            panic!("cdsb hyperparameters")
-        };
-        assert_eq!(
-            (h.hidden_size, h.bridge_stages, h.sampling_steps),
-            (Some(64), Some(0), Some(20))
-        );
+        let quick = Mode::Quick.settings(vec!["cdsb".into()]).training_request("cdsb", 3).unwrap();
+        let Some(Hyperparameters::Cdsb(h)) = quick.hyperparameters else { panic!("cdsb hyperparameters") };
+        assert_eq!((h.hidden_size, h.bridge_stages, h.sampling_steps), (Some(64), Some(0), Some(20)));
         let full = Mode::Full.settings(vec![]).training_request("gaussian", 3).unwrap();
-        assert_eq!(
-            full.hyperparameters,
-            Some(Hyperparameters::Gaussian(Default::default()))
-        );
+        assert_eq!(full.hyperparameters, Some(Hyperparameters::Gaussian(Default::default())));
         assert!(Mode::Full.settings(vec![]).training_request("fqe", 3).is_err());
     }
 }

@@ -92,10 +92,7 @@ pub fn score(truth: &[f64], estimates: &[f64], intervals: &[(f64, f64)]) -> Resu
             intervals.len()
         )));
     }
-    let all = truth
-        .iter()
-        .chain(estimates)
-        .chain(intervals.iter().flat_map(|(l, h)| [l, h]));
+    let all = truth.iter().chain(estimates).chain(intervals.iter().flat_map(|(l, h)| [l, h]));
     if all.clone().any(|x| !x.is_finite()) {
         return Err(BenchError::Score("a value, estimate or interval is not finite".into()));
     }
@@ -103,20 +100,14 @@ pub fn score(truth: &[f64], estimates: &[f64], intervals: &[(f64, f64)]) -> Resu
     let best = truth.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let range = best - worst;
     if range <= 0.0 {
-        return Err(BenchError::Score(
-            "all true values are equal: nothing to normalise by".into(),
-        ));
+        return Err(BenchError::Score("all true values are equal: nothing to normalise by".into()));
     }
     let abs: Vec<f64> = truth.iter().zip(estimates).map(|(v, e)| (e - v).abs()).collect();
     let nae: Vec<f64> = abs.iter().map(|a| a / range).collect();
     let g: Vec<f64> = truth.iter().map(|v| (v - worst) / range).collect();
     let p: Vec<f64> = estimates.iter().map(|e| ((e - worst) / range).min(2.0)).collect();
     let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
-    let covered = truth
-        .iter()
-        .zip(intervals)
-        .filter(|&(&v, &(l, h))| l <= v && v <= h)
-        .count();
+    let covered = truth.iter().zip(intervals).filter(|&(&v, &(l, h))| l <= v && v <= h).count();
     let widths: Vec<f64> = intervals.iter().map(|(l, h)| (h - l) / range).collect();
     Ok(Metrics {
         n,

@@ -20,31 +20,16 @@ impl Service {
     /// Connects to a running service.
     pub async fn connect(url: &str) -> Result<Service, BenchError> {
         let client = Client::connect(url).await?;
-        Ok(Service {
-            client,
-            description: url.to_string(),
-            local: None,
-        })
+        Ok(Service { client, description: url.to_string(), local: None })
     }
 
     /// Starts the service with its training worker on a fresh SQLite file in a temporary folder,
     /// listening on a free loopback port.
     pub async fn start_in_process() -> Result<Service, BenchError> {
         // A short poll interval: the worker otherwise idles half a second before each job.
-        let worker = WorkerConfig {
-            poll_interval: Duration::from_millis(50),
-            ..Default::default()
-        };
-        let local = ope_service::start(ServiceConfig {
-            worker: Some(worker),
-            ..Default::default()
-        })
-        .await?;
-        Ok(Service {
-            client: local.client().clone(),
-            description: "in-process".into(),
-            local: Some(local),
-        })
+        let worker = WorkerConfig { poll_interval: Duration::from_millis(50), ..Default::default() };
+        let local = ope_service::start(ServiceConfig { worker: Some(worker), ..Default::default() }).await?;
+        Ok(Service { client: local.client().clone(), description: "in-process".into(), local: Some(local) })
     }
 
     /// Whether this process runs the service (so its peak memory is the service's).

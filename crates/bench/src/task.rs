@@ -101,14 +101,8 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, BenchErro
 
 /// Reads one task folder and checks that every target has a true value at the primary setting.
 pub fn load_task(dir: &Path) -> Result<Task, BenchError> {
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| dir.display().to_string());
-    let bad = |message: String| BenchError::Task {
-        task: name.clone(),
-        message,
-    };
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+    let bad = |message: String| BenchError::Task { task: name.clone(), message };
     let dataset = dir.join("dataset.mcap");
     if !dataset.is_file() {
         return Err(bad(format!("{} is missing", dataset.display())));
@@ -130,42 +124,21 @@ pub fn load_task(dir: &Path) -> Result<Task, BenchError> {
         if file.role != "target" {
             continue;
         }
-        let policy = file.to_mlp().map_err(|source| BenchError::Policy {
-            path: path.clone(),
-            source,
-        })?;
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        targets.push(TaskPolicy {
-            name: stem,
-            file,
-            policy,
-        });
+        let policy = file.to_mlp().map_err(|source| BenchError::Policy { path: path.clone(), source })?;
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        targets.push(TaskPolicy { name: stem, file, policy });
     }
     if targets.len() < 2 {
-        return Err(bad(format!(
-            "{} target policies; scoring needs at least two",
-            targets.len()
-        )));
+        return Err(bad(format!("{} target policies; scoring needs at least two", targets.len())));
     }
     let h = primary_horizon(truth.time_limit);
     for t in &targets {
         let value = truth.policies.get(&t.name).and_then(|p| p.value(h, 1.0));
         if value.is_none() {
-            return Err(bad(format!(
-                "ground_truth.json has no value of {} at H = {h}, γ = 1",
-                t.name
-            )));
+            return Err(bad(format!("ground_truth.json has no value of {} at H = {h}, γ = 1", t.name)));
         }
     }
-    Ok(Task {
-        name,
-        dataset,
-        targets,
-        truth,
-    })
+    Ok(Task { name, dataset, targets, truth })
 }
 
 /// Every task folder (a subfolder with a `dataset.mcap`) under `data`, by name.

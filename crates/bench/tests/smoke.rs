@@ -19,10 +19,7 @@ fn check_metrics(m: &Metrics, what: &str) {
     ];
     assert!(nonneg.iter().all(|x| x.is_finite() && *x >= 0.0), "{what}: {m:?}");
     assert!((0.0..=1.0).contains(&m.coverage), "{what}: coverage {}", m.coverage);
-    assert!(
-        (0.0..=1.0).contains(&m.regret_at_1) && (0.0..=1.0).contains(&m.regret_at_5),
-        "{what}: {m:?}"
-    );
+    assert!((0.0..=1.0).contains(&m.regret_at_1) && (0.0..=1.0).contains(&m.regret_at_5), "{what}: {m:?}");
     assert!(m.regret_at_5 <= m.regret_at_1, "{what}: regret@5 above regret@1");
     if let Some(rho) = m.spearman {
         assert!(rho.is_finite() && rho.abs() <= 1.0, "{what}: Spearman {rho}");
@@ -32,27 +29,14 @@ fn check_metrics(m: &Metrics, what: &str) {
 fn check_setting(s: &SettingResult, targets: usize, what: &str) {
     assert_eq!(s.policies.len(), targets, "{what}");
     for p in &s.policies {
-        let numbers = [
-            p.truth,
-            p.estimate,
-            p.standard_error,
-            p.ci_low,
-            p.ci_high,
-            p.mean_episode_length,
-            p.server_wall_s,
-        ];
+        let numbers =
+            [p.truth, p.estimate, p.standard_error, p.ci_low, p.ci_high, p.mean_episode_length, p.server_wall_s];
         assert!(numbers.iter().all(|x| x.is_finite()), "{what}: {p:?}");
         assert!(p.ci_low <= p.estimate && p.estimate <= p.ci_high, "{what}: {p:?}");
-        assert!(
-            p.standard_error >= 0.0 && (0.0..=1.0).contains(&p.termination_rate),
-            "{what}: {p:?}"
-        );
+        assert!(p.standard_error >= 0.0 && (0.0..=1.0).contains(&p.termination_rate), "{what}: {p:?}");
     }
     let c = &s.evaluation;
-    assert!(
-        c.transitions > 0.0 && c.transitions_per_s > 0.0 && c.wall_s > 0.0,
-        "{what}: {c:?}"
-    );
+    assert!(c.transitions > 0.0 && c.transitions_per_s > 0.0 && c.wall_s > 0.0, "{what}: {c:?}");
     check_metrics(&s.metrics, what);
 }
 
@@ -60,12 +44,7 @@ fn check_setting(s: &SettingResult, targets: usize, what: &str) {
 async fn quick_pipeline_on_a_generated_task() {
     let dir = tempfile::tempdir().unwrap();
     let task_dir = dir.path().join("data").join("pendulum-smoke");
-    let settings = GenerateSettings {
-        env: EnvKind::Pendulum,
-        episodes: 20,
-        truth_episodes: 100,
-        seed: 3,
-    };
+    let settings = GenerateSettings { env: EnvKind::Pendulum, episodes: 20, truth_episodes: 100, seed: 3 };
     generate_task(&task_dir, &settings).unwrap();
     let task = load_task(&task_dir).unwrap();
 
@@ -80,9 +59,7 @@ async fn quick_pipeline_on_a_generated_task() {
     run.secondary = true;
 
     let service = Service::start_in_process().await.unwrap();
-    let result = run_task(&service, &task, &run, &mut |line| eprintln!("{line}"))
-        .await
-        .unwrap();
+    let result = run_task(&service, &task, &run, &mut |line| eprintln!("{line}")).await.unwrap();
     service.shutdown().await.unwrap();
 
     assert_eq!(result.dataset.episodes, 20);
@@ -100,10 +77,7 @@ async fn quick_pipeline_on_a_generated_task() {
         assert_eq!((e.primary.horizon, e.primary.gamma), (200, 1.0));
         let secondary = e.secondary.as_ref().expect("the secondary setting was requested");
         check_setting(secondary, task.targets.len(), &format!("{} secondary", e.estimator));
-        assert_eq!(
-            (secondary.horizon, secondary.gamma, secondary.unit.as_str()),
-            (200, 0.99, "per-step")
-        );
+        assert_eq!((secondary.horizon, secondary.gamma, secondary.unit.as_str()), (200, 0.99, "per-step"));
     }
 
     // The report and its plot, from results that went through JSON.

@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use ope_bridge::{train_cdsb, CdsbConfig};
-use ope_nn::EpisodeSplit;
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
+use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -46,7 +46,10 @@ fn dataset() -> Dataset {
     let next_observations = (0..ROWS * OBS)
         .map(|i| {
             let (row, j) = (i / OBS, i % OBS);
-            observations[i] + 0.1 * actions[row * ACT + j % ACT] + 0.05 * (observations[row * OBS + (j + 1) % OBS]).sin() + 0.02 * normal()
+            observations[i]
+                + 0.1 * actions[row * ACT + j % ACT]
+                + 0.05 * (observations[row * OBS + (j + 1) % OBS]).sin()
+                + 0.02 * normal()
         })
         .collect();
     let episodes = ROWS / EPISODE;
@@ -118,7 +121,11 @@ fn main() {
     // step, and the condition part once.
     let per_row = n * (2 * OBS * h + blocks * 2 * h * h) + (OBS + ACT) * h;
     let gflops = 2.0 * (per_row * BATCH) as f64 / secs / 1e9;
-    println!("sampling (batch {BATCH}, N = {n}): {:.0} next states/s ({:.0} ms per step call)", BATCH as f64 / secs, secs * 1e3);
+    println!(
+        "sampling (batch {BATCH}, N = {n}): {:.0} next states/s ({:.0} ms per step call)",
+        BATCH as f64 / secs,
+        secs * 1e3
+    );
     let plain = matmul_gflops(2048, 1024, 1024);
     let layer = matmul_gflops(4096, 256, 256);
     println!("sampler: {gflops:.1} GFLOP/s; plain f32 matmul 2048x1024x1024: {plain:.1} GFLOP/s (4096x256x256: {layer:.1}); ratio {:.2}", gflops / plain);

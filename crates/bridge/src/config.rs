@@ -75,7 +75,14 @@ pub struct BridgeConfig {
 
 impl Default for BridgeConfig {
     fn default() -> Self {
-        BridgeConfig { stages: 10, epochs: 2, steps_per_epoch: 100, lr: 1e-5, cache_trajectories: 1000, keep_best: true }
+        BridgeConfig {
+            stages: 10,
+            epochs: 2,
+            steps_per_epoch: 100,
+            lr: 1e-5,
+            cache_trajectories: 1000,
+            keep_best: true,
+        }
     }
 }
 
@@ -192,11 +199,14 @@ impl CdsbConfig {
         let checks: [(bool, &str); 7] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
             (self.network.time_embed >= 2, "network.time_embed must be at least 2"),
-            (self.network.time_embed % 2 == 0, "network.time_embed must be even"),
+            (self.network.time_embed.is_multiple_of(2), "network.time_embed must be even"),
             (self.heads.hidden >= 1, "heads.hidden must be at least 1"),
             (self.dsm.eval_every >= 1, "dsm.eval_every must be at least 1"),
             (self.metric.samples >= 2, "metric.samples must be at least 2"),
-            (self.bridge.cache_trajectories >= 1 || self.bridge.stages == 0, "bridge.cache_trajectories must be at least 1"),
+            (
+                self.bridge.cache_trajectories >= 1 || self.bridge.stages == 0,
+                "bridge.cache_trajectories must be at least 1",
+            ),
         ];
         match checks.iter().find(|(ok, _)| !ok) {
             Some((_, msg)) => Err((*msg).to_string()),
@@ -220,7 +230,8 @@ mod tests {
         assert!(CdsbConfig { t0: 0.0, ..c.clone() }.validate().is_err());
         // Configs from before the transformer select the residual MLP; the kind is snake_case.
         assert_eq!(partial.network_kind, NetworkKind::ResidualMlp);
-        let t: CdsbConfig = serde_json::from_str(r#"{"network_kind": "transformer", "transformer": {"layers": 2}}"#).unwrap();
+        let t: CdsbConfig =
+            serde_json::from_str(r#"{"network_kind": "transformer", "transformer": {"layers": 2}}"#).unwrap();
         assert_eq!((t.network_kind, t.transformer.layers, t.transformer.channels), (NetworkKind::Transformer, 2, 64));
         let bad = TransformerConfig { heads: 5, ..Default::default() };
         assert!(CdsbConfig { network_kind: NetworkKind::Transformer, transformer: bad, ..c }.validate().is_err());

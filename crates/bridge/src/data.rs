@@ -35,7 +35,8 @@ impl Normalizer {
         let (od, ad, n) = (d.observation_dim, d.action_dim, d.len());
         let (cond_mean, cond_std) =
             column_moments(od + ad, n, |i, j| if j < od { d.observation(i)[j] } else { d.action(i)[j - od] });
-        let (residual_mean, residual_std) = column_moments(od, n, |i, j| d.next_observation(i)[j] - d.observation(i)[j]);
+        let (residual_mean, residual_std) =
+            column_moments(od, n, |i, j| d.next_observation(i)[j] - d.observation(i)[j]);
         let (rm, rs) = column_moments(1, n, |i, _| d.rewards[i]);
         let (next_min, next_max) = column_range(&d.next_observations, od);
         Normalizer {

@@ -87,9 +87,14 @@ mod transformer;
 
 pub use config::{BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig};
 pub use model::{CdsbModel, KIND};
-pub use net::{FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock, ResidualMlp, ResidualMlpConfig};
+pub use net::{
+    FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock,
+    ResidualMlp, ResidualMlpConfig,
+};
 pub use policy::{BridgeNetwork, BridgeWorkspace, FrozenBridgeNetwork, NetworkKind};
 pub use sampler::{EulerMaruyama, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};
 pub use train::{train_cdsb, TrainedCdsb};
-pub use transformer::{FeatureTransformer, FrozenTransformer, TransformerConfig, TransformerLayer, TransformerWorkspace};
+pub use transformer::{
+    FeatureTransformer, FrozenTransformer, TransformerConfig, TransformerLayer, TransformerWorkspace,
+};

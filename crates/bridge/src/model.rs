@@ -10,12 +10,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::CdsbConfig;
 use crate::data::Normalizer;
-use ope_nn::kernels::sigmoid;
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
-use crate::policy::{FrozenBridgeNetwork, BridgeNetwork};
+use crate::policy::{BridgeNetwork, FrozenBridgeNetwork};
 use crate::sampler::EulerMaruyama;
 use crate::sde::TimeGrid;
 use ope_nn::backend;
+use ope_nn::kernels::sigmoid;
 
 /// The model kind reported through [`TransitionModel::kind`] and stored in checkpoints.
 pub const KIND: &str = "cdsb";
@@ -45,13 +45,20 @@ pub struct CdsbModel {
 
 impl std::fmt::Debug for CdsbModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("CdsbModel").field("config", &self.config).field("threads", &self.threads).finish_non_exhaustive()
+        f.debug_struct("CdsbModel")
+            .field("config", &self.config)
+            .field("threads", &self.threads)
+            .finish_non_exhaustive()
     }
 }
 
 impl CdsbModel {
     /// Builds the model from its weights (`bwd.*`, `reward.*`, `terminal.*`).
-    pub(crate) fn from_parts(config: CdsbConfig, norm: Normalizer, weights: HashMap<String, Tensor>) -> Result<Self, ModelError> {
+    pub(crate) fn from_parts(
+        config: CdsbConfig,
+        norm: Normalizer,
+        weights: HashMap<String, Tensor>,
+    ) -> Result<Self, ModelError> {
         let (dy, dc) = (norm.observation_dim, norm.condition_dim());
         let head_in = if config.heads.use_next_state { dc + dy } else { dc };
         let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, &Device::Cpu);
@@ -142,7 +149,12 @@ impl TransitionModel for CdsbModel {
         } else {
             cond
         };
-        let rewards = self.reward.evaluate(&head_input, n).iter().map(|&r| r * self.norm.reward_std + self.norm.reward_mean).collect();
+        let rewards = self
+            .reward
+            .evaluate(&head_input, n)
+            .iter()
+            .map(|&r| r * self.norm.reward_std + self.norm.reward_mean)
+            .collect();
         let terminal_probs = if self.norm.terminal_seen {
             self.terminal.evaluate(&head_input, n).into_iter().map(sigmoid).collect()
         } else {

@@ -114,7 +114,9 @@ impl ResidualMlp {
         Ok(ResidualMlp {
             time: candle_nn::linear(cfg.time_embed, h, vb.pp("time"))?,
             input: candle_nn::linear(target_dim + condition_dim, h, vb.pp("input"))?,
-            blocks: (0..cfg.blocks).map(|i| ResidualBlock::new(h, vb.pp(format!("blocks.{i}")))).collect::<CResult<_>>()?,
+            blocks: (0..cfg.blocks)
+                .map(|i| ResidualBlock::new(h, vb.pp(format!("blocks.{i}"))))
+                .collect::<CResult<_>>()?,
             out: candle_nn::linear(h, target_dim, vb.pp("out"))?,
             cfg: cfg.clone(),
             target_dim,
@@ -406,9 +408,12 @@ mod tests {
         let y = Tensor::ones((5, 2), DType::F32, &Device::Cpu).unwrap();
         let out = net.forward(&[0.5; 5], &y, &y).unwrap();
         assert_eq!(out.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
-        let first = |vm: &VarMap| vm.data().lock().unwrap()["fwd.input.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let first = |vm: &VarMap| {
+            vm.data().lock().unwrap()["fwd.input.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
         let vm2 = VarMap::new();
-        let _ = ResidualMlp::new(&tiny(), 2, 2, VarBuilder::from_varmap(&vm2, DType::F32, &Device::Cpu).pp("fwd")).unwrap();
+        let _ =
+            ResidualMlp::new(&tiny(), 2, 2, VarBuilder::from_varmap(&vm2, DType::F32, &Device::Cpu).pp("fwd")).unwrap();
         init_seeded(&vm2, "fwd.", &["fwd.out"], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
         assert_eq!(first(&vm), first(&vm2));
     }
@@ -420,8 +425,13 @@ mod tests {
         let head = MlpHead::new(&cfg, 3, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("reward")).unwrap();
         init_seeded(&vm, "reward.", &[], &mut rand::rngs::StdRng::seed_from_u64(5)).unwrap();
         let x: Vec<f32> = (0..12).map(|i| i as f32 * 0.1 - 0.5).collect();
-        let want: Vec<f32> =
-            head.forward(&Tensor::from_vec(x.clone(), (4, 3), &Device::Cpu).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = head
+            .forward(&Tensor::from_vec(x.clone(), (4, 3), &Device::Cpu).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let got = head.freeze().unwrap().evaluate(&x, 4);
         for (a, b) in got.iter().zip(&want) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
@@ -451,7 +461,13 @@ pub(crate) mod gradient_tests {
         };
         let h = 1e-6;
         for (name, var) in vars {
-            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}")).flatten_all().unwrap().to_vec1().unwrap();
+            let g: Vec<f64> = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"))
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
             let base: Vec<f64> = var.flatten_all().unwrap().to_vec1().unwrap();
             // A few entries per variable, spread over it.
             for j in [0, base.len() / 2, base.len() - 1] {
@@ -464,7 +480,11 @@ pub(crate) mod gradient_tests {
                     l
                 };
                 let fd = (eval(h) - eval(-h)) / (2.0 * h);
-                assert!((fd - g[j]).abs() <= 1e-6 + 1e-5 * fd.abs().max(g[j].abs()), "{name}[{j}]: autograd {} vs finite difference {fd}", g[j]);
+                assert!(
+                    (fd - g[j]).abs() <= 1e-6 + 1e-5 * fd.abs().max(g[j].abs()),
+                    "{name}[{j}]: autograd {} vs finite difference {fd}",
+                    g[j]
+                );
             }
         }
     }
@@ -473,10 +493,13 @@ pub(crate) mod gradient_tests {
     fn residual_mlp_gradients_match_finite_differences() {
         let vm = VarMap::new();
         let cfg = ResidualMlpConfig { hidden: 6, blocks: 2, time_embed: 4, ..Default::default() };
-        let net = ResidualMlp::new(&cfg, 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd")).unwrap();
+        let net =
+            ResidualMlp::new(&cfg, 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd")).unwrap();
         init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
-        let y = Tensor::from_vec((0..8).map(|i| (i as f64 * 0.7).sin()).collect::<Vec<_>>(), (4, 2), &Device::Cpu).unwrap();
-        let c = Tensor::from_vec((0..12).map(|i| (i as f64 * 0.3).cos()).collect::<Vec<_>>(), (4, 3), &Device::Cpu).unwrap();
+        let y =
+            Tensor::from_vec((0..8).map(|i| (i as f64 * 0.7).sin()).collect::<Vec<_>>(), (4, 2), &Device::Cpu).unwrap();
+        let c = Tensor::from_vec((0..12).map(|i| (i as f64 * 0.3).cos()).collect::<Vec<_>>(), (4, 3), &Device::Cpu)
+            .unwrap();
         let target = (&y * 0.5).unwrap();
         // The weighted squared error of the DSM and bridge losses.
         let w = Tensor::from_vec(vec![1.0f64, 0.5, 2.0, 0.1], (4, 1), &Device::Cpu).unwrap();
@@ -494,7 +517,9 @@ pub(crate) mod gradient_tests {
         let reward = MlpHead::new(&cfg, 3, vb.pp("reward")).unwrap();
         let terminal = MlpHead::new(&cfg, 3, vb.pp("terminal")).unwrap();
         init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(4)).unwrap();
-        let x = Tensor::from_vec((0..15).map(|i| (i as f64 * 0.9).sin() * 2.0).collect::<Vec<_>>(), (5, 3), &Device::Cpu).unwrap();
+        let x =
+            Tensor::from_vec((0..15).map(|i| (i as f64 * 0.9).sin() * 2.0).collect::<Vec<_>>(), (5, 3), &Device::Cpu)
+                .unwrap();
         let r = Tensor::from_vec(vec![0.5f64, -1.0, 0.0, 2.0, 1.0], (5, 1), &Device::Cpu).unwrap();
         let t = Tensor::from_vec(vec![0.0f64, 1.0, 0.0, 0.0, 1.0], (5, 1), &Device::Cpu).unwrap();
         check(&vm, || {

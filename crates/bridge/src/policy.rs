@@ -42,8 +42,12 @@ impl BridgeNetwork {
     /// Builds the network `config.network_kind` names under `vb`.
     pub fn new(config: &CdsbConfig, target_dim: usize, condition_dim: usize, vb: VarBuilder) -> CResult<Self> {
         Ok(match config.network_kind {
-            NetworkKind::ResidualMlp => BridgeNetwork::ResidualMlp(ResidualMlp::new(&config.network, target_dim, condition_dim, vb)?),
-            NetworkKind::Transformer => BridgeNetwork::Transformer(FeatureTransformer::new(&config.transformer, target_dim, condition_dim, vb)?),
+            NetworkKind::ResidualMlp => {
+                BridgeNetwork::ResidualMlp(ResidualMlp::new(&config.network, target_dim, condition_dim, vb)?)
+            }
+            NetworkKind::Transformer => {
+                BridgeNetwork::Transformer(FeatureTransformer::new(&config.transformer, target_dim, condition_dim, vb)?)
+            }
         })
     }
 }

@@ -57,7 +57,13 @@ impl EulerMaruyama {
     /// Each chunk of [`SAMPLE_CHUNK`] rows draws its noise from its own generator, seeded from
     /// `rng` in chunk order, and chunks run on up to `threads` threads: the result depends on
     /// `rng` only.
-    pub fn sample<P: FrozenPolicy>(&self, policy: &P, conditions: &[f32], rng: &mut dyn RngCore, threads: usize) -> Vec<f32> {
+    pub fn sample<P: FrozenPolicy>(
+        &self,
+        policy: &P,
+        conditions: &[f32],
+        rng: &mut dyn RngCore,
+        threads: usize,
+    ) -> Vec<f32> {
         let parts = self.simulate(policy, Direction::Backward, conditions, None, rng, threads, false);
         parts.into_iter().flat_map(|(y, _)| y).collect()
     }

@@ -8,7 +8,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
-use ope_nn::{backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, ProgressLog, Trainable, TrainingData};
+use ope_nn::{
+    backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, ProgressLog, Trainable, TrainingData,
+};
 use rand::rngs::StdRng;
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -90,7 +92,9 @@ pub fn train_cdsb(
     config.validate().map_err(ModelError::InvalidConfig)?;
     let train = &data.train;
     if train.is_empty() || train.observation_dim == 0 || train.action_dim == 0 {
-        return Err(ModelError::Shape("training needs a non-empty training split with observations and actions".into()));
+        return Err(ModelError::Shape(
+            "training needs a non-empty training split with observations and actions".into(),
+        ));
     }
     let mut t = Trainer::new(data, config, seed)?;
     if let Some(ck) = resume {
@@ -222,7 +226,8 @@ impl Trainer {
 
     fn restore(&mut self, ck: &Checkpoint) -> Result<(), ModelError> {
         let state: RunState = serde_json::from_str(&ck.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
-        let same_rows = (state.train_rows, state.validation_rows) == (self.state.train_rows, self.state.validation_rows);
+        let same_rows =
+            (state.train_rows, state.validation_rows) == (self.state.train_rows, self.state.validation_rows);
         if state.config != self.cfg || state.seed != self.seed || !same_rows {
             return Err(ModelError::Checkpoint("the checkpoint was taken with another config, seed or dataset".into()));
         }
@@ -254,7 +259,12 @@ impl Trainer {
         Ok(())
     }
 
-    fn report(&mut self, stage: &str, validation_loss: Option<f64>, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
+    fn report(
+        &mut self,
+        stage: &str,
+        validation_loss: Option<f64>,
+        monitor: &mut dyn TrainingMonitor,
+    ) -> Result<(), ModelError> {
         self.log.report(monitor, stage, self.state.global_step, validation_loss)
     }
 
@@ -290,7 +300,14 @@ impl Trainer {
         (r, yr, eps)
     }
 
-    fn dsm_loss(&self, net: &BridgeNetwork, r: &[f32], yr: Vec<f32>, eps: Vec<f32>, cond: Vec<f32>) -> Result<Tensor, ModelError> {
+    fn dsm_loss(
+        &self,
+        net: &BridgeNetwork,
+        r: &[f32],
+        yr: Vec<f32>,
+        eps: Vec<f32>,
+        cond: Vec<f32>,
+    ) -> Result<Tensor, ModelError> {
         let (n, dy, dc) = (r.len(), self.norm.observation_dim, self.norm.condition_dim());
         let pred = net.forward(r, &tensor(yr, n, dy, &self.dev)?, &tensor(cond, n, dc, &self.dev)?).map_err(backend)?;
         (pred - tensor(eps, n, dy, &self.dev)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
@@ -300,7 +317,8 @@ impl Trainer {
 
     fn ema_network(&self, weights: HashMap<String, Tensor>, prefix: &str) -> Result<BridgeNetwork, ModelError> {
         let vb = VarBuilder::from_tensors(weights, DType::F32, &self.dev);
-        BridgeNetwork::new(&self.cfg, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix)).map_err(backend)
+        BridgeNetwork::new(&self.cfg, self.norm.observation_dim, self.norm.condition_dim(), vb.pp(prefix))
+            .map_err(backend)
     }
 
     /// DSM loss of the EMA backward policy on fixed validation noise (common random numbers).
@@ -410,15 +428,29 @@ impl Trainer {
             }
             let name = format!("bridge-{stage}/{}", if backward { "backward" } else { "forward" });
             let value = self.bridge_step(backward, index)?;
-            if backward { loss_b.push(value) } else { loss_f.push(value) }
+            if backward {
+                loss_b.push(value)
+            } else {
+                loss_f.push(value)
+            }
             self.state.phase = Phase::Bridge(index + 1);
             self.tick(&name, value, monitor)?;
             if (index + 1) % per_stage == 0 {
                 let score = self.energy_score()?;
                 let mean = |v: &Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-                self.state.stages.push(StageScore { stage, energy_score: score, backward_loss: mean(&loss_b), forward_loss: mean(&loss_f) });
+                self.state.stages.push(StageScore {
+                    stage,
+                    energy_score: score,
+                    backward_loss: mean(&loss_b),
+                    forward_loss: mean(&loss_f),
+                });
                 (loss_b, loss_f) = (Vec::new(), Vec::new());
-                let best = self.state.stages.iter().find(|s| s.stage == self.state.best_stage).map_or(f64::INFINITY, |s| s.energy_score);
+                let best = self
+                    .state
+                    .stages
+                    .iter()
+                    .find(|s| s.stage == self.state.best_stage)
+                    .map_or(f64::INFINITY, |s| s.energy_score);
                 if score < best {
                     self.state.best_stage = stage;
                     self.best_stage = Some(self.opt_bwd.averaged());
@@ -437,10 +469,15 @@ impl Trainer {
     fn simulate_cache(&self, backward_phase: bool, id: u64) -> Result<BridgeCache, ModelError> {
         let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
         let mut rng = stream_rng(self.seed, Stream::Cache, id);
-        let idx: Vec<usize> = (0..self.cfg.bridge.cache_trajectories).map(|_| rng.random_range(0..self.train.rows)).collect();
+        let idx: Vec<usize> =
+            (0..self.cfg.bridge.cache_trajectories).map(|_| rng.random_range(0..self.train.rows)).collect();
         let cond = self.gather(&self.train.cond, dc, &idx);
         let (frozen, direction, init) = if backward_phase {
-            (self.ema_network(self.opt_fwd.averaged(), "fwd")?.freeze()?, Direction::Forward, Some(self.gather(&self.train.target, dy, &idx)))
+            (
+                self.ema_network(self.opt_fwd.averaged(), "fwd")?.freeze()?,
+                Direction::Forward,
+                Some(self.gather(&self.train.target, dy, &idx)),
+            )
         } else {
             (self.ema_network(self.opt_bwd.averaged(), "bwd")?.freeze()?, Direction::Backward, None)
         };
@@ -469,8 +506,13 @@ impl Trainer {
         let sqrt_dt = grid.dt().sqrt();
         let mut rng = stream_rng(self.seed, Stream::SecondaryBatch, index);
         let bs = self.cfg.optim.batch_size;
-        let (mut r, mut x, mut target, mut weight, mut cond) =
-            (Vec::with_capacity(bs), Vec::with_capacity(bs * dy), Vec::with_capacity(bs * dy), Vec::with_capacity(bs), Vec::with_capacity(bs * dc));
+        let (mut r, mut x, mut target, mut weight, mut cond) = (
+            Vec::with_capacity(bs),
+            Vec::with_capacity(bs * dy),
+            Vec::with_capacity(bs * dy),
+            Vec::with_capacity(bs),
+            Vec::with_capacity(bs * dc),
+        );
         for _ in 0..bs {
             let i = rng.random_range(0..cache.rows);
             let k = rng.random_range(0..n_steps);
@@ -530,7 +572,13 @@ impl Trainer {
     }
 
     /// Mean squared error of the reward head plus the binary cross-entropy of the termination head.
-    fn head_loss(&self, reward: &MlpHead, terminal: &MlpHead, arrays: &Arrays, idx: &[usize]) -> Result<Tensor, ModelError> {
+    fn head_loss(
+        &self,
+        reward: &MlpHead,
+        terminal: &MlpHead,
+        arrays: &Arrays,
+        idx: &[usize],
+    ) -> Result<Tensor, ModelError> {
         let (x, dim) = self.head_input(arrays, idx);
         let n = idx.len();
         let x = tensor(x, n, dim, &self.dev)?;
@@ -578,7 +626,12 @@ impl Trainer {
         let model = CdsbModel::from_parts(self.cfg.clone(), self.norm.clone(), model_weights(&weights)?)?;
         let s = &self.state;
         let dsm_score = s.stages.first().map(|x| x.energy_score);
-        let best_bridge = s.stages.iter().skip(1).map(|x| x.energy_score).fold(None, |a: Option<f64>, b| Some(a.map_or(b, |a| a.min(b))));
+        let best_bridge = s
+            .stages
+            .iter()
+            .skip(1)
+            .map(|x| x.energy_score)
+            .fold(None, |a: Option<f64>, b| Some(a.map_or(b, |a| a.min(b))));
         let metrics = serde_json::json!({
             "train_rows": self.train.rows,
             "validation_rows": self.val.rows,

@@ -13,10 +13,10 @@ use candle_nn::{Embedding, Init, Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
-use ope_nn::kernels::{exp_approx, fill_rows, sigmoid, silu_inplace};
 use crate::net::{sinusoid, FrozenPolicy, PolicyNetwork};
-use ope_nn::FrozenLinear;
 use ope_nn::backend;
+use ope_nn::kernels::{exp_approx, fill_rows, sigmoid, silu_inplace};
+use ope_nn::FrozenLinear;
 
 // PyTorch's `LayerNorm` default, used by CSDI's encoder layers.
 const LAYER_NORM_EPS: f32 = 1e-5;
@@ -66,8 +66,14 @@ impl TransformerConfig {
         let checks: [(bool, &str); 5] = [
             (self.channels >= 1 && self.heads >= 1, "transformer.channels and transformer.heads must be at least 1"),
             (self.channels.is_multiple_of(self.heads.max(1)), "transformer.heads must divide transformer.channels"),
-            (self.layers >= 1 && self.feedforward >= 1, "transformer.layers and transformer.feedforward must be at least 1"),
-            (self.time_embed >= 2 && self.time_embed.is_multiple_of(2), "transformer.time_embed must be even and at least 2"),
+            (
+                self.layers >= 1 && self.feedforward >= 1,
+                "transformer.layers and transformer.feedforward must be at least 1",
+            ),
+            (
+                self.time_embed >= 2 && self.time_embed.is_multiple_of(2),
+                "transformer.time_embed must be even and at least 2",
+            ),
             (self.feature_embed >= 1, "transformer.feature_embed must be at least 1"),
         ];
         match checks.iter().find(|(ok, _)| !ok) {
@@ -87,7 +93,10 @@ struct Norm {
 
 impl Norm {
     fn new(size: usize, vb: VarBuilder) -> CResult<Self> {
-        Ok(Norm { weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", Init::Const(0.0))? })
+        Ok(Norm {
+            weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(size, "bias", Init::Const(0.0))?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> CResult<Tensor> {
@@ -153,7 +162,8 @@ impl TransformerLayer {
         let y = x.reshape((b, k, ch))?.broadcast_add(&t)?.reshape((b * k, ch))?;
         let y = self.encoder(&y, b, k)?;
         // The side information does not depend on the row: projected once, broadcast over rows.
-        let y = self.mid.forward(&y)?.reshape((b, k, 2 * ch))?.broadcast_add(&self.side.forward(side)?.unsqueeze(0)?)?;
+        let y =
+            self.mid.forward(&y)?.reshape((b, k, 2 * ch))?.broadcast_add(&self.side.forward(side)?.unsqueeze(0)?)?;
         let (gate, filter) = (y.narrow(2, 0, ch)?, y.narrow(2, ch, ch)?);
         let y = (candle_nn::ops::sigmoid(&gate)? * filter.tanh()?)?.reshape((b * k, ch))?;
         let y = self.output.forward(&y)?;
@@ -187,7 +197,9 @@ impl FeatureTransformer {
             time1: candle_nn::linear(te, te, vb.pp("time1"))?,
             time2: candle_nn::linear(te, te, vb.pp("time2"))?,
             input: candle_nn::linear(INPUT_CHANNELS, ch, vb.pp("input"))?,
-            layers: (0..cfg.layers).map(|i| TransformerLayer::new(cfg, vb.pp(format!("layers.{i}")))).collect::<CResult<_>>()?,
+            layers: (0..cfg.layers)
+                .map(|i| TransformerLayer::new(cfg, vb.pp(format!("layers.{i}"))))
+                .collect::<CResult<_>>()?,
             hidden: candle_nn::linear(ch, ch, vb.pp("hidden"))?,
             out: candle_nn::linear(ch, 1, vb.pp("out"))?,
             cfg: cfg.clone(),
@@ -501,7 +513,9 @@ impl FrozenPolicy for FrozenTransformer {
             ws.y[..n * ch].iter_mut().zip(&ws.tmp).for_each(|(y, f)| *y += f);
             l.norm2.apply(&mut ws.y[..n * ch]);
             l.mid.apply(&ws.y, &mut ws.wide, n);
-            for (row, bias) in ws.wide[..n * 2 * ch].chunks_exact_mut(2 * ch).zip(l.token_bias.chunks_exact(2 * ch).cycle()) {
+            for (row, bias) in
+                ws.wide[..n * 2 * ch].chunks_exact_mut(2 * ch).zip(l.token_bias.chunks_exact(2 * ch).cycle())
+            {
                 row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
             }
             for (g, m) in ws.tmp[..n * ch].chunks_exact_mut(ch).zip(ws.wide.chunks_exact(2 * ch)) {
@@ -510,7 +524,9 @@ impl FrozenPolicy for FrozenTransformer {
                 }
             }
             l.output.apply(&ws.tmp, &mut ws.wide, n);
-            for ((x, s), o) in ws.x[..n * ch].chunks_exact_mut(ch).zip(ws.skip.chunks_exact_mut(ch)).zip(ws.wide.chunks_exact(2 * ch)) {
+            for ((x, s), o) in
+                ws.x[..n * ch].chunks_exact_mut(ch).zip(ws.skip.chunks_exact_mut(ch)).zip(ws.wide.chunks_exact(2 * ch))
+            {
                 for j in 0..ch {
                     x[j] = (x[j] + o[j]) * std::f32::consts::FRAC_1_SQRT_2;
                     s[j] += o[ch + j];
@@ -533,19 +549,29 @@ impl FrozenPolicy for FrozenTransformer {
 mod tests {
     use super::*;
     use crate::net::gradient_tests::check;
-    use ope_nn::init_seeded;
     use candle_core::Device;
     use candle_nn::VarMap;
+    use ope_nn::init_seeded;
     use rand::SeedableRng;
 
     fn tiny() -> TransformerConfig {
-        TransformerConfig { channels: 8, heads: 2, layers: 2, feedforward: 6, time_embed: 6, feature_embed: 3, ..Default::default() }
+        TransformerConfig {
+            channels: 8,
+            heads: 2,
+            layers: 2,
+            feedforward: 6,
+            time_embed: 6,
+            feature_embed: 3,
+            ..Default::default()
+        }
     }
 
     fn inputs(rows: usize, dy: usize, dc: usize, dtype: DType) -> (Tensor, Tensor) {
         let y: Vec<f64> = (0..rows * dy).map(|i| (i as f64 * 0.37).sin()).collect();
         let c: Vec<f64> = (0..rows * dc).map(|i| (i as f64 * 0.11).cos()).collect();
-        let t = |v: Vec<f64>, cols: usize| Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+        let t = |v: Vec<f64>, cols: usize| {
+            Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+        };
         (t(y, dy), t(c, dc))
     }
 
@@ -553,7 +579,9 @@ mod tests {
     fn frozen_transformer_matches_candle_and_is_detached() {
         let (dy, dc, rows) = (2, 3, 7);
         let vm = VarMap::new();
-        let net = FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("bwd")).unwrap();
+        let net =
+            FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("bwd"))
+                .unwrap();
         init_seeded(&vm, "bwd.", &[], &mut rand::rngs::StdRng::seed_from_u64(1)).unwrap();
         let (yt, ct) = inputs(rows, dy, dc, DType::F32);
         let r = 0.3f32;
@@ -574,7 +602,9 @@ mod tests {
     fn zero_head_gives_zero_output_and_every_token_sees_the_condition() {
         let (dy, dc, rows) = (2, 3, 4);
         let vm = VarMap::new();
-        let net = FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("fwd")).unwrap();
+        let net =
+            FeatureTransformer::new(&tiny(), dy, dc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("fwd"))
+                .unwrap();
         init_seeded(&vm, "fwd.", &["fwd.out"], &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
         let (y, c) = inputs(rows, dy, dc, DType::F32);
         let out = net.forward(&[0.5; 4], &y, &c).unwrap();
@@ -593,7 +623,9 @@ mod tests {
     #[test]
     fn transformer_gradients_match_finite_differences() {
         let vm = VarMap::new();
-        let net = FeatureTransformer::new(&tiny(), 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd")).unwrap();
+        let net =
+            FeatureTransformer::new(&tiny(), 2, 3, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("bwd"))
+                .unwrap();
         init_seeded(&vm, "", &[], &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
         let (y, c) = inputs(4, 2, 3, DType::F64);
         let target = (&y * 0.5).unwrap();

@@ -1,7 +1,12 @@
 //! End-to-end tests: the model learns transitions whose answer is known, its checkpoints
 //! round-trip bit for bit, and training cancels and resumes through the monitor.
+// Configs are built by overriding a few fields of the defaults, which reads clearer than a literal.
+#![allow(clippy::field_reassign_with_default)]
 
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ResidualMlpConfig, SdeConfig, TrainedCdsb, TransformerConfig, VeSde, VpSde};
+use ope_bridge::{
+    train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ResidualMlpConfig, SdeConfig, TrainedCdsb,
+    TransformerConfig, VeSde, VpSde,
+};
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
@@ -64,7 +69,15 @@ fn tiny() -> CdsbConfig {
 fn tiny_transformer() -> CdsbConfig {
     let mut c = tiny();
     c.network_kind = NetworkKind::Transformer;
-    c.transformer = TransformerConfig { channels: 16, heads: 2, layers: 2, feedforward: 16, time_embed: 16, feature_embed: 4, ..Default::default() };
+    c.transformer = TransformerConfig {
+        channels: 16,
+        heads: 2,
+        layers: 2,
+        feedforward: 16,
+        time_embed: 16,
+        feature_embed: 4,
+        ..Default::default()
+    };
     c
 }
 
@@ -252,7 +265,11 @@ fn cancels_and_resumes_to_the_same_model() {
     assert!(matches!(err, ModelError::Cancelled));
     // Resume from a checkpoint inside the bridge stage, and from one inside DSM.
     let steps: Vec<u64> = stopped.checkpoints.iter().map(|c| c.step).collect();
-    let in_bridge = stopped.checkpoints.iter().find(|c| c.step > 120 && c.step < 160).unwrap_or_else(|| panic!("no checkpoint inside the bridge stage: {steps:?} {:?}", stopped.progress));
+    let in_bridge = stopped
+        .checkpoints
+        .iter()
+        .find(|c| c.step > 120 && c.step < 160)
+        .unwrap_or_else(|| panic!("no checkpoint inside the bridge stage: {steps:?} {:?}", stopped.progress));
     for ck in [in_bridge.clone(), stopped.checkpoints[0].clone()] {
         let resumed = fit(&d, &c, 0.2, 5, &mut Recorder::default(), Some(&ck)).unwrap();
         let obs = vec![0.3f32; 300];
@@ -267,7 +284,6 @@ fn cancels_and_resumes_to_the_same_model() {
     assert!(fit(&d, &other, 0.2, 5, &mut Recorder::default(), Some(&stopped.checkpoints[0])).is_err());
 }
 
-
 /// Residual MLP against feature-token transformers on the three synthetic tasks above, with
 /// the same data, SDE, grid and DSM budget. Prints validation energy score, error against the
 /// known answer, training time and sampling throughput (one thread):
@@ -278,20 +294,36 @@ fn cancels_and_resumes_to_the_same_model() {
 fn compare_networks() {
     let small = tiny_transformer();
     let mut medium = tiny_transformer();
-    medium.transformer = TransformerConfig { channels: 32, heads: 4, layers: 3, feedforward: 32, time_embed: 32, feature_embed: 8, ..Default::default() };
+    medium.transformer = TransformerConfig {
+        channels: 32,
+        heads: 4,
+        layers: 3,
+        feedforward: 32,
+        time_embed: 32,
+        feature_embed: 8,
+        ..Default::default()
+    };
     let mut paper = tiny_transformer();
     paper.transformer = TransformerConfig::default();
     // COMPARE_ONLY=<substring> keeps the networks whose name contains it.
     let only = std::env::var("COMPARE_ONLY").unwrap_or_default();
-    let networks: Vec<(&str, CdsbConfig)> =
-        [("residual MLP 64x2", tiny()), ("transformer 16ch x2", small), ("transformer 32ch x3", medium), ("transformer 64ch x4 (paper)", paper)]
-            .into_iter()
-            .filter(|(name, _)| name.contains(&only))
-            .collect();
+    let networks: Vec<(&str, CdsbConfig)> = [
+        ("residual MLP 64x2", tiny()),
+        ("transformer 16ch x2", small),
+        ("transformer 32ch x3", medium),
+        ("transformer 64ch x4 (paper)", paper),
+    ]
+    .into_iter()
+    .filter(|(name, _)| name.contains(&only))
+    .collect();
     let sd_h = |s: f32| 0.05 + 0.25 * s * s;
     type Next = Box<dyn Fn(f32, f32, &mut StdRng) -> f32>;
     let tasks: [(&str, Next, bool); 3] = [
-        ("linear-Gaussian", Box::new(|s, a, r| 0.8 * s + 0.5 * a + 0.2 + 0.1 * r.sample::<f32, _>(StandardNormal)), false),
+        (
+            "linear-Gaussian",
+            Box::new(|s, a, r| 0.8 * s + 0.5 * a + 0.2 + 0.1 * r.sample::<f32, _>(StandardNormal)),
+            false,
+        ),
         ("bimodal", Box::new(|s, a, r| s + a + if r.random_bool(0.5) { 1.0 } else { -1.0 }), false),
         ("heteroscedastic", Box::new(move |s, _a, r| s + sd_h(s) * r.sample::<f32, _>(StandardNormal)), true),
     ];

@@ -119,7 +119,13 @@ pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     let dataset = crate::demo::generate_dataset(&demo, args.episodes, args.seed);
     let bytes = ope_client::mcap_bytes(&dataset, &crate::demo::metadata("linear-gaussian"))?;
     std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
-    println!("wrote {} ({} steps, {} episodes, {} bytes)", args.out.display(), dataset.len(), dataset.episode_count(), bytes.len());
+    println!(
+        "wrote {} ({} steps, {} episodes, {} bytes)",
+        args.out.display(),
+        dataset.len(),
+        dataset.episode_count(),
+        bytes.len()
+    );
     if let Some(folder) = args.policies {
         std::fs::create_dir_all(&folder)?;
         for (name, policy, truth) in crate::demo::targets(&demo) {
@@ -159,11 +165,13 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
     let client = args.server.connect().await?;
     let kind = kind(&args.kind)?;
     let hyperparameters = match kind {
-        pb::ModelKind::Gaussian => Some(pb::create_training_job_request::Hyperparameters::Gaussian(pb::GaussianHyperparameters {
-            hidden_sizes: args.hidden.clone(),
-            steps: args.steps,
-            ..Default::default()
-        })),
+        pb::ModelKind::Gaussian => {
+            Some(pb::create_training_job_request::Hyperparameters::Gaussian(pb::GaussianHyperparameters {
+                hidden_sizes: args.hidden.clone(),
+                steps: args.steps,
+                ..Default::default()
+            }))
+        }
         pb::ModelKind::Cdsb => Some(pb::create_training_job_request::Hyperparameters::Cdsb(pb::CdsbHyperparameters {
             dsm_steps: args.steps,
             ..Default::default()
@@ -194,7 +202,11 @@ pub struct JobBar(ProgressBar);
 impl JobBar {
     pub fn new(job: i64) -> JobBar {
         let bar = ProgressBar::new(1);
-        bar.set_style(ProgressStyle::with_template("{spinner} job {prefix} [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
+        bar.set_style(
+            ProgressStyle::with_template("{spinner} job {prefix} [{bar:30}] {pos}/{len} {msg}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
         bar.set_prefix(job.to_string());
         bar.enable_steady_tick(Duration::from_millis(200));
         JobBar(bar)
@@ -246,7 +258,11 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let bar = ProgressBar::new(1);
-    bar.set_style(ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}").expect("valid template").progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
     let evaluated = args
         .server
         .connect()
@@ -275,7 +291,16 @@ pub async fn datasets(args: ServerArg) -> anyhow::Result<()> {
 
 pub async fn models(args: ServerArg) -> anyhow::Result<()> {
     for m in args.connect().await?.list_models().await? {
-        println!("model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}", m.id, m.name, pb::ModelKind::try_from(m.kind).unwrap_or_default(), m.dataset_id, m.job_id, m.observation_dim, m.action_dim);
+        println!(
+            "model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}",
+            m.id,
+            m.name,
+            pb::ModelKind::try_from(m.kind).unwrap_or_default(),
+            m.dataset_id,
+            m.job_id,
+            m.observation_dim,
+            m.action_dim
+        );
     }
     Ok(())
 }

@@ -83,12 +83,14 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let request = pb::CreateTrainingJobRequest {
         dataset_id: uploaded.id,
         kind: pb::ModelKind::Gaussian as i32,
-        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Gaussian(pb::GaussianHyperparameters {
-            hidden_sizes: vec![64, 64],
-            steps: Some(args.steps),
-            eval_every: Some(100),
-            ..Default::default()
-        })),
+        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Gaussian(
+            pb::GaussianHyperparameters {
+                hidden_sizes: vec![64, 64],
+                steps: Some(args.steps),
+                eval_every: Some(100),
+                ..Default::default()
+            },
+        )),
         seed: args.seed,
         ensemble_size: Some(args.ensemble),
         ..Default::default()
@@ -120,10 +122,18 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         let e = client.evaluate(request, |_| {}).await?.estimate;
         let i = e.interval.unwrap_or_default();
         let covered = if i.low <= truth && truth <= i.high { "yes" } else { "no" };
-        println!("{name:<10} {truth:>10.3} {:>10.3} {:>24} {covered:>8}", e.value, format!("[{:.3}, {:.3}]", i.low, i.high));
+        println!(
+            "{name:<10} {truth:>10.3} {:>10.3} {:>24} {covered:>8}",
+            e.value,
+            format!("[{:.3}, {:.3}]", i.low, i.high)
+        );
     }
     println!();
-    let accounts_for = if args.ensemble > 1 { "Monte Carlo noise and model uncertainty (the ensemble's spread)" } else { "Monte Carlo noise only" };
+    let accounts_for = if args.ensemble > 1 {
+        "Monte Carlo noise and model uncertainty (the ensemble's spread)"
+    } else {
+        "Monte Carlo noise only"
+    };
     println!("values are returns Σ r_t over H = {HORIZON} steps (γ = 1); intervals count {accounts_for}.");
     println!("demo finished in {:.1}s", started.elapsed().as_secs_f64());
 

@@ -67,9 +67,7 @@ pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
         Some(model) => Ok(model),
         None => Err(ClientError::JobEnded {
             job: job.id,
-            kind: pb::ModelKind::try_from(job.kind)
-                .map(|k| k.as_str_name().to_string())
-                .unwrap_or_default(),
+            kind: pb::ModelKind::try_from(job.kind).map(|k| k.as_str_name().to_string()).unwrap_or_default(),
             state: pb::JobState::try_from(job.state)
                 .map(|s| s.as_str_name().to_string())
                 .unwrap_or_else(|_| job.state.to_string()),
@@ -81,14 +79,10 @@ pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
 impl Client {
     /// Connects to the service at `url` (`http://HOST:PORT`).
     pub async fn connect(url: &str) -> Result<Client, ClientError> {
-        let endpoint = Channel::from_shared(url.to_string()).map_err(|e| ClientError::Url {
-            url: url.to_string(),
-            message: e.to_string(),
-        })?;
-        let channel = endpoint.connect().await.map_err(|source| ClientError::Connect {
-            url: url.to_string(),
-            source,
-        })?;
+        let endpoint = Channel::from_shared(url.to_string())
+            .map_err(|e| ClientError::Url { url: url.to_string(), message: e.to_string() })?;
+        let channel =
+            endpoint.connect().await.map_err(|source| ClientError::Connect { url: url.to_string(), source })?;
         Ok(Client { channel })
     }
 
@@ -115,8 +109,7 @@ impl Client {
     /// Uploads an MCAP file in chunks. An empty `name` takes the file's metadata name.
     pub async fn upload_mcap(&self, name: &str, description: &str, bytes: &[u8]) -> Result<pb::Dataset, ClientError> {
         let chunks = bytes.chunks(UPLOAD_CHUNK).map(|c| Payload::McapChunk(c.to_vec()));
-        self.upload(pb::DatasetFormat::Mcap, name, description, chunks.collect())
-            .await
+        self.upload(pb::DatasetFormat::Mcap, name, description, chunks.collect()).await
     }
 
     /// Uploads logged steps as `Step` messages, in batches.
@@ -126,11 +119,8 @@ impl Client {
         description: &str,
         steps: Vec<pb::Step>,
     ) -> Result<pb::Dataset, ClientError> {
-        let batches = steps
-            .chunks(UPLOAD_STEPS)
-            .map(|c| Payload::Steps(pb::StepBatch { steps: c.to_vec() }));
-        self.upload(pb::DatasetFormat::Steps, name, description, batches.collect())
-            .await
+        let batches = steps.chunks(UPLOAD_STEPS).map(|c| Payload::Steps(pb::StepBatch { steps: c.to_vec() }));
+        self.upload(pb::DatasetFormat::Steps, name, description, batches.collect()).await
     }
 
     async fn upload(
@@ -146,9 +136,7 @@ impl Client {
             format: format as i32,
             metadata: Default::default(),
         });
-        let messages = std::iter::once(header)
-            .chain(body)
-            .map(|p| pb::UploadDatasetRequest { payload: Some(p) });
+        let messages = std::iter::once(header).chain(body).map(|p| pb::UploadDatasetRequest { payload: Some(p) });
         let response = self.datasets().upload_dataset(tokio_stream::iter(messages)).await;
         Ok(response.map_err(ClientError::rpc("UploadDataset"))?.into_inner())
     }
@@ -156,15 +144,8 @@ impl Client {
     /// Every dataset, all pages.
     pub async fn list_datasets(&self) -> Result<Vec<pb::Dataset>, ClientError> {
         all_pages(|page_token| async move {
-            let request = pb::ListDatasetsRequest {
-                page_size: PAGE_SIZE,
-                page_token,
-            };
-            let page = self
-                .datasets()
-                .list_datasets(request)
-                .await
-                .map_err(ClientError::rpc("ListDatasets"))?;
+            let request = pb::ListDatasetsRequest { page_size: PAGE_SIZE, page_token };
+            let page = self.datasets().list_datasets(request).await.map_err(ClientError::rpc("ListDatasets"))?;
             let page = page.into_inner();
             Ok((page.datasets, page.next_page_token))
         })
@@ -174,16 +155,8 @@ impl Client {
     /// Every model, all pages.
     pub async fn list_models(&self) -> Result<Vec<pb::Model>, ClientError> {
         all_pages(|page_token| async move {
-            let request = pb::ListModelsRequest {
-                page_size: PAGE_SIZE,
-                page_token,
-                dataset_id: None,
-            };
-            let page = self
-                .training()
-                .list_models(request)
-                .await
-                .map_err(ClientError::rpc("ListModels"))?;
+            let request = pb::ListModelsRequest { page_size: PAGE_SIZE, page_token, dataset_id: None };
+            let page = self.training().list_models(request).await.map_err(ClientError::rpc("ListModels"))?;
             let page = page.into_inner();
             Ok((page.models, page.next_page_token))
         })
@@ -192,11 +165,7 @@ impl Client {
 
     /// Queues a training job.
     pub async fn create_training_job(&self, request: pb::CreateTrainingJobRequest) -> Result<pb::Job, ClientError> {
-        let job = self
-            .training()
-            .create_training_job(request)
-            .await
-            .map_err(ClientError::rpc("CreateTrainingJob"))?;
+        let job = self.training().create_training_job(request).await.map_err(ClientError::rpc("CreateTrainingJob"))?;
         Ok(job.into_inner())
     }
 
@@ -213,9 +182,7 @@ impl Client {
                 return Ok(job);
             }
         }
-        Err(ClientError::Protocol(format!(
-            "the watch stream of job {id} ended without a final event"
-        )))
+        Err(ClientError::Protocol(format!("the watch stream of job {id} ended without a final event")))
     }
 
     /// Queues a training job, follows it to its end and fetches its model; a job that ends
@@ -228,15 +195,9 @@ impl Client {
         let queued = self.create_training_job(request).await?;
         let job = self.watch_job(queued.id, on_update).await?;
         let id = model_of(&job)?;
-        let model = self
-            .training()
-            .get_model(pb::GetModelRequest { id })
-            .await
-            .map_err(ClientError::rpc("GetModel"))?;
-        Ok(Trained {
-            job,
-            model: model.into_inner(),
-        })
+        let model =
+            self.training().get_model(pb::GetModelRequest { id }).await.map_err(ClientError::rpc("GetModel"))?;
+        Ok(Trained { job, model: model.into_inner() })
     }
 
     /// Runs `EvaluatePolicy` to its end; `on_progress` sees each progress report.
@@ -252,16 +213,11 @@ impl Client {
             match message.event {
                 Some(pb::evaluate_policy_response::Event::Progress(p)) => on_progress(&p),
                 Some(pb::evaluate_policy_response::Event::Estimate(estimate)) => {
-                    return Ok(Evaluated {
-                        estimate,
-                        evaluation_id: message.evaluation_id,
-                    });
+                    return Ok(Evaluated { estimate, evaluation_id: message.evaluation_id });
                 }
                 None => {}
             }
         }
-        Err(ClientError::Protocol(
-            "the evaluation stream ended without an estimate".into(),
-        ))
+        Err(ClientError::Protocol("the evaluation stream ended without an estimate".into()))
     }
 }

@@ -57,9 +57,6 @@ impl ClientError {
     }
 
     pub(crate) fn rpc(call: &'static str) -> impl FnOnce(Status) -> ClientError {
-        move |status| ClientError::Rpc {
-            call,
-            status: Box::new(status),
-        }
+        move |status| ClientError::Rpc { call, status: Box::new(status) }
     }
 }

@@ -42,28 +42,15 @@ mod tests {
 
     #[test]
     fn carries_every_field() {
-        let p = MlpPolicy::linear(
-            vec![0.5],
-            vec![2.0],
-            vec![vec![1.5]],
-            vec![0.1],
-            vec![0.2],
-            vec![-1.0],
-            vec![1.0],
-        )
-        .unwrap();
+        let p = MlpPolicy::linear(vec![0.5], vec![2.0], vec![vec![1.5]], vec![0.1], vec![0.2], vec![-1.0], vec![1.0])
+            .unwrap();
         let message = policy_message("p", &p);
         assert_eq!(message.name, "p");
-        let Some(pb::policy::Kind::Mlp(m)) = message.kind else {
-            panic!("an MLP policy")
-        };
+        let Some(pb::policy::Kind::Mlp(m)) = message.kind else { panic!("an MLP policy") };
         assert_eq!((m.obs_mean, m.obs_std, m.noise_std), (vec![0.5], vec![2.0], vec![0.2]));
         assert_eq!((m.action_low, m.action_high), (vec![-1.0], vec![1.0]));
         assert_eq!(m.layers.len(), 1);
-        assert_eq!(
-            (m.layers[0].weights.clone(), m.layers[0].bias.clone()),
-            (vec![1.5], vec![0.1])
-        );
+        assert_eq!((m.layers[0].weights.clone(), m.layers[0].bias.clone()), (vec![1.5], vec![0.1]));
         assert_eq!(m.layers[0].activation, pb::ActivationFunction::Identity as i32);
         assert_eq!(m.output, pb::OutputTransform::Identity as i32);
     }

@@ -166,27 +166,11 @@ pub struct NamedPolicy {
 
 /// Reads a policy file of either format.
 pub fn read_policy(path: &Path) -> Result<NamedPolicy, PolicyFileError> {
-    let text = std::fs::read_to_string(path).map_err(|source| PolicyFileError::Read {
-        path: path.into(),
-        source,
-    })?;
-    let file = PolicyFile::from_json(&text).map_err(|source| PolicyFileError::Parse {
-        path: path.into(),
-        source,
-    })?;
-    let policy = file.to_mlp().map_err(|source| PolicyFileError::Invalid {
-        path: path.into(),
-        source,
-    })?;
-    let stem = || {
-        path.file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default()
-    };
-    Ok(NamedPolicy {
-        name: file.name().map_or_else(stem, str::to_string),
-        policy,
-    })
+    let text = std::fs::read_to_string(path).map_err(|source| PolicyFileError::Read { path: path.into(), source })?;
+    let file = PolicyFile::from_json(&text).map_err(|source| PolicyFileError::Parse { path: path.into(), source })?;
+    let policy = file.to_mlp().map_err(|source| PolicyFileError::Invalid { path: path.into(), source })?;
+    let stem = || path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(NamedPolicy { name: file.name().map_or_else(stem, str::to_string), policy })
 }
 
 #[cfg(test)]
@@ -205,13 +189,8 @@ mod tests {
 
     #[test]
     fn reads_the_linear_format_and_ignores_extra_fields() {
-        let Ok(PolicyFile::Linear(file)) = PolicyFile::from_json(LINEAR) else {
-            panic!("a linear file")
-        };
-        assert_eq!(
-            (file.name.as_str(), file.role.as_str(), file.noise_scale),
-            ("base", "target", Some(0.1))
-        );
+        let Ok(PolicyFile::Linear(file)) = PolicyFile::from_json(LINEAR) else { panic!("a linear file") };
+        assert_eq!((file.name.as_str(), file.role.as_str(), file.noise_scale), ("base", "target", Some(0.1)));
         // z = [(0.4 - 0)/1, (3 - 1)/2] = [0.4, 1]; m = 0.4 + 0.5 + 0.1 = 1.0
         assert!((file.to_mlp().unwrap().mean_action(&[0.4, 3.0])[0] - 1.0).abs() < 1e-6);
     }
@@ -221,33 +200,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         assert_eq!(read_policy(&write(&dir, "p.json", LINEAR)).unwrap().name, "base");
         let unnamed = LINEAR.replace(r#""name":"base","#, "");
-        assert_eq!(
-            read_policy(&write(&dir, "strong.json", &unnamed)).unwrap().name,
-            "strong"
-        );
+        assert_eq!(read_policy(&write(&dir, "strong.json", &unnamed)).unwrap().name, "strong");
     }
 
     #[test]
     fn reads_an_mlp_policy() {
-        let mlp = MlpPolicy::linear(
-            vec![0.0],
-            vec![1.0],
-            vec![vec![2.0]],
-            vec![0.0],
-            vec![0.1],
-            vec![-1.0],
-            vec![1.0],
-        )
-        .unwrap();
+        let mlp = MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![2.0]], vec![0.0], vec![0.1], vec![-1.0], vec![1.0])
+            .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let read = read_policy(&write(&dir, "mlp.json", &serde_json::to_string(&mlp).unwrap())).unwrap();
-        assert_eq!(
-            read,
-            NamedPolicy {
-                name: "mlp".into(),
-                policy: mlp
-            }
-        );
+        assert_eq!(read, NamedPolicy { name: "mlp".into(), policy: mlp });
     }
 
     #[test]
@@ -269,9 +231,7 @@ mod tests {
 
     #[test]
     fn a_linear_file_round_trips() {
-        let Ok(PolicyFile::Linear(file)) = PolicyFile::from_json(LINEAR) else {
-            panic!("a linear file")
-        };
+        let Ok(PolicyFile::Linear(file)) = PolicyFile::from_json(LINEAR) else { panic!("a linear file") };
         let again = PolicyFile::from_json(&serde_json::to_string(&file).unwrap()).unwrap();
         assert_eq!(again, PolicyFile::Linear(file));
     }
@@ -282,22 +242,11 @@ mod tests {
         let wide = r#"{"obs_mean":[0.0],"obs_std":[1.0],"W":[[1.0,2.0]],"b":[0.0],"noise_std":[0.1],
             "action_low":[-1],"action_high":[1]}"#;
         let err = read_policy(&write(&dir, "wide.json", wide)).unwrap_err();
-        assert!(
-            matches!(err, PolicyFileError::Invalid { .. }) && err.to_string().contains("wide.json"),
-            "{err}"
-        );
+        assert!(matches!(err, PolicyFileError::Invalid { .. }) && err.to_string().contains("wide.json"), "{err}");
         let shapeless = MlpPolicy {
             layers: vec![],
-            ..MlpPolicy::linear(
-                vec![0.0],
-                vec![1.0],
-                vec![vec![1.0]],
-                vec![0.0],
-                vec![0.0],
-                vec![-1.0],
-                vec![1.0],
-            )
-            .unwrap()
+            ..MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![1.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0])
+                .unwrap()
         };
         let err = read_policy(&write(&dir, "empty.json", &serde_json::to_string(&shapeless).unwrap())).unwrap_err();
         assert!(matches!(err, PolicyFileError::Invalid { .. }), "{err}");

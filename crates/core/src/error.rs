@@ -27,7 +27,9 @@ pub enum DatasetError {
         expected: usize,
     },
     /// A value is NaN or infinite.
-    #[error("step {index} (episode {episode:?}, t={t}): field `{field}` holds a non-finite value at position {position}")]
+    #[error(
+        "step {index} (episode {episode:?}, t={t}): field `{field}` holds a non-finite value at position {position}"
+    )]
     NonFinite {
         /// 0-based index of the step in upload order.
         index: usize,

@@ -126,9 +126,12 @@ impl MlpPolicy {
     ) -> Result<Self, PolicyError> {
         let in_dim = obs_mean.len();
         if w.iter().any(|row| row.len() != in_dim) {
-            return Err(PolicyError::Invalid(format!("every row of W must have {in_dim} values (the observation dimension)")));
+            return Err(PolicyError::Invalid(format!(
+                "every row of W must have {in_dim} values (the observation dimension)"
+            )));
         }
-        let layer = DenseLayer { weights: w.into_iter().flatten().collect(), bias: b, activation: Activation::Identity };
+        let layer =
+            DenseLayer { weights: w.into_iter().flatten().collect(), bias: b, activation: Activation::Identity };
         Self::new(obs_mean, obs_std, vec![layer], OutputTransform::Identity, noise_std, action_low, action_high)
     }
 
@@ -159,7 +162,9 @@ impl MlpPolicy {
             in_dim = out;
         }
         let act_dim = in_dim;
-        for (name, v) in [("noise_std", &self.noise_std), ("action_low", &self.action_low), ("action_high", &self.action_high)] {
+        for (name, v) in
+            [("noise_std", &self.noise_std), ("action_low", &self.action_low), ("action_high", &self.action_high)]
+        {
             if v.len() != act_dim {
                 return invalid(format!("{name} has {} values, the last layer outputs {act_dim}", v.len()));
             }
@@ -167,7 +172,9 @@ impl MlpPolicy {
         if let Some(j) = self.noise_std.iter().position(|&s| !(s >= 0.0 && s.is_finite())) {
             return invalid(format!("noise_std[{j}] must be non-negative and finite"));
         }
-        if let Some(j) = (0..act_dim).find(|&j| !(self.action_low[j] <= self.action_high[j])) {
+        if let Some(j) =
+            (0..act_dim).find(|&j| self.action_low[j].partial_cmp(&self.action_high[j]).is_none_or(|o| o.is_gt()))
+        {
             return invalid(format!("action_low[{j}] must not exceed action_high[{j}]"));
         }
         if self.output == OutputTransform::TanhToBounds
@@ -175,7 +182,11 @@ impl MlpPolicy {
         {
             return invalid("output transform tanh needs finite action bounds".into());
         }
-        let all_finite = self.obs_mean.iter().chain(self.layers.iter().flat_map(|l| l.weights.iter().chain(&l.bias))).all(|x| x.is_finite());
+        let all_finite = self
+            .obs_mean
+            .iter()
+            .chain(self.layers.iter().flat_map(|l| l.weights.iter().chain(&l.bias)))
+            .all(|x| x.is_finite());
         if !all_finite {
             return invalid("policy parameters must be finite".into());
         }
@@ -256,8 +267,11 @@ impl Policy for MlpPolicy {
 
     fn act(&mut self, observations: &[f32], rng: &mut dyn RngCore) -> Result<Vec<f32>, PolicyError> {
         let (od, ad) = (self.observation_dim(), self.action_dim());
-        if observations.len() % od != 0 {
-            return Err(PolicyError::Invalid(format!("{} observation values are not a multiple of {od}", observations.len())));
+        if !observations.len().is_multiple_of(od) {
+            return Err(PolicyError::Invalid(format!(
+                "{} observation values are not a multiple of {od}",
+                observations.len()
+            )));
         }
         let mut out = Vec::with_capacity(observations.len() / od * ad);
         for obs in observations.chunks_exact(od) {
@@ -293,6 +307,8 @@ mod tests {
     #[test]
     fn mean_and_censored_log_prob_match_the_worked_vector() {
         let p = pendulum_policy();
+        // Copied digit for digit from the worked vector.
+        #[allow(clippy::excessive_precision)]
         let s = [0.9872888922691345f32, -0.1589358150959015, -0.7898247838020325];
         let m = p.mean_action(&s)[0];
         assert!((m - -0.2789713460711903).abs() < 1e-6, "{m}");
@@ -321,7 +337,15 @@ mod tests {
 
     #[test]
     fn rejects_bad_shapes() {
-        let err = MlpPolicy::linear(vec![0.0; 2], vec![1.0; 2], vec![vec![1.0; 3]], vec![0.0], vec![0.1], vec![-1.0], vec![1.0]);
+        let err = MlpPolicy::linear(
+            vec![0.0; 2],
+            vec![1.0; 2],
+            vec![vec![1.0; 3]],
+            vec![0.0],
+            vec![0.1],
+            vec![-1.0],
+            vec![1.0],
+        );
         assert!(matches!(err, Err(PolicyError::Invalid(_))));
         let err = MlpPolicy::linear(vec![0.0], vec![0.0], vec![vec![1.0]], vec![0.0], vec![0.1], vec![-1.0], vec![1.0]);
         assert!(matches!(err, Err(PolicyError::Invalid(m)) if m.contains("obs_std[0]")));
@@ -330,7 +354,16 @@ mod tests {
     #[test]
     fn tanh_output_stays_in_bounds() {
         let layer = DenseLayer { weights: vec![100.0], bias: vec![0.0], activation: Activation::Identity };
-        let p = MlpPolicy::new(vec![0.0], vec![1.0], vec![layer], OutputTransform::TanhToBounds, vec![0.0], vec![-3.0], vec![1.0]).unwrap();
+        let p = MlpPolicy::new(
+            vec![0.0],
+            vec![1.0],
+            vec![layer],
+            OutputTransform::TanhToBounds,
+            vec![0.0],
+            vec![-3.0],
+            vec![1.0],
+        )
+        .unwrap();
         assert!((p.mean_action(&[1.0])[0] - 1.0).abs() < 1e-9);
         assert!((p.mean_action(&[0.0])[0] - -1.0).abs() < 1e-9);
     }

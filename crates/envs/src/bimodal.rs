@@ -28,19 +28,12 @@ impl BimodalWalk {
             return Err(invalid("jump", format!("must be positive and finite, got {jump}")));
         }
         if !(bound >= 1.0 && bound.is_finite()) {
-            return Err(invalid(
-                "bound",
-                format!("must be finite and at least 1 (the start box), got {bound}"),
-            ));
+            return Err(invalid("bound", format!("must be finite and at least 1 (the start box), got {bound}")));
         }
         if time_limit == 0 {
             return Err(invalid("time_limit", "must be at least 1"));
         }
-        Ok(BimodalWalk {
-            jump,
-            bound,
-            time_limit,
-        })
+        Ok(BimodalWalk { jump, bound, time_limit })
     }
 
     /// The reward of a state: `exp(-8 s²)`.
@@ -52,11 +45,7 @@ impl BimodalWalk {
 impl Default for BimodalWalk {
     /// Jumps of ±1 in `[-3, 3]`, 50 steps.
     fn default() -> Self {
-        BimodalWalk {
-            jump: 1.0,
-            bound: 3.0,
-            time_limit: 50,
-        }
+        BimodalWalk { jump: 1.0, bound: 3.0, time_limit: 50 }
     }
 }
 
@@ -85,11 +74,7 @@ impl Environment for BimodalWalk {
         let s = state[0];
         let a = action[0].clamp(-MAX_ACTION, MAX_ACTION) as f64;
         let jump = if rng.random_bool(0.5) { self.jump } else { -self.jump };
-        EnvStep {
-            state: vec![(s + a + jump).clamp(-self.bound, self.bound)],
-            reward: Self::reward(s),
-            terminal: false,
-        }
+        EnvStep { state: vec![(s + a + jump).clamp(-self.bound, self.bound)], reward: Self::reward(s), terminal: false }
     }
 }
 
@@ -123,24 +108,14 @@ mod tests {
         // a = -s: s₀ ~ U[-1, 1], then s_t = ±1, so V = E[exp(-8 s₀²)] + (H - 1) e⁻⁸ with
         // E[exp(-8 s₀²)] = √(π/8) erf(√8) / 2 = 0.313309 (erf(√8) = 0.99993666).
         let env = BimodalWalk::default();
-        let mut centring = MlpPolicy::linear(
-            vec![0.0],
-            vec![1.0],
-            vec![vec![-1.0]],
-            vec![0.0],
-            vec![0.0],
-            vec![-2.0],
-            vec![2.0],
-        )
-        .unwrap();
+        let mut centring =
+            MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![-1.0]], vec![0.0], vec![0.0], vec![-2.0], vec![2.0])
+                .unwrap();
         let horizon = 10;
         let first = (std::f64::consts::PI / 8.0).sqrt() * 0.999_936_657_516 / 2.0;
         let exact = first + (horizon - 1) as f64 * (-8.0f64).exp();
         let (mean, se) = monte_carlo_value(&env, &mut centring, 4000, horizon, 1.0, 9).unwrap();
-        assert!(
-            (mean - exact).abs() < 4.0 * se,
-            "exact {exact}, Monte Carlo {mean} ± {se}"
-        );
+        assert!((mean - exact).abs() < 4.0 * se, "exact {exact}, Monte Carlo {mean} ± {se}");
     }
 
     #[test]

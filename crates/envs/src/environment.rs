@@ -191,25 +191,12 @@ mod tests {
             vec![0.0]
         }
         fn step(&self, state: &[f64], _action: &[f32], _rng: &mut dyn RngCore) -> EnvStep {
-            EnvStep {
-                state: vec![state[0] + 1.0],
-                reward: 1.0,
-                terminal: state[0] + 1.0 >= 3.0,
-            }
+            EnvStep { state: vec![state[0] + 1.0], reward: 1.0, terminal: state[0] + 1.0 >= 3.0 }
         }
     }
 
     fn deterministic() -> MlpPolicy {
-        MlpPolicy::linear(
-            vec![0.0],
-            vec![1.0],
-            vec![vec![0.0]],
-            vec![0.5],
-            vec![0.0],
-            vec![-1.0],
-            vec![1.0],
-        )
-        .unwrap()
+        MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![0.0]], vec![0.5], vec![0.0], vec![-1.0], vec![1.0]).unwrap()
     }
 
     #[test]
@@ -245,25 +232,14 @@ mod tests {
         for i in [0, 77, 149] {
             assert_eq!(lp[i], behavior.log_prob(d.observation(i), d.action(i)).unwrap());
         }
-        assert_eq!(
-            generate_dataset(&env, &mut behavior, 3, 42).unwrap(),
-            d,
-            "same seed, same data"
-        );
+        assert_eq!(generate_dataset(&env, &mut behavior, 3, 42).unwrap(), d, "same seed, same data");
     }
 
     #[test]
     fn rejects_mismatched_policy_and_bad_arguments() {
         let env = LinearGaussian::demo();
         let err = generate_dataset(&env, &mut deterministic(), 1, 0).unwrap_err();
-        assert!(matches!(
-            err,
-            EnvError::Policy(PolicyError::ShapeMismatch {
-                policy_obs: 1,
-                model_obs: 2,
-                ..
-            })
-        ));
+        assert!(matches!(err, EnvError::Policy(PolicyError::ShapeMismatch { policy_obs: 1, model_obs: 2, .. })));
         assert!(generate_dataset(&Countdown, &mut deterministic(), 0, 0).is_err());
         assert!(monte_carlo_value(&Countdown, &mut deterministic(), 1, 5, 1.0, 0).is_err());
         assert!(monte_carlo_value(&Countdown, &mut deterministic(), 5, 5, -0.1, 0).is_err());

@@ -22,8 +22,5 @@ pub enum EnvError {
 }
 
 pub(crate) fn invalid(name: &'static str, reason: impl Into<String>) -> EnvError {
-    EnvError::InvalidParameter {
-        name,
-        reason: reason.into(),
-    }
+    EnvError::InvalidParameter { name, reason: reason.into() }
 }

@@ -10,11 +10,7 @@ pub(crate) struct Mat {
 
 impl Mat {
     pub fn zeros(rows: usize, cols: usize) -> Self {
-        Mat {
-            rows,
-            cols,
-            data: vec![0.0; rows * cols],
-        }
+        Mat { rows, cols, data: vec![0.0; rows * cols] }
     }
 
     pub fn diag(values: &[f64]) -> Self {
@@ -31,11 +27,7 @@ impl Mat {
         if rows.iter().any(|r| r.len() != cols) {
             return None;
         }
-        Some(Mat {
-            rows: rows.len(),
-            cols,
-            data: rows.concat(),
-        })
+        Some(Mat { rows: rows.len(), cols, data: rows.concat() })
     }
 
     pub fn at(&self, i: usize, j: usize) -> f64 {
@@ -67,17 +59,11 @@ impl Mat {
     }
 
     pub fn add(&self, other: &Mat) -> Mat {
-        Mat {
-            rows: self.rows,
-            cols: self.cols,
-            data: self.data.iter().zip(&other.data).map(|(a, b)| a + b).collect(),
-        }
+        Mat { rows: self.rows, cols: self.cols, data: self.data.iter().zip(&other.data).map(|(a, b)| a + b).collect() }
     }
 
     pub fn matvec(&self, v: &[f64]) -> Vec<f64> {
-        (0..self.rows)
-            .map(|i| (0..self.cols).map(|j| self.at(i, j) * v[j]).sum())
-            .collect()
+        (0..self.rows).map(|i| (0..self.cols).map(|j| self.at(i, j) * v[j]).sum()).collect()
     }
 
     /// `M X Mᵀ`.
@@ -86,9 +72,7 @@ impl Mat {
     }
 
     pub fn trace_of_product(&self, other: &Mat) -> f64 {
-        (0..self.rows)
-            .map(|i| (0..self.cols).map(|k| self.at(i, k) * other.at(k, i)).sum::<f64>())
-            .sum()
+        (0..self.rows).map(|i| (0..self.cols).map(|k| self.at(i, k) * other.at(k, i)).sum::<f64>()).sum()
     }
 
     /// `vᵀ M v`.
@@ -143,14 +127,8 @@ mod tests {
         let back = l.mul(&l.transpose());
         assert!(back.data.iter().zip(&m.data).all(|(a, b)| (a - b).abs() < 1e-12));
         assert!(Mat::diag(&[0.0, 1.0]).cholesky_psd().is_some());
-        assert!(Mat::from_rows(&[vec![1.0, 2.0], vec![2.0, 1.0]])
-            .unwrap()
-            .cholesky_psd()
-            .is_none());
-        assert!(Mat::from_rows(&[vec![1.0, 0.5], vec![0.0, 1.0]])
-            .unwrap()
-            .cholesky_psd()
-            .is_none());
+        assert!(Mat::from_rows(&[vec![1.0, 2.0], vec![2.0, 1.0]]).unwrap().cholesky_psd().is_none());
+        assert!(Mat::from_rows(&[vec![1.0, 0.5], vec![0.0, 1.0]]).unwrap().cholesky_psd().is_none());
     }
 
     #[test]

@@ -64,12 +64,7 @@ impl LinearPolicy {
         if layer.activation != Activation::Identity || policy.output != OutputTransform::Identity {
             return not("its activation or output transform is not the identity");
         }
-        if policy
-            .action_low
-            .iter()
-            .chain(&policy.action_high)
-            .any(|b| b.is_finite())
-        {
+        if policy.action_low.iter().chain(&policy.action_high).any(|b| b.is_finite()) {
             return not("it clips actions to finite bounds");
         }
         let n = policy.obs_mean.len();
@@ -84,11 +79,7 @@ impl LinearPolicy {
             .zip(&layer.bias)
             .map(|(row, b)| b - row.iter().zip(&policy.obs_mean).map(|(g, m)| g * m).sum::<f64>())
             .collect();
-        Ok(LinearPolicy {
-            gain,
-            offset,
-            noise_std: policy.noise_std.clone(),
-        })
+        Ok(LinearPolicy { gain, offset, noise_std: policy.noise_std.clone() })
     }
 }
 
@@ -131,20 +122,14 @@ impl LinearGaussian {
         let a = square("a", &a, n)?;
         let b = Mat::from_rows(&b).ok_or_else(|| invalid("b", "rows have different lengths"))?;
         if b.rows != n || b.cols == 0 {
-            return Err(invalid(
-                "b",
-                format!("must be {n} × m with m ≥ 1, got {} × {}", b.rows, b.cols),
-            ));
+            return Err(invalid("b", format!("must be {n} × m with m ≥ 1, got {} × {}", b.rows, b.cols)));
         }
         let noise_cov = square("noise_cov", &noise_cov, n)?;
         let q = square("q", &q, n)?;
         let r = square("r", &r, b.cols)?;
         let start_cov = square("start_cov", &start_cov, n)?;
         if start_mean.len() != n {
-            return Err(invalid(
-                "start_mean",
-                format!("must have {n} values, got {}", start_mean.len()),
-            ));
+            return Err(invalid("start_mean", format!("must have {n} values, got {}", start_mean.len())));
         }
         if time_limit == 0 {
             return Err(invalid("time_limit", "must be at least 1"));
@@ -156,18 +141,7 @@ impl LinearGaussian {
         let psd = "must be symmetric positive semi-definite";
         let noise_chol = noise_cov.cholesky_psd().ok_or_else(|| invalid("noise_cov", psd))?;
         let start_chol = start_cov.cholesky_psd().ok_or_else(|| invalid("start_cov", psd))?;
-        Ok(LinearGaussian {
-            a,
-            b,
-            noise_cov,
-            noise_chol,
-            q,
-            r,
-            start_mean,
-            start_cov,
-            start_chol,
-            time_limit,
-        })
+        Ok(LinearGaussian { a, b, noise_cov, noise_chol, q, r, start_mean, start_cov, start_chol, time_limit })
     }
 
     /// A ready-made 2-D state, 1-D action system: a slowly rotating, stable `A`
@@ -235,10 +209,7 @@ impl LinearGaussian {
         let (n, m) = (self.state_dim(), self.b.cols);
         let k = Mat::from_rows(&policy.gain).ok_or_else(|| invalid("gain", "rows have different lengths"))?;
         if k.rows != m || k.cols != n {
-            return Err(invalid(
-                "gain",
-                format!("must be {m} × {n}, got {} × {}", k.rows, k.cols),
-            ));
+            return Err(invalid("gain", format!("must be {m} × {n}, got {} × {}", k.rows, k.cols)));
         }
         if policy.offset.len() != m || policy.noise_std.len() != m {
             return Err(invalid("offset/noise_std", format!("must have {m} values each")));
@@ -300,21 +271,12 @@ impl Environment for LinearGaussian {
 
     fn reset(&self, rng: &mut dyn RngCore) -> Vec<f64> {
         let z: Vec<f64> = (0..self.state_dim()).map(|_| StandardNormal.sample(rng)).collect();
-        self.start_chol
-            .matvec(&z)
-            .iter()
-            .zip(&self.start_mean)
-            .map(|(x, m)| x + m)
-            .collect()
+        self.start_chol.matvec(&z).iter().zip(&self.start_mean).map(|(x, m)| x + m).collect()
     }
 
     fn step(&self, state: &[f64], action: &[f32], rng: &mut dyn RngCore) -> EnvStep {
         let a: Vec<f64> = action.iter().map(|&x| x as f64).collect();
-        EnvStep {
-            reward: self.reward(state, &a),
-            state: self.next_state(state, &a, rng),
-            terminal: false,
-        }
+        EnvStep { reward: self.reward(state, &a), state: self.next_state(state, &a, rng), terminal: false }
     }
 }
 
@@ -345,8 +307,7 @@ impl TransitionModel for LinearGaussian {
             let s: Vec<f64> = s.iter().map(|&x| x as f64).collect();
             let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
             out.rewards.push(self.reward(&s, &a) as f32);
-            out.next_observations
-                .extend(self.next_state(&s, &a, rng).into_iter().map(|x| x as f32));
+            out.next_observations.extend(self.next_state(&s, &a, rng).into_iter().map(|x| x as f32));
         }
         Ok(out)
     }
@@ -374,14 +335,7 @@ mod tests {
         )
         .unwrap();
         // K = -0.2, k = 0.1, σ = 0.3
-        (
-            sys,
-            LinearPolicy {
-                gain: vec![vec![-0.2]],
-                offset: vec![0.1],
-                noise_std: vec![0.3],
-            },
-        )
+        (sys, LinearPolicy { gain: vec![vec![-0.2]], offset: vec![0.1], noise_std: vec![0.3] })
     }
 
     #[test]
@@ -407,10 +361,7 @@ mod tests {
         for (seed, (name, pi)) in all.enumerate() {
             let exact = sys.exact_value(&pi, 30, 0.99).unwrap();
             let (mean, se) = monte_carlo_value(&sys, &mut pi.to_mlp().unwrap(), 2000, 30, 0.99, seed as u64).unwrap();
-            assert!(
-                (mean - exact).abs() < 4.0 * se,
-                "{name}: exact {exact}, Monte Carlo {mean} ± {se}"
-            );
+            assert!((mean - exact).abs() < 4.0 * se, "{name}: exact {exact}, Monte Carlo {mean} ± {se}");
         }
     }
 
@@ -422,10 +373,7 @@ mod tests {
         let mut policy = pi.to_mlp().unwrap();
         let (episodes, horizon, gamma) = (2000, 20, 1.0);
         let mut rng = SmallRng::seed_from_u64(11);
-        let mut obs: Vec<f32> = (0..episodes)
-            .flat_map(|_| sys.reset(&mut rng))
-            .map(|x| x as f32)
-            .collect();
+        let mut obs: Vec<f32> = (0..episodes).flat_map(|_| sys.reset(&mut rng)).map(|x| x as f32).collect();
         let mut returns = vec![0.0f64; episodes];
         for _ in 0..horizon {
             let actions = ope_core::Policy::act(&mut policy, &obs, &mut rng).unwrap();
@@ -458,22 +406,13 @@ mod tests {
         assert_eq!(order, ["strong", "behavior", "passive", "biased"]);
         for w in values.windows(2) {
             let se = w[0].2.max(w[1].2);
-            assert!(
-                w[0].1 - w[1].1 > 10.0 * se,
-                "{} and {} are within 10 standard errors",
-                w[0].0,
-                w[1].0
-            );
+            assert!(w[0].1 - w[1].1 > 10.0 * se, "{} and {} are within 10 standard errors", w[0].0, w[1].0);
         }
     }
 
     #[test]
     fn linear_policy_round_trips_through_mlp() {
-        let pi = LinearPolicy {
-            gain: vec![vec![-0.4, 0.8]],
-            offset: vec![0.3],
-            noise_std: vec![0.2],
-        };
+        let pi = LinearPolicy { gain: vec![vec![-0.4, 0.8]], offset: vec![0.3], noise_std: vec![0.2] };
         assert_eq!(LinearPolicy::from_mlp(&pi.to_mlp().unwrap()).unwrap(), pi);
         // Normalised form of the same policy: W = K·std, b = k + K·mean.
         let normalised = MlpPolicy::linear(
@@ -491,10 +430,7 @@ mod tests {
         assert!((back.offset[0] - pi.offset[0]).abs() < 1e-12);
         let mut clipped = normalised;
         clipped.action_high = vec![1.0];
-        assert!(matches!(
-            LinearPolicy::from_mlp(&clipped),
-            Err(EnvError::NotLinearGaussian(_))
-        ));
+        assert!(matches!(LinearPolicy::from_mlp(&clipped), Err(EnvError::NotLinearGaussian(_))));
     }
 
     #[test]
@@ -510,10 +446,7 @@ mod tests {
             vec![vec![0.0]],
             5,
         );
-        assert!(matches!(
-            not_psd,
-            Err(EnvError::InvalidParameter { name: "noise_cov", .. })
-        ));
+        assert!(matches!(not_psd, Err(EnvError::InvalidParameter { name: "noise_cov", .. })));
         let wrong_b = LinearGaussian::new(
             vec![vec![1.0]],
             vec![vec![1.0], vec![1.0]],
@@ -525,14 +458,8 @@ mod tests {
             5,
         );
         assert!(matches!(wrong_b, Err(EnvError::InvalidParameter { name: "b", .. })));
-        let wide = LinearPolicy {
-            gain: vec![vec![0.0, 0.0]],
-            ..pi.clone()
-        };
-        assert!(matches!(
-            sys.exact_value(&wide, 3, 1.0),
-            Err(EnvError::InvalidParameter { name: "gain", .. })
-        ));
+        let wide = LinearPolicy { gain: vec![vec![0.0, 0.0]], ..pi.clone() };
+        assert!(matches!(sys.exact_value(&wide, 3, 1.0), Err(EnvError::InvalidParameter { name: "gain", .. })));
         assert!(sys.exact_value(&pi, 3, 1.5).is_err());
     }
 }

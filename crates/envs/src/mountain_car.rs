@@ -58,11 +58,7 @@ impl Environment for MountainCar {
         }
         let terminal = position >= GOAL_POSITION && velocity >= 0.0;
         let reward = if terminal { 100.0 } else { 0.0 } - (a as f64).powi(2) * 0.1;
-        EnvStep {
-            state: vec![position as f64, velocity as f64],
-            reward,
-            terminal,
-        }
+        EnvStep { state: vec![position as f64, velocity as f64], reward, terminal }
     }
 }
 
@@ -82,21 +78,9 @@ mod tests {
     fn steps_match_the_reference() {
         let mut rng = SmallRng::seed_from_u64(0);
         let cases: [Case; 3] = [
-            (
-                [-0.5, 0.01],
-                0.7,
-                [-0.4891268312931061, 0.010873156599700451],
-                -0.048999998331069966,
-                false,
-            ),
+            ([-0.5, 0.01], 0.7, [-0.4891268312931061, 0.010873156599700451], -0.048999998331069966, false),
             // Reaches the goal; the reward charges the unclipped action.
-            (
-                [0.44, 0.02],
-                1.5,
-                [0.4608795642852783, 0.020879561081528664],
-                99.775,
-                true,
-            ),
+            ([0.44, 0.02], 1.5, [0.4608795642852783, 0.020879561081528664], 99.775, true),
             // Hits the left wall: velocity reset to 0.
             ([-1.19, -0.05], -0.5, [-1.2000000476837158, 0.0], -0.025, false),
         ];

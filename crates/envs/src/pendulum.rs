@@ -56,11 +56,7 @@ impl Environment for Pendulum {
         let accel = 3.0 * G / 2.0 * th.sin() + (3.0f32 * u) as f64;
         let new_thdot = (thdot + accel * DT).clamp(-MAX_SPEED, MAX_SPEED);
         let new_th = th + new_thdot * DT;
-        EnvStep {
-            state: vec![new_th, new_thdot],
-            reward: -costs,
-            terminal: false,
-        }
+        EnvStep { state: vec![new_th, new_thdot], reward: -costs, terminal: false }
     }
 }
 
@@ -78,21 +74,11 @@ mod tests {
         let mut rng = SmallRng::seed_from_u64(0);
         let cases: [([f64; 2], f32, [f64; 2], f64); 3] = [
             // Plain step: no clipping.
-            (
-                [1.0, 0.5],
-                1.5,
-                [1.0678051619302962, 1.3561032386059226],
-                -1.027250000135973,
-            ),
+            ([1.0, 0.5], 1.5, [1.0678051619302962, 1.3561032386059226], -1.027250000135973),
             // Torque clipped to 2, speed clipped to 8, angle 3.5 normalised to 3.5 - 2π.
             ([3.5, 7.99], 5.0, [3.9, 8.0], -14.134130454290318),
             // Negative angle below -π.
-            (
-                [-4.0, -1.0],
-                -0.3,
-                [-4.02386990651536, -0.47739813030719314],
-                -5.313025146929381,
-            ),
+            ([-4.0, -1.0], -0.3, [-4.02386990651536, -0.47739813030719314], -5.313025146929381),
         ];
         for (state, u, next, reward) in cases {
             let out = Pendulum.step(&state, &[u], &mut rng);
@@ -115,9 +101,6 @@ mod tests {
             let s = Pendulum.reset(&mut rng);
             assert!(s[0].abs() <= PI && s[1].abs() <= 1.0, "{s:?}");
         }
-        assert_eq!(
-            (Pendulum.observation_dim(), Pendulum.action_dim(), Pendulum.time_limit()),
-            (3, 1, 200)
-        );
+        assert_eq!((Pendulum.observation_dim(), Pendulum.action_dim(), Pendulum.time_limit()), (3, 1, 200));
     }
 }

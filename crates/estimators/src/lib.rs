@@ -38,4 +38,7 @@
 
 mod rollout;
 
-pub use rollout::{evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig, RolloutProgress};
+pub use rollout::{
+    evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
+    RolloutProgress,
+};

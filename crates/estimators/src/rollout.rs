@@ -2,11 +2,11 @@
 
 use std::time::Instant;
 
+use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use ope_core::{
     student_t_quantile, ControlFlow, Interval, IntervalSource, ModelError, Policy, PolicyError, RunningMoments,
     TransitionModel, ValueEstimate,
 };
-use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use rand::rngs::StdRng;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -133,7 +133,10 @@ fn check_level(level: f64) -> Result<(), EvaluationError> {
     if level > 0.0 && level < 1.0 {
         Ok(())
     } else {
-        Err(EvaluationError::InvalidConfig { field: "confidence_level", reason: format!("must be in (0, 1) (got {level})") })
+        Err(EvaluationError::InvalidConfig {
+            field: "confidence_level",
+            reason: format!("must be in (0, 1) (got {level})"),
+        })
     }
 }
 
@@ -192,7 +195,12 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
     Ok(ValueEstimate {
         value: mean,
         standard_error: se,
-        interval: Interval { low: mean - half_width, high: mean + half_width, level: info.confidence_level, source: info.source },
+        interval: Interval {
+            low: mean - half_width,
+            high: mean + half_width,
+            level: info.confidence_level,
+            source: info.source,
+        },
         horizon: info.horizon,
         gamma: info.gamma,
         estimator: info.estimator,
@@ -365,7 +373,12 @@ pub fn evaluate_ensemble(
     let started = Instant::now();
     let k = members.len();
     match members {
-        [] => return Err(EvaluationError::InvalidConfig { field: "members", reason: "an ensemble needs at least one model".into() }),
+        [] => {
+            return Err(EvaluationError::InvalidConfig {
+                field: "members",
+                reason: "an ensemble needs at least one model".into(),
+            })
+        }
         [single] => return evaluate(*single, policy, start_states, config, on_progress),
         _ => {}
     }
@@ -373,7 +386,8 @@ pub fn evaluate_ensemble(
     check_level(config.confidence_level)?;
     let per_member = config.rollouts.div_ceil(k as u64).max(2);
     let total = per_member * k as u64;
-    let (mut member_means, mut done, mut sum, mut steps_weighted, mut terminated_weighted) = (Vec::with_capacity(k), 0u64, 0.0, 0.0, 0.0);
+    let (mut member_means, mut done, mut sum, mut steps_weighted, mut terminated_weighted) =
+        (Vec::with_capacity(k), 0u64, 0.0, 0.0, 0.0);
     for (index, model) in members.iter().enumerate() {
         let member_config = RolloutConfig {
             rollouts: per_member,
@@ -530,7 +544,12 @@ mod tests {
         let config = RolloutConfig { horizon, gamma, rollouts: 4000, seed: 3, ..Default::default() };
         let est = run(&model, &config).unwrap();
         let truth = geometric(gamma * (1.0 - p as f64), horizon);
-        assert!((est.value - truth).abs() < 4.0 * est.standard_error, "{} ± {} vs {truth}", est.value, est.standard_error);
+        assert!(
+            (est.value - truth).abs() < 4.0 * est.standard_error,
+            "{} ± {} vs {truth}",
+            est.value,
+            est.standard_error
+        );
         // P(terminated within H) = 1 - (1-p)^H; mean length = Σ_t (1-p)^t.
         let term = 1.0 - (1.0 - p as f64).powi(horizon as i32);
         assert!((est.termination_rate - term).abs() < 0.03, "{}", est.termination_rate);
@@ -659,8 +678,10 @@ mod tests {
     #[test]
     fn ensemble_intervals_widen_with_the_spread_between_members() {
         // Deterministic members that disagree: rewards 1.0, 1.2, 1.4 per step, H = 10.
-        let members: Vec<ConstantModel> =
-            [1.0f32, 1.2, 1.4].iter().map(|&r| ConstantModel { reward_mean: r, reward_std: 0.0, terminal_prob: 0.0 }).collect();
+        let members: Vec<ConstantModel> = [1.0f32, 1.2, 1.4]
+            .iter()
+            .map(|&r| ConstantModel { reward_mean: r, reward_std: 0.0, terminal_prob: 0.0 })
+            .collect();
         let refs: Vec<&dyn TransitionModel> = members.iter().map(|m| m as &dyn TransitionModel).collect();
         let mut policy = EchoPolicy;
         let config = RolloutConfig { horizon: 10, gamma: 1.0, rollouts: 30, ..Default::default() };
@@ -673,7 +694,8 @@ mod tests {
         assert_eq!(e.interval.source, IntervalSource::MonteCarloAndEnsemble);
         assert_eq!(e.rollouts, 30);
         // One member is plain Monte Carlo.
-        let single = evaluate_ensemble(&refs[..1], &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        let single =
+            evaluate_ensemble(&refs[..1], &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
         assert_eq!(single.interval.source, IntervalSource::MonteCarlo);
     }
 }

@@ -81,8 +81,27 @@ fn calibration_gflops() -> f64 {
     for _ in 0..reps {
         // SAFETY: row-major buffers of the stated sizes, alive for the call.
         unsafe {
-            gemm::gemm(m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize, b.as_ptr(), 1, n as isize,
-                0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None);
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                k as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                0.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
         }
     }
     2.0 * (m * k * n * reps) as f64 / start.elapsed().as_secs_f64() / 1e9
@@ -117,7 +136,11 @@ fn main() {
         trained.model.step(&obs, &act, &mut rng).expect("step");
     }
     let step_s = start.elapsed().as_secs_f64();
-    println!("model.step at batch 1000: {:.2} ms per call = {:.0} transitions/s", step_s / calls as f64 * 1e3, 1000.0 * calls as f64 / step_s);
+    println!(
+        "model.step at batch 1000: {:.2} ms per call = {:.0} transitions/s",
+        step_s / calls as f64 * 1e3,
+        1000.0 * calls as f64 / step_s
+    );
 
     // A full evaluation: linear policy with exploration noise, no termination learned.
     let mut policy = MlpPolicy::linear(
@@ -130,9 +153,11 @@ fn main() {
         vec![1.0; ACT],
     )
     .expect("policy");
-    let rollout = RolloutConfig { horizon: HORIZON, gamma: 0.99, rollouts: ROLLOUTS, batch_size: 1000, ..Default::default() };
-    let est = evaluate(&trained.model, &mut policy, &data.start_observations(), &rollout, &mut |_| ControlFlow::Continue)
-        .expect("evaluation");
+    let rollout =
+        RolloutConfig { horizon: HORIZON, gamma: 0.99, rollouts: ROLLOUTS, batch_size: 1000, ..Default::default() };
+    let est =
+        evaluate(&trained.model, &mut policy, &data.start_observations(), &rollout, &mut |_| ControlFlow::Continue)
+            .expect("evaluation");
     let transitions = est.mean_episode_length * ROLLOUTS as f64;
     println!(
         "evaluation {ROLLOUTS} x {HORIZON}: {:.3} s = {:.0} transitions/s (mean length {:.1}, value {:.3} ± {:.3})",

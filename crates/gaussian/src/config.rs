@@ -70,7 +70,10 @@ impl GaussianConfig {
         check_range("eval_every", self.eval_every, 1, MAX_STEPS)?;
         check_range("checkpoint_every", self.checkpoint_every, 1, MAX_STEPS)?;
         if !(self.min_log_var.is_finite() && self.max_log_var.is_finite() && self.min_log_var < self.max_log_var) {
-            return Err(format!("min_log_var ({}) must be finite and below max_log_var ({})", self.min_log_var, self.max_log_var));
+            return Err(format!(
+                "min_log_var ({}) must be finite and below max_log_var ({})",
+                self.min_log_var, self.max_log_var
+            ));
         }
         Ok(())
     }

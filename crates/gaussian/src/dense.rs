@@ -29,13 +29,22 @@ pub(crate) struct DenseOutput {
 }
 
 impl DenseNet {
-    pub(crate) fn new(cfg: &GaussianConfig, input_dim: usize, target_dim: usize, tensors: &HashMap<String, Tensor>) -> Result<Self, ModelError> {
+    pub(crate) fn new(
+        cfg: &GaussianConfig,
+        input_dim: usize,
+        target_dim: usize,
+        tensors: &HashMap<String, Tensor>,
+    ) -> Result<Self, ModelError> {
         let mut trunk = Vec::with_capacity(cfg.hidden_sizes.len());
         let mut width = input_dim;
         for (k, &h) in cfg.hidden_sizes.iter().enumerate() {
             let layer = FrozenLinear::stacked(tensors, &[&format!("trunk.{k}")])?;
             if (layer.fan_in, layer.fan_out()) != (width, h) {
-                return Err(ModelError::Checkpoint(format!("trunk.{k} is {}→{}, expected {width}→{h}", layer.fan_in, layer.fan_out())));
+                return Err(ModelError::Checkpoint(format!(
+                    "trunk.{k} is {}→{}, expected {width}→{h}",
+                    layer.fan_in,
+                    layer.fan_out()
+                )));
             }
             trunk.push(layer);
             width = h;
@@ -43,9 +52,19 @@ impl DenseNet {
         let heads = FrozenLinear::stacked(tensors, &["mean", "log_var", "terminal"])?;
         if (heads.fan_in, heads.fan_out()) != (width, 2 * target_dim + 1) {
             let want = 2 * target_dim + 1;
-            return Err(ModelError::Checkpoint(format!("the heads are {}→{}, expected {width}→{want}", heads.fan_in, heads.fan_out())));
+            return Err(ModelError::Checkpoint(format!(
+                "the heads are {}→{}, expected {width}→{want}",
+                heads.fan_in,
+                heads.fan_out()
+            )));
         }
-        Ok(DenseNet { trunk, heads, target_dim, min_log_var: cfg.min_log_var as f32, max_log_var: cfg.max_log_var as f32 })
+        Ok(DenseNet {
+            trunk,
+            heads,
+            target_dim,
+            min_log_var: cfg.min_log_var as f32,
+            max_log_var: cfg.max_log_var as f32,
+        })
     }
 
     /// Forward pass for `n` standardised input rows.
@@ -74,8 +93,8 @@ impl DenseNet {
 
 #[cfg(test)]
 mod tests {
-    use crate::net::GaussianNet;
     use super::*;
+    use crate::net::GaussianNet;
     use candle_core::{DType, Device};
     use candle_nn::{VarBuilder, VarMap};
 

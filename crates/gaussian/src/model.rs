@@ -24,7 +24,12 @@ pub(crate) struct GaussianModelState {
 }
 
 impl GaussianModelState {
-    pub(crate) fn new(observation_dim: usize, action_dim: usize, config: GaussianConfig, normalization: Normalization) -> Self {
+    pub(crate) fn new(
+        observation_dim: usize,
+        action_dim: usize,
+        config: GaussianConfig,
+        normalization: Normalization,
+    ) -> Self {
         GaussianModelState { format: STATE_FORMAT, observation_dim, action_dim, config, normalization }
     }
 
@@ -79,8 +84,9 @@ impl std::fmt::Debug for GaussianModel {
 impl GaussianModel {
     /// Builds the model from its state and (detached) weights.
     pub(crate) fn from_parts(state: GaussianModelState, tensors: HashMap<String, Tensor>) -> Result<Self, ModelError> {
-        let net = DenseNet::new(&state.config, state.observation_dim + state.action_dim, state.observation_dim + 1, &tensors)
-            .map_err(|e| ModelError::Checkpoint(format!("weights do not fit the configuration: {e}")))?;
+        let net =
+            DenseNet::new(&state.config, state.observation_dim + state.action_dim, state.observation_dim + 1, &tensors)
+                .map_err(|e| ModelError::Checkpoint(format!("weights do not fit the configuration: {e}")))?;
         Ok(GaussianModel { state, tensors, net })
     }
 
@@ -178,7 +184,8 @@ impl TransitionModel for GaussianModel {
         for (row_mean, row_std) in next_observations.chunks_exact_mut(od).zip(p.next_observation_std.chunks_exact(od)) {
             for j in 0..od {
                 let eps: f32 = StandardNormal.sample(rng);
-                row_mean[j] = (row_mean[j] + row_std[j] * eps).clamp(norm.next_observation_low[j], norm.next_observation_high[j]);
+                row_mean[j] =
+                    (row_mean[j] + row_std[j] * eps).clamp(norm.next_observation_low[j], norm.next_observation_high[j]);
             }
         }
         let mut rewards = p.reward_mean;

@@ -38,10 +38,19 @@ impl Normalization {
     /// transition is evidence of where the MDP can go).
     pub(crate) fn fit(train: &Dataset, all: &Dataset) -> Self {
         let (od, ad) = (train.observation_dim, train.action_dim);
-        let (input_mean, input_std) =
-            column_moments(od + ad, train.len(), |i, j| if j < od { train.observation(i)[j] } else { train.action(i)[j - od] });
+        let (input_mean, input_std) = column_moments(od + ad, train.len(), |i, j| {
+            if j < od {
+                train.observation(i)[j]
+            } else {
+                train.action(i)[j - od]
+            }
+        });
         let (target_mean, target_std) = column_moments(od + 1, train.len(), |i, j| {
-            if j < od { train.next_observation(i)[j] - train.observation(i)[j] } else { train.rewards[i] }
+            if j < od {
+                train.next_observation(i)[j] - train.observation(i)[j]
+            } else {
+                train.rewards[i]
+            }
         });
         let (low, high) = column_range(&all.next_observations, od);
         let reward_low = all.rewards.iter().copied().fold(f32::INFINITY, f32::min);

@@ -5,7 +5,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
 use ope_core::{Checkpoint, Dataset, ModelError, TrainingMonitor};
-use ope_nn::{backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, ProgressLog, Trainable, TrainingData};
+use ope_nn::{
+    backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, ProgressLog, Trainable, TrainingData,
+};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -67,13 +69,14 @@ impl SplitTensors {
             let len = VALIDATION_CHUNK.min(self.rows - start);
             let out = net.forward(&self.x.narrow(0, start, len)?)?;
             let w = len as f64 / self.rows as f64;
-            nll += w * gaussian_nll(&out.mean, &out.log_var, &self.y.narrow(0, start, len)?)?.to_scalar::<f32>()? as f64;
-            bce += w * bce_with_logits(&out.terminal_logit, &self.done.narrow(0, start, len)?)?.to_scalar::<f32>()? as f64;
+            nll +=
+                w * gaussian_nll(&out.mean, &out.log_var, &self.y.narrow(0, start, len)?)?.to_scalar::<f32>()? as f64;
+            bce +=
+                w * bce_with_logits(&out.terminal_logit, &self.done.narrow(0, start, len)?)?.to_scalar::<f32>()? as f64;
         }
         Ok((nll, bce))
     }
 }
-
 
 fn check_dataset(d: &Dataset) -> Result<(), ModelError> {
     let (n, od, ad) = (d.len(), d.observation_dim, d.action_dim);
@@ -135,7 +138,8 @@ pub fn train_gaussian(
 
     let device = Device::Cpu;
     let varmap = VarMap::new();
-    let net = GaussianNet::new(config, od + ad, od + 1, VarBuilder::from_varmap(&varmap, DType::F32, &device)).map_err(backend)?;
+    let net = GaussianNet::new(config, od + ad, od + 1, VarBuilder::from_varmap(&varmap, DType::F32, &device))
+        .map_err(backend)?;
     init_seeded(&varmap, "", &[], &mut stream_rng(seed, Stream::Init, 0))?;
     let mut optimizer = Trainable::new(&varmap, &[""], AdamW::new(config.weight_decay))?;
     let start_step = match (&resumed, resume) {

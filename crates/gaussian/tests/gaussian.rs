@@ -1,7 +1,9 @@
 //! Known-answer tests of the Gaussian dynamics model: it must recover a linear-Gaussian system and
 //! a termination rule, round-trip through checkpoints, resume, and evaluate a policy.
 
-use ope_core::{Checkpoint, ControlFlow, Dataset, MlpPolicy, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
+use ope_core::{
+    Checkpoint, ControlFlow, Dataset, MlpPolicy, ModelError, TrainingMonitor, TrainingProgress, TransitionModel,
+};
 use ope_estimators::{evaluate, RolloutConfig};
 use ope_gaussian::{train_gaussian, GaussianConfig, GaussianModel, TrainedGaussian};
 use ope_nn::EpisodeSplit;
@@ -219,7 +221,8 @@ fn evaluates_a_policy_close_to_the_analytic_value() {
     // Under a = 0, E[s_t] = A^t s_0, so V = Σ_t γ^t (r0 + c A^t s_0).
     let data = linear_dataset(6);
     let trained = train(&data, &tiny_config(1000));
-    let mut zero = MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![0.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0]).unwrap();
+    let mut zero =
+        MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![0.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0]).unwrap();
     let (s0, gamma, horizon) = (1.0f64, 0.9f64, 20);
     let truth: f64 = (0..horizon).map(|t| gamma.powi(t) * (R0 as f64 + C as f64 * (A as f64).powi(t) * s0)).sum();
     let config = RolloutConfig { horizon: horizon as u32, gamma, rollouts: 500, seed: 1, ..Default::default() };

@@ -84,23 +84,11 @@ impl StepsBuilder {
                 });
             }
             if let Some(position) = values.iter().position(|x| !x.is_finite()) {
-                return Err(DatasetError::NonFinite {
-                    index,
-                    episode: episode.into(),
-                    t,
-                    field,
-                    position,
-                });
+                return Err(DatasetError::NonFinite { index, episode: episode.into(), t, field, position });
             }
         }
         if !step.reward.is_finite() {
-            return Err(DatasetError::NonFinite {
-                index,
-                episode: episode.into(),
-                t,
-                field: "reward",
-                position: 0,
-            });
+            return Err(DatasetError::NonFinite { index, episode: episode.into(), t, field: "reward", position: 0 });
         }
         if step.behavior_log_prob.is_some_and(|lp| !lp.is_finite()) {
             return Err(DatasetError::NonFinite {
@@ -113,47 +101,26 @@ impl StepsBuilder {
         }
         // The first step decides whether log-probabilities are present.
         if index > 0 && step.behavior_log_prob.is_some() != self.log_probs.is_some() {
-            return Err(DatasetError::PartialLogProbs {
-                index,
-                episode: episode.into(),
-                t,
-            });
+            return Err(DatasetError::PartialLogProbs { index, episode: episode.into(), t });
         }
 
         let continues = index > 0 && self.data.episode_ids.last().is_some_and(|id| id == episode);
         if continues {
             let prev = index - 1;
             if self.last_terminal {
-                return Err(DatasetError::TerminalNotLast {
-                    index: prev,
-                    episode: episode.into(),
-                    t: self.last_t,
-                });
+                return Err(DatasetError::TerminalNotLast { index: prev, episode: episode.into(), t: self.last_t });
             }
             let expected = self.last_t.wrapping_add(1);
             if t != expected {
-                return Err(DatasetError::NonContiguous {
-                    index,
-                    episode: episode.into(),
-                    expected,
-                    got: t,
-                });
+                return Err(DatasetError::NonContiguous { index, episode: episode.into(), expected, got: t });
             }
         } else {
             self.check_pending_next()?;
             if self.seen_episodes.contains(episode) {
-                return Err(DatasetError::EpisodeReopened {
-                    index,
-                    episode: episode.into(),
-                });
+                return Err(DatasetError::EpisodeReopened { index, episode: episode.into() });
             }
             if t != 0 {
-                return Err(DatasetError::NonContiguous {
-                    index,
-                    episode: episode.into(),
-                    expected: 0,
-                    got: t,
-                });
+                return Err(DatasetError::NonContiguous { index, episode: episode.into(), expected: 0, got: t });
             }
         }
 
@@ -171,9 +138,7 @@ impl StepsBuilder {
         }
         if step.next_observation.is_empty() {
             // Filled in when the next step of this episode arrives.
-            self.data
-                .next_observations
-                .resize(self.data.next_observations.len() + od, 0.0);
+            self.data.next_observations.resize(self.data.next_observations.len() + od, 0.0);
             self.pending_next = Some(index);
         } else {
             self.data.next_observations.extend_from_slice(&step.next_observation);
@@ -290,11 +255,7 @@ mod tests {
         assert_eq!(d.truncations, [false, false, true]);
         assert_eq!(d.behavior_log_probs, Some(vec![-1.0; 3]));
         assert_eq!(steps_from_dataset(&d).len(), 3);
-        assert_eq!(
-            build(steps_from_dataset(&d)).unwrap(),
-            d,
-            "steps_from_dataset inverts the builder"
-        );
+        assert_eq!(build(steps_from_dataset(&d)).unwrap(), d, "steps_from_dataset inverts the builder");
     }
 
     #[test]
@@ -302,10 +263,7 @@ mod tests {
         assert_eq!(build(vec![]), Err(DatasetError::Empty));
         let mut s = step("a", 0);
         s.observation.clear();
-        assert_eq!(
-            build(vec![s]),
-            Err(DatasetError::ZeroDimension { field: "observation" })
-        );
+        assert_eq!(build(vec![s]), Err(DatasetError::ZeroDimension { field: "observation" }));
         let mut s = step("a", 0);
         s.action.clear();
         assert_eq!(build(vec![s]), Err(DatasetError::ZeroDimension { field: "action" }));
@@ -336,84 +294,33 @@ mod tests {
         s.next_observation = vec![1.0];
         assert!(matches!(
             build(vec![s]),
-            Err(DatasetError::DimensionMismatch {
-                field: "next_observation",
-                got: 1,
-                ..
-            })
+            Err(DatasetError::DimensionMismatch { field: "next_observation", got: 1, .. })
         ));
         let mut s = step("a", 1);
         s.observation[1] = f32::NAN;
         let err = build(vec![step("a", 0), s]).unwrap_err();
         assert_eq!(
             err,
-            DatasetError::NonFinite {
-                index: 1,
-                episode: "a".into(),
-                t: 1,
-                field: "observation",
-                position: 1
-            }
+            DatasetError::NonFinite { index: 1, episode: "a".into(), t: 1, field: "observation", position: 1 }
         );
         let mut s = step("a", 0);
         s.reward = f32::INFINITY;
-        assert!(matches!(
-            build(vec![s]),
-            Err(DatasetError::NonFinite {
-                field: "reward",
-                position: 0,
-                ..
-            })
-        ));
+        assert!(matches!(build(vec![s]), Err(DatasetError::NonFinite { field: "reward", position: 0, .. })));
         let mut s = step("a", 0);
         s.behavior_log_prob = Some(f64::NEG_INFINITY);
-        assert!(matches!(
-            build(vec![s]),
-            Err(DatasetError::NonFinite {
-                field: "behavior_log_prob",
-                ..
-            })
-        ));
+        assert!(matches!(build(vec![s]), Err(DatasetError::NonFinite { field: "behavior_log_prob", .. })));
     }
 
     #[test]
     fn rejects_gaps_interleaving_and_reopened_episodes() {
         let err = build(vec![step("a", 0), step("a", 2)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::NonContiguous {
-                index: 1,
-                episode: "a".into(),
-                expected: 1,
-                got: 2
-            }
-        );
+        assert_eq!(err, DatasetError::NonContiguous { index: 1, episode: "a".into(), expected: 1, got: 2 });
         let err = build(vec![step("a", 1)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::NonContiguous {
-                index: 0,
-                episode: "a".into(),
-                expected: 0,
-                got: 1
-            }
-        );
+        assert_eq!(err, DatasetError::NonContiguous { index: 0, episode: "a".into(), expected: 0, got: 1 });
         let err = build(vec![step("a", 0), step("b", 0), step("a", 1)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::EpisodeReopened {
-                index: 2,
-                episode: "a".into()
-            }
-        );
+        assert_eq!(err, DatasetError::EpisodeReopened { index: 2, episode: "a".into() });
         let err = build(vec![step("a", 0), step("b", 0), step("a", 0)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::EpisodeReopened {
-                index: 2,
-                episode: "a".into()
-            }
-        );
+        assert_eq!(err, DatasetError::EpisodeReopened { index: 2, episode: "a".into() });
     }
 
     #[test]
@@ -421,45 +328,17 @@ mod tests {
         let mut first = step("a", 0);
         first.terminal = true;
         let err = build(vec![first, step("a", 1)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::TerminalNotLast {
-                index: 0,
-                episode: "a".into(),
-                t: 0
-            }
-        );
+        assert_eq!(err, DatasetError::TerminalNotLast { index: 0, episode: "a".into(), t: 0 });
         let mut last = step("a", 1);
         last.next_observation.clear();
         let err = build(vec![step("a", 0), last.clone()]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::MissingNextObservation {
-                index: 1,
-                episode: "a".into(),
-                t: 1
-            }
-        );
+        assert_eq!(err, DatasetError::MissingNextObservation { index: 1, episode: "a".into(), t: 1 });
         let err = build(vec![step("a", 0), last, step("b", 0)]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::MissingNextObservation {
-                index: 1,
-                episode: "a".into(),
-                t: 1
-            }
-        );
+        assert_eq!(err, DatasetError::MissingNextObservation { index: 1, episode: "a".into(), t: 1 });
         let mut bare = step("a", 1);
         bare.behavior_log_prob = None;
         let err = build(vec![step("a", 0), bare.clone()]).unwrap_err();
-        assert_eq!(
-            err,
-            DatasetError::PartialLogProbs {
-                index: 1,
-                episode: "a".into(),
-                t: 1
-            }
-        );
+        assert_eq!(err, DatasetError::PartialLogProbs { index: 1, episode: "a".into(), t: 1 });
         let mut bare_first = step("a", 0);
         bare_first.behavior_log_prob = None;
         let err = build(vec![bare_first.clone(), step("a", 1)]).unwrap_err();

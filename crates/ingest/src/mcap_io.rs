@@ -32,10 +32,7 @@ pub struct McapLimits {
 impl Default for McapLimits {
     /// Ten million steps, 64 MiB records.
     fn default() -> Self {
-        McapLimits {
-            max_steps: 10_000_000,
-            max_record_bytes: 64 << 20,
-        }
+        McapLimits { max_steps: 10_000_000, max_record_bytes: 64 << 20 }
     }
 }
 
@@ -55,11 +52,8 @@ fn for_each_record(
     options: LinearReaderOptions,
     mut on_record: impl FnMut(Record<'_>, usize) -> Result<(), IngestError>,
 ) -> Result<(), IngestError> {
-    let corrupt = |offset: usize, e: McapError| IngestError::Corrupt {
-        offset,
-        len: bytes.len(),
-        reason: e.to_string(),
-    };
+    let corrupt =
+        |offset: usize, e: McapError| IngestError::Corrupt { offset, len: bytes.len(), reason: e.to_string() };
     let mut reader = LinearReader::new_with_options(options);
     let mut fed = 0;
     while let Some(event) = reader.next_event() {
@@ -82,9 +76,7 @@ fn for_each_record(
 /// The records of an uncompressed chunk must tile it exactly. The mcap reader assumes so and
 /// panics (in debug builds) on a record that overruns the chunk, so hostile files are caught here.
 fn check_uncompressed_chunks(bytes: &[u8]) -> Result<(), IngestError> {
-    let options = LinearReaderOptions::default()
-        .with_emit_chunks(true)
-        .with_record_length_limit(bytes.len());
+    let options = LinearReaderOptions::default().with_emit_chunks(true).with_record_length_limit(bytes.len());
     let mut chunk = 0usize;
     for_each_record(bytes, options, |record, fed| {
         if let Record::Chunk { header, data } = record {
@@ -142,11 +134,7 @@ pub fn read_mcap(bytes: &[u8], limits: McapLimits) -> Result<IngestedMcap, Inges
         .with_validate_summary_section_crc(true)
         .with_check_finishes_after_end_magic(true)
         .with_record_length_limit(limits.max_record_bytes);
-    let corrupt = |offset: usize, reason: String| IngestError::Corrupt {
-        offset,
-        len: bytes.len(),
-        reason,
-    };
+    let corrupt = |offset: usize, reason: String| IngestError::Corrupt { offset, len: bytes.len(), reason };
     let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
     let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
     let mut metadata = BTreeMap::new();
@@ -166,12 +154,7 @@ pub fn read_mcap(bytes: &[u8], limits: McapLimits) -> Result<IngestedMcap, Inges
                     0 => ("", "", &[][..]),
                     id => match schemas.get(&id) {
                         Some((name, encoding, data)) => (name.as_str(), encoding.as_str(), data.as_slice()),
-                        None => {
-                            return Err(corrupt(
-                                fed,
-                                format!("channel {} references unknown schema {id}", ch.id),
-                            ))
-                        }
+                        None => return Err(corrupt(fed, format!("channel {} references unknown schema {id}", ch.id))),
                     },
                 };
                 let is_step_schema = schema_name == STEP_SCHEMA;
@@ -205,10 +188,7 @@ pub fn read_mcap(bytes: &[u8], limits: McapLimits) -> Result<IngestedMcap, Inges
                 let index = message_index;
                 message_index += 1;
                 let channel = channels.get(&header.channel_id).ok_or_else(|| {
-                    corrupt(
-                        fed,
-                        format!("message {index} references unknown channel {}", header.channel_id),
-                    )
+                    corrupt(fed, format!("message {index} references unknown channel {}", header.channel_id))
                 })?;
                 if channel.carries_steps {
                     let step = Step::decode(&*data).map_err(|e| IngestError::Decode {
@@ -227,17 +207,10 @@ pub fn read_mcap(bytes: &[u8], limits: McapLimits) -> Result<IngestedMcap, Inges
     })?;
     if !channels.values().any(|c| c.carries_steps) {
         let found: Vec<String> = channels.values().map(ChannelInfo::describe).collect();
-        let found = if found.is_empty() {
-            "none".to_string()
-        } else {
-            found.join(", ")
-        };
+        let found = if found.is_empty() { "none".to_string() } else { found.join(", ") };
         return Err(IngestError::NoStepChannel { found });
     }
-    Ok(IngestedMcap {
-        dataset: builder.finish()?,
-        metadata,
-    })
+    Ok(IngestedMcap { dataset: builder.finish()?, metadata })
 }
 
 /// Checks that the columns of `d` have the lengths its dimensions and episodes imply.
@@ -249,18 +222,12 @@ fn check_columns(d: &Dataset) -> Result<(), IngestError> {
         ("next_observations", d.next_observations.len(), n * d.observation_dim),
         ("terminals", d.terminals.len(), n),
         ("truncations", d.truncations.len(), n),
-        (
-            "behavior_log_probs",
-            d.behavior_log_probs.as_ref().map_or(n, Vec::len),
-            n,
-        ),
+        ("behavior_log_probs", d.behavior_log_probs.as_ref().map_or(n, Vec::len), n),
         ("episode_offsets", d.episode_offsets.len(), d.episode_ids.len() + 1),
     ];
     for (name, got, expected) in columns {
         if got != expected {
-            return Err(IngestError::MalformedDataset(format!(
-                "`{name}` has {got} values, expected {expected}"
-            )));
+            return Err(IngestError::MalformedDataset(format!("`{name}` has {got} values, expected {expected}")));
         }
     }
     let offsets_ok = d.episode_offsets.first() == Some(&0)
@@ -286,39 +253,20 @@ pub fn write_mcap(
 ) -> Result<(), IngestError> {
     check_columns(dataset)?;
     if u32::try_from(dataset.len()).is_err() {
-        return Err(IngestError::MalformedDataset(
-            "more steps than MCAP message sequence numbers (2³²)".into(),
-        ));
+        return Err(IngestError::MalformedDataset("more steps than MCAP message sequence numbers (2³²)".into()));
     }
     let failed = |e: McapError| IngestError::Write(e.to_string());
-    let mut writer = WriteOptions::new()
-        .compression(Some(Compression::Zstd))
-        .create(out)
-        .map_err(failed)?;
-    let schema = writer
-        .add_schema(STEP_SCHEMA, PROTOBUF, ope_proto::STEP_FILE_DESCRIPTOR_SET)
-        .map_err(failed)?;
-    let channel_id = writer
-        .add_channel(schema, STEP_TOPIC, PROTOBUF, &BTreeMap::new())
-        .map_err(failed)?;
-    writer
-        .write_metadata(&Metadata {
-            name: DATASET_METADATA.into(),
-            metadata: metadata.clone(),
-        })
-        .map_err(failed)?;
+    let mut writer = WriteOptions::new().compression(Some(Compression::Zstd)).create(out).map_err(failed)?;
+    let schema = writer.add_schema(STEP_SCHEMA, PROTOBUF, ope_proto::STEP_FILE_DESCRIPTOR_SET).map_err(failed)?;
+    let channel_id = writer.add_channel(schema, STEP_TOPIC, PROTOBUF, &BTreeMap::new()).map_err(failed)?;
+    writer.write_metadata(&Metadata { name: DATASET_METADATA.into(), metadata: metadata.clone() }).map_err(failed)?;
     let mut buf = Vec::new();
     for (i, step) in dataset_steps(dataset).enumerate() {
         buf.clear();
         step.encode(&mut buf).map_err(|e| IngestError::Write(e.to_string()))?;
         // Checked above: the index fits a u32.
         let index = i as u32;
-        let header = MessageHeader {
-            channel_id,
-            sequence: index,
-            log_time: index.into(),
-            publish_time: index.into(),
-        };
+        let header = MessageHeader { channel_id, sequence: index, log_time: index.into(), publish_time: index.into() };
         writer.write_to_known_channel(&header, &buf).map_err(failed)?;
     }
     writer.finish().map_err(failed)?;
@@ -356,20 +304,12 @@ mod tests {
         messages: &[Vec<u8>],
     ) -> Vec<u8> {
         let mut out = Cursor::new(Vec::new());
-        let mut w = WriteOptions::new()
-            .compression(compression)
-            .chunk_size(Some(512))
-            .create(&mut out)
-            .unwrap();
+        let mut w = WriteOptions::new().compression(compression).chunk_size(Some(512)).create(&mut out).unwrap();
         let sid = w.add_schema(schema.0, schema.1, schema.2).unwrap();
         let ch = w.add_channel(sid, topic, message_encoding, &BTreeMap::new()).unwrap();
         for (i, m) in messages.iter().enumerate() {
-            let header = MessageHeader {
-                channel_id: ch,
-                sequence: i as u32,
-                log_time: i as u64,
-                publish_time: i as u64,
-            };
+            let header =
+                MessageHeader { channel_id: ch, sequence: i as u32, log_time: i as u64, publish_time: i as u64 };
             w.write_to_known_channel(&header, m).unwrap();
         }
         w.finish().unwrap();
@@ -401,25 +341,14 @@ mod tests {
         let bytes = written(&d);
         let summary = mcap::Summary::read(&bytes).unwrap().expect("the file has a summary");
         assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
-        let [channel] = summary.channels.values().collect::<Vec<_>>()[..] else {
-            panic!("one channel expected")
-        };
-        assert_eq!(
-            (channel.topic.as_str(), channel.message_encoding.as_str()),
-            (STEP_TOPIC, PROTOBUF)
-        );
+        let [channel] = summary.channels.values().collect::<Vec<_>>()[..] else { panic!("one channel expected") };
+        assert_eq!((channel.topic.as_str(), channel.message_encoding.as_str()), (STEP_TOPIC, PROTOBUF));
         let schema = channel.schema.as_ref().unwrap();
-        assert_eq!(
-            (schema.name.as_str(), schema.encoding.as_str()),
-            (STEP_SCHEMA, PROTOBUF)
-        );
+        assert_eq!((schema.name.as_str(), schema.encoding.as_str()), (STEP_SCHEMA, PROTOBUF));
         assert_eq!(&*schema.data, ope_proto::STEP_FILE_DESCRIPTOR_SET);
         for (i, m) in mcap::MessageStream::new(&bytes).unwrap().enumerate() {
             let m = m.unwrap();
-            assert_eq!(
-                (m.sequence as usize, m.log_time as usize, m.publish_time as usize),
-                (i, i, i)
-            );
+            assert_eq!((m.sequence as usize, m.log_time as usize, m.publish_time as usize), (i, i, i));
         }
         assert_eq!(summary.metadata_indexes[0].name, DATASET_METADATA);
     }
@@ -454,21 +383,12 @@ mod tests {
             "{err}"
         );
         let bytes = custom(None, step_schema(), "json", "/x", &[]);
-        assert!(matches!(
-            read_mcap(&bytes, McapLimits::default()),
-            Err(IngestError::WrongSchema { .. })
-        ));
+        assert!(matches!(read_mcap(&bytes, McapLimits::default()), Err(IngestError::WrongSchema { .. })));
         let bytes = custom(None, ("other.Step", PROTOBUF, b""), PROTOBUF, STEP_TOPIC, &[]);
         let err = read_mcap(&bytes, McapLimits::default()).unwrap_err();
-        assert!(
-            matches!(&err, IngestError::WrongSchema { schema_name, .. } if schema_name == "other.Step"),
-            "{err}"
-        );
+        assert!(matches!(&err, IngestError::WrongSchema { schema_name, .. } if schema_name == "other.Step"), "{err}");
         let bytes = custom(None, (STEP_SCHEMA, PROTOBUF, b"garbage"), PROTOBUF, STEP_TOPIC, &[]);
-        assert!(matches!(
-            read_mcap(&bytes, McapLimits::default()),
-            Err(IngestError::IncompatibleSchema { .. })
-        ));
+        assert!(matches!(read_mcap(&bytes, McapLimits::default()), Err(IngestError::IncompatibleSchema { .. })));
     }
 
     #[test]
@@ -477,43 +397,17 @@ mod tests {
         messages[3] = vec![0xff, 0xff, 0xff];
         let bytes = custom(Some(Compression::Zstd), step_schema(), PROTOBUF, STEP_TOPIC, &messages);
         let err = read_mcap(&bytes, McapLimits::default()).unwrap_err();
-        assert!(
-            matches!(&err, IngestError::Decode { index: 3, topic, .. } if topic == STEP_TOPIC),
-            "{err}"
-        );
+        assert!(matches!(&err, IngestError::Decode { index: 3, topic, .. } if topic == STEP_TOPIC), "{err}");
 
         let messages = encoded_steps(&demo_dataset(1));
-        let bytes = custom(
-            None,
-            step_schema(),
-            PROTOBUF,
-            STEP_TOPIC,
-            &[messages[0].clone(), messages[2].clone()],
-        );
+        let bytes = custom(None, step_schema(), PROTOBUF, STEP_TOPIC, &[messages[0].clone(), messages[2].clone()]);
         let err = read_mcap(&bytes, McapLimits::default()).unwrap_err();
-        assert!(matches!(
-            err,
-            IngestError::Dataset(DatasetError::NonContiguous {
-                index: 1,
-                expected: 1,
-                got: 2,
-                ..
-            })
-        ));
+        assert!(matches!(err, IngestError::Dataset(DatasetError::NonContiguous { index: 1, expected: 1, got: 2, .. })));
         let bytes = custom(None, step_schema(), PROTOBUF, STEP_TOPIC, &[]);
-        assert_eq!(
-            read_mcap(&bytes, McapLimits::default()),
-            Err(IngestError::Dataset(DatasetError::Empty))
-        );
+        assert_eq!(read_mcap(&bytes, McapLimits::default()), Err(IngestError::Dataset(DatasetError::Empty)));
         let bytes = written(&demo_dataset(2));
-        let limits = McapLimits {
-            max_steps: 60,
-            ..McapLimits::default()
-        };
-        assert_eq!(
-            read_mcap(&bytes, limits),
-            Err(IngestError::Dataset(DatasetError::TooLarge { limit: 60 }))
-        );
+        let limits = McapLimits { max_steps: 60, ..McapLimits::default() };
+        assert_eq!(read_mcap(&bytes, limits), Err(IngestError::Dataset(DatasetError::TooLarge { limit: 60 })));
     }
 
     /// Every truncation and byte flip must give an error (or, where the damage is harmless, a
@@ -521,10 +415,7 @@ mod tests {
     #[test]
     fn hostile_bytes_never_panic() {
         let d = demo_dataset(1);
-        let files = [
-            written(&d),
-            custom(None, step_schema(), PROTOBUF, STEP_TOPIC, &encoded_steps(&d)),
-        ];
+        let files = [written(&d), custom(None, step_schema(), PROTOBUF, STEP_TOPIC, &encoded_steps(&d))];
         for bytes in &files {
             let n = bytes.len();
             let stride = (n / 300).max(1);
@@ -551,10 +442,7 @@ mod tests {
         let first_inner = chunk + 9 + 8 + 8 + 8 + 4 + 4 + 8;
         bytes[first_inner + 1..first_inner + 9].copy_from_slice(&(1u64 << 40).to_le_bytes());
         let err = read_mcap(&bytes, McapLimits::default()).unwrap_err();
-        assert!(
-            matches!(&err, IngestError::Corrupt { reason, .. } if reason.contains("overruns")),
-            "{err}"
-        );
+        assert!(matches!(&err, IngestError::Corrupt { reason, .. } if reason.contains("overruns")), "{err}");
     }
 
     #[test]
@@ -584,24 +472,11 @@ mod tests {
             let read = read_mcap(&shared_data(task), McapLimits::default()).unwrap();
             eprintln!("{task}: {} steps in {:?}", read.dataset.len(), start.elapsed());
             let d = &read.dataset;
-            assert_eq!(
-                (d.len(), d.observation_dim, d.action_dim, d.episode_count()),
-                (steps, obs_dim, act_dim, 200)
-            );
+            assert_eq!((d.len(), d.observation_dim, d.action_dim, d.episode_count()), (steps, obs_dim, act_dim, 200));
             let ends: Vec<_> = (0..200).map(|e| d.episode_end(e)).collect();
-            let terminal = ends
-                .iter()
-                .filter(|e| **e == Some(ope_core::EpisodeEnd::Terminal))
-                .count();
-            let truncated = ends
-                .iter()
-                .filter(|e| **e == Some(ope_core::EpisodeEnd::Truncated))
-                .count();
-            assert_eq!(
-                (terminal, truncated),
-                (terminal_episodes, 200 - terminal_episodes),
-                "{task}"
-            );
+            let terminal = ends.iter().filter(|e| **e == Some(ope_core::EpisodeEnd::Terminal)).count();
+            let truncated = ends.iter().filter(|e| **e == Some(ope_core::EpisodeEnd::Truncated)).count();
+            assert_eq!((terminal, truncated), (terminal_episodes, 200 - terminal_episodes), "{task}");
             assert_eq!(d.terminals.iter().filter(|&&t| t).count(), terminal_episodes);
             assert_eq!(d.episode_ids[..3], ["0", "1", "2"]);
             assert!(d.behavior_log_probs.is_some());

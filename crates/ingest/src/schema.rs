@@ -59,9 +59,7 @@ mod tests {
 
     #[test]
     fn rejects_wrong_types_and_missing_message() {
-        assert!(check_step_descriptor(b"\xff\xff")
-            .unwrap_err()
-            .contains("not a FileDescriptorSet"));
+        assert!(check_step_descriptor(b"\xff\xff").unwrap_err().contains("not a FileDescriptorSet"));
         assert!(check_step_descriptor(&[]).unwrap_err().contains("does not define"));
         let field = FieldDescriptorProto {
             name: Some("reward".into()),

@@ -38,7 +38,13 @@ impl ProgressLog {
 
     /// Reports the mean training loss since the last report (and `validation_loss`) at `step`;
     /// a monitor that says stop turns into [`ModelError::Cancelled`].
-    pub fn report(&mut self, monitor: &mut dyn TrainingMonitor, stage: &str, step: u64, validation_loss: Option<f64>) -> Result<(), ModelError> {
+    pub fn report(
+        &mut self,
+        monitor: &mut dyn TrainingMonitor,
+        stage: &str,
+        step: u64,
+        validation_loss: Option<f64>,
+    ) -> Result<(), ModelError> {
         if self.loss_count > 0 {
             self.last_train_loss = Some(self.loss_sum / self.loss_count as f64);
         }
@@ -76,7 +82,11 @@ mod tests {
     impl TrainingMonitor for StopAfter {
         fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
             self.1.push(p.clone());
-            if self.1.len() >= self.0 { ControlFlow::Stop } else { ControlFlow::Continue }
+            if self.1.len() >= self.0 {
+                ControlFlow::Stop
+            } else {
+                ControlFlow::Continue
+            }
         }
         fn checkpoint(&mut self, _: Checkpoint) {}
     }

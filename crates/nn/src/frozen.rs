@@ -50,7 +50,8 @@ impl FrozenLinear {
     /// inputs of one width, fused into one layer whose outputs are theirs side by side: several
     /// heads on one trunk then cost one gemm.
     pub fn stacked(tensors: &HashMap<String, Tensor>, names: &[&str]) -> Result<Self, ModelError> {
-        let get = |key: String| tensors.get(&key).ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {key}")));
+        let get =
+            |key: String| tensors.get(&key).ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {key}")));
         let parts = names
             .iter()
             .map(|name| Self::from_tensors(get(format!("{name}.weight"))?, Some(get(format!("{name}.bias"))?)))
@@ -101,11 +102,23 @@ mod tests {
         let bb = Tensor::new(&[0.3f32], &dev).unwrap();
         let x: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).cos()).collect();
         let xt = t(x.clone(), (4, 3));
-        let want_a: Vec<f32> = candle_nn::Module::forward(&Linear::new(wa.clone(), Some(ba.clone())), &xt).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let want_b: Vec<f32> = candle_nn::Module::forward(&Linear::new(wb.clone(), Some(bb.clone())), &xt).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let want_a: Vec<f32> = candle_nn::Module::forward(&Linear::new(wa.clone(), Some(ba.clone())), &xt)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let want_b: Vec<f32> = candle_nn::Module::forward(&Linear::new(wb.clone(), Some(bb.clone())), &xt)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
 
-        let tensors: HashMap<String, Tensor> =
-            [("a.weight", wa), ("a.bias", ba), ("b.weight", wb), ("b.bias", bb)].into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+        let tensors: HashMap<String, Tensor> = [("a.weight", wa), ("a.bias", ba), ("b.weight", wb), ("b.bias", bb)]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
         let fused = FrozenLinear::stacked(&tensors, &["a", "b"]).unwrap();
         let mut out = vec![0.0; 4 * 3];
         fused.apply(&x, &mut out, 4);
@@ -116,7 +129,10 @@ mod tests {
             }
         }
         let narrow: HashMap<String, Tensor> =
-            [("c.weight", t(vec![0.0; 2], (1, 2))), ("c.bias", Tensor::new(&[0.0f32], &dev).unwrap())].into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+            [("c.weight", t(vec![0.0; 2], (1, 2))), ("c.bias", Tensor::new(&[0.0f32], &dev).unwrap())]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
         let mixed: HashMap<String, Tensor> = tensors.into_iter().chain(narrow).collect();
         assert!(FrozenLinear::stacked(&mixed, &["a", "c"]).is_err());
     }

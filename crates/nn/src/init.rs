@@ -19,9 +19,12 @@ pub fn init_seeded(varmap: &VarMap, prefix: &str, zero_layers: &[&str], rng: &mu
     let data = varmap.data().lock().map_err(|_| ModelError::Backend("poisoned variable map".into()))?;
     let mut names: Vec<&String> = data.keys().filter(|k| k.starts_with(prefix)).collect();
     names.sort();
-    let fan_in: HashMap<&str, usize> =
-        names.iter().filter_map(|n| n.strip_suffix(".weight").map(|layer| (layer, data[*n].dim(1).unwrap_or(1)))).collect();
-    let norms: Vec<&str> = names.iter().filter_map(|n| n.strip_suffix(".weight").filter(|_| data[*n].rank() == 1)).collect();
+    let fan_in: HashMap<&str, usize> = names
+        .iter()
+        .filter_map(|n| n.strip_suffix(".weight").map(|layer| (layer, data[*n].dim(1).unwrap_or(1))))
+        .collect();
+    let norms: Vec<&str> =
+        names.iter().filter_map(|n| n.strip_suffix(".weight").filter(|_| data[*n].rank() == 1)).collect();
     for name in &names {
         let var = &data[*name];
         let layer = name.rsplit_once('.').map_or(name.as_str(), |(l, _)| l);
@@ -34,7 +37,9 @@ pub fn init_seeded(varmap: &VarMap, prefix: &str, zero_layers: &[&str], rng: &mu
             let bound = 1.0 / (*fan_in.get(layer).unwrap_or(&1) as f64).sqrt();
             (0..count).map(|_| rng.random_range(-bound..bound)).collect()
         };
-        let t = Tensor::from_vec(values, var.shape(), var.device()).and_then(|t| t.to_dtype(var.dtype())).map_err(backend)?;
+        let t = Tensor::from_vec(values, var.shape(), var.device())
+            .and_then(|t| t.to_dtype(var.dtype()))
+            .map_err(backend)?;
         var.set(&t).map_err(backend)?;
     }
     Ok(())

@@ -60,5 +60,6 @@ pub fn save_tensors(tensors: &HashMap<String, Tensor>) -> Result<Vec<u8>, ModelE
 
 /// The tensors of a safetensors blob, on the CPU.
 pub fn load_tensors(bytes: &[u8]) -> Result<HashMap<String, Tensor>, ModelError> {
-    candle_core::safetensors::load_buffer(bytes, &Device::Cpu).map_err(|e| ModelError::Checkpoint(format!("weights: {e}")))
+    candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
+        .map_err(|e| ModelError::Checkpoint(format!("weights: {e}")))
 }

@@ -83,7 +83,8 @@ impl Trainable {
     /// in name order, as they are now.
     pub fn new(varmap: &VarMap, prefixes: &[&str], params: AdamW) -> Result<Self, ModelError> {
         let data = varmap.data().lock().map_err(|_| ModelError::Backend("poisoned variable map".into()))?;
-        let mut names: Vec<String> = data.keys().filter(|k| prefixes.iter().any(|p| k.starts_with(p))).cloned().collect();
+        let mut names: Vec<String> =
+            data.keys().filter(|k| prefixes.iter().any(|p| k.starts_with(p))).cloned().collect();
         names.sort();
         let vars: Vec<Var> = names.iter().map(|n| data[n].clone()).collect();
         let values: Vec<Vec<f32>> = vars.iter().map(|v| host(v.as_tensor())).collect::<Result<_, _>>()?;
@@ -161,7 +162,9 @@ impl Trainable {
     /// snapshot; the moments are kept.
     pub fn load_weights(&mut self, weights: &HashMap<String, Tensor>) -> Result<(), ModelError> {
         for i in 0..self.names.len() {
-            let w = weights.get(&self.names[i]).ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {}", self.names[i])))?;
+            let w = weights
+                .get(&self.names[i])
+                .ok_or_else(|| ModelError::Checkpoint(format!("missing tensor {}", self.names[i])))?;
             self.values[i] = host(w)?;
             if let Some(shadow) = self.ema.get_mut(i) {
                 shadow.clone_from(&self.values[i]);
@@ -191,7 +194,11 @@ impl Trainable {
             let n = &self.names[i];
             let values = host(get(format!("param.{n}"))?)?;
             if values.len() != self.values[i].len() {
-                return Err(ModelError::Checkpoint(format!("tensor param.{n} has {} values, expected {}", values.len(), self.values[i].len())));
+                return Err(ModelError::Checkpoint(format!(
+                    "tensor param.{n} has {} values, expected {}",
+                    values.len(),
+                    self.values[i].len()
+                )));
             }
             self.values[i] = values;
             if !self.ema.is_empty() {

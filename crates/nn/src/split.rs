@@ -46,7 +46,11 @@ impl EpisodeSplit {
 
     /// The two halves of `dataset`.
     pub fn select<'a>(&self, dataset: &'a Dataset) -> TrainingData<'a> {
-        TrainingData { train: dataset.select_episodes(&self.train), validation: dataset.select_episodes(&self.validation), full: dataset }
+        TrainingData {
+            train: dataset.select_episodes(&self.train),
+            validation: dataset.select_episodes(&self.validation),
+            full: dataset,
+        }
     }
 }
 

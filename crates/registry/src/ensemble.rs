@@ -97,7 +97,11 @@ impl TrainingMonitor for MemberMonitor<'_> {
         let mut blobs: Vec<&[u8]> = self.completed.iter().map(|m| m.weights.as_slice()).collect();
         blobs.push(&c.weights);
         let weights = pack(&blobs);
-        self.outer.checkpoint(Checkpoint { step: self.global_step(c.step), weights, state: serde_json::to_string(&state).expect("plain data") });
+        self.outer.checkpoint(Checkpoint {
+            step: self.global_step(c.step),
+            weights,
+            state: serde_json::to_string(&state).expect("plain data"),
+        });
     }
 }
 
@@ -110,20 +114,30 @@ pub(crate) fn train(
     seed: u64,
     monitor: &mut dyn TrainingMonitor,
     resume: Option<&Checkpoint>,
-    mut train_one: impl FnMut(&TrainingData, u64, &mut dyn TrainingMonitor, Option<&Checkpoint>) -> Result<TrainedMember, ModelError>,
+    mut train_one: impl FnMut(
+        &TrainingData,
+        u64,
+        &mut dyn TrainingMonitor,
+        Option<&Checkpoint>,
+    ) -> Result<TrainedMember, ModelError>,
 ) -> Result<Vec<TrainedMember>, ModelError> {
     let mut completed: Vec<TrainedMember> = Vec::with_capacity(members);
     let mut inner_resume = None;
     let mut start = 0;
     if let Some(c) = resume {
-        let progress: EnsembleProgress =
-            serde_json::from_str(&c.state).map_err(|e| ModelError::Checkpoint(format!("ensemble checkpoint state: {e}")))?;
+        let progress: EnsembleProgress = serde_json::from_str(&c.state)
+            .map_err(|e| ModelError::Checkpoint(format!("ensemble checkpoint state: {e}")))?;
         let blobs = unpack(&c.weights)?;
-        if blobs.len() != progress.completed.len() + usize::from(progress.inner.is_some()) || progress.member > members {
+        if blobs.len() != progress.completed.len() + usize::from(progress.inner.is_some()) || progress.member > members
+        {
             return Err(ModelError::Checkpoint("ensemble checkpoint does not fit this job".into()));
         }
         for (config_json, weights) in progress.completed.iter().zip(&blobs) {
-            completed.push(TrainedMember { config_json: config_json.clone(), weights: weights.to_vec(), metrics: serde_json::Value::Null });
+            completed.push(TrainedMember {
+                config_json: config_json.clone(),
+                weights: weights.to_vec(),
+                metrics: serde_json::Value::Null,
+            });
         }
         if let Some((step, state)) = progress.inner {
             inner_resume = Some(Checkpoint { step, weights: blobs[blobs.len() - 1].to_vec(), state });
@@ -133,15 +147,24 @@ pub(crate) fn train(
     for index in start..members {
         let data = split.bootstrap(seed, index).select(dataset);
         let trained = {
-            let mut wrapped = MemberMonitor { outer: &mut *monitor, member: index, members, member_total: 0, completed: &completed };
+            let mut wrapped =
+                MemberMonitor { outer: &mut *monitor, member: index, members, member_total: 0, completed: &completed };
             let member_seed = stream_seed(seed, Stream::Member, index as u64);
             train_one(&data, member_seed, &mut wrapped, inner_resume.take().as_ref())?
         };
         completed.push(trained);
         // A checkpoint between members: a crash now does not train the finished ones again.
-        let state = EnsembleProgress { member: index + 1, completed: completed.iter().map(|m| m.config_json.clone()).collect(), inner: None };
+        let state = EnsembleProgress {
+            member: index + 1,
+            completed: completed.iter().map(|m| m.config_json.clone()).collect(),
+            inner: None,
+        };
         let blobs: Vec<&[u8]> = completed.iter().map(|m| m.weights.as_slice()).collect();
-        monitor.checkpoint(Checkpoint { step: 0, weights: pack(&blobs), state: serde_json::to_string(&state).expect("plain data") });
+        monitor.checkpoint(Checkpoint {
+            step: 0,
+            weights: pack(&blobs),
+            state: serde_json::to_string(&state).expect("plain data"),
+        });
     }
     Ok(completed)
 }

@@ -84,14 +84,20 @@ trait ErasedKind: Send + Sync {
         monitor: &mut dyn TrainingMonitor,
         resume: Option<&Checkpoint>,
     ) -> Result<TrainedMember, ModelError>;
-    fn load(&self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError>;
+    fn load(
+        &self,
+        config_json: &str,
+        weights: &[u8],
+        options: &LoadOptions,
+    ) -> Result<Arc<dyn TransitionModel>, ModelError>;
 }
 
 struct Registered<K>(PhantomData<K>);
 
 impl<K: ModelKind> Registered<K> {
     fn parse(config: &serde_json::Value) -> Result<K::Config, ModelError> {
-        let config = K::Config::deserialize(config).map_err(|e| ModelError::InvalidConfig(format!("{} config: {e}", K::NAME)))?;
+        let config = K::Config::deserialize(config)
+            .map_err(|e| ModelError::InvalidConfig(format!("{} config: {e}", K::NAME)))?;
         K::validate(&config).map_err(ModelError::InvalidConfig)?;
         Ok(config)
     }
@@ -114,7 +120,8 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
             K::apply_hyperparameters(&mut config, h).map_err(ModelError::InvalidConfig)?;
         }
         K::validate(&config).map_err(ModelError::InvalidConfig)?;
-        serde_json::to_value(&config).map_err(|e| ModelError::InvalidConfig(format!("{}: {e}", type_name::<K::Config>())))
+        serde_json::to_value(&config)
+            .map_err(|e| ModelError::InvalidConfig(format!("{}: {e}", type_name::<K::Config>())))
     }
 
     fn check(&self, config: &serde_json::Value) -> Result<(), ModelError> {
@@ -132,7 +139,12 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
         K::train(&Self::parse(config)?, data, seed, monitor, resume)
     }
 
-    fn load(&self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError> {
+    fn load(
+        &self,
+        config_json: &str,
+        weights: &[u8],
+        options: &LoadOptions,
+    ) -> Result<Arc<dyn TransitionModel>, ModelError> {
         K::load(config_json, weights, options)
     }
 }
@@ -188,7 +200,12 @@ impl Kind {
         self.0.train(config, data, seed, monitor, resume)
     }
 
-    pub(crate) fn load_member(self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError> {
+    pub(crate) fn load_member(
+        self,
+        config_json: &str,
+        weights: &[u8],
+        options: &LoadOptions,
+    ) -> Result<Arc<dyn TransitionModel>, ModelError> {
         self.0.load(config_json, weights, options)
     }
 }

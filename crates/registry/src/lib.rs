@@ -65,7 +65,11 @@ impl TrainingSpec {
     pub const MAX_ENSEMBLE_SIZE: usize = 32;
 
     /// The spec a request asks for: `kind`'s defaults with `hyperparameters` applied, checked.
-    pub fn from_request(kind: Kind, hyperparameters: Option<&Hyperparameters>, ensemble_size: usize) -> Result<Self, ModelError> {
+    pub fn from_request(
+        kind: Kind,
+        hyperparameters: Option<&Hyperparameters>,
+        ensemble_size: usize,
+    ) -> Result<Self, ModelError> {
         let spec = TrainingSpec { kind, hyperparameters: kind.resolve(hyperparameters)?, ensemble_size };
         spec.validate()?;
         Ok(spec)
@@ -99,7 +103,8 @@ impl TrainingSpec {
 
     /// Parses the JSON written by [`TrainingSpec::to_json`].
     pub fn from_json(kind: Kind, json: &str) -> Result<Self, ModelError> {
-        let stored: StoredSpec = serde_json::from_str(json).map_err(|e| ModelError::InvalidConfig(format!("training spec: {e}")))?;
+        let stored: StoredSpec =
+            serde_json::from_str(json).map_err(|e| ModelError::InvalidConfig(format!("training spec: {e}")))?;
         Ok(TrainingSpec { kind, hyperparameters: stored.hyperparameters, ensemble_size: stored.ensemble_size })
     }
 }
@@ -134,9 +139,10 @@ pub fn train(
     let started = std::time::Instant::now();
     let split = EpisodeSplit::new(dataset.episode_count(), validation_fraction, seed)?;
     let kind = spec.kind;
-    let train_one = |data: &ope_nn::TrainingData, seed, monitor: &mut dyn TrainingMonitor, resume: Option<&Checkpoint>| {
-        kind.train(&spec.hyperparameters, data, seed, monitor, resume)
-    };
+    let train_one =
+        |data: &ope_nn::TrainingData, seed, monitor: &mut dyn TrainingMonitor, resume: Option<&Checkpoint>| {
+            kind.train(&spec.hyperparameters, data, seed, monitor, resume)
+        };
     let (members, mut metrics) = if spec.ensemble_size == 1 {
         let member = train_one(&split.select(dataset), seed, monitor, resume)?;
         let metrics = member.metrics.clone();
@@ -159,7 +165,14 @@ pub fn train(
         m.entry("wall_time_s").or_insert(serde_json::json!(started.elapsed().as_secs_f64()));
     }
     let (config_json, weights) = stored::encode(&members)?;
-    Ok(TrainedModel { kind, config_json, weights, metrics, observation_dim: dataset.observation_dim, action_dim: dataset.action_dim })
+    Ok(TrainedModel {
+        kind,
+        config_json,
+        weights,
+        metrics,
+        observation_dim: dataset.observation_dim,
+        action_dim: dataset.action_dim,
+    })
 }
 
 /// A stored model loaded for sampling: one model, or the members of a bootstrap ensemble.

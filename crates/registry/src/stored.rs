@@ -43,14 +43,19 @@ pub(crate) fn encode(members: &[TrainedMember]) -> Result<(String, Vec<u8>), Mod
 
 /// The members' config JSON and weights of a stored model, in either format.
 pub(crate) fn decode<'a>(config_json: &str, weights: &'a [u8]) -> Result<Vec<(String, &'a [u8])>, ModelError> {
-    let value: serde_json::Value =
-        serde_json::from_str(config_json).map_err(|e| ModelError::Checkpoint(format!("model config is not JSON: {e}")))?;
+    let value: serde_json::Value = serde_json::from_str(config_json)
+        .map_err(|e| ModelError::Checkpoint(format!("model config is not JSON: {e}")))?;
     let configs: Vec<String> = match value.get("format").and_then(|f| f.as_str()) {
         Some(FORMAT) => {
-            let stored: StoredModel = serde_json::from_value(value).map_err(|e| ModelError::Checkpoint(format!("model config: {e}")))?;
+            let stored: StoredModel =
+                serde_json::from_value(value).map_err(|e| ModelError::Checkpoint(format!("model config: {e}")))?;
             stored.members.iter().map(|m| m.to_string()).collect()
         }
-        Some(other) => return Err(ModelError::Checkpoint(format!("stored model format {other:?} is not supported (expected {FORMAT:?})"))),
+        Some(other) => {
+            return Err(ModelError::Checkpoint(format!(
+                "stored model format {other:?} is not supported (expected {FORMAT:?})"
+            )))
+        }
         None => match serde_json::from_value::<LegacyEnsemble>(value) {
             Ok(legacy) => legacy.ensemble,
             Err(_) => return Ok(vec![(config_json.to_string(), weights)]),
@@ -58,7 +63,11 @@ pub(crate) fn decode<'a>(config_json: &str, weights: &'a [u8]) -> Result<Vec<(St
     };
     let blobs = unpack(weights)?;
     if blobs.len() != configs.len() || blobs.is_empty() {
-        return Err(ModelError::Checkpoint(format!("{} member configs but {} weight blobs", configs.len(), blobs.len())));
+        return Err(ModelError::Checkpoint(format!(
+            "{} member configs but {} weight blobs",
+            configs.len(),
+            blobs.len()
+        )));
     }
     Ok(configs.into_iter().zip(blobs).collect())
 }
@@ -76,7 +85,10 @@ mod tests {
         let (json, weights) = encode(&[member(r#"{"a":1}"#, b"xy"), member(r#"{"a":2}"#, b"z")]).unwrap();
         assert!(json.contains(FORMAT));
         let decoded = decode(&json, &weights).unwrap();
-        assert_eq!(decoded, vec![(r#"{"a":1}"#.to_string(), b"xy".as_slice()), (r#"{"a":2}"#.to_string(), b"z".as_slice())]);
+        assert_eq!(
+            decoded,
+            vec![(r#"{"a":1}"#.to_string(), b"xy".as_slice()), (r#"{"a":2}"#.to_string(), b"z".as_slice())]
+        );
         // A legacy single model: its own config and raw weights.
         assert_eq!(decode(r#"{"a":1}"#, b"raw").unwrap(), vec![(r#"{"a":1}"#.to_string(), b"raw".as_slice())]);
         let legacy = serde_json::json!({"ensemble": [r#"{"a":1}"#]}).to_string();

@@ -47,7 +47,14 @@ fn gaussian() -> Kind {
 }
 
 fn tiny_gaussian(members: usize) -> TrainingSpec {
-    let config = GaussianConfig { hidden_sizes: vec![8], steps: 40, batch_size: 32, eval_every: 10, checkpoint_every: 20, ..Default::default() };
+    let config = GaussianConfig {
+        hidden_sizes: vec![8],
+        steps: 40,
+        batch_size: 32,
+        eval_every: 10,
+        checkpoint_every: 20,
+        ..Default::default()
+    };
     TrainingSpec::new(gaussian(), &config, members).unwrap()
 }
 
@@ -56,9 +63,11 @@ fn tiny(kind: Kind) -> TrainingSpec {
     match kind.name() {
         "gaussian" => tiny_gaussian(1),
         "cdsb" => {
-            let mut c = CdsbConfig::default();
-            c.network = ResidualMlpConfig { hidden: 8, blocks: 1, time_embed: 4, ..Default::default() };
-            c.heads = HeadConfig { hidden: 8, layers: 1, use_next_state: true };
+            let mut c = CdsbConfig {
+                network: ResidualMlpConfig { hidden: 8, blocks: 1, time_embed: 4, ..Default::default() },
+                heads: HeadConfig { hidden: 8, layers: 1, use_next_state: true },
+                ..Default::default()
+            };
             (c.steps, c.dsm.steps, c.dsm.eval_every, c.bridge.stages, c.head_training.steps) = (4, 10, 5, 0, 5);
             (c.metric.rows, c.metric.samples, c.optim.batch_size) = (8, 2, 16);
             TrainingSpec::new(kind, &c, 1).unwrap()
@@ -93,7 +102,11 @@ fn no_ensemble_member_trains_on_a_validation_episode() {
     let mut seen = Vec::new();
     ensemble::train(4, &split, &d, 4, &mut Recorder::default(), None, |data, _, _, _| {
         seen.push((data.train.episode_ids.clone(), data.validation.episode_ids.clone()));
-        Ok(TrainedMember { config_json: "{}".into(), weights: vec![], metrics: serde_json::json!({"training_examples": 1}) })
+        Ok(TrainedMember {
+            config_json: "{}".into(),
+            weights: vec![],
+            metrics: serde_json::json!({"training_examples": 1}),
+        })
     })
     .unwrap();
     assert_eq!(seen.len(), 4);
@@ -113,21 +126,33 @@ fn ensembles_train_store_load_and_resume() {
     assert!(log.stages.iter().any(|s| s.starts_with("member 2/2")));
     let loaded = load(gaussian(), &trained.config_json, &trained.weights, &LoadOptions::default()).unwrap();
     assert_eq!((loaded.members().len(), loaded.observation_dim(), loaded.action_dim()), (2, 1, 1));
-    let member_examples: u64 = (0..2).map(|i| trained.metrics["members"][i]["training_examples"].as_u64().unwrap()).sum();
+    let member_examples: u64 =
+        (0..2).map(|i| trained.metrics["members"][i]["training_examples"].as_u64().unwrap()).sum();
     assert_eq!(trained.metrics["training_examples"], member_examples);
 
     // From the checkpoint between the members: member 1 is kept as it was.
-    let between = log.checkpoints.iter().find(|c| c.state.contains("\"member\":1") && c.state.contains("\"inner\":null")).unwrap();
+    let between = log
+        .checkpoints
+        .iter()
+        .find(|c| c.state.contains("\"member\":1") && c.state.contains("\"inner\":null"))
+        .unwrap();
     let resumed = train(&tiny_gaussian(2), &d, 0.1, 3, &mut Recorder::default(), Some(between)).unwrap();
     let first = |t: &TrainedModel| stored::decode(&t.config_json, &t.weights).unwrap()[0].1.to_vec();
     assert_eq!(first(&resumed), first(&trained));
     // From inside the second member: it continues and the ensemble completes, as uninterrupted.
-    let inside = log.checkpoints.iter().find(|c| c.state.contains("\"member\":1") && !c.state.contains("\"inner\":null")).unwrap();
+    let inside = log
+        .checkpoints
+        .iter()
+        .find(|c| c.state.contains("\"member\":1") && !c.state.contains("\"inner\":null"))
+        .unwrap();
     let resumed = train(&tiny_gaussian(2), &d, 0.1, 3, &mut Recorder::default(), Some(inside)).unwrap();
     assert_eq!(resumed.weights, trained.weights);
 
     let single = train(&tiny_gaussian(1), &d, 0.1, 3, &mut Recorder::default(), None).unwrap();
-    assert_eq!(load(gaussian(), &single.config_json, &single.weights, &LoadOptions::default()).unwrap().members().len(), 1);
+    assert_eq!(
+        load(gaussian(), &single.config_json, &single.weights, &LoadOptions::default()).unwrap().members().len(),
+        1
+    );
     let zero = TrainingSpec { ensemble_size: 0, ..tiny_gaussian(1) };
     assert!(matches!(train(&zero, &d, 0.1, 3, &mut Recorder::default(), None), Err(ModelError::InvalidConfig(_))));
 }
@@ -139,7 +164,8 @@ fn requests_resolve_to_checked_configs_that_name_the_field() {
     assert!(Kind::from_proto(pb::ModelKind::Unspecified as i32).is_none());
     assert!(Kind::from_name("nope").is_err());
 
-    let wide = Hyperparameters::Gaussian(pb::GaussianHyperparameters { hidden_sizes: vec![64, 0], ..Default::default() });
+    let wide =
+        Hyperparameters::Gaussian(pb::GaussianHyperparameters { hidden_sizes: vec![64, 0], ..Default::default() });
     let err = TrainingSpec::from_request(gaussian(), Some(&wide), 1).unwrap_err().to_string();
     assert!(err.contains("gaussian.hidden_sizes[1]: 0 is outside [1, 4096]"), "{err}");
     let err = TrainingSpec::from_request(cdsb, Some(&wide), 1).unwrap_err().to_string();

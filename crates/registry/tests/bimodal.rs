@@ -1,6 +1,8 @@
 //! The reason for a generative transition model, side by side: on a bimodal transition
 //! `s' = s + a ± 1` (equal odds) the CDSB model samples both modes, while the Gaussian model,
 //! fitted through the same registry, can only put a bell between them.
+// Configs are built by overriding a few fields of the defaults, which reads clearer than a literal.
+#![allow(clippy::field_reassign_with_default)]
 
 use ope_bridge::{CdsbConfig, HeadConfig, ResidualMlpConfig, SdeConfig, VeSde};
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
@@ -87,7 +89,8 @@ fn the_bridge_samples_both_modes_and_the_gaussian_cannot() {
     let mut shares = Vec::new();
     for spec in [cdsb(), gaussian()] {
         let trained = ope_registry::train(&spec, &data, 0.1, 1, &mut Quiet, None).expect("train");
-        let model = ope_registry::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default()).expect("load");
+        let model = ope_registry::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default())
+            .expect("load");
         shares.push(near_mode_share(model.members()[0].as_ref()));
     }
     let (bridge, gauss) = (shares[0], shares[1]);

@@ -1,10 +1,11 @@
 //! Conversions between `ope.v1` messages and domain types. Validation of request fields happens
 //! here, once, so handlers work with checked domain values.
 
-use ope_core::{Activation, DatasetStats, DenseLayer, DimStats, Interval, IntervalSource, MlpPolicy, OutputTransform, ValueEstimate};
+use ope_core::{
+    Activation, DatasetStats, DenseLayer, DimStats, Interval, IntervalSource, MlpPolicy, OutputTransform, ValueEstimate,
+};
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
-use ope_worker::JobProgressReport;
 use serde::{Deserialize, Serialize};
 
 use crate::ApiError;
@@ -63,7 +64,8 @@ pub(crate) fn job_state(s: JobState) -> pb::JobState {
 }
 
 pub(crate) fn job(r: &JobRecord) -> pb::Job {
-    let progress: JobProgressReport = r.progress_json.as_deref().and_then(|j| serde_json::from_str(j).ok()).unwrap_or_default();
+    let progress: ope_store::JobProgress =
+        r.progress_json.as_deref().and_then(|j| serde_json::from_str(j).ok()).unwrap_or_default();
     pb::Job {
         id: r.id.0,
         dataset_id: r.dataset_id.0,
@@ -110,7 +112,12 @@ fn activation(a: i32, layer: usize) -> Result<Activation, ApiError> {
         Ok(pb::ActivationFunction::Sigmoid) => Activation::Sigmoid,
         Ok(pb::ActivationFunction::Silu) => Activation::Silu,
         Ok(pb::ActivationFunction::Elu) => Activation::Elu,
-        Err(_) => return Err(ApiError::invalid(&format!("policy.mlp.layers[{layer}].activation"), format!("unknown value {a}"))),
+        Err(_) => {
+            return Err(ApiError::invalid(
+                &format!("policy.mlp.layers[{layer}].activation"),
+                format!("unknown value {a}"),
+            ))
+        }
     })
 }
 
@@ -137,7 +144,13 @@ pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
         .layers
         .iter()
         .enumerate()
-        .map(|(i, l)| Ok(DenseLayer { weights: l.weights.clone(), bias: l.bias.clone(), activation: activation(l.activation, i)? }))
+        .map(|(i, l)| {
+            Ok(DenseLayer {
+                weights: l.weights.clone(),
+                bias: l.bias.clone(),
+                activation: activation(l.activation, i)?,
+            })
+        })
         .collect::<Result<Vec<_>, ApiError>>()?;
     let output = match pb::OutputTransform::try_from(mlp.output) {
         Ok(pb::OutputTransform::Unspecified | pb::OutputTransform::Identity) => OutputTransform::Identity,
@@ -154,37 +167,6 @@ pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
         or(&mlp.action_high, f64::INFINITY, act_dim),
     )
     .map_err(|e| ApiError::invalid("policy.mlp", e))
-}
-
-/// The inverse of [`policy`], for clients that build requests from domain policies.
-pub fn policy_message(name: &str, p: &MlpPolicy) -> pb::Policy {
-    let act = |a: Activation| match a {
-        Activation::Identity => pb::ActivationFunction::Identity,
-        Activation::Relu => pb::ActivationFunction::Relu,
-        Activation::Tanh => pb::ActivationFunction::Tanh,
-        Activation::Sigmoid => pb::ActivationFunction::Sigmoid,
-        Activation::Silu => pb::ActivationFunction::Silu,
-        Activation::Elu => pb::ActivationFunction::Elu,
-    };
-    pb::Policy {
-        name: name.to_string(),
-        kind: Some(pb::policy::Kind::Mlp(pb::MlpPolicy {
-            obs_mean: p.obs_mean.clone(),
-            obs_std: p.obs_std.clone(),
-            layers: p
-                .layers
-                .iter()
-                .map(|l| pb::DenseLayer { weights: l.weights.clone(), bias: l.bias.clone(), activation: act(l.activation) as i32 })
-                .collect(),
-            output: match p.output {
-                OutputTransform::Identity => pb::OutputTransform::Identity,
-                OutputTransform::TanhToBounds => pb::OutputTransform::TanhToBounds,
-            } as i32,
-            noise_std: p.noise_std.clone(),
-            action_low: p.action_low.clone(),
-            action_high: p.action_high.clone(),
-        })),
-    }
 }
 
 fn interval(i: &Interval, scale: f64) -> pb::Interval {
@@ -254,7 +236,10 @@ pub(crate) fn page_token(token: &str) -> Result<Option<i64>, ApiError> {
     if token.is_empty() {
         return Ok(None);
     }
-    token.parse::<i64>().map(Some).map_err(|_| ApiError::invalid("page_token", "not a token returned by a previous page"))
+    token
+        .parse::<i64>()
+        .map(Some)
+        .map_err(|_| ApiError::invalid("page_token", "not a token returned by a previous page"))
 }
 
 #[cfg(test)]
@@ -271,8 +256,9 @@ mod tests {
 
     #[test]
     fn policy_round_trip_and_defaults() {
-        let p = MlpPolicy::linear(vec![0.5], vec![2.0], vec![vec![1.5]], vec![0.1], vec![0.2], vec![-1.0], vec![1.0]).unwrap();
-        assert_eq!(policy(&policy_message("p", &p)).unwrap(), p);
+        let p = MlpPolicy::linear(vec![0.5], vec![2.0], vec![vec![1.5]], vec![0.1], vec![0.2], vec![-1.0], vec![1.0])
+            .unwrap();
+        assert_eq!(policy(&ope_client::policy_message("p", &p)).unwrap(), p);
         // Empty normalisation, noise and bounds read as identity, deterministic, unbounded.
         let bare = pb::Policy {
             name: "bare".into(),

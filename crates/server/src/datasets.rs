@@ -28,7 +28,9 @@ impl Datasets {
         let header = match stream.next().await {
             Some(Ok(pb::UploadDatasetRequest { payload: Some(Payload::Header(h)) })) => h,
             Some(Ok(_)) => return Err(ApiError::invalid("payload", "the first message of an upload must be a header")),
-            Some(Err(status)) => return Err(ApiError::Cancelled(format!("upload stream failed: {}", status.message()))),
+            Some(Err(status)) => {
+                return Err(ApiError::Cancelled(format!("upload stream failed: {}", status.message())))
+            }
             None => return Err(ApiError::invalid("payload", "the upload stream is empty; send a header first")),
         };
         let mut body = match pb::DatasetFormat::try_from(header.format) {
@@ -59,10 +61,16 @@ impl Datasets {
                     return Err(ApiError::invalid("payload", format!("message {message_index}: a second header")));
                 }
                 (Body::Mcap(_), _) => {
-                    return Err(ApiError::invalid("payload", format!("message {message_index}: expected mcap_chunk for DATASET_FORMAT_MCAP")));
+                    return Err(ApiError::invalid(
+                        "payload",
+                        format!("message {message_index}: expected mcap_chunk for DATASET_FORMAT_MCAP"),
+                    ));
                 }
                 (Body::Steps(_), _) => {
-                    return Err(ApiError::invalid("payload", format!("message {message_index}: expected steps for DATASET_FORMAT_STEPS")));
+                    return Err(ApiError::invalid(
+                        "payload",
+                        format!("message {message_index}: expected steps for DATASET_FORMAT_STEPS"),
+                    ));
                 }
             }
         }
@@ -82,8 +90,10 @@ impl Datasets {
         .map_err(|e| ApiError::Internal(format!("decoding task failed: {e}")))??;
 
         metadata.extend(header.metadata);
-        let name = non_empty(header.name).or_else(|| metadata.get("name").cloned()).unwrap_or_else(|| "unnamed".to_string());
-        let description = non_empty(header.description).or_else(|| metadata.get("description").cloned()).unwrap_or_default();
+        let name =
+            non_empty(header.name).or_else(|| metadata.get("name").cloned()).unwrap_or_else(|| "unnamed".to_string());
+        let description =
+            non_empty(header.description).or_else(|| metadata.get("description").cloned()).unwrap_or_default();
         let stats = DatasetStats::compute(&dataset);
         let record = self
             .state
@@ -101,7 +111,10 @@ fn non_empty(s: String) -> Option<String> {
 
 #[tonic::async_trait]
 impl DatasetService for Datasets {
-    async fn upload_dataset(&self, request: Request<Streaming<pb::UploadDatasetRequest>>) -> Result<Response<pb::Dataset>, Status> {
+    async fn upload_dataset(
+        &self,
+        request: Request<Streaming<pb::UploadDatasetRequest>>,
+    ) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.upload(request.into_inner()).await?))
     }
 
@@ -110,17 +123,24 @@ impl DatasetService for Datasets {
         Ok(Response::new(convert::dataset(&record)))
     }
 
-    async fn list_datasets(&self, request: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsResponse>, Status> {
+    async fn list_datasets(
+        &self,
+        request: Request<pb::ListDatasetsRequest>,
+    ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
         let r = request.into_inner();
         let after = convert::page_token(&r.page_token)?.map(DatasetId);
-        let (records, next) = self.state.store.list_datasets(convert::page_size(r.page_size), after).await.map_err(ApiError::from)?;
+        let (records, next) =
+            self.state.store.list_datasets(convert::page_size(r.page_size), after).await.map_err(ApiError::from)?;
         Ok(Response::new(pb::ListDatasetsResponse {
             datasets: records.iter().map(convert::dataset).collect(),
             next_page_token: next.map(|id| id.0.to_string()).unwrap_or_default(),
         }))
     }
 
-    async fn delete_dataset(&self, request: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+    async fn delete_dataset(
+        &self,
+        request: Request<pb::DeleteDatasetRequest>,
+    ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
         let r = request.into_inner();
         self.state.store.delete_dataset(DatasetId(r.id), r.force).await.map_err(ApiError::from)?;
         self.state.forget_dataset(DatasetId(r.id));

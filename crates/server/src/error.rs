@@ -66,14 +66,6 @@ impl ApiError {
         ApiError::InvalidArgument(format!("{field}: {why}"))
     }
 
-    /// Treats a model error of loading stored model `model` as [`ApiError::StoredModel`].
-    pub(crate) fn loading_model(self, model: i64) -> Self {
-        match self {
-            ApiError::Model(source) => ApiError::StoredModel { model, source },
-            other => other,
-        }
-    }
-
     fn code(&self) -> Code {
         match self {
             ApiError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
@@ -212,10 +204,8 @@ mod tests {
         }
         assert_eq!(status(ModelError::Cancelled).code(), Code::Cancelled);
         // Even an invalid configuration is the service's fault when it was stored.
-        let loading = ApiError::from(ModelError::InvalidConfig("stored JSON".into())).loading_model(3);
+        let loading = ApiError::StoredModel { model: 3, source: ModelError::InvalidConfig("stored JSON".into()) };
         assert_generic(&Status::from(loading), Code::Internal, "stored JSON");
-        let not_found = ApiError::from(StoreError::NotFound { entity: "model", id: 3 }).loading_model(3);
-        assert_eq!(Status::from(not_found).code(), Code::NotFound);
         assert_generic(&status(EvaluationError::Model(ModelError::Backend("oom".into()))), Code::Internal, "oom");
         assert_generic(&status(EvaluationError::NonFiniteReturn { rollout: 5 }), Code::Internal, "rollout 5");
         assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("timeout".into()))).code(), Code::Aborted);

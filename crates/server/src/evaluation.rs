@@ -5,12 +5,12 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
-use ope_registry::LoadedModel;
 use ope_estimators::{RolloutConfig, RolloutProgress};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
     remote_policy_message::Message as RemoteMessage,
 };
+use ope_registry::LoadedModel;
 use ope_store::{EvaluationId, ModelId};
 use serde::Serialize;
 use tokio::sync::mpsc;
@@ -65,28 +65,44 @@ impl Evaluations {
             rollouts,
             seed: r.seed,
             confidence_level: if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level },
-            batch_size: if r.batch_size == 0 { defaults.batch_size.min(rollouts as usize) } else { r.batch_size as usize },
+            batch_size: if r.batch_size == 0 {
+                defaults.batch_size.min(rollouts as usize)
+            } else {
+                r.batch_size as usize
+            },
         };
         config.validate()?;
         let limits = &self.state.limits;
         if config.horizon > limits.max_horizon {
-            return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {}", config.horizon, limits.max_horizon)));
+            return Err(ApiError::invalid(
+                "horizon",
+                format!("{} exceeds the limit of {}", config.horizon, limits.max_horizon),
+            ));
         }
         if config.rollouts > limits.max_rollouts {
-            return Err(ApiError::invalid("rollouts", format!("{} exceeds the limit of {}", config.rollouts, limits.max_rollouts)));
+            return Err(ApiError::invalid(
+                "rollouts",
+                format!("{} exceeds the limit of {}", config.rollouts, limits.max_rollouts),
+            ));
         }
         if config.batch_size > MAX_BATCH_SIZE {
-            return Err(ApiError::invalid("batch_size", format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size)));
+            return Err(ApiError::invalid(
+                "batch_size",
+                format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
+            ));
         }
         let model_id = ModelId(r.model_id);
-        let (record, model) = self.state.model(model_id).await.map_err(|e| e.loading_model(model_id.0))?;
+        let (record, model) = self.state.model(model_id).await?;
         let obs_dim = model.observation_dim();
         let (start_states, start_states_given) = match &r.start_states {
             Some(s) if !s.observations.is_empty() => {
                 if s.observations.len() % obs_dim != 0 {
                     return Err(ApiError::invalid(
                         "start_states.observations",
-                        format!("{} values are not a whole number of observations of dimension {obs_dim}", s.observations.len()),
+                        format!(
+                            "{} values are not a whole number of observations of dimension {obs_dim}",
+                            s.observations.len()
+                        ),
                     ));
                 }
                 if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
@@ -109,7 +125,13 @@ impl Evaluations {
         mut policy: Box<dyn Policy>,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
-        let permit = self.state.compute.clone().acquire_owned().await.map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
+        let permit = self
+            .state
+            .compute
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
         let Plan { model_id, model, config, start_states, start_states_given } = plan;
         let job_config = config.clone();
         let observation_dim = model.observation_dim();
@@ -154,7 +176,11 @@ impl Evaluations {
         let record = self
             .state
             .store
-            .insert_evaluation(model_id, &serde_json::to_string(&request).expect("request serialises"), &serde_json::to_string(&result).expect("result serialises"))
+            .insert_evaluation(
+                model_id,
+                &serde_json::to_string(&request).expect("request serialises"),
+                &serde_json::to_string(&result).expect("result serialises"),
+            )
             .await?;
         tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
         Ok((convert::estimate(&result), record.id))
@@ -198,7 +224,11 @@ impl Policy for RemotePolicy {
         let batch_id = self.next_batch_id;
         self.next_batch_id += 1;
         let event = pb::RemoteEvaluationEvent {
-            event: Some(RemoteEvent::Observations(pb::ObservationBatch { batch_id, rows: rows as u32, observations: observations.to_vec() })),
+            event: Some(RemoteEvent::Observations(pb::ObservationBatch {
+                batch_id,
+                rows: rows as u32,
+                observations: observations.to_vec(),
+            })),
             evaluation_id: 0,
         };
         self.events.blocking_send(Ok(event)).map_err(|_| PolicyError::Failed("the client closed the stream".into()))?;
@@ -206,10 +236,15 @@ impl Policy for RemotePolicy {
             std::sync::mpsc::RecvTimeoutError::Timeout => {
                 PolicyError::Failed(format!("no actions for batch {batch_id} within {} s", self.timeout.as_secs()))
             }
-            std::sync::mpsc::RecvTimeoutError::Disconnected => PolicyError::Failed("the client closed the stream".into()),
+            std::sync::mpsc::RecvTimeoutError::Disconnected => {
+                PolicyError::Failed("the client closed the stream".into())
+            }
         })?;
         if answer.batch_id != batch_id {
-            return Err(PolicyError::Failed(format!("actions answer batch {}, expected batch {batch_id}", answer.batch_id)));
+            return Err(PolicyError::Failed(format!(
+                "actions answer batch {}, expected batch {batch_id}",
+                answer.batch_id
+            )));
         }
         if answer.actions.len() != rows * self.action_dim {
             return Err(PolicyError::Failed(format!(
@@ -233,10 +268,17 @@ type RemoteStream = Pin<Box<dyn Stream<Item = Result<pb::RemoteEvaluationEvent, 
 impl EvaluationService for Evaluations {
     type EvaluatePolicyStream = EvaluateStream;
 
-    async fn evaluate_policy(&self, request: Request<pb::EvaluatePolicyRequest>) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
+    async fn evaluate_policy(
+        &self,
+        request: Request<pb::EvaluatePolicyRequest>,
+    ) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
         let r = request.into_inner();
         let Some(policy_message) = r.policy.as_ref() else {
-            return Err(ApiError::invalid("policy", "an inline policy is required (use EvaluateRemotePolicy for client-side policies)").into());
+            return Err(ApiError::invalid(
+                "policy",
+                "an inline policy is required (use EvaluateRemotePolicy for client-side policies)",
+            )
+            .into());
         };
         let policy = convert::policy(policy_message)?;
         let plan = self.plan(&r).await?;
@@ -248,7 +290,10 @@ impl EvaluationService for Evaluations {
         tokio::spawn(async move {
             let progress_tx = tx.clone();
             let progress = move |p: pb::EvaluationProgress| {
-                let message = pb::EvaluatePolicyResponse { event: Some(pb::evaluate_policy_response::Event::Progress(p)), evaluation_id: 0 };
+                let message = pb::EvaluatePolicyResponse {
+                    event: Some(pb::evaluate_policy_response::Event::Progress(p)),
+                    evaluation_id: 0,
+                };
                 progress_tx.blocking_send(Ok(message)).is_ok()
             };
             let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), progress).await;
@@ -270,9 +315,15 @@ impl EvaluationService for Evaluations {
         let mut inbound = request.into_inner();
         let r = match inbound.next().await {
             Some(Ok(pb::RemotePolicyMessage { message: Some(RemoteMessage::Request(r)) })) => r,
-            Some(Ok(_)) => return Err(ApiError::invalid("message", "the first message must be the evaluation request").into()),
+            Some(Ok(_)) => {
+                return Err(ApiError::invalid("message", "the first message must be the evaluation request").into())
+            }
             Some(Err(s)) => return Err(s),
-            None => return Err(ApiError::invalid("message", "the stream is empty; send the evaluation request first").into()),
+            None => {
+                return Err(
+                    ApiError::invalid("message", "the stream is empty; send the evaluation request first").into()
+                )
+            }
         };
         if r.policy.is_some() {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
@@ -293,7 +344,8 @@ impl EvaluationService for Evaluations {
                         }
                     }
                     Ok(_) => {
-                        let status = ApiError::invalid("message", "after the request only action batches may be sent").into();
+                        let status =
+                            ApiError::invalid("message", "after the request only action batches may be sent").into();
                         if let Some(tx) = protocol_tx.upgrade() {
                             let _ = tx.send(Err(status)).await;
                         }
@@ -319,18 +371,28 @@ impl EvaluationService for Evaluations {
                 progress_tx.blocking_send(Ok(event)).is_ok()
             };
             let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), progress).await;
-            let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Estimate(estimate)), evaluation_id: id.0 });
+            let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
+                event: Some(RemoteEvent::Estimate(estimate)),
+                evaluation_id: id.0,
+            });
             let _ = events_tx.send(last.map_err(Status::from)).await;
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(events_rx))))
     }
 
-    async fn get_evaluation(&self, request: Request<pb::GetEvaluationRequest>) -> Result<Response<pb::Evaluation>, Status> {
-        let record = self.state.store.get_evaluation(EvaluationId(request.into_inner().id)).await.map_err(ApiError::from)?;
+    async fn get_evaluation(
+        &self,
+        request: Request<pb::GetEvaluationRequest>,
+    ) -> Result<Response<pb::Evaluation>, Status> {
+        let record =
+            self.state.store.get_evaluation(EvaluationId(request.into_inner().id)).await.map_err(ApiError::from)?;
         Ok(Response::new(convert::evaluation(&record)?))
     }
 
-    async fn list_evaluations(&self, request: Request<pb::ListEvaluationsRequest>) -> Result<Response<pb::ListEvaluationsResponse>, Status> {
+    async fn list_evaluations(
+        &self,
+        request: Request<pb::ListEvaluationsRequest>,
+    ) -> Result<Response<pb::ListEvaluationsResponse>, Status> {
         let r = request.into_inner();
         let after = convert::page_token(&r.page_token)?.map(EvaluationId);
         let (records, next) = self

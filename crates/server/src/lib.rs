@@ -36,7 +36,6 @@ use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
-pub use convert::policy_message;
 pub use error::ApiError;
 pub(crate) use state::AppState;
 
@@ -119,9 +118,21 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)
-        .add_service(DatasetServiceServer::new(datasets::Datasets { state: state.clone() }).max_decoding_message_size(max).max_encoding_message_size(max))
-        .add_service(TrainingServiceServer::new(training::Training { state: state.clone() }).max_decoding_message_size(max).max_encoding_message_size(max))
-        .add_service(EvaluationServiceServer::new(evaluation::Evaluations { state }).max_decoding_message_size(max).max_encoding_message_size(max));
+        .add_service(
+            DatasetServiceServer::new(datasets::Datasets { state: state.clone() })
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+        )
+        .add_service(
+            TrainingServiceServer::new(training::Training { state: state.clone() })
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+        )
+        .add_service(
+            EvaluationServiceServer::new(evaluation::Evaluations { state })
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+        );
 
     let readiness = {
         let health = health.clone();

@@ -49,7 +49,8 @@ impl AppState {
         let options = LoadOptions { sampler_threads: self.limits.sampler_threads };
         let model = tokio::task::spawn_blocking(move || ope_registry::load(kind, &config, &weights, &options))
             .await
-            .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))??;
+            .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))?
+            .map_err(|source| ApiError::StoredModel { model: id.0, source })?;
         let entry = (record, model);
         self.models.lock().expect("model cache lock").insert(id, entry.clone());
         Ok(entry)

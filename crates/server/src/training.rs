@@ -3,8 +3,8 @@
 use std::{pin::Pin, time::Duration};
 
 use futures::Stream;
-use ope_registry::{Kind, TrainingSpec};
 use ope_proto::v1::{self as pb, training_service_server::TrainingService};
+use ope_registry::{Kind, TrainingSpec};
 use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
@@ -63,7 +63,10 @@ fn is_final(state: JobState) -> bool {
 
 #[tonic::async_trait]
 impl TrainingService for Training {
-    async fn create_training_job(&self, request: Request<pb::CreateTrainingJobRequest>) -> Result<Response<pb::Job>, Status> {
+    async fn create_training_job(
+        &self,
+        request: Request<pb::CreateTrainingJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
         Ok(Response::new(self.create(request.into_inner()).await?))
     }
 
@@ -134,7 +137,10 @@ impl TrainingService for Training {
         Ok(Response::new(convert::model(&record)))
     }
 
-    async fn list_models(&self, request: Request<pb::ListModelsRequest>) -> Result<Response<pb::ListModelsResponse>, Status> {
+    async fn list_models(
+        &self,
+        request: Request<pb::ListModelsRequest>,
+    ) -> Result<Response<pb::ListModelsResponse>, Status> {
         let r = request.into_inner();
         let after = convert::page_token(&r.page_token)?.map(ModelId);
         let (records, next) = self

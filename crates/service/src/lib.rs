@@ -109,16 +109,10 @@ struct Database {
 impl Database {
     fn new(given: Option<&Path>) -> Result<Database, ServiceError> {
         Ok(match given {
-            Some(path) => Database {
-                path: path.to_path_buf(),
-                _dir: None,
-            },
+            Some(path) => Database { path: path.to_path_buf(), _dir: None },
             None => {
                 let dir = tempfile::tempdir().map_err(ServiceError::TempDir)?;
-                Database {
-                    path: dir.path().join("bridge-ope.db"),
-                    _dir: Some(dir),
-                }
+                Database { path: dir.path().join("bridge-ope.db"), _dir: Some(dir) }
             }
         })
     }
@@ -127,10 +121,7 @@ impl Database {
 async fn open_store(database: &Path, options: StoreOptions) -> Result<Store, ServiceError> {
     Store::open(&database.to_string_lossy(), options)
         .await
-        .map_err(|source| ServiceError::Store {
-            database: database.to_path_buf(),
-            source,
-        })
+        .map_err(|source| ServiceError::Store { database: database.to_path_buf(), source })
 }
 
 async fn open(config: &ServiceConfig) -> Result<(Database, Store, TcpListener), ServiceError> {
@@ -138,10 +129,7 @@ async fn open(config: &ServiceConfig) -> Result<(Database, Store, TcpListener), 
     let store = open_store(&database.path, config.store.clone()).await?;
     let listener = TcpListener::bind(config.listen)
         .await
-        .map_err(|source| ServiceError::Bind {
-            address: config.listen,
-            source,
-        })?;
+        .map_err(|source| ServiceError::Bind { address: config.listen, source })?;
     Ok((database, store, listener))
 }
 
@@ -201,22 +189,13 @@ pub async fn serve_worker(
 /// Starts the service on its own tasks in this process and connects to it.
 pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError> {
     let (database, store, listener) = open(&config).await?;
-    let address = listener.local_addr().map_err(|source| ServiceError::Bind {
-        address: config.listen,
-        source,
-    })?;
+    let address = listener.local_addr().map_err(|source| ServiceError::Bind { address: config.listen, source })?;
     let (stop, stopped) = oneshot::channel::<()>();
     let task = tokio::spawn(run(listener, store, config.limits, config.worker, async move {
         let _ = stopped.await;
     }));
     let client = Client::connect(&format!("http://{address}")).await?;
-    Ok(RunningService {
-        client,
-        address,
-        database,
-        stop: Some(stop),
-        task: Some(task),
-    })
+    Ok(RunningService { client, address, database, stop: Some(stop), task: Some(task) })
 }
 
 /// A service started by [`start`]; it stops when [`RunningService::shutdown`] is called or it is
@@ -276,11 +255,7 @@ mod tests {
     async fn wait_until_serving(service: &RunningService) {
         let mut health = HealthClient::new(service.client().channel().clone());
         for _ in 0..200 {
-            let status = health
-                .check(HealthCheckRequest { service: String::new() })
-                .await
-                .unwrap()
-                .into_inner();
+            let status = health.check(HealthCheckRequest { service: String::new() }).await.unwrap().into_inner();
             if status.status() == ServingStatus::Serving {
                 return;
             }
@@ -305,11 +280,7 @@ mod tests {
     async fn serves_without_a_worker_on_a_given_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("nested/given.db");
-        let config = ServiceConfig {
-            database: Some(path.clone()),
-            worker: None,
-            ..Default::default()
-        };
+        let config = ServiceConfig { database: Some(path.clone()), worker: None, ..Default::default() };
         let service = start(config).await.unwrap();
         assert_eq!(service.database(), path);
         wait_until_serving(&service).await;
@@ -322,17 +293,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("file");
         std::fs::write(&file, "").unwrap();
-        let config = ServiceConfig {
-            database: Some(file.join("db")),
-            ..Default::default()
-        };
-        let err = start(config)
-            .await
-            .err()
-            .expect("a database under a file cannot be created");
-        assert!(
-            matches!(err, ServiceError::Store { .. }) && err.to_string().contains("file/db"),
-            "{err}"
-        );
+        let config = ServiceConfig { database: Some(file.join("db")), ..Default::default() };
+        let err = start(config).await.err().expect("a database under a file cannot be created");
+        assert!(matches!(err, ServiceError::Store { .. }) && err.to_string().contains("file/db"), "{err}");
     }
 }

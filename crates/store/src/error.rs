@@ -75,7 +75,8 @@ mod tests {
         let path = dir.path().join("ope.db");
         let path = path.to_str().unwrap();
         let holder = Store::open(path, StoreOptions::default()).await.unwrap();
-        let impatient = Store::open(path, StoreOptions { busy_timeout: Duration::ZERO, ..Default::default() }).await.unwrap();
+        let impatient =
+            Store::open(path, StoreOptions { busy_timeout: Duration::ZERO, ..Default::default() }).await.unwrap();
         let held = holder.begin_write().await.unwrap();
         let busy = impatient.begin_write().await.expect_err("the write lock is held");
         assert!(busy.is_transient(), "{busy}");

@@ -1,12 +1,30 @@
 use std::time::Duration;
 
 use ope_core::Checkpoint;
+use serde::{Deserialize, Serialize};
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
 use crate::db::{duration_ms, now_ms, paginate};
 use crate::models::model_from_row;
 use crate::{DatasetId, JobId, ModelId, ModelRecord, NewModel, Store, StoreError};
+
+/// The progress of a job as stored with it (JSON) and shown by `WatchJob`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JobProgress {
+    /// Stage name reported by the trainer.
+    pub stage: String,
+    /// Steps done, over all stages.
+    pub step: u64,
+    /// Steps planned, over all stages.
+    pub total_steps: u64,
+    /// Recent training loss.
+    pub train_loss: f64,
+    /// Latest validation loss.
+    pub validation_loss: Option<f64>,
+    /// Estimated seconds left, from the rate of this attempt.
+    pub eta_seconds: f64,
+}
 
 /// Where a job is in its life. `Queued → Running → Succeeded | Failed | Cancelled`, and
 /// `Queued → Cancelled`; a running job whose lease expired is claimed again (still `Running`).

@@ -58,5 +58,5 @@ pub use db::{Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE};
 pub use error::StoreError;
 pub use evaluations::EvaluationRecord;
 pub use ids::{DatasetId, EvaluationId, JobId, ModelId};
-pub use jobs::{HeartbeatOutcome, JobRecord, JobState, NewJob};
+pub use jobs::{HeartbeatOutcome, JobProgress, JobRecord, JobState, NewJob};
 pub use models::{ModelRecord, NewModel};

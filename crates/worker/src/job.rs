@@ -10,28 +10,10 @@ use std::{
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
 use ope_registry::{Kind, TrainedModel, TrainingSpec};
-use ope_store::{JobRecord, NewModel, Store};
-use serde::{Deserialize, Serialize};
+use ope_store::{JobProgress, JobRecord, NewModel, Store};
 use tokio::sync::{mpsc, watch};
 
 use crate::WorkerConfig;
-
-/// The progress of a job as stored with it (JSON) and shown by `WatchJob`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct JobProgressReport {
-    /// Stage name reported by the trainer.
-    pub stage: String,
-    /// Steps done, over all stages.
-    pub step: u64,
-    /// Steps planned, over all stages.
-    pub total_steps: u64,
-    /// Recent training loss.
-    pub train_loss: f64,
-    /// Latest validation loss.
-    pub validation_loss: Option<f64>,
-    /// Estimated seconds left, from the rate of this attempt.
-    pub eta_seconds: f64,
-}
 
 /// How a job run ended, as seen by this worker.
 #[derive(Debug, PartialEq, Eq)]
@@ -73,7 +55,12 @@ impl TrainingMonitor for ChannelMonitor {
     }
 }
 
-pub(crate) async fn run_job(store: &Store, config: &WorkerConfig, job: JobRecord, mut stop_worker: watch::Receiver<bool>) -> JobOutcome {
+pub(crate) async fn run_job(
+    store: &Store,
+    config: &WorkerConfig,
+    job: JobRecord,
+    mut stop_worker: watch::Receiver<bool>,
+) -> JobOutcome {
     let worker = config.worker_id.as_str();
     let prepared = prepare(store, &job).await;
     let (model_config, dataset, resume) = match prepared {
@@ -100,7 +87,7 @@ pub(crate) async fn run_job(store: &Store, config: &WorkerConfig, job: JobRecord
 
     let started = Instant::now();
     let start_step = job_progress_step(&job);
-    let mut latest = JobProgressReport::default();
+    let mut latest = JobProgress::default();
     let mut heartbeat = tokio::time::interval(config.heartbeat_interval);
     let mut cancelled = false;
     let mut lost = false;
@@ -164,7 +151,7 @@ async fn send_heartbeat(
     store: &Store,
     config: &WorkerConfig,
     job: &JobRecord,
-    progress: &JobProgressReport,
+    progress: &JobProgress,
     stop: &AtomicBool,
     cancelled: &mut bool,
     lost: &mut bool,
@@ -188,23 +175,27 @@ async fn send_heartbeat(
     true
 }
 
-async fn prepare(store: &Store, job: &JobRecord) -> Result<(TrainingSpec, ope_core::Dataset, Option<Checkpoint>), String> {
+async fn prepare(
+    store: &Store,
+    job: &JobRecord,
+) -> Result<(TrainingSpec, ope_core::Dataset, Option<Checkpoint>), String> {
     let kind = Kind::from_name(&job.kind).map_err(|e| e.to_string())?;
     let config = TrainingSpec::from_json(kind, &job.config_json).map_err(|e| e.to_string())?;
-    let dataset = store.load_dataset(job.dataset_id).await.map_err(|e| format!("loading dataset {}: {e}", job.dataset_id))?;
+    let dataset =
+        store.load_dataset(job.dataset_id).await.map_err(|e| format!("loading dataset {}: {e}", job.dataset_id))?;
     let resume = store.latest_checkpoint(job.id).await.map_err(|e| format!("loading checkpoint: {e}"))?;
     Ok((config, dataset, resume))
 }
 
 fn job_progress_step(job: &JobRecord) -> u64 {
-    job.progress_json.as_deref().and_then(|j| serde_json::from_str::<JobProgressReport>(j).ok()).map(|p| p.step).unwrap_or(0)
+    job.progress_json.as_deref().and_then(|j| serde_json::from_str::<JobProgress>(j).ok()).map(|p| p.step).unwrap_or(0)
 }
 
-fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> JobProgressReport {
+fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> JobProgress {
     let done_here = p.step.saturating_sub(start_step) as f64;
     let left = p.total_steps.saturating_sub(p.step) as f64;
     let eta_seconds = if done_here > 0.0 { started.elapsed().as_secs_f64() / done_here * left } else { 0.0 };
-    JobProgressReport {
+    JobProgress {
         stage: p.stage.clone(),
         step: p.step,
         total_steps: p.total_steps,

@@ -20,7 +20,7 @@ use std::time::Duration;
 use ope_store::Store;
 use tokio::sync::watch;
 
-pub use job::{JobOutcome, JobProgressReport};
+pub use job::JobOutcome;
 
 /// How a worker claims and keeps jobs.
 #[derive(Debug, Clone)]

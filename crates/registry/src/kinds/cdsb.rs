@@ -58,7 +58,9 @@ impl ModelKind for CdsbKind {
 
     fn validate(c: &CdsbConfig) -> Result<(), String> {
         c.validate().map_err(|message| {
-            let proto = PROTO_FIELDS.iter().find_map(|(path, name)| message.strip_prefix(&format!("{path}:")).map(|rest| (name, rest)));
+            let proto = PROTO_FIELDS
+                .iter()
+                .find_map(|(path, name)| message.strip_prefix(&format!("{path}:")).map(|rest| (name, rest)));
             match proto {
                 Some((name, rest)) => format!("cdsb.{name}:{rest}"),
                 None => format!("cdsb: {message}"),
@@ -92,8 +94,7 @@ mod tests {
         let mut c = CdsbConfig::default();
         c.network.hidden = 5000;
         assert_eq!(CdsbKind::validate(&c).unwrap_err(), "cdsb.hidden_size: 5000 is outside [1, 4096]");
-        let mut c = CdsbConfig::default();
-        c.t0 = 2.0;
+        let c = CdsbConfig { t0: 2.0, ..Default::default() };
         assert!(CdsbKind::validate(&c).unwrap_err().starts_with("cdsb: t0"));
     }
 }
