@@ -16,7 +16,7 @@
 //! ```no_run
 //! # async fn demo() -> Result<(), ope_bench::BenchError> {
 //! use ope_bench::{load_tasks, run_task, Mode, Service};
-//! let service = Service::start_in_process().await?;
+//! let service = Service::start_in_process(None).await?;
 //! let settings = Mode::Quick.settings(vec!["gaussian".into()]);
 //! for task in load_tasks("/data".as_ref())? {
 //!     let result = run_task(&service, &task, &settings, &mut |line| eprintln!("{line}")).await?;

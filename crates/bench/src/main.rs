@@ -35,13 +35,16 @@ struct ServiceArgs {
     /// URL of a running service (default: start one in this process on a fresh temporary database).
     #[arg(long)]
     server: Option<String>,
+    /// Threads of the in-process service's sampler (default: every core).
+    #[arg(long, env = "OPE_SAMPLER_THREADS")]
+    sampler_threads: Option<usize>,
 }
 
 impl ServiceArgs {
     async fn service(&self) -> anyhow::Result<Service> {
         Ok(match &self.server {
             Some(url) => Service::connect(url).await?,
-            None => Service::start_in_process().await?,
+            None => Service::start_in_process(self.sampler_threads).await?,
         })
     }
 }

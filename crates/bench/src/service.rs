@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use ope_client::Client;
-use ope_service::{RunningService, ServiceConfig, WorkerConfig};
+use ope_service::{Limits, RunningService, ServiceConfig, WorkerConfig};
 
 use crate::BenchError;
 
@@ -24,11 +24,13 @@ impl Service {
     }
 
     /// Starts the service with its training worker on a fresh SQLite file in a temporary folder,
-    /// listening on a free loopback port.
-    pub async fn start_in_process() -> Result<Service, BenchError> {
+    /// listening on a free loopback port; its sampler uses `sampler_threads` (default: every core).
+    pub async fn start_in_process(sampler_threads: Option<usize>) -> Result<Service, BenchError> {
         // A short poll interval: the worker otherwise idles half a second before each job.
         let worker = WorkerConfig { poll_interval: Duration::from_millis(50), ..Default::default() };
-        let local = ope_service::start(ServiceConfig { worker: Some(worker), ..Default::default() }).await?;
+        let mut limits = Limits::default();
+        limits.sampler_threads = sampler_threads.unwrap_or(limits.sampler_threads).max(1);
+        let local = ope_service::start(ServiceConfig { worker: Some(worker), limits, ..Default::default() }).await?;
         Ok(Service { client: local.client().clone(), description: "in-process".into(), local: Some(local) })
     }
 

@@ -58,7 +58,7 @@ async fn quick_pipeline_on_a_generated_task() {
     run.rollouts = 40;
     run.secondary = true;
 
-    let service = Service::start_in_process().await.unwrap();
+    let service = Service::start_in_process(None).await.unwrap();
     let result = run_task(&service, &task, &run, &mut |line| eprintln!("{line}")).await.unwrap();
     service.shutdown().await.unwrap();
 
