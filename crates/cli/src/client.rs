@@ -153,12 +153,13 @@ fn print_dataset(d: &pb::Dataset) {
     );
 }
 
+/// The model kind named `name` (`gaussian` is `MODEL_KIND_GAUSSIAN`): read off the proto enum, so
+/// that a kind the service registers needs no list here.
 fn kind(name: &str) -> anyhow::Result<pb::ModelKind> {
-    Ok(match name {
-        "gaussian" => pb::ModelKind::Gaussian,
-        "cdsb" => pb::ModelKind::Cdsb,
-        other => bail!("unknown model kind {other:?} (gaussian, cdsb)"),
-    })
+    match pb::ModelKind::from_str_name(&format!("MODEL_KIND_{}", name.to_uppercase())) {
+        Some(kind) if kind != pb::ModelKind::Unspecified => Ok(kind),
+        _ => bail!("unknown model kind {name:?} (the API's ModelKind values in lower case, such as gaussian or cdsb)"),
+    }
 }
 
 pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
@@ -176,7 +177,8 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             dsm_steps: args.steps,
             ..Default::default()
         })),
-        pb::ModelKind::Unspecified => None,
+        // Other kinds train at their defaults.
+        _ => None,
     };
     let job = client
         .create_training_job(pb::CreateTrainingJobRequest {
@@ -303,4 +305,17 @@ pub async fn models(args: ServerArg) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinds_are_read_off_the_proto_enum() {
+        assert_eq!(kind("gaussian").unwrap(), pb::ModelKind::Gaussian);
+        assert_eq!(kind("cdsb").unwrap(), pb::ModelKind::Cdsb);
+        assert!(kind("unspecified").is_err());
+        assert!(kind("nope").unwrap_err().to_string().contains("\"nope\""));
+    }
 }
