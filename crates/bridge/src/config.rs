@@ -28,7 +28,7 @@ pub struct OptimConfig {
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        OptimConfig { batch_size: 256, adamw: AdamW { grad_clip: 1.0, ema_decay: 0.99, ..AdamW::new(1e-4) } }
+        OptimConfig { batch_size: 256, adamw: AdamW { grad_clip: 1.0, ema_decay: 0.999, ..AdamW::new(1e-4) } }
     }
 }
 
@@ -120,12 +120,24 @@ impl Default for MetricConfig {
 }
 
 /// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
-/// Diff-MB reference (residual MLP 256 × 3, VE σ 0.01..18, N = 50, 10k DSM steps, EMA).
+/// Diff-MB reference (residual MLP 256 × 3, VE σmin 0.01 with σmax from the data, N = 50, 10k DSM
+/// steps, EMA), with EDM-style preconditioning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct CdsbConfig {
     /// The reference SDE.
     pub sde: SdeConfig,
+    /// Replace a VE SDE's σmax at training by the largest distance between two standardised
+    /// training residuals (Song & Ermon 2020: the prior must cover every pair of data points).
+    /// Configs stored without the field keep their σmax.
+    #[serde(default)]
+    pub sigma_max_from_data: bool,
+    /// EDM-style preconditioning for standardised targets (σ_data = 1): the networks see
+    /// `c_in(r) · y` with `c_in = 1/√(m² + s²)`, and sampling starts from the marginal at `r = 1`,
+    /// `N(0, (m² + s²) I)` (VE: std `√(σmax² + 1)` rather than σmax). Configs stored without the
+    /// field keep the plain form.
+    #[serde(default)]
+    pub precondition: bool,
     /// Smallest diffusion time `t0` (the data end of the grid).
     pub t0: f64,
     /// Euler–Maruyama steps N, for sampling and for the trajectory caches.
@@ -158,6 +170,8 @@ impl Default for CdsbConfig {
     fn default() -> Self {
         CdsbConfig {
             sde: SdeConfig::default(),
+            sigma_max_from_data: true,
+            precondition: true,
             t0: 1e-3,
             steps: 50,
             network_kind: NetworkKind::default(),
@@ -228,6 +242,9 @@ mod tests {
         let partial: CdsbConfig = serde_json::from_str(r#"{"steps": 20, "dsm": {"steps": 5}}"#).unwrap();
         assert_eq!((partial.steps, partial.dsm.steps, partial.dsm.lr), (20, 5, 1e-3));
         assert!(CdsbConfig { t0: 0.0, ..c.clone() }.validate().is_err());
+        // Configs stored before preconditioning and the data-derived σmax keep the plain recipe.
+        assert!(!partial.precondition && !partial.sigma_max_from_data);
+        assert!(c.precondition && c.sigma_max_from_data);
         // Configs from before the transformer select the residual MLP; the kind is snake_case.
         assert_eq!(partial.network_kind, NetworkKind::ResidualMlp);
         let t: CdsbConfig =

@@ -22,6 +22,10 @@ pub(crate) struct Normalizer {
     /// a classifier fitted on negatives only still leaks a probability that cuts rollouts short.
     #[serde(default = "terminal_seen_by_default")]
     pub terminal_seen: bool,
+    /// The range of the training rewards, which sampled rewards are clipped to (as the next
+    /// states are); absent from checkpoints written before it, which do not clip.
+    #[serde(default)]
+    pub reward_range: Option<[f32; 2]>,
 }
 
 /// Checkpoints written before `terminal_seen` existed keep using their termination head.
@@ -51,6 +55,18 @@ impl Normalizer {
             next_min,
             next_max,
             terminal_seen: d.terminals.iter().any(|&t| t),
+            reward_range: (!d.rewards.is_empty()).then(|| {
+                let fold = |f: fn(f32, f32) -> f32, init| d.rewards.iter().copied().fold(init, f);
+                [fold(f32::min, f32::INFINITY), fold(f32::max, f32::NEG_INFINITY)]
+            }),
+        }
+    }
+
+    /// `r` clipped to the training rewards' range.
+    pub fn clip_reward(&self, r: f32) -> f32 {
+        match self.reward_range {
+            Some([low, high]) => r.clamp(low, high),
+            None => r,
         }
     }
 
@@ -152,5 +168,9 @@ mod tests {
         assert_eq!(a.reward, vec![-1.0, 1.0, -1.0, 1.0]);
         assert_eq!(n.next_states(&d.observations, &a.target), d.next_observations);
         assert_eq!(n.next_states(&[3.0], &[10.0]), vec![5.0]);
+        // Rewards 1..3 in the data: a sampled 7 is clipped to 3, and checkpoints without the
+        // range do not clip.
+        assert_eq!((n.clip_reward(7.0), n.clip_reward(2.0)), (3.0, 2.0));
+        assert_eq!(Normalizer { reward_range: None, ..n.clone() }.clip_reward(7.0), 7.0);
     }
 }

@@ -13,7 +13,6 @@ use crate::data::Normalizer;
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
 use crate::policy::{BridgeNetwork, FrozenBridgeNetwork};
 use crate::sampler::EulerMaruyama;
-use crate::sde::TimeGrid;
 use ope_nn::backend;
 use ope_nn::kernels::sigmoid;
 
@@ -102,7 +101,7 @@ impl CdsbModel {
 
     /// The sampler with the model's SDE and grid.
     pub fn sampler(&self) -> EulerMaruyama {
-        EulerMaruyama { sde: self.config.sde, grid: TimeGrid { t0: self.config.t0, steps: self.config.steps } }
+        EulerMaruyama::new(&self.config)
     }
 
     /// Draws standardised residuals `n × observation_dim` for standardised conditions
@@ -136,8 +135,10 @@ impl TransitionModel for CdsbModel {
             )));
         }
         let cond = self.norm.conditions(observations, actions);
-        let y = self.sample_standardised(&cond, rng);
-        let next_observations = self.norm.next_states(observations, &y);
+        let sampled = self.sample_standardised(&cond, rng);
+        let next_observations = self.norm.next_states(observations, &sampled);
+        // The heads read the residual of the state the rollout continues from: the clipped one.
+        let y = self.norm.residuals(observations, &next_observations);
         let dc = self.norm.condition_dim();
         let head_input = if self.config.heads.use_next_state {
             let mut x = Vec::with_capacity(n * (dc + od));
@@ -153,7 +154,7 @@ impl TransitionModel for CdsbModel {
             .reward
             .evaluate(&head_input, n)
             .iter()
-            .map(|&r| r * self.norm.reward_std + self.norm.reward_mean)
+            .map(|&r| self.norm.clip_reward(r * self.norm.reward_std + self.norm.reward_mean))
             .collect();
         let terminal_probs = if self.norm.terminal_seen {
             self.terminal.evaluate(&head_input, n).into_iter().map(sigmoid).collect()

@@ -7,6 +7,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::StandardNormal;
 
+use crate::config::CdsbConfig;
 use crate::net::FrozenPolicy;
 use crate::sde::{Sde, SdeConfig, TimeGrid};
 
@@ -48,9 +49,23 @@ pub struct EulerMaruyama {
     pub sde: SdeConfig,
     /// The time grid.
     pub grid: TimeGrid,
+    /// Standard deviation of the Gaussian prior the backward SDE starts from.
+    pub prior_std: f64,
 }
 
 impl EulerMaruyama {
+    /// The integrator a config describes: its SDE, grid and prior.
+    pub fn new(config: &CdsbConfig) -> Self {
+        let prior_std = if config.precondition {
+            // The marginal at r = 1 of data with unit variance.
+            let (m, s) = config.sde.marginal(1.0);
+            (m * m + s * s).sqrt()
+        } else {
+            config.sde.prior_std()
+        };
+        EulerMaruyama { sde: config.sde, grid: TimeGrid { t0: config.t0, steps: config.steps }, prior_std }
+    }
+
     /// Draws one `y ~ p(y | c)` per row of `conditions` (`n × condition_dim`) by integrating the
     /// backward SDE with `Ẑ` from the prior at `r = 1` to `r = t0`. Returns `n × target_dim` values.
     ///
@@ -132,7 +147,7 @@ impl EulerMaruyama {
         let mut x: Vec<f32> = match y0 {
             Some(y) => y.to_vec(),
             None => {
-                let std = self.sde.prior_std() as f32;
+                let std = self.prior_std as f32;
                 (0..len).map(|_| std * rng.sample::<f32, _>(StandardNormal)).collect()
             }
         };
@@ -162,8 +177,10 @@ impl EulerMaruyama {
             for v in xi.iter_mut() {
                 *v = rng.sample(StandardNormal);
             }
-            // x' = x (1 ± a dt) + c_p p + g sqrt(dt) ξ, fused in one pass.
-            let noise = (g * dt.sqrt()) as f32;
+            // x' = x (1 ± a dt) + c_p p + g sqrt(dt) ξ, fused in one pass. A sample's last step
+            // (to r_0) adds no noise: its output is the step's mean, as in score-SDE samplers.
+            let last_sample_step = !record && direction == Direction::Backward && k == 1;
+            let noise = if last_sample_step { 0.0 } else { (g * dt.sqrt()) as f32 };
             let (keep, coef) = match direction {
                 Direction::Forward => ((1.0 + a * dt) as f32, (g * dt) as f32),
                 Direction::Backward => {

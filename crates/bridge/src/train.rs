@@ -22,7 +22,13 @@ use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
 use crate::policy::BridgeNetwork;
 use crate::sampler::{Direction, EulerMaruyama, Trajectories};
-use crate::sde::{Sde, TimeGrid};
+use crate::sde::{Sde, SdeConfig};
+
+// Rows the data-derived σmax looks at (evenly spaced over the training split): the largest
+// distance among 1024 rows is within a few percent of the whole set's on smooth data, at 0.5M pairs.
+const SIGMA_MAX_ROWS: usize = 1024;
+// The largest σmax the config accepts.
+const MAX_SIGMA: f64 = 1e4;
 
 // Rows per forward pass when evaluating a validation loss.
 const EVAL_BATCH: usize = 2048;
@@ -138,6 +144,15 @@ impl Trainer {
     fn new(data: &TrainingData, cfg: &CdsbConfig, seed: u64) -> Result<Self, ModelError> {
         let norm = Normalizer::fit(&data.train);
         let (train, val) = (Arrays::new(&norm, &data.train), Arrays::new(&norm, &data.validation));
+        let mut cfg = cfg.clone();
+        if let (true, SdeConfig::Ve(ve)) = (cfg.sigma_max_from_data, &mut cfg.sde) {
+            let widest = largest_distance(&train.target, norm.observation_dim, SIGMA_MAX_ROWS);
+            // Degenerate data (all residuals equal) keeps the configured σmax.
+            if widest > 10.0 * ve.sigma_min {
+                ve.sigma_max = widest.min(MAX_SIGMA);
+            }
+        }
+        let cfg = &cfg;
         let (dy, dc) = (norm.observation_dim, norm.condition_dim());
         let dev = Device::Cpu;
         let vm = VarMap::new();
@@ -170,7 +185,7 @@ impl Trainer {
         };
         let adamw = cfg.optim.adamw;
         let mut trainer = Trainer {
-            em: EulerMaruyama { sde: cfg.sde, grid: TimeGrid { t0: cfg.t0, steps: cfg.steps } },
+            em: EulerMaruyama::new(cfg),
             opt_bwd: Trainable::new(&vm, &["bwd."], adamw)?,
             opt_fwd: Trainable::new(&vm, &["fwd."], adamw)?,
             opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
@@ -657,6 +672,22 @@ struct BridgeCache {
     traj: Trajectories,
     cond: Vec<f32>,
     rows: usize,
+}
+
+/// The largest Euclidean distance between two of up to `max_rows` evenly spaced rows of
+/// `values` (`dim` columns).
+fn largest_distance(values: &[f32], dim: usize, max_rows: usize) -> f64 {
+    let rows = values.len() / dim.max(1);
+    let stride = rows.div_ceil(max_rows.max(1)).max(1);
+    let picked: Vec<&[f32]> = values.chunks_exact(dim).step_by(stride).collect();
+    let mut widest = 0.0f64;
+    for (i, a) in picked.iter().enumerate() {
+        for b in &picked[i + 1..] {
+            let d: f64 = a.iter().zip(*b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+            widest = widest.max(d);
+        }
+    }
+    widest.sqrt()
 }
 
 /// Mean energy score `(1/K) Σ‖X_k − y‖ − (1/(K(K−1))) Σ_{k<l} ‖X_k − X_l‖` over rows, with `samples`

@@ -31,7 +31,9 @@ pub struct AdamW {
     pub eps: f64,
     /// Clip the global gradient norm to this value (0 disables clipping).
     pub grad_clip: f64,
-    /// Decay of the weight EMA (0 keeps no EMA).
+    /// Decay of the weight EMA (0 keeps no EMA). Step `t` uses `min(ema_decay, (1 + t)/(10 + t))`
+    /// (the warm-up of `torch_ema` and TensorFlow's `ExponentialMovingAverage` with
+    /// `num_updates`), so that a short run's EMA does not keep the initial weights.
     pub ema_decay: f64,
 }
 
@@ -128,7 +130,7 @@ impl Trainable {
         let step_size = (lr / (1.0 - p.beta1.powi(t))) as f32;
         let sqrt_c2 = (1.0 - p.beta2.powi(t)).sqrt() as f32;
         let (decay, eps, scale) = ((1.0 - lr * p.weight_decay) as f32, p.eps as f32, scale as f32);
-        let ema = p.ema_decay as f32;
+        let ema = p.ema_decay.min((1.0 + self.steps as f64) / (10.0 + self.steps as f64)) as f32;
         for (i, g) in gs.iter().enumerate() {
             let Some(g) = g else { continue };
             // Zipped iterators (no bounds checks) so that the loop vectorises.

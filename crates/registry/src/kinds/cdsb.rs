@@ -51,7 +51,11 @@ impl ModelKind for CdsbKind {
                 return Err("cdsb.sigma_max: σ settings apply to the VE schedule only".into());
             };
             ve.sigma_min = h.sigma_min.unwrap_or(ve.sigma_min);
-            ve.sigma_max = h.sigma_max.unwrap_or(ve.sigma_max);
+            if let Some(sigma_max) = h.sigma_max {
+                // A σmax the client chose is used as given, not replaced by the data's.
+                ve.sigma_max = sigma_max;
+                c.sigma_max_from_data = false;
+            }
         }
         Ok(())
     }
