@@ -232,13 +232,15 @@ impl MlpPolicy {
                 return None;
             }
             let normal = Normal::new(mean[j], sd).ok()?;
-            let a = action[j] as f64;
-            total += if a <= self.action_low[j] {
+            // Actions are stored as f32, so a clipped action equals the bound rounded to f32,
+            // which may lie inside the f64 bound (0.7 becomes 0.69999999).
+            let a = action[j];
+            total += if a <= self.action_low[j] as f32 {
                 log_normal_cdf((self.action_low[j] - mean[j]) / sd)
-            } else if a >= self.action_high[j] {
+            } else if a >= self.action_high[j] as f32 {
                 log_normal_cdf((mean[j] - self.action_high[j]) / sd)
             } else {
-                normal.ln_pdf(a)
+                normal.ln_pdf(a as f64)
             };
         }
         Some(total)
@@ -314,6 +316,19 @@ mod tests {
         assert!((m - -0.2789713460711903).abs() < 1e-6, "{m}");
         let lp = p.log_prob(&s, &[-2.0]).unwrap();
         assert!((lp - -6.183646755458189).abs() < 1e-5, "{lp}");
+    }
+
+    #[test]
+    fn actions_clipped_to_bounds_that_f32_cannot_hold_are_censored() {
+        let mut p = pendulum_policy();
+        (p.action_low, p.action_high) = (vec![-0.7], vec![0.7]);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        p.noise_std = vec![5.0];
+        let actions = p.act(&[0.0; 3000], &mut rng).unwrap();
+        let at_high = actions.iter().find(|&&a| a == 0.7f64 as f32).expect("a clipped action");
+        let m = p.mean_action(&[0.0; 3])[0];
+        let tail = Normal::standard().cdf((m - 0.7) / 5.0).ln();
+        assert!((p.log_prob(&[0.0; 3], &[*at_high]).unwrap() - tail).abs() < 1e-12);
     }
 
     #[test]
