@@ -16,6 +16,9 @@ pub enum IntervalSource {
     MonteCarlo,
     /// Monte Carlo noise plus the spread between bootstrap ensemble members (model uncertainty).
     MonteCarloAndEnsemble,
+    /// The sampling noise of the logged episodes under their importance weights (importance
+    /// sampling): neither the bias of clipped weights nor errors in the propensities.
+    ImportanceSampling,
 }
 
 /// A two-sided confidence interval.
@@ -54,6 +57,34 @@ pub struct ValueEstimate {
     pub termination_rate: f64,
     /// Wall time of the evaluation in seconds.
     pub wall_time_s: f64,
+    /// What an importance-sampling estimate adds; `None` for other estimators.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub importance: Option<ImportanceDiagnostics>,
+}
+
+/// How far an importance-sampling estimate can be trusted: the weights' effective sample size,
+/// how many weights were clipped, and a second, finite-sample interval.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImportanceDiagnostics {
+    /// Kish effective sample size `(Σw)²/Σw²` of the weights at the last step `t = H − 1` (for
+    /// trajectory-level weighting, of the trajectory weights), over the episodes present there.
+    pub effective_sample_size: f64,
+    /// The smallest per-step effective sample size over `t < H`.
+    pub min_effective_sample_size: f64,
+    /// The upper bound applied to every log-weight `Σ_{k≤t} log π(a_k|s_k)/μ(a_k|s_k)`.
+    pub log_weight_clip: f64,
+    /// Weights that exceeded the bound and were clipped to it.
+    pub clipped_weights: u64,
+    /// Weights computed: episode-steps for per-decision weighting, episodes for trajectory weights.
+    pub weights: u64,
+    /// Episodes that were truncated (not terminated) before the horizon: they leave the
+    /// per-step normalisation from their last logged step on.
+    pub truncated_before_horizon: u64,
+    /// Whether the behaviour propensities `μ(a|s)` were logged with the data (rather than estimated).
+    pub propensities_logged: bool,
+    /// The empirical-Bernstein interval (Maurer & Pontil 2009) at the same level, valid for any
+    /// sample size given bounded per-episode terms; usually much wider than the t-interval.
+    pub bernstein_interval: Interval,
 }
 
 impl ValueEstimate {

@@ -32,7 +32,7 @@ mod training;
 
 pub use dataset::{Dataset, EpisodeEnd};
 pub use error::{check_range, DatasetError, ModelError, PolicyError};
-pub use estimate::{Interval, IntervalSource, ValueEstimate, ValueUnit};
+pub use estimate::{ImportanceDiagnostics, Interval, IntervalSource, ValueEstimate, ValueUnit};
 pub use model::{StepOutput, TransitionModel};
 pub use policy::{Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};
 pub use stats::{normal_quantile, student_t_quantile, DatasetStats, DimStats, RunningMoments, SummaryStats};

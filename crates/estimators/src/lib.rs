@@ -1,13 +1,19 @@
-//! Off-policy estimators over learned models: a Monte Carlo rollout engine over any
-//! [`ope_core::TransitionModel`], and its intervals. This crate holds estimator arithmetic only
-//! (no tensors, no networks): the model kinds live in their own crates (`ope-gaussian`,
-//! `ope-bridge`) and are trained through the registry (`ope-registry`).
+//! Off-policy estimators: a Monte Carlo rollout engine over any learned
+//! [`ope_core::TransitionModel`], importance sampling over the logged episodes themselves, and
+//! their intervals. This crate holds estimator arithmetic only (no tensors, no networks): the
+//! model kinds live in their own crates (`ope-gaussian`, `ope-bridge`) and are trained through the
+//! registry (`ope-registry`).
 //!
 //! - [`evaluate`] runs batched rollouts of a [`ope_core::Policy`] in a model (terminated rollouts
 //!   are dropped from the batch) and returns a [`ope_core::ValueEstimate`] with a two-sided
 //!   Monte Carlo t-interval ([`value_estimate_from_returns`], reusable by other estimators);
 //! - [`evaluate_ensemble`] splits the rollouts between the members of a bootstrap ensemble and
-//!   widens the interval by their spread.
+//!   widens the interval by their spread;
+//! - [`importance_sampling`] weights the logged episodes of an [`ope_core::Dataset`] by the
+//!   target's and the logged behaviour log-probabilities: per-decision (PDWIS) or trajectory
+//!   (WIS) weighted importance sampling, log-weights clipped at [`default_log_weight_clip`] unless
+//!   configured, with effective sample sizes, a delta-method t-interval and an empirical-Bernstein
+//!   interval.
 //!
 //! Random draws come from [`ope_core::seeding`] streams of the request's seed, so an evaluation
 //! is reproducible.
@@ -36,8 +42,10 @@
 //! ```
 #![deny(missing_docs)]
 
+mod importance;
 mod rollout;
 
+pub use importance::{default_log_weight_clip, importance_sampling, ImportanceConfig, Weighting};
 pub use rollout::{
     evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
     RolloutProgress,

@@ -69,6 +69,50 @@ pub enum EvaluationError {
     /// The progress callback asked to stop.
     #[error("the evaluation was cancelled")]
     Cancelled,
+    /// Importance sampling weights logged actions by the target's density, which a
+    /// deterministic policy does not have.
+    #[error(
+        "importance sampling needs a stochastic target policy: this one is deterministic in action \
+         dimension {dimension} (noise_std 0), so it has no density to weight the logged actions by; \
+         use the model-based estimator for it"
+    )]
+    DeterministicTarget {
+        /// The first action dimension with zero noise.
+        dimension: usize,
+    },
+    /// Importance sampling needs the logging policy's propensities, and the dataset has none.
+    #[error(
+        "importance sampling needs the behaviour policy's log-probabilities, and this dataset has no \
+         `behavior_log_prob`; estimating them by fitting a behaviour policy is not supported: log \
+         behavior_log_prob with the data, or use the model-based estimator"
+    )]
+    NoBehaviorLogProbs,
+    /// Every logged episode was truncated before the horizon, so no data covers its last steps.
+    #[error(
+        "the horizon H = {horizon} goes past every logged episode (the longest has {longest} steps and \
+         none terminated): importance sampling cannot weight rewards that were never logged; use H ≤ {longest}"
+    )]
+    HorizonBeyondData {
+        /// The requested horizon.
+        horizon: u32,
+        /// The longest logged episode, in steps.
+        longest: usize,
+    },
+    /// The target policy's log-density of a logged action is NaN or infinite.
+    #[error(
+        "the target policy's log-density of the logged action at step {step} (episode {episode:?}, t={t}) \
+         is {value}, so its importance weight is undefined"
+    )]
+    NonFiniteLogRatio {
+        /// Index of the step in the dataset.
+        step: usize,
+        /// Episode id.
+        episode: String,
+        /// Position of the step in its episode.
+        t: usize,
+        /// The log-density found.
+        value: f64,
+    },
 }
 
 /// Settings of a Monte Carlo evaluation.
@@ -129,7 +173,7 @@ impl RolloutConfig {
     }
 }
 
-fn check_level(level: f64) -> Result<(), EvaluationError> {
+pub(crate) fn check_level(level: f64) -> Result<(), EvaluationError> {
     if level > 0.0 && level < 1.0 {
         Ok(())
     } else {
@@ -208,6 +252,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
         mean_episode_length: info.mean_episode_length,
         termination_rate: info.termination_rate,
         wall_time_s: info.wall_time_s,
+        importance: None,
     })
 }
 
@@ -433,6 +478,7 @@ pub fn evaluate_ensemble(
         mean_episode_length: steps_weighted / k as f64,
         termination_rate: terminated_weighted / k as f64,
         wall_time_s: started.elapsed().as_secs_f64(),
+        importance: None,
     })
 }
 

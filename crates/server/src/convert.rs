@@ -177,6 +177,7 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
         accounts_for: match i.source {
             IntervalSource::MonteCarlo => pb::IntervalSource::MonteCarlo,
             IntervalSource::MonteCarloAndEnsemble => pb::IntervalSource::MonteCarloAndEnsemble,
+            IntervalSource::ImportanceSampling => pb::IntervalSource::ImportanceSampling,
         } as i32,
     }
 }
