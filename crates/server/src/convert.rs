@@ -2,8 +2,10 @@
 //! here, once, so handlers work with checked domain values.
 
 use ope_core::{
-    Activation, DatasetStats, DenseLayer, DimStats, Interval, IntervalSource, MlpPolicy, OutputTransform, ValueEstimate,
+    Activation, DatasetStats, DenseLayer, DimStats, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy,
+    OutputTransform, ValueEstimate,
 };
+use ope_estimators::Weighting;
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
 use serde::{Deserialize, Serialize};
@@ -169,6 +171,24 @@ pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
     .map_err(|e| ApiError::invalid("policy.mlp", e))
 }
 
+/// What `EvaluatePolicyRequest.estimator` asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum EstimatorChoice {
+    /// Rollouts through a trained model.
+    ModelBased,
+    /// Importance sampling over logged episodes.
+    Importance(Weighting),
+}
+
+pub(crate) fn estimator(value: i32) -> Result<EstimatorChoice, ApiError> {
+    Ok(match pb::Estimator::try_from(value) {
+        Ok(pb::Estimator::Unspecified | pb::Estimator::ModelBased) => EstimatorChoice::ModelBased,
+        Ok(pb::Estimator::Pdwis) => EstimatorChoice::Importance(Weighting::PerDecision),
+        Ok(pb::Estimator::Wis) => EstimatorChoice::Importance(Weighting::Trajectory),
+        Err(_) => return Err(ApiError::invalid("estimator", format!("unknown value {value}"))),
+    })
+}
+
 fn interval(i: &Interval, scale: f64) -> pb::Interval {
     pb::Interval {
         low: i.low * scale,
@@ -186,8 +206,26 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub(crate) struct StoredResult {
     pub estimate: ValueEstimate,
-    pub model_id: i64,
+    /// `None` when no model was used.
+    pub model_id: Option<i64>,
+    /// Results stored before evaluations named their dataset lack it; the record has it.
+    #[serde(default)]
+    pub dataset_id: i64,
     pub policy_name: String,
+}
+
+fn importance(d: &ImportanceDiagnostics, scale: f64) -> pb::ImportanceSamplingDiagnostics {
+    pb::ImportanceSamplingDiagnostics {
+        effective_sample_size: d.effective_sample_size,
+        min_effective_sample_size: d.min_effective_sample_size,
+        log_weight_clip: d.log_weight_clip,
+        clipped_weights: d.clipped_weights,
+        weights: d.weights,
+        truncated_before_horizon: d.truncated_before_horizon,
+        propensities_logged: d.propensities_logged,
+        bernstein_interval: Some(interval(&d.bernstein_interval, 1.0)),
+        normalized_bernstein_interval: Some(interval(&d.bernstein_interval, scale)),
+    }
 }
 
 pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
@@ -203,24 +241,28 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
         horizon: e.horizon,
         gamma: e.gamma,
         estimator: e.estimator.clone(),
-        model_id: r.model_id,
+        model_id: r.model_id.unwrap_or(0),
         rollouts: e.rollouts,
         mean_episode_length: e.mean_episode_length,
         termination_rate: e.termination_rate,
         wall_time_seconds: e.wall_time_s,
         policy_name: r.policy_name.clone(),
+        dataset_id: r.dataset_id,
+        importance: e.importance.as_ref().map(|d| importance(d, k)),
     }
 }
 
 pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiError> {
     let result: StoredResult = serde_json::from_str(&r.result_json)
         .map_err(|e| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id)))?;
+    let result = StoredResult { dataset_id: r.dataset_id.0, ..result };
     Ok(pb::Evaluation {
         id: r.id.0,
-        model_id: r.model_id.0,
+        model_id: r.model_id.map_or(0, |m| m.0),
         request_json: r.request_json.clone(),
         estimate: Some(estimate(&result)),
         created_at: Some(timestamp(r.created_at)),
+        dataset_id: r.dataset_id.0,
     })
 }
 
@@ -270,6 +312,36 @@ mod tests {
         };
         let d = policy(&bare).unwrap();
         assert_eq!((d.obs_mean.len(), d.noise_std, d.action_high), (2, vec![0.0], vec![f64::INFINITY]));
+    }
+
+    #[test]
+    fn results_stored_before_importance_sampling_read_back() {
+        let old = r#"{"estimate":{"value":-3.5,"standard_error":0.25,"interval":{"low":-4.0,"high":-3.0,"level":0.95,
+            "source":"MonteCarlo"},"horizon":20,"gamma":1.0,"estimator":"model-based/gaussian","rollouts":100,
+            "mean_episode_length":20.0,"termination_rate":0.0,"wall_time_s":0.5},"model_id":4,"policy_name":"p"}"#;
+        let record = EvaluationRecord {
+            id: ope_store::EvaluationId(1),
+            dataset_id: ope_store::DatasetId(2),
+            model_id: Some(ope_store::ModelId(4)),
+            request_json: "{}".into(),
+            result_json: old.into(),
+            created_at: 0,
+        };
+        let e = evaluation(&record).unwrap();
+        let estimate = e.estimate.unwrap();
+        assert_eq!((e.model_id, e.dataset_id, estimate.model_id, estimate.dataset_id), (4, 2, 4, 2));
+        assert_eq!((estimate.value, estimate.importance), (-3.5, None));
+    }
+
+    #[test]
+    fn estimators_by_name_and_unknown_values() {
+        assert_eq!(estimator(0).unwrap(), EstimatorChoice::ModelBased);
+        assert_eq!(
+            estimator(pb::Estimator::Pdwis as i32).unwrap(),
+            EstimatorChoice::Importance(Weighting::PerDecision)
+        );
+        assert_eq!(estimator(pb::Estimator::Wis as i32).unwrap(), EstimatorChoice::Importance(Weighting::Trajectory));
+        assert!(estimator(42).unwrap_err().to_string().contains("estimator"));
     }
 
     #[test]

@@ -119,6 +119,10 @@ fn evaluation_code(e: &EvaluationError) -> Code {
             Code::Internal
         }
         EvaluationError::Policy(PolicyError::Failed(_)) => Code::Aborted,
+        // Importance sampling cannot weight this policy or this data; the message says why.
+        EvaluationError::DeterministicTarget { .. }
+        | EvaluationError::NoBehaviorLogProbs
+        | EvaluationError::HorizonBeyondData { .. } => Code::FailedPrecondition,
         _ => Code::InvalidArgument,
     }
 }
@@ -210,6 +214,22 @@ mod tests {
         assert_generic(&status(EvaluationError::NonFiniteReturn { rollout: 5 }), Code::Internal, "rollout 5");
         assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("timeout".into()))).code(), Code::Aborted);
         assert_eq!(status(EvaluationError::Cancelled).code(), Code::Cancelled);
+    }
+
+    #[test]
+    fn what_importance_sampling_cannot_weight_is_a_failed_precondition() {
+        let s = status(EvaluationError::DeterministicTarget { dimension: 0 });
+        assert_eq!(s.code(), Code::FailedPrecondition);
+        assert!(s.message().starts_with("importance sampling needs a stochastic target policy: "), "{}", s.message());
+        let s = status(EvaluationError::NoBehaviorLogProbs);
+        assert_eq!(s.code(), Code::FailedPrecondition);
+        assert!(s.message().contains("behavior_log_prob"), "{}", s.message());
+        assert_eq!(
+            status(EvaluationError::HorizonBeyondData { horizon: 9, longest: 5 }).code(),
+            Code::FailedPrecondition
+        );
+        let nan = EvaluationError::NonFiniteLogRatio { step: 3, episode: "7".into(), t: 1, value: f64::NAN };
+        assert_eq!(status(nan).code(), Code::InvalidArgument);
     }
 
     #[test]

@@ -1,22 +1,24 @@
 //! `ope.v1.EvaluationService`: Monte Carlo policy evaluation through a learned model, for inline
-//! policies (server streaming) and for policies that live with the client (bidirectional).
+//! policies (server streaming) and for policies that live with the client (bidirectional), and
+//! importance sampling over a dataset's logged episodes for inline policies.
 
 use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
-use ope_estimators::{RolloutConfig, RolloutProgress};
+use ope_estimators::{ImportanceConfig, RolloutConfig, RolloutProgress, Weighting};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
     remote_policy_message::Message as RemoteMessage,
 };
 use ope_registry::LoadedModel;
-use ope_store::{EvaluationId, ModelId};
+use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId};
 use serde::Serialize;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::convert::EstimatorChoice;
 use crate::{convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
@@ -30,6 +32,7 @@ const MAX_BATCH_SIZE: usize = 65_536;
 /// A validated evaluation request.
 struct Plan {
     model_id: ModelId,
+    dataset_id: DatasetId,
     model: LoadedModel,
     config: RolloutConfig,
     start_states: Arc<Vec<f32>>,
@@ -39,6 +42,7 @@ struct Plan {
 /// The request as stored beside the result.
 #[derive(Serialize)]
 struct StoredRequest<'a> {
+    estimator: &'static str,
     model_id: i64,
     policy_name: &'a str,
     policy: Option<&'a MlpPolicy>,
@@ -53,8 +57,44 @@ struct StoredRequest<'a> {
     start_state_count: usize,
 }
 
+/// An importance-sampling request as stored beside the result.
+#[derive(Serialize)]
+struct StoredImportanceRequest<'a> {
+    estimator: &'static str,
+    model_id: Option<i64>,
+    dataset_id: i64,
+    policy_name: &'a str,
+    policy: &'a MlpPolicy,
+    horizon: u32,
+    gamma: f64,
+    confidence_level: f64,
+    /// As requested; the bound used is in the result.
+    log_weight_clip: Option<f64>,
+}
+
+/// Where importance sampling takes its episodes from: exactly one of `model_id` (its training
+/// dataset) and `dataset_id`.
+fn importance_subject(r: &pb::EvaluatePolicyRequest) -> Result<EvaluationSubject, ApiError> {
+    match (r.model_id, r.dataset_id) {
+        (0, Some(d)) => Ok(EvaluationSubject::Dataset(DatasetId(d))),
+        (m, None) if m != 0 => Ok(EvaluationSubject::Model(ModelId(m))),
+        (0, None) => Err(ApiError::invalid(
+            "dataset_id",
+            "importance sampling needs data: set dataset_id, or model_id to weight that model's training dataset",
+        )),
+        _ => Err(ApiError::invalid("dataset_id", "set either dataset_id or model_id, not both")),
+    }
+}
+
 impl Evaluations {
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
+        if r.dataset_id.is_some() || r.log_weight_clip.is_some() {
+            let field = if r.dataset_id.is_some() { "dataset_id" } else { "log_weight_clip" };
+            return Err(ApiError::invalid(
+                field,
+                "only importance sampling (ESTIMATOR_PDWIS, ESTIMATOR_WIS) takes it; the model-based estimator uses model_id",
+            ));
+        }
         // Unset (zero) fields take the API's defaults: those of the rollout engine, except that γ
         // defaults to 1 (undiscounted returns).
         let defaults = RolloutConfig::default();
@@ -112,7 +152,7 @@ impl Evaluations {
             }
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        Ok(Plan { model_id, model, config, start_states, start_states_given })
+        Ok(Plan { model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
     }
 
     /// Runs a planned evaluation on the compute pool, reporting progress through `progress`
@@ -132,7 +172,7 @@ impl Evaluations {
             .acquire_owned()
             .await
             .map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
-        let Plan { model_id, model, config, start_states, start_states_given } = plan;
+        let Plan { model_id, dataset_id, model, config, start_states, start_states_given } = plan;
         let job_config = config.clone();
         let observation_dim = model.observation_dim();
         let starts = start_states.clone();
@@ -158,8 +198,14 @@ impl Evaluations {
         .await
         .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
 
-        let result = convert::StoredResult { estimate, model_id: model_id.0, policy_name: policy_name.clone() };
+        let result = convert::StoredResult {
+            estimate,
+            model_id: Some(model_id.0),
+            dataset_id: dataset_id.0,
+            policy_name: policy_name.clone(),
+        };
         let request = StoredRequest {
+            estimator: "model-based",
             model_id: model_id.0,
             policy_name: &policy_name,
             policy: inline_policy.as_ref(),
@@ -177,12 +223,92 @@ impl Evaluations {
             .state
             .store
             .insert_evaluation(
-                model_id,
+                EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
             )
             .await?;
         tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
+        Ok((convert::estimate(&result), record.id))
+    }
+
+    /// Validates an importance-sampling request, weights the logged episodes on the compute pool
+    /// and stores the result.
+    async fn importance(
+        &self,
+        r: &pb::EvaluatePolicyRequest,
+        weighting: Weighting,
+        policy: MlpPolicy,
+        policy_name: String,
+    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+        if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
+            return Err(ApiError::invalid(
+                "start_states",
+                "must be unset: importance sampling weights the logged episodes from their own start states",
+            ));
+        }
+        let defaults = RolloutConfig::default();
+        let config = ImportanceConfig {
+            weighting,
+            horizon: r.horizon,
+            gamma: if r.gamma == 0.0 { 1.0 } else { r.gamma },
+            confidence_level: if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level },
+            log_weight_clip: r.log_weight_clip,
+        };
+        config.validate()?;
+        let max_horizon = self.state.limits.max_horizon;
+        if config.horizon > max_horizon {
+            return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {max_horizon}", config.horizon)));
+        }
+        let subject = importance_subject(r)?;
+        let dataset_id = match subject {
+            EvaluationSubject::Model(m) => self.state.store.get_model(m).await?.dataset_id,
+            EvaluationSubject::Dataset(d) => d,
+        };
+        let dataset = self.state.store.load_dataset(dataset_id).await?;
+        let permit = self
+            .state
+            .compute
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
+        let job_config = config.clone();
+        let target = policy.clone();
+        let estimate = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            ope_estimators::importance_sampling(&dataset, &target, &job_config)
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
+
+        let model_id = match subject {
+            EvaluationSubject::Model(m) => Some(m.0),
+            EvaluationSubject::Dataset(_) => None,
+        };
+        let result =
+            convert::StoredResult { estimate, model_id, dataset_id: dataset_id.0, policy_name: policy_name.clone() };
+        let request = StoredImportanceRequest {
+            estimator: weighting.name(),
+            model_id,
+            dataset_id: dataset_id.0,
+            policy_name: &policy_name,
+            policy: &policy,
+            horizon: config.horizon,
+            gamma: config.gamma,
+            confidence_level: config.confidence_level,
+            log_weight_clip: config.log_weight_clip,
+        };
+        let record = self
+            .state
+            .store
+            .insert_evaluation(
+                subject,
+                &serde_json::to_string(&request).expect("request serialises"),
+                &serde_json::to_string(&result).expect("result serialises"),
+            )
+            .await?;
+        tracing::info!(evaluation = %record.id, dataset = %dataset_id, value = result.estimate.value, "evaluation stored");
         Ok((convert::estimate(&result), record.id))
     }
 }
@@ -281,12 +407,21 @@ impl EvaluationService for Evaluations {
             .into());
         };
         let policy = convert::policy(policy_message)?;
+        let name = policy_message.name.clone();
+        if let EstimatorChoice::Importance(weighting) = convert::estimator(r.estimator)? {
+            // Quick next to a rollout, so no progress: the estimate is the only message.
+            let (estimate, id) = self.importance(&r, weighting, policy, name).await?;
+            let last = pb::EvaluatePolicyResponse {
+                event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
+                evaluation_id: id.0,
+            };
+            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(last)))));
+        }
         let plan = self.plan(&r).await?;
         check_policy_shape(&policy, &plan.model)?;
 
         let (tx, rx) = mpsc::channel(64);
         let this = Evaluations { state: self.state.clone() };
-        let name = policy_message.name.clone();
         tokio::spawn(async move {
             let progress_tx = tx.clone();
             let progress = move |p: pb::EvaluationProgress| {
@@ -327,6 +462,14 @@ impl EvaluationService for Evaluations {
         };
         if r.policy.is_some() {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
+        }
+        if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
+            return Err(ApiError::invalid(
+                "request.estimator",
+                "importance sampling needs the target's log-density, which a client-side policy does not give; \
+                 send the policy inline with EvaluatePolicy",
+            )
+            .into());
         }
         let plan = self.plan(&r).await?;
         let (events_tx, events_rx) = mpsc::channel(4);
@@ -398,7 +541,12 @@ impl EvaluationService for Evaluations {
         let (records, next) = self
             .state
             .store
-            .list_evaluations(convert::page_size(r.page_size), after, r.model_id.map(ModelId))
+            .list_evaluations(
+                convert::page_size(r.page_size),
+                after,
+                r.model_id.map(ModelId),
+                r.dataset_id.map(DatasetId),
+            )
             .await
             .map_err(ApiError::from)?;
         Ok(Response::new(pb::ListEvaluationsResponse {

@@ -337,9 +337,9 @@ impl Store {
         Ok(paginate(records, size, |r| r.id))
     }
 
-    /// Deletes a dataset. While jobs or models use it this fails with
+    /// Deletes a dataset and its evaluations. While jobs or models use it this fails with
     /// [`StoreError::FailedPrecondition`], unless `force` is set: then those jobs and models, their
-    /// checkpoints and weights, and the models' evaluations go too, all in one transaction.
+    /// checkpoints and weights go too, all in one transaction.
     pub async fn delete_dataset(&self, id: DatasetId, force: bool) -> Result<(), StoreError> {
         let mut tx = self.begin_write().await?;
         let exists: Option<i64> =
@@ -358,12 +358,10 @@ impl Store {
                 "dataset {id} is used by {jobs} job(s) and {models} model(s); delete them or force"
             )));
         }
-        // Order matters for the foreign keys: evaluations refer to models, models to jobs (and
-        // deleting a model clears jobs.model_id), jobs to the dataset.
-        sqlx::query("DELETE FROM evaluations WHERE model_id IN (SELECT id FROM models WHERE dataset_id = ?)")
-            .bind(id.0)
-            .execute(&mut *tx)
-            .await?;
+        // Order matters for the foreign keys: evaluations refer to models and to the dataset (a
+        // model's evaluations name its dataset), models to jobs (and deleting a model clears
+        // jobs.model_id), jobs to the dataset.
+        sqlx::query("DELETE FROM evaluations WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
         sqlx::query("DELETE FROM models WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
         sqlx::query("DELETE FROM jobs WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
         sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id.0).execute(&mut *tx).await?;
@@ -378,7 +376,7 @@ mod tests {
     use crate::test_support::{
         count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE,
     };
-    use crate::StoreOptions;
+    use crate::{EvaluationSubject, StoreOptions};
 
     fn bits(v: &[f32]) -> Vec<u32> {
         v.iter().map(|x| x.to_bits()).collect()
@@ -571,14 +569,17 @@ mod tests {
     async fn delete_refuses_while_used_unless_forced() {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let unused = small_dataset(&store).await;
+        // An evaluation of the dataset alone does not hold it: it goes with the dataset.
+        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}").await.unwrap();
         store.delete_dataset(unused, false).await.unwrap();
         assert!(matches!(store.get_dataset(unused).await, Err(StoreError::NotFound { .. })));
         assert_eq!(count(&store, "dataset_chunks").await, 0);
+        assert_eq!(count(&store, "evaluations").await, 0);
 
         let used = small_dataset(&store).await;
         let other = small_dataset(&store).await;
         let (job, model) = trained_model(&store, used).await;
-        store.insert_evaluation(model.id, "{}", "{}").await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}").await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
         store.claim_job("w", LONG_LEASE).await.unwrap().unwrap();
         store
@@ -586,7 +587,7 @@ mod tests {
             .await
             .unwrap();
         let (_, other_model) = trained_model(&store, other).await;
-        store.insert_evaluation(other_model.id, "{}", "{}").await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}").await.unwrap();
 
         assert!(matches!(store.delete_dataset(used, false).await, Err(StoreError::FailedPrecondition(_))));
         assert!(store.get_job(job).await.is_ok());

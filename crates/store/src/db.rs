@@ -17,7 +17,10 @@ pub const MAX_PAGE_SIZE: u32 = 1000;
 /// the sqlx file naming (`<version>_<description>.sql`), so the sqlx CLI sees the same history.
 /// (`sqlx::migrate!` would do this, but it needs sqlx's `macros` feature, which builds SQLite a
 /// second time for the proc-macro host.)
-const MIGRATIONS: &[(i64, &str, &str)] = &[(1, "init", include_str!("../../../migrations/0001_init.sql"))];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (1, "init", include_str!("../../../migrations/0001_init.sql")),
+    (2, "dataset_evaluations", include_str!("../../../migrations/0002_dataset_evaluations.sql")),
+];
 
 /// How [`Store::open`] sets up the pool.
 #[derive(Debug, Clone)]
@@ -172,6 +175,40 @@ mod tests {
             tokio::join!(Store::open(path, StoreOptions::default()), Store::open(path, StoreOptions::default()));
         a.unwrap().ping().await.unwrap();
         b.unwrap().ping().await.unwrap();
+    }
+
+    /// A version-1 file keeps its evaluations, their ids and the id counter through version 2.
+    #[tokio::test]
+    async fn evaluations_migrate_to_name_their_dataset() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v1.db");
+        let connect = SqliteConnectOptions::new().filename(&path).create_if_missing(true).foreign_keys(true);
+        let pool = SqlitePool::connect_with(connect).await.unwrap();
+        let (version, description, sql) = MIGRATIONS[0];
+        let first = Migration::new(version, description.into(), MigrationType::Simple, sql.into_sql_str(), false);
+        Migrator::with_migrations(vec![first]).run(&pool).await.unwrap();
+        for statement in [
+            "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, steps, \
+             episodes, has_behavior_log_probs, size_bytes, created_at) VALUES ('d', '', '{}', '{}', 1, 1, 1, 1, 0, 1, 0)",
+            "INSERT INTO jobs (dataset_id, name, kind, config_json, seed, validation_fraction, state, created_at, \
+             updated_at) VALUES (1, 'j', 'gaussian', '{}', 0, 0.1, 'succeeded', 0, 0)",
+            "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
+             metrics_json, created_at) VALUES (1, 1, 'm', 'gaussian', 1, 1, '{}', '{}', 0)",
+            "INSERT INTO evaluations (model_id, request_json, result_json, created_at) VALUES (1, 'a', '1', 5), \
+             (1, 'b', '2', 6), (1, 'c', '3', 7)",
+            "DELETE FROM evaluations WHERE id = 3",
+        ] {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&pool).await.unwrap();
+        }
+        pool.close().await;
+
+        let store = Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        let kept = store.get_evaluation(crate::EvaluationId(2)).await.unwrap();
+        assert_eq!((kept.dataset_id.0, kept.model_id.map(|m| m.0), kept.request_json.as_str()), (1, Some(1), "b"));
+        assert_eq!(kept.created_at, 6);
+        let fresh =
+            store.insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}").await.unwrap();
+        assert_eq!(fresh.id.0, 4, "the deleted evaluation's id 3 is not handed out again");
     }
 
     #[tokio::test]

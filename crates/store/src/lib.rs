@@ -9,7 +9,8 @@
 //!   [`Checkpoint`](ope_core::Checkpoint)s and finish with [`Store::complete_job`], which stores the
 //!   model in the same transaction. A job whose worker died is claimed again once its lease expires;
 //!   claims are atomic across processes sharing the file;
-//! - models (weights kept apart from their description) and evaluations are immutable once stored.
+//! - models (weights kept apart from their description) and evaluations are immutable once stored;
+//!   an evaluation names the dataset it used and the model, when it used one.
 //!
 //! Lists are paged by id: each `list_*` returns a page and the id to pass as `after` for the next.
 //! Timestamps are unix milliseconds. Errors are one [`StoreError`] enum.
@@ -56,7 +57,7 @@ mod test_support;
 pub use datasets::{DatasetRecord, NewDataset};
 pub use db::{Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE};
 pub use error::StoreError;
-pub use evaluations::EvaluationRecord;
+pub use evaluations::{EvaluationRecord, EvaluationSubject};
 pub use ids::{DatasetId, EvaluationId, JobId, ModelId};
 pub use jobs::{HeartbeatOutcome, JobProgress, JobRecord, JobState, NewJob};
 pub use models::{ModelRecord, NewModel};
