@@ -52,8 +52,8 @@ pub enum BenchError {
         /// What is missing or malformed.
         message: String,
     },
-    /// An estimator name is not a model kind of the service.
-    #[error("unknown estimator {0:?} (gaussian, cdsb)")]
+    /// An estimator name is not a model kind of the service, nor an importance-sampling estimator.
+    #[error("unknown estimator {0:?} (gaussian, cdsb, KIND-ensembleK, pdwis, wis)")]
     UnknownEstimator(String),
     /// A set of estimates cannot be scored.
     #[error("scoring: {0}")]

@@ -7,7 +7,8 @@
 //! 1. uploads the MCAP over gRPC (through [`ope_client`], against a [`Service`] that is remote or
 //!    started in this process by `ope-service`),
 //! 2. trains every requested model kind through `CreateTrainingJob` and `WatchJob`,
-//! 3. evaluates every target policy with `EvaluatePolicy` ([`run_task`]),
+//! 3. evaluates every target policy with `EvaluatePolicy` ([`run_task`]): through each model, or
+//!    by importance sampling of the uploaded dataset (`pdwis`, `wis`, which train nothing),
 //! 4. scores the estimates as `docs/scoring.md` says ([`score`]),
 //!
 //! and [`write_report`] turns the results into a Markdown report with one SVG plot per task.
@@ -49,8 +50,8 @@ pub use pipeline::{run_task, speed_check};
 pub use plot::plot_task;
 pub use report::{markdown, write_report};
 pub use results::{
-    BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, PolicyEstimate, SettingResult, SpeedResult,
-    TaskResult, TrainingCost,
+    BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, ImportanceSummary, PolicyEstimate, SettingResult,
+    SkippedPolicy, SpeedResult, TaskResult, TrainingCost,
 };
 pub use score::{score, Metrics};
 pub use service::Service;

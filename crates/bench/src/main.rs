@@ -56,7 +56,9 @@ struct RunArgs {
     data: PathBuf,
     #[command(flatten)]
     service: ServiceArgs,
-    /// Model kinds to benchmark, comma separated; `KIND-ensembleK` trains a bootstrap ensemble of K.
+    /// Estimators to benchmark, comma separated: model kinds (`KIND-ensembleK` trains a bootstrap
+    /// ensemble of K), or `pdwis` and `wis` (importance sampling of the logged episodes; nothing
+    /// is trained, and deterministic targets are skipped).
     #[arg(long, value_delimiter = ',', default_value = "gaussian,cdsb")]
     estimators: Vec<String>,
     /// Quick (small models, 200 rollouts) or full (each kind's defaults, 1000 rollouts).

@@ -21,7 +21,7 @@ impl Mode {
         }
     }
 
-    /// The settings of this mode for `estimators` (model kind names).
+    /// The settings of this mode for `estimators` (model kind names, `pdwis`, `wis`).
     pub fn settings(self, estimators: Vec<String>) -> RunSettings {
         match self {
             Mode::Quick => RunSettings {
@@ -84,7 +84,7 @@ pub struct CdsbSettings {
 pub struct RunSettings {
     /// The mode these settings came from.
     pub mode: Mode,
-    /// Model kinds to train and evaluate, in order.
+    /// Estimators to evaluate with, in order: model kinds to train, or `pdwis` / `wis`.
     pub estimators: Vec<String>,
     /// Gaussian hyperparameters.
     pub gaussian: GaussianSettings,

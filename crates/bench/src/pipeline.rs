@@ -1,12 +1,14 @@
-//! Running one task: upload, train each estimator, evaluate every target, score.
+//! Running one task: upload, train each model-based estimator, evaluate every target, score.
 
 use std::time::Instant;
 
 use ope_proto::v1 as pb;
 
+use crate::request::{importance_estimator, Subject};
 use crate::{
     cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
-    PolicyEstimate, RunSettings, Service, SettingResult, SpeedResult, Task, TaskResult,
+    ImportanceSummary, PolicyEstimate, RunSettings, Service, SettingResult, SkippedPolicy, SpeedResult, Task,
+    TaskResult,
 };
 
 /// Discount of the paper's per-step unit.
@@ -41,13 +43,14 @@ struct Setting {
 async fn evaluate_setting(
     service: &Service,
     task: &Task,
-    model_id: i64,
+    subject: Subject,
     setting: &Setting,
     settings: &RunSettings,
     log: &mut dyn FnMut(&str),
 ) -> Result<SettingResult, BenchError> {
     let scale = if setting.per_step { 1.0 - setting.gamma } else { 1.0 };
     let mut policies = Vec::with_capacity(task.targets.len());
+    let mut skipped = Vec::new();
     let mut cost = EvaluationCost::default();
     for target in &task.targets {
         let truth = task
@@ -59,8 +62,22 @@ async fn evaluate_setting(
                 task: task.name.clone(),
                 message: format!("no true value of {} at H = {}, γ = {}", target.name, setting.horizon, setting.gamma),
             })?;
-        let request = settings.evaluation_request(model_id, target, setting.horizon, setting.gamma);
-        let (e, wall_s) = evaluate(service, request).await?;
+        let request = settings.evaluation_request(subject, target, setting.horizon, setting.gamma);
+        let (e, wall_s) = match evaluate(service, request).await {
+            Ok(answer) => answer,
+            // Importance sampling refuses what it cannot weight (a deterministic target); the
+            // others are still scored.
+            Err(BenchError::Client(c))
+                if matches!(subject, Subject::Importance { .. })
+                    && c.status().is_some_and(|s| s.code() == tonic::Code::FailedPrecondition) =>
+            {
+                let reason = c.status().map(|s| s.message().to_string()).unwrap_or_default();
+                log(&format!("  {:<22} skipped: {reason}", target.name));
+                skipped.push(SkippedPolicy { policy: target.name.clone(), reason });
+                continue;
+            }
+            Err(other) => return Err(other),
+        };
         let (value, se, interval) = if setting.per_step {
             (e.normalized_value, e.normalized_standard_error, e.normalized_interval.unwrap_or_default())
         } else {
@@ -93,6 +110,19 @@ async fn evaluate_setting(
             mean_episode_length: e.mean_episode_length,
             termination_rate: e.termination_rate,
             server_wall_s: e.wall_time_seconds,
+            importance: e.importance.map(|d| {
+                let bernstein = if setting.per_step { d.normalized_bernstein_interval } else { d.bernstein_interval }
+                    .unwrap_or_default();
+                ImportanceSummary {
+                    effective_sample_size: d.effective_sample_size,
+                    min_effective_sample_size: d.min_effective_sample_size,
+                    clipped_weights: d.clipped_weights,
+                    weights: d.weights,
+                    log_weight_clip: d.log_weight_clip,
+                    bernstein_low: bernstein.low,
+                    bernstein_high: bernstein.high,
+                }
+            }),
         });
     }
     let truths: Vec<f64> = policies.iter().map(|p| p.truth).collect();
@@ -105,13 +135,15 @@ async fn evaluate_setting(
         unit: if setting.per_step { "per-step" } else { "return" }.into(),
         rollouts: settings.rollouts,
         policies,
+        skipped,
         metrics,
         evaluation: cost,
     })
 }
 
-/// Uploads `task`'s dataset, trains each estimator of `settings` and evaluates every target with
-/// it at the primary setting (and the paper's unit when `settings.secondary`), scored.
+/// Uploads `task`'s dataset, trains each model-based estimator of `settings` and evaluates every
+/// target with it, or by importance sampling of the dataset for `pdwis` and `wis`, at the primary
+/// setting (and the paper's unit when `settings.secondary`), scored.
 pub async fn run_task(
     service: &Service,
     task: &Task,
@@ -139,27 +171,16 @@ pub async fn run_task(
     let secondary = Setting { horizon: time_limit as u32, gamma: PAPER_GAMMA, per_step: true };
     let mut estimators = Vec::new();
     for estimator in &settings.estimators {
-        let request = settings.training_request(estimator, dataset.id)?;
-        let mut last_stage = String::new();
-        let started = Instant::now();
-        let trained = service
-            .client
-            .train(request, |job| {
-                let Some(p) = &job.progress else { return };
-                if !p.stage.is_empty() && p.stage != last_stage {
-                    last_stage = p.stage.clone();
-                    eprintln!("  {estimator}: {} ({} steps)", p.stage, p.total_steps);
-                }
-            })
-            .await?;
-        let training = cost::training_cost(&trained, started.elapsed().as_secs_f64())?;
-        log(&format!(
-            "{}: trained {estimator} model {} in {:.1}s ({:.0} examples/s)",
-            task.name, trained.model.id, training.wall_s, training.examples_per_s
-        ));
-        let primary = evaluate_setting(service, task, trained.model.id, &primary, settings, log).await?;
+        let (subject, training) = match importance_estimator(estimator) {
+            Some(is) => (Subject::Importance { dataset_id: dataset.id, estimator: is }, None),
+            None => {
+                let (model_id, training) = train(service, task, settings, estimator, dataset.id, log).await?;
+                (Subject::Model(model_id), Some(training))
+            }
+        };
+        let primary = evaluate_setting(service, task, subject, &primary, settings, log).await?;
         let secondary = if settings.secondary {
-            Some(evaluate_setting(service, task, trained.model.id, &secondary, settings, log).await?)
+            Some(evaluate_setting(service, task, subject, &secondary, settings, log).await?)
         } else {
             None
         };
@@ -173,7 +194,10 @@ pub async fn run_task(
         ));
         estimators.push(EstimatorResult {
             estimator: estimator.clone(),
-            model_id: trained.model.id,
+            model_id: match subject {
+                Subject::Model(id) => Some(id),
+                Subject::Importance { .. } => None,
+            },
             training,
             primary,
             secondary,
@@ -187,6 +211,36 @@ pub async fn run_task(
         dataset: summary,
         estimators,
     })
+}
+
+/// Trains `estimator` on `dataset_id`; returns the model id and what training cost.
+async fn train(
+    service: &Service,
+    task: &Task,
+    settings: &RunSettings,
+    estimator: &str,
+    dataset_id: i64,
+    log: &mut dyn FnMut(&str),
+) -> Result<(i64, crate::TrainingCost), BenchError> {
+    let request = settings.training_request(estimator, dataset_id)?;
+    let mut last_stage = String::new();
+    let started = Instant::now();
+    let trained = service
+        .client
+        .train(request, |job| {
+            let Some(p) = &job.progress else { return };
+            if !p.stage.is_empty() && p.stage != last_stage {
+                last_stage = p.stage.clone();
+                eprintln!("  {estimator}: {} ({} steps)", p.stage, p.total_steps);
+            }
+        })
+        .await?;
+    let training = cost::training_cost(&trained, started.elapsed().as_secs_f64())?;
+    log(&format!(
+        "{}: trained {estimator} model {} in {:.1}s ({:.0} examples/s)",
+        task.name, trained.model.id, training.wall_s, training.examples_per_s
+    ));
+    Ok((trained.model.id, training))
 }
 
 /// Times one evaluation of `rollouts` × `horizon` steps of `task`'s first target with a model of
@@ -206,7 +260,7 @@ pub async fn speed_check(
     let trained = service.client.train(settings.training_request(estimator, dataset.id)?, |_| {}).await?;
     let training_wall_s = started.elapsed().as_secs_f64();
     let target = &task.targets[0];
-    let request = settings.evaluation_request(trained.model.id, target, horizon, 1.0);
+    let request = settings.evaluation_request(Subject::Model(trained.model.id), target, horizon, 1.0);
     let (e, wall_s) = evaluate(service, request).await?;
     let transitions_per_s = e.rollouts as f64 * e.mean_episode_length / e.wall_time_seconds;
     Ok(SpeedResult {

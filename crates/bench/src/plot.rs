@@ -4,17 +4,31 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::{BenchError, TaskResult};
+use crate::{BenchError, PolicyEstimate, TaskResult};
 
 /// Colours of the estimators, in the order they were run.
 const COLOURS: [RGBColor; 4] =
     [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
 
+/// Every target some estimator evaluated at the primary setting, once, in the order first seen
+/// (an importance-sampling estimator leaves out what it cannot weight).
+pub(crate) fn targets(task: &TaskResult) -> Vec<&PolicyEstimate> {
+    let mut seen: Vec<&PolicyEstimate> = Vec::new();
+    for p in task.estimators.iter().flat_map(|e| &e.primary.policies) {
+        if !seen.iter().any(|q| q.policy == p.policy) {
+            seen.push(p);
+        }
+    }
+    seen
+}
+
 /// Draws the primary setting of `task` into the SVG file `path`, titled with `title`.
 pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), BenchError> {
     let fail = |e: &dyn std::fmt::Display| BenchError::Plot { path: path.to_path_buf(), message: e.to_string() };
     let first = task.estimators.first().ok_or_else(|| fail(&"no estimator to plot"))?;
-    let names: Vec<String> = first.primary.policies.iter().map(|p| p.policy.clone()).collect();
+    let targets = targets(task);
+    let names: Vec<String> = targets.iter().map(|p| p.policy.clone()).collect();
+    let position = |name: &str| names.iter().position(|n| n == name).unwrap_or(0) as f64;
     let n = names.len();
     let values = task
         .estimators
@@ -53,7 +67,7 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
         .draw()
         .map_err(|e| fail(&e))?;
 
-    let truth = first.primary.policies.iter().enumerate().flat_map(|(i, p)| {
+    let truth = targets.iter().enumerate().flat_map(|(i, p)| {
         let x = i as f64;
         [PathElement::new(vec![(x - 0.4, p.truth), (x + 0.4, p.truth)], BLACK.stroke_width(2))]
     });
@@ -67,8 +81,8 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
     for (j, estimator) in task.estimators.iter().enumerate() {
         let colour = COLOURS[j % COLOURS.len()];
         let offset = (j as f64 - (k - 1.0) / 2.0) * 0.18;
-        let bars = estimator.primary.policies.iter().enumerate().flat_map(|(i, p)| {
-            let x = i as f64 + offset;
+        let bars = estimator.primary.policies.iter().flat_map(|p| {
+            let x = position(&p.policy) + offset;
             [
                 PathElement::new(vec![(x, p.ci_low), (x, p.ci_high)], colour.stroke_width(2)),
                 PathElement::new(vec![(x - 0.04, p.ci_low), (x + 0.04, p.ci_low)], colour.stroke_width(2)),
@@ -80,8 +94,7 @@ pub fn plot_task(task: &TaskResult, title: &str, path: &Path) -> Result<(), Benc
             .primary
             .policies
             .iter()
-            .enumerate()
-            .map(|(i, p)| Circle::new((i as f64 + offset, p.estimate), 4, colour.filled()));
+            .map(|p| Circle::new((position(&p.policy) + offset, p.estimate), 4, colour.filled()));
         chart
             .draw_series(points)
             .map_err(|e| fail(&e))?

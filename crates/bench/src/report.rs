@@ -136,12 +136,12 @@ fn verdict(out: &mut String, run: &BenchResults) {
     }
 }
 
-/// The resolved configuration of each estimator in a run, from its first task.
+/// The resolved configuration of each model-based estimator in a run, from its first task.
 fn estimator_configs(run: &BenchResults) -> Vec<(String, String)> {
     let mut seen: Vec<(String, String)> = Vec::new();
     for e in run.tasks.iter().flat_map(|t| &t.estimators) {
-        if !seen.iter().any(|(n, _)| n == &e.estimator) {
-            seen.push((e.estimator.clone(), e.training.config.to_string()));
+        if let Some(training) = e.training.as_ref().filter(|_| !seen.iter().any(|(n, _)| n == &e.estimator)) {
+            seen.push((e.estimator.clone(), training.config.to_string()));
         }
     }
     seen
@@ -215,6 +215,18 @@ fn run_section(out: &mut String, run: &BenchResults) {
         for e in &t.estimators {
             metrics_row(out, &e.estimator, &e.primary.metrics);
         }
+        for e in t.estimators.iter().filter(|e| !e.primary.skipped.is_empty()) {
+            let names: Vec<&str> = e.primary.skipped.iter().map(|s| s.policy.as_str()).collect();
+            let _ = writeln!(
+                out,
+                "\n{} is scored over {} of {} targets: it cannot evaluate {} ({})",
+                e.estimator,
+                e.primary.policies.len(),
+                e.primary.policies.len() + names.len(),
+                names.join(", "),
+                e.primary.skipped[0].reason
+            );
+        }
         if t.estimators.iter().any(|e| e.secondary.is_some()) {
             out.push_str(
                 "\nPaper unit (per-step, γ = 0.99, H = time limit; truth = 0.01 × values[time limit][0.99]):\n\n",
@@ -228,12 +240,13 @@ fn run_section(out: &mut String, run: &BenchResults) {
         }
         out.push_str("\nCost:\n\n| estimator | training wall s | examples/s | evaluation wall s (primary, all targets) | transitions/s | peak memory MiB |\n|---|---|---|---|---|---|\n");
         for e in &t.estimators {
+            let (wall, rate) = e.training.as_ref().map_or(("none".into(), "–".into()), |t| {
+                (format!("{:.1}", t.wall_s), format!("{:.0}", t.examples_per_s))
+            });
             let _ = writeln!(
                 out,
-                "| {} | {:.1} | {:.0} | {:.1} | {:.0} | {} |",
+                "| {} | {wall} | {rate} | {:.1} | {:.0} | {} |",
                 e.estimator,
-                e.training.wall_s,
-                e.training.examples_per_s,
                 e.primary.evaluation.server_wall_s,
                 e.primary.evaluation.transitions_per_s,
                 opt(e.peak_memory_mib, 0)
@@ -246,20 +259,23 @@ fn run_section(out: &mut String, run: &BenchResults) {
         out.push_str("\n|---|---|");
         out.push_str(&"---|".repeat(t.estimators.len()));
         out.push('\n');
-        if let Some(first) = t.estimators.first() {
-            for (i, p) in first.primary.policies.iter().enumerate() {
-                let _ = write!(out, "| {} | {:.3} ± {:.3} |", p.policy, p.truth, p.truth_se);
-                for e in &t.estimators {
-                    let q = &e.primary.policies[i];
-                    let ends = if q.termination_rate > 0.0 {
+        for p in crate::plot::targets(t) {
+            let _ = write!(out, "| {} | {:.3} ± {:.3} |", p.policy, p.truth, p.truth_se);
+            for e in &t.estimators {
+                let Some(q) = e.primary.policies.iter().find(|q| q.policy == p.policy) else {
+                    out.push_str(" not evaluable |");
+                    continue;
+                };
+                let ends = match &q.importance {
+                    Some(w) => format!(" · ESS {:.1}", w.effective_sample_size),
+                    None if q.termination_rate > 0.0 => {
                         format!(" · {:.0}% of rollouts terminated", 100.0 * q.termination_rate)
-                    } else {
-                        String::new()
-                    };
-                    let _ = write!(out, " {:.3} [{:.3}, {:.3}]{ends} |", q.estimate, q.ci_low, q.ci_high);
-                }
-                out.push('\n');
+                    }
+                    None => String::new(),
+                };
+                let _ = write!(out, " {:.3} [{:.3}, {:.3}]{ends} |", q.estimate, q.ci_low, q.ci_high);
             }
+            out.push('\n');
         }
         let _ =
             writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));

@@ -1,8 +1,32 @@
-//! The requests a run sends: a training job per estimator, an evaluation per target and setting.
+//! The requests a run sends: a training job per model-based estimator, an evaluation per target
+//! and setting.
 
 use ope_proto::v1::{self as pb, create_training_job_request::Hyperparameters};
 
 use crate::{BenchError, RunSettings, TaskPolicy};
+
+/// What an evaluation weighs or rolls out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Subject {
+    /// Rollouts through a trained model.
+    Model(i64),
+    /// Importance sampling (`estimator`) over a dataset's logged episodes.
+    Importance {
+        /// The uploaded dataset.
+        dataset_id: i64,
+        /// PDWIS or WIS.
+        estimator: pb::Estimator,
+    },
+}
+
+/// The importance-sampling estimator named `name` (`pdwis`, `wis`): these train nothing.
+pub(crate) fn importance_estimator(name: &str) -> Option<pb::Estimator> {
+    match name {
+        "pdwis" => Some(pb::Estimator::Pdwis),
+        "wis" => Some(pb::Estimator::Wis),
+        _ => None,
+    }
+}
 
 impl RunSettings {
     /// The training request of `estimator` on `dataset_id`.
@@ -54,24 +78,30 @@ impl RunSettings {
         })
     }
 
-    /// The evaluation request of `target` with model `model_id` at horizon `horizon` and
-    /// discount `gamma`, with a 95% interval.
+    /// The evaluation request of `target` on `subject` at horizon `horizon` and discount
+    /// `gamma`, with a 95% interval.
     pub(crate) fn evaluation_request(
         &self,
-        model_id: i64,
+        subject: Subject,
         target: &TaskPolicy,
         horizon: u32,
         gamma: f64,
     ) -> pb::EvaluatePolicyRequest {
-        pb::EvaluatePolicyRequest {
-            model_id,
+        let request = pb::EvaluatePolicyRequest {
             policy: Some(ope_client::policy_message(&target.name, &target.policy)),
             horizon,
             gamma,
-            rollouts: self.rollouts,
-            seed: self.seed,
             confidence_level: 0.95,
             ..Default::default()
+        };
+        match subject {
+            Subject::Model(model_id) => {
+                pb::EvaluatePolicyRequest { model_id, rollouts: self.rollouts, seed: self.seed, ..request }
+            }
+            // The default log-weight clip; importance sampling draws nothing, so no seed.
+            Subject::Importance { dataset_id, estimator } => {
+                pb::EvaluatePolicyRequest { dataset_id: Some(dataset_id), estimator: estimator as i32, ..request }
+            }
         }
     }
 }
@@ -98,5 +128,24 @@ mod tests {
         let full = Mode::Full.settings(vec![]).training_request("gaussian", 3).unwrap();
         assert_eq!(full.hyperparameters, Some(Hyperparameters::Gaussian(Default::default())));
         assert!(Mode::Full.settings(vec![]).training_request("fqe", 3).is_err());
+    }
+
+    #[test]
+    fn importance_sampling_asks_for_the_dataset() {
+        assert_eq!(importance_estimator("pdwis"), Some(pb::Estimator::Pdwis));
+        assert_eq!(importance_estimator("wis"), Some(pb::Estimator::Wis));
+        assert_eq!(importance_estimator("gaussian"), None);
+        let settings = Mode::Quick.settings(vec![]);
+        let file: ope_client::LinearPolicyFile = serde_json::from_value(serde_json::json!({
+            "W": [[1.0]], "b": [0.0], "obs_mean": [0.0], "obs_std": [1.0], "noise_std": [0.1],
+            "action_low": [-1.0], "action_high": [1.0]
+        }))
+        .unwrap();
+        let target = crate::TaskPolicy { name: "t".into(), policy: file.to_mlp().unwrap(), file };
+        let subject = Subject::Importance { dataset_id: 4, estimator: pb::Estimator::Wis };
+        let r = settings.evaluation_request(subject, &target, 200, 1.0);
+        assert_eq!((r.model_id, r.dataset_id, r.estimator, r.rollouts), (0, Some(4), pb::Estimator::Wis as i32, 0));
+        let r = settings.evaluation_request(Subject::Model(7), &target, 200, 1.0);
+        assert_eq!((r.model_id, r.dataset_id, r.rollouts), (7, None, 200));
     }
 }

@@ -61,15 +61,15 @@ pub struct TaskResult {
     pub estimators: Vec<EstimatorResult>,
 }
 
-/// One estimator (model kind) on one task.
+/// One estimator (a model kind, or importance sampling) on one task.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EstimatorResult {
-    /// The model kind (`gaussian`, `cdsb`).
+    /// The model kind (`gaussian`, `cdsb`, `KIND-ensembleK`) or `pdwis` / `wis`.
     pub estimator: String,
-    /// The service's model id.
-    pub model_id: i64,
-    /// Training cost.
-    pub training: TrainingCost,
+    /// The service's model id; `None` for importance sampling, which trains nothing.
+    pub model_id: Option<i64>,
+    /// Training cost; `None` for importance sampling.
+    pub training: Option<TrainingCost>,
     /// H = 200 (or the time limit when shorter), γ = 1, return units.
     pub primary: SettingResult,
     /// The paper's unit: per-step normalised value at γ = 0.99 over the time limit.
@@ -120,8 +120,12 @@ pub struct SettingResult {
     pub unit: String,
     /// Monte Carlo rollouts per policy.
     pub rollouts: u32,
-    /// Per target policy.
+    /// Per target policy that was evaluated.
     pub policies: Vec<PolicyEstimate>,
+    /// Targets the estimator cannot evaluate (importance sampling of a deterministic policy),
+    /// left out of `policies` and of the scores.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub skipped: Vec<SkippedPolicy>,
     /// The scores.
     pub metrics: Metrics,
     /// The cost.
@@ -153,6 +157,37 @@ pub struct PolicyEstimate {
     pub termination_rate: f64,
     /// The service's rollout time, in seconds.
     pub server_wall_s: f64,
+    /// What an importance-sampling estimate adds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub importance: Option<ImportanceSummary>,
+}
+
+/// A target an estimator could not evaluate, and why (the service's answer).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SkippedPolicy {
+    /// The policy's name.
+    pub policy: String,
+    /// Why, as the service said it.
+    pub reason: String,
+}
+
+/// The weights behind an importance-sampling estimate, in the setting's unit.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ImportanceSummary {
+    /// Kish effective sample size at the last step.
+    pub effective_sample_size: f64,
+    /// The smallest per-step effective sample size.
+    pub min_effective_sample_size: f64,
+    /// Weights clipped at the log-weight bound.
+    pub clipped_weights: u64,
+    /// Weights computed.
+    pub weights: u64,
+    /// The log-weight bound.
+    pub log_weight_clip: f64,
+    /// The empirical-Bernstein interval, low end.
+    pub bernstein_low: f64,
+    /// The empirical-Bernstein interval, high end.
+    pub bernstein_high: f64,
 }
 
 /// Sampler speed of one model on one task: `bench-ope speed`.

@@ -49,7 +49,7 @@ async fn quick_pipeline_on_a_generated_task() {
     let task = load_task(&task_dir).unwrap();
 
     // The quick mode, made tinier still for a debug build.
-    let mut run = Mode::Quick.settings(vec!["gaussian".into(), "cdsb".into()]);
+    let mut run = Mode::Quick.settings(vec!["gaussian".into(), "cdsb".into(), "pdwis".into()]);
     run.gaussian.steps = Some(300);
     run.cdsb.dsm_steps = Some(150);
     run.cdsb.head_steps = Some(150);
@@ -64,14 +64,23 @@ async fn quick_pipeline_on_a_generated_task() {
 
     assert_eq!(result.dataset.episodes, 20);
     assert_eq!(result.dataset.steps, 20 * 200);
-    assert_eq!(result.estimators.len(), 2);
+    assert_eq!(result.estimators.len(), 3);
     for e in &result.estimators {
-        let t = &e.training;
-        assert!(
-            t.wall_s > 0.0 && t.examples > 0.0 && t.examples_per_s.is_finite() && t.examples_per_s > 0.0,
-            "{}: {t:?}",
-            e.estimator
-        );
+        match &e.training {
+            Some(t) => assert!(
+                t.wall_s > 0.0 && t.examples > 0.0 && t.examples_per_s.is_finite() && t.examples_per_s > 0.0,
+                "{}: {t:?}",
+                e.estimator
+            ),
+            None => {
+                assert_eq!(
+                    (e.estimator.as_str(), e.model_id),
+                    ("pdwis", None),
+                    "only importance sampling trains nothing"
+                );
+                assert!(e.primary.policies.iter().all(|p| p.importance.as_ref().is_some_and(|w| w.weights > 0)));
+            }
+        }
         assert!(e.peak_memory_mib.is_some_and(|m| m > 0.0));
         check_setting(&e.primary, task.targets.len(), &format!("{} primary", e.estimator));
         assert_eq!((e.primary.horizon, e.primary.gamma), (200, 1.0));
@@ -97,9 +106,10 @@ async fn quick_pipeline_on_a_generated_task() {
     write_report(&[back], &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(
-        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb.svg"),
+        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg"),
         "{text}"
     );
-    let svg = std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb.svg")).unwrap();
+    let svg =
+        std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
 }
