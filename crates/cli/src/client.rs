@@ -4,7 +4,7 @@
 use std::{path::PathBuf, time::Duration};
 
 use anyhow::{bail, Context};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use ope_client::Client;
 use ope_proto::v1 as pb;
@@ -87,13 +87,43 @@ pub struct WatchArgs {
     pub job: i64,
 }
 
+/// How `evaluate` estimates the value.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EstimatorArg {
+    /// Rollouts through the model (--model).
+    ModelBased,
+    /// Per-decision weighted importance sampling of the logged episodes (--dataset or --model).
+    Pdwis,
+    /// Trajectory-level weighted importance sampling (--dataset or --model).
+    Wis,
+}
+
+impl EstimatorArg {
+    fn proto(self) -> pb::Estimator {
+        match self {
+            EstimatorArg::ModelBased => pb::Estimator::ModelBased,
+            EstimatorArg::Pdwis => pb::Estimator::Pdwis,
+            EstimatorArg::Wis => pb::Estimator::Wis,
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct EvaluateArgs {
     #[command(flatten)]
     pub server: ServerArg,
-    /// Model id.
+    /// Model id (model-based; importance sampling then weights the model's training dataset).
+    #[arg(long, required_unless_present = "dataset")]
+    pub model: Option<i64>,
+    /// Dataset id, for importance sampling without a model.
+    #[arg(long, conflicts_with = "model")]
+    pub dataset: Option<i64>,
+    /// The estimator.
+    #[arg(long, value_enum, default_value = "model-based")]
+    pub estimator: EstimatorArg,
+    /// Upper bound on the importance log-weights (default ½ ln n for n episodes).
     #[arg(long)]
-    pub model: i64,
+    pub log_weight_clip: Option<f64>,
     /// Policy JSON file (the shared data's linear format or an MlpPolicy).
     #[arg(long)]
     pub policy: PathBuf,
@@ -103,7 +133,7 @@ pub struct EvaluateArgs {
     /// Discount γ.
     #[arg(long, default_value_t = 1.0)]
     pub gamma: f64,
-    /// Monte Carlo rollouts.
+    /// Monte Carlo rollouts (model-based).
     #[arg(long, default_value_t = 1000)]
     pub rollouts: u32,
     /// Seed.
@@ -249,14 +279,18 @@ pub async fn watch(args: WatchArgs) -> anyhow::Result<()> {
 
 pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
     let policy = ope_client::read_policy(&args.policy)?;
+    let model_based = args.estimator == EstimatorArg::ModelBased;
     let request = pb::EvaluatePolicyRequest {
-        model_id: args.model,
+        model_id: args.model.unwrap_or(0),
+        dataset_id: args.dataset,
         policy: Some(ope_client::policy_message(&policy.name, &policy.policy)),
         horizon: args.horizon,
         gamma: args.gamma,
-        rollouts: args.rollouts,
+        rollouts: if model_based { args.rollouts } else { 0 },
         seed: args.seed,
         confidence_level: args.level,
+        estimator: args.estimator.proto() as i32,
+        log_weight_clip: args.log_weight_clip,
         ..Default::default()
     };
     let bar = ProgressBar::new(1);
@@ -283,6 +317,15 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         "evaluation {id}: {} = {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}] (H = {}, γ = {}, {} rollouts, {}; per-step {:.5}); {:.2}s",
         policy.name, e.value, e.standard_error, i.level * 100.0, i.low, i.high, e.horizon, e.gamma, e.rollouts, e.estimator, e.normalized_value, e.wall_time_seconds
     );
+    if let Some(w) = e.importance {
+        let b = w.bernstein_interval.unwrap_or_default();
+        println!(
+            "  importance weights: effective sample size {:.1} at t = H-1 (min {:.1}), {} of {} clipped at log-weight {:.3}; \
+             empirical-Bernstein interval [{:.4}, {:.4}]; {} episodes truncated before H",
+            w.effective_sample_size, w.min_effective_sample_size, w.clipped_weights, w.weights, w.log_weight_clip, b.low, b.high,
+            w.truncated_before_horizon
+        );
+    }
     Ok(())
 }
 
