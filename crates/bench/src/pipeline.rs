@@ -133,7 +133,7 @@ async fn evaluate_setting(
         horizon: setting.horizon,
         gamma: setting.gamma,
         unit: if setting.per_step { "per-step" } else { "return" }.into(),
-        rollouts: settings.rollouts,
+        rollouts: if matches!(subject, Subject::Model(_)) { settings.rollouts } else { 0 },
         policies,
         skipped,
         metrics,

@@ -161,13 +161,10 @@ fn run_section(out: &mut String, run: &BenchResults) {
         run.threads
     );
     let _ = writeln!(out, "- service: {}; whole run {:.0} s", run.server, run.wall_s);
-    if let Some(e) = run.tasks.first().and_then(|t| t.estimators.first()) {
-        let _ = writeln!(
-            out,
-            "- {} rollouts per policy; primary setting H = min(200, time limit), γ = 1, return units",
-            e.primary.rollouts
-        );
+    if let Some(e) = run.tasks.iter().flat_map(|t| &t.estimators).find(|e| e.primary.rollouts > 0) {
+        let _ = writeln!(out, "- {} rollouts per policy (model-based)", e.primary.rollouts);
     }
+    let _ = writeln!(out, "- primary setting H = min(200, time limit), γ = 1, return units");
     let mut sources: Vec<&str> = run
         .tasks
         .iter()

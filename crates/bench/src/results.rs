@@ -118,7 +118,7 @@ pub struct SettingResult {
     pub gamma: f64,
     /// `return` (Σ γ^t r_t) or `per-step` ((1 − γ) Σ γ^t r_t).
     pub unit: String,
-    /// Monte Carlo rollouts per policy.
+    /// Monte Carlo rollouts per policy (0 for importance sampling, which weights the logged episodes).
     pub rollouts: u32,
     /// Per target policy that was evaluated.
     pub policies: Vec<PolicyEstimate>,
