@@ -88,13 +88,21 @@ impl Store {
                 })
                 .collect(),
         );
-        if let Err(first) = migrator.run(&self.pool).await {
-            // Two processes opening a fresh file at once both try the first migration; the loser
-            // fails on "table already exists" and, on retry, finds it applied.
-            tracing::debug!(error = %first, "migration failed, retrying once");
-            migrator.run(&self.pool).await?;
+        // Processes opening a fresh file at once race through the migrations: the loser of a race
+        // fails on what the winner committed ("table already exists", a duplicate version) and,
+        // on retry, finds that migration applied. Each lost race is one more migration applied,
+        // so one retry per migration is enough.
+        let mut retries = MIGRATIONS.len();
+        loop {
+            match migrator.run(&self.pool).await {
+                Ok(()) => return Ok(()),
+                Err(e) if retries > 0 => {
+                    retries -= 1;
+                    tracing::debug!(error = %e, "migration failed, retrying");
+                }
+                Err(e) => return Err(e.into()),
+            }
         }
-        Ok(())
     }
 
     /// Checks that the database answers.
