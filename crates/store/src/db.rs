@@ -72,8 +72,25 @@ impl Store {
                 tokio::fs::create_dir_all(parent).await.map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
             }
         }
-        let pool =
-            SqlitePoolOptions::new().max_connections(options.max_connections.max(1)).connect_with(connect).await?;
+        // Two processes opening a fresh file at once both switch it to WAL, which takes a lock
+        // the busy timeout does not wait for: the loser's first connection fails with "database
+        // is locked". A few short retries let the winner finish.
+        let mut attempt = 0;
+        let pool = loop {
+            let opened = SqlitePoolOptions::new()
+                .max_connections(options.max_connections.max(1))
+                .connect_with(connect.clone())
+                .await
+                .map_err(StoreError::from);
+            match opened {
+                Err(e) if e.is_transient() && attempt < OPEN_RETRIES => {
+                    attempt += 1;
+                    tracing::debug!(error = %e, attempt, "opening the database: locked, retrying");
+                    tokio::time::sleep(Duration::from_millis(20 * attempt as u64)).await;
+                }
+                other => break other?,
+            }
+        };
         let store = Store { pool, chunk_rows: options.chunk_rows };
         store.migrate().await?;
         Ok(store)
@@ -119,6 +136,9 @@ impl Store {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
     }
 }
+
+/// Retries of a first connection that found a fresh file locked by another process's start.
+const OPEN_RETRIES: u32 = 5;
 
 /// Now, in unix milliseconds.
 pub(crate) fn now_ms() -> i64 {
