@@ -80,7 +80,9 @@ mod tests {
         let held = holder.begin_write().await.unwrap();
         let busy = impatient.begin_write().await.expect_err("the write lock is held");
         assert!(busy.is_transient(), "{busy}");
-        drop(held);
+        // An explicit rollback: a dropped transaction is rolled back only when its connection
+        // next returns to the pool, which may be after the next line.
+        held.rollback().await.unwrap();
         impatient.begin_write().await.expect("free again");
 
         let syntax = StoreError::from(sqlx::query("SELEC 1").execute(&impatient.pool).await.unwrap_err());
