@@ -66,20 +66,26 @@ pub(crate) fn job_state(s: JobState) -> pb::JobState {
 }
 
 pub(crate) fn job(r: &JobRecord) -> pb::Job {
-    let progress: ope_store::JobProgress =
-        r.progress_json.as_deref().and_then(|j| serde_json::from_str(j).ok()).unwrap_or_default();
+    // A record that does not parse is reported as no progress, never as zeros that look real.
+    let progress = r.progress_json.as_deref().and_then(|j| match serde_json::from_str::<ope_store::JobProgress>(j) {
+        Ok(p) => Some(p),
+        Err(e) => {
+            tracing::warn!(job = %r.id, error = %e, "the stored progress of the job is unreadable");
+            None
+        }
+    });
     pb::Job {
         id: r.id.0,
         dataset_id: r.dataset_id.0,
         kind: model_kind(&r.kind) as i32,
         state: job_state(r.state) as i32,
-        progress: Some(pb::JobProgress {
-            stage: progress.stage,
-            step: progress.step,
-            total_steps: progress.total_steps,
-            train_loss: progress.train_loss,
-            validation_loss: progress.validation_loss,
-            eta_seconds: progress.eta_seconds,
+        progress: progress.map(|p| pb::JobProgress {
+            stage: p.stage,
+            step: p.step,
+            total_steps: p.total_steps,
+            train_loss: p.train_loss.unwrap_or(f64::NAN),
+            validation_loss: p.validation_loss,
+            eta_seconds: p.eta_seconds,
         }),
         error: r.error.clone().unwrap_or_default(),
         model_id: r.model_id.map(|m| m.0),

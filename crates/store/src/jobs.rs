@@ -18,8 +18,9 @@ pub struct JobProgress {
     pub step: u64,
     /// Steps planned, over all stages.
     pub total_steps: u64,
-    /// Recent training loss.
-    pub train_loss: f64,
+    /// Recent training loss; `None` before the first step of this attempt. (An `Option`, not a
+    /// NaN: JSON has no NaN, and a NaN stored as `null` made the whole record unreadable.)
+    pub train_loss: Option<f64>,
     /// Latest validation loss.
     pub validation_loss: Option<f64>,
     /// Estimated seconds left, from the rate of this attempt.
@@ -484,6 +485,15 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use std::collections::BTreeSet;
+
+    #[test]
+    fn progress_without_a_loss_round_trips_and_old_records_read() {
+        let p = JobProgress { stage: "dsm".into(), step: 10, total_steps: 20, ..Default::default() };
+        let json = serde_json::to_string(&p).unwrap();
+        assert_eq!(serde_json::from_str::<JobProgress>(&json).unwrap(), p);
+        let old = r#"{"stage":"dynamics","step":5,"total_steps":9,"train_loss":0.5,"validation_loss":null,"eta_seconds":1.0}"#;
+        assert_eq!(serde_json::from_str::<JobProgress>(old).unwrap().train_loss, Some(0.5));
+    }
 
     use super::*;
     use crate::test_support::{count, new_job, new_model, small_dataset, temp_store, LONG_LEASE};

@@ -199,7 +199,7 @@ fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> J
         stage: p.stage.clone(),
         step: p.step,
         total_steps: p.total_steps,
-        train_loss: p.train_loss,
+        train_loss: p.train_loss.is_finite().then_some(p.train_loss),
         validation_loss: p.validation_loss,
         eta_seconds,
     }
