@@ -129,6 +129,9 @@ pub enum PolicyError {
     /// An external policy (one that lives with the client) failed to answer.
     #[error("the policy failed to act: {0}")]
     Failed(String),
+    /// An external policy did not answer within its deadline.
+    #[error("the policy did not act in time: {0}")]
+    TimedOut(String),
 }
 
 /// Why a transition model could not be built, trained, loaded or sampled.

@@ -119,6 +119,7 @@ fn evaluation_code(e: &EvaluationError) -> Code {
             Code::Internal
         }
         EvaluationError::Policy(PolicyError::Failed(_)) => Code::Aborted,
+        EvaluationError::Policy(PolicyError::TimedOut(_)) => Code::DeadlineExceeded,
         // Importance sampling cannot weight this policy or this data; the message says why.
         EvaluationError::DeterministicTarget { .. }
         | EvaluationError::NoBehaviorLogProbs
@@ -212,7 +213,9 @@ mod tests {
         assert_generic(&Status::from(loading), Code::Internal, "stored JSON");
         assert_generic(&status(EvaluationError::Model(ModelError::Backend("oom".into()))), Code::Internal, "oom");
         assert_generic(&status(EvaluationError::NonFiniteReturn { rollout: 5 }), Code::Internal, "rollout 5");
-        assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("timeout".into()))).code(), Code::Aborted);
+        assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("closed".into()))).code(), Code::Aborted);
+        let late = EvaluationError::Policy(PolicyError::TimedOut("no actions within 60 s".into()));
+        assert_eq!(status(late).code(), Code::DeadlineExceeded);
         assert_eq!(status(EvaluationError::Cancelled).code(), Code::Cancelled);
     }
 

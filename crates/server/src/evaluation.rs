@@ -360,7 +360,7 @@ impl Policy for RemotePolicy {
         self.events.blocking_send(Ok(event)).map_err(|_| PolicyError::Failed("the client closed the stream".into()))?;
         let answer = self.actions.recv_timeout(self.timeout).map_err(|e| match e {
             std::sync::mpsc::RecvTimeoutError::Timeout => {
-                PolicyError::Failed(format!("no actions for batch {batch_id} within {} s", self.timeout.as_secs()))
+                PolicyError::TimedOut(format!("no actions for batch {batch_id} within {} s", self.timeout.as_secs()))
             }
             std::sync::mpsc::RecvTimeoutError::Disconnected => {
                 PolicyError::Failed("the client closed the stream".into())
