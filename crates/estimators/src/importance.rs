@@ -23,7 +23,7 @@ use ope_core::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::rollout::check_level;
+use crate::rollout::{check_horizon_and_gamma, check_level};
 use crate::EvaluationError;
 
 /// Which importance weight multiplies the reward of step `t`.
@@ -68,12 +68,7 @@ impl ImportanceConfig {
     /// Checks every field; the error names the first offending one.
     pub fn validate(&self) -> Result<(), EvaluationError> {
         let bad = |field, reason: String| Err(EvaluationError::InvalidConfig { field, reason });
-        if self.horizon == 0 {
-            return bad("horizon", "must be at least 1".into());
-        }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return bad("gamma", format!("must be in (0, 1] (got {})", self.gamma));
-        }
+        check_horizon_and_gamma(self.horizon, self.gamma)?;
         check_level(self.confidence_level)?;
         if let Some(b) = self.log_weight_clip {
             if !(b > 0.0 && b <= Self::MAX_LOG_WEIGHT_CLIP) {

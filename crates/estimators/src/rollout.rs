@@ -156,12 +156,7 @@ impl RolloutConfig {
     /// Checks every field; the error names the first offending one.
     pub fn validate(&self) -> Result<(), EvaluationError> {
         let bad = |field, reason: String| Err(EvaluationError::InvalidConfig { field, reason });
-        if self.horizon == 0 {
-            return bad("horizon", "must be at least 1".into());
-        }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return bad("gamma", format!("must be in (0, 1] (got {})", self.gamma));
-        }
+        check_horizon_and_gamma(self.horizon, self.gamma)?;
         if self.rollouts < 2 {
             return bad("rollouts", format!("must be at least 2 for a standard error (got {})", self.rollouts));
         }
@@ -171,6 +166,20 @@ impl RolloutConfig {
         }
         Ok(())
     }
+}
+
+/// The horizon and discount rules every estimator shares: `H ≥ 1`, `γ ∈ (0, 1]`.
+pub(crate) fn check_horizon_and_gamma(horizon: u32, gamma: f64) -> Result<(), EvaluationError> {
+    if horizon == 0 {
+        return Err(EvaluationError::InvalidConfig { field: "horizon", reason: "must be at least 1".into() });
+    }
+    if !(gamma > 0.0 && gamma <= 1.0) {
+        return Err(EvaluationError::InvalidConfig {
+            field: "gamma",
+            reason: format!("must be in (0, 1] (got {gamma})"),
+        });
+    }
+    Ok(())
 }
 
 pub(crate) fn check_level(level: f64) -> Result<(), EvaluationError> {

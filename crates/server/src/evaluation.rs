@@ -165,13 +165,7 @@ impl Evaluations {
         mut policy: Box<dyn Policy>,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
-        let permit = self
-            .state
-            .compute
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
+        let permit = self.state.compute_permit().await?;
         let Plan { model_id, dataset_id, model, config, start_states, start_states_given } = plan;
         let job_config = config.clone();
         let observation_dim = model.observation_dim();
@@ -266,13 +260,7 @@ impl Evaluations {
             EvaluationSubject::Dataset(d) => d,
         };
         let dataset = self.state.store.load_dataset(dataset_id).await?;
-        let permit = self
-            .state
-            .compute
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(|_| ApiError::Internal("the compute pool is closed".into()))?;
+        let permit = self.state.compute_permit().await?;
         let job_config = config.clone();
         let target = policy.clone();
         let estimate = tokio::task::spawn_blocking(move || {

@@ -36,6 +36,11 @@ impl AppState {
         }
     }
 
+    /// A slot of the compute pool, held while an evaluation runs.
+    pub async fn compute_permit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        self.compute.clone().acquire_owned().await.map_err(|_| ApiError::Internal("the compute pool is closed".into()))
+    }
+
     /// A loaded model; model ids name immutable checkpoints, so loading once is enough.
     pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, LoadedModel), ApiError> {
         if let Some(hit) = self.models.lock().expect("model cache lock").get(&id) {
