@@ -94,11 +94,23 @@ pub struct HeadTrainingConfig {
     pub steps: u64,
     /// Learning rate.
     pub lr: f64,
+    /// Share of each batch drawn from the terminal transitions when the data has fewer than that
+    /// (0: uniform batches). Every row is weighted by `data share / batch share` of its class, so
+    /// the losses still estimate the plain losses over the data (the termination head stays a
+    /// proper probability), while the rare terminal rows reach every step instead of one batch
+    /// in several (Hopper: 101 terminal steps in 160k). Configs stored without it sample uniformly.
+    #[serde(default)]
+    pub terminal_share: f64,
+    /// Refit the termination logit's scale and offset (Platt scaling) on the validation episodes,
+    /// kept only where its cross-fitted validation log loss beats the raw head's. Configs stored
+    /// without it keep the raw head.
+    #[serde(default)]
+    pub calibrate_termination: bool,
 }
 
 impl Default for HeadTrainingConfig {
     fn default() -> Self {
-        HeadTrainingConfig { steps: 3000, lr: 1e-3 }
+        HeadTrainingConfig { steps: 3000, lr: 1e-3, terminal_share: 0.25, calibrate_termination: true }
     }
 }
 
@@ -209,6 +221,7 @@ impl CdsbConfig {
         check_range("bridge.stages", self.bridge.stages, 0, 1000)?;
         check_range("bridge.steps_per_epoch", self.bridge.steps_per_epoch, 1, 1_000_000)?;
         check_range("head_training.steps", self.head_training.steps, 1, MAX_STEPS)?;
+        check_range("head_training.terminal_share", self.head_training.terminal_share, 0.0, 0.5)?;
         self.optim.adamw.validate().map_err(|e| format!("optim.adamw.{e}"))?;
         let checks: [(bool, &str); 7] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
@@ -245,6 +258,10 @@ mod tests {
         // Configs stored before preconditioning and the data-derived σmax keep the plain recipe.
         assert!(!partial.precondition && !partial.sigma_max_from_data);
         assert!(c.precondition && c.sigma_max_from_data);
+        // ... and (stored configs are complete) uniform head batches with the raw termination head.
+        let old: CdsbConfig = serde_json::from_str(r#"{"head_training": {"steps": 10, "lr": 0.001}}"#).unwrap();
+        assert_eq!((old.head_training.terminal_share, old.head_training.calibrate_termination), (0.0, false));
+        assert!(c.head_training.terminal_share > 0.0 && c.head_training.calibrate_termination);
         // Configs from before the transformer select the residual MLP; the kind is snake_case.
         assert_eq!(partial.network_kind, NetworkKind::ResidualMlp);
         let t: CdsbConfig =

@@ -1,7 +1,7 @@
 //! Standardisation of conditions, residual targets and rewards, and the training arrays.
 
 use ope_core::Dataset;
-use ope_nn::{column_moments, column_range};
+use ope_nn::{column_moments, column_range, PlattScaling};
 use serde::{Deserialize, Serialize};
 
 /// Affine maps between data units and the standardised units the networks see, fitted on the
@@ -26,6 +26,10 @@ pub(crate) struct Normalizer {
     /// states are); absent from checkpoints written before it, which do not clip.
     #[serde(default)]
     pub reward_range: Option<[f32; 2]>,
+    /// The termination head's calibration (Platt scaling of its logit on validation episodes);
+    /// absent from models trained without one, which read the raw logit.
+    #[serde(default)]
+    pub terminal_calibration: Option<PlattScaling>,
 }
 
 /// Checkpoints written before `terminal_seen` existed keep using their termination head.
@@ -59,6 +63,7 @@ impl Normalizer {
                 let fold = |f: fn(f32, f32) -> f32, init| d.rewards.iter().copied().fold(init, f);
                 [fold(f32::min, f32::INFINITY), fold(f32::max, f32::NEG_INFINITY)]
             }),
+            terminal_calibration: None,
         }
     }
 

@@ -157,7 +157,11 @@ impl TransitionModel for CdsbModel {
             .map(|&r| self.norm.clip_reward(r * self.norm.reward_std + self.norm.reward_mean))
             .collect();
         let terminal_probs = if self.norm.terminal_seen {
-            self.terminal.evaluate(&head_input, n).into_iter().map(sigmoid).collect()
+            let logits = self.terminal.evaluate(&head_input, n).into_iter();
+            match self.norm.terminal_calibration {
+                Some(platt) => logits.map(|z| platt.probability(z)).collect(),
+                None => logits.map(sigmoid).collect(),
+            }
         } else {
             vec![0.0; n]
         };

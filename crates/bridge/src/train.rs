@@ -9,7 +9,8 @@ use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::{
-    backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, ProgressLog, Trainable, TrainingData,
+    backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, BinaryScores, PlattScaling,
+    ProgressLog, Trainable, TrainingData,
 };
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -32,6 +33,10 @@ const MAX_SIGMA: f64 = 1e4;
 
 // Rows per forward pass when evaluating a validation loss.
 const EVAL_BATCH: usize = 2048;
+
+// Weight of the Platt fit's prior towards the identity map: worth about one row of each class,
+// enough to keep the fit finite when the validation episodes hold no terminal step.
+const PLATT_PRIOR: f64 = 1.0;
 
 /// A trained model with what was measured while training it.
 #[derive(Debug)]
@@ -80,6 +85,25 @@ struct RunState {
     best_stage: usize,
     adam_steps: [u64; 3],
     head_loss: Option<f64>,
+    /// The termination head's Platt scaling and its validation scores, once the heads are done.
+    #[serde(default)]
+    termination: Option<TerminationFit>,
+}
+
+/// How the termination head was calibrated and how well it scores on the validation episodes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TerminationFit {
+    /// The Platt scaling the model applies: fitted on all validation rows, and kept only when
+    /// its cross-fitted log loss beats the raw head's (with few terminal steps held out, a refit
+    /// level can be noisier than the trained one).
+    calibration: Option<PlattScaling>,
+    /// Scores of the raw head on the scored rows.
+    raw: BinaryScores,
+    /// Cross-fitted scores of the calibration: each half of the validation rows scored by a
+    /// scaling fitted on the other half. Absent when calibration is off or nothing is held out.
+    cross_fitted: Option<BinaryScores>,
+    /// Which rows were scored: "validation" or, without a validation split, "train".
+    split: String,
 }
 
 /// Trains a CDSB transition model on `data.train`.
@@ -182,6 +206,7 @@ impl Trainer {
             best_stage: 0,
             adam_steps: [0; 3],
             head_loss: None,
+            termination: None,
         };
         let adamw = cfg.optim.adamw;
         let mut trainer = Trainer {
@@ -586,33 +611,37 @@ impl Trainer {
         (x, if with_y { dc + dy } else { dc })
     }
 
-    /// Mean squared error of the reward head plus the binary cross-entropy of the termination head.
+    /// Mean squared error of the reward head plus the binary cross-entropy of the termination head,
+    /// each row weighted by `weights`.
     fn head_loss(
         &self,
         reward: &MlpHead,
         terminal: &MlpHead,
         arrays: &Arrays,
         idx: &[usize],
+        weights: Vec<f32>,
     ) -> Result<Tensor, ModelError> {
         let (x, dim) = self.head_input(arrays, idx);
         let n = idx.len();
         let x = tensor(x, n, dim, &self.dev)?;
         let r = tensor(idx.iter().map(|&i| arrays.reward[i]).collect(), n, 1, &self.dev)?;
         let t = tensor(idx.iter().map(|&i| arrays.terminal[i]).collect(), n, 1, &self.dev)?;
+        let w = tensor(weights, n, 1, &self.dev)?;
         let go = || -> candle_core::Result<Tensor> {
-            let mse = (reward.forward(&x)? - r)?.sqr()?.mean_all()?;
-            mse + bce_with_logits(&terminal.forward(&x)?, &t)?
+            let mse = ((reward.forward(&x)? - r)?.sqr()? * &w)?.mean_all()?;
+            mse + weighted_bce_with_logits(&terminal.forward(&x)?, &t, &w)?
         };
         go().map_err(backend)
     }
 
     fn run_heads(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         let Phase::Heads(start) = self.state.phase else { return Ok(()) };
-        let bs = self.cfg.optim.batch_size;
+        let batches =
+            HeadBatches::new(&self.train.terminal, self.cfg.optim.batch_size, self.cfg.head_training.terminal_share);
         for step in start..self.cfg.head_training.steps {
             let mut rng = stream_rng(self.seed, Stream::HeadBatch, step);
-            let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
-            let loss = self.head_loss(&self.reward, &self.terminal, &self.train, &idx)?;
+            let (idx, weights) = batches.draw(&mut rng);
+            let loss = self.head_loss(&self.reward, &self.terminal, &self.train, &idx, weights)?;
             let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
             self.opt_heads.step(&loss, self.cfg.head_training.lr)?;
             self.state.phase = Phase::Heads(step + 1);
@@ -626,19 +655,61 @@ impl Trainer {
         let reward = MlpHead::new(&self.cfg.heads, dim, vb.pp("reward")).map_err(backend)?;
         let terminal = MlpHead::new(&self.cfg.heads, dim, vb.pp("terminal")).map_err(backend)?;
         let idx: Vec<usize> = (0..arrays.rows.min(self.cfg.dsm.validation_rows)).collect();
-        let v = self.head_loss(&reward, &terminal, arrays, &idx)?.to_scalar::<f32>().map_err(backend)? as f64;
+        let ones = vec![1.0; idx.len()];
+        let v = self.head_loss(&reward, &terminal, arrays, &idx, ones)?.to_scalar::<f32>().map_err(backend)? as f64;
         self.state.head_loss = Some(v);
+        if self.norm.terminal_seen {
+            self.state.termination = Some(self.fit_termination(&terminal)?);
+        }
         self.state.phase = Phase::Done;
         self.report("heads", Some(v), monitor)?;
         monitor.checkpoint(self.checkpoint()?);
         Ok(())
     }
 
+    /// Calibrates the (EMA) termination head on every validation row (training rows without a
+    /// validation split, where calibration is skipped) and scores it.
+    fn fit_termination(&self, terminal: &MlpHead) -> Result<TerminationFit, ModelError> {
+        let (arrays, split) = if self.val.rows > 0 { (&self.val, "validation") } else { (&self.train, "train") };
+        let mut logits = Vec::with_capacity(arrays.rows);
+        for start in (0..arrays.rows).step_by(EVAL_BATCH) {
+            let idx: Vec<usize> = (start..(start + EVAL_BATCH).min(arrays.rows)).collect();
+            let (x, dim) = self.head_input(arrays, &idx);
+            let z = terminal.forward(&tensor(x, idx.len(), dim, &self.dev)?).map_err(backend)?;
+            logits.extend(z.flatten_all().and_then(|z| z.to_vec1::<f32>()).map_err(backend)?);
+        }
+        let labels = &arrays.terminal;
+        let raw_probs: Vec<f32> = logits.iter().map(|&z| PlattScaling::default().probability(z)).collect();
+        let raw = BinaryScores::of(&raw_probs, labels);
+        let mut fit = TerminationFit { calibration: None, raw, cross_fitted: None, split: split.into() };
+        if !self.cfg.head_training.calibrate_termination || self.val.rows < 2 {
+            return Ok(fit);
+        }
+        // Rows are in episode order, so the two halves split (up to one episode) by episode.
+        let half = arrays.rows / 2;
+        let (first, second) = ((0..half), (half..arrays.rows));
+        let on_first = PlattScaling::fit(&logits[first.clone()], &labels[first.clone()], PLATT_PRIOR);
+        let on_second = PlattScaling::fit(&logits[second.clone()], &labels[second], PLATT_PRIOR);
+        let crossed: Vec<f32> = logits
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| if i < half { on_second.probability(z) } else { on_first.probability(z) })
+            .collect();
+        let cross_fitted = BinaryScores::of(&crossed, labels);
+        if cross_fitted.log_loss < fit.raw.log_loss {
+            fit.calibration = Some(PlattScaling::fit(&logits, labels, PLATT_PRIOR));
+        }
+        fit.cross_fitted = Some(cross_fitted);
+        Ok(fit)
+    }
+
     fn finish(self) -> Result<TrainedCdsb, ModelError> {
         let mut weights = self.opt_heads.averaged();
         let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
         weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.averaged()));
-        let model = CdsbModel::from_parts(self.cfg.clone(), self.norm.clone(), model_weights(&weights)?)?;
+        let mut norm = self.norm.clone();
+        norm.terminal_calibration = self.state.termination.as_ref().and_then(|t| t.calibration);
+        let model = CdsbModel::from_parts(self.cfg.clone(), norm, model_weights(&weights)?)?;
         let s = &self.state;
         let dsm_score = s.stages.first().map(|x| x.energy_score);
         let best_bridge = s
@@ -660,9 +731,63 @@ impl Trainer {
             "bridge_improved": match (dsm_score, best_bridge) { (Some(d), Some(b)) => Some(b < d), _ => None },
             "selected_stage": if self.cfg.bridge.keep_best { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
             "head_validation_loss": s.head_loss,
+            "termination": s.termination,
             "training_examples": self.log.examples(),
         });
         Ok(TrainedCdsb { model, metrics })
+    }
+}
+
+/// Head batches: uniform, or with the terminal rows drawn to a fixed share of each batch and every
+/// row weighted by its class's share of the data over its share of the batch.
+struct HeadBatches {
+    rows: usize,
+    batch: usize,
+    terminal: Vec<usize>,
+    other: Vec<usize>,
+    /// Terminal rows per batch; 0 for uniform batches.
+    terminal_per_batch: usize,
+    /// Weights of a terminal row and of another row.
+    weights: [f32; 2],
+}
+
+impl HeadBatches {
+    fn new(terminal: &[f32], batch: usize, share: f64) -> Self {
+        let (terminal_rows, other): (Vec<usize>, Vec<usize>) = (0..terminal.len()).partition(|&i| terminal[i] > 0.5);
+        let data_share = terminal_rows.len() as f64 / terminal.len().max(1) as f64;
+        let per_batch = ((share * batch as f64).round() as usize).min(batch.saturating_sub(1));
+        let batch_share = per_batch as f64 / batch as f64;
+        // Oversampling only where it adds terminal rows and both classes exist.
+        let stratify = !terminal_rows.is_empty() && !other.is_empty() && batch_share > data_share;
+        HeadBatches {
+            rows: terminal.len(),
+            batch,
+            terminal: terminal_rows,
+            other,
+            terminal_per_batch: if stratify { per_batch } else { 0 },
+            weights: if stratify {
+                [(data_share / batch_share) as f32, ((1.0 - data_share) / (1.0 - batch_share)) as f32]
+            } else {
+                [1.0, 1.0]
+            },
+        }
+    }
+
+    /// One batch's row indices and weights.
+    fn draw(&self, rng: &mut StdRng) -> (Vec<usize>, Vec<f32>) {
+        if self.terminal_per_batch == 0 {
+            let idx: Vec<usize> = (0..self.batch).map(|_| rng.random_range(0..self.rows)).collect();
+            return (idx, vec![1.0; self.batch]);
+        }
+        let k = self.terminal_per_batch;
+        let idx: Vec<usize> = (0..self.batch)
+            .map(|j| {
+                let pool = if j < k { &self.terminal } else { &self.other };
+                pool[rng.random_range(0..pool.len())]
+            })
+            .collect();
+        let weights = (0..self.batch).map(|j| self.weights[usize::from(j >= k)]).collect();
+        (idx, weights)
     }
 }
 

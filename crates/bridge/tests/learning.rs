@@ -394,3 +394,67 @@ fn no_terminal_in_the_data_means_no_termination() {
     let out = trained.model.step(&[0.0, 0.5], &[0.1, -0.1], &mut StdRng::seed_from_u64(0)).unwrap();
     assert_eq!(out.terminal_probs, vec![0.0, 0.0]);
 }
+
+/// Rare terminations with a known rate: episodes of up to 100 steps, `s, a ~ U(−1, 1)` i.i.d. per
+/// step, and the MDP ends after a step with probability `q(s) = 0.012 u⁴`, `u = (1 + s)/2`: on
+/// average 0.24% of steps (Hopper's data has 0.06%), almost all of them at large `s`.
+fn rare_termination(s: f32) -> f64 {
+    0.012 * ((1.0 + s as f64) / 2.0).powi(4)
+}
+
+#[test]
+fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
+    let (episodes, max_len) = (500, 100);
+    let mut rng = StdRng::seed_from_u64(21);
+    let mut d = Dataset::empty(1, 1, false);
+    d.episode_offsets.clear();
+    for e in 0..episodes {
+        d.episode_ids.push(format!("e{e}"));
+        d.episode_offsets.push(d.len());
+        for t in 0..max_len {
+            let (s, a) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
+            let terminal = rng.random::<f64>() < rare_termination(s);
+            d.observations.push(s);
+            d.actions.push(a);
+            d.rewards.push(1.0);
+            d.next_observations.push(0.8 * s + 0.5 * a + 0.1 * rng.sample::<f32, _>(StandardNormal));
+            d.terminals.push(terminal);
+            d.truncations.push(!terminal && t == max_len - 1);
+            if terminal {
+                break;
+            }
+        }
+    }
+    d.episode_offsets.push(d.len());
+    let positives = d.terminals.iter().filter(|&&t| t).count();
+    let mut c = tiny();
+    // The heads read (s, a), so the test measures them and not the sampled next state.
+    c.heads.use_next_state = false;
+    (c.dsm.steps, c.head_training.steps) = (50, 1500);
+    let trained = fit(&d, &c, 0.2, 3, &mut Recorder::default(), None).unwrap();
+
+    // Predicted against true probabilities on fresh conditions (the probabilities, not sampled
+    // outcomes, so the comparison carries no fresh binomial noise).
+    let n = 20_000;
+    let mut fresh = StdRng::seed_from_u64(22);
+    let s: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let a: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let p = trained.model.step(&s, &a, &mut fresh).unwrap().terminal_probs;
+    let mean = |keep: &dyn Fn(f32) -> bool, f: &dyn Fn(usize) -> f64| {
+        let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
+        rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
+    };
+    let (predicted, truth) = (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination(s[i])));
+    // The level is learned from about 0.8 × positives training events: relative standard error
+    // 1/√(0.8 positives) ≈ 0.12 at the 105 or so this data has; four of them.
+    let tolerance = 4.0 / (0.8 * positives as f64).sqrt();
+    assert!((predicted / truth - 1.0).abs() < tolerance, "mean P(terminal) {predicted:.5} vs {truth:.5}");
+    // Where s < −0.5 the true rate is below 2% of the average: a head that learned only the base
+    // rate would put 100% of it there, so 25% means the risk is placed where it is.
+    let safe = mean(&|s| s < -0.5, &|i| p[i] as f64);
+    assert!(safe < 0.25 * truth, "P(terminal) where it is nearly 0: {safe:.5} against the average {truth:.5}");
+    // Validation scores are reported. The best possible AUC here is E[u | terminal] = 5/6.
+    let scores = &trained.metrics["termination"]["raw"];
+    assert!(scores["auc"].as_f64().unwrap() > 0.65, "{scores}");
+    assert!(scores["positives"].as_u64().unwrap() > 0, "{scores}");
+}

@@ -8,7 +8,8 @@
 //! - [`kernels`] and [`FrozenLinear`]: gemm matmuls and vectorised activations on preallocated
 //!   buffers, the sampling hot path of every kind;
 //! - [`column_moments`] / [`column_range`]: standardisation constants and clipping ranges;
-//! - [`bce_with_logits`];
+//! - [`bce_with_logits`] / [`weighted_bce_with_logits`], and [`PlattScaling`] / [`BinaryScores`]:
+//!   held-out calibration and scores (Brier, log loss, AUC) of a binary classifier;
 //! - [`EpisodeSplit`] / [`TrainingData`]: the episode-level validation split and the bootstrap
 //!   resample drawn from the training episodes only;
 //! - [`ProgressLog`] and [`due`]: the progress/checkpoint cadence against a
@@ -25,6 +26,7 @@
 #![deny(missing_docs)]
 
 mod cadence;
+mod calibration;
 mod frozen;
 mod init;
 pub mod kernels;
@@ -39,9 +41,10 @@ use candle_core::{Device, Tensor};
 use ope_core::ModelError;
 
 pub use cadence::{due, ProgressLog};
+pub use calibration::{BinaryScores, PlattScaling};
 pub use frozen::FrozenLinear;
 pub use init::init_seeded;
-pub use loss::bce_with_logits;
+pub use loss::{bce_with_logits, weighted_bce_with_logits};
 pub use optim::{AdamW, Trainable};
 pub use split::{EpisodeSplit, TrainingData};
 pub use standardize::{column_moments, column_range, CONSTANT_COLUMN_STD};
