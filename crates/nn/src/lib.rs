@@ -2,11 +2,14 @@
 //! ones to come): everything two trainers would otherwise each write.
 //!
 //! - [`Trainable`] / [`AdamW`]: a fused host AdamW with optional gradient clipping and weight EMA,
-//!   whose state saves and restores exactly (resumed runs continue where they stopped);
+//!   whose state saves and restores exactly (resumed runs continue where they stopped), stepped
+//!   from candle autograd or from gradients computed on the host;
 //! - [`init_seeded`]: seeded weight initialisation (candle's own generator cannot be seeded);
 //!   the random streams themselves are [`ope_core::seeding`];
 //! - [`kernels`] and [`FrozenLinear`]: gemm matmuls and vectorised activations on preallocated
 //!   buffers, the sampling hot path of every kind;
+//! - [`dense`]: a dense layer's forward and backward pass on the optimiser's host weights, for
+//!   hand-written training steps that skip candle's autograd;
 //! - [`column_moments`] / [`column_range`]: standardisation constants and clipping ranges;
 //! - [`bce_with_logits`];
 //! - [`EpisodeSplit`] / [`TrainingData`]: the episode-level validation split and the bootstrap
@@ -25,6 +28,7 @@
 #![deny(missing_docs)]
 
 mod cadence;
+pub mod dense;
 mod frozen;
 mod init;
 pub mod kernels;

@@ -76,6 +76,8 @@ pub struct Trainable {
     /// EMA shadows (empty without an EMA).
     ema: Vec<Vec<f32>>,
     params: AdamW,
+    /// Whether host-gradient steps have moved `values` past the candle variables.
+    vars_behind: bool,
     /// Optimiser steps taken.
     pub steps: u64,
 }
@@ -98,6 +100,7 @@ impl Trainable {
             names,
             vars,
             params,
+            vars_behind: false,
             steps: 0,
         })
     }
@@ -114,9 +117,69 @@ impl Trainable {
     /// Back-propagates `loss`, applies one AdamW step at learning rate `lr` (then the EMA
     /// update) and returns the gradient norm before clipping.
     pub fn step(&mut self, loss: &Tensor, lr: f64) -> Result<f64, ModelError> {
+        if self.vars_behind {
+            return Err(ModelError::Backend(
+                "the candle variables lag the host weights: call sync_variables after step_with_gradients".into(),
+            ));
+        }
         let grads = loss.backward().map_err(backend)?;
         let gs: Vec<Option<Vec<f32>>> =
             self.vars.iter().map(|v| grads.get(v.as_tensor()).map(host).transpose()).collect::<Result<_, _>>()?;
+        let norm = self.update(&gs.iter().map(Option::as_deref).collect::<Vec<_>>(), lr)?;
+        for (i, g) in gs.iter().enumerate() {
+            if g.is_some() {
+                self.write_back(i)?;
+            }
+        }
+        Ok(norm)
+    }
+
+    /// [`Trainable::step`] with gradients computed on the host, one per variable in the order of
+    /// [`Trainable::names`]: the same update, clipping and EMA. The candle variables are left
+    /// as they were (copying every weight into a tensor each step costs as much as a small
+    /// network's update); [`Trainable::sync_variables`] brings them up to date before they are
+    /// used again, and [`Trainable::step`] refuses to run until then.
+    pub fn step_with_gradients(&mut self, grads: &[Vec<f32>], lr: f64) -> Result<f64, ModelError> {
+        if grads.len() != self.values.len() {
+            return Err(ModelError::Shape(format!("{} gradients for {} variables", grads.len(), self.values.len())));
+        }
+        if let Some(i) = (0..grads.len()).find(|&i| grads[i].len() != self.values[i].len()) {
+            return Err(ModelError::Shape(format!(
+                "the gradient of {} has {} values, the variable {}",
+                self.names[i],
+                grads[i].len(),
+                self.values[i].len()
+            )));
+        }
+        let norm = self.update(&grads.iter().map(|g| Some(g.as_slice())).collect::<Vec<_>>(), lr)?;
+        self.vars_behind = true;
+        Ok(norm)
+    }
+
+    /// Copies the host weights into the candle variables (after [`Trainable::step_with_gradients`]).
+    pub fn sync_variables(&mut self) -> Result<(), ModelError> {
+        if self.vars_behind {
+            for i in 0..self.vars.len() {
+                self.write_back(i)?;
+            }
+            self.vars_behind = false;
+        }
+        Ok(())
+    }
+
+    /// The variable names, in the order of [`Trainable::values`].
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// The live host weights, one flat buffer per variable in its candle layout.
+    pub fn values(&self) -> &[Vec<f32>] {
+        &self.values
+    }
+
+    /// One AdamW + EMA update of the host weights from per-variable gradients (a variable
+    /// without one is left alone); returns the gradient norm before clipping.
+    fn update(&mut self, gs: &[Option<&[f32]>], lr: f64) -> Result<f64, ModelError> {
         let norm = gs.iter().flatten().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
         if !norm.is_finite() {
             return Err(ModelError::Numeric(format!("non-finite gradient norm {norm}")));
@@ -135,7 +198,7 @@ impl Trainable {
             let Some(g) = g else { continue };
             // Zipped iterators (no bounds checks) so that the loop vectorises.
             let moments = self.m[i].iter_mut().zip(self.v[i].iter_mut());
-            for ((w, (m, v)), &g) in self.values[i].iter_mut().zip(moments).zip(g) {
+            for ((w, (m, v)), &g) in self.values[i].iter_mut().zip(moments).zip(g.iter()) {
                 let g = g * scale;
                 *m = b1 * *m + (1.0 - b1) * g;
                 *v = b2 * *v + (1.0 - b2) * g * g;
@@ -146,7 +209,6 @@ impl Trainable {
                     *e = ema * *e + (1.0 - ema) * w;
                 }
             }
-            self.write_back(i)?;
         }
         Ok(norm)
     }
@@ -173,6 +235,7 @@ impl Trainable {
             }
             self.write_back(i)?;
         }
+        self.vars_behind = false;
         Ok(())
     }
 
@@ -210,6 +273,7 @@ impl Trainable {
             self.v[i] = host(get(format!("adam_v.{n}"))?)?;
             self.write_back(i)?;
         }
+        self.vars_behind = false;
         Ok(())
     }
 }
@@ -244,6 +308,29 @@ mod tests {
         for (u, w) in x.iter().zip(&y) {
             assert!((u - w).abs() < 1e-5, "{x:?} {y:?}");
         }
+    }
+
+    #[test]
+    fn host_gradients_give_the_candle_step_exactly() {
+        let params = AdamW { grad_clip: 1.0, ema_decay: 0.9, ..AdamW::new(0.01) };
+        let (_vm, mut candle, a) = quadratic(params);
+        let (_vm2, mut hosted, b) = quadratic(params);
+        for _ in 0..4 {
+            let na = candle.step(&a.sqr().unwrap().sum_all().unwrap(), 0.1).unwrap();
+            // ∂/∂x Σ x² = 2x, exact in f32 as autograd computes it.
+            let grad: Vec<f32> = hosted.values()[0].iter().map(|&x| 2.0 * x).collect();
+            let nb = hosted.step_with_gradients(&[grad], 0.1).unwrap();
+            assert_eq!(na, nb);
+        }
+        assert_eq!(hosted.values()[0], a.to_vec1::<f32>().unwrap());
+        assert_eq!(hosted.averaged()["x"].to_vec1::<f32>().unwrap(), candle.averaged()["x"].to_vec1::<f32>().unwrap());
+        // The variable lags until synced, and the candle step refuses to run on it meanwhile.
+        assert_ne!(b.to_vec1::<f32>().unwrap(), hosted.values()[0]);
+        assert!(hosted.step(&b.sqr().unwrap().sum_all().unwrap(), 0.1).is_err());
+        hosted.sync_variables().unwrap();
+        assert_eq!(b.to_vec1::<f32>().unwrap(), hosted.values()[0]);
+        assert!(hosted.step_with_gradients(&[vec![0.0; 2]], 0.1).is_err());
+        assert!(hosted.step_with_gradients(&[], 0.1).is_err());
     }
 
     #[test]
