@@ -1,5 +1,6 @@
-//! Throughput of the CDSB model: training (examples/s), sampling (next states/s at batch 4096 with
-//! the default N), and the sampler's achieved GFLOP/s beside a plain large f32 matmul's.
+//! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512, the fused step and
+//! candle autograd), sampling (next states/s at batch 4096 with the default N), and the achieved
+//! GFLOP/s of both beside a plain large f32 matmul's measured in the same run.
 //!
 //! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
 //! both the sampler and candle's matmuls.
@@ -80,32 +81,56 @@ fn matmul_gflops(m: usize, k: usize, n: usize) -> f64 {
     2.0 * (m * k * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// Trains `TRAIN_STEPS` DSM steps of the default network at `batch` rows; returns the model and
+/// the examples/s between the first and the last progress report (set-up and the final
+/// validation excluded).
+fn train_rate(data: &Dataset, batch: usize, fused: bool) -> (ope_bridge::CdsbModel, CdsbConfig, f64) {
+    let mut config = CdsbConfig::default();
+    config.dsm.steps = TRAIN_STEPS;
+    config.dsm.eval_every = TRAIN_STEPS;
+    config.dsm.fused = fused;
+    config.optim.batch_size = batch;
+    (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 1, 10);
+    let mut clock = Clock::default();
+    let split = EpisodeSplit::new(data.episode_count(), 0.1, 1).expect("split");
+    let trained = train_cdsb(&split.select(data), &config, 1, &mut clock, None).expect("training");
+    let ((s0, t0), (s1, t1)) = (clock.marks[0], *clock.marks.last().unwrap());
+    let rate = (s1 - s0) as f64 * batch as f64 / (t1 - t0).as_secs_f64();
+    (trained.model, config, rate)
+}
+
 fn main() {
     let threads: usize = std::env::var("BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
     // candle's CPU matmuls run on the global rayon pool, sized from this variable at first use.
     std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-    println!("threads: {threads}");
+    println!("threads: {threads} (the fused DSM step splits its batch over 2 threads when the machine has 2 cores)");
 
     let data = dataset();
-    let mut config = CdsbConfig::default();
-    config.dsm.steps = TRAIN_STEPS;
-    config.dsm.eval_every = TRAIN_STEPS;
-    (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 0, 10);
-    let mut clock = Clock::default();
-    let split = EpisodeSplit::new(data.episode_count(), 0.1, 1).expect("split");
-    let trained = train_cdsb(&split.select(&data), &config, 1, &mut clock, None).expect("training");
-    let ((s0, t0), (s1, t1)) = (clock.marks[0], *clock.marks.last().unwrap());
-    let examples = (s1 - s0) as f64 * config.optim.batch_size as f64;
-    println!(
-        "training (DSM, hidden {} x {} blocks, batch {}): {:.0} examples/s ({:.1} ms/step)",
-        config.network.hidden,
-        config.network.blocks,
-        config.optim.batch_size,
-        examples / (t1 - t0).as_secs_f64(),
-        (t1 - t0).as_secs_f64() * 1e3 / (s1 - s0) as f64
-    );
+    let defaults = CdsbConfig::default();
+    let (h, blocks, te) = (defaults.network.hidden, defaults.network.blocks, defaults.network.time_embed);
+    // Multiply-adds per example of one DSM step: the forward pass, the weight gradients (as
+    // many), and the input gradients of every layer but the first two.
+    let forward = te * h + (2 * OBS + ACT) * h + blocks * 3 * h * h + h * OBS;
+    let backward_inputs = blocks * 3 * h * h + h * OBS;
+    let train_flops = 2.0 * (2 * forward + backward_inputs) as f64;
+    let mut trained = None;
+    for batch in [256, 512] {
+        for fused in [true, false] {
+            let (model, config, rate) = train_rate(&data, batch, fused);
+            println!(
+                "training (DSM, hidden {h} x {blocks} blocks, batch {batch}, {}): {rate:.0} examples/s ({:.2} ms/step, {:.1} GFLOP/s)",
+                if fused { "fused" } else { "candle autograd" },
+                batch as f64 * 1e3 / rate,
+                rate * train_flops / 1e9,
+            );
+            if fused && batch == defaults.optim.batch_size {
+                trained = Some((model, config));
+            }
+        }
+    }
+    let (model, config) = trained.expect("the default batch was trained");
 
-    let model = trained.model.with_threads(threads);
+    let model = model.with_threads(threads);
     let obs = &data.observations[..BATCH * OBS];
     let act = &data.actions[..BATCH * ACT];
     let mut rng = StdRng::seed_from_u64(2);

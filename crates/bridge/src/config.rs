@@ -46,11 +46,15 @@ pub struct DsmConfig {
     pub patience: u32,
     /// At most this many validation rows enter the validation loss.
     pub validation_rows: usize,
+    /// Train the residual MLP with its hand-written forward and backward pass (faster than
+    /// candle's autograd, the same loss to f32 rounding; figures in `README.md`); `false` uses
+    /// autograd. The transformer always uses autograd.
+    pub fused: bool,
 }
 
 impl Default for DsmConfig {
     fn default() -> Self {
-        DsmConfig { steps: 10_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096 }
+        DsmConfig { steps: 10_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096, fused: true }
     }
 }
 

@@ -77,6 +77,7 @@
 
 mod config;
 mod data;
+mod fused;
 mod model;
 mod net;
 mod policy;

@@ -71,9 +71,30 @@ pub(crate) fn sinusoid(r: f32, time_scale: f64, max_period: f64, out: &mut [f32]
     let half = out.len() / 2;
     let t = r as f64 * time_scale;
     for i in 0..half {
-        let w = (-(max_period.ln()) * i as f64 / half as f64).exp();
-        out[i] = (t * w).sin() as f32;
-        out[half + i] = (t * w).cos() as f32;
+        let (sin, cos) = (t * frequency(i, half, max_period)).sin_cos();
+        out[i] = sin as f32;
+        out[half + i] = cos as f32;
+    }
+}
+
+fn frequency(i: usize, half: usize, max_period: f64) -> f64 {
+    (-(max_period.ln()) * i as f64 / half as f64).exp()
+}
+
+/// The frequencies `ω_i` of a [`sinusoid`] embedding of size `size`.
+pub(crate) fn frequencies(size: usize, max_period: f64) -> Vec<f64> {
+    (0..size / 2).map(|i| frequency(i, size / 2, max_period)).collect()
+}
+
+/// [`sinusoid`] with its frequencies computed once (the same values): the training step embeds
+/// one time per row.
+pub(crate) fn sinusoid_at(r: f32, time_scale: f64, freqs: &[f64], out: &mut [f32]) {
+    let half = freqs.len();
+    let t = r as f64 * time_scale;
+    for (i, &w) in freqs.iter().enumerate() {
+        let (sin, cos) = (t * w).sin_cos();
+        out[i] = sin as f32;
+        out[half + i] = cos as f32;
     }
 }
 

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::CdsbConfig;
 use crate::data::{Arrays, Normalizer};
+use crate::fused::{DsmBatch, FusedDsm};
 use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
 use crate::policy::BridgeNetwork;
@@ -134,6 +135,8 @@ struct Trainer {
     threads: usize,
     log: ProgressLog,
     cache: Option<BridgeCache>,
+    /// The hand-written DSM step of the backward policy (`None`: candle autograd).
+    fused_dsm: Option<FusedDsm>,
 }
 
 fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor, ModelError> {
@@ -184,9 +187,11 @@ impl Trainer {
             head_loss: None,
         };
         let adamw = cfg.optim.adamw;
+        let opt_bwd = Trainable::new(&vm, &["bwd."], adamw)?;
+        let fused_dsm = FusedDsm::new(cfg, dy, dc, &opt_bwd, "bwd")?;
         let mut trainer = Trainer {
             em: EulerMaruyama::new(cfg),
-            opt_bwd: Trainable::new(&vm, &["bwd."], adamw)?,
+            opt_bwd,
             opt_fwd: Trainable::new(&vm, &["fwd."], adamw)?,
             opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
             cfg: cfg.clone(),
@@ -205,6 +210,7 @@ impl Trainer {
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             log: ProgressLog::default(),
             cache: None,
+            fused_dsm,
         };
         trainer.log = ProgressLog::new(trainer.total_steps());
         Ok(trainer)
@@ -296,36 +302,29 @@ impl Trainer {
         idx.iter().flat_map(|&i| &src[i * dim..(i + 1) * dim]).copied().collect()
     }
 
-    /// Noised targets `y_r = m y + s ε` at random times: the DSM regression inputs.
-    fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rng: &mut StdRng) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let dy = self.norm.observation_dim;
-        let mut r = Vec::with_capacity(idx.len());
-        let mut eps = Vec::with_capacity(idx.len() * dy);
-        let mut yr = Vec::with_capacity(idx.len() * dy);
+    /// Fills `batch` with rows `idx` of `arrays`, their targets noised as `y_r = m y + s ε` at
+    /// random times: the DSM regression inputs.
+    fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rng: &mut StdRng, batch: &mut DsmBatch) {
+        let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
+        batch.clear();
         for &i in idx {
             let ri = rng.random_range(self.cfg.t0..1.0);
             let (m, s) = self.cfg.sde.marginal(ri);
-            r.push(ri as f32);
+            batch.r.push(ri as f32);
             for &y in &arrays.target[i * dy..(i + 1) * dy] {
                 let e: f32 = rng.sample(StandardNormal);
-                eps.push(e);
-                yr.push(m as f32 * y + s as f32 * e);
+                batch.noise.push(e);
+                batch.noised.push(m as f32 * y + s as f32 * e);
             }
+            batch.cond.extend_from_slice(&arrays.cond[i * dc..(i + 1) * dc]);
         }
-        (r, yr, eps)
     }
 
-    fn dsm_loss(
-        &self,
-        net: &BridgeNetwork,
-        r: &[f32],
-        yr: Vec<f32>,
-        eps: Vec<f32>,
-        cond: Vec<f32>,
-    ) -> Result<Tensor, ModelError> {
-        let (n, dy, dc) = (r.len(), self.norm.observation_dim, self.norm.condition_dim());
-        let pred = net.forward(r, &tensor(yr, n, dy, &self.dev)?, &tensor(cond, n, dc, &self.dev)?).map_err(backend)?;
-        (pred - tensor(eps, n, dy, &self.dev)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
+    fn dsm_loss(&self, net: &BridgeNetwork, batch: &DsmBatch) -> Result<Tensor, ModelError> {
+        let (n, dy, dc) = (batch.r.len(), self.norm.observation_dim, self.norm.condition_dim());
+        let t = |v: &[f32], cols: usize| Tensor::from_slice(v, (n, cols), &self.dev).map_err(backend);
+        let pred = net.forward(&batch.r, &t(&batch.noised, dy)?, &t(&batch.cond, dc)?).map_err(backend)?;
+        (pred - t(&batch.noise, dy)?).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).map_err(backend)
     }
 
     // ---- stage 0 ----
@@ -344,11 +343,11 @@ impl Trainer {
         }
         let net = self.ema_network(self.opt_bwd.averaged(), "bwd")?;
         let mut rng = stream_rng(self.seed, Stream::Validation, 0);
-        let (mut total, dc) = (0.0, self.norm.condition_dim());
+        let (mut total, mut batch) = (0.0, DsmBatch::default());
         for start in (0..rows).step_by(EVAL_BATCH) {
             let idx: Vec<usize> = (start..(start + EVAL_BATCH).min(rows)).collect();
-            let (r, yr, eps) = self.dsm_batch(&self.val, &idx, &mut rng);
-            let loss = self.dsm_loss(&net, &r, yr, eps, self.gather(&self.val.cond, dc, &idx))?;
+            self.dsm_batch(&self.val, &idx, &mut rng, &mut batch);
+            let loss = self.dsm_loss(&net, &batch)?;
             total += loss.to_scalar::<f32>().map_err(backend)? as f64 * idx.len() as f64;
         }
         Ok(Some(total / rows as f64))
@@ -356,15 +355,27 @@ impl Trainer {
 
     fn run_dsm(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         let Phase::Dsm(start) = self.state.phase else { return Ok(()) };
-        let (dc, bs) = (self.norm.condition_dim(), self.cfg.optim.batch_size);
+        let (bs, lr) = (self.cfg.optim.batch_size, self.cfg.dsm.lr);
+        let (mut idx, mut batch) = (Vec::with_capacity(bs), DsmBatch::default());
         let mut step = start;
         while step < self.cfg.dsm.steps {
             let mut rng = stream_rng(self.seed, Stream::Batch, step);
-            let idx: Vec<usize> = (0..bs).map(|_| rng.random_range(0..self.train.rows)).collect();
-            let (r, yr, eps) = self.dsm_batch(&self.train, &idx, &mut rng);
-            let loss = self.dsm_loss(&self.bwd, &r, yr, eps, self.gather(&self.train.cond, dc, &idx))?;
-            let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
-            self.opt_bwd.step(&loss, self.cfg.dsm.lr)?;
+            idx.clear();
+            idx.extend((0..bs).map(|_| rng.random_range(0..self.train.rows)));
+            self.dsm_batch(&self.train, &idx, &mut rng, &mut batch);
+            let value = match self.fused_dsm.as_mut() {
+                Some(fused) => {
+                    let loss = fused.loss_and_gradients(self.opt_bwd.values(), &batch, self.threads);
+                    self.opt_bwd.step_with_gradients(fused.gradients(), lr)?;
+                    loss
+                }
+                None => {
+                    let loss = self.dsm_loss(&self.bwd, &batch)?;
+                    let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
+                    self.opt_bwd.step(&loss, lr)?;
+                    value
+                }
+            };
             step += 1;
             self.state.phase = Phase::Dsm(step);
             self.tick("dsm", value, monitor)?;
@@ -375,6 +386,8 @@ impl Trainer {
             }
             self.maybe_checkpoint(monitor)?;
         }
+        // The bridge stages train the candle network.
+        self.opt_bwd.sync_variables()?;
         // Continue from the best validated weights; count skipped steps as done.
         if let Some(best) = self.best_dsm.clone() {
             self.opt_bwd.load_weights(&best)?;
@@ -709,4 +722,79 @@ pub(crate) fn energy_score(samples: &[f32], targets: &[f32], dim: usize, k: usiz
         total += fit - spread / (k * (k - 1)) as f64;
     }
     total / rows.max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ope_core::{ControlFlow, Dataset, TrainingProgress};
+    use ope_nn::EpisodeSplit;
+
+    use crate::net::ResidualMlpConfig;
+
+    /// The training loss of every DSM step.
+    #[derive(Default)]
+    struct DsmLosses(Vec<f64>);
+
+    impl TrainingMonitor for DsmLosses {
+        fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
+            if p.stage == "dsm" && p.validation_loss.is_none() {
+                self.0.push(p.train_loss);
+            }
+            ControlFlow::Continue
+        }
+        fn checkpoint(&mut self, _: Checkpoint) {}
+    }
+
+    /// Four episodes of `s' = s + a + noise` in two state and one action dimensions.
+    fn dataset() -> Dataset {
+        let mut rng = stream_rng(3, Stream::Batch, 0);
+        let n = 256;
+        let mut normal = move || rng.sample::<f32, _>(StandardNormal);
+        let observations: Vec<f32> = (0..2 * n).map(|_| normal()).collect();
+        let actions: Vec<f32> = (0..n).map(|_| normal()).collect();
+        let next_observations = (0..2 * n).map(|i| observations[i] + 0.5 * actions[i / 2] + 0.1 * normal()).collect();
+        Dataset {
+            observation_dim: 2,
+            action_dim: 1,
+            observations,
+            actions,
+            rewards: vec![0.0; n],
+            next_observations,
+            terminals: vec![false; n],
+            truncations: vec![false; n],
+            behavior_log_probs: None,
+            episode_ids: (0..4).map(|e| e.to_string()).collect(),
+            episode_offsets: (0..=4).map(|e| e * n / 4).collect(),
+        }
+    }
+
+    #[test]
+    fn fused_and_autograd_dsm_steps_follow_the_same_loss_trajectory() {
+        let data = dataset();
+        let mut c = CdsbConfig::default();
+        c.network = ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() };
+        c.heads.hidden = 8;
+        (c.dsm.steps, c.dsm.eval_every, c.bridge.stages, c.head_training.steps) = (12, 12, 0, 1);
+        (c.optim.batch_size, c.progress_every, c.steps, c.metric.rows) = (64, 1, 10, 16);
+        let split = EpisodeSplit::new(data.episode_count(), 0.25, 1).unwrap();
+        let losses = |fused: bool| {
+            let mut c = c.clone();
+            c.dsm.fused = fused;
+            let mut monitor = DsmLosses::default();
+            train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
+            monitor.0
+        };
+        let (fused, autograd) = (losses(true), losses(false));
+        assert_eq!(fused.len(), 12);
+        // The first step sees the same weights, so only f32 summation order (and the fused
+        // SiLU's 2e-7 exp) separates the losses, ~1e-6; after it, AdamW's normalised updates carry
+        // the gradients' rounding into the weights at about lr times their relative error, which
+        // keeps 12 steps' losses (near 1) within 1e-4 of each other; a wrong gradient moves the
+        // weights by lr in a wrong direction and the losses apart within a few steps.
+        for (step, (f, a)) in fused.iter().zip(&autograd).enumerate() {
+            assert!((f - a).abs() <= 1e-4 * a, "step {step}: fused {f} vs autograd {a}");
+        }
+        assert!(fused.last() < fused.first(), "the loss falls: {fused:?}");
+    }
 }
