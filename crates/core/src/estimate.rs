@@ -17,8 +17,15 @@ pub enum IntervalSource {
     /// Monte Carlo noise plus the spread between bootstrap ensemble members (model uncertainty).
     MonteCarloAndEnsemble,
     /// The sampling noise of the logged episodes under their importance weights (importance
-    /// sampling): neither the bias of clipped weights nor errors in the propensities.
+    /// sampling): neither the bias of clipped weights nor errors in the propensities. Also the
+    /// interval of the doubly robust estimator, with its Q-function held fixed.
     ImportanceSampling,
+    /// Fitted Q evaluation: which start states were drawn (a bootstrap over them), with the
+    /// Q-function taken as exact.
+    StartStates,
+    /// Fitted Q evaluation with a bootstrap ensemble of Q-functions: the start states plus the
+    /// spread between the members (the fitting noise of Q).
+    StartStatesAndEnsemble,
 }
 
 /// A two-sided confidence interval.

@@ -18,8 +18,8 @@
 use std::time::Instant;
 
 use ope_core::{
-    student_t_quantile, Dataset, EpisodeEnd, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy, Policy,
-    PolicyError, ValueEstimate,
+    student_t_quantile, Dataset, EpisodeEnd, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy, ModelError,
+    Policy, PolicyError, ValueEstimate,
 };
 use serde::{Deserialize, Serialize};
 
@@ -166,7 +166,102 @@ pub fn importance_sampling(
     target: &MlpPolicy,
     config: &ImportanceConfig,
 ) -> Result<ValueEstimate, EvaluationError> {
-    let started = Instant::now();
+    weighted_estimate(dataset, target, config, None)
+}
+
+/// What the doubly robust estimator takes from a Q-function of the target policy on a dataset,
+/// indexed like the dataset's steps (entries at `t ≥ H` are not read): `q[k] = Q(s_k, a_k, H − t)`
+/// and `v_next[k] = V(s'_k, H − t − 1)` for step `k` at position `t` of its episode (`v_next` 0
+/// after a terminal step and at `t = H − 1`), and `v_start[e] = V(s₀, H)` of episode `e`, with
+/// `V(s, h) = E_{a~π(s)} Q(s, a, h)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlVariates {
+    /// `Q(s_k, a_k, H − t)` per dataset step.
+    pub q: Vec<f64>,
+    /// `V(s'_k, H − t − 1)` per dataset step.
+    pub v_next: Vec<f64>,
+    /// `V(s₀, H)` per episode.
+    pub v_start: Vec<f64>,
+}
+
+impl ControlVariates {
+    /// The element-wise mean of several members' control variates (a bootstrap ensemble of
+    /// Q-functions); `None` without members or when their lengths differ.
+    pub fn mean(members: &[ControlVariates]) -> Option<ControlVariates> {
+        let first = members.first()?;
+        let same = |f: fn(&ControlVariates) -> usize| members.iter().all(|m| f(m) == f(first));
+        if !(same(|m| m.q.len()) && same(|m| m.v_next.len()) && same(|m| m.v_start.len())) {
+            return None;
+        }
+        let k = members.len() as f64;
+        let average = |f: fn(&ControlVariates) -> &Vec<f64>| {
+            (0..f(first).len()).map(|i| members.iter().map(|m| f(m)[i]).sum::<f64>() / k).collect()
+        };
+        Some(ControlVariates { q: average(|m| &m.q), v_next: average(|m| &m.v_next), v_start: average(|m| &m.v_start) })
+    }
+}
+
+/// The per-decision weighted doubly robust estimate (WDR: Thomas & Brunskill 2016, the weighted
+/// form of Jiang & Li 2016) of `target`'s value from the logged episodes of `dataset`, with the
+/// Q-function's values `control` (see [`ControlVariates`]):
+///
+/// ```text
+/// V̂ = (1/n) Σ_i V(s_{i,0}, H) + Σ_{t<H} γ^t Σ_{i∈P_t} w_{i,t} (r_{i,t} − Q(s_{i,t}, a_{i,t}, H−t) + γ V(s'_{i,t}, H−t−1))
+/// ```
+/// with the same clipped, self-normalised per-decision weights `w_{i,t} = u_{i,t} / Σ_{P_t} u` and
+/// present sets `P_t` as PDWIS ([`importance_sampling`]): it is PDWIS of the temporal-difference
+/// errors of `Q` plus the Q-function's own value of the start states, which is the usual WDR sum
+/// `Σ_t γ^t Σ_i (w_{i,t} r − w_{i,t} Q + w_{i,t−1} V)` regrouped. An episode truncated before `H`
+/// contributes `γ V(s', ·)` at its last step, so `Q` continues it. With exact `Q` the weighted
+/// terms have mean zero; with exact weights the `Q` terms cancel in expectation.
+///
+/// The standard error is the delta-method one of PDWIS with the start-state term's own influence
+/// added (`(V(s_{i,0}) − V̄₀)/n`), and the intervals are those of PDWIS on these terms: they count
+/// the sampling noise of the logged episodes with `Q` held fixed. The Bernstein interval takes the
+/// observed ranges of the TD errors and of `V(s₀)` as their bounds. `config.weighting` must be
+/// [`Weighting::PerDecision`].
+pub fn doubly_robust(
+    dataset: &Dataset,
+    target: &MlpPolicy,
+    config: &ImportanceConfig,
+    control: &ControlVariates,
+) -> Result<ValueEstimate, EvaluationError> {
+    if config.weighting != Weighting::PerDecision {
+        return Err(EvaluationError::InvalidConfig {
+            field: "weighting",
+            reason: "the doubly robust estimator uses per-decision weights".into(),
+        });
+    }
+    let (steps, episodes) = (dataset.len(), dataset.episode_count());
+    if (control.q.len(), control.v_next.len(), control.v_start.len()) != (steps, steps, episodes) {
+        return Err(ModelError::Shape(format!(
+            "control variates of {}/{}/{} values for a dataset of {steps} steps and {episodes} episodes",
+            control.q.len(),
+            control.v_next.len(),
+            control.v_start.len()
+        ))
+        .into());
+    }
+    weighted_estimate(dataset, target, config, Some(control))
+}
+
+/// Checks what every weighted estimate needs without computing it: a valid config, a stochastic
+/// target of the data's shape, logged propensities, two episodes, and data reaching the horizon.
+/// The doubly robust estimator's caller runs it before fitting anything to the data.
+pub fn check_importance_inputs(
+    dataset: &Dataset,
+    target: &MlpPolicy,
+    config: &ImportanceConfig,
+) -> Result<(), EvaluationError> {
+    checked_episodes(dataset, target, config).map(drop)
+}
+
+/// The logged propensities and the episodes as the estimator sees them, once checked.
+fn checked_episodes<'a>(
+    dataset: &'a Dataset,
+    target: &MlpPolicy,
+    config: &ImportanceConfig,
+) -> Result<(&'a [f64], Vec<Episode>), EvaluationError> {
     config.validate()?;
     if (target.observation_dim(), target.action_dim()) != (dataset.observation_dim, dataset.action_dim) {
         return Err(PolicyError::ShapeMismatch {
@@ -180,7 +275,7 @@ pub fn importance_sampling(
     if let Some(dimension) = target.noise_std.iter().position(|&s| s == 0.0) {
         return Err(EvaluationError::DeterministicTarget { dimension });
     }
-    let behavior_log_probs = dataset.behavior_log_probs.as_ref().ok_or(EvaluationError::NoBehaviorLogProbs)?;
+    let behavior_log_probs = dataset.behavior_log_probs.as_deref().ok_or(EvaluationError::NoBehaviorLogProbs)?;
     let n = dataset.episode_count();
     if n < 2 {
         return Err(EvaluationError::InvalidConfig {
@@ -201,6 +296,20 @@ pub fn importance_sampling(
         let longest = episodes.iter().map(|e| e.len).max().unwrap_or(0);
         return Err(EvaluationError::HorizonBeyondData { horizon: config.horizon, longest });
     }
+    Ok((behavior_log_probs, episodes))
+}
+
+/// PDWIS or WIS of the rewards, or with `control` the doubly robust estimate (PDWIS of the TD
+/// errors plus the mean start-state value).
+fn weighted_estimate(
+    dataset: &Dataset,
+    target: &MlpPolicy,
+    config: &ImportanceConfig,
+    control: Option<&ControlVariates>,
+) -> Result<ValueEstimate, EvaluationError> {
+    let started = Instant::now();
+    let (behavior_log_probs, episodes) = checked_episodes(dataset, target, config)?;
+    let (n, horizon) = (episodes.len(), config.horizon as usize);
     let clip = config.log_weight_clip.unwrap_or_else(|| default_log_weight_clip(n));
 
     // Clipped log-weights per used step (`offsets[i] + t`), the rewards beside them.
@@ -208,6 +317,8 @@ pub fn importance_sampling(
     let used: usize = episodes.iter().map(|e| e.len).sum();
     let (mut log_w, mut rewards) = (Vec::with_capacity(used), Vec::with_capacity(used));
     let (mut clipped, mut reward_low, mut reward_high) = (0u64, f64::INFINITY, f64::NEG_INFINITY);
+    // The range of the weighted terms: the rewards, or for DR the TD errors.
+    let (mut term_low, mut term_high) = (f64::INFINITY, f64::NEG_INFINITY);
     for (e, episode) in episodes.iter().enumerate() {
         offsets.push(log_w.len());
         let mut cumulative = 0.0;
@@ -226,7 +337,19 @@ pub fn importance_sampling(
             cumulative += ratio;
             let r = dataset.rewards[step] as f64;
             (reward_low, reward_high) = (reward_low.min(r), reward_high.max(r));
-            rewards.push(r);
+            let term = match control {
+                None => r,
+                Some(c) => r - c.q[step] + config.gamma * c.v_next[step],
+            };
+            if !term.is_finite() {
+                return Err(ModelError::Numeric(format!(
+                    "the Q-function's values at step {step} (episode {:?}, t={t}) are not finite",
+                    dataset.episode_ids[e]
+                ))
+                .into());
+            }
+            (term_low, term_high) = (term_low.min(term), term_high.max(term));
+            rewards.push(term);
             if config.weighting == Weighting::PerDecision {
                 clipped += u64::from(cumulative > clip);
                 log_w.push(cumulative.min(clip));
@@ -295,13 +418,28 @@ pub fn importance_sampling(
         discount *= config.gamma;
     }
     frozen_influence(&episodes, &order, &steps, config.gamma, frozen_log_w, &mut influence);
+    // DR: the Q-function's mean value of the start states, a plain mean over the episodes.
+    let mut start_range = 0.0;
+    if let Some(c) = control {
+        if let Some(e) = c.v_start.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Numeric(format!("the Q-function's value of start state {e} is not finite")).into());
+        }
+        let mean = c.v_start.iter().sum::<f64>() / n as f64;
+        value += mean;
+        for (e, &v) in c.v_start.iter().enumerate() {
+            influence[e] += (v - mean) / n as f64;
+            bernstein_terms[e] += v;
+        }
+        let (low, high) = c.v_start.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+        start_range = high - low;
+    }
 
     let se = (n as f64 / (n - 1) as f64 * influence.iter().map(|p| p * p).sum::<f64>()).sqrt();
     let level = config.confidence_level;
     let half_width = student_t_quantile((1.0 + level) / 2.0, (n - 1) as f64) * se;
     let interval = |low, high| Interval { low, high, level, source: IntervalSource::ImportanceSampling };
     let value_range = (reward_low.min(0.0) * discount_sum, reward_high.max(0.0) * discount_sum);
-    let term_range = clip.exp() * (reward_high.max(0.0) - reward_low.min(0.0)) * bernstein_scale;
+    let term_range = clip.exp() * (term_high.max(0.0) - term_low.min(0.0)) * bernstein_scale + start_range;
     let (low, high) = empirical_bernstein(&bernstein_terms, term_range, 1.0 - level, value_range);
 
     let terminated = episodes.iter().filter(|e| e.terminal).count();
@@ -312,7 +450,10 @@ pub fn importance_sampling(
         interval: interval(value - half_width, value + half_width),
         horizon: config.horizon,
         gamma: config.gamma,
-        estimator: format!("importance-sampling/{}", config.weighting.name()),
+        estimator: match control {
+            None => format!("importance-sampling/{}", config.weighting.name()),
+            Some(_) => "doubly-robust/wdr".to_string(),
+        },
         rollouts: n as u64,
         mean_episode_length: used as f64 / n as f64,
         termination_rate: terminated as f64 / n as f64,
@@ -605,6 +746,74 @@ mod tests {
             assert!(close(e.standard_error, sd / 3f64.sqrt()), "{weighting:?}: {}", e.standard_error);
             assert_eq!(e.importance.unwrap().effective_sample_size, 3.0);
         }
+    }
+
+    /// Control variates from arbitrary per-step values `a_k`: `Q = a_k`, `V(s') = a_{k+1}` (0 after a
+    /// terminal step or at `t = H − 1`), `V(s₀) = a_first`: a Q-function whose values agree along
+    /// the logged paths.
+    fn consistent_control(d: &Dataset, horizon: usize) -> ControlVariates {
+        let a = |k: usize| ((k * 7) % 5) as f64 - 1.5;
+        let (mut q, mut v_next) = (vec![f64::NAN; d.len()], vec![f64::NAN; d.len()]);
+        // Every episode of the callers reaches the horizon or terminates, so `k + 1` is in it.
+        for e in 0..d.episode_count() {
+            for (t, k) in d.episode_range(e).take(horizon).enumerate() {
+                q[k] = a(k);
+                v_next[k] = if d.terminals[k] || t + 1 == horizon { 0.0 } else { a(k + 1) };
+            }
+        }
+        let v_start = (0..d.episode_count()).map(|e| a(d.episode_range(e).start)).collect();
+        ControlVariates { q, v_next, v_start }
+    }
+
+    #[test]
+    fn doubly_robust_telescopes_to_the_monte_carlo_mean_under_unit_weights() {
+        use EpisodeEnd::{Terminal, Truncated};
+        let d = dataset(&[
+            (&[1.0, -2.0, 0.5, 4.0], &[1.0; 4], Truncated),
+            (&[0.0, 3.0], &[1.0; 2], Terminal),
+            (&[2.5, 2.5, -1.0, 0.0], &[1.0; 4], Truncated),
+        ]);
+        let returns = [1.0 - 2.0 * 0.9 + 0.5 * 0.81, 3.0 * 0.9, 2.5 + 2.5 * 0.9 - 0.81];
+        let mean = returns.iter().sum::<f64>() / 3.0;
+        let sd = (returns.iter().map(|g| (g - mean).powi(2)).sum::<f64>() / 2.0).sqrt();
+        let c = config(Weighting::PerDecision, 3, 0.9);
+        // Whatever Q says, with exact (unit) weights its terms cancel episode by episode.
+        let e = doubly_robust(&d, &standard_normal_policy(), &c, &consistent_control(&d, 3)).unwrap();
+        assert!(close(e.value, mean), "{} vs {mean}", e.value);
+        assert!(close(e.standard_error, sd / 3f64.sqrt()), "{}", e.standard_error);
+        assert_eq!(e.estimator, "doubly-robust/wdr");
+        assert_eq!(e.importance.unwrap().effective_sample_size, 3.0);
+    }
+
+    #[test]
+    fn doubly_robust_with_a_zero_q_is_pdwis_and_shares_its_weights() {
+        let d = two_episodes();
+        let c = config(Weighting::PerDecision, 2, 0.5);
+        let zero = ControlVariates { q: vec![0.0; 4], v_next: vec![0.0; 4], v_start: vec![0.0; 2] };
+        let (dr, pdwis) = (doubly_robust(&d, &standard_normal_policy(), &c, &zero).unwrap(), run(&d, &c));
+        assert!(close(dr.value, pdwis.value) && close(dr.standard_error, pdwis.standard_error));
+        let (a, b) = (dr.importance.unwrap(), pdwis.importance.unwrap());
+        assert_eq!(
+            (a.effective_sample_size, a.min_effective_sample_size),
+            (b.effective_sample_size, b.min_effective_sample_size)
+        );
+        // Per-decision weights only; the control variates must fit the dataset.
+        let wis = ImportanceConfig { weighting: Weighting::Trajectory, ..c.clone() };
+        let err = doubly_robust(&d, &standard_normal_policy(), &wis, &zero).unwrap_err();
+        assert!(matches!(err, EvaluationError::InvalidConfig { field: "weighting", .. }), "{err:?}");
+        let short = ControlVariates { v_start: vec![0.0], ..zero.clone() };
+        assert!(matches!(doubly_robust(&d, &standard_normal_policy(), &c, &short), Err(EvaluationError::Model(_))));
+        let mut deterministic = standard_normal_policy();
+        deterministic.noise_std = vec![0.0];
+        let err = doubly_robust(&d, &deterministic, &c, &zero).unwrap_err();
+        assert!(matches!(err, EvaluationError::DeterministicTarget { dimension: 0 }));
+        assert!(matches!(
+            check_importance_inputs(&d, &deterministic, &c),
+            Err(EvaluationError::DeterministicTarget { .. })
+        ));
+        let averaged =
+            ControlVariates::mean(&[zero.clone(), ControlVariates { v_start: vec![2.0, 4.0], ..zero }]).unwrap();
+        assert_eq!(averaged.v_start, vec![1.0, 2.0]);
     }
 
     #[test]

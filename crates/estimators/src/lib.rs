@@ -13,7 +13,10 @@
 //!   target's and the logged behaviour log-probabilities: per-decision (PDWIS) or trajectory
 //!   (WIS) weighted importance sampling, log-weights clipped at [`default_log_weight_clip`] unless
 //!   configured, with effective sample sizes, a delta-method t-interval and an empirical-Bernstein
-//!   interval.
+//!   interval;
+//! - [`doubly_robust`] is the per-decision weighted doubly robust estimate (WDR) on the same
+//!   weights, with the [`ControlVariates`] of a fitted Q-function (`ope-fqe`), and
+//!   [`fitted_q_estimate`] the FQE value of start states with a bootstrap interval.
 //!
 //! Random draws come from [`ope_core::seeding`] streams of the request's seed, so an evaluation
 //! is reproducible.
@@ -42,10 +45,15 @@
 //! ```
 #![deny(missing_docs)]
 
+mod fitted_q;
 mod importance;
 mod rollout;
 
-pub use importance::{default_log_weight_clip, importance_sampling, ImportanceConfig, Weighting};
+pub use fitted_q::{fitted_q_estimate, FittedQConfig};
+pub use importance::{
+    check_importance_inputs, default_log_weight_clip, doubly_robust, importance_sampling, ControlVariates,
+    ImportanceConfig, Weighting,
+};
 pub use rollout::{
     evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
     RolloutProgress,

@@ -7,17 +7,22 @@ use std::str::FromStr;
 use std::sync::Arc;
 
 use ope_core::{Checkpoint, ModelError, TrainingMonitor, TransitionModel};
+use ope_fqe::FqeModel;
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
 use ope_proto::v1::create_training_job_request::Hyperparameters;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::kinds::{CdsbKind, GaussianKind};
+use crate::kinds::{CdsbKind, FqeKind, GaussianKind};
 
 /// Every registered model kind. **This is the only list of kinds**: adding a kind means adding
 /// its crate, one `impl ModelKind` in `kinds/`, and one entry here.
-static KINDS: &[&dyn ErasedKind] = &[&Registered::<GaussianKind>(PhantomData), &Registered::<CdsbKind>(PhantomData)];
+static KINDS: &[&dyn ErasedKind] = &[
+    &Registered::<GaussianKind>(PhantomData),
+    &Registered::<CdsbKind>(PhantomData),
+    &Registered::<FqeKind>(PhantomData),
+];
 
 /// What sampling needs from the edge (configuration stays out of the libraries).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +48,17 @@ pub struct TrainedMember {
     pub metrics: serde_json::Value,
 }
 
-/// A transition model kind: its config type, its name and proto enum value, how a request's
+/// One loaded model of a kind: a transition model for rollouts, or the Q-function of one target
+/// policy (fitted Q evaluation).
+#[derive(Clone)]
+pub enum LoadedMember {
+    /// A learned transition model.
+    Transition(Arc<dyn TransitionModel>),
+    /// A fitted Q-function of one policy, horizon and discount.
+    ActionValue(Arc<FqeModel>),
+}
+
+/// A model kind: its config type, its name and proto enum value, how a request's
 /// hyperparameters become its config, and how it trains and loads.
 pub trait ModelKind: Send + Sync + 'static {
     /// The resolved hyperparameters (stored with the job as JSON; missing fields take defaults).
@@ -67,7 +82,7 @@ pub trait ModelKind: Send + Sync + 'static {
         resume: Option<&Checkpoint>,
     ) -> Result<TrainedMember, ModelError>;
     /// Loads what [`ModelKind::train`] produced.
-    fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError>;
+    fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError>;
 }
 
 /// [`ModelKind`] with the config as JSON, so that kinds can sit in one list.
@@ -84,12 +99,7 @@ trait ErasedKind: Send + Sync {
         monitor: &mut dyn TrainingMonitor,
         resume: Option<&Checkpoint>,
     ) -> Result<TrainedMember, ModelError>;
-    fn load(
-        &self,
-        config_json: &str,
-        weights: &[u8],
-        options: &LoadOptions,
-    ) -> Result<Arc<dyn TransitionModel>, ModelError>;
+    fn load(&self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError>;
 }
 
 struct Registered<K>(PhantomData<K>);
@@ -139,12 +149,7 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
         K::train(&Self::parse(config)?, data, seed, monitor, resume)
     }
 
-    fn load(
-        &self,
-        config_json: &str,
-        weights: &[u8],
-        options: &LoadOptions,
-    ) -> Result<Arc<dyn TransitionModel>, ModelError> {
+    fn load(&self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError> {
         K::load(config_json, weights, options)
     }
 }
@@ -205,7 +210,7 @@ impl Kind {
         config_json: &str,
         weights: &[u8],
         options: &LoadOptions,
-    ) -> Result<Arc<dyn TransitionModel>, ModelError> {
+    ) -> Result<LoadedMember, ModelError> {
         self.0.load(config_json, weights, options)
     }
 }

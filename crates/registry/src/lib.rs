@@ -3,14 +3,16 @@
 //!
 //! A model kind is one [`ModelKind`] implementation (its config type, name, `ope.v1.ModelKind`
 //! value, how the request's hyperparameters map onto its config and are validated, how it
-//! trains and loads) plus one entry in the list in `kind.rs`. The two registered today:
+//! trains and loads) plus one entry in the list in `kind.rs`. The three registered today:
 //!
-//! | kind | crate | config |
-//! |---|---|---|
-//! | `gaussian` | `ope-gaussian` | [`ope_gaussian::GaussianConfig`] |
-//! | `cdsb` | `ope-bridge` | [`ope_bridge::CdsbConfig`] |
+//! | kind | crate | config | loads as |
+//! |---|---|---|---|
+//! | `gaussian` | `ope-gaussian` | [`ope_gaussian::GaussianConfig`] | a transition model |
+//! | `cdsb` | `ope-bridge` | [`ope_bridge::CdsbConfig`] | a transition model |
+//! | `fqe` | `ope-fqe` | [`ope_fqe::FqeConfig`] (with its target policy, `H`, `γ`) | a Q-function ([`FqeModel`]) |
 //!
-//! Adding a third touches its own crate, a file in `src/kinds/` here, the `KINDS` list, and
+//! A kind loads as a [`LoadedMember`]: a transition model to roll out, or the Q-function of the
+//! one policy it was fitted for. Adding another kind touches its own crate, a file in `src/kinds/` here, the `KINDS` list, and
 //! the proto (a `ModelKind` value and a hyperparameters message); the server, worker, CLI and
 //! benchmark find it through [`Kind`].
 //!
@@ -23,13 +25,14 @@
 //! let kind = Kind::from_name("gaussian").unwrap();
 //! let spec = TrainingSpec::from_request(kind, None, 5).unwrap();
 //! assert_eq!(TrainingSpec::from_json(kind, &spec.to_json()).unwrap(), spec);
-//! assert_eq!(Kind::all().map(|k| k.name()).collect::<Vec<_>>(), ["gaussian", "cdsb"]);
+//! assert_eq!(Kind::all().map(|k| k.name()).collect::<Vec<_>>(), ["gaussian", "cdsb", "fqe"]);
 //! ```
 #![deny(missing_docs)]
 
 mod ensemble;
 mod kind;
 mod kinds;
+mod policy;
 mod stored;
 
 use std::sync::Arc;
@@ -39,7 +42,9 @@ use ope_nn::EpisodeSplit;
 use ope_proto::v1::create_training_job_request::Hyperparameters;
 use serde::{Deserialize, Serialize};
 
-pub use kind::{Kind, LoadOptions, ModelKind, TrainedMember, UnknownModelKind};
+pub use kind::{Kind, LoadOptions, LoadedMember, ModelKind, TrainedMember, UnknownModelKind};
+pub use ope_fqe::{policy_digest, FqeModel};
+pub use policy::{policy_from_proto, PolicyMessageError};
 
 /// What a training job builds: a model of one kind, or a bootstrap ensemble of them.
 #[derive(Debug, Clone, PartialEq)]
@@ -175,36 +180,81 @@ pub fn train(
     })
 }
 
-/// A stored model loaded for sampling: one model, or the members of a bootstrap ensemble.
+/// A stored model loaded for use: the members (one for a single model) of a transition model
+/// for rollouts, or of a fitted Q-function of one target policy.
 #[derive(Clone)]
-pub struct LoadedModel {
-    members: Vec<Arc<dyn TransitionModel>>,
+pub enum LoadedModel {
+    /// Transition models (kinds `gaussian`, `cdsb`).
+    Transition(Vec<Arc<dyn TransitionModel>>),
+    /// Q-functions of one policy, horizon and discount (kind `fqe`).
+    ActionValue(Vec<Arc<FqeModel>>),
 }
 
 impl LoadedModel {
-    /// The members (one for a single model).
-    pub fn members(&self) -> &[Arc<dyn TransitionModel>] {
-        &self.members
+    /// The transition models, or `None` for a Q-function.
+    pub fn transition_members(&self) -> Option<&[Arc<dyn TransitionModel>]> {
+        match self {
+            LoadedModel::Transition(m) => Some(m),
+            LoadedModel::ActionValue(_) => None,
+        }
+    }
+
+    /// The Q-functions, or `None` for a transition model.
+    pub fn fqe_members(&self) -> Option<&[Arc<FqeModel>]> {
+        match self {
+            LoadedModel::ActionValue(m) => Some(m),
+            LoadedModel::Transition(_) => None,
+        }
+    }
+
+    /// Number of members.
+    pub fn len(&self) -> usize {
+        match self {
+            LoadedModel::Transition(m) => m.len(),
+            LoadedModel::ActionValue(m) => m.len(),
+        }
+    }
+
+    /// Whether it has no member (never, for a loaded model).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 
     /// Observation dimension.
     pub fn observation_dim(&self) -> usize {
-        self.members[0].observation_dim()
+        match self {
+            LoadedModel::Transition(m) => m[0].observation_dim(),
+            LoadedModel::ActionValue(m) => m[0].observation_dim(),
+        }
     }
 
     /// Action dimension.
     pub fn action_dim(&self) -> usize {
-        self.members[0].action_dim()
+        match self {
+            LoadedModel::Transition(m) => m[0].action_dim(),
+            LoadedModel::ActionValue(m) => m[0].action_dim(),
+        }
     }
 }
 
-/// Loads a stored model (or ensemble) of `kind` for sampling.
+/// Loads a stored model (or ensemble) of `kind`.
 pub fn load(kind: Kind, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedModel, ModelError> {
     let members = stored::decode(config_json, weights)?
         .into_iter()
         .map(|(config, weights)| kind.load_member(&config, weights, options))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(LoadedModel { members })
+    let (mut transition, mut action_value) = (Vec::new(), Vec::new());
+    for member in members {
+        match member {
+            LoadedMember::Transition(m) => transition.push(m),
+            LoadedMember::ActionValue(m) => action_value.push(m),
+        }
+    }
+    match (transition.is_empty(), action_value.is_empty()) {
+        (false, true) => Ok(LoadedModel::Transition(transition)),
+        (true, false) => Ok(LoadedModel::ActionValue(action_value)),
+        _ => Err(ModelError::Checkpoint(format!("a stored {kind} model must hold members of one sort"))),
+    }
 }
 
 #[cfg(test)]

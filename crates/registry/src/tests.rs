@@ -72,6 +72,28 @@ fn tiny(kind: Kind) -> TrainingSpec {
             (c.metric.rows, c.metric.samples, c.optim.batch_size) = (8, 2, 16);
             TrainingSpec::new(kind, &c, 1).unwrap()
         }
+        "fqe" => {
+            let policy = ope_core::MlpPolicy::linear(
+                vec![0.0],
+                vec![1.0],
+                vec![vec![-0.5]],
+                vec![0.0],
+                vec![0.2],
+                vec![-1.0],
+                vec![1.0],
+            )
+            .unwrap();
+            let c = ope_fqe::FqeConfig {
+                policy: Some(policy),
+                horizon: 5,
+                hidden_sizes: vec![8],
+                steps: 20,
+                batch_size: 16,
+                eval_every: 10,
+                ..Default::default()
+            };
+            TrainingSpec::new(kind, &c, 1).unwrap()
+        }
         other => panic!("add a tiny config for model kind {other}"),
     }
 }
@@ -90,7 +112,11 @@ fn every_kind_is_validated_on_the_same_episodes() {
         assert_eq!(seen, Some(validation_rows), "{kind}: {}", trained.metrics);
         assert!(trained.metrics["training_examples"].as_u64().unwrap() > 0, "{kind}");
         let loaded = load(kind, &trained.config_json, &trained.weights, &LoadOptions::default()).unwrap();
-        assert_eq!(loaded.members()[0].kind(), kind.name());
+        match (kind.name(), &loaded) {
+            ("fqe", LoadedModel::ActionValue(members)) => assert_eq!(members[0].horizon(), 5),
+            (name, LoadedModel::Transition(members)) => assert_eq!(members[0].kind(), name),
+            (name, _) => panic!("{name} loaded as the wrong sort of model"),
+        }
     }
 }
 
@@ -125,7 +151,7 @@ fn ensembles_train_store_load_and_resume() {
     let trained = train(&tiny_gaussian(2), &d, 0.1, 3, &mut log, None).unwrap();
     assert!(log.stages.iter().any(|s| s.starts_with("member 2/2")));
     let loaded = load(gaussian(), &trained.config_json, &trained.weights, &LoadOptions::default()).unwrap();
-    assert_eq!((loaded.members().len(), loaded.observation_dim(), loaded.action_dim()), (2, 1, 1));
+    assert_eq!((loaded.transition_members().unwrap().len(), loaded.observation_dim(), loaded.action_dim()), (2, 1, 1));
     let member_examples: u64 =
         (0..2).map(|i| trained.metrics["members"][i]["training_examples"].as_u64().unwrap()).sum();
     assert_eq!(trained.metrics["training_examples"], member_examples);
@@ -149,10 +175,7 @@ fn ensembles_train_store_load_and_resume() {
     assert_eq!(resumed.weights, trained.weights);
 
     let single = train(&tiny_gaussian(1), &d, 0.1, 3, &mut Recorder::default(), None).unwrap();
-    assert_eq!(
-        load(gaussian(), &single.config_json, &single.weights, &LoadOptions::default()).unwrap().members().len(),
-        1
-    );
+    assert_eq!(load(gaussian(), &single.config_json, &single.weights, &LoadOptions::default()).unwrap().len(), 1);
     let zero = TrainingSpec { ensemble_size: 0, ..tiny_gaussian(1) };
     assert!(matches!(train(&zero, &d, 0.1, 3, &mut Recorder::default(), None), Err(ModelError::InvalidConfig(_))));
 }
@@ -177,4 +200,38 @@ fn requests_resolve_to_checked_configs_that_name_the_field() {
     let spec = TrainingSpec::from_request(cdsb, Some(&ok), 3).unwrap();
     assert_eq!(spec.hyperparameters["bridge"]["stages"], 0);
     assert!(TrainingSpec::from_request(cdsb, None, 33).unwrap_err().to_string().contains("ensemble_size"));
+}
+
+#[test]
+fn fqe_requests_need_a_policy_and_a_horizon() {
+    let fqe = Kind::from_proto(pb::ModelKind::Fqe as i32).unwrap();
+    let err = TrainingSpec::from_request(fqe, None, 1).unwrap_err().to_string();
+    assert!(err.contains("fqe.policy: the target policy is required"), "{err}");
+    let policy = pb::Policy {
+        name: "p".into(),
+        kind: Some(pb::policy::Kind::Mlp(pb::MlpPolicy {
+            layers: vec![pb::DenseLayer { weights: vec![0.5], bias: vec![0.0], activation: 0 }],
+            noise_std: vec![0.3],
+            ..Default::default()
+        })),
+    };
+    let request = |policy: pb::Policy, horizon| {
+        Hyperparameters::Fqe(pb::FqeHyperparameters { policy: Some(policy), horizon, ..Default::default() })
+    };
+    let err = TrainingSpec::from_request(fqe, Some(&request(policy.clone(), 0)), 1).unwrap_err().to_string();
+    assert!(err.contains("fqe.horizon: 0 is outside [1, 10000]"), "{err}");
+    let mut bad = policy.clone();
+    if let Some(pb::policy::Kind::Mlp(m)) = &mut bad.kind {
+        m.layers[0].activation = 99;
+    }
+    let err = TrainingSpec::from_request(fqe, Some(&request(bad, 10)), 1).unwrap_err().to_string();
+    assert!(err.contains("fqe.policy.mlp.layers[0].activation: unknown value 99"), "{err}");
+    let spec = TrainingSpec::from_request(fqe, Some(&request(policy, 10)), 2).unwrap();
+    assert_eq!(
+        (spec.hyperparameters["horizon"].as_u64(), spec.hyperparameters["gamma"].as_f64()),
+        (Some(10), Some(1.0))
+    );
+    // Unbounded actions are stored as null and read back as infinite bounds.
+    assert_eq!(spec.hyperparameters["policy"]["action_low"], serde_json::json!([null]));
+    assert_eq!(TrainingSpec::from_json(fqe, &spec.to_json()).unwrap(), spec);
 }

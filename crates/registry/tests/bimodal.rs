@@ -91,7 +91,7 @@ fn the_bridge_samples_both_modes_and_the_gaussian_cannot() {
         let trained = ope_registry::train(&spec, &data, 0.1, 1, &mut Quiet, None).expect("train");
         let model = ope_registry::load(spec.kind, &trained.config_json, &trained.weights, &LoadOptions::default())
             .expect("load");
-        shares.push(near_mode_share(model.members()[0].as_ref()));
+        shares.push(near_mode_share(model.transition_members().expect("a transition model")[0].as_ref()));
     }
     let (bridge, gauss) = (shares[0], shares[1]);
     println!("share of samples within 0.25 of a mode: cdsb {bridge:.3}, gaussian {gauss:.3}");

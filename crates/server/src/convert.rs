@@ -1,10 +1,7 @@
 //! Conversions between `ope.v1` messages and domain types. Validation of request fields happens
 //! here, once, so handlers work with checked domain values.
 
-use ope_core::{
-    Activation, DatasetStats, DenseLayer, DimStats, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy,
-    OutputTransform, ValueEstimate,
-};
+use ope_core::{DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy, ValueEstimate};
 use ope_estimators::Weighting;
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
@@ -112,69 +109,9 @@ pub(crate) fn model(r: &ModelRecord) -> pb::Model {
     }
 }
 
-fn activation(a: i32, layer: usize) -> Result<Activation, ApiError> {
-    Ok(match pb::ActivationFunction::try_from(a) {
-        Ok(pb::ActivationFunction::Unspecified | pb::ActivationFunction::Identity) => Activation::Identity,
-        Ok(pb::ActivationFunction::Relu) => Activation::Relu,
-        Ok(pb::ActivationFunction::Tanh) => Activation::Tanh,
-        Ok(pb::ActivationFunction::Sigmoid) => Activation::Sigmoid,
-        Ok(pb::ActivationFunction::Silu) => Activation::Silu,
-        Ok(pb::ActivationFunction::Elu) => Activation::Elu,
-        Err(_) => {
-            return Err(ApiError::invalid(
-                &format!("policy.mlp.layers[{layer}].activation"),
-                format!("unknown value {a}"),
-            ))
-        }
-    })
-}
-
 /// Builds the domain policy from an inline policy message, filling the documented defaults.
 pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
-    let Some(pb::policy::Kind::Mlp(mlp)) = &p.kind else {
-        return Err(ApiError::invalid("policy.kind", "an inline policy (policy.mlp) is required"));
-    };
-    let Some(first) = mlp.layers.first() else {
-        return Err(ApiError::invalid("policy.mlp.layers", "at least one layer is required"));
-    };
-    let obs_dim = if !mlp.obs_mean.is_empty() {
-        mlp.obs_mean.len()
-    } else if !mlp.obs_std.is_empty() {
-        mlp.obs_std.len()
-    } else if first.bias.is_empty() {
-        return Err(ApiError::invalid("policy.mlp.layers[0].bias", "must not be empty"));
-    } else {
-        first.weights.len() / first.bias.len()
-    };
-    let act_dim = mlp.layers.last().map(|l| l.bias.len()).unwrap_or(0);
-    let or = |v: &Vec<f64>, fill: f64, n: usize| if v.is_empty() { vec![fill; n] } else { v.clone() };
-    let layers = mlp
-        .layers
-        .iter()
-        .enumerate()
-        .map(|(i, l)| {
-            Ok(DenseLayer {
-                weights: l.weights.clone(),
-                bias: l.bias.clone(),
-                activation: activation(l.activation, i)?,
-            })
-        })
-        .collect::<Result<Vec<_>, ApiError>>()?;
-    let output = match pb::OutputTransform::try_from(mlp.output) {
-        Ok(pb::OutputTransform::Unspecified | pb::OutputTransform::Identity) => OutputTransform::Identity,
-        Ok(pb::OutputTransform::TanhToBounds) => OutputTransform::TanhToBounds,
-        Err(_) => return Err(ApiError::invalid("policy.mlp.output", format!("unknown value {}", mlp.output))),
-    };
-    MlpPolicy::new(
-        or(&mlp.obs_mean, 0.0, obs_dim),
-        or(&mlp.obs_std, 1.0, obs_dim),
-        layers,
-        output,
-        or(&mlp.noise_std, 0.0, act_dim),
-        or(&mlp.action_low, f64::NEG_INFINITY, act_dim),
-        or(&mlp.action_high, f64::INFINITY, act_dim),
-    )
-    .map_err(|e| ApiError::invalid("policy.mlp", e))
+    ope_registry::policy_from_proto(p, "policy").map_err(|e| ApiError::invalid(&e.field, e.reason))
 }
 
 /// What `EvaluatePolicyRequest.estimator` asks for.
@@ -184,6 +121,10 @@ pub(crate) enum EstimatorChoice {
     ModelBased,
     /// Importance sampling over logged episodes.
     Importance(Weighting),
+    /// The start-state value of a fitted Q-function (an FQE model).
+    FittedQ,
+    /// Per-decision weighted doubly robust over logged episodes with an FQE model's Q.
+    DoublyRobust,
 }
 
 pub(crate) fn estimator(value: i32) -> Result<EstimatorChoice, ApiError> {
@@ -191,6 +132,8 @@ pub(crate) fn estimator(value: i32) -> Result<EstimatorChoice, ApiError> {
         Ok(pb::Estimator::Unspecified | pb::Estimator::ModelBased) => EstimatorChoice::ModelBased,
         Ok(pb::Estimator::Pdwis) => EstimatorChoice::Importance(Weighting::PerDecision),
         Ok(pb::Estimator::Wis) => EstimatorChoice::Importance(Weighting::Trajectory),
+        Ok(pb::Estimator::Fqe) => EstimatorChoice::FittedQ,
+        Ok(pb::Estimator::Dr) => EstimatorChoice::DoublyRobust,
         Err(_) => return Err(ApiError::invalid("estimator", format!("unknown value {value}"))),
     })
 }
@@ -204,6 +147,8 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
             IntervalSource::MonteCarlo => pb::IntervalSource::MonteCarlo,
             IntervalSource::MonteCarloAndEnsemble => pb::IntervalSource::MonteCarloAndEnsemble,
             IntervalSource::ImportanceSampling => pb::IntervalSource::ImportanceSampling,
+            IntervalSource::StartStates => pb::IntervalSource::FqeStartStates,
+            IntervalSource::StartStatesAndEnsemble => pb::IntervalSource::FqeStartStatesAndEnsemble,
         } as i32,
     }
 }
@@ -347,6 +292,8 @@ mod tests {
             EstimatorChoice::Importance(Weighting::PerDecision)
         );
         assert_eq!(estimator(pb::Estimator::Wis as i32).unwrap(), EstimatorChoice::Importance(Weighting::Trajectory));
+        assert_eq!(estimator(pb::Estimator::Fqe as i32).unwrap(), EstimatorChoice::FittedQ);
+        assert_eq!(estimator(pb::Estimator::Dr as i32).unwrap(), EstimatorChoice::DoublyRobust);
         assert!(estimator(42).unwrap_err().to_string().contains("estimator"));
     }
 

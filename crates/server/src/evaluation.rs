@@ -1,17 +1,18 @@
 //! `ope.v1.EvaluationService`: Monte Carlo policy evaluation through a learned model, for inline
 //! policies (server streaming) and for policies that live with the client (bidirectional), and
-//! importance sampling over a dataset's logged episodes for inline policies.
+//! importance sampling over a dataset's logged episodes for inline policies, and the fitted Q
+//! evaluation and doubly robust estimates of an FQE model for the policy it was trained for.
 
 use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
-use ope_estimators::{ImportanceConfig, RolloutConfig, RolloutProgress, Weighting};
+use ope_estimators::{ControlVariates, FittedQConfig, ImportanceConfig, RolloutConfig, RolloutProgress, Weighting};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
     remote_policy_message::Message as RemoteMessage,
 };
-use ope_registry::LoadedModel;
+use ope_registry::{FqeModel, LoadedModel};
 use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId};
 use serde::Serialize;
 use tokio::sync::mpsc;
@@ -70,6 +71,63 @@ struct StoredImportanceRequest<'a> {
     confidence_level: f64,
     /// As requested; the bound used is in the result.
     log_weight_clip: Option<f64>,
+}
+
+/// An FQE or doubly robust request as stored beside the result.
+#[derive(Serialize)]
+struct StoredFittedQRequest<'a> {
+    estimator: &'static str,
+    model_id: i64,
+    dataset_id: i64,
+    policy_name: &'a str,
+    policy: &'a MlpPolicy,
+    policy_digest: &'a str,
+    horizon: u32,
+    gamma: f64,
+    confidence_level: f64,
+    seed: u64,
+    /// FQE: the start states valued.
+    start_states_given: bool,
+    start_state_count: usize,
+    /// DR: as requested; the bound used is in the result.
+    log_weight_clip: Option<f64>,
+}
+
+/// Policy actions averaged per start state for `V(s₀) = E_π Q(s₀, a, H)` (FQE): few states, so
+/// enough that the action noise is small beside the spread between states.
+const FQE_START_ACTION_SAMPLES: usize = 64;
+/// Policy actions averaged per logged next state for DR's `V(s')`: one per logged step, so fewer;
+/// the noise this leaves is part of the DR terms and counted by their interval.
+const DR_ACTION_SAMPLES: usize = 8;
+/// Bootstrap resamples of the start states behind an FQE interval.
+const FQE_BOOTSTRAP_RESAMPLES: usize = 2000;
+
+/// Refuses a Q-function fitted for another policy, horizon or discount than the request's.
+fn check_fqe_fit(
+    model_id: ModelId,
+    fqe: &FqeModel,
+    policy: &MlpPolicy,
+    horizon: u32,
+    gamma: f64,
+) -> Result<(), ApiError> {
+    let digest = ope_registry::policy_digest(policy);
+    if digest != fqe.policy_digest() {
+        return Err(ApiError::FailedPrecondition(format!(
+            "model {model_id} is the Q-function of the policy with digest {}, and the request's policy has digest \
+             {digest}: train an FQE model for this policy (MODEL_KIND_FQE with fqe.policy), or send the policy it was \
+             trained for",
+            fqe.policy_digest()
+        )));
+    }
+    if horizon != fqe.horizon() || gamma != fqe.gamma() {
+        return Err(ApiError::FailedPrecondition(format!(
+            "model {model_id} was fitted for horizon {} and gamma {}, and the request asks for horizon {horizon} and \
+             gamma {gamma}: a Q-function answers for its own H and γ only",
+            fqe.horizon(),
+            fqe.gamma()
+        )));
+    }
+    Ok(())
 }
 
 /// Where importance sampling takes its episodes from: exactly one of `model_id` (its training
@@ -133,6 +191,13 @@ impl Evaluations {
         }
         let model_id = ModelId(r.model_id);
         let (record, model) = self.state.model(model_id).await?;
+        if model.transition_members().is_none() {
+            return Err(ApiError::FailedPrecondition(format!(
+                "model {model_id} is a fitted Q-function (kind {}) of one policy, not a transition model: evaluate \
+                 it with ESTIMATOR_FQE or ESTIMATOR_DR",
+                record.kind
+            )));
+        }
         let obs_dim = model.observation_dim();
         let (start_states, start_states_given) = match &r.start_states {
             Some(s) if !s.observations.is_empty() => {
@@ -186,7 +251,8 @@ impl Evaluations {
                     ControlFlow::Stop
                 }
             };
-            let members: Vec<&dyn TransitionModel> = model.members().iter().map(|m| m.as_ref()).collect();
+            let members: Vec<&dyn TransitionModel> =
+                model.transition_members().unwrap_or_default().iter().map(|m| m.as_ref()).collect();
             ope_estimators::evaluate_ensemble(&members, policy.as_mut(), &starts, &job_config, &mut on_progress)
         })
         .await
@@ -301,16 +367,172 @@ impl Evaluations {
     }
 }
 
-fn check_policy_shape(policy: &dyn Policy, model: &LoadedModel) -> Result<(), ApiError> {
-    if policy.observation_dim() != model.observation_dim() || policy.action_dim() != model.action_dim() {
+impl Evaluations {
+    /// Validates an FQE or doubly robust request against its FQE model, computes the estimate on
+    /// the compute pool and stores it.
+    async fn fitted_q(
+        &self,
+        r: &pb::EvaluatePolicyRequest,
+        choice: EstimatorChoice,
+        policy: MlpPolicy,
+        policy_name: String,
+    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+        let (estimator, name) = match choice {
+            EstimatorChoice::DoublyRobust => ("dr", "ESTIMATOR_DR"),
+            _ => ("fqe", "ESTIMATOR_FQE"),
+        };
+        if r.dataset_id.is_some() {
+            return Err(ApiError::invalid(
+                "dataset_id",
+                format!("{name} uses the FQE model's training dataset; leave dataset_id unset"),
+            ));
+        }
+        if choice == EstimatorChoice::FittedQ && r.log_weight_clip.is_some() {
+            return Err(ApiError::invalid("log_weight_clip", "only importance sampling and ESTIMATOR_DR take it"));
+        }
+        let given_starts = r.start_states.as_ref().filter(|s| !s.observations.is_empty());
+        if choice == EstimatorChoice::DoublyRobust && given_starts.is_some() {
+            return Err(ApiError::invalid(
+                "start_states",
+                "must be unset: ESTIMATOR_DR weights the logged episodes from their own start states",
+            ));
+        }
+        if r.model_id == 0 {
+            return Err(ApiError::invalid(
+                "model_id",
+                format!("{name} needs the id of an FQE model (MODEL_KIND_FQE) trained for this policy"),
+            ));
+        }
+        let model_id = ModelId(r.model_id);
+        let (record, model) = self.state.model(model_id).await?;
+        let Some(members) = model.fqe_members().map(<[_]>::to_vec) else {
+            return Err(ApiError::FailedPrecondition(format!(
+                "model {model_id} is a {} transition model; {name} needs an FQE model (MODEL_KIND_FQE) trained for the \
+                 policy",
+                record.kind
+            )));
+        };
+        let defaults = RolloutConfig::default();
+        let gamma = if r.gamma == 0.0 { 1.0 } else { r.gamma };
+        let confidence_level = if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level };
+        check_policy_dims(&policy, model.observation_dim(), model.action_dim())?;
+        check_fqe_fit(model_id, &members[0], &policy, r.horizon, gamma)?;
+        let seed = r.seed;
+        let (estimate, start_states_given, start_state_count) = if choice == EstimatorChoice::DoublyRobust {
+            let config = ImportanceConfig {
+                weighting: Weighting::PerDecision,
+                horizon: r.horizon,
+                gamma,
+                confidence_level,
+                log_weight_clip: r.log_weight_clip,
+            };
+            let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+            ope_estimators::check_importance_inputs(&dataset, &policy, &config)?;
+            let permit = self.state.compute_permit().await?;
+            let target = policy.clone();
+            let estimate = tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                let parts = members
+                    .iter()
+                    .map(|m| m.control_variates(&dataset, DR_ACTION_SAMPLES, seed))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let control = ControlVariates::mean(&parts).expect("members of one model value the same dataset");
+                ope_estimators::doubly_robust(&dataset, &target, &config, &control)
+            })
+            .await
+            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
+            (estimate, false, 0)
+        } else {
+            let od = model.observation_dim();
+            let (starts, given) = match given_starts {
+                Some(s) => {
+                    if s.observations.len() % od != 0 || s.observations.len() < 2 * od {
+                        return Err(ApiError::invalid(
+                            "start_states.observations",
+                            format!(
+                                "{} values are not a whole number (at least 2) of observations of dimension {od}",
+                                s.observations.len()
+                            ),
+                        ));
+                    }
+                    if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
+                        return Err(ApiError::invalid("start_states.observations", format!("value {i} is not finite")));
+                    }
+                    (Arc::new(s.observations.clone()), true)
+                }
+                None => (self.state.start_states(record.dataset_id).await?, false),
+            };
+            let config = FittedQConfig {
+                horizon: r.horizon,
+                gamma,
+                confidence_level,
+                bootstrap_resamples: FQE_BOOTSTRAP_RESAMPLES,
+                seed,
+            };
+            let permit = self.state.compute_permit().await?;
+            let count = starts.len() / od;
+            let estimate = tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                let values = members
+                    .iter()
+                    .map(|m| m.start_values(&starts, FQE_START_ACTION_SAMPLES, seed))
+                    .collect::<Result<Vec<_>, _>>()?;
+                ope_estimators::fitted_q_estimate(&values, &config)
+            })
+            .await
+            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
+            (estimate, given, count)
+        };
+        let result = convert::StoredResult {
+            estimate,
+            model_id: Some(model_id.0),
+            dataset_id: record.dataset_id.0,
+            policy_name: policy_name.clone(),
+        };
+        let digest = ope_registry::policy_digest(&policy);
+        let request = StoredFittedQRequest {
+            estimator,
+            model_id: model_id.0,
+            dataset_id: record.dataset_id.0,
+            policy_name: &policy_name,
+            policy: &policy,
+            policy_digest: &digest,
+            horizon: r.horizon,
+            gamma,
+            confidence_level,
+            seed,
+            start_states_given,
+            start_state_count,
+            log_weight_clip: r.log_weight_clip,
+        };
+        let stored = self
+            .state
+            .store
+            .insert_evaluation(
+                EvaluationSubject::Model(model_id),
+                &serde_json::to_string(&request).expect("request serialises"),
+                &serde_json::to_string(&result).expect("result serialises"),
+            )
+            .await?;
+        tracing::info!(evaluation = %stored.id, model = %model_id, estimator, value = result.estimate.value, "evaluation stored");
+        Ok((convert::estimate(&result), stored.id))
+    }
+}
+
+fn check_policy_dims(policy: &dyn Policy, observation_dim: usize, action_dim: usize) -> Result<(), ApiError> {
+    if policy.observation_dim() != observation_dim || policy.action_dim() != action_dim {
         return Err(ApiError::Policy(PolicyError::ShapeMismatch {
             policy_obs: policy.observation_dim(),
             policy_act: policy.action_dim(),
-            model_obs: model.observation_dim(),
-            model_act: model.action_dim(),
+            model_obs: observation_dim,
+            model_act: action_dim,
         }));
     }
     Ok(())
+}
+
+fn check_policy_shape(policy: &dyn Policy, model: &LoadedModel) -> Result<(), ApiError> {
+    check_policy_dims(policy, model.observation_dim(), model.action_dim())
 }
 
 /// A policy that lives with the client: every call sends the observations down the response
@@ -396,9 +618,13 @@ impl EvaluationService for Evaluations {
         };
         let policy = convert::policy(policy_message)?;
         let name = policy_message.name.clone();
-        if let EstimatorChoice::Importance(weighting) = convert::estimator(r.estimator)? {
+        let choice = convert::estimator(r.estimator)?;
+        if choice != EstimatorChoice::ModelBased {
             // Quick next to a rollout, so no progress: the estimate is the only message.
-            let (estimate, id) = self.importance(&r, weighting, policy, name).await?;
+            let (estimate, id) = match choice {
+                EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name).await?,
+                _ => self.fitted_q(&r, choice, policy, name).await?,
+            };
             let last = pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
@@ -454,8 +680,8 @@ impl EvaluationService for Evaluations {
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
                 "request.estimator",
-                "importance sampling needs the target's log-density, which a client-side policy does not give; \
-                 send the policy inline with EvaluatePolicy",
+                "importance sampling needs the target's log-density, and FQE and DR the policy an FQE model was \
+                 trained for, which a client-side policy does not give; send the policy inline with EvaluatePolicy",
             )
             .into());
         }

@@ -3,12 +3,12 @@
 use std::sync::Arc;
 
 use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SdeConfig};
-use ope_core::{Checkpoint, ModelError, TrainingMonitor, TransitionModel};
+use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
 use ope_proto::v1::create_training_job_request::Hyperparameters;
 
-use crate::{LoadOptions, ModelKind, TrainedMember};
+use crate::{LoadOptions, LoadedMember, ModelKind, TrainedMember};
 
 /// The CDSB transition model.
 pub(crate) struct CdsbKind;
@@ -84,8 +84,10 @@ impl ModelKind for CdsbKind {
         Ok(TrainedMember { config_json, weights, metrics: trained.metrics })
     }
 
-    fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError> {
-        Ok(Arc::new(CdsbModel::from_checkpoint(config_json, weights)?.with_threads(options.sampler_threads)))
+    fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError> {
+        Ok(LoadedMember::Transition(Arc::new(
+            CdsbModel::from_checkpoint(config_json, weights)?.with_threads(options.sampler_threads),
+        )))
     }
 }
 

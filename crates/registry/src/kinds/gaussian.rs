@@ -2,13 +2,13 @@
 
 use std::sync::Arc;
 
-use ope_core::{Checkpoint, ModelError, TrainingMonitor, TransitionModel};
+use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_gaussian::{train_gaussian, GaussianConfig, GaussianModel};
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
 use ope_proto::v1::create_training_job_request::Hyperparameters;
 
-use crate::{LoadOptions, ModelKind, TrainedMember};
+use crate::{LoadOptions, LoadedMember, ModelKind, TrainedMember};
 
 /// The Gaussian MLP dynamics model.
 pub(crate) struct GaussianKind;
@@ -53,7 +53,7 @@ impl ModelKind for GaussianKind {
         Ok(TrainedMember { config_json, weights, metrics: trained.metrics })
     }
 
-    fn load(config_json: &str, weights: &[u8], _: &LoadOptions) -> Result<Arc<dyn TransitionModel>, ModelError> {
-        Ok(Arc::new(GaussianModel::from_checkpoint(config_json, weights)?))
+    fn load(config_json: &str, weights: &[u8], _: &LoadOptions) -> Result<LoadedMember, ModelError> {
+        Ok(LoadedMember::Transition(Arc::new(GaussianModel::from_checkpoint(config_json, weights)?)))
     }
 }

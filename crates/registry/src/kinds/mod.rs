@@ -2,9 +2,11 @@
 //! delegates training and loading to that crate.
 
 mod cdsb;
+mod fqe;
 mod gaussian;
 
 pub(crate) use cdsb::CdsbKind;
+pub(crate) use fqe::FqeKind;
 pub(crate) use gaussian::GaussianKind;
 
 /// The error for hyperparameters of another kind.
