@@ -57,8 +57,9 @@ struct RunArgs {
     #[command(flatten)]
     service: ServiceArgs,
     /// Estimators to benchmark, comma separated: model kinds (`KIND-ensembleK` trains a bootstrap
-    /// ensemble of K), or `pdwis` and `wis` (importance sampling of the logged episodes; nothing
-    /// is trained, and deterministic targets are skipped).
+    /// ensemble of K), `pdwis` and `wis` (importance sampling of the logged episodes; nothing
+    /// is trained, and deterministic targets are skipped), or `fqe` and `dr` (an FQE model trained
+    /// per target policy, shared by the two; DR skips deterministic targets).
     #[arg(long, value_delimiter = ',', default_value = "gaussian,cdsb")]
     estimators: Vec<String>,
     /// Quick (small models, 200 rollouts) or full (each kind's defaults, 1000 rollouts).

@@ -21,7 +21,7 @@ impl Mode {
         }
     }
 
-    /// The settings of this mode for `estimators` (model kind names, `pdwis`, `wis`).
+    /// The settings of this mode for `estimators` (model kind names, `pdwis`, `wis`, `fqe`, `dr`).
     pub fn settings(self, estimators: Vec<String>) -> RunSettings {
         match self {
             Mode::Quick => RunSettings {
@@ -36,6 +36,7 @@ impl Mode {
                     sampling_steps: Some(20),
                     head_steps: Some(800),
                 },
+                fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
                 rollouts: 200,
                 secondary: false,
                 seed: 0,
@@ -45,6 +46,7 @@ impl Mode {
                 estimators,
                 gaussian: GaussianSettings::default(),
                 cdsb: CdsbSettings::default(),
+                fqe: FqeSettings::default(),
                 rollouts: 1000,
                 secondary: true,
                 seed: 0,
@@ -79,17 +81,32 @@ pub struct CdsbSettings {
     pub head_steps: Option<u32>,
 }
 
+/// FQE settings sent with each policy's job; `None`/empty takes the service's default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FqeSettings {
+    /// Hidden layer sizes.
+    pub hidden: Vec<u32>,
+    /// Optimiser steps.
+    pub steps: Option<u32>,
+    /// Steps between target-network copies (at most steps / H, so that the backup spans H).
+    pub target_update_every: Option<u32>,
+}
+
 /// How a run trains and evaluates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSettings {
     /// The mode these settings came from.
     pub mode: Mode,
-    /// Estimators to evaluate with, in order: model kinds to train, or `pdwis` / `wis`.
+    /// Estimators to evaluate with, in order: model kinds to train, `pdwis` / `wis`, or `fqe` /
+    /// `dr` (an FQE model trained per target policy and setting, shared by the two).
     pub estimators: Vec<String>,
     /// Gaussian hyperparameters.
     pub gaussian: GaussianSettings,
     /// CDSB hyperparameters.
     pub cdsb: CdsbSettings,
+    /// FQE hyperparameters (absent from results written before FQE existed).
+    #[serde(default)]
+    pub fqe: FqeSettings,
     /// Monte Carlo rollouts per evaluation.
     pub rollouts: u32,
     /// Also evaluate in the paper's unit (γ = 0.99 over the time limit).

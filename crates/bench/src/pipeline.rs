@@ -4,7 +4,9 @@ use std::time::Instant;
 
 use ope_proto::v1 as pb;
 
-use crate::request::{importance_estimator, Subject};
+use std::collections::HashMap;
+
+use crate::request::{fitted_q_estimator, importance_estimator, Subject};
 use crate::{
     cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
     ImportanceSummary, PolicyEstimate, RunSettings, Service, SettingResult, SkippedPolicy, SpeedResult, Task,
@@ -40,10 +42,60 @@ struct Setting {
     per_step: bool,
 }
 
+/// What the evaluations of a setting use.
+enum Source<'a> {
+    /// The same model or dataset for every target.
+    Fixed(Subject),
+    /// FQE or DR: an FQE model per target and setting, trained on first use and shared by both.
+    PerPolicy { estimator: pb::Estimator, dataset_id: i64, models: &'a mut FqeModels },
+}
+
+/// A fixed `subject`, or for FQE and DR (no subject) the FQE models of each target.
+fn source<'a>(subject: Option<Subject>, estimator: &str, dataset_id: i64, models: &'a mut FqeModels) -> Source<'a> {
+    match (subject, fitted_q_estimator(estimator)) {
+        (Some(subject), _) => Source::Fixed(subject),
+        (None, estimator) => Source::PerPolicy { estimator: estimator.expect("FQE or DR"), dataset_id, models },
+    }
+}
+
+/// FQE models by target policy, horizon and discount (bits).
+type FqeModels = HashMap<(String, u32, u64), i64>;
+
+/// The FQE model of `target` at `setting`, trained when there is none yet.
+async fn fqe_model(
+    service: &Service,
+    task: &Task,
+    settings: &RunSettings,
+    target: &crate::TaskPolicy,
+    setting: &Setting,
+    dataset_id: i64,
+    models: &mut FqeModels,
+    log: &mut dyn FnMut(&str),
+) -> Result<i64, BenchError> {
+    let key = (target.name.clone(), setting.horizon, setting.gamma.to_bits());
+    if let Some(&id) = models.get(&key) {
+        return Ok(id);
+    }
+    let started = Instant::now();
+    let request = settings.fqe_training_request(target, setting.horizon, setting.gamma, dataset_id);
+    let trained = service.client.train(request, |_| {}).await?;
+    log(&format!(
+        "{}: trained FQE model {} for {} (H = {}, γ = {}) in {:.1}s",
+        task.name,
+        trained.model.id,
+        target.name,
+        setting.horizon,
+        setting.gamma,
+        started.elapsed().as_secs_f64()
+    ));
+    models.insert(key, trained.model.id);
+    Ok(trained.model.id)
+}
+
 async fn evaluate_setting(
     service: &Service,
     task: &Task,
-    subject: Subject,
+    mut source: Source<'_>,
     setting: &Setting,
     settings: &RunSettings,
     log: &mut dyn FnMut(&str),
@@ -62,14 +114,22 @@ async fn evaluate_setting(
                 task: task.name.clone(),
                 message: format!("no true value of {} at H = {}, γ = {}", target.name, setting.horizon, setting.gamma),
             })?;
+        let subject = match &mut source {
+            Source::Fixed(subject) => *subject,
+            Source::PerPolicy { estimator, dataset_id, models } => {
+                let model_id = fqe_model(service, task, settings, target, setting, *dataset_id, models, log).await?;
+                Subject::FittedQ { model_id, estimator: *estimator }
+            }
+        };
         let request = settings.evaluation_request(subject, target, setting.horizon, setting.gamma);
+        let weighted =
+            matches!(subject, Subject::Importance { .. } | Subject::FittedQ { estimator: pb::Estimator::Dr, .. });
         let (e, wall_s) = match evaluate(service, request).await {
             Ok(answer) => answer,
-            // Importance sampling refuses what it cannot weight (a deterministic target); the
-            // others are still scored.
+            // Importance sampling and DR refuse what they cannot weight (a deterministic target);
+            // the others are still scored.
             Err(BenchError::Client(c))
-                if matches!(subject, Subject::Importance { .. })
-                    && c.status().is_some_and(|s| s.code() == tonic::Code::FailedPrecondition) =>
+                if weighted && c.status().is_some_and(|s| s.code() == tonic::Code::FailedPrecondition) =>
             {
                 let reason = c.status().map(|s| s.message().to_string()).unwrap_or_default();
                 log(&format!("  {:<22} skipped: {reason}", target.name));
@@ -133,7 +193,7 @@ async fn evaluate_setting(
         horizon: setting.horizon,
         gamma: setting.gamma,
         unit: if setting.per_step { "per-step" } else { "return" }.into(),
-        rollouts: if matches!(subject, Subject::Model(_)) { settings.rollouts } else { 0 },
+        rollouts: if matches!(source, Source::Fixed(Subject::Model(_))) { settings.rollouts } else { 0 },
         policies,
         skipped,
         metrics,
@@ -170,17 +230,28 @@ pub async fn run_task(
     let primary = Setting { horizon: primary_horizon(time_limit) as u32, gamma: 1.0, per_step: false };
     let secondary = Setting { horizon: time_limit as u32, gamma: PAPER_GAMMA, per_step: true };
     let mut estimators = Vec::new();
+    let mut fqe_models = FqeModels::new();
     for estimator in &settings.estimators {
-        let (subject, training) = match importance_estimator(estimator) {
-            Some(is) => (Subject::Importance { dataset_id: dataset.id, estimator: is }, None),
-            None => {
+        let (subject, training) = match (importance_estimator(estimator), fitted_q_estimator(estimator)) {
+            (Some(is), _) => (Some(Subject::Importance { dataset_id: dataset.id, estimator: is }), None),
+            (_, Some(_)) => (None, None),
+            _ => {
                 let (model_id, training) = train(service, task, settings, estimator, dataset.id, log).await?;
-                (Subject::Model(model_id), Some(training))
+                (Some(Subject::Model(model_id)), Some(training))
             }
         };
-        let primary = evaluate_setting(service, task, subject, &primary, settings, log).await?;
+        let primary = evaluate_setting(
+            service,
+            task,
+            source(subject, estimator, dataset.id, &mut fqe_models),
+            &primary,
+            settings,
+            log,
+        )
+        .await?;
         let secondary = if settings.secondary {
-            Some(evaluate_setting(service, task, subject, &secondary, settings, log).await?)
+            let source = source(subject, estimator, dataset.id, &mut fqe_models);
+            Some(evaluate_setting(service, task, source, &secondary, settings, log).await?)
         } else {
             None
         };
@@ -195,8 +266,8 @@ pub async fn run_task(
         estimators.push(EstimatorResult {
             estimator: estimator.clone(),
             model_id: match subject {
-                Subject::Model(id) => Some(id),
-                Subject::Importance { .. } => None,
+                Some(Subject::Model(id)) => Some(id),
+                _ => None,
             },
             training,
             primary,

@@ -17,6 +17,22 @@ pub(crate) enum Subject {
         /// PDWIS or WIS.
         estimator: pb::Estimator,
     },
+    /// FQE or DR (`estimator`) with an FQE model trained for the one target evaluated.
+    FittedQ {
+        /// That FQE model.
+        model_id: i64,
+        /// FQE or DR.
+        estimator: pb::Estimator,
+    },
+}
+
+/// The estimator named `name` (`fqe`, `dr`) that needs an FQE model per target policy.
+pub(crate) fn fitted_q_estimator(name: &str) -> Option<pb::Estimator> {
+    match name {
+        "fqe" => Some(pb::Estimator::Fqe),
+        "dr" => Some(pb::Estimator::Dr),
+        _ => None,
+    }
 }
 
 /// The importance-sampling estimator named `name` (`pdwis`, `wis`): these train nothing.
@@ -78,6 +94,33 @@ impl RunSettings {
         })
     }
 
+    /// The FQE training request for `target` at horizon `horizon` and discount `gamma` on
+    /// `dataset_id`.
+    pub(crate) fn fqe_training_request(
+        &self,
+        target: &TaskPolicy,
+        horizon: u32,
+        gamma: f64,
+        dataset_id: i64,
+    ) -> pb::CreateTrainingJobRequest {
+        pb::CreateTrainingJobRequest {
+            dataset_id,
+            kind: pb::ModelKind::Fqe as i32,
+            hyperparameters: Some(Hyperparameters::Fqe(pb::FqeHyperparameters {
+                policy: Some(ope_client::policy_message(&target.name, &target.policy)),
+                horizon,
+                gamma: Some(gamma),
+                hidden_sizes: self.fqe.hidden.clone(),
+                steps: self.fqe.steps,
+                target_update_every: self.fqe.target_update_every,
+                ..Default::default()
+            })),
+            seed: self.seed,
+            name: format!("bench-{}-fqe-{}", self.mode.as_str(), target.name),
+            ..Default::default()
+        }
+    }
+
     /// The evaluation request of `target` on `subject` at horizon `horizon` and discount
     /// `gamma`, with a 95% interval.
     pub(crate) fn evaluation_request(
@@ -101,6 +144,9 @@ impl RunSettings {
             // The default log-weight clip; importance sampling draws nothing, so no seed.
             Subject::Importance { dataset_id, estimator } => {
                 pb::EvaluatePolicyRequest { dataset_id: Some(dataset_id), estimator: estimator as i32, ..request }
+            }
+            Subject::FittedQ { model_id, estimator } => {
+                pb::EvaluatePolicyRequest { model_id, estimator: estimator as i32, seed: self.seed, ..request }
             }
         }
     }
@@ -147,5 +193,16 @@ mod tests {
         assert_eq!((r.model_id, r.dataset_id, r.estimator, r.rollouts), (0, Some(4), pb::Estimator::Wis as i32, 0));
         let r = settings.evaluation_request(Subject::Model(7), &target, 200, 1.0);
         assert_eq!((r.model_id, r.dataset_id, r.rollouts), (7, None, 200));
+        assert_eq!(fitted_q_estimator("dr"), Some(pb::Estimator::Dr));
+        let r = settings.evaluation_request(
+            Subject::FittedQ { model_id: 9, estimator: pb::Estimator::Fqe },
+            &target,
+            200,
+            1.0,
+        );
+        assert_eq!((r.model_id, r.dataset_id, r.estimator, r.rollouts), (9, None, pb::Estimator::Fqe as i32, 0));
+        let job = settings.fqe_training_request(&target, 200, 1.0, 4);
+        let Some(Hyperparameters::Fqe(h)) = job.hyperparameters else { panic!("fqe hyperparameters") };
+        assert_eq!((job.kind, h.horizon, h.steps), (pb::ModelKind::Fqe as i32, 200, Some(4000)));
     }
 }

@@ -62,12 +62,21 @@ pub struct TrainArgs {
     /// Model kind.
     #[arg(long, default_value = "gaussian")]
     pub kind: String,
-    /// Optimiser steps (Gaussian) or DSM steps (CDSB); default: the kind's default.
+    /// Optimiser steps (Gaussian, FQE) or DSM steps (CDSB); default: the kind's default.
     #[arg(long)]
     pub steps: Option<u32>,
-    /// Hidden layer sizes, comma separated (Gaussian model).
+    /// Hidden layer sizes, comma separated (Gaussian, FQE).
     #[arg(long, value_delimiter = ',')]
     pub hidden: Vec<u32>,
+    /// FQE: the target policy file whose Q-function is fitted (required for --kind fqe).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// FQE: the horizon H the Q-function is for (required for --kind fqe).
+    #[arg(long)]
+    pub horizon: Option<u32>,
+    /// FQE: the discount γ (default 1).
+    #[arg(long)]
+    pub gamma: Option<f64>,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -96,6 +105,10 @@ pub enum EstimatorArg {
     Pdwis,
     /// Trajectory-level weighted importance sampling (--dataset or --model).
     Wis,
+    /// Fitted Q evaluation: an FQE model (--model) trained for this policy, horizon and γ.
+    Fqe,
+    /// Per-decision weighted doubly robust with an FQE model's Q (--model).
+    Dr,
 }
 
 impl EstimatorArg {
@@ -104,6 +117,8 @@ impl EstimatorArg {
             EstimatorArg::ModelBased => pb::Estimator::ModelBased,
             EstimatorArg::Pdwis => pb::Estimator::Pdwis,
             EstimatorArg::Wis => pb::Estimator::Wis,
+            EstimatorArg::Fqe => pb::Estimator::Fqe,
+            EstimatorArg::Dr => pb::Estimator::Dr,
         }
     }
 }
@@ -112,7 +127,8 @@ impl EstimatorArg {
 pub struct EvaluateArgs {
     #[command(flatten)]
     pub server: ServerArg,
-    /// Model id (model-based; importance sampling then weights the model's training dataset).
+    /// Model id (model-based; an FQE model for fqe and dr; importance sampling then weights the
+    /// model's training dataset).
     #[arg(long, required_unless_present = "dataset")]
     pub model: Option<i64>,
     /// Dataset id, for importance sampling without a model.
@@ -207,6 +223,20 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             dsm_steps: args.steps,
             ..Default::default()
         })),
+        pb::ModelKind::Fqe => {
+            let (Some(path), Some(horizon)) = (&args.policy, args.horizon) else {
+                bail!("--kind fqe fits the Q-function of one policy at one horizon: give --policy and --horizon");
+            };
+            let policy = ope_client::read_policy(path)?;
+            Some(pb::create_training_job_request::Hyperparameters::Fqe(pb::FqeHyperparameters {
+                policy: Some(ope_client::policy_message(&policy.name, &policy.policy)),
+                horizon,
+                gamma: args.gamma,
+                hidden_sizes: args.hidden.clone(),
+                steps: args.steps,
+                ..Default::default()
+            }))
+        }
         // Other kinds train at their defaults.
         _ => None,
     };
