@@ -104,7 +104,7 @@ async fn fqe_and_dr_are_trained_as_a_job_and_estimate_the_closed_form_value() {
     .unwrap();
     assert!((dr.value - truth).abs() < tolerance, "DR {:.4} vs exact {truth:.4}", dr.value);
     assert_eq!(dr.estimator, "doubly-robust/wdr");
-    let (dr_diag, is_diag) = (dr.importance.clone().unwrap(), pdwis.importance.clone().unwrap());
+    let (dr_diag, is_diag) = (dr.importance.unwrap(), pdwis.importance.unwrap());
     assert_eq!(dr_diag.effective_sample_size, is_diag.effective_sample_size, "the same weights");
     // The Q-function is a control variate: it must take variance out of the weighted rewards.
     assert!(

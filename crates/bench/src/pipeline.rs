@@ -62,6 +62,7 @@ fn source<'a>(subject: Option<Subject>, estimator: &str, dataset_id: i64, models
 type FqeModels = HashMap<(String, u32, u64), i64>;
 
 /// The FQE model of `target` at `setting`, trained when there is none yet.
+#[allow(clippy::too_many_arguments)]
 async fn fqe_model(
     service: &Service,
     task: &Task,
