@@ -1,7 +1,12 @@
 # Multi-stage build of the bridge-ope binary. Build from the repository root:
 #   docker build -f deploy/Dockerfile -t bridge-ope .
 # Run (the database lives in the /data volume):
-#   docker run -p 50051:50051 -v bridge-ope-data:/data bridge-ope
+#   docker run -p 127.0.0.1:50051:50051 -v bridge-ope-data:/data bridge-ope
+# The service listens on all interfaces of the container (OPE_LISTEN below) so that the port can
+# be published; without tokens it is open to whoever reaches that port, so publish it on the
+# host's loopback as above, or configure authentication (README, "Authentication") first:
+#   docker run -p 50051:50051 -v bridge-ope-data:/data -v /etc/bridge-ope:/etc/bridge-ope:ro \
+#     -e OPE_AUTH_TOKENS=/etc/bridge-ope/tokens bridge-ope
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY . .

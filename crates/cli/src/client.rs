@@ -6,7 +6,7 @@ use std::{path::PathBuf, time::Duration};
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use ope_client::Client;
+use ope_client::{Client, ConnectOptions};
 use ope_proto::v1 as pb;
 
 #[derive(Args)]
@@ -14,11 +14,16 @@ pub struct ServerArg {
     /// Address of the service.
     #[arg(long, env = "OPE_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
+    /// Bearer token, for a service that checks tokens (better given as OPE_TOKEN than on the
+    /// command line, where other users of the machine can see it).
+    #[arg(long, env = "OPE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
 }
 
 impl ServerArg {
     pub async fn connect(&self) -> anyhow::Result<Client> {
-        Ok(Client::connect(&self.server).await?)
+        let options = ConnectOptions { token: self.token.clone() };
+        Ok(Client::connect_with(&self.server, &options).await?)
     }
 }
 

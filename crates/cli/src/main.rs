@@ -6,7 +6,7 @@ mod demo;
 use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
 use clap::{Args, Parser, Subcommand};
-use ope_service::{Limits, ServiceConfig, WorkerConfig};
+use ope_service::{Authentication, Limits, Role, Security, ServiceConfig, Tokens, WorkerConfig};
 use tracing_subscriber::EnvFilter;
 
 /// Off-policy evaluation as a service: learn a transition model from logged data, then estimate
@@ -44,6 +44,29 @@ enum Command {
     Datasets(client::ServerArg),
     /// List models.
     Models(client::ServerArg),
+    /// Make a new bearer token: prints the token (give it to the client) and its line for the
+    /// server's tokens file (which holds only the token's SHA-256 digest).
+    Token(TokenArgs),
+}
+
+#[derive(Args)]
+struct TokenArgs {
+    /// The principal: recorded as `created_by` on what the token's calls create.
+    #[arg(long)]
+    name: String,
+    /// What the token may do.
+    #[arg(long, value_enum)]
+    role: RoleArg,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RoleArg {
+    /// Get, List and Watch calls.
+    Read,
+    /// Also uploads, training jobs, evaluations, and deleting or cancelling one's own work.
+    Write,
+    /// Also deleting and cancelling anyone's work.
+    Admin,
 }
 
 #[derive(Args)]
@@ -90,6 +113,14 @@ struct ServeArgs {
     /// Threads of one evaluation's sampler (default: every core); samples do not depend on it.
     #[arg(long, env = "OPE_SAMPLER_THREADS")]
     sampler_threads: Option<usize>,
+    /// Tokens file: one `NAME ROLE SHA256-DIGEST` line per bearer token (`bridge-ope token`
+    /// makes them). Without it the service is open to anyone who reaches it: keep it on loopback.
+    #[arg(long, env = "OPE_AUTH_TOKENS")]
+    auth_tokens: Option<PathBuf>,
+    /// With --auth-tokens, reflection needs a token with the read role too (it is open by default,
+    /// like health).
+    #[arg(long, env = "OPE_PROTECT_REFLECTION", requires = "auth_tokens")]
+    protect_reflection: bool,
 }
 
 impl WorkerArgs {
@@ -130,6 +161,19 @@ async fn shutdown_signal() {
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let authentication = match &args.auth_tokens {
+        Some(path) => {
+            let tokens = Tokens::load(path)?;
+            tracing::info!(tokens = ?tokens, "authentication on");
+            Some(Authentication { tokens, protect_reflection: args.protect_reflection })
+        }
+        None => {
+            if !args.listen.ip().is_loopback() {
+                tracing::warn!(listen = %args.listen, "no --auth-tokens: anyone who reaches this address can read, change and delete everything");
+            }
+            None
+        }
+    };
     let config = ServiceConfig {
         database: Some(args.worker.store.database.clone()),
         listen: args.listen,
@@ -142,6 +186,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             ..Default::default()
         },
         worker: (!args.no_worker).then(|| args.worker.config()),
+        security: Security { authentication },
         ..Default::default()
     };
     ope_service::serve(config, shutdown_signal()).await?;
@@ -150,6 +195,21 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 
 async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     ope_service::serve_worker(&args.store.database, Default::default(), args.config(), shutdown_signal()).await?;
+    Ok(())
+}
+
+fn token(args: TokenArgs) -> anyhow::Result<()> {
+    let role = match args.role {
+        RoleArg::Read => Role::Read,
+        RoleArg::Write => Role::Write,
+        RoleArg::Admin => Role::Admin,
+    };
+    let token = ope_service::auth::generate_token();
+    let line = format!("{} {role} {}", args.name, ope_service::auth::token_digest(&token));
+    // Parsing the line checks the name as the server will.
+    Tokens::parse(&line, "the new line")?;
+    println!("token (for the client: OPE_TOKEN or --token): {token}");
+    println!("tokens-file line (for the server's --auth-tokens file): {line}");
     Ok(())
 }
 
@@ -171,6 +231,7 @@ fn main() -> anyhow::Result<()> {
             Command::Evaluate(a) => client::evaluate(a).await,
             Command::Datasets(a) => client::datasets(a).await,
             Command::Models(a) => client::models(a).await,
+            Command::Token(a) => token(a),
         }
     })
 }

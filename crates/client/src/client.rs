@@ -7,7 +7,11 @@ use ope_proto::v1::{
     self as pb, dataset_service_client::DatasetServiceClient, evaluation_service_client::EvaluationServiceClient,
     training_service_client::TrainingServiceClient, upload_dataset_request::Payload,
 };
-use tonic::transport::Channel;
+use tonic::{
+    metadata::{Ascii, MetadataValue},
+    service::{interceptor::InterceptedService, Interceptor},
+    transport::Channel,
+};
 
 use crate::ClientError;
 
@@ -37,10 +41,49 @@ where
     }
 }
 
+/// How a client connects and who it calls as.
+#[derive(Clone, Default)]
+pub struct ConnectOptions {
+    /// Sent as `authorization: Bearer <token>` with every call; needed when the service
+    /// checks tokens.
+    pub token: Option<String>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ConnectOptions").field("token", &self.token.as_ref().map(|_| "<hidden>")).finish()
+    }
+}
+
+/// The interceptor that adds the bearer token, if any, to every call.
+#[derive(Clone)]
+pub struct Credentials {
+    authorization: Option<MetadataValue<Ascii>>,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.authorization.is_some() { "Credentials(bearer token)" } else { "Credentials(none)" })
+    }
+}
+
+impl Interceptor for Credentials {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.authorization {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// The channel with the client's credentials: what the generated stubs of [`Client`] call through.
+pub type Transport = InterceptedService<Channel, Credentials>;
+
 /// A connection to the service; cheap to clone (the channel multiplexes calls).
 #[derive(Debug, Clone)]
 pub struct Client {
     channel: Channel,
+    credentials: Credentials,
 }
 
 /// A training job that succeeded, with its model.
@@ -77,33 +120,48 @@ pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
 }
 
 impl Client {
-    /// Connects to the service at `url` (`http://HOST:PORT`).
+    /// Connects to the service at `url` (`http://HOST:PORT`) without credentials.
     pub async fn connect(url: &str) -> Result<Client, ClientError> {
+        Client::connect_with(url, &ConnectOptions::default()).await
+    }
+
+    /// Connects to the service at `url` with `options`.
+    pub async fn connect_with(url: &str, options: &ConnectOptions) -> Result<Client, ClientError> {
+        let authorization = match &options.token {
+            Some(token) => Some(format!("Bearer {token}").parse().map_err(|_| ClientError::InvalidToken)?),
+            None => None,
+        };
         let endpoint = Channel::from_shared(url.to_string())
             .map_err(|e| ClientError::Url { url: url.to_string(), message: e.to_string() })?;
         let channel =
             endpoint.connect().await.map_err(|source| ClientError::Connect { url: url.to_string(), source })?;
-        Ok(Client { channel })
+        Ok(Client { channel, credentials: Credentials { authorization } })
     }
 
-    /// The channel, for services this client does not wrap (health, reflection).
+    /// The channel without credentials, for services this client does not wrap (health, and
+    /// reflection unless the service protects it; see [`Client::transport`]).
     pub fn channel(&self) -> &Channel {
         &self.channel
     }
 
+    /// The channel with this client's credentials, for stubs this client does not wrap.
+    pub fn transport(&self) -> Transport {
+        InterceptedService::new(self.channel.clone(), self.credentials.clone())
+    }
+
     /// The generated stub of `DatasetService`, for calls this client does not wrap.
-    pub fn datasets(&self) -> DatasetServiceClient<Channel> {
-        DatasetServiceClient::new(self.channel.clone())
+    pub fn datasets(&self) -> DatasetServiceClient<Transport> {
+        DatasetServiceClient::new(self.transport())
     }
 
     /// The generated stub of `TrainingService`.
-    pub fn training(&self) -> TrainingServiceClient<Channel> {
-        TrainingServiceClient::new(self.channel.clone())
+    pub fn training(&self) -> TrainingServiceClient<Transport> {
+        TrainingServiceClient::new(self.transport())
     }
 
     /// The generated stub of `EvaluationService`.
-    pub fn evaluation(&self) -> EvaluationServiceClient<Channel> {
-        EvaluationServiceClient::new(self.channel.clone())
+    pub fn evaluation(&self) -> EvaluationServiceClient<Transport> {
+        EvaluationServiceClient::new(self.transport())
     }
 
     /// Uploads an MCAP file in chunks. An empty `name` takes the file's metadata name.

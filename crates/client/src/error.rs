@@ -14,6 +14,9 @@ pub enum ClientError {
         /// Why it does not parse.
         message: String,
     },
+    /// The bearer token cannot be sent as metadata (it holds characters outside visible ASCII).
+    #[error("the bearer token may hold only visible ASCII characters")]
+    InvalidToken,
     /// The service could not be reached.
     #[error("connecting to {url}: {source}")]
     Connect {

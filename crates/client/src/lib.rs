@@ -3,7 +3,9 @@
 //! evaluations of inline policies, listings, and the policy-file format.
 //!
 //! Every call goes through the generated gRPC stubs, as any other client would; failures are one
-//! [`ClientError`], which keeps the service's [`tonic::Status`] where there is one.
+//! [`ClientError`], which keeps the service's [`tonic::Status`] where there is one. A service
+//! that checks bearer tokens is reached with [`Client::connect_with`] and a token in
+//! [`ConnectOptions`].
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
@@ -37,7 +39,7 @@ mod mcap;
 mod policy;
 mod policy_file;
 
-pub use client::{model_of, Client, Evaluated, Trained};
+pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, Trained, Transport};
 pub use error::ClientError;
 pub use mcap::mcap_bytes;
 pub use policy::policy_message;

@@ -47,6 +47,7 @@ pub(crate) fn dataset(r: &DatasetRecord) -> pb::Dataset {
         statistics: Some(statistics(&r.stats)),
         created_at: Some(timestamp(r.created_at)),
         size_bytes: r.size_bytes,
+        created_by: r.created_by.clone().unwrap_or_default(),
     }
 }
 
@@ -94,6 +95,7 @@ pub(crate) fn job(r: &JobRecord) -> pb::Job {
         updated_at: Some(timestamp(r.updated_at)),
         config_json: r.config_json.clone(),
         seed: r.seed,
+        created_by: r.created_by.clone().unwrap_or_default(),
     }
 }
 
@@ -269,6 +271,7 @@ pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiErro
         estimate: Some(estimate(&result)),
         created_at: Some(timestamp(r.created_at)),
         dataset_id: r.dataset_id.0,
+        created_by: r.created_by.clone().unwrap_or_default(),
     })
 }
 
@@ -332,11 +335,13 @@ mod tests {
             request_json: "{}".into(),
             result_json: old.into(),
             created_at: 0,
+            created_by: Some("ann".into()),
         };
         let e = evaluation(&record).unwrap();
         let estimate = e.estimate.unwrap();
         assert_eq!((e.model_id, e.dataset_id, estimate.model_id, estimate.dataset_id), (4, 2, 4, 2));
         assert_eq!((estimate.value, estimate.importance), (-3.5, None));
+        assert_eq!(e.created_by, "ann");
     }
 
     #[test]

@@ -9,7 +9,7 @@ use ope_proto::v1::{self as pb, dataset_service_server::DatasetService, upload_d
 use ope_store::{DatasetId, NewDataset};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::{convert, ApiError, AppState};
+use crate::{auth, convert, ApiError, AppState};
 
 /// The dataset service over the shared application state.
 pub struct Datasets {
@@ -23,7 +23,11 @@ enum Body {
 }
 
 impl Datasets {
-    async fn upload(&self, mut stream: Streaming<pb::UploadDatasetRequest>) -> Result<pb::Dataset, ApiError> {
+    async fn upload(
+        &self,
+        mut stream: Streaming<pb::UploadDatasetRequest>,
+        created_by: Option<String>,
+    ) -> Result<pb::Dataset, ApiError> {
         let limits = &self.state.limits;
         let header = match stream.next().await {
             Some(Ok(pb::UploadDatasetRequest { payload: Some(Payload::Header(h)) })) => h,
@@ -98,7 +102,7 @@ impl Datasets {
         let record = self
             .state
             .store
-            .insert_dataset(NewDataset { name, description, metadata, dataset: &dataset, stats: &stats })
+            .insert_dataset(NewDataset { name, description, metadata, dataset: &dataset, stats: &stats, created_by })
             .await?;
         tracing::info!(dataset = %record.id, steps = stats.steps, episodes = stats.episodes, "dataset stored");
         Ok(convert::dataset(&record))
@@ -115,7 +119,8 @@ impl DatasetService for Datasets {
         &self,
         request: Request<Streaming<pb::UploadDatasetRequest>>,
     ) -> Result<Response<pb::Dataset>, Status> {
-        Ok(Response::new(self.upload(request.into_inner()).await?))
+        let created_by = auth::caller(&request).map(|p| p.name);
+        Ok(Response::new(self.upload(request.into_inner(), created_by).await?))
     }
 
     async fn get_dataset(&self, request: Request<pb::GetDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
@@ -141,8 +146,9 @@ impl DatasetService for Datasets {
         &self,
         request: Request<pb::DeleteDatasetRequest>,
     ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+        let only_own = auth::only_own(&request);
         let r = request.into_inner();
-        self.state.store.delete_dataset(DatasetId(r.id), r.force).await.map_err(ApiError::from)?;
+        self.state.store.delete_dataset(DatasetId(r.id), r.force, only_own.as_deref()).await.map_err(ApiError::from)?;
         self.state.forget_dataset(DatasetId(r.id));
         Ok(Response::new(pb::DeleteDatasetResponse {}))
     }

@@ -95,6 +95,7 @@ fn store_code(e: &StoreError) -> Code {
         StoreError::FailedPrecondition(_) => Code::FailedPrecondition,
         StoreError::InvalidArgument(_) => Code::InvalidArgument,
         StoreError::LeaseLost { .. } => Code::Aborted,
+        StoreError::NotOwner { .. } => Code::PermissionDenied,
         e if e.is_transient() => Code::Unavailable,
         // Database and migration failures, corrupt rows: retrying will not help.
         _ => Code::Internal,
@@ -147,6 +148,10 @@ impl From<ApiError> for Status {
                 tracing::warn!(%reference, error = %e, "request failed; the client may retry");
                 Status::new(code, format!("the service is busy; retry later (reference {reference})"))
             }
+            // Only ownership refuses with this code here (the auth layer answers roles itself).
+            Code::PermissionDenied => {
+                Status::new(code, format!("{e}; deleting or cancelling another principal's work needs the admin role"))
+            }
             _ => Status::new(code, e.to_string()),
         }
     }
@@ -185,6 +190,9 @@ mod tests {
         assert_eq!((s.code(), s.message()), (Code::NotFound, "model 42 not found"));
         assert_eq!(status(StoreError::FailedPrecondition("in use".into())).code(), Code::FailedPrecondition);
         assert_eq!(status(StoreError::InvalidArgument("columns".into())).code(), Code::InvalidArgument);
+        let s = status(StoreError::NotOwner { entity: "job", id: 4, owner: Some("bob".into()) });
+        assert_eq!(s.code(), Code::PermissionDenied);
+        assert_eq!(s.message(), "job 4 was created by principal \"bob\"; deleting or cancelling another principal's work needs the admin role");
         let s = status(ModelError::InvalidConfig("hidden_sizes[0] must be positive".into()));
         assert_eq!(s.code(), Code::InvalidArgument);
         assert!(s.message().contains("hidden_sizes[0]"), "{}", s.message());

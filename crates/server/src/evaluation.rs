@@ -19,7 +19,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::EstimatorChoice;
-use crate::{convert, ApiError, AppState};
+use crate::{auth, convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
 pub struct Evaluations {
@@ -163,6 +163,7 @@ impl Evaluations {
         policy_name: String,
         inline_policy: Option<MlpPolicy>,
         mut policy: Box<dyn Policy>,
+        created_by: Option<String>,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         let permit = self.state.compute_permit().await?;
@@ -220,6 +221,7 @@ impl Evaluations {
                 EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
+                created_by.as_deref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
@@ -234,6 +236,7 @@ impl Evaluations {
         weighting: Weighting,
         policy: MlpPolicy,
         policy_name: String,
+        created_by: Option<String>,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
             return Err(ApiError::invalid(
@@ -294,6 +297,7 @@ impl Evaluations {
                 subject,
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
+                created_by.as_deref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, dataset = %dataset_id, value = result.estimate.value, "evaluation stored");
@@ -386,6 +390,7 @@ impl EvaluationService for Evaluations {
         &self,
         request: Request<pb::EvaluatePolicyRequest>,
     ) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
+        let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
         let Some(policy_message) = r.policy.as_ref() else {
             return Err(ApiError::invalid(
@@ -398,7 +403,7 @@ impl EvaluationService for Evaluations {
         let name = policy_message.name.clone();
         if let EstimatorChoice::Importance(weighting) = convert::estimator(r.estimator)? {
             // Quick next to a rollout, so no progress: the estimate is the only message.
-            let (estimate, id) = self.importance(&r, weighting, policy, name).await?;
+            let (estimate, id) = self.importance(&r, weighting, policy, name, created_by).await?;
             let last = pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
@@ -419,7 +424,7 @@ impl EvaluationService for Evaluations {
                 };
                 progress_tx.blocking_send(Ok(message)).is_ok()
             };
-            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), progress).await;
+            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), created_by, progress).await;
             let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
@@ -435,6 +440,7 @@ impl EvaluationService for Evaluations {
         &self,
         request: Request<Streaming<pb::RemotePolicyMessage>>,
     ) -> Result<Response<Self::EvaluateRemotePolicyStream>, Status> {
+        let created_by = auth::caller(&request).map(|p| p.name);
         let mut inbound = request.into_inner();
         let r = match inbound.next().await {
             Some(Ok(pb::RemotePolicyMessage { message: Some(RemoteMessage::Request(r)) })) => r,
@@ -501,7 +507,7 @@ impl EvaluationService for Evaluations {
                 let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
                 progress_tx.blocking_send(Ok(event)).is_ok()
             };
-            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), progress).await;
+            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), created_by, progress).await;
             let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
                 event: Some(RemoteEvent::Estimate(estimate)),
                 evaluation_id: id.0,

@@ -5,6 +5,10 @@
 //! become statuses in one place ([`ApiError`]). CPU-heavy work (MCAP decoding, rollouts) runs on
 //! the blocking pool behind a semaphore, never on the async workers.
 //!
+//! Every call passes [`AuthLayer`] first: with tokens configured ([`Security::authentication`])
+//! it admits only calls whose bearer token has the role the method needs (see [`auth`]), and the
+//! handlers record the caller on what it creates; without tokens the service is open.
+//!
 //! Training workers are not part of the server: the service assembly (`ope-service`) runs one
 //! beside it and says through the `ready` future of [`serve`] when it has started.
 //!
@@ -13,11 +17,13 @@
 //! let store = ope_store::Store::open("data/bridge-ope.db", Default::default()).await?;
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:50051").await?;
 //! let shutdown = async { let _ = tokio::signal::ctrl_c().await; };
-//! ope_server::serve(listener, store, ope_server::Limits::default(), async {}, shutdown).await?;
+//! let security = ope_server::Security::default(); // open: keep it on loopback
+//! ope_server::serve(listener, store, ope_server::Limits::default(), security, async {}, shutdown).await?;
 //! # Ok(()) }
 //! ```
 #![deny(missing_docs)]
 
+pub mod auth;
 mod convert;
 mod datasets;
 mod error;
@@ -36,6 +42,7 @@ use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
+pub use auth::{AuthLayer, Authentication, Role, Tokens, TokensError};
 pub use error::ApiError;
 pub(crate) use state::AppState;
 
@@ -75,6 +82,14 @@ impl Default for Limits {
     }
 }
 
+/// Who may connect and call.
+#[derive(Debug, Clone, Default)]
+pub struct Security {
+    /// Bearer tokens with roles, checked on every call of the API; `None` leaves the service
+    /// open to anyone who can reach it, which is safe only on a loopback address.
+    pub authentication: Option<Authentication>,
+}
+
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -94,6 +109,7 @@ pub async fn serve(
     listener: TcpListener,
     store: Store,
     limits: Limits,
+    security: Security,
     ready: impl Future<Output = ()> + Send + 'static,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServeError> {
@@ -115,6 +131,7 @@ pub async fn serve(
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let router = tonic::transport::Server::builder()
+        .layer(AuthLayer::new(security.authentication))
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)

@@ -9,7 +9,7 @@ use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
-use crate::{convert, ApiError, AppState};
+use crate::{auth, convert, ApiError, AppState};
 
 /// The training service over the shared application state.
 pub struct Training {
@@ -28,7 +28,7 @@ fn kind_from_proto(kind: i32) -> Result<Kind, ApiError> {
 }
 
 impl Training {
-    async fn create(&self, r: pb::CreateTrainingJobRequest) -> Result<pb::Job, ApiError> {
+    async fn create(&self, r: pb::CreateTrainingJobRequest, created_by: Option<String>) -> Result<pb::Job, ApiError> {
         let kind = kind_from_proto(r.kind)?;
         let ensemble_size = r.ensemble_size.unwrap_or(1) as usize;
         // The kind's validation names the field (e.g. `cdsb.hidden_size`) in its message.
@@ -48,6 +48,7 @@ impl Training {
                 seed: r.seed,
                 validation_fraction,
                 name: r.name,
+                created_by,
             })
             .await?;
         tracing::info!(job = %record.id, dataset = r.dataset_id, %kind, "job queued");
@@ -67,7 +68,8 @@ impl TrainingService for Training {
         &self,
         request: Request<pb::CreateTrainingJobRequest>,
     ) -> Result<Response<pb::Job>, Status> {
-        Ok(Response::new(self.create(request.into_inner()).await?))
+        let created_by = auth::caller(&request).map(|p| p.name);
+        Ok(Response::new(self.create(request.into_inner(), created_by).await?))
     }
 
     async fn get_job(&self, request: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
@@ -128,7 +130,9 @@ impl TrainingService for Training {
     }
 
     async fn cancel_job(&self, request: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
-        let record = self.state.store.cancel_job(JobId(request.into_inner().id)).await.map_err(ApiError::from)?;
+        let only_own = auth::only_own(&request);
+        let id = JobId(request.into_inner().id);
+        let record = self.state.store.cancel_job(id, only_own.as_deref()).await.map_err(ApiError::from)?;
         Ok(Response::new(convert::job(&record)))
     }
 

@@ -23,7 +23,7 @@ use std::{
     path::{Path, PathBuf},
 };
 
-use ope_client::{Client, ClientError};
+use ope_client::{Client, ClientError, ConnectOptions};
 use ope_server::ServeError;
 use ope_store::{Store, StoreError};
 use tokio::{
@@ -32,7 +32,7 @@ use tokio::{
     task::JoinHandle,
 };
 
-pub use ope_server::Limits;
+pub use ope_server::{auth, Authentication, Limits, Role, Security, Tokens, TokensError};
 pub use ope_store::StoreOptions;
 pub use ope_worker::WorkerConfig;
 
@@ -51,6 +51,10 @@ pub struct ServiceConfig {
     /// The training worker run beside the server; `None` serves only (workers then run as
     /// separate processes on the same database).
     pub worker: Option<WorkerConfig>,
+    /// Authentication of callers; the default is an open service.
+    pub security: Security,
+    /// How [`start`]'s own client connects (its token, when the service checks tokens).
+    pub client: ConnectOptions,
 }
 
 impl Default for ServiceConfig {
@@ -62,6 +66,8 @@ impl Default for ServiceConfig {
             store: StoreOptions::default(),
             limits: Limits::default(),
             worker: Some(WorkerConfig::default()),
+            security: Security::default(),
+            client: ConnectOptions::default(),
         }
     }
 }
@@ -139,6 +145,7 @@ async fn run(
     listener: TcpListener,
     store: Store,
     limits: Limits,
+    security: Security,
     worker: Option<WorkerConfig>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServiceError> {
@@ -156,7 +163,7 @@ async fn run(
     let ready = async move {
         let _ = worker_started.await;
     };
-    let served = ope_server::serve(listener, store, limits, ready, shutdown).await;
+    let served = ope_server::serve(listener, store, limits, security, ready, shutdown).await;
     let _ = stop_worker.send(true);
     if let Some(worker) = worker {
         worker.await?;
@@ -167,7 +174,7 @@ async fn run(
 /// Runs the service in this task until `shutdown` completes: the `bridge-ope serve` process.
 pub async fn serve(config: ServiceConfig, shutdown: impl Future<Output = ()>) -> Result<(), ServiceError> {
     let (_database, store, listener) = open(&config).await?;
-    run(listener, store, config.limits, config.worker, shutdown).await
+    run(listener, store, config.limits, config.security, config.worker, shutdown).await
 }
 
 /// Runs a training worker alone on `database` until `shutdown` completes: the
@@ -191,10 +198,10 @@ pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError
     let (database, store, listener) = open(&config).await?;
     let address = listener.local_addr().map_err(|source| ServiceError::Bind { address: config.listen, source })?;
     let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(run(listener, store, config.limits, config.worker, async move {
+    let task = tokio::spawn(run(listener, store, config.limits, config.security, config.worker, async move {
         let _ = stopped.await;
     }));
-    let client = Client::connect(&format!("http://{address}")).await?;
+    let client = Client::connect_with(&format!("http://{address}"), &config.client).await?;
     Ok(RunningService { client, address, database, stop: Some(stop), task: Some(task) })
 }
 

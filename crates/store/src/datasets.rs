@@ -25,6 +25,8 @@ pub struct NewDataset<'a> {
     pub dataset: &'a Dataset,
     /// Statistics of `dataset`, as computed at upload.
     pub stats: &'a DatasetStats,
+    /// The principal that uploads it; `None` without authentication.
+    pub created_by: Option<String>,
 }
 
 /// A stored dataset without its data (see [`Store::load_dataset`]).
@@ -44,6 +46,8 @@ pub struct DatasetRecord {
     pub size_bytes: u64,
     /// When it was stored, unix milliseconds.
     pub created_at: i64,
+    /// The principal that uploaded it; `None` when it was uploaded without authentication.
+    pub created_by: Option<String>,
 }
 
 /// The stored columns of a dataset, one chunk series each.
@@ -139,6 +143,7 @@ fn dataset_from_row(row: &SqliteRow) -> Result<DatasetRecord, StoreError> {
         stats: serde_json::from_str(&stats).map_err(|e| corrupt_json("statistics", id, e))?,
         size_bytes: size_bytes as u64,
         created_at: row.try_get("created_at")?,
+        created_by: row.try_get("created_by")?,
     })
 }
 
@@ -182,8 +187,8 @@ impl Store {
         // size_bytes is known only once the chunks are written; it is set at the end.
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, \
-             steps, episodes, has_behavior_log_probs, size_bytes, created_at) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?) RETURNING id",
+             steps, episodes, has_behavior_log_probs, size_bytes, created_at, created_by) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, ?) RETURNING id",
         )
         .bind(&new.name)
         .bind(&new.description)
@@ -195,6 +200,7 @@ impl Store {
         .bind(d.episode_count() as i64)
         .bind(d.behavior_log_probs.is_some())
         .bind(created_at)
+        .bind(&new.created_by)
         .fetch_one(&mut *tx)
         .await?;
 
@@ -237,13 +243,14 @@ impl Store {
             stats: new.stats.clone(),
             size_bytes: size,
             created_at,
+            created_by: new.created_by,
         })
     }
 
     /// The dataset's description and statistics, without its data.
     pub async fn get_dataset(&self, id: DatasetId) -> Result<DatasetRecord, StoreError> {
         let row = sqlx::query(
-            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at FROM datasets WHERE id = ?",
+            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets WHERE id = ?",
         )
         .bind(id.0)
         .fetch_optional(&self.pool)
@@ -326,7 +333,7 @@ impl Store {
     ) -> Result<(Vec<DatasetRecord>, Option<DatasetId>), StoreError> {
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
-            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at FROM datasets \
+            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets \
              WHERE id > ? ORDER BY id LIMIT ?",
         )
         .bind(after.map_or(0, |a| a.0))
@@ -339,13 +346,41 @@ impl Store {
 
     /// Deletes a dataset and its evaluations. While jobs or models use it this fails with
     /// [`StoreError::FailedPrecondition`], unless `force` is set: then those jobs and models, their
-    /// checkpoints and weights go too, all in one transaction.
-    pub async fn delete_dataset(&self, id: DatasetId, force: bool) -> Result<(), StoreError> {
+    /// checkpoints and weights go too, all in one transaction. With `only_owner`, the delete
+    /// removes nothing unless all it would remove (the dataset, its evaluations and, when forced,
+    /// its jobs) was created by that principal: [`StoreError::NotOwner`] names the first row that
+    /// was not.
+    pub async fn delete_dataset(&self, id: DatasetId, force: bool, only_owner: Option<&str>) -> Result<(), StoreError> {
         let mut tx = self.begin_write().await?;
-        let exists: Option<i64> =
-            sqlx::query_scalar("SELECT id FROM datasets WHERE id = ?").bind(id.0).fetch_optional(&mut *tx).await?;
-        if exists.is_none() {
+        let owner: Option<Option<String>> = sqlx::query_scalar("SELECT created_by FROM datasets WHERE id = ?")
+            .bind(id.0)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let Some(owner) = owner else {
             return Err(StoreError::not_found("dataset", id.0));
+        };
+        if let Some(principal) = only_owner {
+            if owner.as_deref() != Some(principal) {
+                return Err(StoreError::NotOwner { entity: "dataset", id: id.0, owner });
+            }
+            // Jobs (and their models) count only when forced: unforced, a dataset with jobs is
+            // refused below anyway.
+            const JOBS: (&str, &str) = (
+                "job",
+                "SELECT id, created_by FROM jobs WHERE dataset_id = ? AND created_by IS NOT ? ORDER BY id LIMIT 1",
+            );
+            const EVALUATIONS: (&str, &str) = (
+                "evaluation",
+                "SELECT id, created_by FROM evaluations WHERE dataset_id = ? AND created_by IS NOT ? ORDER BY id LIMIT 1",
+            );
+            let dependents: &[(&'static str, &'static str)] = if force { &[JOBS, EVALUATIONS] } else { &[EVALUATIONS] };
+            for &(entity, sql) in dependents {
+                let foreign: Option<(i64, Option<String>)> =
+                    sqlx::query_as(sql).bind(id.0).bind(principal).fetch_optional(&mut *tx).await?;
+                if let Some((id, owner)) = foreign {
+                    return Err(StoreError::NotOwner { entity, id, owner });
+                }
+            }
         }
         let jobs: i64 =
             sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE dataset_id = ?").bind(id.0).fetch_one(&mut *tx).await?;
@@ -376,7 +411,7 @@ mod tests {
     use crate::test_support::{
         count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE,
     };
-    use crate::{EvaluationSubject, StoreOptions};
+    use crate::{EvaluationSubject, NewJob, StoreOptions};
 
     fn bits(v: &[f32]) -> Vec<u32> {
         v.iter().map(|x| x.to_bits()).collect()
@@ -416,6 +451,7 @@ mod tests {
                 metadata: metadata.clone(),
                 dataset: &d,
                 stats: &stats,
+                created_by: Some("alice".into()),
             })
             .await
             .unwrap();
@@ -475,6 +511,7 @@ mod tests {
             metadata: BTreeMap::new(),
             dataset: &d,
             stats: &stats,
+            created_by: None,
         };
         let err = store.insert_dataset(new.clone()).await.unwrap_err();
         assert!(matches!(err, StoreError::Database(_)), "{err:?}");
@@ -498,6 +535,7 @@ mod tests {
             metadata: BTreeMap::new(),
             dataset: &d,
             stats: &stats,
+            created_by: None,
         };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
 
@@ -510,6 +548,7 @@ mod tests {
             metadata: BTreeMap::new(),
             dataset: &d,
             stats: &stats,
+            created_by: None,
         };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
         assert_eq!(count(&store, "datasets").await, 0);
@@ -539,7 +578,7 @@ mod tests {
             |r: Result<(), StoreError>| matches!(r, Err(StoreError::NotFound { entity: "dataset", id: 42 }));
         assert!(not_found(store.get_dataset(missing).await.map(drop)));
         assert!(not_found(store.load_dataset(missing).await.map(drop)));
-        assert!(not_found(store.delete_dataset(missing, true).await));
+        assert!(not_found(store.delete_dataset(missing, true, None).await));
     }
 
     #[tokio::test]
@@ -570,8 +609,8 @@ mod tests {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let unused = small_dataset(&store).await;
         // An evaluation of the dataset alone does not hold it: it goes with the dataset.
-        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}").await.unwrap();
-        store.delete_dataset(unused, false).await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}", None).await.unwrap();
+        store.delete_dataset(unused, false, None).await.unwrap();
         assert!(matches!(store.get_dataset(unused).await, Err(StoreError::NotFound { .. })));
         assert_eq!(count(&store, "dataset_chunks").await, 0);
         assert_eq!(count(&store, "evaluations").await, 0);
@@ -579,7 +618,7 @@ mod tests {
         let used = small_dataset(&store).await;
         let other = small_dataset(&store).await;
         let (job, model) = trained_model(&store, used).await;
-        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}").await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}", None).await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
         store.claim_job("w", LONG_LEASE).await.unwrap().unwrap();
         store
@@ -587,11 +626,11 @@ mod tests {
             .await
             .unwrap();
         let (_, other_model) = trained_model(&store, other).await;
-        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}").await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}", None).await.unwrap();
 
-        assert!(matches!(store.delete_dataset(used, false).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(matches!(store.delete_dataset(used, false, None).await, Err(StoreError::FailedPrecondition(_))));
         assert!(store.get_job(job).await.is_ok());
-        store.delete_dataset(used, true).await.unwrap();
+        store.delete_dataset(used, true, None).await.unwrap();
         assert!(matches!(store.get_dataset(used).await, Err(StoreError::NotFound { .. })));
         assert!(matches!(store.get_job(job).await, Err(StoreError::NotFound { .. })));
         assert!(matches!(store.get_model(model.id).await, Err(StoreError::NotFound { .. })));
@@ -603,5 +642,60 @@ mod tests {
         assert!(store.load_dataset(other).await.is_ok());
         // The dead job's worker learns it is gone.
         assert!(matches!(store.heartbeat(running.id, "w", LONG_LEASE, None).await, Err(StoreError::NotFound { .. })));
+    }
+
+    #[tokio::test]
+    async fn an_owner_restricted_delete_removes_nothing_of_anyone_else() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let d = sample_dataset(10, 2, 1, false);
+        let stats = DatasetStats::compute(&d);
+        let owned_by = |who: Option<&str>| NewDataset {
+            name: "owned".into(),
+            description: String::new(),
+            metadata: BTreeMap::new(),
+            dataset: &d,
+            stats: &stats,
+            created_by: who.map(String::from),
+        };
+        let not_owner = |r: Result<(), StoreError>| match r {
+            Err(StoreError::NotOwner { entity, id, owner }) => (entity, id, owner),
+            other => panic!("expected NotOwner, got {other:?}"),
+        };
+
+        // Someone else's dataset, and one uploaded without authentication.
+        let bobs = store.insert_dataset(owned_by(Some("bob"))).await.unwrap().id;
+        assert_eq!(
+            not_owner(store.delete_dataset(bobs, false, Some("alice")).await),
+            ("dataset", bobs.0, Some("bob".into()))
+        );
+        let anonymous = store.insert_dataset(owned_by(None)).await.unwrap().id;
+        let (_, _, owner) = not_owner(store.delete_dataset(anonymous, true, Some("alice")).await);
+        assert_eq!(owner, None);
+
+        // Alice's dataset with Bob's evaluation on it, then Bob's job.
+        let alices = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
+        let evaluation = store.insert_evaluation(EvaluationSubject::Dataset(alices), "{}", "{}", Some("bob")).await;
+        let evaluation = evaluation.unwrap().id;
+        assert_eq!(
+            not_owner(store.delete_dataset(alices, false, Some("alice")).await),
+            ("evaluation", evaluation.0, Some("bob".into()))
+        );
+        let job = store.create_job(NewJob { created_by: Some("bob".into()), ..new_job(alices) }).await.unwrap();
+        assert_eq!(
+            not_owner(store.delete_dataset(alices, true, Some("alice")).await),
+            ("job", job.id.0, Some("bob".into()))
+        );
+        for (table, n) in [("datasets", 3), ("evaluations", 1), ("jobs", 1)] {
+            assert_eq!(count(&store, table).await, n, "{table}: nothing was deleted");
+        }
+
+        // Alice's own work alone goes with an owner-restricted delete; an admin's has no owner.
+        let hers = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
+        store.insert_evaluation(EvaluationSubject::Dataset(hers), "{}", "{}", Some("alice")).await.unwrap();
+        store.create_job(NewJob { created_by: Some("alice".into()), ..new_job(hers) }).await.unwrap();
+        store.delete_dataset(hers, true, Some("alice")).await.unwrap();
+        assert!(matches!(store.get_dataset(hers).await, Err(StoreError::NotFound { .. })));
+        store.delete_dataset(alices, true, None).await.unwrap();
+        assert_eq!((count(&store, "evaluations").await, count(&store, "jobs").await), (0, 0));
     }
 }

@@ -20,6 +20,7 @@ pub const MAX_PAGE_SIZE: u32 = 1000;
 const MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "init", include_str!("../../../migrations/0001_init.sql")),
     (2, "dataset_evaluations", include_str!("../../../migrations/0002_dataset_evaluations.sql")),
+    (3, "created_by", include_str!("../../../migrations/0003_created_by.sql")),
 ];
 
 /// How [`Store::open`] sets up the pool.
@@ -234,8 +235,10 @@ mod tests {
         let kept = store.get_evaluation(crate::EvaluationId(2)).await.unwrap();
         assert_eq!((kept.dataset_id.0, kept.model_id.map(|m| m.0), kept.request_json.as_str()), (1, Some(1), "b"));
         assert_eq!(kept.created_at, 6);
-        let fresh =
-            store.insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}").await.unwrap();
+        let fresh = store
+            .insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}", None)
+            .await
+            .unwrap();
         assert_eq!(fresh.id.0, 4, "the deleted evaluation's id 3 is not handed out again");
     }
 

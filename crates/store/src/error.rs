@@ -20,6 +20,17 @@ pub enum StoreError {
     /// dimensions, or non-finite statistics.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// The caller may change only its own rows, and this one was created by someone else (or,
+    /// `owner` `None`, without authentication).
+    #[error("{entity} {id} was created by {}", owner.as_deref().map_or("no principal (without authentication)".to_string(), |o| format!("principal {o:?}")))]
+    NotOwner {
+        /// `"dataset"`, `"job"` or `"evaluation"`.
+        entity: &'static str,
+        /// Its id.
+        id: i64,
+        /// Who created it.
+        owner: Option<String>,
+    },
     /// The worker no longer owns the job: another worker claimed it after its lease expired, or
     /// the job is no longer running.
     #[error("lease on job {job_id} lost")]

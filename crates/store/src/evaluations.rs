@@ -29,6 +29,8 @@ pub struct EvaluationRecord {
     pub result_json: String,
     /// When it was stored, unix milliseconds.
     pub created_at: i64,
+    /// The principal that ran it; `None` when it ran without authentication.
+    pub created_by: Option<String>,
 }
 
 fn evaluation_from_row(row: &SqliteRow) -> Result<EvaluationRecord, StoreError> {
@@ -39,30 +41,33 @@ fn evaluation_from_row(row: &SqliteRow) -> Result<EvaluationRecord, StoreError> 
         request_json: row.try_get("request_json")?,
         result_json: row.try_get("result_json")?,
         created_at: row.try_get("created_at")?,
+        created_by: row.try_get("created_by")?,
     })
 }
 
 impl Store {
-    /// Stores a finished evaluation of `subject`; [`StoreError::NotFound`] if it does not exist.
+    /// Stores a finished evaluation of `subject`, run by `created_by` (`None` without
+    /// authentication); [`StoreError::NotFound`] if the subject does not exist.
     pub async fn insert_evaluation(
         &self,
         subject: EvaluationSubject,
         request_json: &str,
         result_json: &str,
+        created_by: Option<&str>,
     ) -> Result<EvaluationRecord, StoreError> {
         // Selecting from the subject's table makes the existence check and the insert one statement.
         let (sql, id, entity) = match subject {
             EvaluationSubject::Model(m) => (
-                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at) \
-                 SELECT dataset_id, id, ?, ?, ? FROM models WHERE id = ? \
-                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at",
+                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at, created_by) \
+                 SELECT dataset_id, id, ?, ?, ?, ? FROM models WHERE id = ? \
+                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at, created_by",
                 m.0,
                 "model",
             ),
             EvaluationSubject::Dataset(d) => (
-                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at) \
-                 SELECT id, NULL, ?, ?, ? FROM datasets WHERE id = ? \
-                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at",
+                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at, created_by) \
+                 SELECT id, NULL, ?, ?, ?, ? FROM datasets WHERE id = ? \
+                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at, created_by",
                 d.0,
                 "dataset",
             ),
@@ -71,6 +76,7 @@ impl Store {
             .bind(request_json)
             .bind(result_json)
             .bind(now_ms())
+            .bind(created_by)
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -81,7 +87,7 @@ impl Store {
     /// An evaluation by id.
     pub async fn get_evaluation(&self, id: EvaluationId) -> Result<EvaluationRecord, StoreError> {
         let row = sqlx::query(
-            "SELECT id, dataset_id, model_id, request_json, result_json, created_at FROM evaluations WHERE id = ?",
+            "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations WHERE id = ?",
         )
         .bind(id.0)
         .fetch_optional(&self.pool)
@@ -101,7 +107,7 @@ impl Store {
     ) -> Result<(Vec<EvaluationRecord>, Option<EvaluationId>), StoreError> {
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
-            "SELECT id, dataset_id, model_id, request_json, result_json, created_at FROM evaluations \
+            "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations \
              WHERE id > ?1 AND (?2 IS NULL OR model_id = ?2) AND (?3 IS NULL OR dataset_id = ?3) ORDER BY id LIMIT ?4",
         )
         .bind(after.map_or(0, |a| a.0))
@@ -129,19 +135,22 @@ mod tests {
         let (_, a) = trained_model(&store, dataset).await;
         let (_, b) = trained_model(&store, dataset).await;
         assert!(matches!(
-            store.insert_evaluation(Model(ModelId(99)), "{}", "{}").await,
+            store.insert_evaluation(Model(ModelId(99)), "{}", "{}", None).await,
             Err(StoreError::NotFound { entity: "model", id: 99 })
         ));
         assert!(matches!(
-            store.insert_evaluation(Dataset(DatasetId(99)), "{}", "{}").await,
+            store.insert_evaluation(Dataset(DatasetId(99)), "{}", "{}", None).await,
             Err(StoreError::NotFound { entity: "dataset", id: 99 })
         ));
         let mut of_a = Vec::new();
         for i in 0..3 {
             of_a.push(
-                store.insert_evaluation(Model(a.id), &format!(r#"{{"seed":{i}}}"#), r#"{"value":1.5}"#).await.unwrap(),
+                store
+                    .insert_evaluation(Model(a.id), &format!(r#"{{"seed":{i}}}"#), r#"{"value":1.5}"#, None)
+                    .await
+                    .unwrap(),
             );
-            store.insert_evaluation(Model(b.id), "{}", "{}").await.unwrap();
+            store.insert_evaluation(Model(b.id), "{}", "{}", None).await.unwrap();
         }
         assert_eq!(store.get_evaluation(of_a[1].id).await.unwrap(), of_a[1]);
         assert_eq!(
@@ -157,7 +166,7 @@ mod tests {
 
         // Without a model: listed with its dataset, not with any model.
         let other = small_dataset(&store).await;
-        let alone = store.insert_evaluation(Dataset(other), "{}", "{}").await.unwrap();
+        let alone = store.insert_evaluation(Dataset(other), "{}", "{}", None).await.unwrap();
         assert_eq!((alone.dataset_id, alone.model_id), (other, None));
         assert_eq!(store.get_evaluation(alone.id).await.unwrap(), alone);
         assert_eq!(store.list_evaluations(0, None, None, Some(other)).await.unwrap().0, vec![alone]);

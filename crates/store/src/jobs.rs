@@ -89,6 +89,8 @@ pub struct NewJob {
     pub validation_fraction: f64,
     /// Label of the resulting model.
     pub name: String,
+    /// The principal that queues it; `None` without authentication.
+    pub created_by: Option<String>,
 }
 
 /// A stored training job.
@@ -128,6 +130,8 @@ pub struct JobRecord {
     pub worker_id: Option<String>,
     /// When the running worker's lease ends, unix milliseconds.
     pub lease_expires_at: Option<i64>,
+    /// The principal that queued it; `None` when it was queued without authentication.
+    pub created_by: Option<String>,
 }
 
 /// What a worker learns from [`Store::heartbeat`].
@@ -143,7 +147,8 @@ pub struct HeartbeatOutcome {
 macro_rules! job_columns {
     () => {
         "id, dataset_id, name, kind, config_json, seed, validation_fraction, state, progress_json, error, \
-         model_id, attempts, worker_id, lease_expires_at, cancel_requested, created_at, updated_at"
+         model_id, attempts, worker_id, lease_expires_at, cancel_requested, created_at, updated_at, \
+         created_by"
     };
 }
 
@@ -170,6 +175,7 @@ fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
         cancel_requested: row.try_get("cancel_requested")?,
         worker_id: row.try_get("worker_id")?,
         lease_expires_at: row.try_get("lease_expires_at")?,
+        created_by: row.try_get("created_by")?,
     })
 }
 
@@ -180,8 +186,8 @@ impl Store {
         // Selecting from datasets makes the existence check and the insert one statement.
         let row = sqlx::query(concat!(
             "INSERT INTO jobs (dataset_id, name, kind, config_json, seed, validation_fraction, state, \
-             created_at, updated_at) \
-             SELECT id, ?, ?, ?, ?, ?, 'queued', ?, ? FROM datasets WHERE id = ? RETURNING ",
+             created_at, updated_at, created_by) \
+             SELECT id, ?, ?, ?, ?, ?, 'queued', ?, ?, ? FROM datasets WHERE id = ? RETURNING ",
             job_columns!()
         ))
         .bind(&new.name)
@@ -191,6 +197,7 @@ impl Store {
         .bind(new.validation_fraction)
         .bind(now)
         .bind(now)
+        .bind(&new.created_by)
         .bind(new.dataset_id.0)
         .fetch_optional(&self.pool)
         .await?
@@ -415,26 +422,34 @@ impl Store {
     /// Cancels a job: a queued job is cancelled at once; a running one gets `cancel_requested`,
     /// and its worker stops and calls [`Store::mark_cancelled`] (or, if the worker died, the next
     /// claim after its lease expired cancels it). A finished job gives
-    /// [`StoreError::FailedPrecondition`].
-    pub async fn cancel_job(&self, job_id: JobId) -> Result<JobRecord, StoreError> {
-        // SET expressions read the row as it was, so both CASEs test the old state.
+    /// [`StoreError::FailedPrecondition`]. With `only_owner`, a job that principal did not queue
+    /// is left alone: [`StoreError::NotOwner`].
+    pub async fn cancel_job(&self, job_id: JobId, only_owner: Option<&str>) -> Result<JobRecord, StoreError> {
+        // SET expressions read the row as it was, so both CASEs test the old state. The owner
+        // test is in the same statement, so no other writer comes between check and change.
         let row = sqlx::query(concat!(
             "UPDATE jobs SET \
              state = CASE WHEN state = 'queued' THEN 'cancelled' ELSE state END, \
              cancel_requested = CASE WHEN state = 'running' THEN TRUE ELSE cancel_requested END, \
-             updated_at = ? \
-             WHERE id = ? AND state IN ('queued', 'running') RETURNING ",
+             updated_at = ?1 \
+             WHERE id = ?2 AND state IN ('queued', 'running') AND (?3 IS NULL OR created_by IS ?3) RETURNING ",
             job_columns!()
         ))
         .bind(now_ms())
         .bind(job_id.0)
+        .bind(only_owner)
         .fetch_optional(&self.pool)
         .await?;
         match row {
             Some(row) => job_from_row(&row),
             None => {
                 let job = self.get_job(job_id).await?;
-                Err(StoreError::FailedPrecondition(format!("job {job_id} is already {}", job.state)))
+                match only_owner {
+                    Some(principal) if job.created_by.as_deref() != Some(principal) => {
+                        Err(StoreError::NotOwner { entity: "job", id: job_id.0, owner: job.created_by })
+                    }
+                    _ => Err(StoreError::FailedPrecondition(format!("job {job_id} is already {}", job.state))),
+                }
             }
         }
     }
@@ -618,29 +633,53 @@ mod tests {
 
         // Queued: cancelled at once and never claimed.
         let queued = store.create_job(new_job(dataset)).await.unwrap();
-        let cancelled = store.cancel_job(queued.id).await.unwrap();
+        let cancelled = store.cancel_job(queued.id, None).await.unwrap();
         assert_eq!((cancelled.state, cancelled.cancel_requested), (JobState::Cancelled, false));
         assert!(store.claim_job("a", LONG_LEASE).await.unwrap().is_none());
-        assert!(matches!(store.cancel_job(queued.id).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(matches!(store.cancel_job(queued.id, None).await, Err(StoreError::FailedPrecondition(_))));
 
         // Running: flagged; the worker hears of it, stops and marks it cancelled.
         let running = store.create_job(new_job(dataset)).await.unwrap();
         store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
-        let flagged = store.cancel_job(running.id).await.unwrap();
+        let flagged = store.cancel_job(running.id, None).await.unwrap();
         assert_eq!((flagged.state, flagged.cancel_requested), (JobState::Running, true));
-        assert_eq!(store.cancel_job(running.id).await.unwrap().state, JobState::Running);
+        assert_eq!(store.cancel_job(running.id, None).await.unwrap().state, JobState::Running);
         let beat = store.heartbeat(running.id, "a", LONG_LEASE, None).await.unwrap();
         assert_eq!(beat, HeartbeatOutcome { still_owner: true, cancel_requested: true });
         assert!(matches!(store.mark_cancelled(running.id, "b").await, Err(StoreError::LeaseLost { .. })));
         assert_eq!(store.mark_cancelled(running.id, "a").await.unwrap().state, JobState::Cancelled);
-        assert!(matches!(store.cancel_job(running.id).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(matches!(store.cancel_job(running.id, None).await, Err(StoreError::FailedPrecondition(_))));
 
         // Succeeded: refused.
         let done = store.create_job(new_job(dataset)).await.unwrap();
         store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
         store.complete_job(done.id, "a", new_model(b"w")).await.unwrap();
-        assert!(matches!(store.cancel_job(done.id).await, Err(StoreError::FailedPrecondition(_))));
-        assert!(matches!(store.cancel_job(JobId(99)).await, Err(StoreError::NotFound { .. })));
+        assert!(matches!(store.cancel_job(done.id, None).await, Err(StoreError::FailedPrecondition(_))));
+        assert!(matches!(store.cancel_job(JobId(99), None).await, Err(StoreError::NotFound { .. })));
+    }
+
+    #[tokio::test]
+    async fn an_owner_restricted_cancel_leaves_other_principals_jobs_alone() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let bobs = store.create_job(NewJob { created_by: Some("bob".into()), ..new_job(dataset) }).await.unwrap();
+        assert_eq!(bobs.created_by.as_deref(), Some("bob"));
+        match store.cancel_job(bobs.id, Some("alice")).await {
+            Err(StoreError::NotOwner { entity: "job", id, owner }) => {
+                assert_eq!((id, owner), (bobs.id.0, Some("bob".into())))
+            }
+            other => panic!("expected NotOwner, got {other:?}"),
+        }
+        assert_eq!(store.get_job(bobs.id).await.unwrap().state, JobState::Queued);
+        let anonymous = store.create_job(new_job(dataset)).await.unwrap();
+        assert!(matches!(
+            store.cancel_job(anonymous.id, Some("bob")).await,
+            Err(StoreError::NotOwner { owner: None, .. })
+        ));
+        assert_eq!(store.cancel_job(bobs.id, Some("bob")).await.unwrap().state, JobState::Cancelled);
+        // A finished job of one's own is still a failed precondition, not someone else's.
+        assert!(matches!(store.cancel_job(bobs.id, Some("bob")).await, Err(StoreError::FailedPrecondition(_))));
+        assert_eq!(store.cancel_job(anonymous.id, None).await.unwrap().state, JobState::Cancelled);
     }
 
     #[tokio::test]
@@ -649,7 +688,7 @@ mod tests {
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
         store.claim_job("dead", SHORT_LEASE).await.unwrap().unwrap();
-        store.cancel_job(job.id).await.unwrap();
+        store.cancel_job(job.id, None).await.unwrap();
         tokio::time::sleep(PAST_SHORT_LEASE).await;
         assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
         assert_eq!(store.get_job(job.id).await.unwrap().state, JobState::Cancelled);

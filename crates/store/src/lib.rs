@@ -30,6 +30,7 @@
 //!         seed: 7,
 //!         validation_fraction: 0.1,
 //!         name: "first".into(),
+//!         created_by: None,
 //!     })
 //!     .await?;
 //! // A worker, maybe in another process:

@@ -47,8 +47,14 @@ pub(crate) fn sample_dataset(rows: usize, observation_dim: usize, action_dim: us
 /// Stores `dataset` under `name` with its computed statistics.
 pub(crate) async fn insert(store: &Store, name: &str, dataset: &Dataset) -> DatasetId {
     let stats = DatasetStats::compute(dataset);
-    let new =
-        NewDataset { name: name.into(), description: String::new(), metadata: BTreeMap::new(), dataset, stats: &stats };
+    let new = NewDataset {
+        name: name.into(),
+        description: String::new(),
+        metadata: BTreeMap::new(),
+        dataset,
+        stats: &stats,
+        created_by: None,
+    };
     store.insert_dataset(new).await.unwrap().id
 }
 
@@ -65,6 +71,7 @@ pub(crate) fn new_job(dataset_id: DatasetId) -> NewJob {
         seed: u64::MAX - 1,
         validation_fraction: 0.1,
         name: "job".into(),
+        created_by: None,
     }
 }
 
