@@ -110,6 +110,9 @@ struct ServeArgs {
     /// Evaluations that run at once.
     #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
     max_concurrent_evaluations: usize,
+    /// Evaluations that may wait for a slot; more get RESOURCE_EXHAUSTED with a retry-after hint.
+    #[arg(long, env = "OPE_MAX_QUEUED_EVALUATIONS", default_value_t = 16)]
+    max_queued_evaluations: usize,
     /// Threads of one evaluation's sampler (default: every core); samples do not depend on it.
     #[arg(long, env = "OPE_SAMPLER_THREADS")]
     sampler_threads: Option<usize>,
@@ -182,6 +185,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_upload_bytes: args.max_upload_mib << 20,
             max_dataset_steps: args.max_dataset_steps,
             max_concurrent_evaluations: args.max_concurrent_evaluations,
+            max_queued_evaluations: args.max_queued_evaluations,
             sampler_threads: args.sampler_threads.unwrap_or(Limits::default().sampler_threads).max(1),
             ..Default::default()
         },

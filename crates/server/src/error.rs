@@ -11,7 +11,11 @@ use ope_core::{DatasetError, ModelError, PolicyError};
 use ope_estimators::EvaluationError;
 use ope_ingest::IngestError;
 use ope_store::StoreError;
-use tonic::{Code, Status};
+use tonic::{metadata::MetadataMap, Code, Status};
+
+/// How long a client refused by a full evaluation queue is told to wait (the `retry-after`
+/// metadata, in seconds): about the time a short evaluation takes to free a slot.
+pub const RETRY_AFTER: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Everything a handler can fail with; converted to a [`Status`] at the edge.
 #[derive(Debug, thiserror::Error)]
@@ -25,6 +29,18 @@ pub enum ApiError {
     /// A configured limit was exceeded.
     #[error("{0}")]
     ResourceExhausted(String),
+    /// Every compute slot is busy and the queue of evaluations waiting for one is full.
+    #[error(
+        "all {running} evaluation slots are busy and {waiting} evaluations already wait for one \
+         (--max-concurrent-evaluations, --max-queued-evaluations); retry in {} s",
+        RETRY_AFTER.as_secs()
+    )]
+    QueueFull {
+        /// Evaluations that run at once.
+        running: usize,
+        /// Evaluations that may wait.
+        waiting: usize,
+    },
     /// Uploaded logged steps are invalid.
     #[error("invalid dataset: {0}")]
     Dataset(#[from] DatasetError),
@@ -71,7 +87,7 @@ impl ApiError {
             ApiError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
             ApiError::InvalidArgument(_) | ApiError::Dataset(_) | ApiError::Policy(_) => Code::InvalidArgument,
             ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
-            ApiError::ResourceExhausted(_) => Code::ResourceExhausted,
+            ApiError::ResourceExhausted(_) | ApiError::QueueFull { .. } => Code::ResourceExhausted,
             ApiError::Ingest(e) => ingest_code(e),
             ApiError::Store(e) => store_code(e),
             ApiError::Model(e) => model_code(e),
@@ -137,6 +153,11 @@ fn reference() -> String {
 impl From<ApiError> for Status {
     fn from(e: ApiError) -> Self {
         let code = e.code();
+        if let ApiError::QueueFull { .. } = e {
+            let mut metadata = MetadataMap::new();
+            metadata.insert("retry-after", RETRY_AFTER.as_secs().into());
+            return Status::with_metadata(code, e.to_string(), metadata);
+        }
         match code {
             Code::Internal => {
                 let reference = reference();
@@ -241,6 +262,14 @@ mod tests {
         );
         let nan = EvaluationError::NonFiniteLogRatio { step: 3, episode: "7".into(), t: 1, value: f64::NAN };
         assert_eq!(status(nan).code(), Code::InvalidArgument);
+    }
+
+    #[test]
+    fn a_full_queue_says_when_to_retry() {
+        let s = status(ApiError::QueueFull { running: 2, waiting: 16 });
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert!(s.message().starts_with("all 2 evaluation slots are busy and 16 evaluations"), "{}", s.message());
+        assert_eq!(s.metadata().get("retry-after").unwrap(), "5");
     }
 
     #[test]

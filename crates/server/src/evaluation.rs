@@ -14,7 +14,7 @@ use ope_proto::v1::{
 use ope_registry::LoadedModel;
 use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId};
 use serde::Serialize;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, OwnedSemaphorePermit};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -31,6 +31,8 @@ const MAX_BATCH_SIZE: usize = 65_536;
 
 /// A validated evaluation request.
 struct Plan {
+    /// The compute slot, taken before the model was loaded.
+    permit: OwnedSemaphorePermit,
     model_id: ModelId,
     dataset_id: DatasetId,
     model: LoadedModel,
@@ -131,6 +133,8 @@ impl Evaluations {
                 format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
             ));
         }
+        // Only a request that is valid waits for a slot, and only one that has a slot loads.
+        let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
         let (record, model) = self.state.model(model_id).await?;
         let obs_dim = model.observation_dim();
@@ -152,7 +156,7 @@ impl Evaluations {
             }
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        Ok(Plan { model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
+        Ok(Plan { permit, model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
     }
 
     /// Runs a planned evaluation on the compute pool, reporting progress through `progress`
@@ -166,8 +170,7 @@ impl Evaluations {
         created_by: Option<String>,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
-        let permit = self.state.compute_permit().await?;
-        let Plan { model_id, dataset_id, model, config, start_states, start_states_given } = plan;
+        let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
         let job_config = config.clone();
         let observation_dim = model.observation_dim();
         let starts = start_states.clone();
@@ -258,12 +261,12 @@ impl Evaluations {
             return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {max_horizon}", config.horizon)));
         }
         let subject = importance_subject(r)?;
+        let permit = self.state.compute_permit().await?;
         let dataset_id = match subject {
             EvaluationSubject::Model(m) => self.state.store.get_model(m).await?.dataset_id,
             EvaluationSubject::Dataset(d) => d,
         };
         let dataset = self.state.store.load_dataset(dataset_id).await?;
-        let permit = self.state.compute_permit().await?;
         let job_config = config.clone();
         let target = policy.clone();
         let estimate = tokio::task::spawn_blocking(move || {

@@ -61,6 +61,9 @@ pub struct Limits {
     pub max_rollouts: u64,
     /// Evaluations that run at the same time; more wait for a slot.
     pub max_concurrent_evaluations: usize,
+    /// Evaluations that may wait for a slot; beyond them a new one gets `RESOURCE_EXHAUSTED` with
+    /// a `retry-after` hint. 0: none waits.
+    pub max_queued_evaluations: usize,
     /// Threads one model's sampler may use per step (samples do not depend on it).
     pub sampler_threads: usize,
     /// How long a remote policy may take to answer one batch of observations.
@@ -76,6 +79,7 @@ impl Default for Limits {
             max_horizon: 10_000,
             max_rollouts: 1_000_000,
             max_concurrent_evaluations: 2,
+            max_queued_evaluations: 16,
             sampler_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             remote_policy_timeout: Duration::from_secs(60),
         }

@@ -3,7 +3,10 @@
 
 use std::{
     collections::HashMap,
-    sync::{Arc, Mutex},
+    sync::{
+        atomic::{AtomicUsize, Ordering},
+        Arc, Mutex,
+    },
 };
 
 use ope_registry::{Kind, LoadOptions, LoadedModel};
@@ -15,12 +18,23 @@ use crate::{ApiError, Limits};
 /// Loaded models by id, with their records.
 type ModelCache = HashMap<ModelId, (ModelRecord, LoadedModel)>;
 
+/// A place among the evaluations waiting for a compute slot, given up on drop.
+struct QueuePlace(Arc<AtomicUsize>);
+
+impl Drop for QueuePlace {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
 /// Cheap to clone; every service holds one.
 #[derive(Clone)]
 pub(crate) struct AppState {
     pub store: Store,
     pub limits: Limits,
     pub compute: Arc<Semaphore>,
+    /// Evaluations waiting for a compute slot.
+    waiting: Arc<AtomicUsize>,
     models: Arc<Mutex<ModelCache>>,
     start_states: Arc<Mutex<HashMap<DatasetId, Arc<Vec<f32>>>>>,
 }
@@ -30,15 +44,34 @@ impl AppState {
         AppState {
             store,
             compute: Arc::new(Semaphore::new(limits.max_concurrent_evaluations.max(1))),
+            waiting: Default::default(),
             limits,
             models: Default::default(),
             start_states: Default::default(),
         }
     }
 
-    /// A slot of the compute pool, held while an evaluation runs.
+    /// A slot of the compute pool, held while an evaluation runs. When every slot is taken the
+    /// call waits, unless `max_queued_evaluations` already wait: then it is refused at once with
+    /// [`ApiError::QueueFull`], so that waiting callers (and what they hold) stay bounded.
+    /// Callers take the slot before they load models or datasets.
     pub async fn compute_permit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
-        self.compute.clone().acquire_owned().await.map_err(|_| ApiError::Internal("the compute pool is closed".into()))
+        let closed = |_| ApiError::Internal("the compute pool is closed".into());
+        match self.compute.clone().try_acquire_owned() {
+            Ok(permit) => return Ok(permit),
+            Err(tokio::sync::TryAcquireError::Closed) => {
+                return Err(ApiError::Internal("the compute pool is closed".into()))
+            }
+            Err(tokio::sync::TryAcquireError::NoPermits) => {}
+        }
+        let limit = self.limits.max_queued_evaluations;
+        let entered = self.waiting.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < limit).then_some(n + 1));
+        if entered.is_err() {
+            return Err(ApiError::QueueFull { running: self.limits.max_concurrent_evaluations.max(1), waiting: limit });
+        }
+        // Leaves the queue however the wait ends, a caller that went away included.
+        let _waiting = QueuePlace(self.waiting.clone());
+        self.compute.clone().acquire_owned().await.map_err(closed)
     }
 
     /// A loaded model; model ids name immutable checkpoints, so loading once is enough.
