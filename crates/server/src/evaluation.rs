@@ -15,12 +15,12 @@ use ope_proto::v1::{
 use ope_registry::{FqeModel, LoadedModel};
 use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId};
 use serde::Serialize;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, OwnedSemaphorePermit};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::EstimatorChoice;
-use crate::{convert, ApiError, AppState};
+use crate::{auth, convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
 pub struct Evaluations {
@@ -32,6 +32,8 @@ const MAX_BATCH_SIZE: usize = 65_536;
 
 /// A validated evaluation request.
 struct Plan {
+    /// The compute slot, taken before the model was loaded.
+    permit: OwnedSemaphorePermit,
     model_id: ModelId,
     dataset_id: DatasetId,
     model: LoadedModel,
@@ -189,6 +191,8 @@ impl Evaluations {
                 format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
             ));
         }
+        // Only a request that is valid waits for a slot, and only one that has a slot loads.
+        let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
         let (record, model) = self.state.model(model_id).await?;
         if model.transition_members().is_none() {
@@ -217,7 +221,7 @@ impl Evaluations {
             }
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        Ok(Plan { model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
+        Ok(Plan { permit, model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
     }
 
     /// Runs a planned evaluation on the compute pool, reporting progress through `progress`
@@ -228,10 +232,10 @@ impl Evaluations {
         policy_name: String,
         inline_policy: Option<MlpPolicy>,
         mut policy: Box<dyn Policy>,
+        created_by: Option<String>,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
-        let permit = self.state.compute_permit().await?;
-        let Plan { model_id, dataset_id, model, config, start_states, start_states_given } = plan;
+        let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
         let job_config = config.clone();
         let observation_dim = model.observation_dim();
         let starts = start_states.clone();
@@ -286,6 +290,7 @@ impl Evaluations {
                 EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
+                created_by.as_deref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
@@ -300,6 +305,7 @@ impl Evaluations {
         weighting: Weighting,
         policy: MlpPolicy,
         policy_name: String,
+        created_by: Option<String>,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
             return Err(ApiError::invalid(
@@ -321,12 +327,12 @@ impl Evaluations {
             return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {max_horizon}", config.horizon)));
         }
         let subject = importance_subject(r)?;
+        let permit = self.state.compute_permit().await?;
         let dataset_id = match subject {
             EvaluationSubject::Model(m) => self.state.store.get_model(m).await?.dataset_id,
             EvaluationSubject::Dataset(d) => d,
         };
         let dataset = self.state.store.load_dataset(dataset_id).await?;
-        let permit = self.state.compute_permit().await?;
         let job_config = config.clone();
         let target = policy.clone();
         let estimate = tokio::task::spawn_blocking(move || {
@@ -360,6 +366,7 @@ impl Evaluations {
                 subject,
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
+                created_by.as_deref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, dataset = %dataset_id, value = result.estimate.value, "evaluation stored");
@@ -376,6 +383,7 @@ impl Evaluations {
         choice: EstimatorChoice,
         policy: MlpPolicy,
         policy_name: String,
+        created_by: Option<String>,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         let (estimator, name) = match choice {
             EstimatorChoice::DoublyRobust => ("dr", "ESTIMATOR_DR"),
@@ -512,6 +520,7 @@ impl Evaluations {
                 EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
+                created_by.as_deref(),
             )
             .await?;
         tracing::info!(evaluation = %stored.id, model = %model_id, estimator, value = result.estimate.value, "evaluation stored");
@@ -608,6 +617,7 @@ impl EvaluationService for Evaluations {
         &self,
         request: Request<pb::EvaluatePolicyRequest>,
     ) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
+        let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
         let Some(policy_message) = r.policy.as_ref() else {
             return Err(ApiError::invalid(
@@ -622,8 +632,10 @@ impl EvaluationService for Evaluations {
         if choice != EstimatorChoice::ModelBased {
             // Quick next to a rollout, so no progress: the estimate is the only message.
             let (estimate, id) = match choice {
-                EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name).await?,
-                _ => self.fitted_q(&r, choice, policy, name).await?,
+                EstimatorChoice::Importance(weighting) => {
+                    self.importance(&r, weighting, policy, name, created_by).await?
+                }
+                _ => self.fitted_q(&r, choice, policy, name, created_by).await?,
             };
             let last = pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
@@ -645,7 +657,7 @@ impl EvaluationService for Evaluations {
                 };
                 progress_tx.blocking_send(Ok(message)).is_ok()
             };
-            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), progress).await;
+            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), created_by, progress).await;
             let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
@@ -661,6 +673,7 @@ impl EvaluationService for Evaluations {
         &self,
         request: Request<Streaming<pb::RemotePolicyMessage>>,
     ) -> Result<Response<Self::EvaluateRemotePolicyStream>, Status> {
+        let created_by = auth::caller(&request).map(|p| p.name);
         let mut inbound = request.into_inner();
         let r = match inbound.next().await {
             Some(Ok(pb::RemotePolicyMessage { message: Some(RemoteMessage::Request(r)) })) => r,
@@ -727,7 +740,7 @@ impl EvaluationService for Evaluations {
                 let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
                 progress_tx.blocking_send(Ok(event)).is_ok()
             };
-            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), progress).await;
+            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), created_by, progress).await;
             let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
                 event: Some(RemoteEvent::Estimate(estimate)),
                 evaluation_id: id.0,
