@@ -362,9 +362,10 @@ mod tests {
     const DC: usize = 4;
 
     fn config() -> CdsbConfig {
-        let mut c = CdsbConfig::default();
-        c.network = ResidualMlpConfig { hidden: 16, blocks: 2, time_embed: 8, ..Default::default() };
-        c
+        CdsbConfig {
+            network: ResidualMlpConfig { hidden: 16, blocks: 2, time_embed: 8, ..Default::default() },
+            ..Default::default()
+        }
     }
 
     /// A seeded backward policy with its optimiser.

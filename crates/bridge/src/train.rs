@@ -772,8 +772,10 @@ mod tests {
     #[test]
     fn fused_and_autograd_dsm_steps_follow_the_same_loss_trajectory() {
         let data = dataset();
-        let mut c = CdsbConfig::default();
-        c.network = ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() };
+        let mut c = CdsbConfig {
+            network: ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() },
+            ..Default::default()
+        };
         c.heads.hidden = 8;
         (c.dsm.steps, c.dsm.eval_every, c.bridge.stages, c.head_training.steps) = (12, 12, 0, 1);
         (c.optim.batch_size, c.progress_every, c.steps, c.metric.rows) = (64, 1, 10, 16);
