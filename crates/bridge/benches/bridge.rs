@@ -1,5 +1,6 @@
-//! Throughput of the CDSB model: training (examples/s), sampling (next states/s at batch 4096 with
-//! the default N), and the sampler's achieved GFLOP/s beside a plain large f32 matmul's.
+//! Throughput of the CDSB model: training (examples/s), sampling (next states/s at batch 4096)
+//! with Euler–Maruyama at the default N and with the default sampler, and each sampler's
+//! achieved GFLOP/s beside a plain large f32 matmul's, measured in the same run.
 //!
 //! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
 //! both the sampler and candle's matmuls.
@@ -7,7 +8,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use ope_bridge::{train_cdsb, CdsbConfig};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SamplerConfig};
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
@@ -105,28 +106,41 @@ fn main() {
         (t1 - t0).as_secs_f64() * 1e3 / (s1 - s0) as f64
     );
 
-    let model = trained.model.with_threads(threads);
     let obs = &data.observations[..BATCH * OBS];
     let act = &data.actions[..BATCH * ACT];
-    let mut rng = StdRng::seed_from_u64(2);
-    model.step(obs, act, &mut rng).unwrap();
-    let reps = 3;
-    let t = Instant::now();
-    for _ in 0..reps {
-        std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
+    let (json, weights) = trained.model.to_checkpoint();
+    let mut meta: serde_json::Value = serde_json::from_str(&json).expect("model metadata");
+    let (h, blocks) = (config.network.hidden, config.network.blocks);
+    let mut rates = Vec::new();
+    for (name, sampler) in [("Euler–Maruyama", SamplerConfig::EulerMaruyama), ("default", config.sampler)] {
+        meta["config"]["sampler"] = serde_json::to_value(sampler).expect("sampler config");
+        let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(threads);
+        let n = model.sampler().network_calls();
+        let mut rng = StdRng::seed_from_u64(2);
+        model.step(obs, act, &mut rng).unwrap();
+        let reps = 3;
+        let t = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
+        }
+        let secs = t.elapsed().as_secs_f64() / reps as f64;
+        // Multiply-adds per row: input y part and output layer per call, 2 h×h layers per block
+        // per call, and the condition part once.
+        let per_row = n * (2 * OBS * h + blocks * 2 * h * h) + (OBS + ACT) * h;
+        let gflops = 2.0 * (per_row * BATCH) as f64 / secs / 1e9;
+        println!(
+            "sampling, {name} sampler {sampler:?} (batch {BATCH}, {n} network calls): {:.0} next states/s ({:.0} ms per step call, {gflops:.1} GFLOP/s)",
+            BATCH as f64 / secs,
+            secs * 1e3
+        );
+        rates.push(BATCH as f64 / secs);
     }
-    let secs = t.elapsed().as_secs_f64() / reps as f64;
-    let (h, blocks, n) = (config.network.hidden, config.network.blocks, config.steps);
-    // Multiply-adds per row: input y part and output layer per step, 2 h×h layers per block per
-    // step, and the condition part once.
-    let per_row = n * (2 * OBS * h + blocks * 2 * h * h) + (OBS + ACT) * h;
-    let gflops = 2.0 * (per_row * BATCH) as f64 / secs / 1e9;
     println!(
-        "sampling (batch {BATCH}, N = {n}): {:.0} next states/s ({:.0} ms per step call)",
-        BATCH as f64 / secs,
-        secs * 1e3
+        "default sampler against Euler–Maruyama (N = {}): {:.2}x the next states/s",
+        config.steps,
+        rates[1] / rates[0]
     );
     let plain = matmul_gflops(2048, 1024, 1024);
     let layer = matmul_gflops(4096, 256, 256);
-    println!("sampler: {gflops:.1} GFLOP/s; plain f32 matmul 2048x1024x1024: {plain:.1} GFLOP/s (4096x256x256: {layer:.1}); ratio {:.2}", gflops / plain);
+    println!("plain f32 matmul 2048x1024x1024: {plain:.1} GFLOP/s (4096x256x256: {layer:.1})");
 }

@@ -119,6 +119,77 @@ impl Default for MetricConfig {
     }
 }
 
+/// The σ schedule of the probability-flow solvers: where their few network calls go between the
+/// prior's noise level and the data end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SigmaSchedule {
+    /// EDM's `σ_i = (σmax^{1/ρ} + i/(n−1) (σmin^{1/ρ} − σmax^{1/ρ}))^ρ` with ρ = 7 (Karras et al.
+    /// 2022): steps crowd towards the data end.
+    Karras,
+    /// `ln σ` uniform, DPM-Solver's recommendation (for the VE SDE, uniform in diffusion time):
+    /// with the exact denoiser of a Gaussian target, 2–3× smaller error than Karras at 10–15
+    /// steps (`crates/bridge/README.md`, "Sampler").
+    #[default]
+    LogUniform,
+}
+
+/// How [`crate::CdsbModel`] samples next states (the rollouts' path). The bridge stages always
+/// simulate their trajectory caches with Euler–Maruyama on the grid of [`CdsbConfig::steps`].
+/// Configs stored without the field sample with Euler–Maruyama, as they did when trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(tag = "solver", deny_unknown_fields)]
+pub enum SamplerConfig {
+    /// Euler–Maruyama of the backward SDE on the grid of [`CdsbConfig::steps`] (one network call
+    /// per step, noiseless last step).
+    #[default]
+    #[serde(rename = "euler_maruyama")]
+    EulerMaruyama,
+    /// DPM-Solver++(2M) (Lu et al. 2022) on the probability-flow ODE in data-prediction form:
+    /// one network call per step, second order from the previous step's denoised estimate.
+    #[serde(rename = "dpm_solver_2m")]
+    DpmSolver2M {
+        /// Steps, each one network call.
+        steps: usize,
+        /// Where the steps go.
+        #[serde(default)]
+        schedule: SigmaSchedule,
+    },
+    /// EDM's Heun method (Karras et al. 2022, Algorithm 1) on the probability-flow ODE:
+    /// `2 · steps − 1` network calls (the last step, to σ = 0, is an Euler step).
+    #[serde(rename = "heun")]
+    Heun {
+        /// σ levels visited; the solver makes `2 · steps − 1` network calls.
+        steps: usize,
+        /// Where the steps go.
+        #[serde(default)]
+        schedule: SigmaSchedule,
+    },
+}
+
+impl SamplerConfig {
+    /// Network calls per sample, with `grid_steps` the Euler–Maruyama grid ([`CdsbConfig::steps`]).
+    pub fn network_calls(&self, grid_steps: usize) -> usize {
+        match *self {
+            SamplerConfig::EulerMaruyama => grid_steps,
+            SamplerConfig::DpmSolver2M { steps, .. } => steps,
+            SamplerConfig::Heun { steps, .. } => (2 * steps).saturating_sub(1),
+        }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        match *self {
+            SamplerConfig::EulerMaruyama => Ok(()),
+            SamplerConfig::DpmSolver2M { steps, .. } | SamplerConfig::Heun { steps, .. } => {
+                check_range("sampler.steps", steps, 1, MAX_SAMPLER_STEPS)
+            }
+        }
+    }
+}
+
+/// Most steps of a probability-flow solver.
+const MAX_SAMPLER_STEPS: usize = 1000;
+
 /// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
 /// Diff-MB reference (residual MLP 256 × 3, VE σmin 0.01 with σmax from the data, N = 50, 10k DSM
 /// steps, EMA), with EDM-style preconditioning.
@@ -140,8 +211,13 @@ pub struct CdsbConfig {
     pub precondition: bool,
     /// Smallest diffusion time `t0` (the data end of the grid).
     pub t0: f64,
-    /// Euler–Maruyama steps N, for sampling and for the trajectory caches.
+    /// Euler–Maruyama steps N of the bridge stages' trajectory caches, and of sampling when
+    /// `sampler` is Euler–Maruyama.
     pub steps: usize,
+    /// How the model samples next states. Configs stored without the field keep Euler–Maruyama
+    /// at their `steps`; the default is DPM-Solver++(2M) with 15 steps.
+    #[serde(default)]
+    pub sampler: SamplerConfig,
     /// Which network both policies use.
     pub network_kind: NetworkKind,
     /// Shape of both policy networks when `network_kind` is `residual_mlp`.
@@ -174,6 +250,7 @@ impl Default for CdsbConfig {
             precondition: true,
             t0: 1e-3,
             steps: 50,
+            sampler: SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::LogUniform },
             network_kind: NetworkKind::default(),
             network: ResidualMlpConfig::default(),
             transformer: TransformerConfig::default(),
@@ -203,6 +280,7 @@ impl CdsbConfig {
         check_range("network.hidden", self.network.hidden, 1, MAX_WIDTH)?;
         check_range("network.blocks", self.network.blocks, 1, 64)?;
         check_range("steps", self.steps, 1, 10_000)?;
+        self.sampler.validate()?;
         check_range("optim.batch_size", self.optim.batch_size, 1, MAX_BATCH)?;
         check_range("dsm.steps", self.dsm.steps, 1, MAX_STEPS)?;
         check_range("dsm.lr", self.dsm.lr, 1e-8, 1.0)?;
@@ -245,6 +323,20 @@ mod tests {
         // Configs stored before preconditioning and the data-derived σmax keep the plain recipe.
         assert!(!partial.precondition && !partial.sigma_max_from_data);
         assert!(c.precondition && c.sigma_max_from_data);
+        // Configs stored before the sampler field keep sampling with Euler–Maruyama at their N.
+        assert_eq!((partial.sampler, partial.sampler.network_calls(partial.steps)), (SamplerConfig::EulerMaruyama, 20));
+        assert!(matches!(c.sampler, SamplerConfig::DpmSolver2M { .. }));
+        let json = serde_json::to_value(c.sampler).unwrap();
+        assert_eq!(json, serde_json::json!({"solver": "dpm_solver_2m", "steps": 15, "schedule": "log_uniform"}));
+        let heun: CdsbConfig = serde_json::from_str(r#"{"sampler": {"solver": "heun", "steps": 4}}"#).unwrap();
+        assert_eq!(heun.sampler, SamplerConfig::Heun { steps: 4, schedule: SigmaSchedule::LogUniform });
+        assert_eq!(heun.sampler.network_calls(heun.steps), 7);
+        let zero = SamplerConfig::DpmSolver2M { steps: 0, schedule: SigmaSchedule::Karras };
+        assert_eq!(
+            CdsbConfig { sampler: zero, ..c.clone() }.validate().unwrap_err(),
+            "sampler.steps: 0 is outside [1, 1000]"
+        );
+        assert!(serde_json::from_str::<SamplerConfig>(r#"{"solver": "heun", "stpes": 4}"#).is_err());
         // Configs from before the transformer select the residual MLP; the kind is snake_case.
         assert_eq!(partial.network_kind, NetworkKind::ResidualMlp);
         let t: CdsbConfig =

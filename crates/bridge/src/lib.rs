@@ -10,7 +10,10 @@
 //!   `Z(r, y; c)`, either a [`ResidualMlp`] (the default, evaluated frozen on preallocated
 //!   buffers) or the paper's CSDI-style [`FeatureTransformer`] over feature tokens, chosen by
 //!   [`CdsbConfig::network_kind`] ([`NetworkKind`]) for both policies and dispatched by [`BridgeNetwork`];
-//! - [`EulerMaruyama`]: batched, seeded sampling of the backward SDE — the evaluation hot path;
+//! - [`Sampler`]: batched, seeded sampling of `p(y | c)` — the evaluation hot path — by
+//!   [`EulerMaruyama`] on the backward SDE (also the trajectory caches of the bridge stages) or
+//!   by [`ProbabilityFlow`], DPM-Solver++(2M) or Heun on the probability-flow ODE in few network
+//!   calls, as [`CdsbConfig::sampler`] ([`SamplerConfig`]) selects;
 //! - [`train_cdsb`]: stage 0 (conditional denoising score matching, `Z ≡ 0`), stages 1..K
 //!   (alternating likelihood training, eq. 8–10, in the Stein form that needs no second
 //!   derivatives), then the reward and termination heads ([`MlpHead`]);
@@ -79,22 +82,26 @@ mod config;
 mod data;
 mod model;
 mod net;
+mod ode;
 mod policy;
 mod sampler;
 mod sde;
 mod train;
 mod transformer;
 
-pub use config::{BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig};
+pub use config::{
+    BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig, SamplerConfig, SigmaSchedule,
+};
 pub use model::{CdsbModel, KIND};
 pub use net::{
     FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock,
     ResidualMlp, ResidualMlpConfig,
 };
+pub use ode::{OdeMethod, ProbabilityFlow};
 pub use policy::{BridgeNetwork, BridgeWorkspace, FrozenBridgeNetwork, NetworkKind};
-pub use sampler::{EulerMaruyama, SAMPLE_CHUNK};
+pub use sampler::{EulerMaruyama, Sampler, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};
-pub use train::{train_cdsb, TrainedCdsb};
+pub use train::{energy_score, train_cdsb, TrainedCdsb};
 pub use transformer::{
     FeatureTransformer, FrozenTransformer, TransformerConfig, TransformerLayer, TransformerWorkspace,
 };

@@ -12,7 +12,7 @@ use crate::config::CdsbConfig;
 use crate::data::Normalizer;
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
 use crate::policy::{BridgeNetwork, FrozenBridgeNetwork};
-use crate::sampler::EulerMaruyama;
+use crate::sampler::Sampler;
 use ope_nn::backend;
 use ope_nn::kernels::sigmoid;
 
@@ -29,8 +29,8 @@ struct ModelMeta {
 
 /// A conditional diffusion Schrödinger bridge transition model.
 ///
-/// `step` samples `s' = clip(s + Δ)` with the standardised residual `Δ` drawn by Euler–Maruyama
-/// of the backward SDE (EMA weights of `Ẑ`), the reward from the reward head and
+/// `step` samples `s' = clip(s + Δ)` with the standardised residual `Δ` drawn by the config's
+/// [`Sampler`] (EMA weights of `Ẑ`), the reward from the reward head and
 /// `P(terminal)` from the termination head (both on `(s, a)` and, by default, the sampled `Δ`).
 pub struct CdsbModel {
     config: CdsbConfig,
@@ -99,9 +99,9 @@ impl CdsbModel {
         &self.config
     }
 
-    /// The sampler with the model's SDE and grid.
-    pub fn sampler(&self) -> EulerMaruyama {
-        EulerMaruyama::new(&self.config)
+    /// The sampler the model's config selects, on its SDE.
+    pub fn sampler(&self) -> Sampler {
+        Sampler::new(&self.config)
     }
 
     /// Draws standardised residuals `n × observation_dim` for standardised conditions

@@ -1,14 +1,17 @@
 //! Euler–Maruyama simulation of the forward SDE (6) and the backward SDE (7), batched in chunks
-//! over threads, with noise from seeded generators.
+//! over threads, with noise from seeded generators, and the [`Sampler`] a config selects
+//! (Euler–Maruyama or a probability-flow solver of `crate::ode`).
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rand::rngs::SmallRng;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::StandardNormal;
 
-use crate::config::CdsbConfig;
+use crate::config::{CdsbConfig, SamplerConfig};
 use crate::net::FrozenPolicy;
+use crate::ode::{OdeMethod, ProbabilityFlow};
 use crate::sde::{Sde, SdeConfig, TimeGrid};
 
 /// Rows per independently seeded chunk. Fixed, so that samples do not depend on the thread count.
@@ -17,6 +20,63 @@ pub const SAMPLE_CHUNK: usize = 256;
 /// `Ẑ = −(g/s) · n̂`: the backward network predicts the DSM noise `ε`, whose optimum is `−s ∇log p`.
 pub(crate) fn backward_scale(sde: &SdeConfig, r: f64) -> f64 {
     -sde.diffusion(r) / sde.marginal(r).1
+}
+
+/// The standard deviation of the distribution sampling starts from at `r = 1`: with
+/// preconditioning the marginal of unit-variance data, otherwise the SDE's prior.
+pub(crate) fn prior_std(config: &CdsbConfig) -> f64 {
+    if config.precondition {
+        let (m, s) = config.sde.marginal(1.0);
+        (m * m + s * s).sqrt()
+    } else {
+        config.sde.prior_std()
+    }
+}
+
+/// Runs `chunk` on every block of [`SAMPLE_CHUNK`] rows of `conditions` (with the block's row
+/// range, its conditions and its own seed, drawn from `rng` in block order) on up to `threads`
+/// threads, and returns the results in block order: they depend on `rng`, never on `threads`.
+pub(crate) fn for_each_chunk<P, T, F>(
+    policy: &P,
+    conditions: &[f32],
+    rng: &mut dyn RngCore,
+    threads: usize,
+    chunk: F,
+) -> Vec<T>
+where
+    P: FrozenPolicy,
+    T: Send,
+    F: Fn(&mut P::Workspace, Range<usize>, &[f32], u64) -> T + Sync,
+{
+    let dc = policy.condition_dim();
+    let n = conditions.len().checked_div(dc).unwrap_or(0);
+    let chunks = n.div_ceil(SAMPLE_CHUNK);
+    let seeds: Vec<u64> = (0..chunks).map(|_| rng.next_u64()).collect();
+    let next = AtomicUsize::new(0);
+    let threads = threads.clamp(1, chunks.max(1));
+    let run = || {
+        let mut ws = policy.workspace(SAMPLE_CHUNK);
+        let mut done = Vec::new();
+        loop {
+            let ci = next.fetch_add(1, Ordering::Relaxed);
+            if ci >= chunks {
+                return done;
+            }
+            let rows = ci * SAMPLE_CHUNK..((ci + 1) * SAMPLE_CHUNK).min(n);
+            let c = &conditions[rows.start * dc..rows.end * dc];
+            done.push((ci, chunk(&mut ws, rows, c, seeds[ci])));
+        }
+    };
+    let mut results: Vec<(usize, T)> = if threads == 1 {
+        run()
+    } else {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads).map(|_| s.spawn(run)).collect();
+            handles.into_iter().flat_map(|h| h.join().expect("sampler thread panicked")).collect()
+        })
+    };
+    results.sort_by_key(|(ci, _)| *ci);
+    results.into_iter().map(|(_, r)| r).collect()
 }
 
 /// Which SDE a simulation integrates.
@@ -56,14 +116,11 @@ pub struct EulerMaruyama {
 impl EulerMaruyama {
     /// The integrator a config describes: its SDE, grid and prior.
     pub fn new(config: &CdsbConfig) -> Self {
-        let prior_std = if config.precondition {
-            // The marginal at r = 1 of data with unit variance.
-            let (m, s) = config.sde.marginal(1.0);
-            (m * m + s * s).sqrt()
-        } else {
-            config.sde.prior_std()
-        };
-        EulerMaruyama { sde: config.sde, grid: TimeGrid { t0: config.t0, steps: config.steps }, prior_std }
+        EulerMaruyama {
+            sde: config.sde,
+            grid: TimeGrid { t0: config.t0, steps: config.steps },
+            prior_std: prior_std(config),
+        }
     }
 
     /// Draws one `y ~ p(y | c)` per row of `conditions` (`n × condition_dim`) by integrating the
@@ -96,37 +153,11 @@ impl EulerMaruyama {
         threads: usize,
         record: bool,
     ) -> Vec<ChunkResult> {
-        let dc = policy.condition_dim();
-        let n = conditions.len().checked_div(dc).unwrap_or(0);
-        let chunks = n.div_ceil(SAMPLE_CHUNK);
-        let seeds: Vec<u64> = (0..chunks).map(|_| rng.next_u64()).collect();
-        let next = AtomicUsize::new(0);
-        let threads = threads.clamp(1, chunks.max(1));
-        let run = || {
-            let mut ws = policy.workspace(SAMPLE_CHUNK);
-            let mut done = Vec::new();
-            loop {
-                let ci = next.fetch_add(1, Ordering::Relaxed);
-                if ci >= chunks {
-                    return done;
-                }
-                let rows = (ci * SAMPLE_CHUNK..((ci + 1) * SAMPLE_CHUNK).min(n)).len();
-                let start = ci * SAMPLE_CHUNK;
-                let c = &conditions[start * dc..(start + rows) * dc];
-                let y0 = init.map(|y| &y[start * policy.target_dim()..(start + rows) * policy.target_dim()]);
-                done.push((ci, self.chunk(policy, &mut ws, direction, c, y0, seeds[ci], record)));
-            }
-        };
-        let mut results: Vec<(usize, ChunkResult)> = if threads == 1 {
-            run()
-        } else {
-            std::thread::scope(|s| {
-                let handles: Vec<_> = (0..threads).map(|_| s.spawn(run)).collect();
-                handles.into_iter().flat_map(|h| h.join().expect("sampler thread panicked")).collect()
-            })
-        };
-        results.sort_by_key(|(ci, _)| *ci);
-        results.into_iter().map(|(_, r)| r).collect()
+        let dy = policy.target_dim();
+        for_each_chunk(policy, conditions, rng, threads, |ws, rows, c, seed| {
+            let y0 = init.map(|y| &y[rows.start * dy..rows.end * dy]);
+            self.chunk(policy, ws, direction, c, y0, seed, record)
+        })
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -213,5 +244,53 @@ impl EulerMaruyama {
             put(&mut t.policy, steps + 1, k_end, &p);
         }
         (x, traj)
+    }
+}
+
+/// The sampler a config's [`SamplerConfig`] selects: what [`crate::CdsbModel`] draws next
+/// states with.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sampler {
+    /// Euler–Maruyama of the backward SDE.
+    EulerMaruyama(EulerMaruyama),
+    /// A probability-flow ODE solver.
+    ProbabilityFlow(ProbabilityFlow),
+}
+
+impl Sampler {
+    /// The sampler `config.sampler` names, on `config`'s SDE and prior.
+    pub fn new(config: &CdsbConfig) -> Self {
+        match config.sampler {
+            SamplerConfig::EulerMaruyama => Sampler::EulerMaruyama(EulerMaruyama::new(config)),
+            SamplerConfig::DpmSolver2M { steps, schedule } => {
+                Sampler::ProbabilityFlow(ProbabilityFlow::new(config, OdeMethod::DpmSolver2M, steps, schedule))
+            }
+            SamplerConfig::Heun { steps, schedule } => {
+                Sampler::ProbabilityFlow(ProbabilityFlow::new(config, OdeMethod::Heun, steps, schedule))
+            }
+        }
+    }
+
+    /// Network calls per sample.
+    pub fn network_calls(&self) -> usize {
+        match self {
+            Sampler::EulerMaruyama(em) => em.grid.steps,
+            Sampler::ProbabilityFlow(ode) => ode.network_calls(),
+        }
+    }
+
+    /// Draws one `y ~ p(y | c)` per row of `conditions`; the result depends on `rng` only, not
+    /// on `threads` (see [`EulerMaruyama::sample`], [`ProbabilityFlow::sample`]).
+    pub fn sample<P: FrozenPolicy>(
+        &self,
+        policy: &P,
+        conditions: &[f32],
+        rng: &mut dyn RngCore,
+        threads: usize,
+    ) -> Vec<f32> {
+        match self {
+            Sampler::EulerMaruyama(em) => em.sample(policy, conditions, rng, threads),
+            Sampler::ProbabilityFlow(ode) => ode.sample(policy, conditions, rng, threads),
+        }
     }
 }

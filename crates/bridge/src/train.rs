@@ -21,7 +21,7 @@ use crate::data::{Arrays, Normalizer};
 use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
 use crate::policy::BridgeNetwork;
-use crate::sampler::{Direction, EulerMaruyama, Trajectories};
+use crate::sampler::{Direction, EulerMaruyama, Sampler, Trajectories};
 use crate::sde::{Sde, SdeConfig};
 
 // Rows the data-derived σmax looks at (evenly spaced over the training split): the largest
@@ -118,7 +118,10 @@ struct Trainer {
     norm: Normalizer,
     train: Arrays,
     val: Arrays,
+    /// Simulates the trajectory caches of the bridge stages.
     em: EulerMaruyama,
+    /// Draws the samples of the validation energy score: the model's own sampler.
+    sampler: Sampler,
     dev: Device,
     bwd: BridgeNetwork,
     fwd: BridgeNetwork,
@@ -186,6 +189,7 @@ impl Trainer {
         let adamw = cfg.optim.adamw;
         let mut trainer = Trainer {
             em: EulerMaruyama::new(cfg),
+            sampler: Sampler::new(cfg),
             opt_bwd: Trainable::new(&vm, &["bwd."], adamw)?,
             opt_fwd: Trainable::new(&vm, &["fwd."], adamw)?,
             opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
@@ -408,7 +412,7 @@ impl Trainer {
 
     // ---- validation energy score ----
 
-    /// Energy score of the EMA backward policy on validation rows (training rows when there is no
+    /// Energy score of the EMA backward policy, sampled as the model will sample, on validation rows (training rows when there is no
     /// validation split), in standardised residual units, with fixed sampling noise.
     fn energy_score(&self) -> Result<f64, ModelError> {
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
@@ -422,7 +426,7 @@ impl Trainer {
             }
         }
         let mut rng = stream_rng(self.seed, Stream::Metric, 0);
-        let samples = self.em.sample(&frozen, &cond, &mut rng, self.threads);
+        let samples = self.sampler.sample(&frozen, &cond, &mut rng, self.threads);
         Ok(energy_score(&samples, &arrays.target[..rows * dy], dy, k))
     }
 
@@ -692,7 +696,7 @@ fn largest_distance(values: &[f32], dim: usize, max_rows: usize) -> f64 {
 
 /// Mean energy score `(1/K) Σ‖X_k − y‖ − (1/(K(K−1))) Σ_{k<l} ‖X_k − X_l‖` over rows, with `samples`
 /// holding K consecutive draws per row of `targets`.
-pub(crate) fn energy_score(samples: &[f32], targets: &[f32], dim: usize, k: usize) -> f64 {
+pub fn energy_score(samples: &[f32], targets: &[f32], dim: usize, k: usize) -> f64 {
     let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
     let rows = targets.len() / dim;
     let mut total = 0.0;

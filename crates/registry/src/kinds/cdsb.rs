@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SdeConfig};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SamplerConfig, SdeConfig, SigmaSchedule};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor, TransitionModel};
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
@@ -27,7 +27,38 @@ const PROTO_FIELDS: &[(&str, &str)] = &[
     ("sde.sigma_max", "sigma_max"),
     ("sde.sigma_min", "sigma_min"),
     ("head_training.steps", "head_steps"),
+    ("sampler.steps", "sampler_steps"),
 ];
+
+/// DPM-Solver++(2M) steps when a request names the solver without `sampler_steps`.
+const DPM_SOLVER_STEPS: usize = 15;
+/// Heun steps when a request names the solver without `sampler_steps`: 15 network calls, as
+/// DPM-Solver++(2M) makes by default.
+const HEUN_STEPS: usize = 8;
+
+/// The sampler `sampler` and `sampler_steps` of the request select, from the config's.
+fn sampler(current: SamplerConfig, h: &pb::CdsbHyperparameters) -> Result<SamplerConfig, String> {
+    let schedule = SigmaSchedule::default();
+    let chosen = match pb::CdsbSampler::try_from(h.sampler) {
+        Ok(pb::CdsbSampler::Unspecified) => current,
+        Ok(pb::CdsbSampler::EulerMaruyama) => SamplerConfig::EulerMaruyama,
+        Ok(pb::CdsbSampler::DpmSolver2m) => SamplerConfig::DpmSolver2M { steps: DPM_SOLVER_STEPS, schedule },
+        Ok(pb::CdsbSampler::Heun) => SamplerConfig::Heun { steps: HEUN_STEPS, schedule },
+        Err(_) => return Err(format!("cdsb.sampler: unknown value {}", h.sampler)),
+    };
+    Ok(match (chosen, h.sampler_steps) {
+        (_, None) => chosen,
+        (SamplerConfig::EulerMaruyama, Some(_)) => {
+            return Err("cdsb.sampler_steps: Euler–Maruyama samples on the sampling_steps grid; \
+                        set sampling_steps instead"
+                .into())
+        }
+        (SamplerConfig::DpmSolver2M { schedule, .. }, Some(n)) => {
+            SamplerConfig::DpmSolver2M { steps: n as usize, schedule }
+        }
+        (SamplerConfig::Heun { schedule, .. }, Some(n)) => SamplerConfig::Heun { steps: n as usize, schedule },
+    })
+}
 
 impl ModelKind for CdsbKind {
     type Config = CdsbConfig;
@@ -46,6 +77,7 @@ impl ModelKind for CdsbKind {
         c.optim.batch_size = widen(h.batch_size).unwrap_or(c.optim.batch_size);
         c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
         c.head_training.steps = h.head_steps.map_or(c.head_training.steps, u64::from);
+        c.sampler = sampler(c.sampler, h)?;
         if h.sigma_min.is_some() || h.sigma_max.is_some() {
             let SdeConfig::Ve(ve) = &mut c.sde else {
                 return Err("cdsb.sigma_max: σ settings apply to the VE schedule only".into());
@@ -100,5 +132,36 @@ mod tests {
         assert_eq!(CdsbKind::validate(&c).unwrap_err(), "cdsb.hidden_size: 5000 is outside [1, 4096]");
         let c = CdsbConfig { t0: 2.0, ..Default::default() };
         assert!(CdsbKind::validate(&c).unwrap_err().starts_with("cdsb: t0"));
+    }
+
+    fn resolve(h: pb::CdsbHyperparameters) -> Result<CdsbConfig, String> {
+        let mut c = CdsbConfig::default();
+        CdsbKind::apply_hyperparameters(&mut c, &Hyperparameters::Cdsb(h))?;
+        CdsbKind::validate(&c)?;
+        Ok(c)
+    }
+
+    #[test]
+    fn sampler_and_its_steps_map_onto_the_config_with_named_errors() {
+        let schedule = SigmaSchedule::default();
+        let default = resolve(pb::CdsbHyperparameters::default()).unwrap();
+        assert_eq!(default.sampler, CdsbConfig::default().sampler);
+        let steps = |n| pb::CdsbHyperparameters { sampler_steps: Some(n), ..Default::default() };
+        assert_eq!(resolve(steps(12)).unwrap().sampler, SamplerConfig::DpmSolver2M { steps: 12, schedule: schedule });
+        let heun = pb::CdsbHyperparameters { sampler: pb::CdsbSampler::Heun as i32, ..Default::default() };
+        assert_eq!(resolve(heun).unwrap().sampler, SamplerConfig::Heun { steps: HEUN_STEPS, schedule: schedule });
+        let em = pb::CdsbHyperparameters {
+            sampler: pb::CdsbSampler::EulerMaruyama as i32,
+            sampling_steps: Some(80),
+            ..Default::default()
+        };
+        let c = resolve(em.clone()).unwrap();
+        assert_eq!((c.sampler, c.steps), (SamplerConfig::EulerMaruyama, 80));
+        let err = resolve(pb::CdsbHyperparameters { sampler_steps: Some(10), ..em }).unwrap_err();
+        assert!(err.starts_with("cdsb.sampler_steps: Euler–Maruyama samples on the sampling_steps grid"), "{err}");
+        assert_eq!(resolve(steps(0)).unwrap_err(), "cdsb.sampler_steps: 0 is outside [1, 1000]");
+        assert_eq!(resolve(steps(1001)).unwrap_err(), "cdsb.sampler_steps: 1001 is outside [1, 1000]");
+        let unknown = pb::CdsbHyperparameters { sampler: 9, ..Default::default() };
+        assert_eq!(resolve(unknown).unwrap_err(), "cdsb.sampler: unknown value 9");
     }
 }
