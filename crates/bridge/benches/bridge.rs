@@ -1,5 +1,5 @@
 //! Throughput of the CDSB model: training (examples/s), sampling (next states/s at batch 4096)
-//! with Euler–Maruyama at the default N and with the default sampler, and each sampler's
+//! with Euler–Maruyama at the default N and with DPM-Solver++(2M) at 15 calls, and each sampler's
 //! achieved GFLOP/s beside a plain large f32 matmul's, measured in the same run.
 //!
 //! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SamplerConfig};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SamplerConfig, SigmaSchedule};
 use ope_core::{Checkpoint, ControlFlow, Dataset, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
@@ -112,7 +112,8 @@ fn main() {
     let mut meta: serde_json::Value = serde_json::from_str(&json).expect("model metadata");
     let (h, blocks) = (config.network.hidden, config.network.blocks);
     let mut rates = Vec::new();
-    for (name, sampler) in [("Euler–Maruyama", SamplerConfig::EulerMaruyama), ("default", config.sampler)] {
+    let dpm = SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() };
+    for (name, sampler) in [("Euler–Maruyama", SamplerConfig::EulerMaruyama), ("DPM-Solver++(2M)", dpm)] {
         meta["config"]["sampler"] = serde_json::to_value(sampler).expect("sampler config");
         let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(threads);
         let n = model.sampler().network_calls();
@@ -136,7 +137,7 @@ fn main() {
         rates.push(BATCH as f64 / secs);
     }
     println!(
-        "default sampler against Euler–Maruyama (N = {}): {:.2}x the next states/s",
+        "DPM-Solver++(2M) against Euler–Maruyama (N = {}): {:.2}x the next states/s",
         config.steps,
         rates[1] / rates[0]
     );

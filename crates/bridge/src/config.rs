@@ -125,7 +125,7 @@ impl Default for MetricConfig {
 #[serde(rename_all = "snake_case")]
 pub enum SigmaSchedule {
     /// EDM's `σ_i = (σmax^{1/ρ} + i/(n−1) (σmin^{1/ρ} − σmax^{1/ρ}))^ρ` with ρ = 7 (Karras et al.
-    /// 2022): steps crowd towards the data end.
+    /// 2022): small steps in σ near the data end, large ones near the prior.
     Karras,
     /// `ln σ` uniform, DPM-Solver's recommendation (for the VE SDE, uniform in diffusion time):
     /// with the exact denoiser of a Gaussian target, 2–3× smaller error than Karras at 10–15
@@ -214,8 +214,9 @@ pub struct CdsbConfig {
     /// Euler–Maruyama steps N of the bridge stages' trajectory caches, and of sampling when
     /// `sampler` is Euler–Maruyama.
     pub steps: usize,
-    /// How the model samples next states. Configs stored without the field keep Euler–Maruyama
-    /// at their `steps`; the default is DPM-Solver++(2M) with 15 steps.
+    /// How the model samples next states: Euler–Maruyama at `steps` by default (and for configs
+    /// stored without the field). DPM-Solver++(2M) samples 3.3× faster at 15 calls but scored
+    /// 6.5% worse on Hopper (`crates/bridge/README.md`, "Sampler"), so it is opt-in.
     #[serde(default)]
     pub sampler: SamplerConfig,
     /// Which network both policies use.
@@ -250,7 +251,7 @@ impl Default for CdsbConfig {
             precondition: true,
             t0: 1e-3,
             steps: 50,
-            sampler: SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::LogUniform },
+            sampler: SamplerConfig::EulerMaruyama,
             network_kind: NetworkKind::default(),
             network: ResidualMlpConfig::default(),
             transformer: TransformerConfig::default(),
@@ -325,8 +326,9 @@ mod tests {
         assert!(c.precondition && c.sigma_max_from_data);
         // Configs stored before the sampler field keep sampling with Euler–Maruyama at their N.
         assert_eq!((partial.sampler, partial.sampler.network_calls(partial.steps)), (SamplerConfig::EulerMaruyama, 20));
-        assert!(matches!(c.sampler, SamplerConfig::DpmSolver2M { .. }));
-        let json = serde_json::to_value(c.sampler).unwrap();
+        assert_eq!(c.sampler, SamplerConfig::EulerMaruyama);
+        let dpm = SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() };
+        let json = serde_json::to_value(dpm).unwrap();
         assert_eq!(json, serde_json::json!({"solver": "dpm_solver_2m", "steps": 15, "schedule": "log_uniform"}));
         let heun: CdsbConfig = serde_json::from_str(r#"{"sampler": {"solver": "heun", "steps": 4}}"#).unwrap();
         assert_eq!(heun.sampler, SamplerConfig::Heun { steps: 4, schedule: SigmaSchedule::LogUniform });

@@ -320,7 +320,8 @@ mod tests {
     fn samples_depend_on_the_rng_only_not_on_threads() {
         let conditions: Vec<f32> = (0..1000).map(|i| (i % 5) as f32 * 0.5).collect();
         let policy = target(ve());
-        let sampler = Sampler::new(&config(ve(), CdsbConfig::default().sampler));
+        let sampler =
+            Sampler::new(&config(ve(), SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() }));
         let one = draw(&sampler, &policy, &conditions, 4, 1);
         assert_eq!(one, draw(&sampler, &policy, &conditions, 4, 3));
         assert_ne!(one, draw(&sampler, &policy, &conditions, 5, 1));
@@ -337,9 +338,11 @@ mod tests {
         let ratios: Vec<f64> =
             flow.times.windows(2).map(|w| scaled_sigma(&c.sde, w[0]) / scaled_sigma(&c.sde, w[1])).collect();
         assert!(ratios.iter().all(|q| (q / ratios[0] - 1.0).abs() < 1e-6), "{ratios:?}");
-        // Karras levels crowd towards the data end.
+        // Karras levels: small steps in σ at the data end, large ones at the prior (in ln σ the
+        // other way round: the last ratio exceeds the first).
         let karras = sigma_levels(80.0, 0.002, 10, SigmaSchedule::Karras);
         assert!((karras[0] - 80.0).abs() < 1e-9 && (karras[9] - 0.002).abs() < 1e-12);
-        assert!(karras[8] / karras[9] < karras[0] / karras[1]);
+        assert!(karras[8] - karras[9] < karras[0] - karras[1]);
+        assert!(karras[8] / karras[9] > karras[0] / karras[1]);
     }
 }

@@ -146,10 +146,18 @@ mod tests {
         let schedule = SigmaSchedule::default();
         let default = resolve(pb::CdsbHyperparameters::default()).unwrap();
         assert_eq!(default.sampler, CdsbConfig::default().sampler);
-        let steps = |n| pb::CdsbHyperparameters { sampler_steps: Some(n), ..Default::default() };
-        assert_eq!(resolve(steps(12)).unwrap().sampler, SamplerConfig::DpmSolver2M { steps: 12, schedule: schedule });
+        assert_eq!(default.sampler, SamplerConfig::EulerMaruyama);
+        let steps = |n| pb::CdsbHyperparameters {
+            sampler: pb::CdsbSampler::DpmSolver2m as i32,
+            sampler_steps: Some(n),
+            ..Default::default()
+        };
+        assert_eq!(resolve(steps(12)).unwrap().sampler, SamplerConfig::DpmSolver2M { steps: 12, schedule });
+        let dpm = pb::CdsbHyperparameters { sampler: pb::CdsbSampler::DpmSolver2m as i32, ..Default::default() };
+        let default_steps = SamplerConfig::DpmSolver2M { steps: DPM_SOLVER_STEPS, schedule };
+        assert_eq!(resolve(dpm).unwrap().sampler, default_steps);
         let heun = pb::CdsbHyperparameters { sampler: pb::CdsbSampler::Heun as i32, ..Default::default() };
-        assert_eq!(resolve(heun).unwrap().sampler, SamplerConfig::Heun { steps: HEUN_STEPS, schedule: schedule });
+        assert_eq!(resolve(heun).unwrap().sampler, SamplerConfig::Heun { steps: HEUN_STEPS, schedule });
         let em = pb::CdsbHyperparameters {
             sampler: pb::CdsbSampler::EulerMaruyama as i32,
             sampling_steps: Some(80),
