@@ -163,7 +163,7 @@ mod tests {
             sampling_steps: Some(80),
             ..Default::default()
         };
-        let c = resolve(em.clone()).unwrap();
+        let c = resolve(em).unwrap();
         assert_eq!((c.sampler, c.steps), (SamplerConfig::EulerMaruyama, 80));
         let err = resolve(pb::CdsbHyperparameters { sampler_steps: Some(10), ..em }).unwrap_err();
         assert!(err.starts_with("cdsb.sampler_steps: Euler–Maruyama samples on the sampling_steps grid"), "{err}");
