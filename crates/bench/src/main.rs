@@ -182,6 +182,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         date: today_utc(),
         server: service.description.clone(),
         threads: thread_settings(),
+        seed: args.seed,
         tasks: Vec::new(),
         wall_s: 0.0,
     };

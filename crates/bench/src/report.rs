@@ -3,7 +3,9 @@
 
 use std::{fmt::Write, path::Path};
 
-use crate::{plot_task, score::median, BenchError, BenchResults, EstimatorResult, Metrics, SettingResult, SpeedResult};
+use crate::{
+    plot_task, score::median, BenchError, BenchResults, EstimatorResult, Metrics, Mode, SettingResult, SpeedResult,
+};
 
 /// The load average at the start, as text.
 fn load(m: &crate::Machine) -> String {
@@ -92,6 +94,96 @@ fn median_table(out: &mut String, run: &BenchResults, pick: fn(&EstimatorResult)
         );
     }
     out.push_str("\nEach column is the median of the per-task figures; absolute errors are in each task's own unit and are given per task only.\n\n");
+}
+
+/// Mean and (sample) standard deviation.
+fn mean_sd(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = if xs.len() > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (mean, var.sqrt())
+}
+
+/// Runs that differ only in their seed (same mode and estimators) summarised over the seeds: per
+/// task and estimator, NAE mean ± sd over seeds and the seeds' mean Spearman, regret@1 and
+/// coverage of the primary setting. Nothing when no two runs share a mode and estimators.
+fn seeds_section(out: &mut String, runs: &[BenchResults]) {
+    let estimators = |r: &BenchResults| -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        for e in r.tasks.iter().flat_map(|t| &t.estimators) {
+            if !names.contains(&e.estimator) {
+                names.push(e.estimator.clone());
+            }
+        }
+        names
+    };
+    let mut groups: Vec<(Mode, Vec<String>, Vec<&BenchResults>)> = Vec::new();
+    for run in runs {
+        let key = (run.mode, estimators(run));
+        match groups.iter_mut().find(|(m, e, _)| (*m, e) == (key.0, &key.1)) {
+            Some((_, _, members)) => members.push(run),
+            None => groups.push((key.0, key.1, vec![run])),
+        }
+    }
+    for (mode, names, members) in groups {
+        let mut seeds: Vec<u64> = members.iter().map(|r| r.seed).collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        if seeds.len() < 2 {
+            continue;
+        }
+        let _ = writeln!(
+            out,
+            "## {} mode over {} training seeds ({})\n",
+            mode.as_str(),
+            seeds.len(),
+            seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
+        );
+        let _ = writeln!(out, "Primary setting; each run's own section below has the details and its command.\n");
+        out.push_str(
+            "| task | estimator | NAE mean ± sd over seeds | Spearman (mean) | regret@1 (mean) | coverage (mean) |\n",
+        );
+        out.push_str("|---|---|---|---|---|---|\n");
+        let mut tasks: Vec<&str> = Vec::new();
+        for t in members.iter().flat_map(|r| &r.tasks) {
+            if !tasks.contains(&t.task.as_str()) {
+                tasks.push(&t.task);
+            }
+        }
+        let mut per_estimator: Vec<(String, Vec<f64>)> = names.iter().map(|n| (n.clone(), Vec::new())).collect();
+        for task in tasks {
+            for (name, task_means) in per_estimator.iter_mut() {
+                let ms: Vec<&Metrics> = members
+                    .iter()
+                    .flat_map(|r| &r.tasks)
+                    .filter(|t| t.task == task)
+                    .flat_map(|t| &t.estimators)
+                    .filter(|e| &e.estimator == name)
+                    .map(|e| &e.primary.metrics)
+                    .collect();
+                if ms.is_empty() {
+                    continue;
+                }
+                let (nae, sd) = mean_sd(&ms.iter().map(|m| m.nae_mean).collect::<Vec<_>>());
+                let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
+                let of = |f: fn(&Metrics) -> f64| mean_sd(&ms.iter().map(|m| f(m)).collect::<Vec<_>>()).0;
+                let _ = writeln!(
+                    out,
+                    "| {task} | {name} ({} seeds) | {nae:.3} ± {sd:.3} | {} | {:.3} | {:.2} |",
+                    ms.len(),
+                    opt((!rhos.is_empty()).then(|| mean_sd(&rhos).0), 2),
+                    of(|m| m.regret_at_1),
+                    of(|m| m.coverage)
+                );
+                task_means.push(nae);
+            }
+        }
+        for (name, task_means) in per_estimator.iter().filter(|(_, v)| !v.is_empty()) {
+            let _ =
+                writeln!(out, "| median over {} tasks | {name} | {:.3} | | | |", task_means.len(), median(task_means));
+        }
+        out.push('\n');
+    }
 }
 
 /// Says, per task, whether CDSB beat the Gaussian model on NAE and Spearman, with the figures.
@@ -348,6 +440,7 @@ simulators (`docs/data-format.md` gives their origin and format). `bench-ope gen
 in the same format from the reference environments of `crates/envs` (Monte Carlo ground truth, or the closed form for \
 the linear-Gaussian system); CI runs the quick pipeline on such a task (`crates/bench/tests/smoke.rs`).\n\n",
     );
+    seeds_section(&mut out, runs);
     for run in runs {
         run_section(&mut out, run);
     }

@@ -44,11 +44,29 @@ pub(crate) fn importance_estimator(name: &str) -> Option<pb::Estimator> {
     }
 }
 
+/// The CDSB variant named `name`: `cdsb` (the mode's settings) or `dsm` (no bridge stages: DSM
+/// only), optionally `-linear` (diffusing around the linear reference) or `-residual` (the
+/// standardised residual itself); without a suffix, the service's default reference.
+fn cdsb_variant(name: &str) -> Option<(bool, pb::CdsbReference)> {
+    let (base, reference) = match name.rsplit_once('-') {
+        Some((base, "linear")) => (base, pb::CdsbReference::Linear),
+        Some((base, "residual")) => (base, pb::CdsbReference::None),
+        _ => (name, pb::CdsbReference::Unspecified),
+    };
+    match base {
+        "cdsb" => Some((false, reference)),
+        "dsm" => Some((true, reference)),
+        _ => None,
+    }
+}
+
 impl RunSettings {
     /// The training request of `estimator` on `dataset_id`.
     ///
-    /// `estimator` is a model kind (`gaussian`, `cdsb`), optionally with a bootstrap ensemble
-    /// size, as in `gaussian-ensemble5`: its intervals then include model uncertainty.
+    /// `estimator` is a model kind (`gaussian`, `cdsb`) or a CDSB variant (`dsm`: no bridge
+    /// stages; `-linear` / `-residual`: the diffused target, as in `dsm-linear`), optionally with a
+    /// bootstrap ensemble size, as in `gaussian-ensemble5`: its intervals then include model
+    /// uncertainty.
     pub fn training_request(
         &self,
         estimator: &str,
@@ -69,19 +87,23 @@ impl RunSettings {
                     ..Default::default()
                 }),
             ),
-            "cdsb" => (
-                pb::ModelKind::Cdsb,
-                Hyperparameters::Cdsb(pb::CdsbHyperparameters {
-                    hidden_size: self.cdsb.hidden_size,
-                    blocks: self.cdsb.blocks,
-                    dsm_steps: self.cdsb.dsm_steps,
-                    bridge_stages: self.cdsb.bridge_stages,
-                    sampling_steps: self.cdsb.sampling_steps,
-                    head_steps: self.cdsb.head_steps,
-                    ..Default::default()
-                }),
-            ),
-            other => return Err(BenchError::UnknownEstimator(other.to_string())),
+            other => {
+                let (dsm_only, reference) =
+                    cdsb_variant(other).ok_or_else(|| BenchError::UnknownEstimator(other.to_string()))?;
+                (
+                    pb::ModelKind::Cdsb,
+                    Hyperparameters::Cdsb(pb::CdsbHyperparameters {
+                        hidden_size: self.cdsb.hidden_size,
+                        blocks: self.cdsb.blocks,
+                        dsm_steps: self.cdsb.dsm_steps,
+                        bridge_stages: if dsm_only { Some(0) } else { self.cdsb.bridge_stages },
+                        sampling_steps: self.cdsb.sampling_steps,
+                        head_steps: self.cdsb.head_steps,
+                        reference: reference as i32,
+                        ..Default::default()
+                    }),
+                )
+            }
         };
         Ok(pb::CreateTrainingJobRequest {
             dataset_id,
@@ -174,6 +196,15 @@ mod tests {
         let full = Mode::Full.settings(vec![]).training_request("gaussian", 3).unwrap();
         assert_eq!(full.hyperparameters, Some(Hyperparameters::Gaussian(Default::default())));
         assert!(Mode::Full.settings(vec![]).training_request("fqe", 3).is_err());
+        // CDSB variants: DSM only drops the stages; the suffix picks the diffused target.
+        let cdsb = |name: &str| match Mode::Full.settings(vec![]).training_request(name, 3).unwrap().hyperparameters {
+            Some(Hyperparameters::Cdsb(h)) => (h.bridge_stages, h.reference),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(cdsb("cdsb"), (None, pb::CdsbReference::Unspecified as i32));
+        assert_eq!(cdsb("dsm-linear"), (Some(0), pb::CdsbReference::Linear as i32));
+        assert_eq!(cdsb("cdsb-residual-ensemble3"), (None, pb::CdsbReference::None as i32));
+        assert!(Mode::Full.settings(vec![]).training_request("dsm-cubic", 3).is_err());
     }
 
     #[test]

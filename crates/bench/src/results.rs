@@ -19,6 +19,9 @@ pub struct BenchResults {
     pub server: String,
     /// `RAYON_NUM_THREADS` and `OPE_SAMPLER_THREADS` as set for the run (`unset` otherwise).
     pub threads: String,
+    /// The training and evaluation seed (`--seed`; 0 in results written before it was recorded).
+    #[serde(default)]
+    pub seed: u64,
     /// Per task.
     pub tasks: Vec<TaskResult>,
     /// Wall time of the whole run, in seconds.

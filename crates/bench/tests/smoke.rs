@@ -97,13 +97,14 @@ async fn quick_pipeline_on_a_generated_task() {
         date: ope_bench::today_utc(),
         server: "in-process".into(),
         threads: ope_bench::thread_settings(),
+        seed: 0,
         tasks: vec![result],
         wall_s: 1.0,
     };
     let json = serde_json::to_string(&results).unwrap();
     let back: BenchResults = serde_json::from_str(&json).unwrap();
     let report = dir.path().join("BENCHMARKS.md");
-    write_report(&[back], &[], "smoke", &report).unwrap();
+    write_report(std::slice::from_ref(&back), &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(
         text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg"),
@@ -112,4 +113,13 @@ async fn quick_pipeline_on_a_generated_task() {
     let svg =
         std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
+
+    // Two runs that differ only in the seed get a summary over seeds: the same figures twice
+    // have a standard deviation of zero.
+    let reseeded = BenchResults { seed: 1, ..back.clone() };
+    write_report(&[back.clone(), reseeded], &[], "smoke", &report).unwrap();
+    let text = std::fs::read_to_string(&report).unwrap();
+    let nae = back.tasks[0].estimators[0].primary.metrics.nae_mean;
+    let row = format!("| pendulum-smoke | gaussian (2 seeds) | {nae:.3} ± 0.000 |");
+    assert!(text.contains("## quick mode over 2 training seeds (0, 1)") && text.contains(&row), "{text}");
 }

@@ -203,6 +203,21 @@ impl SamplerConfig {
     }
 }
 
+/// The conditional mean the diffusion works around: what the backward SDE generates is the
+/// standardised residual `y` of `s' − s`, or what a reference model of `y` gets wrong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceMean {
+    /// Diffuse `y` itself (and configs stored without the field).
+    #[default]
+    None,
+    /// Diffuse `z = (y − B c) / τ`, the residual of the linear-Gaussian least-squares fit
+    /// `y ~ N(B c, diag τ²)` on the training rows, so that the network spends its capacity on
+    /// what the linear dynamics miss, at unit scale (the regression-then-diffusion split of
+    /// CorrDiff, Mardani et al. 2023, with a closed-form regression).
+    Linear,
+}
+
 /// Most steps of a probability-flow solver.
 const MAX_SAMPLER_STEPS: usize = 1000;
 
@@ -225,6 +240,10 @@ pub struct CdsbConfig {
     /// field keep the plain form.
     #[serde(default)]
     pub precondition: bool,
+    /// What the diffusion generates: the standardised residual, or its part that a linear
+    /// reference misses. Configs stored without the field diffuse the residual.
+    #[serde(default)]
+    pub reference: ReferenceMean,
     /// Smallest diffusion time `t0` (the data end of the grid).
     pub t0: f64,
     /// Euler–Maruyama steps N of the bridge stages' trajectory caches, and of sampling when
@@ -265,6 +284,7 @@ impl Default for CdsbConfig {
             sde: SdeConfig::default(),
             sigma_max_from_data: true,
             precondition: true,
+            reference: ReferenceMean::None,
             t0: 1e-3,
             steps: 50,
             sampler: SamplerConfig::EulerMaruyama,

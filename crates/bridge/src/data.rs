@@ -30,6 +30,100 @@ pub(crate) struct Normalizer {
     /// absent from models trained without one, which read the raw logit.
     #[serde(default)]
     pub terminal_calibration: Option<PlattScaling>,
+    /// The linear reference the diffused target is taken around; absent from models that
+    /// diffuse the standardised residual itself (and from checkpoints written before it).
+    #[serde(default)]
+    pub linear_reference: Option<LinearReference>,
+}
+
+/// Ridge of the linear reference, per training row: conditions are standardised, so `XᵀX / n` is
+/// their correlation matrix and this shrinks it by 1e-4 toward the identity — nothing for
+/// informative columns, enough to keep a constant column (a centred constant action) solvable.
+const LINEAR_REFERENCE_RIDGE: f64 = 1e-4;
+
+/// The linear-Gaussian reference `y ~ N(B c, diag τ²)` of the standardised residual `y` given
+/// the standardised condition `c`: `B` by ridge least squares on the training rows, `τ` the
+/// per-column std of what it leaves. The diffused target is then `z = (y − B c) / τ`, what the
+/// reference gets wrong at unit scale; no intercept, as `c` and `y` are centred on those rows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct LinearReference {
+    /// `B`, `condition_dim × observation_dim`, row-major (`y_j = Σ_k c_k coef[k·dy + j]`).
+    pub coef: Vec<f32>,
+    /// `τ` per observation column.
+    pub scale: Vec<f32>,
+}
+
+impl LinearReference {
+    /// Fits `y ≈ B c` on `rows` conditions (`dc` wide) and standardised residuals (`dy` wide).
+    pub fn fit(cond: &[f32], residual: &[f32], dc: usize, dy: usize) -> Self {
+        let rows = residual.len() / dy.max(1);
+        let mut gram = nalgebra::DMatrix::<f64>::zeros(dc, dc);
+        let mut cross = nalgebra::DMatrix::<f64>::zeros(dc, dy);
+        for (c, y) in cond.chunks_exact(dc).zip(residual.chunks_exact(dy)) {
+            for (k, &ck) in c.iter().enumerate() {
+                for (l, &cl) in c.iter().enumerate().skip(k) {
+                    gram[(k, l)] += ck as f64 * cl as f64;
+                }
+                for (j, &yj) in y.iter().enumerate() {
+                    cross[(k, j)] += ck as f64 * yj as f64;
+                }
+            }
+        }
+        let ridge = LINEAR_REFERENCE_RIDGE * rows.max(1) as f64;
+        for k in 0..dc {
+            for l in 0..k {
+                gram[(k, l)] = gram[(l, k)];
+            }
+            gram[(k, k)] += ridge;
+        }
+        // The ridge makes the Gram matrix positive definite, so Cholesky cannot fail.
+        let coef = gram.cholesky().expect("a ridge-regularised Gram matrix is positive definite").solve(&cross);
+        let mut reference = LinearReference {
+            coef: (0..dc * dy).map(|i| coef[(i / dy, i % dy)] as f32).collect(),
+            scale: vec![1.0; dy],
+        };
+        let left = reference.whiten(cond, residual);
+        reference.scale = column_moments(dy, rows, |i, j| left[i * dy + j]).1;
+        reference
+    }
+
+    /// `B c` of one condition row, added to `out`.
+    fn add_mean(&self, c: &[f32], out: &mut [f32]) {
+        let dy = out.len();
+        for (&ck, row) in c.iter().zip(self.coef.chunks_exact(dy)) {
+            for (o, &b) in out.iter_mut().zip(row) {
+                *o += ck * b;
+            }
+        }
+    }
+
+    /// Targets `z = (y − B c) / τ` of standardised residuals `y`.
+    pub fn whiten(&self, cond: &[f32], residual: &[f32]) -> Vec<f32> {
+        let dy = self.scale.len();
+        let dc = self.coef.len() / dy.max(1);
+        let mut out = vec![0.0; residual.len()];
+        for ((c, y), z) in cond.chunks_exact(dc).zip(residual.chunks_exact(dy)).zip(out.chunks_exact_mut(dy)) {
+            self.add_mean(c, z);
+            for ((z, &y), &t) in z.iter_mut().zip(y).zip(&self.scale) {
+                *z = (y - *z) / t;
+            }
+        }
+        out
+    }
+
+    /// Standardised residuals `y = B c + τ z` of targets `z`.
+    pub fn colour(&self, cond: &[f32], target: &[f32]) -> Vec<f32> {
+        let dy = self.scale.len();
+        let dc = self.coef.len() / dy.max(1);
+        let mut out = vec![0.0; target.len()];
+        for ((c, z), y) in cond.chunks_exact(dc).zip(target.chunks_exact(dy)).zip(out.chunks_exact_mut(dy)) {
+            self.add_mean(c, y);
+            for ((y, &z), &t) in y.iter_mut().zip(z).zip(&self.scale) {
+                *y += t * z;
+            }
+        }
+        out
+    }
 }
 
 /// Checkpoints written before `terminal_seen` existed keep using their termination head.
@@ -64,6 +158,32 @@ impl Normalizer {
                 [fold(f32::min, f32::INFINITY), fold(f32::max, f32::NEG_INFINITY)]
             }),
             terminal_calibration: None,
+            linear_reference: None,
+        }
+    }
+
+    /// The diffused targets of standardised conditions and residuals: `z` of the linear
+    /// reference, or the residuals themselves without one.
+    pub fn targets(&self, cond: &[f32], residual: &[f32]) -> Vec<f32> {
+        match &self.linear_reference {
+            Some(reference) => reference.whiten(cond, residual),
+            None => residual.to_vec(),
+        }
+    }
+
+    /// The standardised residuals of diffused targets (the inverse of [`Normalizer::targets`]).
+    pub fn residuals_of_targets(&self, cond: &[f32], target: &[f32]) -> Vec<f32> {
+        match &self.linear_reference {
+            Some(reference) => reference.colour(cond, target),
+            None => target.to_vec(),
+        }
+    }
+
+    /// How much one unit of each target column is in standardised residual units (`τ`, or 1).
+    pub fn target_scale(&self) -> Vec<f32> {
+        match &self.linear_reference {
+            Some(reference) => reference.scale.clone(),
+            None => vec![1.0; self.observation_dim],
         }
     }
 
@@ -124,7 +244,9 @@ pub(crate) struct Arrays {
     pub rows: usize,
     /// `rows × condition_dim`.
     pub cond: Vec<f32>,
-    /// `rows × observation_dim` standardised residuals.
+    /// `rows × observation_dim` standardised residuals, which the heads read.
+    pub residual: Vec<f32>,
+    /// `rows × observation_dim` diffused targets ([`Normalizer::targets`]).
     pub target: Vec<f32>,
     /// Standardised rewards.
     pub reward: Vec<f32>,
@@ -134,10 +256,13 @@ pub(crate) struct Arrays {
 
 impl Arrays {
     pub fn new(norm: &Normalizer, d: &Dataset) -> Self {
+        let cond = norm.conditions(&d.observations, &d.actions);
+        let residual = norm.residuals(&d.observations, &d.next_observations);
         Arrays {
             rows: d.len(),
-            cond: norm.conditions(&d.observations, &d.actions),
-            target: norm.residuals(&d.observations, &d.next_observations),
+            target: norm.targets(&cond, &residual),
+            cond,
+            residual,
             reward: d.rewards.iter().map(|&r| (r - norm.reward_mean) / norm.reward_std).collect(),
             terminal: d.terminals.iter().map(|&t| if t { 1.0 } else { 0.0 }).collect(),
         }
@@ -177,5 +302,36 @@ mod tests {
         // range do not clip.
         assert_eq!((n.clip_reward(7.0), n.clip_reward(2.0)), (3.0, 2.0));
         assert_eq!(Normalizer { reward_range: None, ..n.clone() }.clip_reward(7.0), 7.0);
+        // Without a reference the diffused target is the residual itself.
+        assert_eq!(n.targets(&a.cond, &a.residual), a.residual);
+        assert_eq!(n.target_scale(), vec![1.0]);
+    }
+
+    #[test]
+    fn the_linear_reference_recovers_linear_dynamics_and_inverts() {
+        // y = 2 c₀ − c₁ + 0.1 ε in two target columns (the second is y₀ negated), c₂ constant 0.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let rows = 4000;
+        let (mut cond, mut residual, mut noise) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..rows {
+            let (c0, c1): (f32, f32) = (rng.random_range(-1.7..1.7), rng.random_range(-1.7..1.7));
+            let e: f32 = rng.random_range(-1.0..1.0) * 3f32.sqrt();
+            let y = 2.0 * c0 - c1 + 0.1 * e;
+            cond.extend([c0, c1, 0.0]);
+            residual.extend([y, -y]);
+            noise.push(e);
+        }
+        let reference = LinearReference::fit(&cond, &residual, 3, 2);
+        let b = |k: usize, j: usize| reference.coef[k * 2 + j];
+        assert!((b(0, 0) - 2.0).abs() < 0.01 && (b(1, 0) + 1.0).abs() < 0.01, "{:?}", reference.coef);
+        assert!((b(0, 1) + 2.0).abs() < 0.01 && b(2, 0) == 0.0, "{:?}", reference.coef);
+        // What is left is the noise: std 0.1, and z is the standardised noise itself.
+        assert!((reference.scale[0] - 0.1).abs() < 0.005, "{:?}", reference.scale);
+        let z = reference.whiten(&cond, &residual);
+        let mismatch = z.chunks_exact(2).zip(&noise).map(|(z, e)| (z[0] - e).abs()).fold(0.0f32, f32::max);
+        assert!(mismatch < 0.1, "{mismatch}");
+        let back = reference.colour(&cond, &z);
+        assert!(back.iter().zip(&residual).all(|(a, b)| (a - b).abs() < 1e-4));
     }
 }

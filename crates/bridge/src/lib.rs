@@ -91,7 +91,8 @@ mod train;
 mod transformer;
 
 pub use config::{
-    BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig, SamplerConfig, SigmaSchedule,
+    BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig, ReferenceMean, SamplerConfig,
+    SigmaSchedule,
 };
 pub use model::{CdsbModel, KIND};
 pub use net::{

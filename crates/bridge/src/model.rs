@@ -104,9 +104,10 @@ impl CdsbModel {
         Sampler::new(&self.config)
     }
 
-    /// Draws standardised residuals `n × observation_dim` for standardised conditions
+    /// Draws diffused targets `n × observation_dim` (standardised residuals, or what the
+    /// linear reference misses of them) for standardised conditions
     /// `n × (observation_dim + action_dim)`.
-    pub(crate) fn sample_standardised(&self, cond: &[f32], rng: &mut dyn RngCore) -> Vec<f32> {
+    pub(crate) fn sample_targets(&self, cond: &[f32], rng: &mut dyn RngCore) -> Vec<f32> {
         self.sampler().sample(&self.backward, cond, rng, self.threads)
     }
 }
@@ -135,7 +136,7 @@ impl TransitionModel for CdsbModel {
             )));
         }
         let cond = self.norm.conditions(observations, actions);
-        let sampled = self.sample_standardised(&cond, rng);
+        let sampled = self.norm.residuals_of_targets(&cond, &self.sample_targets(&cond, rng));
         let next_observations = self.norm.next_states(observations, &sampled);
         // The heads read the residual of the state the rollout continues from: the clipped one.
         let y = self.norm.residuals(observations, &next_observations);

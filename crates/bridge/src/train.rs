@@ -17,8 +17,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::config::CdsbConfig;
-use crate::data::{Arrays, Normalizer};
+use crate::config::{CdsbConfig, ReferenceMean};
+use crate::data::{Arrays, LinearReference, Normalizer};
 use crate::fused::{DsmBatch, FusedDsm};
 use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
@@ -172,7 +172,14 @@ fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor,
 
 impl Trainer {
     fn new(data: &TrainingData, cfg: &CdsbConfig, seed: u64) -> Result<Self, ModelError> {
-        let norm = Normalizer::fit(&data.train);
+        let mut norm = Normalizer::fit(&data.train);
+        if cfg.reference == ReferenceMean::Linear {
+            let d = &data.train;
+            let cond = norm.conditions(&d.observations, &d.actions);
+            let residual = norm.residuals(&d.observations, &d.next_observations);
+            norm.linear_reference =
+                Some(LinearReference::fit(&cond, &residual, norm.condition_dim(), norm.observation_dim));
+        }
         let (train, val) = (Arrays::new(&norm, &data.train), Arrays::new(&norm, &data.validation));
         let mut cfg = cfg.clone();
         if let (true, SdeConfig::Ve(ve)) = (cfg.sigma_max_from_data, &mut cfg.sde) {
@@ -450,8 +457,10 @@ impl Trainer {
 
     // ---- validation energy score ----
 
-    /// Energy score of the EMA backward policy, sampled as the model will sample, on validation rows (training rows when there is no
-    /// validation split), in standardised residual units, with fixed sampling noise.
+    /// Energy score of the EMA backward policy, sampled as the model will sample, on validation
+    /// rows (training rows when there is no validation split), with fixed sampling noise, in
+    /// standardised residual units whatever the diffused target (a reference's mean `B c` is the
+    /// same for a row's samples and its target, so only the scale `τ` enters).
     fn energy_score(&self) -> Result<f64, ModelError> {
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
         let (dy, dc, k) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.metric.samples);
@@ -464,8 +473,11 @@ impl Trainer {
             }
         }
         let mut rng = stream_rng(self.seed, Stream::Metric, 0);
-        let samples = self.sampler.sample(&frozen, &cond, &mut rng, self.threads);
-        Ok(energy_score(&samples, &arrays.target[..rows * dy], dy, k))
+        let scale = self.norm.target_scale();
+        let in_residual_units =
+            |v: &[f32]| -> Vec<f32> { v.iter().enumerate().map(|(i, &x)| x * scale[i % dy]).collect() };
+        let samples = in_residual_units(&self.sampler.sample(&frozen, &cond, &mut rng, self.threads));
+        Ok(energy_score(&samples, &in_residual_units(&arrays.target[..rows * dy]), dy, k))
     }
 
     // ---- stages 1..K ----
@@ -622,7 +634,7 @@ impl Trainer {
         for &i in idx {
             x.extend_from_slice(&arrays.cond[i * dc..(i + 1) * dc]);
             if with_y {
-                x.extend_from_slice(&arrays.target[i * dy..(i + 1) * dy]);
+                x.extend_from_slice(&arrays.residual[i * dy..(i + 1) * dy]);
             }
         }
         (x, if with_y { dc + dy } else { dc })

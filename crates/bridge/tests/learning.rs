@@ -4,8 +4,8 @@
 #![allow(clippy::field_reassign_with_default)]
 
 use ope_bridge::{
-    train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ResidualMlpConfig, SdeConfig, TrainedCdsb,
-    TransformerConfig, VeSde, VpSde,
+    train_cdsb, CdsbConfig, CdsbModel, HeadConfig, NetworkKind, ReferenceMean, ResidualMlpConfig, SdeConfig,
+    TrainedCdsb, TransformerConfig, VeSde, VpSde,
 };
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_nn::EpisodeSplit;
@@ -167,9 +167,28 @@ fn transformer_learns_a_linear_gaussian_transition_and_round_trips() {
 }
 
 #[test]
+fn learns_a_linear_gaussian_transition_around_the_linear_reference() {
+    let c = CdsbConfig { reference: ReferenceMean::Linear, ..tiny() };
+    let t = check_linear_gaussian(&c);
+    let (json, _) = t.model.to_checkpoint();
+    assert!(json.contains(r#""linear_reference":{"coef""#), "the reference is stored with the model: {json}");
+}
+
+#[test]
 fn learns_a_bimodal_transition() {
+    check_bimodal(&tiny());
+}
+
+/// The linear reference is wrong in a known way here (one mode at the centre): the diffusion has
+/// to put the two modes back around it.
+#[test]
+fn learns_a_bimodal_transition_around_the_linear_reference() {
+    check_bimodal(&CdsbConfig { reference: ReferenceMean::Linear, ..tiny() });
+}
+
+fn check_bimodal(c: &CdsbConfig) {
     let d = dataset(2, |s, a, r| s + a + if r.random_bool(0.5) { 1.0 } else { -1.0 });
-    let t = train(&d, &tiny());
+    let t = train(&d, c);
     for (s, a) in [(0.0f32, 0.0f32), (0.5, -0.5), (-0.5, 0.8)] {
         let x = samples(&t.model, s, a, 2000, 4);
         let centre = s + a;

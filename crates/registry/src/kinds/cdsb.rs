@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, SamplerConfig, SdeConfig, SigmaSchedule};
+use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, ReferenceMean, SamplerConfig, SdeConfig, SigmaSchedule};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
@@ -78,6 +78,12 @@ impl ModelKind for CdsbKind {
         c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
         c.head_training.steps = h.head_steps.map_or(c.head_training.steps, u64::from);
         c.sampler = sampler(c.sampler, h)?;
+        c.reference = match pb::CdsbReference::try_from(h.reference) {
+            Ok(pb::CdsbReference::Unspecified) => c.reference,
+            Ok(pb::CdsbReference::None) => ReferenceMean::None,
+            Ok(pb::CdsbReference::Linear) => ReferenceMean::Linear,
+            Err(_) => return Err(format!("cdsb.reference: unknown value {}", h.reference)),
+        };
         if h.sigma_min.is_some() || h.sigma_max.is_some() {
             let SdeConfig::Ve(ve) = &mut c.sde else {
                 return Err("cdsb.sigma_max: σ settings apply to the VE schedule only".into());
