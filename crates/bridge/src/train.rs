@@ -302,7 +302,7 @@ impl Trainer {
     /// Books one finished step: progress every `progress_every` steps.
     fn tick(&mut self, stage: &str, loss: f64, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         self.state.global_step += 1;
-        self.log.record(stage, self.state.global_step, loss, self.cfg.optim.batch_size)?;
+        self.log.record(monitor, stage, self.state.global_step, loss, self.cfg.optim.batch_size)?;
         if due(self.state.global_step, self.cfg.progress_every.max(1)) {
             self.report(stage, None, monitor)?;
         }

@@ -42,4 +42,10 @@ pub trait TrainingMonitor {
     fn progress(&mut self, progress: &TrainingProgress) -> ControlFlow;
     /// Called periodically with a snapshot from which training can resume.
     fn checkpoint(&mut self, checkpoint: Checkpoint);
+    /// Called after every training step, so that a stop is heard between progress reports (which
+    /// can be thousands of steps apart); `true` makes the trainer stop with
+    /// [`crate::ModelError::Cancelled`]. It must be cheap: read a flag, touch nothing else.
+    fn should_stop(&mut self) -> bool {
+        false
+    }
 }

@@ -173,7 +173,7 @@ pub fn train_gaussian(
         .map_err(backend)?;
         let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
         let done = step + 1;
-        log.record(STAGE, done, value, config.batch_size)?;
+        log.record(monitor, STAGE, done, value, config.batch_size)?;
         optimizer.step(&loss, config.learning_rate)?;
 
         // 3. Reports and snapshots.

@@ -25,10 +25,21 @@ impl ProgressLog {
     }
 
     /// Books one finished step of `stage` that trained on `examples` rows with loss `loss`; a
-    /// non-finite loss is an error.
-    pub fn record(&mut self, stage: &str, step: u64, loss: f64, examples: usize) -> Result<(), ModelError> {
+    /// non-finite loss is an error, and a monitor that asks to stop
+    /// ([`TrainingMonitor::should_stop`]) turns into [`ModelError::Cancelled`].
+    pub fn record(
+        &mut self,
+        monitor: &mut dyn TrainingMonitor,
+        stage: &str,
+        step: u64,
+        loss: f64,
+        examples: usize,
+    ) -> Result<(), ModelError> {
         if !loss.is_finite() {
             return Err(ModelError::Numeric(format!("the {stage} training loss is {loss} at step {step}")));
+        }
+        if monitor.should_stop() {
+            return Err(ModelError::Cancelled);
         }
         self.loss_sum += loss;
         self.loss_count += 1;
@@ -95,14 +106,35 @@ mod tests {
     fn reports_means_counts_examples_and_stops() {
         let mut log = ProgressLog::new(10);
         let mut monitor = StopAfter(2, Vec::new());
-        log.record("s", 1, 1.0, 4).unwrap();
-        log.record("s", 2, 3.0, 4).unwrap();
+        log.record(&mut monitor, "s", 1, 1.0, 4).unwrap();
+        log.record(&mut monitor, "s", 2, 3.0, 4).unwrap();
         log.report(&mut monitor, "s", 2, Some(0.5)).unwrap();
         assert_eq!((monitor.1[0].train_loss, monitor.1[0].total_steps, log.examples()), (2.0, 10, 8));
         // No step since the last report: the last mean is repeated, not zero.
         assert!(matches!(log.report(&mut monitor, "s", 2, None), Err(ModelError::Cancelled)));
         assert_eq!(monitor.1[1].train_loss, 2.0);
-        assert!(log.record("s", 3, f64::NAN, 4).is_err());
+        assert!(log.record(&mut monitor, "s", 3, f64::NAN, 4).is_err());
         assert!(due(4, 2) && !due(3, 2) && !due(4, 0));
+    }
+
+    /// Stops when its flag is set, without any progress report in between.
+    struct Flag(bool);
+    impl TrainingMonitor for Flag {
+        fn progress(&mut self, _: &TrainingProgress) -> ControlFlow {
+            ControlFlow::Continue
+        }
+        fn checkpoint(&mut self, _: Checkpoint) {}
+        fn should_stop(&mut self) -> bool {
+            self.0
+        }
+    }
+
+    #[test]
+    fn a_stop_is_heard_at_the_next_step_not_the_next_report() {
+        let mut log = ProgressLog::new(1_000_000);
+        let mut monitor = Flag(false);
+        log.record(&mut monitor, "s", 1, 1.0, 4).unwrap();
+        monitor.0 = true;
+        assert!(matches!(log.record(&mut monitor, "s", 2, 1.0, 4), Err(ModelError::Cancelled)));
     }
 }

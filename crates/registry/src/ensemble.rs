@@ -88,6 +88,10 @@ impl TrainingMonitor for MemberMonitor<'_> {
         self.outer.progress(&progress)
     }
 
+    fn should_stop(&mut self) -> bool {
+        self.outer.should_stop()
+    }
+
     fn checkpoint(&mut self, c: Checkpoint) {
         let state = EnsembleProgress {
             member: self.member,
