@@ -18,6 +18,8 @@ pub fn fast_worker(id: &str) -> WorkerConfig {
         lease: Duration::from_secs(2),
         heartbeat_interval: Duration::from_millis(200),
         poll_interval: Duration::from_millis(50),
+        cancel_check_interval: Duration::from_secs(1),
+        max_job_attempts: ope_service::DEFAULT_MAX_JOB_ATTEMPTS,
     }
 }
 

@@ -6,7 +6,10 @@ mod demo;
 use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
 use clap::{Args, Parser, Subcommand};
-use ope_service::{Authentication, Limits, Role, Security, ServiceConfig, Tokens, WorkerConfig};
+use ope_service::{
+    Authentication, Durability, Limits, Role, Security, ServiceConfig, StoreOptions, Tokens, WorkerConfig,
+    DEFAULT_MAX_JOB_ATTEMPTS,
+};
 use tracing_subscriber::EnvFilter;
 
 /// Off-policy evaluation as a service: learn a transition model from logged data, then estimate
@@ -74,6 +77,29 @@ struct StoreArgs {
     /// SQLite database file (created with its folder if missing).
     #[arg(long, env = "OPE_DATABASE", default_value = "data/bridge-ope.db")]
     database: PathBuf,
+    /// SQLite `synchronous`: `normal` loses nothing on a process crash, but a power loss or OS
+    /// crash can lose the last acknowledged writes; `full` syncs the WAL at every commit, so
+    /// acknowledged writes survive power loss too, at the cost of a disk sync per commit.
+    #[arg(long, env = "OPE_SQLITE_SYNCHRONOUS", value_enum, default_value_t = SynchronousArg::Normal)]
+    sqlite_synchronous: SynchronousArg,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SynchronousArg {
+    /// `synchronous=NORMAL` (WAL synced at checkpoints).
+    Normal,
+    /// `synchronous=FULL` (WAL synced at every commit).
+    Full,
+}
+
+impl StoreArgs {
+    fn options(&self) -> StoreOptions {
+        let durability = match self.sqlite_synchronous {
+            SynchronousArg::Normal => Durability::Normal,
+            SynchronousArg::Full => Durability::Full,
+        };
+        StoreOptions { durability, ..Default::default() }
+    }
 }
 
 #[derive(Args)]
@@ -86,6 +112,11 @@ struct WorkerArgs {
     /// Name of this worker (default: host and process id).
     #[arg(long, env = "OPE_WORKER_ID")]
     worker_id: Option<String>,
+    /// Most claims of one job: a job whose lease expired this many times (its workers died) is
+    /// marked failed with the reason instead of being claimed again.
+    #[arg(long, env = "OPE_MAX_JOB_ATTEMPTS", default_value_t = DEFAULT_MAX_JOB_ATTEMPTS,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    max_job_attempts: u32,
 }
 
 #[derive(Args)]
@@ -128,7 +159,11 @@ struct ServeArgs {
 
 impl WorkerArgs {
     fn config(&self) -> WorkerConfig {
-        let mut config = WorkerConfig { lease: Duration::from_secs(self.lease_seconds.max(1)), ..Default::default() };
+        let mut config = WorkerConfig {
+            lease: Duration::from_secs(self.lease_seconds.max(1)),
+            max_job_attempts: self.max_job_attempts,
+            ..Default::default()
+        };
         config.heartbeat_interval = (config.lease / 4).max(Duration::from_millis(100));
         if let Some(id) = &self.worker_id {
             config.worker_id = id.clone();
@@ -179,6 +214,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let config = ServiceConfig {
         database: Some(args.worker.store.database.clone()),
+        store: args.worker.store.options(),
         listen: args.listen,
         limits: Limits {
             max_message_bytes: args.max_message_mib << 20,
@@ -198,7 +234,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 }
 
 async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
-    ope_service::serve_worker(&args.store.database, Default::default(), args.config(), shutdown_signal()).await?;
+    ope_service::serve_worker(&args.store.database, args.store.options(), args.config(), shutdown_signal()).await?;
     Ok(())
 }
 

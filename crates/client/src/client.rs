@@ -192,7 +192,7 @@ impl Client {
             name: name.to_string(),
             description: description.to_string(),
             format: format as i32,
-            metadata: Default::default(),
+            ..Default::default()
         });
         let messages = std::iter::once(header).chain(body).map(|p| pb::UploadDatasetRequest { payload: Some(p) });
         let response = self.datasets().upload_dataset(tokio_stream::iter(messages)).await;

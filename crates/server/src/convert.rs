@@ -64,14 +64,17 @@ pub(crate) fn job_state(s: JobState) -> pb::JobState {
 }
 
 pub(crate) fn job(r: &JobRecord) -> pb::Job {
-    // A record that does not parse is reported as no progress, never as zeros that look real.
-    let progress = r.progress_json.as_deref().and_then(|j| match serde_json::from_str::<ope_store::JobProgress>(j) {
-        Ok(p) => Some(p),
-        Err(e) => {
-            tracing::warn!(job = %r.id, error = %e, "the stored progress of the job is unreadable");
-            None
-        }
-    });
+    // A record that does not parse is reported as no progress and says why in progress_error,
+    // never as zeros that look real.
+    let (progress, progress_error) =
+        match r.progress_json.as_deref().map(serde_json::from_str::<ope_store::JobProgress>) {
+            None => (None, String::new()),
+            Some(Ok(p)) => (Some(p), String::new()),
+            Some(Err(e)) => {
+                tracing::warn!(job = %r.id, error = %e, "the stored progress of the job is unreadable");
+                (None, format!("the stored progress report of job {} is unreadable: {e}", r.id))
+            }
+        };
     pb::Job {
         id: r.id.0,
         dataset_id: r.dataset_id.0,
@@ -84,6 +87,7 @@ pub(crate) fn job(r: &JobRecord) -> pb::Job {
             train_loss: p.train_loss.unwrap_or(f64::NAN),
             validation_loss: p.validation_loss,
             eta_seconds: p.eta_seconds,
+            checkpoint_error: p.checkpoint_error.unwrap_or_default(),
         }),
         error: r.error.clone().unwrap_or_default(),
         model_id: r.model_id.map(|m| m.0),
@@ -93,7 +97,36 @@ pub(crate) fn job(r: &JobRecord) -> pb::Job {
         config_json: r.config_json.clone(),
         seed: r.seed,
         created_by: r.created_by.clone().unwrap_or_default(),
+        progress_error,
     }
+}
+
+/// Longest `request_id` a client may send.
+pub(crate) const MAX_REQUEST_ID_LEN: usize = 128;
+
+/// The checked `request_id` of a create request at `field`: `None` when empty (no key).
+pub(crate) fn request_id(field: &str, id: &str) -> Result<Option<String>, ApiError> {
+    if id.is_empty() {
+        return Ok(None);
+    }
+    if let Some(bad) = id.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ':'))) {
+        return Err(ApiError::invalid(field, format!("{bad:?} is not allowed; use A-Z a-z 0-9 - _ . :")));
+    }
+    // Only ASCII is left, so bytes are characters.
+    if id.len() > MAX_REQUEST_ID_LEN {
+        return Err(ApiError::invalid(field, format!("{} characters, at most {MAX_REQUEST_ID_LEN}", id.len())));
+    }
+    Ok(Some(id.to_string()))
+}
+
+/// The digest that tells a retry of a training request from another request under the same
+/// `request_id`: SHA-256 of the request without its id (it has no maps, so its encoding is
+/// deterministic).
+pub(crate) fn training_request_digest(r: &pb::CreateTrainingJobRequest) -> String {
+    use prost::Message;
+    use sha2::{Digest, Sha256};
+    let without_id = pb::CreateTrainingJobRequest { request_id: String::new(), ..r.clone() };
+    hex::encode(Sha256::digest(without_id.encode_to_vec()))
 }
 
 pub(crate) fn model(r: &ModelRecord) -> pb::Model {
@@ -242,6 +275,71 @@ pub(crate) fn page_token(token: &str) -> Result<Option<i64>, ApiError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn job_record(progress_json: Option<&str>) -> JobRecord {
+        JobRecord {
+            id: ope_store::JobId(3),
+            dataset_id: ope_store::DatasetId(1),
+            kind: "gaussian".into(),
+            state: JobState::Running,
+            progress_json: progress_json.map(str::to_string),
+            error: None,
+            model_id: None,
+            attempts: 1,
+            created_at: 0,
+            updated_at: 0,
+            config_json: "{}".into(),
+            seed: 0,
+            validation_fraction: 0.1,
+            name: String::new(),
+            cancel_requested: false,
+            worker_id: None,
+            lease_expires_at: None,
+            created_by: None,
+        }
+    }
+
+    #[test]
+    fn unreadable_progress_is_flagged_not_zeros() {
+        let garbled = job(&job_record(Some(r#"{"stage":"dynamics","step":"#)));
+        assert_eq!(garbled.progress, None);
+        assert!(
+            garbled.progress_error.contains("progress report of job 3 is unreadable"),
+            "{}",
+            garbled.progress_error
+        );
+        let none_yet = job(&job_record(None));
+        assert_eq!((none_yet.progress, none_yet.progress_error.as_str()), (None, ""));
+        let fine = job(&job_record(Some(
+            r#"{"stage":"dynamics","step":5,"total_steps":9,"train_loss":0.5,"validation_loss":null,"eta_seconds":1.0,
+            "checkpoint_error":"disk full"}"#,
+        )));
+        let progress = fine.progress.unwrap();
+        assert_eq!(
+            (progress.step, progress.checkpoint_error.as_str(), fine.progress_error.as_str()),
+            (5, "disk full", "")
+        );
+    }
+
+    #[test]
+    fn request_ids_are_bounded_and_plain() {
+        assert_eq!(request_id("request_id", "").unwrap(), None);
+        let uuid = "0b9c4d1e-5f6a-4b7c-8d9e-0f1a2b3c4d5e";
+        assert_eq!(request_id("request_id", uuid).unwrap().as_deref(), Some(uuid));
+        let long = request_id("header.request_id", &"a".repeat(129)).unwrap_err().to_string();
+        assert!(long.contains("header.request_id") && long.contains("at most 128"), "{long}");
+        let spaced = request_id("request_id", "a b").unwrap_err().to_string();
+        assert!(spaced.contains("' ' is not allowed"), "{spaced}");
+    }
+
+    #[test]
+    fn a_training_digest_ignores_the_request_id_only() {
+        let r = pb::CreateTrainingJobRequest { dataset_id: 1, seed: 4, request_id: "a".into(), ..Default::default() };
+        let retry = pb::CreateTrainingJobRequest { request_id: "b".into(), ..r.clone() };
+        let other = pb::CreateTrainingJobRequest { seed: 5, ..r.clone() };
+        assert_eq!(training_request_digest(&r), training_request_digest(&retry));
+        assert_ne!(training_request_digest(&r), training_request_digest(&other));
+    }
 
     #[test]
     fn timestamps_split_milliseconds() {

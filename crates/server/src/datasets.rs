@@ -6,7 +6,9 @@ use futures::StreamExt;
 use ope_core::DatasetStats;
 use ope_ingest::StepsBuilder;
 use ope_proto::v1::{self as pb, dataset_service_server::DatasetService, upload_dataset_request::Payload};
-use ope_store::{DatasetId, NewDataset};
+use ope_store::{DatasetId, NewDataset, RequestKey};
+use prost::Message;
+use sha2::{Digest, Sha256};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{auth, convert, ApiError, AppState};
@@ -32,11 +34,24 @@ impl Datasets {
         let header = match stream.next().await {
             Some(Ok(pb::UploadDatasetRequest { payload: Some(Payload::Header(h)) })) => h,
             Some(Ok(_)) => return Err(ApiError::invalid("payload", "the first message of an upload must be a header")),
-            Some(Err(status)) => {
-                return Err(ApiError::Cancelled(format!("upload stream failed: {}", status.message())))
-            }
+            Some(Err(status)) => return Err(ApiError::client_stream(&status, 0, limits.max_message_bytes)),
             None => return Err(ApiError::invalid("payload", "the upload stream is empty; send a header first")),
         };
+        let request_id = convert::request_id("header.request_id", &header.request_id)?;
+        // What a retry repeats exactly: the header without its id (metadata in key order), then
+        // the MCAP bytes or each step, whatever the message boundaries.
+        let mut digest = Sha256::new();
+        let mut sorted_metadata: Vec<(&String, &String)> = header.metadata.iter().collect();
+        sorted_metadata.sort();
+        let bare_header =
+            pb::DatasetHeader { request_id: String::new(), metadata: Default::default(), ..header.clone() };
+        digest.update(bare_header.encode_length_delimited_to_vec());
+        for (key, value) in sorted_metadata {
+            digest.update((key.len() as u64).to_le_bytes());
+            digest.update(key);
+            digest.update((value.len() as u64).to_le_bytes());
+            digest.update(value);
+        }
         let mut body = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
             Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(StepsBuilder::new(limits.max_dataset_steps))),
@@ -45,7 +60,7 @@ impl Datasets {
         let mut message_index = 0usize;
         while let Some(message) = stream.next().await {
             message_index += 1;
-            let message = message.map_err(|s| ApiError::Cancelled(format!("upload stream failed: {}", s.message())))?;
+            let message = message.map_err(|s| ApiError::client_stream(&s, message_index, limits.max_message_bytes))?;
             match (&mut body, message.payload) {
                 (Body::Mcap(bytes), Some(Payload::McapChunk(chunk))) => {
                     if bytes.len() + chunk.len() > limits.max_upload_bytes {
@@ -54,10 +69,12 @@ impl Datasets {
                             limits.max_upload_bytes
                         )));
                     }
+                    digest.update(&chunk);
                     bytes.extend_from_slice(&chunk);
                 }
                 (Body::Steps(builder), Some(Payload::Steps(batch))) => {
                     for step in batch.steps {
+                        digest.update(step.encode_length_delimited_to_vec());
                         builder.push(step)?;
                     }
                 }
@@ -93,6 +110,7 @@ impl Datasets {
         .await
         .map_err(|e| ApiError::Internal(format!("decoding task failed: {e}")))??;
 
+        let request = request_id.map(|request_id| RequestKey { request_id, digest: hex::encode(digest.finalize()) });
         metadata.extend(header.metadata);
         let name =
             non_empty(header.name).or_else(|| metadata.get("name").cloned()).unwrap_or_else(|| "unnamed".to_string());
@@ -102,7 +120,15 @@ impl Datasets {
         let record = self
             .state
             .store
-            .insert_dataset(NewDataset { name, description, metadata, dataset: &dataset, stats: &stats, created_by })
+            .insert_dataset(NewDataset {
+                name,
+                description,
+                metadata,
+                dataset: &dataset,
+                stats: &stats,
+                created_by,
+                request,
+            })
             .await?;
         tracing::info!(dataset = %record.id, steps = stats.steps, episodes = stats.episodes, "dataset stored");
         Ok(convert::dataset(&record))

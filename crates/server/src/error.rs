@@ -71,12 +71,33 @@ pub enum ApiError {
     /// The client went away or cancelled.
     #[error("{0}")]
     Cancelled(String),
+    /// A message of a client stream was larger than the server accepts.
+    #[error("message {index} of the stream is too large ({detail}); the service accepts messages of at most {limit} bytes (--max-message-mib); send the data in smaller messages")]
+    MessageTooLarge {
+        /// Which message of the stream (0 the first).
+        index: usize,
+        /// The transport's words on it.
+        detail: String,
+        /// The configured limit, in bytes.
+        limit: usize,
+    },
     /// A background task died.
     #[error("internal error: {0}")]
     Internal(String),
 }
 
 impl ApiError {
+    /// What a failed read of message `index` of a client stream means: a message over the size
+    /// limit (tonic's decoder answers OUT_OF_RANGE) is the client's, with the limit named;
+    /// anything else is the client going away.
+    pub(crate) fn client_stream(status: &tonic::Status, index: usize, limit: usize) -> Self {
+        if status.code() == Code::OutOfRange {
+            ApiError::MessageTooLarge { index, detail: status.message().to_string(), limit }
+        } else {
+            ApiError::Cancelled(format!("the client stream failed at message {index}: {}", status.message()))
+        }
+    }
+
     /// Shorthand for an invalid field.
     pub fn invalid(field: &str, why: impl std::fmt::Display) -> Self {
         ApiError::InvalidArgument(format!("{field}: {why}"))
@@ -87,7 +108,9 @@ impl ApiError {
             ApiError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
             ApiError::InvalidArgument(_) | ApiError::Dataset(_) | ApiError::Policy(_) => Code::InvalidArgument,
             ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
-            ApiError::ResourceExhausted(_) | ApiError::QueueFull { .. } => Code::ResourceExhausted,
+            ApiError::ResourceExhausted(_) | ApiError::QueueFull { .. } | ApiError::MessageTooLarge { .. } => {
+                Code::ResourceExhausted
+            }
             ApiError::Ingest(e) => ingest_code(e),
             ApiError::Store(e) => store_code(e),
             ApiError::Model(e) => model_code(e),
@@ -112,6 +135,7 @@ fn store_code(e: &StoreError) -> Code {
         StoreError::InvalidArgument(_) => Code::InvalidArgument,
         StoreError::LeaseLost { .. } => Code::Aborted,
         StoreError::NotOwner { .. } => Code::PermissionDenied,
+        StoreError::RequestIdReused { .. } => Code::AlreadyExists,
         e if e.is_transient() => Code::Unavailable,
         // Database and migration failures, corrupt rows: retrying will not help.
         _ => Code::Internal,
@@ -223,6 +247,33 @@ mod tests {
         assert_eq!(s.code(), Code::InvalidArgument);
         assert!(s.message().contains("horizon"), "{}", s.message());
         assert_eq!(status(DatasetError::TooLarge { limit: 30 }).code(), Code::ResourceExhausted);
+    }
+
+    #[test]
+    fn a_reused_request_id_already_exists_and_says_what_to_do() {
+        let s = status(StoreError::RequestIdReused { entity: "job", id: 7, request_id: "r-1".into() });
+        assert_eq!(s.code(), Code::AlreadyExists);
+        assert!(
+            s.message().starts_with("request_id \"r-1\" was already used for a different request, which created job 7"),
+            "{}",
+            s.message()
+        );
+    }
+
+    #[test]
+    fn an_oversize_stream_message_names_the_limit_and_a_lost_client_is_cancelled() {
+        let too_large = tonic::Status::out_of_range(
+            "Error, decoded message length too large: found 9000 bytes, the limit is: 4096 bytes",
+        );
+        let s = Status::from(ApiError::client_stream(&too_large, 2, 4096));
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert!(
+            s.message().contains("message 2") && s.message().contains("at most 4096 bytes (--max-message-mib)"),
+            "{}",
+            s.message()
+        );
+        let gone = Status::from(ApiError::client_stream(&tonic::Status::cancelled("h2 reset"), 1, 4096));
+        assert_eq!(gone.code(), Code::Cancelled);
     }
 
     #[test]

@@ -680,7 +680,7 @@ impl EvaluationService for Evaluations {
             Some(Ok(_)) => {
                 return Err(ApiError::invalid("message", "the first message must be the evaluation request").into())
             }
-            Some(Err(s)) => return Err(s),
+            Some(Err(s)) => return Err(ApiError::client_stream(&s, 0, self.state.limits.max_message_bytes).into()),
             None => {
                 return Err(
                     ApiError::invalid("message", "the stream is empty; send the evaluation request first").into()

@@ -5,7 +5,7 @@ use std::{pin::Pin, time::Duration};
 use futures::Stream;
 use ope_proto::v1::{self as pb, training_service_server::TrainingService};
 use ope_registry::{Kind, TrainingSpec};
-use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob};
+use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob, RequestKey};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
@@ -34,6 +34,8 @@ impl Training {
         // The kind's validation names the field (e.g. `cdsb.hidden_size`) in its message.
         let spec = TrainingSpec::from_request(kind, r.hyperparameters.as_ref(), ensemble_size)
             .map_err(|e| ApiError::InvalidArgument(e.to_string()))?;
+        let request = convert::request_id("request_id", &r.request_id)?
+            .map(|request_id| RequestKey { request_id, digest: convert::training_request_digest(&r) });
         let validation_fraction = r.validation_fraction.unwrap_or(0.1);
         if !(0.0..=0.5).contains(&validation_fraction) {
             return Err(ApiError::invalid("validation_fraction", format!("{validation_fraction} is outside [0, 0.5]")));
@@ -49,6 +51,7 @@ impl Training {
                 validation_fraction,
                 name: r.name,
                 created_by,
+                request,
             })
             .await?;
         tracing::info!(job = %record.id, dataset = r.dataset_id, %kind, "job queued");

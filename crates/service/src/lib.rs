@@ -33,8 +33,8 @@ use tokio::{
 };
 
 pub use ope_server::{auth, Authentication, Limits, Role, Security, Tokens, TokensError};
-pub use ope_store::StoreOptions;
-pub use ope_worker::WorkerConfig;
+pub use ope_store::{Durability, StoreOptions};
+pub use ope_worker::{WorkerConfig, DEFAULT_MAX_JOB_ATTEMPTS};
 
 /// How the service is assembled.
 #[derive(Debug, Clone)]

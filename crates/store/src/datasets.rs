@@ -27,6 +27,8 @@ pub struct NewDataset<'a> {
     pub stats: &'a DatasetStats,
     /// The principal that uploads it; `None` without authentication.
     pub created_by: Option<String>,
+    /// The client's key that makes a retried upload return this dataset instead of a second one.
+    pub request: Option<crate::RequestKey>,
 }
 
 /// A stored dataset without its data (see [`Store::load_dataset`]).
@@ -184,11 +186,31 @@ impl Store {
         let created_at = now_ms();
 
         let mut tx = self.begin_write().await?;
+        if let Some(key) = &new.request {
+            let earlier: Option<(i64, Option<String>)> = sqlx::query_as(
+                "SELECT id, request_digest FROM datasets WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')",
+            )
+            .bind(&key.request_id)
+            .bind(&new.created_by)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some((id, digest)) = earlier {
+                drop(tx);
+                if digest.as_deref() != Some(key.digest.as_str()) {
+                    return Err(StoreError::RequestIdReused {
+                        entity: "dataset",
+                        id,
+                        request_id: key.request_id.clone(),
+                    });
+                }
+                return self.get_dataset(DatasetId(id)).await;
+            }
+        }
         // size_bytes is known only once the chunks are written; it is set at the end.
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, \
-             steps, episodes, has_behavior_log_probs, size_bytes, created_at, created_by) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, ?) RETURNING id",
+             steps, episodes, has_behavior_log_probs, size_bytes, created_at, created_by, request_id, request_digest) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, ?, ?, ?) RETURNING id",
         )
         .bind(&new.name)
         .bind(&new.description)
@@ -201,6 +223,8 @@ impl Store {
         .bind(d.behavior_log_probs.is_some())
         .bind(created_at)
         .bind(&new.created_by)
+        .bind(new.request.as_ref().map(|k| &k.request_id))
+        .bind(new.request.as_ref().map(|k| &k.digest))
         .fetch_one(&mut *tx)
         .await?;
 
@@ -429,6 +453,31 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_request_id_returns_the_first_upload_and_refuses_another_body() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let d = sample_dataset(9, 2, 1, false);
+        let stats = DatasetStats::compute(&d);
+        let keyed = |digest: &str| NewDataset {
+            name: "keyed".into(),
+            description: String::new(),
+            metadata: BTreeMap::new(),
+            dataset: &d,
+            stats: &stats,
+            created_by: Some("ann".into()),
+            request: Some(crate::RequestKey { request_id: "upload-1".into(), digest: digest.into() }),
+        };
+        let first = store.insert_dataset(keyed("d1")).await.unwrap();
+        assert_eq!(store.insert_dataset(keyed("d1")).await.unwrap(), first);
+        let chunks = count(&store, "dataset_chunks").await;
+        match store.insert_dataset(keyed("d2")).await {
+            Err(StoreError::RequestIdReused { entity: "dataset", id, .. }) => assert_eq!(id, first.id.0),
+            other => panic!("expected RequestIdReused, got {other:?}"),
+        }
+        // Neither the retry nor the refused request stored anything.
+        assert_eq!((count(&store, "datasets").await, count(&store, "dataset_chunks").await), (1, chunks));
+    }
+
+    #[tokio::test]
     async fn round_trip_is_bit_exact_across_chunks_with_extremes() {
         // Three rows per chunk, so every column spans several chunks.
         let (_dir, store) = temp_store(StoreOptions { chunk_rows: 3, ..StoreOptions::default() }).await;
@@ -452,6 +501,7 @@ mod tests {
                 dataset: &d,
                 stats: &stats,
                 created_by: Some("alice".into()),
+                request: None,
             })
             .await
             .unwrap();
@@ -512,6 +562,7 @@ mod tests {
             dataset: &d,
             stats: &stats,
             created_by: None,
+            request: None,
         };
         let err = store.insert_dataset(new.clone()).await.unwrap_err();
         assert!(matches!(err, StoreError::Database(_)), "{err:?}");
@@ -536,6 +587,7 @@ mod tests {
             dataset: &d,
             stats: &stats,
             created_by: None,
+            request: None,
         };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
 
@@ -549,6 +601,7 @@ mod tests {
             dataset: &d,
             stats: &stats,
             created_by: None,
+            request: None,
         };
         assert!(matches!(store.insert_dataset(new).await, Err(StoreError::InvalidArgument(_))));
         assert_eq!(count(&store, "datasets").await, 0);
@@ -620,7 +673,7 @@ mod tests {
         let (job, model) = trained_model(&store, used).await;
         store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}", None).await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
-        store.claim_job("w", LONG_LEASE).await.unwrap().unwrap();
+        store.claim_job("w", LONG_LEASE, crate::test_support::MAX_ATTEMPTS).await.unwrap().unwrap();
         store
             .save_checkpoint(running.id, "w", &ope_core::Checkpoint { step: 1, weights: vec![1], state: "{}".into() })
             .await
@@ -656,6 +709,7 @@ mod tests {
             dataset: &d,
             stats: &stats,
             created_by: who.map(String::from),
+            request: None,
         };
         let not_owner = |r: Result<(), StoreError>| match r {
             Err(StoreError::NotOwner { entity, id, owner }) => (entity, id, owner),

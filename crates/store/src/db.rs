@@ -21,7 +21,26 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "init", include_str!("../../../migrations/0001_init.sql")),
     (2, "dataset_evaluations", include_str!("../../../migrations/0002_dataset_evaluations.sql")),
     (3, "created_by", include_str!("../../../migrations/0003_created_by.sql")),
+    (4, "request_ids", include_str!("../../../migrations/0004_request_ids.sql")),
 ];
+
+/// How hard SQLite makes each commit durable before it answers (`PRAGMA synchronous`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Durability {
+    /// `synchronous=NORMAL`, the usual pairing with WAL: a process crash loses nothing committed,
+    /// but a power loss or OS crash can lose the last commits (never corrupt the file), since the
+    /// WAL is synced only at checkpoints.
+    #[default]
+    Normal,
+    /// `synchronous=FULL`: the WAL is synced at every commit, so an acknowledged write survives a
+    /// power loss too; each commit waits for the disk.
+    Full,
+}
+
+/// Largest size the WAL file is truncated back to after a checkpoint (`PRAGMA journal_size_limit`).
+pub const WAL_SIZE_LIMIT_BYTES: u64 = 64 << 20;
+/// WAL pages after which a commit checkpoints automatically (`PRAGMA wal_autocheckpoint`).
+pub const WAL_AUTOCHECKPOINT_PAGES: u32 = 1000;
 
 /// How [`Store::open`] sets up the pool.
 #[derive(Debug, Clone)]
@@ -32,11 +51,18 @@ pub struct StoreOptions {
     pub busy_timeout: Duration,
     /// Rows per stored chunk of each dataset column.
     pub chunk_rows: usize,
+    /// `synchronous` of every connection.
+    pub durability: Durability,
 }
 
 impl Default for StoreOptions {
     fn default() -> Self {
-        StoreOptions { max_connections: 8, busy_timeout: Duration::from_secs(10), chunk_rows: 16_384 }
+        StoreOptions {
+            max_connections: 8,
+            busy_timeout: Duration::from_secs(10),
+            chunk_rows: 16_384,
+            durability: Durability::Normal,
+        }
     }
 }
 
@@ -63,9 +89,14 @@ impl Store {
         let connect = connect
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
-            // NORMAL is the documented pairing with WAL: no corruption on power loss, at most the
-            // last commits lost.
-            .synchronous(SqliteSynchronous::Normal)
+            .synchronous(match options.durability {
+                Durability::Normal => SqliteSynchronous::Normal,
+                Durability::Full => SqliteSynchronous::Full,
+            })
+            // A burst of writes (a large upload) grows the WAL; after the next checkpoint it is
+            // cut back to this size instead of keeping its peak on disk.
+            .pragma("journal_size_limit", WAL_SIZE_LIMIT_BYTES.to_string())
+            .pragma("wal_autocheckpoint", WAL_AUTOCHECKPOINT_PAGES.to_string())
             .foreign_keys(true)
             .busy_timeout(options.busy_timeout);
         if let Some(parent) = Path::new(connect.get_filename()).parent() {
@@ -193,6 +224,27 @@ mod tests {
         // Reopening an up-to-date file is a no-op.
         drop(store);
         Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap().ping().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn the_durability_setting_and_wal_bounds_take_effect_on_every_connection() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ope.db");
+        for (durability, expected) in [(Durability::Normal, 1), (Durability::Full, 2)] {
+            let options = StoreOptions { durability, max_connections: 2, ..Default::default() };
+            let store = Store::open(path.to_str().unwrap(), options).await.unwrap();
+            // Two connections held at once: the pragmas are per connection.
+            let mut first = store.pool.acquire().await.unwrap();
+            let mut second = store.pool.acquire().await.unwrap();
+            for conn in [&mut first, &mut second] {
+                let synchronous: i64 = sqlx::query_scalar("PRAGMA synchronous").fetch_one(&mut **conn).await.unwrap();
+                assert_eq!(synchronous, expected, "{durability:?}");
+                let limit: i64 = sqlx::query_scalar("PRAGMA journal_size_limit").fetch_one(&mut **conn).await.unwrap();
+                assert_eq!(limit, WAL_SIZE_LIMIT_BYTES as i64);
+                let pages: i64 = sqlx::query_scalar("PRAGMA wal_autocheckpoint").fetch_one(&mut **conn).await.unwrap();
+                assert_eq!(pages, i64::from(WAL_AUTOCHECKPOINT_PAGES));
+            }
+        }
     }
 
     #[tokio::test]

@@ -38,6 +38,19 @@ pub enum StoreError {
         /// The job whose lease was lost.
         job_id: JobId,
     },
+    /// A create request reused a `request_id` of the same principal with a different body.
+    #[error(
+        "request_id {request_id:?} was already used for a different request, which created {entity} {id}; \
+         a retry must repeat the request exactly, and a new request needs a new request_id"
+    )]
+    RequestIdReused {
+        /// `"dataset"` or `"job"`.
+        entity: &'static str,
+        /// What the first request created.
+        id: i64,
+        /// The reused id.
+        request_id: String,
+    },
     /// Stored data does not decode, e.g. a blob of the wrong length.
     #[error("corrupt store: {0}")]
     Corrupt(String),

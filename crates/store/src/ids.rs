@@ -37,3 +37,14 @@ typed_id!(
     /// Id of a stored evaluation.
     EvaluationId
 );
+
+/// A client's key on a create request: a retry with the same `request_id` by the same principal
+/// gets what the first request created, and the same id with another `digest` is refused
+/// ([`crate::StoreError::RequestIdReused`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RequestKey {
+    /// The client's id of the request, unique per principal.
+    pub request_id: String,
+    /// A digest of everything else in the request, which a true retry repeats exactly.
+    pub digest: String,
+}

@@ -7,7 +7,7 @@ use sqlx::Row;
 
 use crate::db::{duration_ms, now_ms, paginate};
 use crate::models::model_from_row;
-use crate::{DatasetId, JobId, ModelId, ModelRecord, NewModel, Store, StoreError};
+use crate::{DatasetId, JobId, ModelId, ModelRecord, NewModel, RequestKey, Store, StoreError};
 
 /// The progress of a job as stored with it (JSON) and shown by `WatchJob`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -25,6 +25,10 @@ pub struct JobProgress {
     pub validation_loss: Option<f64>,
     /// Estimated seconds left, from the rate of this attempt.
     pub eta_seconds: f64,
+    /// Why the latest checkpoint could not be saved, after retries; `None` once one is saved
+    /// again. Training goes on, but a restart resumes from an older checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_error: Option<String>,
 }
 
 /// Where a job is in its life. `Queued → Running → Succeeded | Failed | Cancelled`, and
@@ -91,6 +95,8 @@ pub struct NewJob {
     pub name: String,
     /// The principal that queues it; `None` without authentication.
     pub created_by: Option<String>,
+    /// The client's key that makes a retried request return this job instead of a second one.
+    pub request: Option<RequestKey>,
 }
 
 /// A stored training job.
@@ -180,14 +186,41 @@ fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
 }
 
 impl Store {
-    /// Queues a job; [`StoreError::NotFound`] if the dataset does not exist.
+    /// Queues a job; [`StoreError::NotFound`] if the dataset does not exist. With a
+    /// [`RequestKey`] that this principal already used, nothing is queued: the same request gets
+    /// the job it queued then, another request [`StoreError::RequestIdReused`].
     pub async fn create_job(&self, new: NewJob) -> Result<JobRecord, StoreError> {
         let now = now_ms();
+        // The write lock makes the look-up of the request id and the insert one step.
+        let mut tx = self.begin_write().await?;
+        if let Some(key) = &new.request {
+            let earlier = sqlx::query(concat!(
+                "SELECT request_digest, ",
+                job_columns!(),
+                " FROM jobs WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')"
+            ))
+            .bind(&key.request_id)
+            .bind(&new.created_by)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some(row) = earlier {
+                let job = job_from_row(&row)?;
+                let digest: Option<String> = row.try_get("request_digest")?;
+                if digest.as_deref() != Some(key.digest.as_str()) {
+                    return Err(StoreError::RequestIdReused {
+                        entity: "job",
+                        id: job.id.0,
+                        request_id: key.request_id.clone(),
+                    });
+                }
+                return Ok(job);
+            }
+        }
         // Selecting from datasets makes the existence check and the insert one statement.
         let row = sqlx::query(concat!(
             "INSERT INTO jobs (dataset_id, name, kind, config_json, seed, validation_fraction, state, \
-             created_at, updated_at, created_by) \
-             SELECT id, ?, ?, ?, ?, ?, 'queued', ?, ?, ? FROM datasets WHERE id = ? RETURNING ",
+             created_at, updated_at, created_by, request_id, request_digest) \
+             SELECT id, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?, ? FROM datasets WHERE id = ? RETURNING ",
             job_columns!()
         ))
         .bind(&new.name)
@@ -198,19 +231,30 @@ impl Store {
         .bind(now)
         .bind(now)
         .bind(&new.created_by)
+        .bind(new.request.as_ref().map(|k| &k.request_id))
+        .bind(new.request.as_ref().map(|k| &k.digest))
         .bind(new.dataset_id.0)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *tx)
         .await?
         .ok_or_else(|| StoreError::not_found("dataset", new.dataset_id.0))?;
-        job_from_row(&row)
+        let job = job_from_row(&row)?;
+        tx.commit().await?;
+        Ok(job)
     }
 
     /// Takes the oldest claimable job for `worker_id`: a queued one, or a running one whose
     /// worker let its lease expire. The job becomes `Running`, owned by `worker_id` until `lease`
     /// from now (extend it with [`Store::heartbeat`]), and its attempts grow by one. Safe against
     /// any number of claimers in any number of processes. An expired job whose cancellation was
-    /// requested is marked cancelled rather than handed out.
-    pub async fn claim_job(&self, worker_id: &str, lease: Duration) -> Result<Option<JobRecord>, StoreError> {
+    /// requested is marked cancelled rather than handed out, and one that was already claimed
+    /// `max_attempts` times (each worker died or stopped before finishing it) is marked failed,
+    /// with the reason as its error, so that a job that kills its workers ends.
+    pub async fn claim_job(
+        &self,
+        worker_id: &str,
+        lease: Duration,
+        max_attempts: u32,
+    ) -> Result<Option<JobRecord>, StoreError> {
         let now = now_ms();
         // The write lock taken at BEGIN makes the two updates one atomic step for other claimers.
         let mut tx = self.begin_write().await?;
@@ -222,6 +266,19 @@ impl Store {
         .bind(now)
         .execute(&mut *tx)
         .await?;
+        let given_up = sqlx::query(
+            "UPDATE jobs SET state = 'failed', lease_expires_at = NULL, updated_at = ?1, \
+             error = 'lease expired ' || attempts || ' times (last held by worker ' || COALESCE(worker_id, '?') || \
+             '); given up after ' || ?2 || ' attempts (--max-job-attempts)' \
+             WHERE state = 'running' AND lease_expires_at < ?1 AND attempts >= ?2",
+        )
+        .bind(now)
+        .bind(i64::from(max_attempts))
+        .execute(&mut *tx)
+        .await?;
+        if given_up.rows_affected() > 0 {
+            tracing::warn!(jobs = given_up.rows_affected(), max_attempts, "failed jobs whose every attempt expired");
+        }
         let row = sqlx::query(concat!(
             "UPDATE jobs SET state = 'running', worker_id = ?, lease_expires_at = ?, attempts = attempts + 1, \
              updated_at = ? \
@@ -307,6 +364,16 @@ impl Store {
             return Err(self.not_owner(job_id).await);
         }
         Ok(())
+    }
+
+    /// Whether cancellation of the job was requested: a read the worker makes often (about every
+    /// second), between heartbeats, so that a cancel stops training promptly.
+    pub async fn cancel_requested(&self, job_id: JobId) -> Result<bool, StoreError> {
+        sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
+            .bind(job_id.0)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::not_found("job", job_id.0))
     }
 
     /// The job's latest checkpoint, `None` if it has none.
@@ -511,7 +578,7 @@ mod tests {
     }
 
     use super::*;
-    use crate::test_support::{count, new_job, new_model, small_dataset, temp_store, LONG_LEASE};
+    use crate::test_support::{count, new_job, new_model, small_dataset, temp_store, LONG_LEASE, MAX_ATTEMPTS};
     use crate::StoreOptions;
 
     const SHORT_LEASE: Duration = Duration::from_millis(100);
@@ -543,13 +610,13 @@ mod tests {
         let dataset = small_dataset(&store).await;
         let first = store.create_job(new_job(dataset)).await.unwrap();
         let second = store.create_job(new_job(dataset)).await.unwrap();
-        let a = store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        let a = store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         assert_eq!((a.id, a.state, a.attempts), (first.id, JobState::Running, 1));
         assert_eq!(a.worker_id.as_deref(), Some("a"));
         assert!(a.lease_expires_at.unwrap() >= a.updated_at + 600_000);
-        let b = store.claim_job("b", LONG_LEASE).await.unwrap().unwrap();
+        let b = store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         assert_eq!(b.id, second.id);
-        assert!(store.claim_job("c", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("c", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
     }
 
     #[tokio::test]
@@ -557,13 +624,13 @@ mod tests {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
-        store.claim_job("a", SHORT_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", SHORT_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         store.save_checkpoint(job.id, "a", &checkpoint(5)).await.unwrap();
         // Within the lease nobody else gets it.
-        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
         tokio::time::sleep(PAST_SHORT_LEASE).await;
 
-        let b = store.claim_job("b", LONG_LEASE).await.unwrap().unwrap();
+        let b = store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         assert_eq!((b.id, b.attempts, b.worker_id.as_deref()), (job.id, 2, Some("b")));
         // The new owner resumes from the dead worker's checkpoint.
         assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(checkpoint(5)));
@@ -592,15 +659,74 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_job_whose_lease_expired_max_attempts_times_fails_with_the_reason() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        // Two workers die in turn: the job is claimed again each time, up to the limit.
+        for (attempt, worker) in [(1, "first"), (2, "second")] {
+            let claimed = store.claim_job(worker, SHORT_LEASE, 2).await.unwrap().expect("claimable");
+            assert_eq!((claimed.id, claimed.attempts), (job.id, attempt));
+            tokio::time::sleep(PAST_SHORT_LEASE).await;
+        }
+        // The second expiry used up the two attempts: failed, not handed out a third time.
+        assert!(store.claim_job("third", LONG_LEASE, 2).await.unwrap().is_none());
+        let failed = store.get_job(job.id).await.unwrap();
+        assert_eq!((failed.state, failed.attempts, failed.lease_expires_at), (JobState::Failed, 2, None));
+        let error = failed.error.unwrap();
+        assert!(error.starts_with("lease expired 2 times (last held by worker second)"), "{error}");
+        assert!(error.contains("--max-job-attempts"), "{error}");
+        // The dead worker cannot revive it.
+        assert!(matches!(store.heartbeat(job.id, "second", LONG_LEASE, None).await, Ok(b) if !b.still_owner));
+
+        // A live lease is never given up, however many attempts it took.
+        let live = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE, 1).await.unwrap().unwrap();
+        assert!(store.claim_job("b", LONG_LEASE, 1).await.unwrap().is_none());
+        assert_eq!(store.get_job(live.id).await.unwrap().state, JobState::Running);
+    }
+
+    #[tokio::test]
+    async fn a_request_id_returns_the_first_job_and_refuses_another_body() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let key = |digest: &str| Some(RequestKey { request_id: "r-1".into(), digest: digest.into() });
+        let keyed = |who: Option<&str>, digest: &str| NewJob {
+            created_by: who.map(str::to_string),
+            request: key(digest),
+            ..new_job(dataset)
+        };
+        let first = store.create_job(keyed(Some("ann"), "d1")).await.unwrap();
+        let retry = store.create_job(keyed(Some("ann"), "d1")).await.unwrap();
+        assert_eq!(retry, first);
+        assert_eq!(count(&store, "jobs").await, 1);
+        match store.create_job(keyed(Some("ann"), "d2")).await {
+            Err(StoreError::RequestIdReused { entity: "job", id, request_id }) => {
+                assert_eq!((id, request_id.as_str()), (first.id.0, "r-1"))
+            }
+            other => panic!("expected RequestIdReused, got {other:?}"),
+        }
+        // The id is the principal's own: another principal, or none, gets a job of its own.
+        let bobs = store.create_job(keyed(Some("bob"), "d2")).await.unwrap();
+        let anonymous = store.create_job(keyed(None, "d1")).await.unwrap();
+        assert_eq!(store.create_job(keyed(None, "d1")).await.unwrap(), anonymous);
+        assert!(bobs.id != first.id && anonymous.id != first.id && anonymous.id != bobs.id);
+        // Without a key every request queues a job.
+        store.create_job(new_job(dataset)).await.unwrap();
+        store.create_job(new_job(dataset)).await.unwrap();
+        assert_eq!(count(&store, "jobs").await, 5);
+    }
+
+    #[tokio::test]
     async fn heartbeats_extend_the_lease_and_keep_progress() {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
-        store.claim_job("a", SHORT_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", SHORT_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         let beat = store.heartbeat(job.id, "a", LONG_LEASE, Some(r#"{"step":1}"#)).await.unwrap();
         assert_eq!(beat, HeartbeatOutcome { still_owner: true, cancel_requested: false });
         tokio::time::sleep(PAST_SHORT_LEASE).await;
-        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
         // No new progress keeps the last one.
         store.heartbeat(job.id, "a", LONG_LEASE, None).await.unwrap();
         assert_eq!(store.get_job(job.id).await.unwrap().progress_json.as_deref(), Some(r#"{"step":1}"#));
@@ -613,13 +739,13 @@ mod tests {
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
         assert!(matches!(store.fail_job(job.id, "a", "not claimed").await, Err(StoreError::LeaseLost { .. })));
-        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         let failed = store.fail_job(job.id, "a", "diverged").await.unwrap();
         assert_eq!(
             (failed.state, failed.error.as_deref(), failed.lease_expires_at),
             (JobState::Failed, Some("diverged"), None)
         );
-        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
         assert!(matches!(
             store.fail_job(JobId(99), "a", "x").await,
             Err(StoreError::NotFound { entity: "job", id: 99 })
@@ -635,12 +761,12 @@ mod tests {
         let queued = store.create_job(new_job(dataset)).await.unwrap();
         let cancelled = store.cancel_job(queued.id, None).await.unwrap();
         assert_eq!((cancelled.state, cancelled.cancel_requested), (JobState::Cancelled, false));
-        assert!(store.claim_job("a", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
         assert!(matches!(store.cancel_job(queued.id, None).await, Err(StoreError::FailedPrecondition(_))));
 
         // Running: flagged; the worker hears of it, stops and marks it cancelled.
         let running = store.create_job(new_job(dataset)).await.unwrap();
-        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         let flagged = store.cancel_job(running.id, None).await.unwrap();
         assert_eq!((flagged.state, flagged.cancel_requested), (JobState::Running, true));
         assert_eq!(store.cancel_job(running.id, None).await.unwrap().state, JobState::Running);
@@ -652,7 +778,7 @@ mod tests {
 
         // Succeeded: refused.
         let done = store.create_job(new_job(dataset)).await.unwrap();
-        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         store.complete_job(done.id, "a", new_model(b"w")).await.unwrap();
         assert!(matches!(store.cancel_job(done.id, None).await, Err(StoreError::FailedPrecondition(_))));
         assert!(matches!(store.cancel_job(JobId(99), None).await, Err(StoreError::NotFound { .. })));
@@ -687,10 +813,10 @@ mod tests {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let dataset = small_dataset(&store).await;
         let job = store.create_job(new_job(dataset)).await.unwrap();
-        store.claim_job("dead", SHORT_LEASE).await.unwrap().unwrap();
+        store.claim_job("dead", SHORT_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         store.cancel_job(job.id, None).await.unwrap();
         tokio::time::sleep(PAST_SHORT_LEASE).await;
-        assert!(store.claim_job("b", LONG_LEASE).await.unwrap().is_none());
+        assert!(store.claim_job("b", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().is_none());
         assert_eq!(store.get_job(job.id).await.unwrap().state, JobState::Cancelled);
     }
 
@@ -710,7 +836,7 @@ mod tests {
             claimers.push(tokio::spawn(async move {
                 let name = format!("worker-{worker}");
                 let mut mine = Vec::new();
-                while let Some(job) = store.claim_job(&name, LONG_LEASE).await.unwrap() {
+                while let Some(job) = store.claim_job(&name, LONG_LEASE, MAX_ATTEMPTS).await.unwrap() {
                     assert_eq!(job.worker_id.as_deref(), Some(name.as_str()));
                     mine.push(job.id);
                 }
@@ -735,7 +861,7 @@ mod tests {
         let job = store.create_job(new_job(dataset)).await.unwrap();
         assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), None);
         assert!(matches!(store.save_checkpoint(job.id, "a", &checkpoint(1)).await, Err(StoreError::LeaseLost { .. })));
-        store.claim_job("a", LONG_LEASE).await.unwrap().unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
         store.save_checkpoint(job.id, "a", &checkpoint(1)).await.unwrap();
         assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), Some(checkpoint(1)));
         let big = Checkpoint { step: u64::MAX, weights: vec![7; 1 << 20], state: "{}".into() };

@@ -31,10 +31,11 @@
 //!         validation_fraction: 0.1,
 //!         name: "first".into(),
 //!         created_by: None,
+//!         request: None,
 //!     })
 //!     .await?;
 //! // A worker, maybe in another process:
-//! if let Some(claimed) = store.claim_job("worker-1", Duration::from_secs(30)).await? {
+//! if let Some(claimed) = store.claim_job("worker-1", Duration::from_secs(30), 3).await? {
 //!     let beat = store.heartbeat(claimed.id, "worker-1", Duration::from_secs(30), Some(r#"{"step":10}"#)).await?;
 //!     assert!(beat.still_owner);
 //! }
@@ -56,9 +57,11 @@ mod models;
 mod test_support;
 
 pub use datasets::{DatasetRecord, NewDataset};
-pub use db::{Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE};
+pub use db::{
+    Durability, Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, WAL_AUTOCHECKPOINT_PAGES, WAL_SIZE_LIMIT_BYTES,
+};
 pub use error::StoreError;
 pub use evaluations::{EvaluationRecord, EvaluationSubject};
-pub use ids::{DatasetId, EvaluationId, JobId, ModelId};
+pub use ids::{DatasetId, EvaluationId, JobId, ModelId, RequestKey};
 pub use jobs::{HeartbeatOutcome, JobProgress, JobRecord, JobState, NewJob};
 pub use models::{ModelRecord, NewModel};

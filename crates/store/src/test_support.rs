@@ -54,6 +54,7 @@ pub(crate) async fn insert(store: &Store, name: &str, dataset: &Dataset) -> Data
         dataset,
         stats: &stats,
         created_by: None,
+        request: None,
     };
     store.insert_dataset(new).await.unwrap().id
 }
@@ -72,6 +73,7 @@ pub(crate) fn new_job(dataset_id: DatasetId) -> NewJob {
         validation_fraction: 0.1,
         name: "job".into(),
         created_by: None,
+        request: None,
     }
 }
 
@@ -88,11 +90,13 @@ pub(crate) fn new_model(weights: &[u8]) -> NewModel {
 }
 
 pub(crate) const LONG_LEASE: Duration = Duration::from_secs(600);
+/// The service's default `--max-job-attempts`.
+pub(crate) const MAX_ATTEMPTS: u32 = 3;
 
 /// Runs one job on `dataset` to success and returns its job id and model.
 pub(crate) async fn trained_model(store: &Store, dataset: DatasetId) -> (JobId, ModelRecord) {
     let job = store.create_job(new_job(dataset)).await.unwrap();
-    let claimed = store.claim_job("trainer", LONG_LEASE).await.unwrap().unwrap();
+    let claimed = store.claim_job("trainer", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
     assert_eq!(claimed.id, job.id);
     let model = store.complete_job(job.id, "trainer", new_model(b"weights")).await.unwrap();
     (job.id, model)

@@ -1,16 +1,17 @@
 //! Running one claimed job: the training thread and the async heartbeat loop beside it.
 
 use std::{
+    future::Future,
     sync::{
         atomic::{AtomicBool, Ordering},
         Arc,
     },
-    time::Instant,
+    time::{Duration, Instant},
 };
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
 use ope_registry::{Kind, TrainedModel, TrainingSpec};
-use ope_store::{JobProgress, JobRecord, NewModel, Store};
+use ope_store::{JobProgress, JobRecord, NewModel, Store, StoreError};
 use tokio::sync::{mpsc, watch};
 
 use crate::WorkerConfig;
@@ -53,6 +54,37 @@ impl TrainingMonitor for ChannelMonitor {
     fn checkpoint(&mut self, checkpoint: Checkpoint) {
         let _ = self.reports.send(Report::Checkpoint(checkpoint));
     }
+
+    fn should_stop(&mut self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+/// Tries of a store write that fails for contention (busy, locked, no free connection).
+const STORE_TRIES: u32 = 6;
+/// The wait before the second try; it doubles for each one after (0.1 + 0.2 + … + 1.6 = 3.1 s).
+const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+
+/// Runs `write` until it succeeds, fails for a reason that retrying cannot fix, or has been
+/// tried [`STORE_TRIES`] times; between tries it waits, doubling the wait from `first_backoff`.
+async fn with_retries<T, F, Fut>(what: &str, first_backoff: Duration, mut write: F) -> Result<T, StoreError>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, StoreError>>,
+{
+    let mut backoff = first_backoff;
+    let mut tries = 1;
+    loop {
+        match write().await {
+            Err(e) if e.is_transient() && tries < STORE_TRIES => {
+                tracing::info!(error = %e, tries, "{what}: the store is busy; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff *= 2;
+                tries += 1;
+            }
+            other => return other,
+        }
+    }
 }
 
 pub(crate) async fn run_job(
@@ -87,8 +119,12 @@ pub(crate) async fn run_job(
 
     let started = Instant::now();
     let start_step = job_progress_step(&job);
-    let mut latest = JobProgress::default();
+    // None until this attempt's first report: a heartbeat before it keeps the stored progress
+    // (a resumed job's, or none) rather than writing an empty one.
+    let mut latest: Option<JobProgress> = None;
+    let mut checkpoint_error: Option<String> = None;
     let mut heartbeat = tokio::time::interval(config.heartbeat_interval);
+    let mut cancel_check = tokio::time::interval(config.cancel_check_interval);
     let mut cancelled = false;
     let mut lost = false;
     let result = loop {
@@ -96,19 +132,31 @@ pub(crate) async fn run_job(
             result = &mut training => break result,
             Some(report) = reports.recv() => match report {
                 Report::Progress(p) => {
-                    latest = progress_report(&p, started, start_step);
-                    if !send_heartbeat(store, config, &job, &latest, &stop, &mut cancelled, &mut lost).await {
-                        continue;
-                    }
+                    latest = Some(JobProgress {
+                        checkpoint_error: checkpoint_error.clone(),
+                        ..progress_report(&p, started, start_step)
+                    });
+                    send_heartbeat(store, config, &job, latest.as_ref(), &stop, &mut cancelled, &mut lost).await;
                 }
                 Report::Checkpoint(c) => {
-                    if let Err(e) = store.save_checkpoint(job.id, worker, &c).await {
-                        tracing::warn!(job = %job.id, error = %e, "could not save checkpoint");
+                    checkpoint_error = save_checkpoint(store, worker, &job, &c).await;
+                    if let Some(progress) = &mut latest {
+                        progress.checkpoint_error = checkpoint_error.clone();
                     }
                 }
             },
             _ = heartbeat.tick() => {
-                send_heartbeat(store, config, &job, &latest, &stop, &mut cancelled, &mut lost).await;
+                send_heartbeat(store, config, &job, latest.as_ref(), &stop, &mut cancelled, &mut lost).await;
+            }
+            _ = cancel_check.tick() => {
+                match store.cancel_requested(job.id).await {
+                    Ok(true) => {
+                        cancelled = true;
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    Ok(false) => {}
+                    Err(e) => tracing::debug!(job = %job.id, error = %e, "could not look for a cancellation"),
+                }
             }
             _ = stop_worker.changed() => {
                 stop.store(true, Ordering::Relaxed);
@@ -118,12 +166,12 @@ pub(crate) async fn run_job(
     // Checkpoints sent just before the trainer returned are still queued.
     while let Ok(report) = reports.try_recv() {
         if let Report::Checkpoint(c) = report {
-            let _ = store.save_checkpoint(job.id, worker, &c).await;
+            save_checkpoint(store, worker, &job, &c).await;
         }
     }
 
     match result {
-        Ok(Ok(trained)) => finish(store, worker, &job, trained).await,
+        Ok(Ok(trained)) => finish(store, config, &job, trained).await,
         Ok(Err(ModelError::Cancelled)) if cancelled => {
             if let Err(e) = store.mark_cancelled(job.id, worker).await {
                 tracing::warn!(job = %job.id, error = %e, "could not mark the job cancelled");
@@ -146,18 +194,31 @@ pub(crate) async fn run_job(
     }
 }
 
-/// Returns false when the job should stop (cancelled or lease lost).
+/// Saves a checkpoint, retrying while the store is busy; returns why it could not be saved, for
+/// the job's progress. A lost lease is not an error of the checkpoint: the heartbeat hears of it.
+async fn save_checkpoint(store: &Store, worker: &str, job: &JobRecord, c: &Checkpoint) -> Option<String> {
+    match with_retries("saving a checkpoint", FIRST_BACKOFF, || store.save_checkpoint(job.id, worker, c)).await {
+        Ok(()) | Err(StoreError::LeaseLost { .. }) => None,
+        Err(e) => {
+            tracing::warn!(job = %job.id, step = c.step, error = %e, "could not save the checkpoint");
+            Some(format!("the checkpoint at step {} could not be saved: {e}", c.step))
+        }
+    }
+}
+
+/// Extends the lease, with `progress` when there is any, and raises `stop` when the job should
+/// stop (cancelled or lease lost).
 async fn send_heartbeat(
     store: &Store,
     config: &WorkerConfig,
     job: &JobRecord,
-    progress: &JobProgress,
+    progress: Option<&JobProgress>,
     stop: &AtomicBool,
     cancelled: &mut bool,
     lost: &mut bool,
-) -> bool {
-    let json = serde_json::to_string(progress).expect("progress serialises");
-    match store.heartbeat(job.id, &config.worker_id, config.lease, Some(&json)).await {
+) {
+    let json = progress.map(|p| serde_json::to_string(p).expect("progress serialises"));
+    match store.heartbeat(job.id, &config.worker_id, config.lease, json.as_deref()).await {
         Ok(outcome) => {
             if !outcome.still_owner {
                 *lost = true;
@@ -170,9 +231,7 @@ async fn send_heartbeat(
     }
     if *lost || *cancelled {
         stop.store(true, Ordering::Relaxed);
-        return false;
     }
-    true
 }
 
 async fn prepare(
@@ -202,10 +261,15 @@ fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> J
         train_loss: p.train_loss.is_finite().then_some(p.train_loss),
         validation_loss: p.validation_loss,
         eta_seconds,
+        checkpoint_error: None,
     }
 }
 
-async fn finish(store: &Store, worker: &str, job: &JobRecord, trained: TrainedModel) -> JobOutcome {
+/// Stores the model and marks the job succeeded (one transaction in the store), retrying while
+/// the store is busy and keeping the lease meanwhile, so that a moment of contention does not
+/// throw away a finished training run.
+async fn finish(store: &Store, config: &WorkerConfig, job: &JobRecord, trained: TrainedModel) -> JobOutcome {
+    let worker = config.worker_id.as_str();
     let model = NewModel {
         name: if job.name.is_empty() { format!("{}-job{}", trained.kind, job.id) } else { job.name.clone() },
         kind: trained.kind.name().to_string(),
@@ -215,14 +279,80 @@ async fn finish(store: &Store, worker: &str, job: &JobRecord, trained: TrainedMo
         weights: trained.weights,
         metrics_json: trained.metrics.to_string(),
     };
-    match store.complete_job(job.id, worker, model).await {
+    let model = &model;
+    let completed = with_retries("storing the model", FIRST_BACKOFF, || async move {
+        let attempt = store.complete_job(job.id, worker, model.clone()).await;
+        if matches!(&attempt, Err(e) if e.is_transient()) {
+            // The retries must not outlast the lease: another worker would train it all again.
+            let _ = store.heartbeat(job.id, worker, config.lease, None).await;
+        }
+        attempt
+    })
+    .await;
+    match completed {
         Ok(record) => {
             tracing::info!(job = %job.id, model = %record.id, "model stored");
             JobOutcome::Succeeded
         }
-        Err(e) => {
-            tracing::warn!(job = %job.id, error = %e, "could not store the model");
+        Err(e @ StoreError::LeaseLost { .. }) => {
+            tracing::warn!(job = %job.id, error = %e, "the model is not stored: another worker owns the job");
             JobOutcome::Abandoned
         }
+        Err(e) => {
+            // Still busy after every retry, or a fault retrying cannot fix: the job is failed with
+            // the reason rather than left to be trained again from its last checkpoint.
+            tracing::error!(job = %job.id, error = %e, "could not store the model");
+            let reason = format!("training finished but the model could not be stored: {e}");
+            if let Err(e) = store.fail_job(job.id, worker, &reason).await {
+                tracing::warn!(job = %job.id, error = %e, "could not mark the job failed");
+            }
+            JobOutcome::Failed
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use super::*;
+
+    const NO_WAIT: Duration = Duration::from_millis(1);
+
+    fn busy() -> StoreError {
+        StoreError::Database(sqlx::Error::PoolTimedOut)
+    }
+
+    #[tokio::test]
+    async fn a_busy_store_is_retried_until_the_write_succeeds() {
+        let tries = Cell::new(0);
+        let written = with_retries("test", NO_WAIT, || {
+            tries.set(tries.get() + 1);
+            let result = if tries.get() < 4 { Err(busy()) } else { Ok("stored") };
+            async move { result }
+        })
+        .await;
+        assert_eq!((written.unwrap(), tries.get()), ("stored", 4));
+    }
+
+    #[tokio::test]
+    async fn retries_are_bounded_and_only_for_contention() {
+        let tries = Cell::new(0);
+        let written: Result<(), _> = with_retries("test", NO_WAIT, || {
+            tries.set(tries.get() + 1);
+            async { Err(busy()) }
+        })
+        .await;
+        assert!(written.unwrap_err().is_transient());
+        assert_eq!(tries.get(), STORE_TRIES);
+
+        tries.set(0);
+        let written: Result<(), _> = with_retries("test", NO_WAIT, || {
+            tries.set(tries.get() + 1);
+            async { Err(StoreError::Corrupt("blob".into())) }
+        })
+        .await;
+        assert!(matches!(written, Err(StoreError::Corrupt(_))));
+        assert_eq!(tries.get(), 1, "a fault that retrying cannot fix is not retried");
     }
 }

@@ -22,6 +22,9 @@ use tokio::sync::watch;
 
 pub use job::JobOutcome;
 
+/// The default of [`WorkerConfig::max_job_attempts`] (`--max-job-attempts`).
+pub const DEFAULT_MAX_JOB_ATTEMPTS: u32 = 3;
+
 /// How a worker claims and keeps jobs.
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -33,6 +36,12 @@ pub struct WorkerConfig {
     pub heartbeat_interval: Duration,
     /// How long to wait before looking for work again when the queue is empty.
     pub poll_interval: Duration,
+    /// How often a running job looks for a cancellation between heartbeats; the trainer hears of
+    /// it at its next step.
+    pub cancel_check_interval: Duration,
+    /// Most claims of one job: a job whose lease expired this many times (each worker died or
+    /// stopped before finishing it) is marked failed instead of being claimed again.
+    pub max_job_attempts: u32,
 }
 
 impl Default for WorkerConfig {
@@ -42,6 +51,8 @@ impl Default for WorkerConfig {
             lease: Duration::from_secs(30),
             heartbeat_interval: Duration::from_secs(5),
             poll_interval: Duration::from_millis(500),
+            cancel_check_interval: Duration::from_secs(1),
+            max_job_attempts: DEFAULT_MAX_JOB_ATTEMPTS,
         }
     }
 }
@@ -55,7 +66,7 @@ fn hostname() -> String {
 pub async fn run(store: Store, config: WorkerConfig, mut stop: watch::Receiver<bool>) {
     tracing::info!(worker = %config.worker_id, "worker started");
     while !*stop.borrow() {
-        match store.claim_job(&config.worker_id, config.lease).await {
+        match store.claim_job(&config.worker_id, config.lease, config.max_job_attempts.max(1)).await {
             Ok(Some(record)) => {
                 let id = record.id;
                 tracing::info!(job = %id, kind = %record.kind, attempt = record.attempts, "claimed job");
