@@ -1,7 +1,7 @@
 //! Jobs that end and requests that are safe to retry: a cancel stops a long stage within about a
 //! second, progress is never shown as empty zeros, failed checkpoints show in the progress, a
-//! retried upload or training request creates nothing twice, and an oversize message is refused
-//! with the limit named.
+//! retried upload, training or evaluation request creates nothing twice, and an oversize message
+//! is refused with the limit named.
 
 use std::time::{Duration, Instant};
 
@@ -149,7 +149,7 @@ fn upload(request_id: &str, name: &str, bytes: &[u8]) -> Vec<pb::UploadDatasetRe
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_retried_upload_or_training_request_creates_nothing_twice() {
+async fn a_retried_upload_training_or_evaluation_request_creates_nothing_twice() {
     let service = common::start(Limits::default(), None).await;
     let bytes = common::mcap_bytes(&common::demo_dataset(10, 5));
     let send = |messages: Vec<pb::UploadDatasetRequest>| {
@@ -186,6 +186,28 @@ async fn a_retried_upload_or_training_request_creates_nothing_twice() {
     assert!(refused.message().contains("request_id"), "{}", refused.message());
     let jobs = service.client().training().list_jobs(pb::ListJobsRequest::default()).await.expect("list");
     assert_eq!(jobs.into_inner().jobs.len(), 1, "only the first request queued a job");
+
+    // An evaluation (importance sampling over the upload: no model needed).
+    let policy = ope_envs::LinearPolicy { gain: vec![vec![-0.3, -0.5]], offset: vec![0.0], noise_std: vec![0.35] };
+    let evaluation = pb::EvaluatePolicyRequest {
+        dataset_id: Some(first.id),
+        policy: Some(ope_client::policy_message("target", &policy.to_mlp().expect("policy"))),
+        horizon: 5,
+        gamma: 1.0,
+        estimator: pb::Estimator::Pdwis as i32,
+        request_id: "eval-1".into(),
+        ..Default::default()
+    };
+    let (_, estimate, id) = common::evaluate(service.client(), evaluation.clone()).await.expect("evaluate");
+    let (_, again, again_id) = common::evaluate(service.client(), evaluation.clone()).await.expect("retry");
+    assert_eq!((again, again_id), (estimate, id), "the retry answers with the stored evaluation");
+    let longer = pb::EvaluatePolicyRequest { horizon: 6, ..evaluation };
+    let refused = common::evaluate(service.client(), longer).await.expect_err("another horizon");
+    let refused = common::Failure::status(&refused);
+    assert_eq!(refused.code(), Code::AlreadyExists, "{}", refused.message());
+    assert!(refused.message().contains(&format!("evaluation {id}")), "{}", refused.message());
+    let stored = service.client().evaluation().list_evaluations(pb::ListEvaluationsRequest::default()).await;
+    assert_eq!(stored.expect("list").into_inner().evaluations.len(), 1, "only the first evaluation was stored");
     service.shutdown().await.expect("shutdown");
 }
 

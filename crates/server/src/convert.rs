@@ -129,6 +129,14 @@ pub(crate) fn training_request_digest(r: &pb::CreateTrainingJobRequest) -> Strin
     hex::encode(Sha256::digest(without_id.encode_to_vec()))
 }
 
+/// The same for an evaluation request (policy and start states have no maps either).
+pub(crate) fn evaluation_request_digest(r: &pb::EvaluatePolicyRequest) -> String {
+    use prost::Message;
+    use sha2::{Digest, Sha256};
+    let without_id = pb::EvaluatePolicyRequest { request_id: String::new(), ..r.clone() };
+    hex::encode(Sha256::digest(without_id.encode_to_vec()))
+}
+
 pub(crate) fn model(r: &ModelRecord) -> pb::Model {
     pb::Model {
         id: r.id.0,

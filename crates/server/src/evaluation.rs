@@ -13,7 +13,7 @@ use ope_proto::v1::{
     remote_policy_message::Message as RemoteMessage,
 };
 use ope_registry::{FqeModel, LoadedModel};
-use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId};
+use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId, RequestKey};
 use serde::Serialize;
 use tokio::sync::{mpsc, OwnedSemaphorePermit};
 use tokio_stream::wrappers::ReceiverStream;
@@ -29,6 +29,12 @@ pub struct Evaluations {
 
 /// Most rollouts simulated together: bounds the memory one evaluation takes.
 const MAX_BATCH_SIZE: usize = 65_536;
+
+/// Who asked for an evaluation, and the client's key that makes a retry return it.
+struct Caller {
+    created_by: Option<String>,
+    request: Option<RequestKey>,
+}
 
 /// A validated evaluation request.
 struct Plan {
@@ -232,7 +238,7 @@ impl Evaluations {
         policy_name: String,
         inline_policy: Option<MlpPolicy>,
         mut policy: Box<dyn Policy>,
-        created_by: Option<String>,
+        caller: Caller,
         progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
@@ -290,7 +296,8 @@ impl Evaluations {
                 EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
-                created_by.as_deref(),
+                caller.created_by.as_deref(),
+                caller.request.as_ref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
@@ -305,7 +312,7 @@ impl Evaluations {
         weighting: Weighting,
         policy: MlpPolicy,
         policy_name: String,
-        created_by: Option<String>,
+        caller: Caller,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
             return Err(ApiError::invalid(
@@ -366,7 +373,8 @@ impl Evaluations {
                 subject,
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
-                created_by.as_deref(),
+                caller.created_by.as_deref(),
+                caller.request.as_ref(),
             )
             .await?;
         tracing::info!(evaluation = %record.id, dataset = %dataset_id, value = result.estimate.value, "evaluation stored");
@@ -383,7 +391,7 @@ impl Evaluations {
         choice: EstimatorChoice,
         policy: MlpPolicy,
         policy_name: String,
-        created_by: Option<String>,
+        caller: Caller,
     ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
         let (estimator, name) = match choice {
             EstimatorChoice::DoublyRobust => ("dr", "ESTIMATOR_DR"),
@@ -520,7 +528,8 @@ impl Evaluations {
                 EvaluationSubject::Model(model_id),
                 &serde_json::to_string(&request).expect("request serialises"),
                 &serde_json::to_string(&result).expect("result serialises"),
-                created_by.as_deref(),
+                caller.created_by.as_deref(),
+                caller.request.as_ref(),
             )
             .await?;
         tracing::info!(evaluation = %stored.id, model = %model_id, estimator, value = result.estimate.value, "evaluation stored");
@@ -619,6 +628,21 @@ impl EvaluationService for Evaluations {
     ) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
         let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
+        let request = convert::request_id("request_id", &r.request_id)?
+            .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(&r) });
+        if let Some(key) = &request {
+            // A retry gets the stored answer of the first request as its only message.
+            if let Some(earlier) =
+                self.state.store.evaluation_for_request(created_by.as_deref(), key).await.map_err(ApiError::from)?
+            {
+                let answer = pb::EvaluatePolicyResponse {
+                    evaluation_id: earlier.id.0,
+                    event: convert::evaluation(&earlier)?.estimate.map(pb::evaluate_policy_response::Event::Estimate),
+                };
+                return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
+            }
+        }
+        let caller = Caller { created_by, request };
         let Some(policy_message) = r.policy.as_ref() else {
             return Err(ApiError::invalid(
                 "policy",
@@ -632,10 +656,8 @@ impl EvaluationService for Evaluations {
         if choice != EstimatorChoice::ModelBased {
             // Quick next to a rollout, so no progress: the estimate is the only message.
             let (estimate, id) = match choice {
-                EstimatorChoice::Importance(weighting) => {
-                    self.importance(&r, weighting, policy, name, created_by).await?
-                }
-                _ => self.fitted_q(&r, choice, policy, name, created_by).await?,
+                EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name, caller).await?,
+                _ => self.fitted_q(&r, choice, policy, name, caller).await?,
             };
             let last = pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
@@ -657,7 +679,7 @@ impl EvaluationService for Evaluations {
                 };
                 progress_tx.blocking_send(Ok(message)).is_ok()
             };
-            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), created_by, progress).await;
+            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), caller, progress).await;
             let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
@@ -689,6 +711,14 @@ impl EvaluationService for Evaluations {
         };
         if r.policy.is_some() {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
+        }
+        if !r.request_id.is_empty() {
+            return Err(ApiError::invalid(
+                "request.request_id",
+                "must be unset: a remote policy's actions are not part of the request, so a retry cannot be told \
+                 from a new evaluation",
+            )
+            .into());
         }
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
@@ -740,7 +770,8 @@ impl EvaluationService for Evaluations {
                 let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
                 progress_tx.blocking_send(Ok(event)).is_ok()
             };
-            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), created_by, progress).await;
+            let caller = Caller { created_by, request: None };
+            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), caller, progress).await;
             let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
                 event: Some(RemoteEvent::Estimate(estimate)),
                 evaluation_id: id.0,

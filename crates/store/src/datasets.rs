@@ -662,7 +662,7 @@ mod tests {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let unused = small_dataset(&store).await;
         // An evaluation of the dataset alone does not hold it: it goes with the dataset.
-        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}", None).await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}", None, None).await.unwrap();
         store.delete_dataset(unused, false, None).await.unwrap();
         assert!(matches!(store.get_dataset(unused).await, Err(StoreError::NotFound { .. })));
         assert_eq!(count(&store, "dataset_chunks").await, 0);
@@ -671,7 +671,7 @@ mod tests {
         let used = small_dataset(&store).await;
         let other = small_dataset(&store).await;
         let (job, model) = trained_model(&store, used).await;
-        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}", None).await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}", None, None).await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
         store.claim_job("w", LONG_LEASE, crate::test_support::MAX_ATTEMPTS).await.unwrap().unwrap();
         store
@@ -679,7 +679,7 @@ mod tests {
             .await
             .unwrap();
         let (_, other_model) = trained_model(&store, other).await;
-        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}", None).await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}", None, None).await.unwrap();
 
         assert!(matches!(store.delete_dataset(used, false, None).await, Err(StoreError::FailedPrecondition(_))));
         assert!(store.get_job(job).await.is_ok());
@@ -728,7 +728,8 @@ mod tests {
 
         // Alice's dataset with Bob's evaluation on it, then Bob's job.
         let alices = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
-        let evaluation = store.insert_evaluation(EvaluationSubject::Dataset(alices), "{}", "{}", Some("bob")).await;
+        let evaluation =
+            store.insert_evaluation(EvaluationSubject::Dataset(alices), "{}", "{}", Some("bob"), None).await;
         let evaluation = evaluation.unwrap().id;
         assert_eq!(
             not_owner(store.delete_dataset(alices, false, Some("alice")).await),
@@ -745,7 +746,7 @@ mod tests {
 
         // Alice's own work alone goes with an owner-restricted delete; an admin's has no owner.
         let hers = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
-        store.insert_evaluation(EvaluationSubject::Dataset(hers), "{}", "{}", Some("alice")).await.unwrap();
+        store.insert_evaluation(EvaluationSubject::Dataset(hers), "{}", "{}", Some("alice"), None).await.unwrap();
         store.create_job(NewJob { created_by: Some("alice".into()), ..new_job(hers) }).await.unwrap();
         store.delete_dataset(hers, true, Some("alice")).await.unwrap();
         assert!(matches!(store.get_dataset(hers).await, Err(StoreError::NotFound { .. })));

@@ -22,6 +22,7 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
     (2, "dataset_evaluations", include_str!("../../../migrations/0002_dataset_evaluations.sql")),
     (3, "created_by", include_str!("../../../migrations/0003_created_by.sql")),
     (4, "request_ids", include_str!("../../../migrations/0004_request_ids.sql")),
+    (5, "evaluation_request_ids", include_str!("../../../migrations/0005_evaluation_request_ids.sql")),
 ];
 
 /// How hard SQLite makes each commit durable before it answers (`PRAGMA synchronous`).
@@ -288,7 +289,7 @@ mod tests {
         assert_eq!((kept.dataset_id.0, kept.model_id.map(|m| m.0), kept.request_json.as_str()), (1, Some(1), "b"));
         assert_eq!(kept.created_at, 6);
         let fresh = store
-            .insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}", None)
+            .insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}", None, None)
             .await
             .unwrap();
         assert_eq!(fresh.id.0, 4, "the deleted evaluation's id 3 is not handed out again");

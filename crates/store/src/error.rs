@@ -44,7 +44,7 @@ pub enum StoreError {
          a retry must repeat the request exactly, and a new request needs a new request_id"
     )]
     RequestIdReused {
-        /// `"dataset"` or `"job"`.
+        /// `"dataset"`, `"job"` or `"evaluation"`.
         entity: &'static str,
         /// What the first request created.
         id: i64,
