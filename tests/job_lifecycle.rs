@@ -1,7 +1,7 @@
 //! Jobs that end and requests that are safe to retry: a cancel stops a long stage within about a
 //! second, progress is never shown as empty zeros, failed checkpoints show in the progress, a
-//! retried upload, training or evaluation request creates nothing twice, and an oversize message
-//! is refused with the limit named.
+//! retried upload, training or evaluation request creates nothing twice, an oversize message is
+//! refused with the limit named, and a remote policy that does not answer is DEADLINE_EXCEEDED.
 
 use std::time::{Duration, Instant};
 
@@ -230,5 +230,47 @@ async fn an_oversize_upload_message_is_resource_exhausted_naming_the_limit() {
         .expect_err("a message over the limit");
     assert_eq!(refused.code(), Code::ResourceExhausted, "{}", refused.message());
     assert!(refused.message().contains("at most 4096 bytes (--max-message-mib)"), "{}", refused.message());
+    service.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_policy_that_does_not_answer_in_time_is_deadline_exceeded() {
+    use futures::StreamExt;
+    use pb::{remote_evaluation_event::Event, remote_policy_message::Message};
+
+    let limits = Limits { remote_policy_timeout: Duration::from_secs(1), ..Default::default() };
+    let service = common::start(limits, Some(common::fast_worker("trainer"))).await;
+    let dataset = service
+        .client()
+        .upload_mcap("remote", "", &common::mcap_bytes(&common::demo_dataset(10, 8)))
+        .await
+        .expect("upload");
+    let trained = service.client().train(common::gaussian_job(dataset.id, 50, 1), |_| {}).await.expect("train");
+    let request =
+        pb::EvaluatePolicyRequest { model_id: trained.model.id, horizon: 5, rollouts: 10, ..Default::default() };
+    let (to_server, outbound) = tokio::sync::mpsc::channel(4);
+    to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(request)) }).await.unwrap();
+    let mut events = service
+        .client()
+        .evaluation()
+        .evaluate_remote_policy(tokio_stream::wrappers::ReceiverStream::new(outbound))
+        .await
+        .expect("remote evaluation")
+        .into_inner();
+    // The client keeps its side open and never answers the first batch.
+    let failure = loop {
+        match tokio::time::timeout(Duration::from_secs(30), events.next()).await.expect("an answer in time") {
+            Some(Ok(pb::RemoteEvaluationEvent {
+                event: Some(Event::Observations(_) | Event::Progress(_)) | None,
+                ..
+            })) => {}
+            Some(Ok(other)) => panic!("unexpected event {other:?}"),
+            Some(Err(status)) => break status,
+            None => panic!("the stream ended without an error"),
+        }
+    };
+    assert_eq!(failure.code(), Code::DeadlineExceeded, "{}", failure.message());
+    assert!(failure.message().contains("batch 0 within 1 s"), "{}", failure.message());
+    drop(to_server);
     service.shutdown().await.expect("shutdown");
 }
