@@ -112,8 +112,8 @@ struct WorkerArgs {
     /// Name of this worker (default: host and process id).
     #[arg(long, env = "OPE_WORKER_ID")]
     worker_id: Option<String>,
-    /// Most claims of one job: a job whose lease expired this many times (its workers died) is
-    /// marked failed with the reason instead of being claimed again.
+    /// Most claims of one job: a job whose lease expired this many times (its workers died or
+    /// were stopped mid-job) is marked failed with the reason instead of being claimed again.
     #[arg(long, env = "OPE_MAX_JOB_ATTEMPTS", default_value_t = DEFAULT_MAX_JOB_ATTEMPTS,
           value_parser = clap::value_parser!(u32).range(1..))]
     max_job_attempts: u32,
