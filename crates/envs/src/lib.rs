@@ -3,7 +3,8 @@
 //! - [`Environment`]: a stateless simulator (state in, state out), with [`generate_dataset`] to log
 //!   episodes of a behaviour policy and [`monte_carlo_value`] for ground truth by simulation;
 //! - [`LinearGaussian`]: linear dynamics, Gaussian noise, quadratic cost, whose linear-Gaussian
-//!   policies ([`LinearPolicy`]) have a closed-form value ([`LinearGaussian::exact_value`]); it is
+//!   policies ([`LinearPolicy`]) have a closed-form value ([`LinearGaussian::exact_value`]) and
+//!   Q-function ([`LinearGaussian::exact_q`]); it is
 //!   also a [`ope_core::TransitionModel`] (the exact sampler), to check rollout engines;
 //! - [`Pendulum`] and [`MountainCar`]: gymnasium's `Pendulum-v1` and `MountainCarContinuous-v0`,
 //!   step for step;
@@ -37,6 +38,6 @@ mod pendulum;
 pub use bimodal::BimodalWalk;
 pub use environment::{generate_dataset, monte_carlo_value, EnvStep, Environment};
 pub use error::EnvError;
-pub use linear_gaussian::{DemoPolicies, LinearGaussian, LinearPolicy};
+pub use linear_gaussian::{DemoPolicies, ExactQ, LinearGaussian, LinearPolicy};
 pub use mountain_car::MountainCar;
 pub use pendulum::Pendulum;

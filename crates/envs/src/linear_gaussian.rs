@@ -238,6 +238,59 @@ impl LinearGaussian {
         Ok(value)
     }
 
+    /// The exact finite-horizon value and Q-functions of `policy` for up to `horizon` remaining
+    /// steps at discount `gamma`, for checking estimators that need a Q-function (doubly robust).
+    /// `V(s, h) = sᵀ P_h s + p_hᵀ s + c_h` with `V(·, 0) = 0` and, for `h ≥ 1`,
+    ///
+    /// ```text
+    /// M = A + BK,  Σₐ = diag σ²
+    /// P_h = −Q − KᵀRK + γ Mᵀ P_{h−1} M
+    /// p_h = −2KᵀRk + γ (2 Mᵀ P_{h−1} B k + Mᵀ p_{h−1})
+    /// c_h = −kᵀRk − tr(R Σₐ) + γ (kᵀBᵀP_{h−1}Bk + tr(P_{h−1}(B Σₐ Bᵀ + Σ)) + p_{h−1}ᵀ B k + c_{h−1})
+    /// ```
+    /// (the expectation over `a = Ks + k + σε` of `Q(s, a, h) = r(s, a) + γ E V(As + Ba + w, h − 1)`).
+    pub fn exact_q(&self, policy: &LinearPolicy, horizon: usize, gamma: f64) -> Result<ExactQ, EnvError> {
+        let (n, m) = (self.state_dim(), self.b.cols);
+        let k = Mat::from_rows(&policy.gain).ok_or_else(|| invalid("gain", "rows have different lengths"))?;
+        if k.rows != m || k.cols != n {
+            return Err(invalid("gain", format!("must be {m} × {n}, got {} × {}", k.rows, k.cols)));
+        }
+        if policy.offset.len() != m || policy.noise_std.len() != m {
+            return Err(invalid("offset/noise_std", format!("must have {m} values each")));
+        }
+        let action_noise = Mat::diag(&policy.noise_std.iter().map(|s| s * s).collect::<Vec<_>>());
+        let closed = self.a.add(&self.b.mul(&k));
+        let closed_t = closed.transpose();
+        let bk = self.b.matvec(&policy.offset);
+        let rk = self.r.matvec(&policy.offset);
+        let kt_r_k = k.transpose().mul(&self.r).mul(&k);
+        let input_noise = self.b.sandwich(&action_noise).add(&self.noise_cov);
+        let scale = |m: &Mat, c: f64| Mat { rows: m.rows, cols: m.cols, data: m.data.iter().map(|x| x * c).collect() };
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let mut values = vec![QuadraticValue { quadratic: Mat::zeros(n, n), linear: vec![0.0; n], constant: 0.0 }];
+        for _ in 0..horizon {
+            let prev = values.last().expect("starts with V(·, 0)");
+            let quadratic =
+                scale(&self.q.add(&kt_r_k), -1.0).add(&scale(&closed_t.mul(&prev.quadratic).mul(&closed), gamma));
+            let p_bk = prev.quadratic.matvec(&bk);
+            let kt_rk = k.transpose().matvec(&rk);
+            let linear: Vec<f64> = (0..n)
+                .map(|i| {
+                    let mt = |v: &[f64]| (0..n).map(|j| closed_t.at(i, j) * v[j]).sum::<f64>();
+                    -2.0 * kt_rk[i] + gamma * (2.0 * mt(&p_bk) + mt(&prev.linear))
+                })
+                .collect();
+            let constant = -dot(&policy.offset, &rk) - self.r.trace_of_product(&action_noise)
+                + gamma
+                    * (dot(&bk, &p_bk)
+                        + prev.quadratic.trace_of_product(&input_noise)
+                        + dot(&prev.linear, &bk)
+                        + prev.constant);
+            values.push(QuadraticValue { quadratic, linear, constant });
+        }
+        Ok(ExactQ { system: self.clone(), gamma, values })
+    }
+
     fn check_batch(&self, observations: &[f32], actions: &[f32]) -> Result<usize, ModelError> {
         let (n, m) = (self.state_dim(), self.b.cols);
         let rows = observations.len() / n;
@@ -249,6 +302,52 @@ impl LinearGaussian {
             )));
         }
         Ok(rows)
+    }
+}
+
+/// `V(s) = sᵀ P s + pᵀ s + c`.
+#[derive(Debug, Clone, PartialEq)]
+struct QuadraticValue {
+    quadratic: Mat,
+    linear: Vec<f64>,
+    constant: f64,
+}
+
+impl QuadraticValue {
+    fn at(&self, s: &[f64]) -> f64 {
+        self.quadratic.quad_form(s) + self.linear.iter().zip(s).map(|(p, x)| p * x).sum::<f64>() + self.constant
+    }
+}
+
+/// The exact value and Q-functions of one linear-Gaussian policy ([`LinearGaussian::exact_q`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExactQ {
+    system: LinearGaussian,
+    gamma: f64,
+    /// `V(·, h)` for `h = 0..=horizon`.
+    values: Vec<QuadraticValue>,
+}
+
+impl ExactQ {
+    /// The largest number of remaining steps it answers for.
+    pub fn horizon(&self) -> usize {
+        self.values.len() - 1
+    }
+
+    /// `V(s, h)`: the expected discounted reward of the next `h` steps from `s` (`h ≤ horizon`).
+    pub fn value(&self, s: &[f64], h: usize) -> f64 {
+        self.values[h].at(s)
+    }
+
+    /// `Q(s, a, h) = r(s, a) + γ E V(A s + B a + w, h − 1)` for `1 ≤ h ≤ horizon`; 0 for `h = 0`.
+    pub fn q(&self, s: &[f64], a: &[f64], h: usize) -> f64 {
+        if h == 0 {
+            return 0.0;
+        }
+        let sys = &self.system;
+        let mean: Vec<f64> = sys.a.matvec(s).iter().zip(sys.b.matvec(a)).map(|(x, y)| x + y).collect();
+        let next = &self.values[h - 1];
+        sys.reward(s, a) + self.gamma * (next.at(&mean) + next.quadratic.trace_of_product(&sys.noise_cov))
     }
 }
 
@@ -351,6 +450,29 @@ mod tests {
         let v2 = sys.exact_value(&pi, 2, 0.9).unwrap();
         assert!((v2 - -2.27514).abs() < 1e-12, "{v2}");
         assert_eq!(sys.exact_value(&pi, 0, 0.9).unwrap(), 0.0);
+    }
+
+    #[test]
+    fn exact_q_agrees_with_the_closed_form_value_and_its_own_recursion() {
+        let sys = LinearGaussian::demo();
+        let pi = LinearPolicy { gain: vec![vec![-0.3, -0.5]], offset: vec![0.2], noise_std: vec![0.35] };
+        let (horizon, gamma) = (7, 0.9);
+        let q = sys.exact_q(&pi, horizon, gamma).unwrap();
+        assert_eq!(q.horizon(), horizon);
+        // E V(s₀, H) over s₀ ~ N(μ₀, P₀) is the closed-form value.
+        for h in [1, 3, horizon] {
+            let v = &q.values[h];
+            let expected = v.quadratic.trace_of_product(&sys.start_cov) + v.at(&sys.start_mean);
+            let exact = sys.exact_value(&pi, h, gamma).unwrap();
+            assert!((expected - exact).abs() < 1e-10 * (1.0 + exact.abs()), "h = {h}: {expected} vs {exact}");
+        }
+        // V(s, h) = E_a Q(s, a, h): Q is quadratic in a, so Gauss–Hermite with 3 nodes is exact.
+        let s = [0.7, -1.2];
+        let mean = -0.3 * s[0] - 0.5 * s[1] + 0.2;
+        let spread = 0.35 * 3f64.sqrt();
+        let average = (q.q(&s, &[mean - spread], 4) + 4.0 * q.q(&s, &[mean], 4) + q.q(&s, &[mean + spread], 4)) / 6.0;
+        assert!((average - q.value(&s, 4)).abs() < 1e-10, "{average} vs {}", q.value(&s, 4));
+        assert_eq!((q.q(&s, &[mean], 0), q.value(&s, 0)), (0.0, 0.0));
     }
 
     #[test]
