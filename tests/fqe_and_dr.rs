@@ -1,8 +1,9 @@
 //! Fitted Q evaluation and the doubly robust estimator through the real service: an FQE model is
 //! trained as an ordinary job for one target policy on a linear-Gaussian dataset with logged
 //! propensities, then evaluated with ESTIMATOR_FQE and ESTIMATOR_DR against the closed-form value;
-//! requests the model cannot answer (another policy, horizon, kind, no propensities, a
-//! deterministic target) are refused with the right code and the reason.
+//! requests the model cannot answer (another policy, horizon, kind, a deterministic target) are
+//! refused with the right code and the reason; data without propensities gets a fitted behaviour
+//! policy.
 
 use ope_core::MlpPolicy;
 use ope_envs::{LinearGaussian, LinearPolicy};
@@ -166,7 +167,7 @@ async fn fqe_and_dr_are_trained_as_a_job_and_estimate_the_closed_form_value() {
     assert_eq!(s.code(), Code::InvalidArgument, "{}", s.message());
     assert!(s.message().contains("fqe.policy"), "{}", s.message());
 
-    // DR needs a stochastic target and logged propensities (FQE itself needs neither).
+    // DR needs a stochastic target (FQE itself does not).
     let mut deterministic = policy.clone();
     deterministic.noise_std = vec![0.0];
     let greedy = client.train(fqe_job(uploaded.id, &deterministic, 20), |_| {}).await.unwrap().model.id;
@@ -180,8 +181,32 @@ async fn fqe_and_dr_are_trained_as_a_job_and_estimate_the_closed_form_value() {
     unlogged.behavior_log_probs = None;
     let bare = client.upload_mcap("bare", "", &common::mcap_bytes(&unlogged)).await.unwrap();
     let blind = client.train(fqe_job(bare.id, &policy, 20), |_| {}).await.unwrap().model.id;
-    let s = status_of(common::evaluate(client, request(blind, &policy, pb::Estimator::Dr)).await);
-    assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
-    assert!(s.message().contains("behavior_log_prob"), "{}", s.message());
+    // Without logged propensities DR weights by a fitted behaviour policy, and says so.
+    let (_, e, _) = common::evaluate(client, request(blind, &policy, pb::Estimator::Dr)).await.expect("DR, fitted μ");
+    let diag = e.importance.unwrap();
+    assert!(!diag.propensities_logged && diag.behavior_fit.is_some(), "{diag:?}");
+    // FQE has one interval; DR takes the Bernstein one on request.
+    let s = status_of(
+        common::evaluate(
+            client,
+            pb::EvaluatePolicyRequest {
+                interval_method: pb::IntervalMethod::EmpiricalBernstein as i32,
+                ..request(blind, &policy, pb::Estimator::Fqe)
+            },
+        )
+        .await,
+    );
+    assert_eq!(s.code(), Code::InvalidArgument, "{}", s.message());
+    assert!(s.message().starts_with("interval_method: "), "{}", s.message());
+    let (_, e, _) = common::evaluate(
+        client,
+        pb::EvaluatePolicyRequest {
+            interval_method: pb::IntervalMethod::EmpiricalBernstein as i32,
+            ..request(blind, &policy, pb::Estimator::Dr)
+        },
+    )
+    .await
+    .unwrap();
+    assert_eq!(e.interval, e.importance.unwrap().bernstein_interval);
     service.shutdown().await.expect("shutdown");
 }

@@ -1,7 +1,9 @@
 //! Importance sampling through the real service: a linear-Gaussian dataset with logged
 //! propensities is uploaded, a stochastic target is evaluated with PDWIS and WIS from the
 //! dataset (no model) and from a model's training dataset, and the closed-form value must lie in
-//! the returned intervals; what IS cannot weight is refused with the reason.
+//! the returned intervals; the empirical-Bernstein interval on request; a dataset without
+//! propensities is weighted with a fitted behaviour policy; model rollouts report the return
+//! distribution; what IS cannot weight, and levels out of range, are refused with the reason.
 
 use ope_core::MlpPolicy;
 use ope_envs::{LinearGaussian, LinearPolicy};
@@ -62,7 +64,7 @@ async fn pdwis_and_wis_cover_the_closed_form_value() {
             e.value
         );
         assert_eq!((interval.level, interval.accounts_for), (0.95, pb::IntervalSource::ImportanceSampling as i32));
-        let diag = e.importance.expect("diagnostics");
+        let diag = e.importance.clone().expect("diagnostics");
         let bernstein = diag.bernstein_interval.unwrap();
         assert!(bernstein.low <= truth && truth <= bernstein.high, "{estimator:?}: {bernstein:?}");
         assert!(bernstein.high - bernstein.low > interval.high - interval.low, "the bound is the wider one");
@@ -112,12 +114,63 @@ async fn pdwis_and_wis_cover_the_closed_form_value() {
     assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
     assert!(s.message().starts_with("importance sampling needs a stochastic target policy: "), "{}", s.message());
 
-    let mut unlogged = common::demo_dataset(20, 3);
+    // Without logged propensities a behaviour policy is fitted, and the response says so.
+    let mut unlogged = common::demo_dataset(300, 21);
     unlogged.behavior_log_probs = None;
     let bare = client.upload_mcap("bare", "", &common::mcap_bytes(&unlogged)).await.unwrap();
-    let s = status_of(common::evaluate(client, request(Some(bare.id), 0, &policy, pb::Estimator::Wis)).await);
+    let (_, e, _) = common::evaluate(client, request(Some(bare.id), 0, &policy, pb::Estimator::Wis)).await.unwrap();
+    let diag = e.importance.unwrap();
+    assert!(!diag.propensities_logged, "{diag:?}");
+    let fit = diag.behavior_fit.expect("the fit is described");
+    assert!((fit.noise_std[0] - 0.4).abs() < 0.02 && fit.censored_actions == 0, "{fit:?}");
+    assert!(
+        (e.value - by_dataset[1].value).abs() < 3.0 * by_dataset[1].standard_error,
+        "{} vs {}",
+        e.value,
+        by_dataset[1].value
+    );
+    // Actions that never vary cannot be fitted: no density, with the reason.
+    let mut constant = common::demo_dataset(20, 3);
+    constant.behavior_log_probs = None;
+    constant.actions.iter_mut().for_each(|a| *a = 0.25);
+    let flat = client.upload_mcap("flat", "", &common::mcap_bytes(&constant)).await.unwrap();
+    let s = status_of(common::evaluate(client, request(Some(flat.id), 0, &policy, pb::Estimator::Pdwis)).await);
     assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
-    assert!(s.message().contains("behavior_log_prob") && s.message().contains("not supported"), "{}", s.message());
+    assert!(s.message().contains("behavior_log_prob") && s.message().contains("dimension 0"), "{}", s.message());
+
+    // The empirical-Bernstein interval on request: the estimate's interval, and both in the diagnostics.
+    let bernstein = pb::EvaluatePolicyRequest {
+        interval_method: pb::IntervalMethod::EmpiricalBernstein as i32,
+        ..request(Some(uploaded.id), 0, &policy, pb::Estimator::Pdwis)
+    };
+    let (_, e, _) = common::evaluate(client, bernstein).await.unwrap();
+    let (interval, diag) = (e.interval.unwrap(), e.importance.unwrap());
+    assert_eq!(Some(interval), diag.bernstein_interval);
+    assert_eq!(
+        (interval.method, interval.accounts_for),
+        (pb::IntervalMethod::EmpiricalBernstein as i32, pb::IntervalSource::ImportanceSampling as i32)
+    );
+    assert_eq!(diag.t_interval, by_dataset[0].interval, "the default is the t-interval");
+    assert_eq!(by_dataset[0].interval.unwrap().method, pb::IntervalMethod::StudentT as i32);
+
+    // The return distribution of model rollouts, and its levels checked.
+    let rollouts = pb::EvaluatePolicyRequest {
+        rollouts: 400,
+        return_quantile_levels: vec![0.1, 0.5],
+        cvar_levels: vec![0.25],
+        ..request(None, trained.model.id, &policy, pb::Estimator::ModelBased)
+    };
+    let (_, e, _) = common::evaluate(client, rollouts.clone()).await.unwrap();
+    let d = e.return_distribution.expect("requested");
+    assert_eq!((d.quantiles.len(), d.cvar.len()), (2, 1));
+    let (q10, q50, cvar) = (d.quantiles[0], d.quantiles[1], d.cvar[0]);
+    assert!(cvar.value < q50.value && q10.value < q50.value, "{d:?}");
+    let i = q50.interval.unwrap();
+    assert!(
+        i.low <= q50.value && q50.value <= i.high && i.method == pb::IntervalMethod::OrderStatistics as i32,
+        "{i:?}"
+    );
+    assert_eq!(cvar.interval.unwrap().accounts_for, pb::IntervalSource::MonteCarlo as i32);
 
     let mut long = request(Some(uploaded.id), 0, &policy, pb::Estimator::Pdwis);
     long.horizon = 60;
@@ -143,6 +196,32 @@ async fn pdwis_and_wis_cover_the_closed_form_value() {
                 ..request(Some(uploaded.id), 0, &policy, pb::Estimator::Pdwis)
             },
             "log_weight_clip",
+        ),
+        (
+            pb::EvaluatePolicyRequest {
+                cvar_levels: vec![0.1],
+                ..request(Some(uploaded.id), 0, &policy, pb::Estimator::Pdwis)
+            },
+            "cvar_levels",
+        ),
+        (
+            pb::EvaluatePolicyRequest {
+                interval_method: pb::IntervalMethod::OrderStatistics as i32,
+                ..request(Some(uploaded.id), 0, &policy, pb::Estimator::Wis)
+            },
+            "interval_method",
+        ),
+        (
+            pb::EvaluatePolicyRequest { return_quantile_levels: vec![0.5, 1.5], ..rollouts.clone() },
+            "return_quantile_levels",
+        ),
+        (pb::EvaluatePolicyRequest { cvar_levels: vec![0.001], ..rollouts.clone() }, "cvar_levels"),
+        (
+            pb::EvaluatePolicyRequest {
+                interval_method: pb::IntervalMethod::EmpiricalBernstein as i32,
+                ..rollouts.clone()
+            },
+            "interval_method",
         ),
     ] {
         let s = status_of(common::evaluate(client, r).await);

@@ -128,6 +128,15 @@ impl EstimatorArg {
     }
 }
 
+/// Which interval an importance-sampling or DR estimate carries.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum IntervalArg {
+    /// The delta-method t-interval.
+    T,
+    /// The empirical-Bernstein interval (finite-sample, wider).
+    Bernstein,
+}
+
 #[derive(Args)]
 pub struct EvaluateArgs {
     #[command(flatten)]
@@ -145,6 +154,15 @@ pub struct EvaluateArgs {
     /// Upper bound on the importance log-weights (default ½ ln n for n episodes).
     #[arg(long)]
     pub log_weight_clip: Option<f64>,
+    /// The interval of pdwis, wis and dr (default t; both are printed).
+    #[arg(long, value_enum)]
+    pub interval: Option<IntervalArg>,
+    /// Levels of the return quantiles to report (model-based), e.g. 0.05,0.5,0.95.
+    #[arg(long, value_delimiter = ',')]
+    pub return_quantiles: Vec<f64>,
+    /// Tail shares of the lower-tail CVaRs of the return to report (model-based), e.g. 0.1.
+    #[arg(long, value_delimiter = ',')]
+    pub cvar: Vec<f64>,
     /// Policy JSON file (the shared data's linear format or an MlpPolicy).
     #[arg(long)]
     pub policy: PathBuf,
@@ -326,6 +344,13 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         confidence_level: args.level,
         estimator: args.estimator.proto() as i32,
         log_weight_clip: args.log_weight_clip,
+        interval_method: match args.interval {
+            None => pb::IntervalMethod::Unspecified,
+            Some(IntervalArg::T) => pb::IntervalMethod::StudentT,
+            Some(IntervalArg::Bernstein) => pb::IntervalMethod::EmpiricalBernstein,
+        } as i32,
+        return_quantile_levels: args.return_quantiles.clone(),
+        cvar_levels: args.cvar.clone(),
         ..Default::default()
     };
     let bar = ProgressBar::new(1);
@@ -353,13 +378,47 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         policy.name, e.value, e.standard_error, i.level * 100.0, i.low, i.high, e.horizon, e.gamma, e.rollouts, e.estimator, e.normalized_value, e.wall_time_seconds
     );
     if let Some(w) = e.importance {
-        let b = w.bernstein_interval.unwrap_or_default();
+        let (b, t) = (w.bernstein_interval.unwrap_or_default(), w.t_interval.unwrap_or_default());
         println!(
             "  importance weights: effective sample size {:.1} at t = H-1 (min {:.1}), {} of {} clipped at log-weight {:.3}; \
-             empirical-Bernstein interval [{:.4}, {:.4}]; {} episodes truncated before H",
-            w.effective_sample_size, w.min_effective_sample_size, w.clipped_weights, w.weights, w.log_weight_clip, b.low, b.high,
-            w.truncated_before_horizon
+             t-interval [{:.4}, {:.4}], empirical-Bernstein interval [{:.4}, {:.4}]; {} episodes truncated before H",
+            w.effective_sample_size, w.min_effective_sample_size, w.clipped_weights, w.weights, w.log_weight_clip, t.low, t.high,
+            b.low, b.high, w.truncated_before_horizon
         );
+        match w.behavior_fit {
+            Some(f) => println!(
+                "  propensities estimated: behaviour policy fitted to the logged actions (σ {:?}, {} actions at a bound, \
+                 log-likelihood {:.4} per step)",
+                f.noise_std, f.censored_actions, f.mean_log_likelihood
+            ),
+            None => println!("  propensities logged with the data"),
+        }
+    }
+    if let Some(d) = e.return_distribution {
+        for q in d.quantiles {
+            let i = q.interval.unwrap_or_default();
+            println!(
+                "  return quantile {}: {:.4}, {:.0}% interval [{:.4}, {:.4}]",
+                q.level,
+                q.value,
+                i.level * 100.0,
+                i.low,
+                i.high
+            );
+        }
+        for c in d.cvar {
+            let i = c.interval.unwrap_or_default();
+            println!(
+                "  return CVaR {} (mean of the worst {}%): {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}]",
+                c.level,
+                c.level * 100.0,
+                c.value,
+                c.standard_error,
+                i.level * 100.0,
+                i.low,
+                i.high
+            );
+        }
     }
     Ok(())
 }

@@ -28,6 +28,21 @@ pub enum IntervalSource {
     StartStatesAndEnsemble,
 }
 
+/// How an interval was constructed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum IntervalMethod {
+    /// `estimate ± t_{(1+level)/2, df} · se`.
+    StudentT,
+    /// The empirical-Bernstein bound of Maurer & Pontil (2009), each side at `(1 − level)/2`:
+    /// valid at any sample size for bounded terms, and wider than the t-interval.
+    EmpiricalBernstein,
+    /// The percentiles of a bootstrap distribution.
+    BootstrapPercentile,
+    /// Two order statistics of the sample chosen by the binomial distribution: distribution-free,
+    /// with coverage at least the level for a continuous distribution.
+    OrderStatistics,
+}
+
 /// A two-sided confidence interval.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Interval {
@@ -39,6 +54,42 @@ pub struct Interval {
     pub level: f64,
     /// What the interval accounts for.
     pub source: IntervalSource,
+    /// How it was constructed; `None` in results stored before intervals recorded it.
+    #[serde(default)]
+    pub method: Option<IntervalMethod>,
+}
+
+/// A quantile of the per-rollout return, with a distribution-free interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReturnQuantile {
+    /// The level `p` in (0, 1).
+    pub level: f64,
+    /// The sample quantile: the `⌈p n⌉`-th smallest of the `n` returns.
+    pub value: f64,
+    /// The order-statistic interval of the true quantile.
+    pub interval: Interval,
+}
+
+/// The conditional value at risk of the per-rollout return: the mean of its lowest `α` share.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReturnCvar {
+    /// The tail share `α` in (0, 1).
+    pub level: f64,
+    /// `CVaR_α = E[G | G ≤ q_α]`, estimated as `q̂_α + (1/(n α)) Σ_i min(G_i − q̂_α, 0)`.
+    pub value: f64,
+    /// Its asymptotic standard error.
+    pub standard_error: f64,
+    /// The t-interval `value ± t · standard_error`.
+    pub interval: Interval,
+}
+
+/// What the per-rollout returns of a model-based evaluation say beyond their mean.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReturnDistribution {
+    /// The requested quantiles, in the order requested.
+    pub quantiles: Vec<ReturnQuantile>,
+    /// The requested CVaRs, in the order requested.
+    pub cvars: Vec<ReturnCvar>,
 }
 
 /// An estimate of a policy's value, with everything needed to read it.
@@ -67,6 +118,21 @@ pub struct ValueEstimate {
     /// What an importance-sampling estimate adds; `None` for other estimators.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub importance: Option<ImportanceDiagnostics>,
+    /// Quantiles and CVaRs of the per-rollout return, when a model-based evaluation asked for them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub return_distribution: Option<ReturnDistribution>,
+}
+
+/// How the logging policy's propensities were estimated for a dataset that has none: a
+/// censored linear-Gaussian policy fitted by maximum likelihood.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BehaviorFit {
+    /// The fitted state-independent noise standard deviation per action dimension.
+    pub noise_std: Vec<f64>,
+    /// Logged action values at a detected action bound, scored by the tail probability.
+    pub censored_actions: u64,
+    /// The fitted log-likelihood per logged step.
+    pub mean_log_likelihood: f64,
 }
 
 /// How far an importance-sampling estimate can be trusted: the weights' effective sample size,
@@ -92,6 +158,13 @@ pub struct ImportanceDiagnostics {
     /// The empirical-Bernstein interval (Maurer & Pontil 2009) at the same level, valid for any
     /// sample size given bounded per-episode terms; usually much wider than the t-interval.
     pub bernstein_interval: Interval,
+    /// The delta-method t-interval; `None` in results stored before it was recorded here, when
+    /// the estimate's own interval was always this one.
+    #[serde(default)]
+    pub t_interval: Option<Interval>,
+    /// How the propensities were estimated when the data had none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behavior_fit: Option<BehaviorFit>,
 }
 
 impl ValueEstimate {

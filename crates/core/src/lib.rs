@@ -32,8 +32,13 @@ mod training;
 
 pub use dataset::{Dataset, EpisodeEnd};
 pub use error::{check_range, DatasetError, ModelError, PolicyError};
-pub use estimate::{ImportanceDiagnostics, Interval, IntervalSource, ValueEstimate, ValueUnit};
+pub use estimate::{
+    BehaviorFit, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, ReturnCvar, ReturnDistribution,
+    ReturnQuantile, ValueEstimate, ValueUnit,
+};
 pub use model::{StepOutput, TransitionModel};
-pub use policy::{Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};
-pub use stats::{normal_quantile, student_t_quantile, DatasetStats, DimStats, RunningMoments, SummaryStats};
+pub use policy::{log_normal_cdf, Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};
+pub use stats::{
+    binomial_cdf, normal_quantile, student_t_quantile, DatasetStats, DimStats, RunningMoments, SummaryStats,
+};
 pub use training::{Checkpoint, ControlFlow, TrainingMonitor, TrainingProgress};

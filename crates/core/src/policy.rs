@@ -248,7 +248,7 @@ impl MlpPolicy {
 }
 
 /// `log Φ(x)`, accurate far into the left tail (asymptotic series below -20).
-fn log_normal_cdf(x: f64) -> f64 {
+pub fn log_normal_cdf(x: f64) -> f64 {
     if x > -20.0 {
         Normal::standard().cdf(x).ln()
     } else {

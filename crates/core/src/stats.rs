@@ -1,5 +1,5 @@
 use serde::{Deserialize, Serialize};
-use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
+use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, Normal, StudentsT};
 
 use crate::Dataset;
 
@@ -172,6 +172,11 @@ pub fn student_t_quantile(p: f64, df: f64) -> f64 {
     StudentsT::new(0.0, 1.0, df).map(|t| t.inverse_cdf(p)).unwrap_or_else(|_| normal_quantile(p))
 }
 
+/// `P(B ≤ k)` for `B ~ Binomial(n, p)`, `p` in [0, 1].
+pub fn binomial_cdf(k: u64, n: u64, p: f64) -> f64 {
+    Binomial::new(p, n).map_or(f64::NAN, |b| b.cdf(k))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -182,6 +187,9 @@ mod tests {
         // t_{0.975, 9} = 2.262157 (standard table value).
         assert!((student_t_quantile(0.975, 9.0) - 2.262157).abs() < 1e-5);
         assert!((student_t_quantile(0.95, 1.0) - 6.313752).abs() < 1e-5);
+        // Binomial(4, ½): P(B ≤ 1) = (1 + 4)/16.
+        assert!((binomial_cdf(1, 4, 0.5) - 5.0 / 16.0).abs() < 1e-12);
+        assert_eq!(binomial_cdf(4, 4, 0.3), 1.0);
     }
 
     #[test]

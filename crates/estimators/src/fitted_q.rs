@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use ope_core::seeding::{stream_rng, Stream};
-use ope_core::{student_t_quantile, Interval, IntervalSource, RunningMoments, ValueEstimate};
+use ope_core::{student_t_quantile, Interval, IntervalMethod, IntervalSource, RunningMoments, ValueEstimate};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -72,21 +72,22 @@ pub fn fitted_q_estimate(start_values: &[Vec<f64>], config: &FittedQConfig) -> R
     let start_se = moments.sample_variance().sqrt();
     let level = config.confidence_level;
 
-    let (standard_error, low, high, source) = if k == 1 {
+    let (standard_error, low, high, source, method) = if k == 1 {
         means.sort_by(f64::total_cmp);
         let quantile = |p: f64| means[((p * (means.len() - 1) as f64).round() as usize).min(means.len() - 1)];
-        (start_se, quantile((1.0 - level) / 2.0), quantile((1.0 + level) / 2.0), IntervalSource::StartStates)
+        let (low, high) = (quantile((1.0 - level) / 2.0), quantile((1.0 + level) / 2.0));
+        (start_se, low, high, IntervalSource::StartStates, IntervalMethod::BootstrapPercentile)
     } else {
         let mut members = RunningMoments::default();
         start_values.iter().for_each(|m| members.push(m.iter().sum::<f64>() / n as f64));
         let se = (members.sample_variance() * (1.0 + 1.0 / k as f64) + start_se * start_se).sqrt();
         let half = student_t_quantile((1.0 + level) / 2.0, (k - 1) as f64) * se;
-        (se, value - half, value + half, IntervalSource::StartStatesAndEnsemble)
+        (se, value - half, value + half, IntervalSource::StartStatesAndEnsemble, IntervalMethod::StudentT)
     };
     Ok(ValueEstimate {
         value,
         standard_error,
-        interval: Interval { low, high, level, source },
+        interval: Interval { low, high, level, source, method: Some(method) },
         horizon: config.horizon,
         gamma: config.gamma,
         estimator: if k == 1 { "fqe".to_string() } else { format!("fqe-ensemble-{k}") },
@@ -96,6 +97,7 @@ pub fn fitted_q_estimate(start_values: &[Vec<f64>], config: &FittedQConfig) -> R
         termination_rate: 0.0,
         wall_time_s: started.elapsed().as_secs_f64(),
         importance: None,
+        return_distribution: None,
     })
 }
 

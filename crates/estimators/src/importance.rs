@@ -17,12 +17,15 @@
 
 use std::time::Instant;
 
+use std::borrow::Cow;
+
 use ope_core::{
-    student_t_quantile, Dataset, EpisodeEnd, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy, ModelError,
-    Policy, PolicyError, ValueEstimate,
+    student_t_quantile, Dataset, EpisodeEnd, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource,
+    MlpPolicy, ModelError, Policy, PolicyError, ValueEstimate,
 };
 use serde::{Deserialize, Serialize};
 
+use crate::behavior::fit_behavior_policy;
 use crate::rollout::{check_horizon_and_gamma, check_level};
 use crate::EvaluationError;
 
@@ -59,6 +62,9 @@ pub struct ImportanceConfig {
     /// Upper bound `b` on every log-weight, in (0, [`ImportanceConfig::MAX_LOG_WEIGHT_CLIP`]];
     /// `None` takes [`default_log_weight_clip`].
     pub log_weight_clip: Option<f64>,
+    /// Which interval the estimate carries: [`IntervalMethod::StudentT`] (the delta-method
+    /// t-interval) or [`IntervalMethod::EmpiricalBernstein`]; the diagnostics carry both.
+    pub interval_method: IntervalMethod,
 }
 
 impl ImportanceConfig {
@@ -74,6 +80,15 @@ impl ImportanceConfig {
             if !(b > 0.0 && b <= Self::MAX_LOG_WEIGHT_CLIP) {
                 return bad("log_weight_clip", format!("must be in (0, {}] (got {b})", Self::MAX_LOG_WEIGHT_CLIP));
             }
+        }
+        if !matches!(self.interval_method, IntervalMethod::StudentT | IntervalMethod::EmpiricalBernstein) {
+            return bad(
+                "interval_method",
+                format!(
+                    "importance sampling offers the Student t and the empirical-Bernstein interval, not {:?}",
+                    self.interval_method
+                ),
+            );
         }
         Ok(())
     }
@@ -246,8 +261,9 @@ pub fn doubly_robust(
 }
 
 /// Checks what every weighted estimate needs without computing it: a valid config, a stochastic
-/// target of the data's shape, logged propensities, two episodes, and data reaching the horizon.
-/// The doubly robust estimator's caller runs it before fitting anything to the data.
+/// target of the data's shape, two episodes, and data reaching the horizon. The doubly robust
+/// estimator's caller runs it before fitting anything to the data. (A behaviour policy fitted for
+/// data without propensities can still fail; the estimate says so.)
 pub fn check_importance_inputs(
     dataset: &Dataset,
     target: &MlpPolicy,
@@ -256,12 +272,12 @@ pub fn check_importance_inputs(
     checked_episodes(dataset, target, config).map(drop)
 }
 
-/// The logged propensities and the episodes as the estimator sees them, once checked.
-fn checked_episodes<'a>(
-    dataset: &'a Dataset,
+/// The episodes as the estimator sees them, once checked.
+fn checked_episodes(
+    dataset: &Dataset,
     target: &MlpPolicy,
     config: &ImportanceConfig,
-) -> Result<(&'a [f64], Vec<Episode>), EvaluationError> {
+) -> Result<Vec<Episode>, EvaluationError> {
     config.validate()?;
     if (target.observation_dim(), target.action_dim()) != (dataset.observation_dim, dataset.action_dim) {
         return Err(PolicyError::ShapeMismatch {
@@ -275,7 +291,6 @@ fn checked_episodes<'a>(
     if let Some(dimension) = target.noise_std.iter().position(|&s| s == 0.0) {
         return Err(EvaluationError::DeterministicTarget { dimension });
     }
-    let behavior_log_probs = dataset.behavior_log_probs.as_deref().ok_or(EvaluationError::NoBehaviorLogProbs)?;
     let n = dataset.episode_count();
     if n < 2 {
         return Err(EvaluationError::InvalidConfig {
@@ -296,7 +311,7 @@ fn checked_episodes<'a>(
         let longest = episodes.iter().map(|e| e.len).max().unwrap_or(0);
         return Err(EvaluationError::HorizonBeyondData { horizon: config.horizon, longest });
     }
-    Ok((behavior_log_probs, episodes))
+    Ok(episodes)
 }
 
 /// PDWIS or WIS of the rewards, or with `control` the doubly robust estimate (PDWIS of the TD
@@ -308,7 +323,15 @@ fn weighted_estimate(
     control: Option<&ControlVariates>,
 ) -> Result<ValueEstimate, EvaluationError> {
     let started = Instant::now();
-    let (behavior_log_probs, episodes) = checked_episodes(dataset, target, config)?;
+    let episodes = checked_episodes(dataset, target, config)?;
+    // The logged propensities, or those of a behaviour policy fitted to the logged actions.
+    let (behavior_log_probs, behavior_fit) = match dataset.behavior_log_probs.as_deref() {
+        Some(logged) => (Cow::Borrowed(logged), None),
+        None => {
+            let fit = fit_behavior_policy(dataset)?;
+            (Cow::Owned(fit.log_probs), Some(fit.summary))
+        }
+    };
     let (n, horizon) = (episodes.len(), config.horizon as usize);
     let clip = config.log_weight_clip.unwrap_or_else(|| default_log_weight_clip(n));
 
@@ -437,17 +460,28 @@ fn weighted_estimate(
     let se = (n as f64 / (n - 1) as f64 * influence.iter().map(|p| p * p).sum::<f64>()).sqrt();
     let level = config.confidence_level;
     let half_width = student_t_quantile((1.0 + level) / 2.0, (n - 1) as f64) * se;
-    let interval = |low, high| Interval { low, high, level, source: IntervalSource::ImportanceSampling };
+    let interval = |low, high, method| Interval {
+        low,
+        high,
+        level,
+        source: IntervalSource::ImportanceSampling,
+        method: Some(method),
+    };
     let value_range = (reward_low.min(0.0) * discount_sum, reward_high.max(0.0) * discount_sum);
     let term_range = clip.exp() * (term_high.max(0.0) - term_low.min(0.0)) * bernstein_scale + start_range;
     let (low, high) = empirical_bernstein(&bernstein_terms, term_range, 1.0 - level, value_range);
+    let t_interval = interval(value - half_width, value + half_width, IntervalMethod::StudentT);
+    let bernstein_interval = interval(low, high, IntervalMethod::EmpiricalBernstein);
 
     let terminated = episodes.iter().filter(|e| e.terminal).count();
     let truncated = episodes.iter().filter(|e| e.len < horizon && !e.terminal).count();
     Ok(ValueEstimate {
         value,
         standard_error: se,
-        interval: interval(value - half_width, value + half_width),
+        interval: match config.interval_method {
+            IntervalMethod::EmpiricalBernstein => bernstein_interval,
+            _ => t_interval,
+        },
         horizon: config.horizon,
         gamma: config.gamma,
         estimator: match control {
@@ -465,9 +499,12 @@ fn weighted_estimate(
             clipped_weights: clipped,
             weights,
             truncated_before_horizon: truncated as u64,
-            propensities_logged: true,
-            bernstein_interval: interval(low, high),
+            propensities_logged: behavior_fit.is_none(),
+            bernstein_interval,
+            t_interval: Some(t_interval),
+            behavior_fit,
         }),
+        return_distribution: None,
     })
 }
 
@@ -559,7 +596,14 @@ mod tests {
     }
 
     fn config(weighting: Weighting, horizon: u32, gamma: f64) -> ImportanceConfig {
-        ImportanceConfig { weighting, horizon, gamma, confidence_level: 0.95, log_weight_clip: Some(10.0) }
+        ImportanceConfig {
+            weighting,
+            horizon,
+            gamma,
+            confidence_level: 0.95,
+            log_weight_clip: Some(10.0),
+            interval_method: IntervalMethod::StudentT,
+        }
     }
 
     fn run(d: &Dataset, c: &ImportanceConfig) -> ValueEstimate {
@@ -835,6 +879,27 @@ mod tests {
     }
 
     #[test]
+    fn the_requested_interval_is_the_estimate_s_and_both_are_diagnostics() {
+        let d = two_episodes();
+        let t = run(&d, &config(Weighting::PerDecision, 2, 0.5));
+        let c = ImportanceConfig {
+            interval_method: IntervalMethod::EmpiricalBernstein,
+            ..config(Weighting::PerDecision, 2, 0.5)
+        };
+        let b = run(&d, &c);
+        let (td, bd) = (t.importance.unwrap(), b.importance.unwrap());
+        assert_eq!((t.interval, b.interval), (td.t_interval.unwrap(), bd.bernstein_interval));
+        assert_eq!((td.bernstein_interval, bd.t_interval), (bd.bernstein_interval, td.t_interval));
+        assert_eq!(
+            (t.interval.method, b.interval.method),
+            (Some(IntervalMethod::StudentT), Some(IntervalMethod::EmpiricalBernstein))
+        );
+        assert_eq!(b.interval.source, IntervalSource::ImportanceSampling);
+        assert_eq!((t.value, t.standard_error), (b.value, b.standard_error), "only the interval changes");
+        assert!(td.propensities_logged && td.behavior_fit.is_none());
+    }
+
+    #[test]
     fn what_importance_sampling_cannot_do_is_said() {
         let d = two_episodes();
         let c = config(Weighting::PerDecision, 2, 1.0);
@@ -846,9 +911,10 @@ mod tests {
 
         let mut unlogged = d.clone();
         unlogged.behavior_log_probs = None;
+        // Without propensities a behaviour policy is fitted, which these constant actions defeat.
         let err = importance_sampling(&unlogged, &standard_normal_policy(), &c).unwrap_err();
-        assert!(matches!(err, EvaluationError::NoBehaviorLogProbs));
-        assert!(err.to_string().contains("fitting a behaviour policy is not supported"), "{err}");
+        assert!(matches!(err, EvaluationError::BehaviorFit { dimension: 0, .. }), "{err:?}");
+        assert!(err.to_string().contains("no `behavior_log_prob`") && err.to_string().contains("spread"), "{err}");
 
         let err = importance_sampling(&d, &standard_normal_policy(), &config(Weighting::Trajectory, 3, 1.0));
         assert!(matches!(err, Err(EvaluationError::HorizonBeyondData { horizon: 3, longest: 2 })), "{err:?}");
@@ -877,6 +943,7 @@ mod tests {
             (ImportanceConfig { confidence_level: 1.0, ..c.clone() }, "confidence_level"),
             (ImportanceConfig { log_weight_clip: Some(0.0), ..c.clone() }, "log_weight_clip"),
             (ImportanceConfig { log_weight_clip: Some(f64::INFINITY), ..c.clone() }, "log_weight_clip"),
+            (ImportanceConfig { interval_method: IntervalMethod::OrderStatistics, ..c.clone() }, "interval_method"),
         ] {
             match importance_sampling(&d, &standard_normal_policy(), &bad) {
                 Err(EvaluationError::InvalidConfig { field: f, .. }) => assert_eq!(f, field),

@@ -9,11 +9,14 @@
 //!   Monte Carlo t-interval ([`value_estimate_from_returns`], reusable by other estimators);
 //! - [`evaluate_ensemble`] splits the rollouts between the members of a bootstrap ensemble and
 //!   widens the interval by their spread;
+//! - [`return_distribution`] gives quantiles (order-statistic intervals) and lower-tail CVaRs
+//!   (t-intervals) of per-rollout returns, which both rollout engines report on request;
 //! - [`importance_sampling`] weights the logged episodes of an [`ope_core::Dataset`] by the
 //!   target's and the logged behaviour log-probabilities: per-decision (PDWIS) or trajectory
 //!   (WIS) weighted importance sampling, log-weights clipped at [`default_log_weight_clip`] unless
 //!   configured, with effective sample sizes, a delta-method t-interval and an empirical-Bernstein
-//!   interval;
+//!   interval (either one the estimate's own); when the data has no logged propensities, those of
+//!   a behaviour policy fitted by maximum likelihood ([`fit_behavior_policy`]);
 //! - [`doubly_robust`] is the per-decision weighted doubly robust estimate (WDR) on the same
 //!   weights, with the [`ControlVariates`] of a fitted Q-function (`ope-fqe`), and
 //!   [`fitted_q_estimate`] the FQE value of start states with a bootstrap interval.
@@ -45,10 +48,14 @@
 //! ```
 #![deny(missing_docs)]
 
+mod behavior;
+mod distribution;
 mod fitted_q;
 mod importance;
 mod rollout;
 
+pub use behavior::{fit_behavior_policy, FittedBehavior};
+pub use distribution::{check_return_levels, order_statistic_ranks, return_distribution, MAX_RETURN_LEVELS};
 pub use fitted_q::{fitted_q_estimate, FittedQConfig};
 pub use importance::{
     check_importance_inputs, default_log_weight_clip, doubly_robust, importance_sampling, ControlVariates,

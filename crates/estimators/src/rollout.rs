@@ -4,13 +4,15 @@ use std::time::Instant;
 
 use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use ope_core::{
-    student_t_quantile, ControlFlow, Interval, IntervalSource, ModelError, Policy, PolicyError, RunningMoments,
-    TransitionModel, ValueEstimate,
+    student_t_quantile, ControlFlow, Interval, IntervalMethod, IntervalSource, ModelError, Policy, PolicyError,
+    RunningMoments, TransitionModel, ValueEstimate,
 };
 use rand::rngs::StdRng;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+use crate::distribution::{check_return_levels, return_distribution};
 
 /// Why an evaluation failed.
 #[derive(Debug, Error)]
@@ -80,13 +82,18 @@ pub enum EvaluationError {
         /// The first action dimension with zero noise.
         dimension: usize,
     },
-    /// Importance sampling needs the logging policy's propensities, and the dataset has none.
+    /// The dataset has no propensities, and a behaviour policy could not be fitted to its actions.
     #[error(
-        "importance sampling needs the behaviour policy's log-probabilities, and this dataset has no \
-         `behavior_log_prob`; estimating them by fitting a behaviour policy is not supported: log \
-         behavior_log_prob with the data, or use the model-based estimator"
+        "the dataset has no `behavior_log_prob`, and fitting a censored linear-Gaussian behaviour policy to \
+         its actions failed in action dimension {dimension}: {reason}; log behavior_log_prob with the data, or \
+         use the model-based estimator"
     )]
-    NoBehaviorLogProbs,
+    BehaviorFit {
+        /// The action dimension whose fit failed.
+        dimension: usize,
+        /// Why.
+        reason: String,
+    },
     /// Every logged episode was truncated before the horizon, so no data covers its last steps.
     #[error(
         "the horizon H = {horizon} goes past every logged episode (the longest has {longest} steps and \
@@ -133,6 +140,10 @@ pub struct RolloutConfig {
     /// Rollouts simulated together; one model call per step and batch (default
     /// [`RolloutConfig::DEFAULT_BATCH_SIZE`]).
     pub batch_size: usize,
+    /// Levels in (0, 1) of the quantiles of the per-rollout return to report (default none).
+    pub return_quantile_levels: Vec<f64>,
+    /// Tail shares in (0, 1) of the lower-tail CVaRs of the per-rollout return to report (default none).
+    pub cvar_levels: Vec<f64>,
 }
 
 impl Default for RolloutConfig {
@@ -144,6 +155,8 @@ impl Default for RolloutConfig {
             seed: 0,
             confidence_level: 0.95,
             batch_size: Self::DEFAULT_BATCH_SIZE,
+            return_quantile_levels: Vec::new(),
+            cvar_levels: Vec::new(),
         }
     }
 }
@@ -164,7 +177,23 @@ impl RolloutConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "must be at least 1".into());
         }
-        Ok(())
+        check_return_levels(&self.return_quantile_levels, &self.cvar_levels, self.rollouts, self.confidence_level)
+    }
+
+    /// The return distribution of `returns` when levels were requested, with intervals that
+    /// count the Monte Carlo noise of the rollouts.
+    fn distribution(&self, returns: &[f64]) -> Result<Option<ope_core::ReturnDistribution>, EvaluationError> {
+        if self.return_quantile_levels.is_empty() && self.cvar_levels.is_empty() {
+            return Ok(None);
+        }
+        return_distribution(
+            returns,
+            &self.return_quantile_levels,
+            &self.cvar_levels,
+            self.confidence_level,
+            IntervalSource::MonteCarlo,
+        )
+        .map(Some)
     }
 }
 
@@ -253,6 +282,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
             high: mean + half_width,
             level: info.confidence_level,
             source: info.source,
+            method: Some(IntervalMethod::StudentT),
         },
         horizon: info.horizon,
         gamma: info.gamma,
@@ -262,6 +292,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
         termination_rate: info.termination_rate,
         wall_time_s: info.wall_time_s,
         importance: None,
+        return_distribution: None,
     })
 }
 
@@ -339,22 +370,21 @@ fn run_batch(
     Ok(BatchResult { returns, steps, terminated })
 }
 
-/// Estimates the value `E[Σ_{t<H} γ^t r_t]` of `policy` by Monte Carlo rollouts in `model`.
-///
-/// Rollout `i` starts from a row of `start_states` (`m × observation_dim`) drawn uniformly; at
-/// each step the policy acts for the live rollouts, the model samples `(s', r, P(terminal))`, the
-/// reward is added with weight `γ^t`, and a Bernoulli draw ends the rollout. `on_progress` runs
-/// after every batch; returning [`ControlFlow::Stop`] cancels. The interval is the Monte Carlo
-/// t-interval of [`value_estimate_from_returns`] and ignores model error.
-pub fn evaluate(
+/// What the rollouts of one model produced.
+struct Simulated {
+    returns: Vec<f64>,
+    steps: u64,
+    terminated: u64,
+}
+
+/// Runs `config.rollouts` rollouts of `policy` in `model` in batches, reporting after each batch.
+fn simulate(
     model: &dyn TransitionModel,
     policy: &mut dyn Policy,
     start_states: &[f32],
     config: &RolloutConfig,
     on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
-) -> Result<ValueEstimate, EvaluationError> {
-    let started = Instant::now();
-    config.validate()?;
+) -> Result<Simulated, EvaluationError> {
     let (od, ad) = (model.observation_dim(), model.action_dim());
     if (policy.observation_dim(), policy.action_dim()) != (od, ad) {
         return Err(PolicyError::ShapeMismatch {
@@ -393,6 +423,27 @@ pub fn evaluate(
             return Err(EvaluationError::Cancelled);
         }
     }
+    Ok(Simulated { returns, steps, terminated })
+}
+
+/// Estimates the value `E[Σ_{t<H} γ^t r_t]` of `policy` by Monte Carlo rollouts in `model`.
+///
+/// Rollout `i` starts from a row of `start_states` (`m × observation_dim`) drawn uniformly; at
+/// each step the policy acts for the live rollouts, the model samples `(s', r, P(terminal))`, the
+/// reward is added with weight `γ^t`, and a Bernoulli draw ends the rollout. `on_progress` runs
+/// after every batch; returning [`ControlFlow::Stop`] cancels. The interval is the Monte Carlo
+/// t-interval of [`value_estimate_from_returns`] and ignores model error. With requested levels,
+/// the estimate carries the quantiles and CVaRs of the returns ([`crate::return_distribution`]).
+pub fn evaluate(
+    model: &dyn TransitionModel,
+    policy: &mut dyn Policy,
+    start_states: &[f32],
+    config: &RolloutConfig,
+    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
+) -> Result<ValueEstimate, EvaluationError> {
+    let started = Instant::now();
+    config.validate()?;
+    let Simulated { returns, steps, terminated } = simulate(model, policy, start_states, config, on_progress)?;
     let n = returns.len() as f64;
     let info = EstimateInfo {
         horizon: config.horizon,
@@ -404,7 +455,8 @@ pub fn evaluate(
         termination_rate: terminated as f64 / n,
         wall_time_s: started.elapsed().as_secs_f64(),
     };
-    value_estimate_from_returns(&returns, info)
+    let return_distribution = config.distribution(&returns)?;
+    Ok(ValueEstimate { return_distribution, ..value_estimate_from_returns(&returns, info)? })
 }
 
 /// Estimates the value with a bootstrap ensemble of models, so that the interval accounts for
@@ -416,7 +468,8 @@ pub fn evaluate(
 /// bootstrap replicate around the ensemble mean, which is how far the truth may sit from it when
 /// the members are plausible models of the data. `B` already contains each member's Monte Carlo
 /// noise. The interval uses Student's t with `K - 1` degrees of freedom. One member falls back to
-/// [`evaluate`].
+/// [`evaluate`]. A requested return distribution is that of the members' rollouts pooled (the
+/// ensemble's predictive distribution), its intervals counting their Monte Carlo noise only.
 pub fn evaluate_ensemble(
     members: &[&dyn TransitionModel],
     policy: &mut dyn Policy,
@@ -437,11 +490,11 @@ pub fn evaluate_ensemble(
         _ => {}
     }
     config.validate()?;
-    check_level(config.confidence_level)?;
     let per_member = config.rollouts.div_ceil(k as u64).max(2);
     let total = per_member * k as u64;
-    let (mut member_means, mut done, mut sum, mut steps_weighted, mut terminated_weighted) =
-        (Vec::with_capacity(k), 0u64, 0.0, 0.0, 0.0);
+    let mut member_means = Vec::with_capacity(k);
+    let mut pooled = Vec::with_capacity(total as usize);
+    let (mut steps, mut terminated) = (0u64, 0u64);
     for (index, model) in members.iter().enumerate() {
         let member_config = RolloutConfig {
             rollouts: per_member,
@@ -449,6 +502,7 @@ pub fn evaluate_ensemble(
             seed: stream_seed(config.seed, Stream::Member, index as u64),
             ..config.clone()
         };
+        let (done, sum) = (pooled.len() as u64, pooled.iter().sum::<f64>());
         let mut member_progress = |p: &RolloutProgress| {
             let n = done + p.rollouts_done;
             let progress = RolloutProgress {
@@ -459,18 +513,18 @@ pub fn evaluate_ensemble(
             };
             on_progress(&progress)
         };
-        let e = evaluate(*model, policy, start_states, &member_config, &mut member_progress)?;
-        member_means.push(e.value);
-        done += e.rollouts;
-        sum += e.value * e.rollouts as f64;
-        steps_weighted += e.mean_episode_length;
-        terminated_weighted += e.termination_rate;
+        let member = simulate(*model, policy, start_states, &member_config, &mut member_progress)?;
+        member_means.push(member.returns.iter().sum::<f64>() / member.returns.len() as f64);
+        pooled.extend_from_slice(&member.returns);
+        steps += member.steps;
+        terminated += member.terminated;
     }
     let mut moments = RunningMoments::default();
     member_means.iter().for_each(|&m| moments.push(m));
     let mean = moments.mean();
     let se = (moments.sample_variance() * (1.0 + 1.0 / k as f64)).sqrt();
     let half_width = student_t_quantile((1.0 + config.confidence_level) / 2.0, (k - 1) as f64) * se;
+    let n = pooled.len() as f64;
     Ok(ValueEstimate {
         value: mean,
         standard_error: se,
@@ -479,15 +533,17 @@ pub fn evaluate_ensemble(
             high: mean + half_width,
             level: config.confidence_level,
             source: IntervalSource::MonteCarloAndEnsemble,
+            method: Some(IntervalMethod::StudentT),
         },
         horizon: config.horizon,
         gamma: config.gamma,
         estimator: format!("model-based/{}-ensemble-{k}", members[0].kind()),
-        rollouts: done,
-        mean_episode_length: steps_weighted / k as f64,
-        termination_rate: terminated_weighted / k as f64,
+        rollouts: pooled.len() as u64,
+        mean_episode_length: steps as f64 / n,
+        termination_rate: terminated as f64 / n,
         wall_time_s: started.elapsed().as_secs_f64(),
         importance: None,
+        return_distribution: config.distribution(&pooled)?,
     })
 }
 
@@ -731,6 +787,42 @@ mod tests {
     }
 
     #[test]
+    fn gaussian_returns_have_their_known_quantiles_and_cvar() {
+        // Rewards N(½, 1) for H = 10 steps at γ = 0.9: G ~ N(½ Σγ^t, Σγ^{2t}), never terminating.
+        let model = ConstantModel { reward_mean: 0.5, reward_std: 1.0, terminal_prob: 0.0 };
+        let (mu, sigma) = (0.5 * geometric(0.9, 10), geometric(0.81, 10).sqrt());
+        let config = RolloutConfig {
+            horizon: 10,
+            gamma: 0.9,
+            rollouts: 4000,
+            seed: 5,
+            return_quantile_levels: vec![0.1, 0.5],
+            cvar_levels: vec![0.2],
+            ..Default::default()
+        };
+        let d = run(&model, &config).unwrap().return_distribution.expect("requested");
+        for (q, p) in d.quantiles.iter().zip([0.1, 0.5]) {
+            let truth = mu + sigma * ope_core::normal_quantile(p);
+            assert!(q.interval.low <= truth && truth <= q.interval.high, "quantile {p}: {q:?} vs {truth}");
+            assert_eq!((q.level, q.interval.source), (p, IntervalSource::MonteCarlo));
+        }
+        let z = ope_core::normal_quantile(0.2);
+        let cvar = mu - sigma * (-0.5 * z * z).exp() / (2.0 * std::f64::consts::PI).sqrt() / 0.2;
+        let c = d.cvars[0];
+        assert!(c.interval.low <= cvar && cvar <= c.interval.high, "{c:?} vs {cvar}");
+        // Nothing requested, nothing computed; impossible levels are refused before any rollout.
+        assert!(run(&model, &RolloutConfig { rollouts: 50, ..Default::default() })
+            .unwrap()
+            .return_distribution
+            .is_none());
+        let bad = RolloutConfig { return_quantile_levels: vec![0.001], rollouts: 100, ..Default::default() };
+        assert!(matches!(
+            run(&model, &bad),
+            Err(EvaluationError::InvalidConfig { field: "return_quantile_levels", .. })
+        ));
+    }
+
+    #[test]
     fn ensemble_intervals_widen_with_the_spread_between_members() {
         // Deterministic members that disagree: rewards 1.0, 1.2, 1.4 per step, H = 10.
         let members: Vec<ConstantModel> = [1.0f32, 1.2, 1.4]
@@ -748,6 +840,13 @@ mod tests {
         assert!((e.interval.high - (12.0 + half)).abs() < 1e-6);
         assert_eq!(e.interval.source, IntervalSource::MonteCarloAndEnsemble);
         assert_eq!(e.rollouts, 30);
+        // The return distribution pools the members' rollouts: ten returns each of 10, 12 and 14.
+        let asked = RolloutConfig { return_quantile_levels: vec![0.5], cvar_levels: vec![1.0 / 3.0], ..config.clone() };
+        let d = evaluate_ensemble(&refs, &mut policy, &[0.0], &asked, &mut |_| ControlFlow::Continue)
+            .unwrap()
+            .return_distribution
+            .unwrap();
+        assert!((d.quantiles[0].value - 12.0).abs() < 1e-4 && (d.cvars[0].value - 10.0).abs() < 1e-4, "{d:?}");
         // One member is plain Monte Carlo.
         let single =
             evaluate_ensemble(&refs[..1], &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();

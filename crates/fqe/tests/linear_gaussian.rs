@@ -106,6 +106,7 @@ fn doubly_robust_with_the_fitted_q_recovers_the_closed_form_value() {
         gamma: 1.0,
         confidence_level: 0.95,
         log_weight_clip: None,
+        interval_method: ope_core::IntervalMethod::StudentT,
     };
     let control = model.control_variates(&data, 8, SEED).unwrap();
     let dr = doubly_robust(&data, &policy, &config, &control).unwrap();

@@ -1,7 +1,10 @@
 //! Conversions between `ope.v1` messages and domain types. Validation of request fields happens
 //! here, once, so handlers work with checked domain values.
 
-use ope_core::{DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalSource, MlpPolicy, ValueEstimate};
+use ope_core::{
+    DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, MlpPolicy,
+    ReturnDistribution, ValueEstimate,
+};
 use ope_estimators::Weighting;
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
@@ -129,6 +132,18 @@ pub(crate) enum EstimatorChoice {
     DoublyRobust,
 }
 
+/// What `EvaluatePolicyRequest.interval_method` asks for; `None` for the estimator's default.
+pub(crate) fn interval_method(value: i32) -> Result<Option<IntervalMethod>, ApiError> {
+    Ok(match pb::IntervalMethod::try_from(value) {
+        Ok(pb::IntervalMethod::Unspecified) => None,
+        Ok(pb::IntervalMethod::StudentT) => Some(IntervalMethod::StudentT),
+        Ok(pb::IntervalMethod::EmpiricalBernstein) => Some(IntervalMethod::EmpiricalBernstein),
+        Ok(pb::IntervalMethod::BootstrapPercentile) => Some(IntervalMethod::BootstrapPercentile),
+        Ok(pb::IntervalMethod::OrderStatistics) => Some(IntervalMethod::OrderStatistics),
+        Err(_) => return Err(ApiError::invalid("interval_method", format!("unknown value {value}"))),
+    })
+}
+
 pub(crate) fn estimator(value: i32) -> Result<EstimatorChoice, ApiError> {
     Ok(match pb::Estimator::try_from(value) {
         Ok(pb::Estimator::Unspecified | pb::Estimator::ModelBased) => EstimatorChoice::ModelBased,
@@ -145,6 +160,13 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
         low: i.low * scale,
         high: i.high * scale,
         level: i.level,
+        method: match i.method {
+            None => pb::IntervalMethod::Unspecified,
+            Some(IntervalMethod::StudentT) => pb::IntervalMethod::StudentT,
+            Some(IntervalMethod::EmpiricalBernstein) => pb::IntervalMethod::EmpiricalBernstein,
+            Some(IntervalMethod::BootstrapPercentile) => pb::IntervalMethod::BootstrapPercentile,
+            Some(IntervalMethod::OrderStatistics) => pb::IntervalMethod::OrderStatistics,
+        } as i32,
         accounts_for: match i.source {
             IntervalSource::MonteCarlo => pb::IntervalSource::MonteCarlo,
             IntervalSource::MonteCarloAndEnsemble => pb::IntervalSource::MonteCarloAndEnsemble,
@@ -167,7 +189,10 @@ pub(crate) struct StoredResult {
     pub policy_name: String,
 }
 
-fn importance(d: &ImportanceDiagnostics, scale: f64) -> pb::ImportanceSamplingDiagnostics {
+/// `fallback`: the estimate's own interval, which was the t-interval in results stored before
+/// the diagnostics carried it.
+fn importance(d: &ImportanceDiagnostics, fallback: &Interval, scale: f64) -> pb::ImportanceSamplingDiagnostics {
+    let t_interval = d.t_interval.as_ref().unwrap_or(fallback);
     pb::ImportanceSamplingDiagnostics {
         effective_sample_size: d.effective_sample_size,
         min_effective_sample_size: d.min_effective_sample_size,
@@ -178,6 +203,33 @@ fn importance(d: &ImportanceDiagnostics, scale: f64) -> pb::ImportanceSamplingDi
         propensities_logged: d.propensities_logged,
         bernstein_interval: Some(interval(&d.bernstein_interval, 1.0)),
         normalized_bernstein_interval: Some(interval(&d.bernstein_interval, scale)),
+        t_interval: Some(interval(t_interval, 1.0)),
+        normalized_t_interval: Some(interval(t_interval, scale)),
+        behavior_fit: d.behavior_fit.as_ref().map(|f| pb::BehaviorFit {
+            noise_std: f.noise_std.clone(),
+            censored_actions: f.censored_actions,
+            mean_log_likelihood: f.mean_log_likelihood,
+        }),
+    }
+}
+
+fn return_distribution(d: &ReturnDistribution) -> pb::ReturnDistribution {
+    pb::ReturnDistribution {
+        quantiles: d
+            .quantiles
+            .iter()
+            .map(|q| pb::ReturnQuantile { level: q.level, value: q.value, interval: Some(interval(&q.interval, 1.0)) })
+            .collect(),
+        cvar: d
+            .cvars
+            .iter()
+            .map(|c| pb::ReturnCvar {
+                level: c.level,
+                value: c.value,
+                standard_error: c.standard_error,
+                interval: Some(interval(&c.interval, 1.0)),
+            })
+            .collect(),
     }
 }
 
@@ -201,7 +253,8 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
         wall_time_seconds: e.wall_time_s,
         policy_name: r.policy_name.clone(),
         dataset_id: r.dataset_id,
-        importance: e.importance.as_ref().map(|d| importance(d, k)),
+        importance: e.importance.as_ref().map(|d| importance(d, &e.interval, k)),
+        return_distribution: e.return_distribution.as_ref().map(return_distribution),
     }
 }
 
@@ -285,7 +338,8 @@ mod tests {
         let e = evaluation(&record).unwrap();
         let estimate = e.estimate.unwrap();
         assert_eq!((e.model_id, e.dataset_id, estimate.model_id, estimate.dataset_id), (4, 2, 4, 2));
-        assert_eq!((estimate.value, estimate.importance), (-3.5, None));
+        assert_eq!((estimate.value, estimate.importance, estimate.return_distribution), (-3.5, None, None));
+        assert_eq!(estimate.interval.unwrap().method, pb::IntervalMethod::Unspecified as i32, "not recorded then");
         assert_eq!(e.created_by, "ann");
     }
 
@@ -300,6 +354,12 @@ mod tests {
         assert_eq!(estimator(pb::Estimator::Fqe as i32).unwrap(), EstimatorChoice::FittedQ);
         assert_eq!(estimator(pb::Estimator::Dr as i32).unwrap(), EstimatorChoice::DoublyRobust);
         assert!(estimator(42).unwrap_err().to_string().contains("estimator"));
+        assert_eq!(interval_method(0).unwrap(), None);
+        assert_eq!(
+            interval_method(pb::IntervalMethod::EmpiricalBernstein as i32).unwrap(),
+            Some(IntervalMethod::EmpiricalBernstein)
+        );
+        assert!(interval_method(9).unwrap_err().to_string().starts_with("interval_method: "));
     }
 
     #[test]

@@ -139,7 +139,7 @@ fn evaluation_code(e: &EvaluationError) -> Code {
         EvaluationError::Policy(PolicyError::TimedOut(_)) => Code::DeadlineExceeded,
         // Importance sampling cannot weight this policy or this data; the message says why.
         EvaluationError::DeterministicTarget { .. }
-        | EvaluationError::NoBehaviorLogProbs
+        | EvaluationError::BehaviorFit { .. }
         | EvaluationError::HorizonBeyondData { .. } => Code::FailedPrecondition,
         _ => Code::InvalidArgument,
     }
@@ -253,9 +253,9 @@ mod tests {
         let s = status(EvaluationError::DeterministicTarget { dimension: 0 });
         assert_eq!(s.code(), Code::FailedPrecondition);
         assert!(s.message().starts_with("importance sampling needs a stochastic target policy: "), "{}", s.message());
-        let s = status(EvaluationError::NoBehaviorLogProbs);
+        let s = status(EvaluationError::BehaviorFit { dimension: 1, reason: "the logged actions are all 0".into() });
         assert_eq!(s.code(), Code::FailedPrecondition);
-        assert!(s.message().contains("behavior_log_prob"), "{}", s.message());
+        assert!(s.message().contains("behavior_log_prob") && s.message().contains("dimension 1"), "{}", s.message());
         assert_eq!(
             status(EvaluationError::HorizonBeyondData { horizon: 9, longest: 5 }).code(),
             Code::FailedPrecondition

@@ -6,7 +6,7 @@
 use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
-use ope_core::{ControlFlow, MlpPolicy, Policy, PolicyError, TransitionModel};
+use ope_core::{ControlFlow, IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{ControlVariates, FittedQConfig, ImportanceConfig, RolloutConfig, RolloutProgress, Weighting};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -58,6 +58,8 @@ struct StoredRequest<'a> {
     batch_size: usize,
     start_states_given: bool,
     start_state_count: usize,
+    return_quantile_levels: &'a [f64],
+    cvar_levels: &'a [f64],
 }
 
 /// An importance-sampling request as stored beside the result.
@@ -73,6 +75,7 @@ struct StoredImportanceRequest<'a> {
     confidence_level: f64,
     /// As requested; the bound used is in the result.
     log_weight_clip: Option<f64>,
+    interval_method: IntervalMethod,
 }
 
 /// An FQE or doubly robust request as stored beside the result.
@@ -93,6 +96,8 @@ struct StoredFittedQRequest<'a> {
     start_state_count: usize,
     /// DR: as requested; the bound used is in the result.
     log_weight_clip: Option<f64>,
+    /// DR: the interval asked for.
+    interval_method: Option<IntervalMethod>,
 }
 
 /// Policy actions averaged per start state for `V(s₀) = E_π Q(s₀, a, H)` (FQE): few states, so
@@ -132,6 +137,25 @@ fn check_fqe_fit(
     Ok(())
 }
 
+/// Refuses return-distribution levels for an estimator that rolls nothing out.
+fn no_return_levels(r: &pb::EvaluatePolicyRequest, estimator: &str) -> Result<(), ApiError> {
+    for (field, levels) in [("return_quantile_levels", &r.return_quantile_levels), ("cvar_levels", &r.cvar_levels)] {
+        if !levels.is_empty() {
+            return Err(ApiError::invalid(
+                field,
+                format!("only model-based evaluations have per-rollout returns; {estimator} takes none"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The interval an importance-sampling or DR request asks for: the t-interval unless it names the
+/// empirical-Bernstein one (anything else is refused by the config's validation).
+fn importance_interval(r: &pb::EvaluatePolicyRequest) -> Result<IntervalMethod, ApiError> {
+    Ok(convert::interval_method(r.interval_method)?.unwrap_or(IntervalMethod::StudentT))
+}
+
 /// Where importance sampling takes its episodes from: exactly one of `model_id` (its training
 /// dataset) and `dataset_id`.
 fn importance_subject(r: &pb::EvaluatePolicyRequest) -> Result<EvaluationSubject, ApiError> {
@@ -155,6 +179,18 @@ impl Evaluations {
                 "only importance sampling (ESTIMATOR_PDWIS, ESTIMATOR_WIS) takes it; the model-based estimator uses model_id",
             ));
         }
+        match convert::interval_method(r.interval_method)? {
+            None | Some(IntervalMethod::StudentT) => {}
+            Some(other) => {
+                return Err(ApiError::invalid(
+                    "interval_method",
+                    format!(
+                        "the model-based estimator gives the Student t-interval of the rollout means, not {other:?}; \
+                         leave it unset"
+                    ),
+                ))
+            }
+        }
         // Unset (zero) fields take the API's defaults: those of the rollout engine, except that γ
         // defaults to 1 (undiscounted returns).
         let defaults = RolloutConfig::default();
@@ -170,6 +206,8 @@ impl Evaluations {
             } else {
                 r.batch_size as usize
             },
+            return_quantile_levels: r.return_quantile_levels.clone(),
+            cvar_levels: r.cvar_levels.clone(),
         };
         config.validate()?;
         let limits = &self.state.limits;
@@ -282,6 +320,8 @@ impl Evaluations {
             batch_size: config.batch_size,
             start_states_given,
             start_state_count: start_states.len() / observation_dim,
+            return_quantile_levels: &config.return_quantile_levels,
+            cvar_levels: &config.cvar_levels,
         };
         let record = self
             .state
@@ -313,6 +353,7 @@ impl Evaluations {
                 "must be unset: importance sampling weights the logged episodes from their own start states",
             ));
         }
+        no_return_levels(r, "importance sampling")?;
         let defaults = RolloutConfig::default();
         let config = ImportanceConfig {
             weighting,
@@ -320,6 +361,7 @@ impl Evaluations {
             gamma: if r.gamma == 0.0 { 1.0 } else { r.gamma },
             confidence_level: if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level },
             log_weight_clip: r.log_weight_clip,
+            interval_method: importance_interval(r)?,
         };
         config.validate()?;
         let max_horizon = self.state.limits.max_horizon;
@@ -358,6 +400,7 @@ impl Evaluations {
             gamma: config.gamma,
             confidence_level: config.confidence_level,
             log_weight_clip: config.log_weight_clip,
+            interval_method: config.interval_method,
         };
         let record = self
             .state
@@ -398,6 +441,14 @@ impl Evaluations {
         if choice == EstimatorChoice::FittedQ && r.log_weight_clip.is_some() {
             return Err(ApiError::invalid("log_weight_clip", "only importance sampling and ESTIMATOR_DR take it"));
         }
+        no_return_levels(r, name)?;
+        let requested_interval = convert::interval_method(r.interval_method)?;
+        if choice == EstimatorChoice::FittedQ && requested_interval.is_some() {
+            return Err(ApiError::invalid(
+                "interval_method",
+                "ESTIMATOR_FQE has one interval (bootstrap percentile, or Student t with an ensemble); leave it unset",
+            ));
+        }
         let given_starts = r.start_states.as_ref().filter(|s| !s.observations.is_empty());
         if choice == EstimatorChoice::DoublyRobust && given_starts.is_some() {
             return Err(ApiError::invalid(
@@ -433,6 +484,7 @@ impl Evaluations {
                 gamma,
                 confidence_level,
                 log_weight_clip: r.log_weight_clip,
+                interval_method: importance_interval(r)?,
             };
             let dataset = self.state.store.load_dataset(record.dataset_id).await?;
             ope_estimators::check_importance_inputs(&dataset, &policy, &config)?;
@@ -512,6 +564,7 @@ impl Evaluations {
             start_states_given,
             start_state_count,
             log_weight_clip: r.log_weight_clip,
+            interval_method: requested_interval,
         };
         let stored = self
             .state
