@@ -31,8 +31,8 @@ const MAX_NEWTON_STEPS: usize = 100;
 const RIDGE_PER_STEP: f64 = 1e-10;
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
 
-fn fit_error(dimension: usize, reason: impl Into<String>) -> EvaluationError {
-    EvaluationError::BehaviorFit { dimension, reason: reason.into() }
+fn fit_error(dimension: usize, reason: impl std::fmt::Display) -> EvaluationError {
+    EvaluationError::BehaviorFit { reason: format!("action dimension {dimension}: {reason}") }
 }
 
 /// Fits the behaviour policy of `dataset` by maximum likelihood (see the module docs) and scores
@@ -87,6 +87,9 @@ pub fn fit_behavior_policy(dataset: &Dataset) -> Result<FittedBehavior, Evaluati
         let start = problem.least_squares_start().ok_or_else(|| fit_error(j, "the least-squares start is singular"))?;
         let params = problem.maximise(start).map_err(|reason| fit_error(j, reason))?;
         let theta = params[k - 1];
+        if !(params.iter().all(|p| p.is_finite()) && theta > 0.0) {
+            return Err(fit_error(j, format!("the fit ended at parameters that are not finite: {params:?}")));
+        }
         weights.push(params[..od].iter().map(|d| d / theta).collect::<Vec<f64>>());
         bias.push(params[od] / theta);
         noise_std.push(1.0 / theta);
@@ -94,12 +97,14 @@ pub fn fit_behavior_policy(dataset: &Dataset) -> Result<FittedBehavior, Evaluati
         high_bounds.push(high);
     }
     let policy = MlpPolicy::linear(obs_mean, obs_std, weights, bias, noise_std.clone(), low_bounds, high_bounds)
-        .map_err(|e| fit_error(0, format!("the fitted parameters do not form a policy: {e}")))?;
+        .map_err(|e| EvaluationError::BehaviorFit {
+            reason: format!("the fitted parameters do not form a policy: {e}"),
+        })?;
     let mut log_probs = Vec::with_capacity(n);
     for i in 0..n {
         let lp = policy.log_prob(dataset.observation(i), dataset.action(i)).unwrap_or(f64::NAN);
         if !lp.is_finite() {
-            return Err(fit_error(0, format!("the fitted log-density of step {i} is {lp}")));
+            return Err(EvaluationError::BehaviorFit { reason: format!("the fitted log-density of step {i} is {lp}") });
         }
         log_probs.push(lp);
     }
@@ -373,8 +378,8 @@ mod tests {
         let mut d = logged(&clipped_policy(), 50, 2);
         d.actions.iter_mut().for_each(|a| *a = 0.5);
         match fit_behavior_policy(&d) {
-            Err(EvaluationError::BehaviorFit { dimension: 0, reason }) => {
-                assert!(reason.contains("spread"), "{reason}")
+            Err(EvaluationError::BehaviorFit { reason }) => {
+                assert!(reason.starts_with("action dimension 0: ") && reason.contains("spread"), "{reason}")
             }
             other => panic!("{other:?}"),
         }

@@ -913,8 +913,8 @@ mod tests {
         unlogged.behavior_log_probs = None;
         // Without propensities a behaviour policy is fitted, which these constant actions defeat.
         let err = importance_sampling(&unlogged, &standard_normal_policy(), &c).unwrap_err();
-        assert!(matches!(err, EvaluationError::BehaviorFit { dimension: 0, .. }), "{err:?}");
-        assert!(err.to_string().contains("no `behavior_log_prob`") && err.to_string().contains("spread"), "{err}");
+        assert!(matches!(err, EvaluationError::BehaviorFit { .. }), "{err:?}");
+        assert!(err.to_string().contains("no `behavior_log_prob`") && err.to_string().contains("dimension 0"), "{err}");
 
         let err = importance_sampling(&d, &standard_normal_policy(), &config(Weighting::Trajectory, 3, 1.0));
         assert!(matches!(err, Err(EvaluationError::HorizonBeyondData { horizon: 3, longest: 2 })), "{err:?}");

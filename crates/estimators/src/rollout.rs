@@ -85,13 +85,10 @@ pub enum EvaluationError {
     /// The dataset has no propensities, and a behaviour policy could not be fitted to its actions.
     #[error(
         "the dataset has no `behavior_log_prob`, and fitting a censored linear-Gaussian behaviour policy to \
-         its actions failed in action dimension {dimension}: {reason}; log behavior_log_prob with the data, or \
-         use the model-based estimator"
+         its actions failed: {reason}; log behavior_log_prob with the data, or use the model-based estimator"
     )]
     BehaviorFit {
-        /// The action dimension whose fit failed.
-        dimension: usize,
-        /// Why.
+        /// Why, naming the action dimension or step.
         reason: String,
     },
     /// Every logged episode was truncated before the horizon, so no data covers its last steps.

@@ -253,7 +253,8 @@ mod tests {
         let s = status(EvaluationError::DeterministicTarget { dimension: 0 });
         assert_eq!(s.code(), Code::FailedPrecondition);
         assert!(s.message().starts_with("importance sampling needs a stochastic target policy: "), "{}", s.message());
-        let s = status(EvaluationError::BehaviorFit { dimension: 1, reason: "the logged actions are all 0".into() });
+        let s =
+            status(EvaluationError::BehaviorFit { reason: "action dimension 1: the logged actions are all 0".into() });
         assert_eq!(s.code(), Code::FailedPrecondition);
         assert!(s.message().contains("behavior_log_prob") && s.message().contains("dimension 1"), "{}", s.message());
         assert_eq!(
