@@ -49,15 +49,6 @@ pub fn fit_behavior_policy(dataset: &Dataset) -> Result<FittedBehavior, Evaluati
     }
     // A constant dimension keeps a unit scale; its coefficient is then held at 0 by the ridge.
     obs_std.iter_mut().for_each(|s| *s = if *s > 0.0 { s.sqrt() } else { 1.0 });
-    // Features [z, 1] per step.
-    let features: Vec<f64> = dataset
-        .observations
-        .chunks_exact(od)
-        .flat_map(|row| {
-            let z: Vec<f64> = row.iter().zip(&obs_mean).zip(&obs_std).map(|((&x, m), s)| (x as f64 - m) / s).collect();
-            z.into_iter().chain(std::iter::once(1.0))
-        })
-        .collect();
 
     let (mut weights, mut bias, mut noise_std) =
         (Vec::with_capacity(ad), Vec::with_capacity(ad), Vec::with_capacity(ad));
@@ -74,7 +65,8 @@ pub fn fit_behavior_policy(dataset: &Dataset) -> Result<FittedBehavior, Evaluati
         let at = |bound: f64| y.iter().filter(|&&v| v == bound).count();
         let low = if at(min) >= 2 { min } else { f64::NEG_INFINITY };
         let high = if at(max) >= 2 { max } else { f64::INFINITY };
-        let problem = Tobit { features: &features, y: &y, k, low, high };
+        let problem =
+            Tobit { observations: &dataset.observations, obs_mean: &obs_mean, obs_std: &obs_std, y: &y, k, low, high };
         let interior = y.iter().filter(|&&v| v > low && v < high).count();
         if interior < k {
             return Err(fit_error(
@@ -125,10 +117,12 @@ pub fn fit_behavior_policy(dataset: &Dataset) -> Result<FittedBehavior, Evaluati
     Ok(FittedBehavior { policy, log_probs, summary })
 }
 
-/// One action dimension's censored regression on the features `[z, 1]` (`k − 1` per step) with
-/// parameters `(δ, θ)`.
+/// One action dimension's censored regression on the features `[z, 1]` (`k − 1` per step, `z` the
+/// standardised observation, computed as needed rather than stored) with parameters `(δ, θ)`.
 struct Tobit<'a> {
-    features: &'a [f64],
+    observations: &'a [f32],
+    obs_mean: &'a [f64],
+    obs_std: &'a [f64],
     y: &'a [f64],
     k: usize,
     low: f64,
@@ -141,16 +135,23 @@ fn mills_ratio(z: f64) -> f64 {
 }
 
 impl Tobit<'_> {
-    fn row(&self, i: usize) -> &[f64] {
-        &self.features[i * (self.k - 1)..(i + 1) * (self.k - 1)]
+    /// Writes the features `[z, 1]` of step `i` into `x`.
+    fn row(&self, i: usize, x: &mut [f64]) {
+        let od = self.k - 2;
+        let obs = &self.observations[i * od..(i + 1) * od];
+        for (a, (&o, (m, s))) in obs.iter().zip(self.obs_mean.iter().zip(self.obs_std)).enumerate() {
+            x[a] = (o as f64 - m) / s;
+        }
+        x[od] = 1.0;
     }
 
     /// `β/σ` and `1/σ` of ordinary least squares on the actions inside the bounds.
     fn least_squares_start(&self) -> Option<Vec<f64>> {
         let m = self.k - 1;
         let (mut gram, mut xty, mut count) = (vec![0.0; m * m], vec![0.0; m], 0usize);
+        let mut x = vec![0.0; m];
         for (i, &y) in self.y.iter().enumerate().filter(|(_, &y)| y > self.low && y < self.high) {
-            let x = self.row(i);
+            self.row(i, &mut x);
             for a in 0..m {
                 xty[a] += x[a] * y;
                 for b in 0..m {
@@ -166,7 +167,10 @@ impl Tobit<'_> {
             .iter()
             .enumerate()
             .filter(|(_, &y)| y > self.low && y < self.high)
-            .map(|(i, &y)| (y - self.row(i).iter().zip(&beta).map(|(x, b)| x * b).sum::<f64>()).powi(2))
+            .map(|(i, &y)| {
+                self.row(i, &mut x);
+                (y - x.iter().zip(&beta).map(|(x, b)| x * b).sum::<f64>()).powi(2)
+            })
             .sum::<f64>()
             / count as f64;
         let sigma = residual.sqrt();
@@ -178,9 +182,10 @@ impl Tobit<'_> {
         let (k, m) = (self.k, self.k - 1);
         let theta = p[m];
         let (mut value, mut grad, mut info) = (0.0, vec![0.0; k], vec![0.0; k * k]);
-        let mut v = vec![0.0; k];
+        let (mut v, mut features) = (vec![0.0; k], vec![0.0; m]);
         for (i, &y) in self.y.iter().enumerate() {
-            let x = self.row(i);
+            self.row(i, &mut features);
+            let x = features.as_slice();
             let xd: f64 = x.iter().zip(p).map(|(x, d)| x * d).sum();
             // Censored steps: ln Φ(z) with z linear in p along `v`.
             let censored = if y <= self.low {
