@@ -165,17 +165,21 @@ struct StepSummary {
 /// Estimates the value `E_π[Σ_{t<H} γ^t r_t]` of `target` from the logged episodes of `dataset`
 /// by weighted importance sampling (see the module docs for the estimator).
 ///
-/// The main interval is the two-sided t-interval `V̂ ± t_{(1+level)/2, n−1} · se` with the
+/// Two intervals are computed, both kept in the diagnostics, and `config.interval_method` picks
+/// the estimate's own. The t-interval is `V̂ ± t_{(1+level)/2, n−1} · se` with the
 /// delta-method standard error of the self-normalised estimator,
 /// `se² = n/(n−1) · Σ_i ψ_i²`, `ψ_i = Σ_{t: i∈P_t} γ^t u_{i,t} (r_{i,t} − V̂_t) / Σ_{j∈P_t} u_{j,t}`:
 /// its coverage tends to the nominal level as `n` grows, and it is informative at any `n`. It
 /// undercovers when few episodes carry the weight (a small effective sample size). The
-/// diagnostics carry the empirical-Bernstein interval of Maurer & Pontil (2009, theorem 4, each
+/// empirical-Bernstein interval of Maurer & Pontil (2009, theorem 4, each
 /// side at `δ/2`) on the unnormalised estimator `X̄`, `X_i = Σ_{t: i∈P_t} γ^t (n/|P_t|) u_{i,t}
 /// r_{i,t}`, whose terms lie in a range of `R = e^b (max(r_max, 0) − min(r_min, 0)) Σ_t γ^t n/|P_t|`
 /// (the logged reward range taken as the reward bounds):
 /// `X̄ ± (√(2 s² ln(4/δ)/n) + 7 R ln(4/δ) / (3(n−1)))`, intersected with the range of possible
 /// values. It holds at every `n` but is far wider. Neither interval counts the bias of clipping.
+///
+/// Without `behavior_log_prob` in the data, `log μ` is that of a behaviour policy fitted to the
+/// logged actions ([`crate::fit_behavior_policy`]); the diagnostics then say so and describe the fit.
 pub fn importance_sampling(
     dataset: &Dataset,
     target: &MlpPolicy,
