@@ -425,6 +425,13 @@ median); clipped AE = Deep OPE's mean |p − g| with p = min((V̂ − min V)/R, 
 for ties); regret@k = 1 − the best normalised true value among the k highest estimates; coverage = share of true \
 values inside the 95 % interval; width / R = mean interval width over R. Ground-truth means count as exact.\n\n",
     );
+    out.push_str(
+        "**Naming.** A `dsm` row is the diffusion model without bridge stages (DSM only, `bridge.stages` 0), and so \
+is every `cdsb` row in quick mode, which sets no stages; only a full-mode `cdsb` row is the full CDSB method. A \
+`-residual` suffix diffuses the standardised residual `s' − s`, `-linear` what a linear-Gaussian least-squares \
+reference of it misses (`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
+members.\n\n",
+    );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
     // The commands that made the runs, as they recorded them, then this report's own.
