@@ -10,7 +10,7 @@ use ope_proto::v1::{
 use tonic::{
     metadata::{Ascii, MetadataValue},
     service::{interceptor::InterceptedService, Interceptor},
-    transport::Channel,
+    transport::{Channel, ClientTlsConfig},
 };
 
 use crate::ClientError;
@@ -47,11 +47,17 @@ pub struct ConnectOptions {
     /// Sent as `authorization: Bearer <token>` with every call; needed when the service
     /// checks tokens.
     pub token: Option<String>,
+    /// TLS settings for an `https://` URL (made by [`crate::tls::client_config`]: the CA to
+    /// trust, a client certificate); `None` with `https://` trusts the system's roots.
+    pub tls: Option<ClientTlsConfig>,
 }
 
 impl std::fmt::Debug for ConnectOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ConnectOptions").field("token", &self.token.as_ref().map(|_| "<hidden>")).finish()
+        f.debug_struct("ConnectOptions")
+            .field("token", &self.token.as_ref().map(|_| "<hidden>"))
+            .field("tls", &self.tls.is_some())
+            .finish()
     }
 }
 
@@ -120,7 +126,8 @@ pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
 }
 
 impl Client {
-    /// Connects to the service at `url` (`http://HOST:PORT`) without credentials.
+    /// Connects to the service at `url` (`http://HOST:PORT`, or `https://HOST:PORT` trusting
+    /// the system's roots) without credentials.
     pub async fn connect(url: &str) -> Result<Client, ClientError> {
         Client::connect_with(url, &ConnectOptions::default()).await
     }
@@ -131,8 +138,20 @@ impl Client {
             Some(token) => Some(format!("Bearer {token}").parse().map_err(|_| ClientError::InvalidToken)?),
             None => None,
         };
-        let endpoint = Channel::from_shared(url.to_string())
+        let mut endpoint = Channel::from_shared(url.to_string())
             .map_err(|e| ClientError::Url { url: url.to_string(), message: e.to_string() })?;
+        let https = endpoint.uri().scheme_str() == Some("https");
+        let tls = match (&options.tls, https) {
+            (Some(tls), true) => Some(tls.clone()),
+            (None, true) => Some(ClientTlsConfig::new().with_native_roots()),
+            // tonic would quietly connect in plain text.
+            (Some(_), false) => return Err(ClientError::TlsNeedsHttps { url: url.to_string() }),
+            (None, false) => None,
+        };
+        if let Some(tls) = tls {
+            endpoint =
+                endpoint.tls_config(tls).map_err(|source| ClientError::Connect { url: url.to_string(), source })?;
+        }
         let channel =
             endpoint.connect().await.map_err(|source| ClientError::Connect { url: url.to_string(), source })?;
         Ok(Client { channel, credentials: Credentials { authorization } })

@@ -17,8 +17,16 @@ pub enum ClientError {
     /// The bearer token cannot be sent as metadata (it holds characters outside visible ASCII).
     #[error("the bearer token may hold only visible ASCII characters")]
     InvalidToken,
-    /// The service could not be reached.
-    #[error("connecting to {url}: {source}")]
+    /// TLS settings were given for a plain-text `http://` URL, which would send everything,
+    /// tokens included, unencrypted.
+    #[error("TLS settings were given but {url:?} is not an https:// URL")]
+    TlsNeedsHttps {
+        /// The address given.
+        url: String,
+    },
+    /// The service could not be reached (the message carries every cause, such as a TLS
+    /// certificate the client does not trust).
+    #[error("connecting to {url}: {}", causes(source))]
     Connect {
         /// The address.
         url: String,
@@ -48,6 +56,22 @@ pub enum ClientError {
         /// The job's error message.
         message: String,
     },
+}
+
+/// An error and its sources, outermost first: tonic's transport error alone says only
+/// "transport error". A cause whose text its parent already ends with is not repeated.
+fn causes(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut source = error.source();
+    while let Some(cause) = source {
+        let cause_text = cause.to_string();
+        if !text.ends_with(&cause_text) {
+            text.push_str(": ");
+            text.push_str(&cause_text);
+        }
+        source = cause.source();
+    }
+    text
 }
 
 impl ClientError {

@@ -5,7 +5,8 @@
 //! Every call goes through the generated gRPC stubs, as any other client would; failures are one
 //! [`ClientError`], which keeps the service's [`tonic::Status`] where there is one. A service
 //! that checks bearer tokens is reached with [`Client::connect_with`] and a token in
-//! [`ConnectOptions`].
+//! [`ConnectOptions`]; one over TLS with an `https://` URL and, for a private CA or a client
+//! certificate, TLS settings from [`tls::client_config`] in the same options.
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
@@ -38,6 +39,9 @@ mod error;
 mod mcap;
 mod policy;
 mod policy_file;
+
+/// Loading and checking the PEM files of a TLS connection.
+pub use ope_tls as tls;
 
 pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, Trained, Transport};
 pub use error::ClientError;

@@ -9,6 +9,9 @@
 //! it admits only calls whose bearer token has the role the method needs (see [`auth`]), and the
 //! handlers record the caller on what it creates; without tokens the service is open.
 //!
+//! With [`Security::tls`] every connection is TLS (see `ope-tls`), optionally requiring client
+//! certificates; the bearer tokens then travel encrypted.
+//!
 //! Training workers are not part of the server: the service assembly (`ope-service`) runs one
 //! beside it and says through the `ready` future of [`serve`] when it has started.
 //!
@@ -92,6 +95,10 @@ pub struct Security {
     /// Bearer tokens with roles, checked on every call of the API; `None` leaves the service
     /// open to anyone who can reach it, which is safe only on a loopback address.
     pub authentication: Option<Authentication>,
+    /// TLS on every connection, health and reflection included (made by
+    /// `ope_tls::server_config`; with a client CA, mutual TLS); `None`: plain text, so tokens
+    /// and data cross the network readable by anyone on the path.
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 /// Why the server stopped with an error.
@@ -134,7 +141,11 @@ pub async fn serve(
             .register_encoded_file_descriptor_set(ope_proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
-    let router = tonic::transport::Server::builder()
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = security.tls {
+        server = server.tls_config(tls)?;
+    }
+    let router = server
         .layer(AuthLayer::new(security.authentication))
         .add_service(health_service)
         .add_service(reflection().build_v1()?)

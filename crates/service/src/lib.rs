@@ -32,6 +32,9 @@ use tokio::{
     task::JoinHandle,
 };
 
+/// Loading and checking the PEM files of the server's and the clients' TLS.
+pub use ope_tls as tls;
+
 pub use ope_server::{auth, Authentication, Limits, Role, Security, Tokens, TokensError};
 pub use ope_store::{Durability, StoreOptions};
 pub use ope_worker::{WorkerConfig, DEFAULT_MAX_JOB_ATTEMPTS};
@@ -53,7 +56,8 @@ pub struct ServiceConfig {
     pub worker: Option<WorkerConfig>,
     /// Authentication of callers; the default is an open service.
     pub security: Security,
-    /// How [`start`]'s own client connects (its token, when the service checks tokens).
+    /// How [`start`]'s own client connects (its token, when the service checks tokens; its TLS
+    /// settings, trusting the server's CA, when the service has TLS).
     pub client: ConnectOptions,
 }
 
@@ -197,11 +201,12 @@ pub async fn serve_worker(
 pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError> {
     let (database, store, listener) = open(&config).await?;
     let address = listener.local_addr().map_err(|source| ServiceError::Bind { address: config.listen, source })?;
+    let scheme = if config.security.tls.is_some() { "https" } else { "http" };
     let (stop, stopped) = oneshot::channel::<()>();
     let task = tokio::spawn(run(listener, store, config.limits, config.security, config.worker, async move {
         let _ = stopped.await;
     }));
-    let client = Client::connect_with(&format!("http://{address}"), &config.client).await?;
+    let client = Client::connect_with(&format!("{scheme}://{address}"), &config.client).await?;
     Ok(RunningService { client, address, database, stop: Some(stop), task: Some(task) })
 }
 
