@@ -6,14 +6,30 @@ use std::{path::PathBuf, time::Duration};
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use ope_client::{Client, ConnectOptions};
+use ope_client::{
+    tls::{ClientTlsFiles, IdentityFiles},
+    Client, ConnectOptions,
+};
 use ope_proto::v1 as pb;
 
 #[derive(Args)]
 pub struct ServerArg {
-    /// Address of the service.
+    /// Address of the service; https://HOST:PORT for a service with TLS.
     #[arg(long, env = "OPE_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
+    /// TLS: trust only this CA (PEM) for the server's certificate; without it an https:// URL
+    /// trusts the system's roots.
+    #[arg(long, env = "OPE_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// Mutual TLS: this client's certificate (PEM), for a server that requires one.
+    #[arg(long, env = "OPE_CLIENT_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// Mutual TLS: the private key of --tls-cert (PEM).
+    #[arg(long, env = "OPE_CLIENT_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// TLS: the name the server's certificate must carry, when it is not the URL's host.
+    #[arg(long, env = "OPE_TLS_DOMAIN")]
+    pub tls_domain: Option<String>,
     /// Bearer token, for a service that checks tokens (better given as OPE_TOKEN than on the
     /// command line, where other users of the machine can see it).
     #[arg(long, env = "OPE_TOKEN", hide_env_values = true)]
@@ -22,7 +38,18 @@ pub struct ServerArg {
 
 impl ServerArg {
     pub async fn connect(&self) -> anyhow::Result<Client> {
-        let options = ConnectOptions { token: self.token.clone() };
+        let identity = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(IdentityFiles { cert: cert.clone(), key: key.clone() }),
+            _ => None,
+        };
+        let any_tls = self.tls_ca.is_some() || identity.is_some() || self.tls_domain.is_some();
+        let tls = if any_tls {
+            let files = ClientTlsFiles { ca: self.tls_ca.clone(), identity, domain: self.tls_domain.clone() };
+            Some(ope_client::tls::client_config(&files)?)
+        } else {
+            None
+        };
+        let options = ConnectOptions { token: self.token.clone(), tls };
         Ok(Client::connect_with(&self.server, &options).await?)
     }
 }

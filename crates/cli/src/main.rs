@@ -7,6 +7,7 @@ use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
 use clap::{Args, Parser, Subcommand};
 use ope_service::{
+    tls::{IdentityFiles, ServerTlsFiles},
     Authentication, Durability, Limits, Role, Security, ServiceConfig, StoreOptions, Tokens, WorkerConfig,
     DEFAULT_MAX_JOB_ATTEMPTS,
 };
@@ -155,6 +156,16 @@ struct ServeArgs {
     /// like health).
     #[arg(long, env = "OPE_PROTECT_REFLECTION", requires = "auth_tokens")]
     protect_reflection: bool,
+    /// TLS: the server's certificate chain (PEM, leaf first). With --tls-key every connection is
+    /// TLS, health and reflection included; clients then use https:// URLs.
+    #[arg(long, env = "OPE_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS: the private key of --tls-cert (PEM).
+    #[arg(long, env = "OPE_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Mutual TLS: every client must present a certificate issued by this CA (PEM).
+    #[arg(long, env = "OPE_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
 }
 
 impl WorkerArgs {
@@ -212,6 +223,23 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             None
         }
     };
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => {
+            let files = ServerTlsFiles {
+                identity: IdentityFiles { cert: cert.clone(), key: key.clone() },
+                client_ca: args.tls_client_ca.clone(),
+            };
+            let config = ope_service::tls::server_config(&files)?;
+            tracing::info!(cert = %cert.display(), client_ca = ?args.tls_client_ca, "TLS on");
+            Some(config)
+        }
+        _ => {
+            if !args.listen.ip().is_loopback() {
+                tracing::warn!(listen = %args.listen, "no --tls-cert: tokens and data cross the network in clear text");
+            }
+            None
+        }
+    };
     let config = ServiceConfig {
         database: Some(args.worker.store.database.clone()),
         store: args.worker.store.options(),
@@ -226,7 +254,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             ..Default::default()
         },
         worker: (!args.no_worker).then(|| args.worker.config()),
-        security: Security { authentication },
+        security: Security { authentication, tls },
         ..Default::default()
     };
     ope_service::serve(config, shutdown_signal()).await?;
