@@ -35,15 +35,18 @@ fn tokens() -> Tokens {
 async fn start(protect_reflection: bool) -> RunningService {
     let config = ServiceConfig {
         worker: None,
-        security: Security { authentication: Some(Authentication { tokens: tokens(), protect_reflection }) },
-        client: ConnectOptions { token: Some(WRITER.into()) },
+        security: Security {
+            authentication: Some(Authentication { tokens: tokens(), protect_reflection }),
+            ..Default::default()
+        },
+        client: ConnectOptions { token: Some(WRITER.into()), ..Default::default() },
         ..Default::default()
     };
     ope_service::start(config).await.expect("start the service")
 }
 
 async fn client(service: &RunningService, token: Option<&str>) -> Client {
-    let options = ConnectOptions { token: token.map(String::from) };
+    let options = ConnectOptions { token: token.map(String::from), ..Default::default() };
     Client::connect_with(&format!("http://{}", service.address()), &options).await.expect("connect")
 }
 

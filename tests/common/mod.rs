@@ -2,6 +2,8 @@
 //! temporary database, called through the real client (`ope-client`).
 #![allow(missing_docs)]
 
+pub mod tls;
+
 use std::{collections::BTreeMap, time::Duration};
 
 use ope_client::{Client, ClientError};
