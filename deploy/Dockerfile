@@ -4,9 +4,13 @@
 #   docker run -p 127.0.0.1:50051:50051 -v bridge-ope-data:/data bridge-ope
 # The service listens on all interfaces of the container (OPE_LISTEN below) so that the port can
 # be published; without tokens it is open to whoever reaches that port, so publish it on the
-# host's loopback as above, or configure authentication (README, "Authentication") first:
+# host's loopback as above, or configure authentication and TLS (README, "Authentication" and
+# "Transport security") first:
 #   docker run -p 50051:50051 -v bridge-ope-data:/data -v /etc/bridge-ope:/etc/bridge-ope:ro \
-#     -e OPE_AUTH_TOKENS=/etc/bridge-ope/tokens bridge-ope
+#     -e OPE_AUTH_TOKENS=/etc/bridge-ope/tokens \
+#     -e OPE_TLS_CERT=/etc/bridge-ope/tls/server.pem -e OPE_TLS_KEY=/etc/bridge-ope/tls/server.key \
+#     bridge-ope
+# (add -e OPE_TLS_CLIENT_CA=/etc/bridge-ope/tls/client-ca.pem to require client certificates).
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY . .
