@@ -303,3 +303,28 @@ fn main() -> anyhow::Result<()> {
         }
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    use super::Cli;
+
+    #[test]
+    fn tls_flags_parse_and_a_certificate_needs_its_key() {
+        Cli::command().debug_assert();
+        let parses = |args: &[&str]| Cli::try_parse_from([&["bridge-ope"], args].concat()).is_ok();
+        assert!(parses(&["serve", "--tls-cert", "s.pem", "--tls-key", "s.key", "--tls-client-ca", "ca.pem"]));
+        let client = ["--tls-ca", "ca.pem", "--tls-cert", "c.pem", "--tls-key", "c.key", "--tls-domain", "ope"];
+        assert!(parses(&[&["datasets", "--server", "https://ope:50051"], &client[..]].concat()));
+        for incomplete in [
+            &["serve", "--tls-cert", "s.pem"][..],
+            &["serve", "--tls-key", "s.key"],
+            &["serve", "--tls-client-ca", "ca.pem"],
+            &["models", "--tls-cert", "c.pem"],
+            &["models", "--tls-key", "c.key"],
+        ] {
+            assert!(!parses(incomplete), "{incomplete:?} should be refused");
+        }
+    }
+}
