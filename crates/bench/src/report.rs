@@ -29,7 +29,9 @@ fn plot_name(task: &str, run: &BenchResults) -> String {
         .filter(|t| t.task == task)
         .flat_map(|t| t.estimators.iter().map(|e| e.estimator.as_str()))
         .collect();
-    format!("{safe}-{}-{}.svg", run.mode.as_str(), estimators.join("_"))
+    // Nor runs that differ in the seed alone (seed 0 keeps the names of earlier reports).
+    let seed = if run.seed == 0 { String::new() } else { format!("-seed{}", run.seed) };
+    format!("{safe}-{}-{}{seed}.svg", run.mode.as_str(), estimators.join("_"))
 }
 
 fn metrics_header(out: &mut String) {
