@@ -1,3 +1,4 @@
+use rand::rngs::StdRng;
 use rand::RngCore;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -16,6 +17,24 @@ pub trait Policy: Send {
     fn action_dim(&self) -> usize;
     /// Actions for `observations` (row-major, `n × observation_dim`), `n × action_dim` values.
     fn act(&mut self, observations: &[f32], rng: &mut dyn RngCore) -> Result<Vec<f32>, PolicyError>;
+
+    /// Like [`Policy::act`], but row `k` draws its noise from `rngs[k]` alone (common random
+    /// numbers across policies, rollout by rollout). The default acts one row at a time.
+    fn act_per_row(&mut self, observations: &[f32], rngs: &mut [StdRng]) -> Result<Vec<f32>, PolicyError> {
+        let od = self.observation_dim();
+        if observations.len() != rngs.len() * od {
+            return Err(PolicyError::Invalid(format!(
+                "{} observation values for {} row streams of dimension {od}",
+                observations.len(),
+                rngs.len()
+            )));
+        }
+        let mut actions = Vec::with_capacity(rngs.len() * self.action_dim());
+        for (row, rng) in observations.chunks_exact(od.max(1)).zip(rngs.iter_mut()) {
+            actions.extend(self.act(row, rng)?);
+        }
+        Ok(actions)
+    }
 }
 
 /// Activation function of a dense layer.

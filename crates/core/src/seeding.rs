@@ -34,6 +34,21 @@ pub enum Stream {
     Member = 10,
     /// The rollouts of ensemble member `index` in an evaluation.
     Rollout = 11,
+    /// Rollout `index` of a policy-set evaluation: the same for every policy of the set (common
+    /// random numbers), the parent of the purpose streams below.
+    CommonRollout = 12,
+    /// The streams of policy `index` of a policy-set evaluation rolled out independently.
+    IndependentPolicy = 13,
+    /// Purpose stream of one rollout: the choice of its start state.
+    RolloutStart = 14,
+    /// Purpose stream of one rollout: the policy's action noise.
+    PolicyNoise = 15,
+    /// Purpose stream of one rollout: the model's sampling noise.
+    ModelNoise = 16,
+    /// Purpose stream of one rollout: the termination draws.
+    Termination = 17,
+    /// The draws of a policy set's mean returns behind its probabilities of being best.
+    PolicySetDraws = 18,
 }
 
 /// SplitMix64 finaliser: a bijective mix, so nearby `(seed, stream, index)` give unrelated seeds.

@@ -2,6 +2,7 @@ use std::collections::HashMap;
 
 use candle_core::Tensor;
 use ope_core::{ModelError, StepOutput, TransitionModel};
+use rand::rngs::StdRng;
 use rand::RngCore;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -190,6 +191,34 @@ impl TransitionModel for GaussianModel {
         }
         let mut rewards = p.reward_mean;
         for (r, sd) in rewards.iter_mut().zip(&p.reward_std) {
+            let eps: f32 = StandardNormal.sample(rng);
+            *r = (*r + sd * eps).clamp(norm.reward_low, norm.reward_high);
+        }
+        Ok(StepOutput { next_observations, rewards, terminal_probs: p.terminal_probs })
+    }
+
+    /// One batched forward pass, then each row's state and reward noise from its own stream.
+    fn step_per_row(
+        &self,
+        observations: &[f32],
+        actions: &[f32],
+        rngs: &mut [StdRng],
+    ) -> Result<StepOutput, ModelError> {
+        let od = self.state.observation_dim;
+        let norm = &self.state.normalization;
+        let p = self.predict(observations, actions)?;
+        if p.reward_mean.len() != rngs.len() {
+            return Err(ModelError::Shape(format!("{} rows for {} row streams", p.reward_mean.len(), rngs.len())));
+        }
+        let mut next_observations = p.next_observation_mean;
+        let mut rewards = p.reward_mean;
+        let rows = next_observations.chunks_exact_mut(od).zip(p.next_observation_std.chunks_exact(od));
+        for (((row_mean, row_std), (r, sd)), rng) in rows.zip(rewards.iter_mut().zip(&p.reward_std)).zip(rngs) {
+            for j in 0..od {
+                let eps: f32 = StandardNormal.sample(rng);
+                row_mean[j] =
+                    (row_mean[j] + row_std[j] * eps).clamp(norm.next_observation_low[j], norm.next_observation_high[j]);
+            }
             let eps: f32 = StandardNormal.sample(rng);
             *r = (*r + sd * eps).clamp(norm.reward_low, norm.reward_high);
         }
