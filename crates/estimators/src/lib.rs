@@ -9,6 +9,9 @@
 //!   Monte Carlo t-interval ([`value_estimate_from_returns`], reusable by other estimators);
 //! - [`evaluate_ensemble`] splits the rollouts between the members of a bootstrap ensemble and
 //!   widens the interval by their spread;
+//! - [`evaluate_policy_set`] rolls several policies out with common random numbers (rollout `i`
+//!   of each uses the same start state and noise streams) and ranks them: paired t-intervals on
+//!   every difference, probabilities of being best and expected regrets;
 //! - [`return_distribution`] gives quantiles (order-statistic intervals) and lower-tail CVaRs
 //!   (t-intervals) of per-rollout returns, which both rollout engines report on request;
 //! - [`importance_sampling`] weights the logged episodes of an [`ope_core::Dataset`] by the
@@ -52,6 +55,7 @@ mod behavior;
 mod distribution;
 mod fitted_q;
 mod importance;
+mod policy_set;
 mod rollout;
 
 pub use behavior::{fit_behavior_policy, FittedBehavior};
@@ -60,6 +64,10 @@ pub use fitted_q::{fitted_q_estimate, FittedQConfig};
 pub use importance::{
     check_importance_inputs, default_log_weight_clip, doubly_robust, importance_sampling, ControlVariates,
     ImportanceConfig, Weighting,
+};
+pub use policy_set::{
+    evaluate_policy_set, PairwiseDifference, PolicySetConfig, PolicySetEstimate, PolicySetProgress, RandomNumbers,
+    RankedPolicy, DEFAULT_PROBABILITY_DRAWS, MAX_POLICIES, MAX_PROBABILITY_DRAWS, MIN_POLICIES,
 };
 pub use rollout::{
     evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,

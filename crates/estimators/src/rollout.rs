@@ -293,7 +293,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
     })
 }
 
-fn check_len(field: &'static str, rows: usize, got: usize, expected: usize) -> Result<(), EvaluationError> {
+pub(crate) fn check_len(field: &'static str, rows: usize, got: usize, expected: usize) -> Result<(), EvaluationError> {
     if got == expected {
         Ok(())
     } else {
@@ -374,14 +374,13 @@ struct Simulated {
     terminated: u64,
 }
 
-/// Runs `config.rollouts` rollouts of `policy` in `model` in batches, reporting after each batch.
-fn simulate(
+/// Refuses a policy of other dimensions than the model's, and start states that are not a
+/// positive whole number of observations.
+pub(crate) fn check_policy_and_starts(
     model: &dyn TransitionModel,
-    policy: &mut dyn Policy,
+    policy: &dyn Policy,
     start_states: &[f32],
-    config: &RolloutConfig,
-    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
-) -> Result<Simulated, EvaluationError> {
+) -> Result<(), EvaluationError> {
     let (od, ad) = (model.observation_dim(), model.action_dim());
     if (policy.observation_dim(), policy.action_dim()) != (od, ad) {
         return Err(PolicyError::ShapeMismatch {
@@ -395,7 +394,18 @@ fn simulate(
     if start_states.is_empty() || start_states.len() % od != 0 {
         return Err(EvaluationError::StartStates { len: start_states.len(), observation_dim: od });
     }
+    Ok(())
+}
 
+/// Runs `config.rollouts` rollouts of `policy` in `model` in batches, reporting after each batch.
+fn simulate(
+    model: &dyn TransitionModel,
+    policy: &mut dyn Policy,
+    start_states: &[f32],
+    config: &RolloutConfig,
+    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
+) -> Result<Simulated, EvaluationError> {
+    check_policy_and_starts(model, policy, start_states)?;
     let mut rng = stream_rng(config.seed, Stream::Rollout, 0);
     let mut returns = Vec::with_capacity(config.rollouts as usize);
     let mut moments = RunningMoments::default();
