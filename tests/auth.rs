@@ -150,6 +150,18 @@ async fn call(client: &Client, method: &str, f: &Fixtures) -> Result<(), Status>
             assert!(matches!(event.event, Some(pb::remote_evaluation_event::Event::Observations(_))), "{event:?}");
             Ok(())
         }
+        "EvaluatePolicySet" => {
+            let policy = ope_envs::LinearGaussian::demo_policies().behavior.to_mlp().unwrap();
+            let request = pb::EvaluatePolicySetRequest {
+                model_id: f.model,
+                policies: vec![ope_client::policy_message("a", &policy), ope_client::policy_message("b", &policy)],
+                horizon: 2,
+                rollouts: 2,
+                ..Default::default()
+            };
+            let mut stream = client.evaluation().evaluate_policy_set(request).await?.into_inner();
+            stream.next().await.expect("a message").map(drop)
+        }
         "GetEvaluation" => {
             client.evaluation().get_evaluation(pb::GetEvaluationRequest { id: f.evaluation }).await.map(drop)
         }

@@ -183,6 +183,105 @@ pub struct EvaluateArgs {
     pub level: f64,
 }
 
+#[derive(Args)]
+pub struct EvaluateSetArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// Model id (a transition model).
+    #[arg(long)]
+    pub model: i64,
+    /// Policy JSON files, 2 to 16 (`--policy a.json --policy b.json`), ranked against each other.
+    #[arg(long = "policy", required = true, num_args = 1)]
+    pub policies: Vec<PathBuf>,
+    /// Horizon H.
+    #[arg(long, default_value_t = 200)]
+    pub horizon: u32,
+    /// Discount γ.
+    #[arg(long, default_value_t = 1.0)]
+    pub gamma: f64,
+    /// Monte Carlo rollouts per policy.
+    #[arg(long, default_value_t = 1000)]
+    pub rollouts: u32,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Confidence level of the intervals.
+    #[arg(long, default_value_t = 0.95)]
+    pub level: f64,
+    /// Give every policy its own random streams (to see what common random numbers gain).
+    #[arg(long)]
+    pub independent: bool,
+}
+
+pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
+    let policies = args.policies.iter().map(|p| ope_client::read_policy(p)).collect::<Result<Vec<_>, _>>()?;
+    let request = pb::EvaluatePolicySetRequest {
+        model_id: args.model,
+        policies: policies.iter().map(|p| ope_client::policy_message(&p.name, &p.policy)).collect(),
+        horizon: args.horizon,
+        gamma: args.gamma,
+        rollouts: args.rollouts,
+        seed: args.seed,
+        confidence_level: args.level,
+        independent_streams: args.independent,
+        ..Default::default()
+    };
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let set = args
+        .server
+        .connect()
+        .await?
+        .evaluate_policy_set(request, |p| {
+            bar.set_length(p.rollouts_total);
+            bar.set_position(p.rollouts_done);
+        })
+        .await;
+    bar.finish_and_clear();
+    let set = set?;
+    let streams = if set.independent_streams { "independent streams" } else { "common random numbers" };
+    println!(
+        "{} policies, H = {}, γ = {}, {} rollouts each, {}, {}; {:.2}s",
+        set.policies.len(),
+        set.horizon,
+        set.gamma,
+        set.rollouts,
+        set.estimator,
+        streams,
+        set.wall_time_seconds
+    );
+    println!("rank  policy                value      s.e.   P(best)  E[regret]  gap to top");
+    for &j in &set.ranking {
+        let p = &set.policies[j as usize];
+        let e = p.estimate.clone().unwrap_or_default();
+        println!(
+            "{:>4}  {:<18} {:>10.4} {:>9.4} {:>9.3} {:>10.4} {:>11.4}",
+            p.rank, p.policy_name, e.value, e.standard_error, p.probability_best, p.expected_regret, p.gap_to_top
+        );
+    }
+    println!("pairwise differences (paired rollouts):");
+    for d in &set.differences {
+        let i = d.interval.unwrap_or_default();
+        let name = |k: u32| set.policies[k as usize].policy_name.as_str();
+        println!(
+            "  {} − {}: {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}], return correlation {:.3}",
+            name(d.first),
+            name(d.second),
+            d.difference,
+            d.standard_error,
+            i.level * 100.0,
+            i.low,
+            i.high,
+            d.correlation
+        );
+    }
+    Ok(())
+}
+
 pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     let demo = ope_envs::LinearGaussian::demo();
     let dataset = crate::demo::generate_dataset(&demo, args.episodes, args.seed);

@@ -43,6 +43,8 @@ enum Command {
     Watch(client::WatchArgs),
     /// Evaluate a policy (JSON file) with a trained model.
     Evaluate(client::EvaluateArgs),
+    /// Rank several policies (JSON files) in one model with common random numbers.
+    EvaluateSet(client::EvaluateSetArgs),
     /// List datasets.
     Datasets(client::ServerArg),
     /// List models.
@@ -269,6 +271,7 @@ fn main() -> anyhow::Result<()> {
             Command::Train(a) => client::train(a).await,
             Command::Watch(a) => client::watch(a).await,
             Command::Evaluate(a) => client::evaluate(a).await,
+            Command::EvaluateSet(a) => client::evaluate_set(a).await,
             Command::Datasets(a) => client::datasets(a).await,
             Command::Models(a) => client::models(a).await,
             Command::Token(a) => token(a),

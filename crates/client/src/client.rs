@@ -278,4 +278,23 @@ impl Client {
         }
         Err(ClientError::Protocol("the evaluation stream ended without an estimate".into()))
     }
+
+    /// Runs `EvaluatePolicySet` to its end and returns the ranking; `on_progress` sees each
+    /// progress report.
+    pub async fn evaluate_policy_set(
+        &self,
+        request: pb::EvaluatePolicySetRequest,
+        mut on_progress: impl FnMut(&pb::EvaluationProgress),
+    ) -> Result<pb::PolicySetEstimate, ClientError> {
+        let call = self.evaluation().evaluate_policy_set(request).await;
+        let mut stream = call.map_err(ClientError::rpc("EvaluatePolicySet"))?.into_inner();
+        while let Some(message) = stream.next().await {
+            match message.map_err(ClientError::rpc("EvaluatePolicySet"))?.event {
+                Some(pb::evaluate_policy_set_response::Event::Progress(p)) => on_progress(&p),
+                Some(pb::evaluate_policy_set_response::Event::Estimate(estimate)) => return Ok(estimate),
+                None => {}
+            }
+        }
+        Err(ClientError::Protocol("the policy-set stream ended without an estimate".into()))
+    }
 }

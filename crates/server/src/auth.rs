@@ -223,6 +223,7 @@ pub const METHOD_ROLES: &[(&str, Role)] = &[
     ("/ope.v1.TrainingService/ListModels", Role::Read),
     ("/ope.v1.EvaluationService/EvaluatePolicy", Role::Write),
     ("/ope.v1.EvaluationService/EvaluateRemotePolicy", Role::Write),
+    ("/ope.v1.EvaluationService/EvaluatePolicySet", Role::Write),
     ("/ope.v1.EvaluationService/GetEvaluation", Role::Read),
     ("/ope.v1.EvaluationService/ListEvaluations", Role::Read),
 ];

@@ -5,7 +5,7 @@ use ope_core::{
     DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, MlpPolicy,
     ReturnDistribution, ValueEstimate,
 };
-use ope_estimators::Weighting;
+use ope_estimators::{PolicySetEstimate, RandomNumbers, Weighting};
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
 use serde::{Deserialize, Serialize};
@@ -157,7 +157,66 @@ pub(crate) fn model(r: &ModelRecord) -> pb::Model {
 
 /// Builds the domain policy from an inline policy message, filling the documented defaults.
 pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
-    ope_registry::policy_from_proto(p, "policy").map_err(|e| ApiError::invalid(&e.field, e.reason))
+    policy_at(p, "policy")
+}
+
+/// [`policy`] for a policy that errors name by `field`, e.g. `policies[2]`.
+pub(crate) fn policy_at(p: &pb::Policy, field: &str) -> Result<MlpPolicy, ApiError> {
+    ope_registry::policy_from_proto(p, field).map_err(|e| ApiError::invalid(&e.field, e.reason))
+}
+
+/// The answer of `EvaluatePolicySet`; `names` in request order.
+pub(crate) fn policy_set_estimate(
+    e: &PolicySetEstimate,
+    names: &[String],
+    model_id: i64,
+    dataset_id: i64,
+    probability_draws: usize,
+) -> pb::PolicySetEstimate {
+    let first = &e.policies[0].estimate;
+    pb::PolicySetEstimate {
+        policies: e
+            .policies
+            .iter()
+            .zip(names)
+            .enumerate()
+            .map(|(index, (p, name))| pb::RankedPolicy {
+                index: index as u32,
+                policy_name: name.clone(),
+                estimate: Some(estimate(&StoredResult {
+                    estimate: p.estimate.clone(),
+                    model_id: Some(model_id),
+                    dataset_id,
+                    policy_name: name.clone(),
+                })),
+                rank: p.rank as u32,
+                probability_best: p.probability_best,
+                expected_regret: p.expected_regret,
+                gap_to_top: p.gap_to_top,
+            })
+            .collect(),
+        differences: e
+            .differences
+            .iter()
+            .map(|d| pb::PolicyDifference {
+                first: d.first as u32,
+                second: d.second as u32,
+                difference: d.difference,
+                standard_error: d.standard_error,
+                interval: Some(interval(&d.interval, 1.0)),
+                correlation: d.correlation,
+            })
+            .collect(),
+        ranking: e.ranking.iter().map(|&j| j as u32).collect(),
+        independent_streams: e.random_numbers == RandomNumbers::Independent,
+        probability_draws: probability_draws as u32,
+        horizon: first.horizon,
+        gamma: first.gamma,
+        rollouts: first.rollouts,
+        estimator: first.estimator.clone(),
+        model_id,
+        wall_time_seconds: e.wall_time_s,
+    }
 }
 
 /// What `EvaluatePolicyRequest.estimator` asks for.

@@ -7,7 +7,10 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
-use ope_estimators::{ControlVariates, FittedQConfig, ImportanceConfig, RolloutConfig, RolloutProgress, Weighting};
+use ope_estimators::{
+    ControlVariates, FittedQConfig, ImportanceConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig,
+    RolloutProgress, Weighting,
+};
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
     remote_policy_message::Message as RemoteMessage,
@@ -668,6 +671,7 @@ impl Policy for RemotePolicy {
     }
 }
 
+type PolicySetStream = Pin<Box<dyn Stream<Item = Result<pb::EvaluatePolicySetResponse, Status>> + Send>>;
 type EvaluateStream = Pin<Box<dyn Stream<Item = Result<pb::EvaluatePolicyResponse, Status>> + Send>>;
 type RemoteStream = Pin<Box<dyn Stream<Item = Result<pb::RemoteEvaluationEvent, Status>> + Send>>;
 
@@ -736,6 +740,109 @@ impl EvaluationService for Evaluations {
             let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
                 event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
                 evaluation_id: id.0,
+            });
+            let _ = tx.send(last.map_err(Status::from)).await;
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    type EvaluatePolicySetStream = PolicySetStream;
+
+    async fn evaluate_policy_set(
+        &self,
+        request: Request<pb::EvaluatePolicySetRequest>,
+    ) -> Result<Response<Self::EvaluatePolicySetStream>, Status> {
+        let r = request.into_inner();
+        if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
+            return Err(ApiError::invalid(
+                "estimator",
+                "a policy set is evaluated by model-based rollouts with common random numbers only; importance \
+                 sampling, FQE and DR have no rollouts to pair (evaluate each policy with EvaluatePolicy)",
+            )
+            .into());
+        }
+        let (min, max) = (ope_estimators::MIN_POLICIES, ope_estimators::MAX_POLICIES);
+        if !(min..=max).contains(&r.policies.len()) {
+            return Err(ApiError::invalid(
+                "policies",
+                format!("a set holds {min} to {max} inline policies (got {})", r.policies.len()),
+            )
+            .into());
+        }
+        let mut names = Vec::with_capacity(r.policies.len());
+        let mut policies = Vec::with_capacity(r.policies.len());
+        for (i, p) in r.policies.iter().enumerate() {
+            policies.push(convert::policy_at(p, &format!("policies[{i}]"))?);
+            names.push(p.name.clone());
+        }
+        let probability_draws = match r.probability_draws {
+            0 => ope_estimators::DEFAULT_PROBABILITY_DRAWS,
+            n => n as usize,
+        };
+        let random_numbers = if r.independent_streams { RandomNumbers::Independent } else { RandomNumbers::Common };
+        // The rollout fields mean what they mean for one policy: validate, queue for a slot and
+        // load exactly as EvaluatePolicy does.
+        let single = pb::EvaluatePolicyRequest {
+            model_id: r.model_id,
+            horizon: r.horizon,
+            gamma: r.gamma,
+            rollouts: r.rollouts,
+            seed: r.seed,
+            confidence_level: r.confidence_level,
+            start_states: r.start_states.clone(),
+            batch_size: r.batch_size,
+            ..Default::default()
+        };
+        // Refused before waiting for a slot, like every other field.
+        if probability_draws > ope_estimators::MAX_PROBABILITY_DRAWS {
+            return Err(ApiError::invalid(
+                "probability_draws",
+                format!("{probability_draws} exceeds the limit of {}", ope_estimators::MAX_PROBABILITY_DRAWS),
+            )
+            .into());
+        }
+        let Plan { permit, model_id, dataset_id, model, config: rollout, start_states, .. } =
+            self.plan(&single).await?;
+        for (i, policy) in policies.iter().enumerate() {
+            check_policy_shape(policy, &model).map_err(|e| ApiError::invalid(&format!("policies[{i}]"), e))?;
+        }
+        let config = PolicySetConfig { rollout, random_numbers, probability_draws };
+        let (tx, rx) = mpsc::channel(64);
+        tokio::spawn(async move {
+            let progress_tx = tx.clone();
+            let job_config = config.clone();
+            let outcome = tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                let mut on_progress = |p: &PolicySetProgress| {
+                    let message = pb::EvaluatePolicySetResponse {
+                        event: Some(pb::evaluate_policy_set_response::Event::Progress(pb::EvaluationProgress {
+                            rollouts_done: p.rollouts_done,
+                            rollouts_total: p.rollouts_total,
+                            running_estimate: 0.0,
+                            running_standard_error: 0.0,
+                        })),
+                    };
+                    if progress_tx.blocking_send(Ok(message)).is_ok() {
+                        ControlFlow::Continue
+                    } else {
+                        ControlFlow::Stop
+                    }
+                };
+                let members: Vec<&dyn TransitionModel> =
+                    model.transition_members().unwrap_or_default().iter().map(|m| m.as_ref()).collect();
+                let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(|p| p as &mut dyn Policy).collect();
+                ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &job_config, &mut on_progress)
+            })
+            .await
+            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))
+            .and_then(|result| result.map_err(ApiError::from));
+            let last = outcome.map(|set| {
+                tracing::info!(model = %model_id, policies = names.len(), "policy set evaluated");
+                let estimate =
+                    convert::policy_set_estimate(&set, &names, model_id.0, dataset_id.0, config.probability_draws);
+                pb::EvaluatePolicySetResponse {
+                    event: Some(pb::evaluate_policy_set_response::Event::Estimate(estimate)),
+                }
             });
             let _ = tx.send(last.map_err(Status::from)).await;
         });
