@@ -451,3 +451,101 @@ fn best_probabilities(means: &[f64], c: &[f64], n: u64, draws: usize, seed: u64)
     let d = draws as f64;
     (wins.iter().map(|&w| w as f64 / d).collect(), regret.iter().map(|r| r / d).collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ope_core::{ModelError, PolicyError, StepOutput};
+    use rand::RngCore;
+
+    /// `s' = s + a`, reward `s + N(0, 1)`, termination with probability 0.2 each step.
+    struct Drifting;
+
+    impl TransitionModel for Drifting {
+        fn kind(&self) -> &str {
+            "drifting"
+        }
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(&self, obs: &[f32], act: &[f32], rng: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+            Ok(StepOutput {
+                next_observations: obs.iter().zip(act).map(|(s, a)| s + a).collect(),
+                rewards: obs
+                    .iter()
+                    .map(|s| {
+                        s + {
+                            let e: f32 = StandardNormal.sample(rng);
+                            e
+                        }
+                    })
+                    .collect(),
+                terminal_probs: vec![0.2; obs.len()],
+            })
+        }
+    }
+
+    /// `a = gain + N(0, 1)`.
+    struct Noisy {
+        gain: f32,
+    }
+
+    impl Policy for Noisy {
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn act(&mut self, obs: &[f32], rng: &mut dyn RngCore) -> Result<Vec<f32>, PolicyError> {
+            Ok(obs
+                .iter()
+                .map(|_| {
+                    self.gain + {
+                        let e: f32 = StandardNormal.sample(rng);
+                        e
+                    }
+                })
+                .collect())
+        }
+    }
+
+    fn run(gains: &[f32], batch_size: usize) -> PolicySetEstimate {
+        let mut policies: Vec<Noisy> = gains.iter().map(|&gain| Noisy { gain }).collect();
+        let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(|p| p as &mut dyn Policy).collect();
+        let config = PolicySetConfig {
+            rollout: RolloutConfig { horizon: 12, gamma: 1.0, rollouts: 60, seed: 4, batch_size, ..Default::default() },
+            probability_draws: 500,
+            ..Default::default()
+        };
+        evaluate_policy_set(&[&Drifting], &mut refs, &[0.0, 1.0, 2.0], &config, &mut |_| ControlFlow::Continue).unwrap()
+    }
+
+    #[test]
+    fn a_rollout_does_not_depend_on_its_batch_or_on_terminated_neighbours() {
+        // Rows leave the batch as they terminate; each keeps its own streams, so the batch size
+        // (which decides who shares a batch) changes nothing, and copies of one policy agree.
+        let strip = |set: PolicySetEstimate| (set.differences, set.ranking, set.policies[0].estimate.value);
+        let (one, seven) = (run(&[0.5, 0.5, -0.5], 1), run(&[0.5, 0.5, -0.5], 7));
+        assert!(one.policies[0].estimate.termination_rate > 0.5, "{:?}", one.policies[0]);
+        let copies = &one.differences[0];
+        assert_eq!((copies.difference, copies.standard_error), (0.0, 0.0), "{copies:?}");
+        assert_eq!(strip(one), strip(seven));
+    }
+
+    #[test]
+    fn probabilities_follow_the_gaps() {
+        // A clearly better policy is best with probability near 1 and has the smallest regret.
+        // Two identical ones have identical draws, so the tie goes to the lower index and their
+        // regrets are equal.
+        let set = run(&[2.0, 0.0, 0.0], 16);
+        assert_eq!(set.ranking[0], 0);
+        assert!(set.policies[0].probability_best > 0.99, "{:?}", set.policies[0]);
+        assert_eq!(set.policies[2].probability_best, 0.0);
+        assert!(set.policies[0].expected_regret < set.policies[1].expected_regret);
+        assert!((set.policies[1].expected_regret - set.policies[2].expected_regret).abs() < 1e-12);
+    }
+}
