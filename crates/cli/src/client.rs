@@ -253,12 +253,7 @@ pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
         independent_streams: args.independent,
         ..Default::default()
     };
-    let bar = ProgressBar::new(1);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
+    let bar = rollout_bar();
     let set = args
         .server
         .connect()
@@ -479,12 +474,7 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         cvar_levels: args.cvar.clone(),
         ..Default::default()
     };
-    let bar = ProgressBar::new(1);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
+    let bar = rollout_bar();
     let evaluated = args
         .server
         .connect()
@@ -568,6 +558,17 @@ pub async fn models(args: ServerArg) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// A progress bar over rollouts; `{msg}` shows a running estimate where the caller sets one.
+fn rollout_bar() -> ProgressBar {
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} rollouts [{bar:30}] {pos}/{len} {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar
 }
 
 #[cfg(test)]
