@@ -251,21 +251,7 @@ impl Evaluations {
         }
         let obs_dim = model.observation_dim();
         let (start_states, start_states_given) = match &r.start_states {
-            Some(s) if !s.observations.is_empty() => {
-                if s.observations.len() % obs_dim != 0 {
-                    return Err(ApiError::invalid(
-                        "start_states.observations",
-                        format!(
-                            "{} values are not a whole number of observations of dimension {obs_dim}",
-                            s.observations.len()
-                        ),
-                    ));
-                }
-                if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
-                    return Err(ApiError::invalid("start_states.observations", format!("value {i} is not finite")));
-                }
-                (Arc::new(s.observations.clone()), true)
-            }
+            Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
         Ok(Plan { permit, model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
@@ -516,21 +502,7 @@ impl Evaluations {
         } else {
             let od = model.observation_dim();
             let (starts, given) = match given_starts {
-                Some(s) => {
-                    if s.observations.len() % od != 0 || s.observations.len() < 2 * od {
-                        return Err(ApiError::invalid(
-                            "start_states.observations",
-                            format!(
-                                "{} values are not a whole number (at least 2) of observations of dimension {od}",
-                                s.observations.len()
-                            ),
-                        ));
-                    }
-                    if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
-                        return Err(ApiError::invalid("start_states.observations", format!("value {i} is not finite")));
-                    }
-                    (Arc::new(s.observations.clone()), true)
-                }
+                Some(s) => (given_start_states(s, od, 2)?, true),
                 None => (self.state.start_states(record.dataset_id).await?, false),
             };
             let config = FittedQConfig {
@@ -972,4 +944,20 @@ impl EvaluationService for Evaluations {
             next_page_token: next.map(|id| id.0.to_string()).unwrap_or_default(),
         }))
     }
+}
+/// The client's start states: a whole number of observations of `obs_dim` values, at least
+/// `min_rows` of them, all finite.
+fn given_start_states(s: &pb::StartStates, obs_dim: usize, min_rows: usize) -> Result<Arc<Vec<f32>>, ApiError> {
+    let len = s.observations.len();
+    if !len.is_multiple_of(obs_dim) || len < min_rows * obs_dim {
+        let at_least = if min_rows > 1 { format!(" (at least {min_rows})") } else { String::new() };
+        return Err(ApiError::invalid(
+            "start_states.observations",
+            format!("{len} values are not a whole number{at_least} of observations of dimension {obs_dim}"),
+        ));
+    }
+    if let Some(i) = s.observations.iter().position(|v| !v.is_finite()) {
+        return Err(ApiError::invalid("start_states.observations", format!("value {i} is not finite")));
+    }
+    Ok(Arc::new(s.observations.clone()))
 }
