@@ -74,6 +74,9 @@ struct RunArgs {
     /// Rollouts per evaluation (default: the mode's).
     #[arg(long)]
     rollouts: Option<u32>,
+    /// Rollouts per evaluation in the paper's unit (default: as `--rollouts`).
+    #[arg(long)]
+    secondary_rollouts: Option<u32>,
     /// Seed of training and evaluation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -174,6 +177,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     if let Some(n) = args.rollouts {
         settings.rollouts = n;
     }
+    settings.secondary_rollouts = args.secondary_rollouts;
     let service = args.service.service().await?;
     let mut results = BenchResults {
         command: command_line(),

@@ -39,6 +39,7 @@ impl Mode {
                 fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
                 rollouts: 200,
                 secondary: false,
+                secondary_rollouts: None,
                 seed: 0,
             },
             Mode::Full => RunSettings {
@@ -49,6 +50,7 @@ impl Mode {
                 fqe: FqeSettings::default(),
                 rollouts: 1000,
                 secondary: true,
+                secondary_rollouts: None,
                 seed: 0,
             },
         }
@@ -111,6 +113,10 @@ pub struct RunSettings {
     pub rollouts: u32,
     /// Also evaluate in the paper's unit (γ = 0.99 over the time limit).
     pub secondary: bool,
+    /// Rollouts per evaluation in the paper's unit, when not `rollouts` (its horizon is the time
+    /// limit, five times the primary's on the MuJoCo tasks).
+    #[serde(default)]
+    pub secondary_rollouts: Option<u32>,
     /// Seed of training and evaluation.
     pub seed: u64,
 }

@@ -252,7 +252,9 @@ pub async fn run_task(
         .await?;
         let secondary = if settings.secondary {
             let source = source(subject, estimator, dataset.id, &mut fqe_models);
-            Some(evaluate_setting(service, task, source, &secondary, settings, log).await?)
+            let rollouts = settings.secondary_rollouts.unwrap_or(settings.rollouts);
+            let secondary_settings = RunSettings { rollouts, ..settings.clone() };
+            Some(evaluate_setting(service, task, source, &secondary, &secondary_settings, log).await?)
         } else {
             None
         };

@@ -1,6 +1,6 @@
 //! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512, the fused step and
 //! candle autograd), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
-//! and with DPM-Solver++(2M) at 15 calls, and the achieved GFLOP/s of each beside a plain large
+//! and with DPM-Solver++(2M) and SDE-DPM-Solver++(2M) at 15 calls, and the achieved GFLOP/s of each beside a plain large
 //! f32 matmul's measured in the same run.
 //!
 //! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
@@ -138,7 +138,10 @@ fn main() {
     let (h, blocks) = (config.network.hidden, config.network.blocks);
     let mut rates = Vec::new();
     let dpm = SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() };
-    for (name, sampler) in [("Euler–Maruyama", SamplerConfig::EulerMaruyama), ("DPM-Solver++(2M)", dpm)] {
+    let dpm_sde = SamplerConfig::DpmSolver2MSde { steps: 15, schedule: SigmaSchedule::default() };
+    for (name, sampler) in
+        [("Euler–Maruyama", SamplerConfig::EulerMaruyama), ("DPM-Solver++(2M)", dpm), ("SDE-DPM-Solver++(2M)", dpm_sde)]
+    {
         meta["config"]["sampler"] = serde_json::to_value(sampler).expect("sampler config");
         let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(threads);
         let n = model.sampler().network_calls();
@@ -162,9 +165,10 @@ fn main() {
         rates.push(BATCH as f64 / secs);
     }
     println!(
-        "DPM-Solver++(2M) against Euler–Maruyama (N = {}): {:.2}x the next states/s",
+        "DPM-Solver++(2M) and SDE-DPM-Solver++(2M) against Euler–Maruyama (N = {}): {:.2}x and {:.2}x the next states/s",
         config.steps,
-        rates[1] / rates[0]
+        rates[1] / rates[0],
+        rates[2] / rates[0]
     );
     let plain = matmul_gflops(2048, 1024, 1024);
     let layer = matmul_gflops(4096, 256, 256);

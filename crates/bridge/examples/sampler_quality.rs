@@ -93,6 +93,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let (karras, log_uniform) = (SigmaSchedule::Karras, SigmaSchedule::LogUniform);
     let dpm = |steps, schedule| SamplerConfig::DpmSolver2M { steps, schedule };
+    let dpm_sde = |steps, schedule| SamplerConfig::DpmSolver2MSde { steps, schedule };
     let em = SamplerConfig::EulerMaruyama;
     // (name, Euler–Maruyama grid N, sampler, rng seed)
     let mut runs: Vec<(&str, usize, SamplerConfig, u64)> = vec![
@@ -101,15 +102,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ("Euler–Maruyama, another seed", 50, em, 2),
         ("Euler–Maruyama", 100, em, 1),
     ];
-    for steps in [5, 10, 15, 20, 30] {
-        runs.push(("DPM-Solver++(2M), Karras", 50, dpm(steps, karras), 1));
-    }
-    runs.push(("DPM-Solver++(2M), Karras, another seed", 50, dpm(15, karras), 2));
     for steps in [10, 15] {
         runs.push(("DPM-Solver++(2M), log-uniform", 50, dpm(steps, log_uniform), 1));
     }
-    for steps in [5, 8] {
-        runs.push(("Heun, Karras", 50, SamplerConfig::Heun { steps, schedule: karras }, 1));
+    for steps in [5, 8, 10, 15, 20, 30] {
+        runs.push(("SDE-DPM-Solver++(2M), log-uniform", 50, dpm_sde(steps, log_uniform), 1));
+    }
+    runs.push(("SDE-DPM-Solver++(2M), log-uniform, another seed", 50, dpm_sde(15, log_uniform), 2));
+    for steps in [10, 15] {
+        runs.push(("SDE-DPM-Solver++(2M), Karras", 50, dpm_sde(steps, karras), 1));
     }
 
     let mut meta: serde_json::Value = serde_json::from_str(&json)?;

@@ -152,7 +152,8 @@ pub enum SigmaSchedule {
 
 /// How [`crate::CdsbModel`] samples next states (the rollouts' path). The bridge stages always
 /// simulate their trajectory caches with Euler–Maruyama on the grid of [`CdsbConfig::steps`].
-/// Configs stored without the field sample with Euler–Maruyama, as they did when trained.
+/// `Default` is Euler–Maruyama, what configs stored without the field sample with (as they did
+/// when trained); a new [`CdsbConfig`] samples with [`DEFAULT_SAMPLER`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(tag = "solver", deny_unknown_fields)]
 pub enum SamplerConfig {
@@ -165,6 +166,17 @@ pub enum SamplerConfig {
     /// one network call per step, second order from the previous step's denoised estimate.
     #[serde(rename = "dpm_solver_2m")]
     DpmSolver2M {
+        /// Steps, each one network call.
+        steps: usize,
+        /// Where the steps go.
+        #[serde(default)]
+        schedule: SigmaSchedule,
+    },
+    /// SDE-DPM-Solver++(2M) (Lu et al. 2022) on the backward SDE in data-prediction form: one
+    /// network call per step, second order in the drift, fresh noise every step, so it converges
+    /// to the SDE's samples rather than the probability-flow ODE's.
+    #[serde(rename = "dpm_solver_2m_sde")]
+    DpmSolver2MSde {
         /// Steps, each one network call.
         steps: usize,
         /// Where the steps go.
@@ -188,7 +200,7 @@ impl SamplerConfig {
     pub fn network_calls(&self, grid_steps: usize) -> usize {
         match *self {
             SamplerConfig::EulerMaruyama => grid_steps,
-            SamplerConfig::DpmSolver2M { steps, .. } => steps,
+            SamplerConfig::DpmSolver2M { steps, .. } | SamplerConfig::DpmSolver2MSde { steps, .. } => steps,
             SamplerConfig::Heun { steps, .. } => (2 * steps).saturating_sub(1),
         }
     }
@@ -196,9 +208,9 @@ impl SamplerConfig {
     fn validate(&self) -> Result<(), String> {
         match *self {
             SamplerConfig::EulerMaruyama => Ok(()),
-            SamplerConfig::DpmSolver2M { steps, .. } | SamplerConfig::Heun { steps, .. } => {
-                check_range("sampler.steps", steps, 1, MAX_SAMPLER_STEPS)
-            }
+            SamplerConfig::DpmSolver2M { steps, .. }
+            | SamplerConfig::DpmSolver2MSde { steps, .. }
+            | SamplerConfig::Heun { steps, .. } => check_range("sampler.steps", steps, 1, MAX_SAMPLER_STEPS),
         }
     }
 }
@@ -218,7 +230,14 @@ pub enum ReferenceMean {
     Linear,
 }
 
-/// Most steps of a probability-flow solver.
+/// The sampler of a new model: SDE-DPM-Solver++(2M) at 15 log-uniform steps, which scored
+/// within noise of Euler–Maruyama at N = 50 or better on three MuJoCo tasks (and better than the
+/// probability-flow ODE at any number of calls) at 3.3× fewer network calls
+/// (`crates/bridge/README.md`, "Sampler").
+pub const DEFAULT_SAMPLER: SamplerConfig =
+    SamplerConfig::DpmSolver2MSde { steps: 15, schedule: SigmaSchedule::LogUniform };
+
+/// Most steps of a few-step solver.
 const MAX_SAMPLER_STEPS: usize = 1000;
 
 /// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
@@ -249,9 +268,8 @@ pub struct CdsbConfig {
     /// Euler–Maruyama steps N of the bridge stages' trajectory caches, and of sampling when
     /// `sampler` is Euler–Maruyama.
     pub steps: usize,
-    /// How the model samples next states: Euler–Maruyama at `steps` by default (and for configs
-    /// stored without the field). DPM-Solver++(2M) samples 3.3× faster at 15 calls but scored
-    /// 6.5% worse on Hopper (`crates/bridge/README.md`, "Sampler"), so it is opt-in.
+    /// How the model samples next states: [`DEFAULT_SAMPLER`] by default; configs stored without
+    /// the field sample with Euler–Maruyama at `steps`, as they did when trained.
     #[serde(default)]
     pub sampler: SamplerConfig,
     /// Which network both policies use.
@@ -287,7 +305,7 @@ impl Default for CdsbConfig {
             reference: ReferenceMean::None,
             t0: 1e-3,
             steps: 50,
-            sampler: SamplerConfig::EulerMaruyama,
+            sampler: DEFAULT_SAMPLER,
             network_kind: NetworkKind::default(),
             network: ResidualMlpConfig::default(),
             transformer: TransformerConfig::default(),
@@ -367,7 +385,9 @@ mod tests {
         assert!(c.head_training.terminal_share > 0.0 && c.head_training.calibrate_termination);
         // Configs stored before the sampler field keep sampling with Euler–Maruyama at their N.
         assert_eq!((partial.sampler, partial.sampler.network_calls(partial.steps)), (SamplerConfig::EulerMaruyama, 20));
-        assert_eq!(c.sampler, SamplerConfig::EulerMaruyama);
+        assert_eq!((c.sampler, c.sampler.network_calls(c.steps)), (DEFAULT_SAMPLER, 15));
+        let sde = serde_json::to_value(DEFAULT_SAMPLER).unwrap();
+        assert_eq!(sde, serde_json::json!({"solver": "dpm_solver_2m_sde", "steps": 15, "schedule": "log_uniform"}));
         let dpm = SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() };
         let json = serde_json::to_value(dpm).unwrap();
         assert_eq!(json, serde_json::json!({"solver": "dpm_solver_2m", "steps": 15, "schedule": "log_uniform"}));

@@ -12,8 +12,8 @@
 //!   [`CdsbConfig::network_kind`] ([`NetworkKind`]) for both policies and dispatched by [`BridgeNetwork`];
 //! - [`Sampler`]: batched, seeded sampling of `p(y | c)` — the evaluation hot path — by
 //!   [`EulerMaruyama`] on the backward SDE (also the trajectory caches of the bridge stages) or
-//!   by [`ProbabilityFlow`], DPM-Solver++(2M) or Heun on the probability-flow ODE in few network
-//!   calls, as [`CdsbConfig::sampler`] ([`SamplerConfig`]) selects;
+//!   by a [`FewStepSampler`] in few network calls (DPM-Solver++(2M) or Heun on the
+//!   probability-flow ODE, SDE-DPM-Solver++(2M) on the backward SDE), as [`CdsbConfig::sampler`] ([`SamplerConfig`]) selects;
 //! - [`train_cdsb`]: stage 0 (conditional denoising score matching, `Z ≡ 0`), stages 1..K
 //!   (alternating likelihood training, eq. 8–10, in the Stein form that needs no second
 //!   derivatives), then the reward and termination heads ([`MlpHead`]);
@@ -92,14 +92,14 @@ mod transformer;
 
 pub use config::{
     BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig, ReferenceMean, SamplerConfig,
-    SigmaSchedule,
+    SigmaSchedule, DEFAULT_SAMPLER,
 };
 pub use model::{CdsbModel, KIND};
 pub use net::{
     FrozenHead, FrozenPolicy, FrozenResidualMlp, HeadConfig, MlpHead, MlpWorkspace, PolicyNetwork, ResidualBlock,
     ResidualMlp, ResidualMlpConfig,
 };
-pub use ode::{OdeMethod, ProbabilityFlow};
+pub use ode::{FewStepMethod, FewStepSampler};
 pub use policy::{BridgeNetwork, BridgeWorkspace, FrozenBridgeNetwork, NetworkKind};
 pub use sampler::{EulerMaruyama, Sampler, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};

@@ -1,5 +1,6 @@
-//! Few-step deterministic samplers: the probability-flow ODE of the backward process, solved
-//! by DPM-Solver++(2M) or EDM's Heun method on a σ schedule suited to few steps.
+//! Few-step samplers on a σ schedule suited to few steps: the probability-flow ODE of the
+//! backward process, solved by DPM-Solver++(2M) or EDM's Heun method, and the backward SDE
+//! solved by SDE-DPM-Solver++(2M).
 //!
 //! In the scaled variables `x̃ = x / m(r)` and `σ̃ = s(r) / m(r)` both SDEs (VE: `m = 1`,
 //! `σ̃ = σ`) have the probability-flow ODE `dx̃/dσ̃ = (x̃ − D(x̃, σ̃)) / σ̃ = n̂`, where `n̂` is
@@ -18,33 +19,41 @@ use crate::sde::{Sde, SdeConfig};
 /// ρ of EDM's schedule (Karras et al. 2022, the value they found best for few steps).
 const KARRAS_RHO: f64 = 7.0;
 
-/// Which solver integrates the probability-flow ODE.
+/// Which solver a [`FewStepSampler`] runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OdeMethod {
-    /// DPM-Solver++(2M): `x̃' = (σ̃'/σ̃) x̃ + (1 − σ̃'/σ̃) D̄`, with `D̄` extrapolated from this
-    /// step's and the previous step's denoised estimates in `λ = −ln σ̃`; one call per step.
+pub enum FewStepMethod {
+    /// DPM-Solver++(2M) on the probability-flow ODE: `x̃' = q x̃ + (1 − q) D̄` with
+    /// `q = σ̃'/σ̃`, `D̄` extrapolated from this step's and the previous step's denoised
+    /// estimates in `λ = −ln σ̃`; one call per step.
     DpmSolver2M,
+    /// SDE-DPM-Solver++(2M) (Lu et al. 2022, §5; k-diffusion's `dpmpp_2m_sde`, midpoint form) on
+    /// the backward SDE: `x̃' = q² x̃ + (1 − q²) D̄ + σ̃' √(1 − q²) ξ`, one call per step. Its
+    /// first-order form is the exact Gaussian posterior step `q(x̃' | x̃, x̂₀ = D)` (ancestral
+    /// sampling), so it converges to the SDE's samples, not the ODE's: with a learned denoiser
+    /// the two limits differ, and the SDE's scored better on Hopper (`crates/bridge/README.md`).
+    DpmSolver2MSde,
     /// Heun's method in σ̃, two calls per step and one for the last (Euler) step to σ̃ = 0.
     Heun,
 }
 
-/// A deterministic sampler of `p(y | c)`: the prior draw at `r = 1` carried to the data by the
-/// probability-flow ODE, ending with the denoised estimate at the smallest noise level.
+/// A few-step sampler of `p(y | c)`: the prior draw at `r = 1` carried to the data by the
+/// probability-flow ODE or the backward SDE, ending with the denoised estimate at the smallest
+/// noise level.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ProbabilityFlow {
+pub struct FewStepSampler {
     /// The reference SDE.
     pub sde: SdeConfig,
     /// The solver.
-    pub method: OdeMethod,
+    pub method: FewStepMethod,
     /// Standard deviation of the Gaussian the samples start from (at `r = 1`).
     pub prior_std: f64,
     /// Diffusion times `r_i` of the σ levels visited, from 1 down to `t0`.
     pub times: Vec<f64>,
 }
 
-impl ProbabilityFlow {
+impl FewStepSampler {
     /// `steps` σ levels from `σ̃(1)` down to `σ̃(t0)` of `config`'s SDE, placed by `schedule`.
-    pub fn new(config: &CdsbConfig, method: OdeMethod, steps: usize, schedule: SigmaSchedule) -> Self {
+    pub fn new(config: &CdsbConfig, method: FewStepMethod, steps: usize, schedule: SigmaSchedule) -> Self {
         let sde = config.sde;
         let (high, low) = (scaled_sigma(&sde, 1.0), scaled_sigma(&sde, config.t0));
         let times = sigma_levels(high, low, steps.max(1), schedule)
@@ -57,14 +66,14 @@ impl ProbabilityFlow {
                 _ => time_of_scaled_sigma(&sde, sigma, config.t0),
             })
             .collect();
-        ProbabilityFlow { sde, method, prior_std: prior_std(config), times }
+        FewStepSampler { sde, method, prior_std: prior_std(config), times }
     }
 
     /// Network calls per sample.
     pub fn network_calls(&self) -> usize {
         match self.method {
-            OdeMethod::DpmSolver2M => self.times.len(),
-            OdeMethod::Heun => 2 * self.times.len() - 1,
+            FewStepMethod::DpmSolver2M | FewStepMethod::DpmSolver2MSde => self.times.len(),
+            FewStepMethod::Heun => 2 * self.times.len() - 1,
         }
     }
 
@@ -105,7 +114,7 @@ impl ProbabilityFlow {
             let next = sigmas.get(i + 1).copied().unwrap_or(0.0);
             predict(ws, r, &x, &mut noise);
             match self.method {
-                OdeMethod::DpmSolver2M => {
+                FewStepMethod::DpmSolver2M | FewStepMethod::DpmSolver2MSde => {
                     let sig = sigma as f32;
                     denoised.iter_mut().zip(&x).zip(&noise).for_each(|((d, &xv), &nv)| *d = xv - sig * nv);
                     // Second order once a previous estimate exists, except for the last step to
@@ -118,13 +127,19 @@ impl ProbabilityFlow {
                     } else {
                         (1.0, 0.0)
                     };
-                    let keep = (next / sigma) as f32;
+                    let q = next / sigma;
+                    let stochastic = self.method == FewStepMethod::DpmSolver2MSde;
+                    let keep = if stochastic { q * q } else { q } as f32;
                     for ((xv, &d), &dp) in x.iter_mut().zip(&denoised).zip(&previous) {
                         *xv = keep * *xv + (1.0 - keep) * (w_now * d - w_prev * dp);
                     }
+                    if stochastic && next > 0.0 {
+                        let spread = (next * (1.0 - q * q).sqrt()) as f32;
+                        x.iter_mut().for_each(|xv| *xv += spread * rng.sample::<f32, _>(StandardNormal));
+                    }
                     std::mem::swap(&mut denoised, &mut previous);
                 }
-                OdeMethod::Heun => {
+                FewStepMethod::Heun => {
                     // dx̃/dσ̃ = n̂: an Euler step, then (except to σ̃ = 0) the trapezoidal correction.
                     let dsig = (next - sigma) as f32;
                     previous.iter_mut().zip(&x).zip(&noise).for_each(|((p, &xv), &nv)| *p = xv + dsig * nv);
@@ -252,7 +267,7 @@ mod tests {
     /// `k = √(v / (v + σ̃(1)²))`. From the sampler's prior `x̃_1 ~ N(0, (P/m(1))²)` it ends at
     /// `N(μ (1 − k), (k P / m(1))²)`, which differs from the target `N(μ, v)` by the prior's
     /// mismatch (the prior assumes zero-mean, unit-variance data).
-    fn exact_flow_moments(flow: &ProbabilityFlow, mean: f64, var: f64) -> (f64, f64) {
+    fn exact_flow_moments(flow: &FewStepSampler, mean: f64, var: f64) -> (f64, f64) {
         let (m1, _) = flow.sde.marginal(1.0);
         let k = (var / (var + scaled_sigma(&flow.sde, 1.0).powi(2))).sqrt();
         (mean * (1.0 - k), k * flow.prior_std / m1)
@@ -266,7 +281,7 @@ mod tests {
             // steps it is 1.5–2.5% of the std here; `solvers_converge…` covers the steps).
             let sampler_config = SamplerConfig::DpmSolver2M { steps: 60, schedule: SigmaSchedule::LogUniform };
             let sampler = Sampler::new(&config(sde, sampler_config));
-            let Sampler::ProbabilityFlow(flow) = &sampler else { panic!("an ODE sampler") };
+            let Sampler::FewStep(flow) = &sampler else { panic!("an ODE sampler") };
             let policy = target(sde);
             let x = draw(&sampler, &policy, &vec![0.0; n], 3, 2);
             for j in 0..2 {
@@ -281,6 +296,42 @@ mod tests {
                 let se_std = flow_std / (2.0 * n as f64).sqrt();
                 assert!((mean - flow_mean).abs() < 4.0 * se_mean, "{method} dim {j}: mean {mean} vs {flow_mean}");
                 assert!((std - flow_std).abs() < 4.0 * se_std, "{method} dim {j}: std {std} vs {flow_std}");
+            }
+        }
+    }
+
+    /// The exact backward SDE carries any `x̃_1` to the forward process's posterior
+    /// `x̃_0 | x̃_1 ~ N(μ + k² (x̃_1 − μ), v (1 − k²))`, `k² = v / (v + σ̃(1)²)`; from the sampler's
+    /// prior `N(0, (P/m(1))²)` it ends at `N(μ (1 − k²), v (1 − k²) + k⁴ (P/m(1))²)`.
+    fn exact_sde_moments(sampler: &FewStepSampler, mean: f64, var: f64) -> (f64, f64) {
+        let (m1, _) = sampler.sde.marginal(1.0);
+        let k2 = var / (var + scaled_sigma(&sampler.sde, 1.0).powi(2));
+        let prior = sampler.prior_std / m1;
+        (mean * (1.0 - k2), (var * (1.0 - k2) + k2 * k2 * prior * prior).sqrt())
+    }
+
+    #[test]
+    fn sde_dpm_solver_reproduces_a_gaussian_target_with_the_exact_denoiser() {
+        let n = 20_000;
+        for (sde, name) in [(ve(), "VE"), (vp(), "VP")] {
+            let sampler_config = SamplerConfig::DpmSolver2MSde { steps: 100, schedule: SigmaSchedule::LogUniform };
+            let sampler = Sampler::new(&config(sde, sampler_config));
+            let Sampler::FewStep(few) = &sampler else { panic!("a few-step sampler") };
+            let policy = target(sde);
+            let x = draw(&sampler, &policy, &vec![0.0; n], 3, 2);
+            for j in 0..2 {
+                let (mean, std) = column_moments(&x, 2, j);
+                let (exact_mean, exact_std) = exact_sde_moments(few, policy.mean[j], policy.var[j]);
+                // Four standard errors, plus 1% of the std for the discretisation at 100 steps
+                // (first order in the step's noise: the step is 0.08 in ln σ̃ here).
+                let se_mean = exact_std / (n as f64).sqrt();
+                let se_std = exact_std / (2.0 * n as f64).sqrt();
+                let allowance = 0.01 * exact_std;
+                assert!(
+                    (mean - exact_mean).abs() < 4.0 * se_mean + allowance,
+                    "{name} dim {j}: mean {mean} vs {exact_mean}"
+                );
+                assert!((std - exact_std).abs() < 4.0 * se_std + allowance, "{name} dim {j}: std {std} vs {exact_std}");
             }
         }
     }
@@ -320,17 +371,22 @@ mod tests {
     fn samples_depend_on_the_rng_only_not_on_threads() {
         let conditions: Vec<f32> = (0..1000).map(|i| (i % 5) as f32 * 0.5).collect();
         let policy = target(ve());
-        let sampler =
-            Sampler::new(&config(ve(), SamplerConfig::DpmSolver2M { steps: 15, schedule: SigmaSchedule::default() }));
-        let one = draw(&sampler, &policy, &conditions, 4, 1);
-        assert_eq!(one, draw(&sampler, &policy, &conditions, 4, 3));
-        assert_ne!(one, draw(&sampler, &policy, &conditions, 5, 1));
+        let schedule = SigmaSchedule::default();
+        // The SDE solver also draws its step noise from the chunks' generators.
+        for sampler_config in
+            [SamplerConfig::DpmSolver2M { steps: 15, schedule }, SamplerConfig::DpmSolver2MSde { steps: 15, schedule }]
+        {
+            let sampler = Sampler::new(&config(ve(), sampler_config));
+            let one = draw(&sampler, &policy, &conditions, 4, 1);
+            assert_eq!(one, draw(&sampler, &policy, &conditions, 4, 3));
+            assert_ne!(one, draw(&sampler, &policy, &conditions, 5, 1));
+        }
     }
 
     #[test]
     fn schedules_span_the_prior_to_t0_and_count_calls() {
         let c = config(vp(), SamplerConfig::Heun { steps: 6, schedule: SigmaSchedule::LogUniform });
-        let Sampler::ProbabilityFlow(flow) = Sampler::new(&c) else { panic!("an ODE sampler") };
+        let Sampler::FewStep(flow) = Sampler::new(&c) else { panic!("an ODE sampler") };
         assert_eq!((flow.times.len(), flow.network_calls()), (6, 11));
         assert_eq!((flow.times[0], flow.times[5]), (1.0, c.t0));
         assert!(flow.times.windows(2).all(|w| w[1] < w[0]), "{:?}", flow.times);

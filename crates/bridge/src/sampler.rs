@@ -11,7 +11,7 @@ use rand_distr::StandardNormal;
 
 use crate::config::{CdsbConfig, SamplerConfig};
 use crate::net::FrozenPolicy;
-use crate::ode::{OdeMethod, ProbabilityFlow};
+use crate::ode::{FewStepMethod, FewStepSampler};
 use crate::sde::{Sde, SdeConfig, TimeGrid};
 
 /// Rows per independently seeded chunk. Fixed, so that samples do not depend on the thread count.
@@ -253,8 +253,8 @@ impl EulerMaruyama {
 pub enum Sampler {
     /// Euler–Maruyama of the backward SDE.
     EulerMaruyama(EulerMaruyama),
-    /// A probability-flow ODE solver.
-    ProbabilityFlow(ProbabilityFlow),
+    /// A few-step solver of the probability-flow ODE or of the backward SDE.
+    FewStep(FewStepSampler),
 }
 
 impl Sampler {
@@ -263,10 +263,13 @@ impl Sampler {
         match config.sampler {
             SamplerConfig::EulerMaruyama => Sampler::EulerMaruyama(EulerMaruyama::new(config)),
             SamplerConfig::DpmSolver2M { steps, schedule } => {
-                Sampler::ProbabilityFlow(ProbabilityFlow::new(config, OdeMethod::DpmSolver2M, steps, schedule))
+                Sampler::FewStep(FewStepSampler::new(config, FewStepMethod::DpmSolver2M, steps, schedule))
+            }
+            SamplerConfig::DpmSolver2MSde { steps, schedule } => {
+                Sampler::FewStep(FewStepSampler::new(config, FewStepMethod::DpmSolver2MSde, steps, schedule))
             }
             SamplerConfig::Heun { steps, schedule } => {
-                Sampler::ProbabilityFlow(ProbabilityFlow::new(config, OdeMethod::Heun, steps, schedule))
+                Sampler::FewStep(FewStepSampler::new(config, FewStepMethod::Heun, steps, schedule))
             }
         }
     }
@@ -275,12 +278,12 @@ impl Sampler {
     pub fn network_calls(&self) -> usize {
         match self {
             Sampler::EulerMaruyama(em) => em.grid.steps,
-            Sampler::ProbabilityFlow(ode) => ode.network_calls(),
+            Sampler::FewStep(few) => few.network_calls(),
         }
     }
 
     /// Draws one `y ~ p(y | c)` per row of `conditions`; the result depends on `rng` only, not
-    /// on `threads` (see [`EulerMaruyama::sample`], [`ProbabilityFlow::sample`]).
+    /// on `threads` (see [`EulerMaruyama::sample`], [`FewStepSampler::sample`]).
     pub fn sample<P: FrozenPolicy>(
         &self,
         policy: &P,
@@ -290,7 +293,7 @@ impl Sampler {
     ) -> Vec<f32> {
         match self {
             Sampler::EulerMaruyama(em) => em.sample(policy, conditions, rng, threads),
-            Sampler::ProbabilityFlow(ode) => ode.sample(policy, conditions, rng, threads),
+            Sampler::FewStep(few) => few.sample(policy, conditions, rng, threads),
         }
     }
 }

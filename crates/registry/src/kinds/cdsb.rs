@@ -2,7 +2,9 @@
 
 use std::sync::Arc;
 
-use ope_bridge::{train_cdsb, CdsbConfig, CdsbModel, ReferenceMean, SamplerConfig, SdeConfig, SigmaSchedule};
+use ope_bridge::{
+    train_cdsb, CdsbConfig, CdsbModel, ReferenceMean, SamplerConfig, SdeConfig, SigmaSchedule, DEFAULT_SAMPLER,
+};
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::TrainingData;
 use ope_proto::v1 as pb;
@@ -43,6 +45,7 @@ fn sampler(current: SamplerConfig, h: &pb::CdsbHyperparameters) -> Result<Sample
         Ok(pb::CdsbSampler::Unspecified) => current,
         Ok(pb::CdsbSampler::EulerMaruyama) => SamplerConfig::EulerMaruyama,
         Ok(pb::CdsbSampler::DpmSolver2m) => SamplerConfig::DpmSolver2M { steps: DPM_SOLVER_STEPS, schedule },
+        Ok(pb::CdsbSampler::DpmSolver2mSde) => DEFAULT_SAMPLER,
         Ok(pb::CdsbSampler::Heun) => SamplerConfig::Heun { steps: HEUN_STEPS, schedule },
         Err(_) => return Err(format!("cdsb.sampler: unknown value {}", h.sampler)),
     };
@@ -55,6 +58,9 @@ fn sampler(current: SamplerConfig, h: &pb::CdsbHyperparameters) -> Result<Sample
         }
         (SamplerConfig::DpmSolver2M { schedule, .. }, Some(n)) => {
             SamplerConfig::DpmSolver2M { steps: n as usize, schedule }
+        }
+        (SamplerConfig::DpmSolver2MSde { schedule, .. }, Some(n)) => {
+            SamplerConfig::DpmSolver2MSde { steps: n as usize, schedule }
         }
         (SamplerConfig::Heun { schedule, .. }, Some(n)) => SamplerConfig::Heun { steps: n as usize, schedule },
     })
@@ -154,7 +160,11 @@ mod tests {
         let schedule = SigmaSchedule::default();
         let default = resolve(pb::CdsbHyperparameters::default()).unwrap();
         assert_eq!(default.sampler, CdsbConfig::default().sampler);
-        assert_eq!(default.sampler, SamplerConfig::EulerMaruyama);
+        assert_eq!(default.sampler, DEFAULT_SAMPLER);
+        let sde = pb::CdsbHyperparameters { sampler: pb::CdsbSampler::DpmSolver2mSde as i32, ..Default::default() };
+        assert_eq!(resolve(sde).unwrap().sampler, DEFAULT_SAMPLER);
+        let sde_steps = pb::CdsbHyperparameters { sampler_steps: Some(20), ..sde };
+        assert_eq!(resolve(sde_steps).unwrap().sampler, SamplerConfig::DpmSolver2MSde { steps: 20, schedule });
         let steps = |n| pb::CdsbHyperparameters {
             sampler: pb::CdsbSampler::DpmSolver2m as i32,
             sampler_steps: Some(n),
