@@ -106,9 +106,28 @@ fn mean_sd(xs: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// Reference figures measured outside this service, for the seed tables of full mode: simple
+/// PyTorch implementations on the same development data and the same 2-core machine (H = 200,
+/// γ = 1, nine targets per task; `docs/scoring.md` has the conventions): `(task, estimator, NAE,
+/// Spearman)`. Diff-MB is DSM only: residual MLP 256 × 3 blocks, VE σ 0.01..18, 10k steps of
+/// batch 512, Euler–Maruyama N = 50; MB-Gauss the Kostrikov & Nachum Gaussian recipe.
+const PYTORCH_REFERENCES: &[(&str, &str, f64, f64)] = &[
+    ("HalfCheetah-v5", "PyTorch Diff-MB (DSM only)", 0.273, 0.87),
+    ("HalfCheetah-v5", "PyTorch MB-Gauss", 0.224, 0.90),
+    ("Hopper-v5", "PyTorch Diff-MB (DSM only)", 0.041, 0.90),
+    ("Hopper-v5", "PyTorch MB-Gauss", 0.228, 0.15),
+    ("Pendulum-v1", "PyTorch Diff-MB (DSM only)", 0.068, 0.97),
+    ("Pendulum-v1", "PyTorch MB-Gauss", 0.061, 0.98),
+];
+
+/// The paper's CDSB row (Table 2, median absolute error in its per-step unit at γ = 0.99): on
+/// the RL Unplugged datasets of the DeepMind control suite, not this data, so only a scale.
+const PAPER_CDSB: &[(&str, f64)] = &[("HalfCheetah-v5", 1.276), ("Hopper-v5", 1.0405)];
+
 /// Runs that differ only in their seed (same mode and estimators) summarised over the seeds: per
 /// task and estimator, NAE mean ± sd over seeds and the seeds' mean Spearman, regret@1 and
-/// coverage of the primary setting. Nothing when no two runs share a mode and estimators.
+/// coverage of the primary setting, beside the PyTorch references in full mode; and the paper's
+/// unit where the runs scored it. Nothing when no two runs share a mode and estimators.
 fn seeds_section(out: &mut String, runs: &[BenchResults]) {
     let estimators = |r: &BenchResults| -> Vec<String> {
         let mut names: Vec<String> = Vec::new();
@@ -152,23 +171,26 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                 tasks.push(&t.task);
             }
         }
+        let per_seed = |task: &str, name: &str, pick: fn(&EstimatorResult) -> Option<&SettingResult>| {
+            members
+                .iter()
+                .flat_map(|r| &r.tasks)
+                .filter(|t| t.task == task)
+                .flat_map(|t| &t.estimators)
+                .filter(|e| e.estimator == name)
+                .filter_map(|e| pick(e).map(|s| s.metrics.clone()))
+                .collect::<Vec<Metrics>>()
+        };
         let mut per_estimator: Vec<(String, Vec<f64>)> = names.iter().map(|n| (n.clone(), Vec::new())).collect();
-        for task in tasks {
+        for &task in &tasks {
             for (name, task_means) in per_estimator.iter_mut() {
-                let ms: Vec<&Metrics> = members
-                    .iter()
-                    .flat_map(|r| &r.tasks)
-                    .filter(|t| t.task == task)
-                    .flat_map(|t| &t.estimators)
-                    .filter(|e| &e.estimator == name)
-                    .map(|e| &e.primary.metrics)
-                    .collect();
+                let ms = per_seed(task, name, |e| Some(&e.primary));
                 if ms.is_empty() {
                     continue;
                 }
                 let (nae, sd) = mean_sd(&ms.iter().map(|m| m.nae_mean).collect::<Vec<_>>());
                 let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
-                let of = |f: fn(&Metrics) -> f64| mean_sd(&ms.iter().map(|m| f(m)).collect::<Vec<_>>()).0;
+                let of = |f: fn(&Metrics) -> f64| mean_sd(&ms.iter().map(f).collect::<Vec<_>>()).0;
                 let _ = writeln!(
                     out,
                     "| {task} | {name} ({} seeds) | {nae:.3} ± {sd:.3} | {} | {:.3} | {:.2} |",
@@ -179,10 +201,55 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                 );
                 task_means.push(nae);
             }
+            if mode == Mode::Full {
+                for (_, reference, nae, rho) in PYTORCH_REFERENCES.iter().filter(|r| r.0 == task) {
+                    let _ = writeln!(out, "| {task} | {reference} (reference, one run) | {nae:.3} | {rho:.2} | | |");
+                }
+            }
         }
         for (name, task_means) in per_estimator.iter().filter(|(_, v)| !v.is_empty()) {
             let _ =
                 writeln!(out, "| median over {} tasks | {name} | {:.3} | | | |", task_means.len(), median(task_means));
+        }
+        if mode == Mode::Full {
+            out.push_str(
+                "\nThe PyTorch references are simple implementations measured once on the same data and \
+                 machine (Diff-MB: DSM only, residual MLP 256 × 3, 10k steps of batch 512, Euler–Maruyama \
+                 N = 50; MB-Gauss: the Kostrikov & Nachum Gaussian recipe).\n",
+            );
+        }
+        out.push('\n');
+        let scored_paper_unit =
+            members.iter().flat_map(|r| &r.tasks).flat_map(|t| &t.estimators).any(|e| e.secondary.is_some());
+        if !scored_paper_unit {
+            continue;
+        }
+        out.push_str(
+            "Paper unit (per-step (1 − γ) Σ γ^t r_t, γ = 0.99, H = time limit), over the same seeds:\n\n\
+             | task | estimator | median abs. error mean ± sd | NAE mean ± sd | Spearman (mean) |\n|---|---|---|---|---|\n",
+        );
+        for &task in &tasks {
+            for name in &names {
+                let ms = per_seed(task, name, |e| e.secondary.as_ref());
+                if ms.is_empty() {
+                    continue;
+                }
+                let (mae, mae_sd) = mean_sd(&ms.iter().map(|m| m.abs_error_median).collect::<Vec<_>>());
+                let (nae, nae_sd) = mean_sd(&ms.iter().map(|m| m.nae_mean).collect::<Vec<_>>());
+                let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
+                let _ = writeln!(
+                    out,
+                    "| {task} | {name} ({} seeds) | {mae:.3} ± {mae_sd:.3} | {nae:.3} ± {nae_sd:.3} | {} |",
+                    ms.len(),
+                    opt((!rhos.is_empty()).then(|| mean_sd(&rhos).0), 2)
+                );
+            }
+            for (_, mae) in PAPER_CDSB.iter().filter(|p| p.0 == task) {
+                let _ = writeln!(
+                    out,
+                    "| {task} | the paper's CDSB (Table 2; RL Unplugged data, not this) | {mae:.3} | | |"
+                );
+            }
         }
         out.push('\n');
     }

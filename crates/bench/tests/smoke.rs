@@ -122,4 +122,21 @@ async fn quick_pipeline_on_a_generated_task() {
     let nae = back.tasks[0].estimators[0].primary.metrics.nae_mean;
     let row = format!("| pendulum-smoke | gaussian (2 seeds) | {nae:.3} ± 0.000 |");
     assert!(text.contains("## quick mode over 2 training seeds (0, 1)") && text.contains(&row), "{text}");
+    let paper = &back.tasks[0].estimators[0].secondary.as_ref().unwrap().metrics;
+    let paper_row = format!(
+        "| pendulum-smoke | gaussian (2 seeds) | {:.3} ± 0.000 | {:.3} ± 0.000 |",
+        paper.abs_error_median, paper.nae_mean
+    );
+    assert!(text.contains(&paper_row), "no paper-unit row over seeds: {text}");
+    assert!(!text.contains("(reference, one run)"), "quick mode has no PyTorch reference rows");
+
+    // In full mode, the PyTorch references of a shared task stand beside its rows.
+    let mut full = BenchResults { mode: Mode::Full, ..back.clone() };
+    full.tasks[0].task = "Pendulum-v1".into();
+    write_report(&[full.clone(), BenchResults { seed: 1, ..full }], &[], "smoke", &report).unwrap();
+    let text = std::fs::read_to_string(&report).unwrap();
+    assert!(
+        text.contains("| Pendulum-v1 | PyTorch Diff-MB (DSM only) (reference, one run) | 0.068 | 0.97 | | |"),
+        "{text}"
+    );
 }
