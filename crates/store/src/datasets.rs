@@ -176,6 +176,7 @@ async fn insert_column<T>(
 impl Store {
     /// Stores a dataset and its columns in one transaction: on any error nothing is left behind.
     pub async fn insert_dataset(&self, new: NewDataset<'_>) -> Result<DatasetRecord, StoreError> {
+        let _timed = self.timed("insert_dataset");
         let d = new.dataset;
         validate(d)?;
         if !stats_are_finite(new.stats) {
@@ -273,6 +274,7 @@ impl Store {
 
     /// The dataset's description and statistics, without its data.
     pub async fn get_dataset(&self, id: DatasetId) -> Result<DatasetRecord, StoreError> {
+        let _timed = self.timed("get_dataset");
         let row = sqlx::query(
             "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets WHERE id = ?",
         )
@@ -285,6 +287,7 @@ impl Store {
 
     /// The dataset's transitions, exactly as stored.
     pub async fn load_dataset(&self, id: DatasetId) -> Result<Dataset, StoreError> {
+        let _timed = self.timed("load_dataset");
         let header = sqlx::query(
             "SELECT observation_dim, action_dim, steps, episodes, has_behavior_log_probs FROM datasets WHERE id = ?",
         )
@@ -355,6 +358,7 @@ impl Store {
         page_size: u32,
         after: Option<DatasetId>,
     ) -> Result<(Vec<DatasetRecord>, Option<DatasetId>), StoreError> {
+        let _timed = self.timed("list_datasets");
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
             "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets \
@@ -375,6 +379,7 @@ impl Store {
     /// its jobs) was created by that principal: [`StoreError::NotOwner`] names the first row that
     /// was not.
     pub async fn delete_dataset(&self, id: DatasetId, force: bool, only_owner: Option<&str>) -> Result<(), StoreError> {
+        let _timed = self.timed("delete_dataset");
         let mut tx = self.begin_write().await?;
         let owner: Option<Option<String>> = sqlx::query_scalar("SELECT created_by FROM datasets WHERE id = ?")
             .bind(id.0)

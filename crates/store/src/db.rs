@@ -1,6 +1,7 @@
 use std::path::Path;
 use std::str::FromStr;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
@@ -67,11 +68,45 @@ impl Default for StoreOptions {
     }
 }
 
+/// Hears how long each store operation took (the service's metrics implement it; see
+/// [`Store::with_observer`]). Called once per public operation, when it returns or is dropped, on
+/// the task that ran it: it must be quick and must not block.
+pub trait StoreObserver: Send + Sync + 'static {
+    /// `operation` (the method's name, e.g. `"claim_job"`) took `elapsed`.
+    fn observe(&self, operation: &'static str, elapsed: Duration);
+}
+
+/// The observer of a store, if any.
+#[derive(Clone, Default)]
+struct Observer(Option<Arc<dyn StoreObserver>>);
+
+impl std::fmt::Debug for Observer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "Some(StoreObserver)" } else { "None" })
+    }
+}
+
+/// Times one operation for the store's observer; reports when dropped.
+pub(crate) struct Timed<'a> {
+    observer: Option<&'a dyn StoreObserver>,
+    operation: &'static str,
+    started: Instant,
+}
+
+impl Drop for Timed<'_> {
+    fn drop(&mut self) {
+        if let Some(observer) = self.observer {
+            observer.observe(self.operation, self.started.elapsed());
+        }
+    }
+}
+
 /// Handle on the database: a connection pool, cheap to clone and share between tasks.
 #[derive(Debug, Clone)]
 pub struct Store {
     pub(crate) pool: SqlitePool,
     pub(crate) chunk_rows: usize,
+    observer: Observer,
 }
 
 impl Store {
@@ -124,7 +159,7 @@ impl Store {
                 other => break other?,
             }
         };
-        let store = Store { pool, chunk_rows: options.chunk_rows };
+        let store = Store { pool, chunk_rows: options.chunk_rows, observer: Observer::default() };
         store.migrate().await?;
         Ok(store)
     }
@@ -155,8 +190,21 @@ impl Store {
         }
     }
 
+    /// This store (the same pool) with `observer` told the duration of every public operation
+    /// of its clones from now on.
+    pub fn with_observer(mut self, observer: Arc<dyn StoreObserver>) -> Store {
+        self.observer = Observer(Some(observer));
+        self
+    }
+
+    /// Starts timing `operation` for the observer; the guard reports when dropped.
+    pub(crate) fn timed(&self, operation: &'static str) -> Timed<'_> {
+        Timed { observer: self.observer.0.as_deref(), operation, started: Instant::now() }
+    }
+
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
+        let _timed = self.timed("ping");
         sqlx::query("SELECT 1").execute(&self.pool).await?;
         Ok(())
     }

@@ -85,6 +85,7 @@ impl Store {
         created_by: Option<&str>,
         request: Option<&RequestKey>,
     ) -> Result<EvaluationRecord, StoreError> {
+        let _timed = self.timed("insert_evaluation");
         // Selecting from the subject's table makes the existence check and the insert one statement.
         let (sql, id, entity) = match subject {
             EvaluationSubject::Model(m) => (
@@ -134,12 +135,14 @@ impl Store {
         created_by: Option<&str>,
         key: &RequestKey,
     ) -> Result<Option<EvaluationRecord>, StoreError> {
+        let _timed = self.timed("evaluation_for_request");
         let mut conn = self.pool.acquire().await?;
         earlier_evaluation(&mut conn, created_by, key).await
     }
 
     /// An evaluation by id.
     pub async fn get_evaluation(&self, id: EvaluationId) -> Result<EvaluationRecord, StoreError> {
+        let _timed = self.timed("get_evaluation");
         let row = sqlx::query(
             "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations WHERE id = ?",
         )
@@ -159,6 +162,7 @@ impl Store {
         model: Option<ModelId>,
         dataset: Option<DatasetId>,
     ) -> Result<(Vec<EvaluationRecord>, Option<EvaluationId>), StoreError> {
+        let _timed = self.timed("list_evaluations");
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
             "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations \

@@ -48,6 +48,10 @@ pub enum JobState {
 }
 
 impl JobState {
+    /// Every state, in the order of a job's life.
+    pub const ALL: [JobState; 5] =
+        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+
     /// The name stored in the database.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -65,7 +69,7 @@ impl JobState {
     }
 
     fn parse(s: &str) -> Result<JobState, StoreError> {
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled]
+        JobState::ALL
             .into_iter()
             .find(|state| state.as_str() == s)
             .ok_or_else(|| StoreError::Corrupt(format!("unknown job state {s:?}")))
@@ -190,6 +194,7 @@ impl Store {
     /// [`RequestKey`] that this principal already used, nothing is queued: the same request gets
     /// the job it queued then, another request [`StoreError::RequestIdReused`].
     pub async fn create_job(&self, new: NewJob) -> Result<JobRecord, StoreError> {
+        let _timed = self.timed("create_job");
         let now = now_ms();
         // The write lock makes the look-up of the request id and the insert one step.
         let mut tx = self.begin_write().await?;
@@ -255,6 +260,7 @@ impl Store {
         lease: Duration,
         max_attempts: u32,
     ) -> Result<Option<JobRecord>, StoreError> {
+        let _timed = self.timed("claim_job");
         let now = now_ms();
         // The write lock taken at BEGIN makes the two updates one atomic step for other claimers.
         let mut tx = self.begin_write().await?;
@@ -314,6 +320,7 @@ impl Store {
         lease: Duration,
         progress_json: Option<&str>,
     ) -> Result<HeartbeatOutcome, StoreError> {
+        let _timed = self.timed("heartbeat");
         let now = now_ms();
         let cancel: Option<bool> = sqlx::query_scalar(
             "UPDATE jobs SET lease_expires_at = ?, progress_json = COALESCE(?, progress_json), updated_at = ? \
@@ -345,6 +352,7 @@ impl Store {
         worker_id: &str,
         checkpoint: &Checkpoint,
     ) -> Result<(), StoreError> {
+        let _timed = self.timed("save_checkpoint");
         // The WHERE clause also resolves SQLite's INSERT … SELECT … ON CONFLICT parsing ambiguity.
         let done = sqlx::query(
             "INSERT INTO job_checkpoints (job_id, step, weights, state, created_at) \
@@ -369,6 +377,7 @@ impl Store {
     /// Whether cancellation of the job was requested: a read the worker makes often (about every
     /// second), between heartbeats, so that a cancel stops training promptly.
     pub async fn cancel_requested(&self, job_id: JobId) -> Result<bool, StoreError> {
+        let _timed = self.timed("cancel_requested");
         sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
             .bind(job_id.0)
             .fetch_optional(&self.pool)
@@ -378,6 +387,7 @@ impl Store {
 
     /// The job's latest checkpoint, `None` if it has none.
     pub async fn latest_checkpoint(&self, job_id: JobId) -> Result<Option<Checkpoint>, StoreError> {
+        let _timed = self.timed("latest_checkpoint");
         let row = sqlx::query(
             "SELECT c.step, c.weights, c.state FROM jobs j LEFT JOIN job_checkpoints c ON c.job_id = j.id \
              WHERE j.id = ?",
@@ -402,6 +412,7 @@ impl Store {
         worker_id: &str,
         model: NewModel,
     ) -> Result<ModelRecord, StoreError> {
+        let _timed = self.timed("complete_job");
         let now = now_ms();
         let mut tx = self.begin_write().await?;
         let dataset_id: Option<i64> =
@@ -452,12 +463,14 @@ impl Store {
 
     /// Marks the job failed with `error`; [`StoreError::LeaseLost`] unless `worker_id` owns it.
     pub async fn fail_job(&self, job_id: JobId, worker_id: &str, error: &str) -> Result<JobRecord, StoreError> {
+        let _timed = self.timed("fail_job");
         self.finish(job_id, worker_id, JobState::Failed, Some(error)).await
     }
 
     /// Marks the job cancelled, once its worker has stopped after seeing
     /// [`HeartbeatOutcome::cancel_requested`]; [`StoreError::LeaseLost`] unless `worker_id` owns it.
     pub async fn mark_cancelled(&self, job_id: JobId, worker_id: &str) -> Result<JobRecord, StoreError> {
+        let _timed = self.timed("mark_cancelled");
         self.finish(job_id, worker_id, JobState::Cancelled, None).await
     }
 
@@ -492,6 +505,7 @@ impl Store {
     /// [`StoreError::FailedPrecondition`]. With `only_owner`, a job that principal did not queue
     /// is left alone: [`StoreError::NotOwner`].
     pub async fn cancel_job(&self, job_id: JobId, only_owner: Option<&str>) -> Result<JobRecord, StoreError> {
+        let _timed = self.timed("cancel_job");
         // SET expressions read the row as it was, so both CASEs test the old state. The owner
         // test is in the same statement, so no other writer comes between check and change.
         let row = sqlx::query(concat!(
@@ -523,6 +537,7 @@ impl Store {
 
     /// A job by id.
     pub async fn get_job(&self, job_id: JobId) -> Result<JobRecord, StoreError> {
+        let _timed = self.timed("get_job");
         let row = sqlx::query(concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = ?"))
             .bind(job_id.0)
             .fetch_optional(&self.pool)
@@ -539,6 +554,7 @@ impl Store {
         after: Option<JobId>,
         dataset: Option<DatasetId>,
     ) -> Result<(Vec<JobRecord>, Option<JobId>), StoreError> {
+        let _timed = self.timed("list_jobs");
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(concat!(
             "SELECT ",
@@ -552,6 +568,22 @@ impl Store {
         .await?;
         let jobs = rows.iter().map(job_from_row).collect::<Result<Vec<_>, _>>()?;
         Ok(paginate(jobs, size, |j| j.id))
+    }
+
+    /// How many jobs are in each state, every state listed (zero included), in the order of
+    /// [`JobState::ALL`].
+    pub async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError> {
+        let _timed = self.timed("job_counts");
+        let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(&self.pool).await?;
+        let mut counts: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&state| (state, 0)).collect();
+        for row in &rows {
+            let state = JobState::parse(&row.try_get::<String, _>("state")?)?;
+            let n: i64 = row.try_get("n")?;
+            if let Some(entry) = counts.iter_mut().find(|(s, _)| *s == state) {
+                entry.1 = n.max(0) as u64;
+            }
+        }
+        Ok(counts)
     }
 
     /// The error for a job `worker_id` tried to write to but does not own: NotFound if the job is
@@ -587,6 +619,39 @@ mod tests {
 
     fn checkpoint(step: u64) -> Checkpoint {
         Checkpoint { step, weights: vec![step as u8; 16], state: format!(r#"{{"step":{step}}}"#) }
+    }
+
+    #[derive(Default)]
+    struct Recorded(std::sync::Mutex<Vec<&'static str>>);
+
+    impl crate::StoreObserver for Recorded {
+        fn observe(&self, operation: &'static str, _elapsed: Duration) {
+            self.0.lock().unwrap().push(operation);
+        }
+    }
+
+    #[tokio::test]
+    async fn job_counts_list_every_state_and_an_observer_hears_each_operation() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let recorded = std::sync::Arc::new(Recorded::default());
+        let store = store.with_observer(recorded.clone());
+        let zero: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
+        assert_eq!(store.job_counts().await.unwrap(), zero);
+        let dataset = small_dataset(&store).await;
+        let first = store.create_job(new_job(dataset)).await.unwrap();
+        store.create_job(new_job(dataset)).await.unwrap();
+        store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
+        store.complete_job(first.id, "a", new_model(b"w")).await.unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
+        let counts = store.job_counts().await.unwrap();
+        use JobState::*;
+        assert_eq!(counts, vec![(Queued, 1), (Running, 1), (Succeeded, 1), (Failed, 0), (Cancelled, 0)]);
+        let heard = recorded.0.lock().unwrap().clone();
+        for operation in ["job_counts", "insert_dataset", "create_job", "claim_job", "complete_job"] {
+            assert!(heard.contains(&operation), "{operation} not observed in {heard:?}");
+        }
+        assert_eq!(heard.iter().filter(|&&o| o == "create_job").count(), 3);
     }
 
     #[tokio::test]

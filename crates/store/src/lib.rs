@@ -12,6 +12,9 @@
 //! - models (weights kept apart from their description) and evaluations are immutable once stored;
 //!   an evaluation names the dataset it used and the model, when it used one.
 //!
+//! Every public operation can be timed by a [`StoreObserver`] ([`Store::with_observer`]): the
+//! service's metrics use it for the store latency histogram.
+//!
 //! Lists are paged by id: each `list_*` returns a page and the id to pass as `after` for the next.
 //! Timestamps are unix milliseconds. Errors are one [`StoreError`] enum.
 //!
@@ -58,7 +61,8 @@ mod test_support;
 
 pub use datasets::{DatasetRecord, NewDataset};
 pub use db::{
-    Durability, Store, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, WAL_AUTOCHECKPOINT_PAGES, WAL_SIZE_LIMIT_BYTES,
+    Durability, Store, StoreObserver, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, WAL_AUTOCHECKPOINT_PAGES,
+    WAL_SIZE_LIMIT_BYTES,
 };
 pub use error::StoreError;
 pub use evaluations::{EvaluationRecord, EvaluationSubject};

@@ -66,6 +66,7 @@ pub(crate) fn model_from_row(row: &SqliteRow) -> Result<ModelRecord, StoreError>
 impl Store {
     /// A model by id, without its weights.
     pub async fn get_model(&self, id: ModelId) -> Result<ModelRecord, StoreError> {
+        let _timed = self.timed("get_model");
         let row = sqlx::query(
             "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
              created_at FROM models WHERE id = ?",
@@ -79,6 +80,7 @@ impl Store {
 
     /// The model's weights, as stored by [`Store::complete_job`].
     pub async fn load_model_weights(&self, id: ModelId) -> Result<Vec<u8>, StoreError> {
+        let _timed = self.timed("load_model_weights");
         sqlx::query_scalar("SELECT data FROM model_weights WHERE model_id = ?")
             .bind(id.0)
             .fetch_optional(&self.pool)
@@ -94,6 +96,7 @@ impl Store {
         after: Option<ModelId>,
         dataset: Option<DatasetId>,
     ) -> Result<(Vec<ModelRecord>, Option<ModelId>), StoreError> {
+        let _timed = self.timed("list_models");
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
             "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
