@@ -75,7 +75,8 @@ impl Fixtures {
             let shutdown = async move {
                 let _ = stopped.await;
             };
-            ope_service::serve_worker(&database, Default::default(), common::fast_worker("fixtures"), shutdown).await
+            ope_service::serve_worker(&database, Default::default(), common::fast_worker("fixtures"), None, shutdown)
+                .await
         });
         let trained = owner.train(common::gaussian_job(dataset.id, 50, 0), |_| {}).await.expect("train");
         stop.send(()).unwrap();

@@ -120,6 +120,10 @@ struct WorkerArgs {
     #[arg(long, env = "OPE_MAX_JOB_ATTEMPTS", default_value_t = DEFAULT_MAX_JOB_ATTEMPTS,
           value_parser = clap::value_parser!(u32).range(1..))]
     max_job_attempts: u32,
+    /// Serve Prometheus metrics (`GET /metrics`, text format) on this address, e.g.
+    /// 127.0.0.1:9464 (an IP address and port; port 0 picks a free one). Off without it.
+    #[arg(long, env = "OPE_METRICS_ADDR", value_name = "IP:PORT")]
+    metrics_addr: Option<SocketAddr>,
 }
 
 #[derive(Args)]
@@ -257,14 +261,27 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         },
         worker: (!args.no_worker).then(|| args.worker.config()),
         security: Security { authentication, tls },
+        metrics: args.worker.metrics_addr,
         ..Default::default()
     };
+    if let Some(address) = args.worker.metrics_addr {
+        if !address.ip().is_loopback() {
+            tracing::warn!(metrics = %address, "the metrics endpoint has no authentication: anyone who reaches it can read the counts");
+        }
+    }
     ope_service::serve(config, shutdown_signal()).await?;
     Ok(())
 }
 
 async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
-    ope_service::serve_worker(&args.store.database, args.store.options(), args.config(), shutdown_signal()).await?;
+    ope_service::serve_worker(
+        &args.store.database,
+        args.store.options(),
+        args.config(),
+        args.metrics_addr,
+        shutdown_signal(),
+    )
+    .await?;
     Ok(())
 }
 
@@ -312,6 +329,29 @@ mod tests {
     use clap::{CommandFactory, Parser};
 
     use super::Cli;
+
+    #[test]
+    fn metrics_are_off_by_default_and_the_address_is_checked() {
+        let parse = |args: &[&str]| Cli::try_parse_from([&["bridge-ope"], args].concat());
+        let metrics_of = |args: &[&str]| match parse(args).unwrap().command {
+            super::Command::Serve(serve) => serve.worker.metrics_addr,
+            super::Command::Worker(worker) => worker.metrics_addr,
+            _ => unreachable!(),
+        };
+        // (The default holds unless the environment sets OPE_METRICS_ADDR.)
+        if std::env::var_os("OPE_METRICS_ADDR").is_none() {
+            assert_eq!(metrics_of(&["serve"]), None);
+            assert_eq!(metrics_of(&["worker"]), None);
+        }
+        let address = "127.0.0.1:9464".parse().ok();
+        assert_eq!(metrics_of(&["serve", "--metrics-addr", "127.0.0.1:9464"]), address);
+        assert_eq!(metrics_of(&["worker", "--metrics-addr", "127.0.0.1:9464"]), address);
+        for bad in ["localhost", "9464", "127.0.0.1", "127.0.0.1:99999", "host:9464"] {
+            let err = parse(&["serve", "--metrics-addr", bad]).err().unwrap_or_else(|| panic!("{bad} accepted"));
+            let message = err.to_string();
+            assert!(message.contains("--metrics-addr") && message.contains(bad), "{message}");
+        }
+    }
 
     #[test]
     fn tls_flags_parse_and_a_certificate_needs_its_key() {

@@ -18,11 +18,13 @@ use ope_proto::v1::{
 use ope_registry::{FqeModel, LoadedModel};
 use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId, RequestKey};
 use serde::Serialize;
-use tokio::sync::{mpsc, OwnedSemaphorePermit};
+use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::EstimatorChoice;
+use crate::counting::{CountedModel, RolloutCounter};
+use crate::state::ComputeSlot;
 use crate::{auth, convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
@@ -42,7 +44,7 @@ struct Caller {
 /// A validated evaluation request.
 struct Plan {
     /// The compute slot, taken before the model was loaded.
-    permit: OwnedSemaphorePermit,
+    permit: ComputeSlot,
     model_id: ModelId,
     dataset_id: DatasetId,
     model: LoadedModel,
@@ -273,9 +275,12 @@ impl Evaluations {
         let observation_dim = model.observation_dim();
         let starts = start_states.clone();
         let mut progress = progress;
+        let metrics = self.state.metrics.clone();
         let estimate = tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            let mut rollouts = RolloutCounter::new(metrics.rollouts());
             let mut on_progress = |p: &RolloutProgress| {
+                rollouts.update(p.rollouts_done);
                 let message = pb::EvaluationProgress {
                     rollouts_done: p.rollouts_done,
                     rollouts_total: p.rollouts_total,
@@ -288,8 +293,13 @@ impl Evaluations {
                     ControlFlow::Stop
                 }
             };
-            let members: Vec<&dyn TransitionModel> =
-                model.transition_members().unwrap_or_default().iter().map(|m| m.as_ref()).collect();
+            let counted: Vec<CountedModel> = model
+                .transition_members()
+                .unwrap_or_default()
+                .iter()
+                .map(|m| CountedModel::new(m.as_ref(), metrics.transitions()))
+                .collect();
+            let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
             ope_estimators::evaluate_ensemble(&members, policy.as_mut(), &starts, &job_config, &mut on_progress)
         })
         .await
@@ -780,12 +790,15 @@ impl EvaluationService for Evaluations {
         }
         let config = PolicySetConfig { rollout, random_numbers, probability_draws };
         let (tx, rx) = mpsc::channel(64);
+        let metrics = self.state.metrics.clone();
         tokio::spawn(async move {
             let progress_tx = tx.clone();
             let job_config = config.clone();
             let outcome = tokio::task::spawn_blocking(move || {
                 let _permit = permit;
+                let mut rollouts = RolloutCounter::new(metrics.rollouts());
                 let mut on_progress = |p: &PolicySetProgress| {
+                    rollouts.update(p.rollouts_done);
                     let message = pb::EvaluatePolicySetResponse {
                         event: Some(pb::evaluate_policy_set_response::Event::Progress(pb::EvaluationProgress {
                             rollouts_done: p.rollouts_done,
@@ -800,8 +813,13 @@ impl EvaluationService for Evaluations {
                         ControlFlow::Stop
                     }
                 };
-                let members: Vec<&dyn TransitionModel> =
-                    model.transition_members().unwrap_or_default().iter().map(|m| m.as_ref()).collect();
+                let counted: Vec<CountedModel> = model
+                    .transition_members()
+                    .unwrap_or_default()
+                    .iter()
+                    .map(|m| CountedModel::new(m.as_ref(), metrics.transitions()))
+                    .collect();
+                let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
                 let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(|p| p as &mut dyn Policy).collect();
                 ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &job_config, &mut on_progress)
             })

@@ -12,6 +12,10 @@
 //! With [`Security::tls`] every connection is TLS (see `ope-tls`), optionally requiring client
 //! certificates; the bearer tokens then travel encrypted.
 //!
+//! Every call also passes the metrics layer of `ope-metrics` (outermost, so that refused calls
+//! count too), and the evaluation handlers count queue depth, rollouts and sampled transitions
+//! into the [`Metrics`] given to [`serve`]; whether anyone scrapes them is the assembly's choice.
+//!
 //! Training workers are not part of the server: the service assembly (`ope-service`) runs one
 //! beside it and says through the `ready` future of [`serve`] when it has started.
 //!
@@ -21,13 +25,15 @@
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:50051").await?;
 //! let shutdown = async { let _ = tokio::signal::ctrl_c().await; };
 //! let security = ope_server::Security::default(); // open: keep it on loopback
-//! ope_server::serve(listener, store, ope_server::Limits::default(), security, async {}, shutdown).await?;
+//! let metrics = ope_metrics::Metrics::new();
+//! ope_server::serve(listener, store, ope_server::Limits::default(), security, metrics, async {}, shutdown).await?;
 //! # Ok(()) }
 //! ```
 #![deny(missing_docs)]
 
 pub mod auth;
 mod convert;
+mod counting;
 mod datasets;
 mod error;
 mod evaluation;
@@ -36,6 +42,7 @@ mod training;
 
 use std::{future::Future, time::Duration};
 
+use ope_metrics::{GrpcMethods, Metrics};
 use ope_proto::v1::{
     dataset_service_server::DatasetServiceServer, evaluation_service_server::EvaluationServiceServer,
     training_service_server::TrainingServiceServer,
@@ -111,16 +118,33 @@ pub enum ServeError {
     /// The reflection service could not be built from the descriptors.
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
+    /// The metrics layer could not read the methods from the descriptors.
+    #[error(transparent)]
+    Metrics(#[from] ope_metrics::MetricsError),
+}
+
+/// The methods of every service [`serve`] serves (the API, health, reflection v1 and v1alpha),
+/// for the metrics layer's labels.
+pub fn served_methods() -> Result<GrpcMethods, ope_metrics::MetricsError> {
+    GrpcMethods::from_descriptor_sets(&[
+        ope_proto::FILE_DESCRIPTOR_SET,
+        tonic_health::pb::FILE_DESCRIPTOR_SET,
+        tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET,
+        tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+    ])
 }
 
 /// Serves the API on `listener` until `shutdown` completes. Health reports NOT_SERVING until
 /// `ready` completes (the assembly's signal that what runs beside the server, such as a worker,
 /// has started) and the store answers; the store's migrations already ran when it was opened.
+/// Calls, evaluation queue depth, rollouts and sampled transitions are counted into `metrics`.
+#[allow(clippy::too_many_arguments)]
 pub async fn serve(
     listener: TcpListener,
     store: Store,
     limits: Limits,
     security: Security,
+    metrics: Metrics,
     ready: impl Future<Output = ()> + Send + 'static,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServeError> {
@@ -135,7 +159,8 @@ pub async fn serve(
     }
 
     let max = limits.max_message_bytes;
-    let state = AppState::new(store.clone(), limits);
+    let methods = served_methods()?;
+    let state = AppState::new(store.clone(), limits, metrics.clone());
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(ope_proto::FILE_DESCRIPTOR_SET)
@@ -146,6 +171,7 @@ pub async fn serve(
         server = server.tls_config(tls)?;
     }
     let router = server
+        .layer(metrics.grpc_layer(methods))
         .layer(AuthLayer::new(security.authentication))
         .add_service(health_service)
         .add_service(reflection().build_v1()?)

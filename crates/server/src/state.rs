@@ -9,9 +9,10 @@ use std::{
     },
 };
 
+use ope_metrics::{IntGauge, Metrics};
 use ope_registry::{Kind, LoadOptions, LoadedModel};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::{ApiError, Limits};
 
@@ -19,11 +20,33 @@ use crate::{ApiError, Limits};
 type ModelCache = HashMap<ModelId, (ModelRecord, LoadedModel)>;
 
 /// A place among the evaluations waiting for a compute slot, given up on drop.
-struct QueuePlace(Arc<AtomicUsize>);
+struct QueuePlace(Arc<AtomicUsize>, IntGauge);
 
 impl Drop for QueuePlace {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::AcqRel);
+        self.1.dec();
+    }
+}
+
+/// A slot of the compute pool, held while an evaluation runs; counted as a running evaluation
+/// until dropped.
+pub(crate) struct ComputeSlot {
+    _permit: OwnedSemaphorePermit,
+    running: IntGauge,
+}
+
+impl ComputeSlot {
+    fn new(permit: OwnedSemaphorePermit, metrics: &Metrics) -> ComputeSlot {
+        let running = metrics.evaluations_running();
+        running.inc();
+        ComputeSlot { _permit: permit, running }
+    }
+}
+
+impl Drop for ComputeSlot {
+    fn drop(&mut self) {
+        self.running.dec();
     }
 }
 
@@ -33,6 +56,8 @@ pub(crate) struct AppState {
     pub store: Store,
     pub limits: Limits,
     pub compute: Arc<Semaphore>,
+    /// What the service counts for its metrics endpoint.
+    pub metrics: Metrics,
     /// Evaluations waiting for a compute slot.
     waiting: Arc<AtomicUsize>,
     models: Arc<Mutex<ModelCache>>,
@@ -40,9 +65,10 @@ pub(crate) struct AppState {
 }
 
 impl AppState {
-    pub fn new(store: Store, limits: Limits) -> Self {
+    pub fn new(store: Store, limits: Limits, metrics: Metrics) -> Self {
         AppState {
             store,
+            metrics,
             compute: Arc::new(Semaphore::new(limits.max_concurrent_evaluations.max(1))),
             waiting: Default::default(),
             limits,
@@ -55,10 +81,10 @@ impl AppState {
     /// call waits, unless `max_queued_evaluations` already wait: then it is refused at once with
     /// [`ApiError::QueueFull`], so that waiting callers (and what they hold) stay bounded.
     /// Callers take the slot before they load models or datasets.
-    pub async fn compute_permit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+    pub async fn compute_permit(&self) -> Result<ComputeSlot, ApiError> {
         let closed = |_| ApiError::Internal("the compute pool is closed".into());
         match self.compute.clone().try_acquire_owned() {
-            Ok(permit) => return Ok(permit),
+            Ok(permit) => return Ok(ComputeSlot::new(permit, &self.metrics)),
             Err(tokio::sync::TryAcquireError::Closed) => {
                 return Err(ApiError::Internal("the compute pool is closed".into()))
             }
@@ -70,8 +96,12 @@ impl AppState {
             return Err(ApiError::QueueFull { running: self.limits.max_concurrent_evaluations.max(1), waiting: limit });
         }
         // Leaves the queue however the wait ends, a caller that went away included.
-        let _waiting = QueuePlace(self.waiting.clone());
-        self.compute.clone().acquire_owned().await.map_err(closed)
+        let gauge = self.metrics.evaluations_waiting();
+        gauge.inc();
+        let waiting = QueuePlace(self.waiting.clone(), gauge);
+        let permit = self.compute.clone().acquire_owned().await.map_err(closed)?;
+        drop(waiting);
+        Ok(ComputeSlot::new(permit, &self.metrics))
     }
 
     /// A loaded model; model ids name immutable checkpoints, so loading once is enough.

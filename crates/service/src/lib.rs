@@ -6,6 +6,10 @@
 //! Health stays NOT_SERVING until the worker (when there is one) has started and the store
 //! answers.
 //!
+//! With [`ServiceConfig::metrics`] (`--metrics-addr`) the service also serves `GET /metrics` in
+//! the Prometheus text format on that address (see `ope-metrics`); without it, the default, no
+//! such port is opened. Each service counts into its own registry.
+//!
 //! ```no_run
 //! # async fn run() -> Result<(), ope_service::ServiceError> {
 //! // A fresh temporary database, a free loopback port, the default worker.
@@ -24,6 +28,7 @@ use std::{
 };
 
 use ope_client::{Client, ClientError, ConnectOptions};
+use ope_metrics::{Metrics, MetricsError};
 use ope_server::ServeError;
 use ope_store::{Store, StoreError};
 use tokio::{
@@ -56,6 +61,9 @@ pub struct ServiceConfig {
     pub worker: Option<WorkerConfig>,
     /// Authentication of callers; the default is an open service.
     pub security: Security,
+    /// Where to serve `GET /metrics` (Prometheus text format); `None`, the default: nowhere.
+    /// Port 0 picks a free one ([`RunningService::metrics_address`] tells which).
+    pub metrics: Option<SocketAddr>,
     /// How [`start`]'s own client connects (its token, when the service checks tokens; its TLS
     /// settings, trusting the server's CA, when the service has TLS).
     pub client: ConnectOptions,
@@ -71,6 +79,7 @@ impl Default for ServiceConfig {
             limits: Limits::default(),
             worker: Some(WorkerConfig::default()),
             security: Security::default(),
+            metrics: None,
             client: ConnectOptions::default(),
         }
     }
@@ -99,6 +108,9 @@ pub enum ServiceError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// The metrics endpoint could not be set up (its address could not be bound).
+    #[error(transparent)]
+    Metrics(#[from] MetricsError),
     /// The server failed.
     #[error(transparent)]
     Serve(#[from] ServeError),
@@ -128,86 +140,143 @@ impl Database {
     }
 }
 
-async fn open_store(database: &Path, options: StoreOptions) -> Result<Store, ServiceError> {
-    Store::open(&database.to_string_lossy(), options)
+async fn open_store(database: &Path, options: StoreOptions, metrics: &Metrics) -> Result<Store, ServiceError> {
+    let store = Store::open(&database.to_string_lossy(), options)
         .await
-        .map_err(|source| ServiceError::Store { database: database.to_path_buf(), source })
+        .map_err(|source| ServiceError::Store { database: database.to_path_buf(), source })?;
+    Ok(store.with_observer(metrics.store_observer()))
 }
 
-async fn open(config: &ServiceConfig) -> Result<(Database, Store, TcpListener), ServiceError> {
+/// The metrics endpoint's listener, bound at start so that a bad address fails before serving.
+async fn bind_metrics(address: Option<SocketAddr>) -> Result<Option<TcpListener>, ServiceError> {
+    Ok(match address {
+        Some(address) => Some(ope_metrics::bind(address).await?),
+        None => None,
+    })
+}
+
+/// What [`open`] made ready besides the database: the store, the gRPC and metrics listeners.
+struct Opened {
+    store: Store,
+    listener: TcpListener,
+    metrics: Metrics,
+    metrics_listener: Option<TcpListener>,
+}
+
+async fn open(config: &ServiceConfig) -> Result<(Database, Opened), ServiceError> {
     let database = Database::new(config.database.as_deref())?;
-    let store = open_store(&database.path, config.store.clone()).await?;
+    let metrics = Metrics::new();
+    let store = open_store(&database.path, config.store.clone(), &metrics).await?;
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|source| ServiceError::Bind { address: config.listen, source })?;
-    Ok((database, store, listener))
+    let metrics_listener = bind_metrics(config.metrics).await?;
+    Ok((database, Opened { store, listener, metrics, metrics_listener }))
+}
+
+/// Serves the metrics endpoint on its own task until the returned sender is dropped or sent to.
+fn spawn_metrics(
+    listener: Option<TcpListener>,
+    metrics: &Metrics,
+    store: &Store,
+) -> (oneshot::Sender<()>, Option<JoinHandle<()>>) {
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = listener.map(|listener| {
+        tokio::spawn(ope_metrics::serve(listener, metrics.clone(), Some(store.clone()), async move {
+            let _ = stopped.await;
+        }))
+    });
+    (stop, task)
 }
 
 /// Runs the server until `shutdown`, with the worker (if any) beside it; then stops the worker
 /// and waits for it (a job in progress is left to its lease).
 async fn run(
-    listener: TcpListener,
-    store: Store,
+    opened: Opened,
     limits: Limits,
     security: Security,
     worker: Option<WorkerConfig>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServiceError> {
+    let Opened { store, listener, metrics, metrics_listener } = opened;
+    let (stop_metrics, metrics_task) = spawn_metrics(metrics_listener, &metrics, &store);
     let (stop_worker, worker_stopped) = watch::channel(false);
     let (started, worker_started) = oneshot::channel::<()>();
     // Without a worker the closure, and with it `started`, is dropped unused, which completes
     // `worker_started` at once: readiness then waits for the store alone.
     let worker = worker.map(|config| {
-        let store = store.clone();
+        let (store, metrics) = (store.clone(), metrics.clone());
         tokio::spawn(async move {
             let _ = started.send(());
-            ope_worker::run(store, config, worker_stopped).await
+            ope_worker::run_with_metrics(store, config, metrics, worker_stopped).await
         })
     });
     let ready = async move {
         let _ = worker_started.await;
     };
-    let served = ope_server::serve(listener, store, limits, security, ready, shutdown).await;
+    let served = ope_server::serve(listener, store, limits, security, metrics, ready, shutdown).await;
     let _ = stop_worker.send(true);
     if let Some(worker) = worker {
         worker.await?;
+    }
+    let _ = stop_metrics.send(());
+    if let Some(task) = metrics_task {
+        task.await?;
     }
     Ok(served?)
 }
 
 /// Runs the service in this task until `shutdown` completes: the `bridge-ope serve` process.
 pub async fn serve(config: ServiceConfig, shutdown: impl Future<Output = ()>) -> Result<(), ServiceError> {
-    let (_database, store, listener) = open(&config).await?;
-    run(listener, store, config.limits, config.security, config.worker, shutdown).await
+    let (_database, opened) = open(&config).await?;
+    run(opened, config.limits, config.security, config.worker, shutdown).await
 }
 
 /// Runs a training worker alone on `database` until `shutdown` completes: the
-/// `bridge-ope worker` process, beside a server on the same file.
+/// `bridge-ope worker` process, beside a server on the same file. With `metrics` it serves
+/// `GET /metrics` there too (the worker's training and store metrics, and the job gauges).
 pub async fn serve_worker(
     database: &Path,
     store: StoreOptions,
     worker: WorkerConfig,
+    metrics: Option<SocketAddr>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServiceError> {
-    let store = open_store(database, store).await?;
+    let registry = Metrics::new();
+    let store = open_store(database, store, &registry).await?;
+    let metrics_listener = bind_metrics(metrics).await?;
+    let (stop_metrics, metrics_task) = spawn_metrics(metrics_listener, &registry, &store);
     let (stop, stopped) = watch::channel(false);
-    let run = tokio::spawn(ope_worker::run(store, worker, stopped));
+    let run = tokio::spawn(ope_worker::run_with_metrics(store, worker, registry, stopped));
     shutdown.await;
     let _ = stop.send(true);
-    Ok(run.await?)
+    run.await?;
+    let _ = stop_metrics.send(());
+    if let Some(task) = metrics_task {
+        task.await?;
+    }
+    Ok(())
 }
 
 /// Starts the service on its own tasks in this process and connects to it.
 pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError> {
-    let (database, store, listener) = open(&config).await?;
-    let address = listener.local_addr().map_err(|source| ServiceError::Bind { address: config.listen, source })?;
+    let (database, opened) = open(&config).await?;
+    let address =
+        opened.listener.local_addr().map_err(|source| ServiceError::Bind { address: config.listen, source })?;
+    let metrics_address = match &opened.metrics_listener {
+        Some(listener) => Some(listener.local_addr().map_err(|source| MetricsError::Bind {
+            address: config.metrics.expect("a metrics listener has an address"),
+            source,
+        })?),
+        None => None,
+    };
     let scheme = if config.security.tls.is_some() { "https" } else { "http" };
     let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(run(listener, store, config.limits, config.security, config.worker, async move {
+    let task = tokio::spawn(run(opened, config.limits, config.security, config.worker, async move {
         let _ = stopped.await;
     }));
     let client = Client::connect_with(&format!("{scheme}://{address}"), &config.client).await?;
-    Ok(RunningService { client, address, database, stop: Some(stop), task: Some(task) })
+    Ok(RunningService { client, address, metrics_address, database, stop: Some(stop), task: Some(task) })
 }
 
 /// A service started by [`start`]; it stops when [`RunningService::shutdown`] is called or it is
@@ -215,6 +284,7 @@ pub async fn start(config: ServiceConfig) -> Result<RunningService, ServiceError
 pub struct RunningService {
     client: Client,
     address: SocketAddr,
+    metrics_address: Option<SocketAddr>,
     database: Database,
     stop: Option<oneshot::Sender<()>>,
     task: Option<JoinHandle<Result<(), ServiceError>>>,
@@ -229,6 +299,12 @@ impl RunningService {
     /// The address it listens on.
     pub fn address(&self) -> SocketAddr {
         self.address
+    }
+
+    /// The address of its metrics endpoint (`GET /metrics`), when [`ServiceConfig::metrics`] asked
+    /// for one.
+    pub fn metrics_address(&self) -> Option<SocketAddr> {
+        self.metrics_address
     }
 
     /// Its SQLite file (other processes' workers may open it too).

@@ -10,6 +10,7 @@ use std::{
 };
 
 use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
+use ope_metrics::Metrics;
 use ope_registry::{Kind, TrainedModel, TrainingSpec};
 use ope_store::{JobProgress, JobRecord, NewModel, Store, StoreError};
 use tokio::sync::{mpsc, watch};
@@ -27,6 +28,18 @@ pub enum JobOutcome {
     Cancelled,
     /// The worker stopped or lost its lease; the job is left for another claim.
     Abandoned,
+}
+
+impl JobOutcome {
+    /// Its name in metrics: `succeeded`, `failed`, `cancelled` or `abandoned`.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            JobOutcome::Succeeded => "succeeded",
+            JobOutcome::Failed => "failed",
+            JobOutcome::Cancelled => "cancelled",
+            JobOutcome::Abandoned => "abandoned",
+        }
+    }
 }
 
 enum Report {
@@ -90,6 +103,7 @@ where
 pub(crate) async fn run_job(
     store: &Store,
     config: &WorkerConfig,
+    metrics: &Metrics,
     job: JobRecord,
     mut stop_worker: watch::Receiver<bool>,
 ) -> JobOutcome {
@@ -119,6 +133,10 @@ pub(crate) async fn run_job(
 
     let started = Instant::now();
     let start_step = job_progress_step(&job);
+    // Steps are counted as reported, from where this attempt started (a resumed job's steps
+    // before its checkpoint were counted by the attempt that made them).
+    let training_steps = metrics.training_steps();
+    let mut steps_counted = start_step;
     // None until this attempt's first report: a heartbeat before it keeps the stored progress
     // (a resumed job's, or none) rather than writing an empty one.
     let mut latest: Option<JobProgress> = None;
@@ -132,6 +150,10 @@ pub(crate) async fn run_job(
             result = &mut training => break result,
             Some(report) = reports.recv() => match report {
                 Report::Progress(p) => {
+                    if p.step > steps_counted {
+                        training_steps.inc_by(p.step - steps_counted);
+                        steps_counted = p.step;
+                    }
                     latest = Some(JobProgress {
                         checkpoint_error: checkpoint_error.clone(),
                         ..progress_report(&p, started, start_step)
@@ -171,7 +193,14 @@ pub(crate) async fn run_job(
     }
 
     match result {
-        Ok(Ok(trained)) => finish(store, config, &job, trained).await,
+        Ok(Ok(trained)) => {
+            let examples = trained.metrics["training_examples"].as_u64().unwrap_or(0);
+            let outcome = finish(store, config, &job, trained).await;
+            if outcome == JobOutcome::Succeeded {
+                metrics.training_examples().inc_by(examples);
+            }
+            outcome
+        }
         Ok(Err(ModelError::Cancelled)) if cancelled => {
             if let Err(e) = store.mark_cancelled(job.id, worker).await {
                 tracing::warn!(job = %job.id, error = %e, "could not mark the job cancelled");

@@ -5,6 +5,10 @@
 //! that the heartbeat extends. A worker that dies stops heartbeating; once its lease expires the
 //! job is claimed again and training resumes from the latest checkpoint.
 //!
+//! What the worker does is counted into an [`ope_metrics::Metrics`] ([`run_with_metrics`]):
+//! training steps as they are reported, training examples when a model is stored, and how each
+//! job run ended.
+//!
 //! ```no_run
 //! # async fn run(store: ope_store::Store) {
 //! let (_stop, stopped) = tokio::sync::watch::channel(false);
@@ -17,6 +21,7 @@ mod job;
 
 use std::time::Duration;
 
+use ope_metrics::Metrics;
 use ope_store::Store;
 use tokio::sync::watch;
 
@@ -63,15 +68,21 @@ fn hostname() -> String {
 
 /// Runs the job loop until `stop` turns true. A job in progress when stop is requested is left
 /// to its lease: another worker (or this one, restarted) resumes it from its last checkpoint.
-pub async fn run(store: Store, config: WorkerConfig, mut stop: watch::Receiver<bool>) {
+pub async fn run(store: Store, config: WorkerConfig, stop: watch::Receiver<bool>) {
+    run_with_metrics(store, config, Metrics::new(), stop).await
+}
+
+/// [`run`], counting what the worker does into `metrics`.
+pub async fn run_with_metrics(store: Store, config: WorkerConfig, metrics: Metrics, mut stop: watch::Receiver<bool>) {
     tracing::info!(worker = %config.worker_id, "worker started");
     while !*stop.borrow() {
         match store.claim_job(&config.worker_id, config.lease, config.max_job_attempts.max(1)).await {
             Ok(Some(record)) => {
                 let id = record.id;
                 tracing::info!(job = %id, kind = %record.kind, attempt = record.attempts, "claimed job");
-                let outcome = job::run_job(&store, &config, record, stop.clone()).await;
+                let outcome = job::run_job(&store, &config, &metrics, record, stop.clone()).await;
                 tracing::info!(job = %id, ?outcome, "job ended");
+                metrics.job_ended(outcome.as_str());
             }
             Ok(None) => {
                 tokio::select! {
