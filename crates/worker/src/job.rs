@@ -137,6 +137,12 @@ pub(crate) async fn run_job(
     // before its checkpoint were counted by the attempt that made them).
     let training_steps = metrics.training_steps();
     let mut steps_counted = start_step;
+    let count_steps = |counted: &mut u64, step: u64| {
+        if step > *counted {
+            training_steps.inc_by(step - *counted);
+            *counted = step;
+        }
+    };
     // None until this attempt's first report: a heartbeat before it keeps the stored progress
     // (a resumed job's, or none) rather than writing an empty one.
     let mut latest: Option<JobProgress> = None;
@@ -150,10 +156,7 @@ pub(crate) async fn run_job(
             result = &mut training => break result,
             Some(report) = reports.recv() => match report {
                 Report::Progress(p) => {
-                    if p.step > steps_counted {
-                        training_steps.inc_by(p.step - steps_counted);
-                        steps_counted = p.step;
-                    }
+                    count_steps(&mut steps_counted, p.step);
                     latest = Some(JobProgress {
                         checkpoint_error: checkpoint_error.clone(),
                         ..progress_report(&p, started, start_step)
@@ -185,10 +188,13 @@ pub(crate) async fn run_job(
             }
         }
     };
-    // Checkpoints sent just before the trainer returned are still queued.
+    // Checkpoints (and progress) sent just before the trainer returned are still queued.
     while let Ok(report) = reports.try_recv() {
-        if let Report::Checkpoint(c) = report {
-            save_checkpoint(store, worker, &job, &c).await;
+        match report {
+            Report::Checkpoint(c) => {
+                save_checkpoint(store, worker, &job, &c).await;
+            }
+            Report::Progress(p) => count_steps(&mut steps_counted, p.step),
         }
     }
 
