@@ -11,6 +11,8 @@
 #     -e OPE_TLS_CERT=/etc/bridge-ope/tls/server.pem -e OPE_TLS_KEY=/etc/bridge-ope/tls/server.key \
 #     bridge-ope
 # (add -e OPE_TLS_CLIENT_CA=/etc/bridge-ope/tls/client-ca.pem to require client certificates).
+# Prometheus metrics (README, "Metrics"; no authentication, so publish on loopback only):
+#   docker run ... -e OPE_METRICS_ADDR=0.0.0.0:9464 -p 127.0.0.1:9464:9464 bridge-ope
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY . .
