@@ -1,6 +1,8 @@
 //! Counting what evaluations do for the metrics, at the server's edge: the science crates know
 //! nothing of it.
 
+use std::sync::Arc;
+
 use ope_core::{ModelError, StepOutput, TransitionModel};
 use ope_metrics::IntCounter;
 use rand::{rngs::StdRng, RngCore};
@@ -20,6 +22,14 @@ impl<'a> CountedModel<'a> {
     fn count(&self, out: &StepOutput) {
         self.transitions.inc_by(out.rewards.len() as u64);
     }
+}
+
+/// Each member of an ensemble wrapped to count into `transitions`.
+pub(crate) fn counted_members<'a>(
+    members: &'a [Arc<dyn TransitionModel>],
+    transitions: &IntCounter,
+) -> Vec<CountedModel<'a>> {
+    members.iter().map(|m| CountedModel::new(m.as_ref(), transitions.clone())).collect()
 }
 
 impl TransitionModel for CountedModel<'_> {

@@ -23,7 +23,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::EstimatorChoice;
-use crate::counting::{CountedModel, RolloutCounter};
+use crate::counting::{counted_members, RolloutCounter};
 use crate::state::ComputeSlot;
 use crate::{auth, convert, ApiError, AppState};
 
@@ -293,12 +293,7 @@ impl Evaluations {
                     ControlFlow::Stop
                 }
             };
-            let counted: Vec<CountedModel> = model
-                .transition_members()
-                .unwrap_or_default()
-                .iter()
-                .map(|m| CountedModel::new(m.as_ref(), metrics.transitions()))
-                .collect();
+            let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
             let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
             ope_estimators::evaluate_ensemble(&members, policy.as_mut(), &starts, &job_config, &mut on_progress)
         })
@@ -813,12 +808,7 @@ impl EvaluationService for Evaluations {
                         ControlFlow::Stop
                     }
                 };
-                let counted: Vec<CountedModel> = model
-                    .transition_members()
-                    .unwrap_or_default()
-                    .iter()
-                    .map(|m| CountedModel::new(m.as_ref(), metrics.transitions()))
-                    .collect();
+                let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
                 let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
                 let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(|p| p as &mut dyn Policy).collect();
                 ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &job_config, &mut on_progress)
