@@ -1,0 +1,14 @@
+//! The integration suites, one module each, in one binary (see `Cargo.toml` for why).
+
+mod auth;
+mod bad_input;
+mod end_to_end;
+mod evaluation_queue;
+mod fqe_and_dr;
+mod health_and_reflection;
+mod importance_sampling;
+mod job_lifecycle;
+mod metrics;
+mod policy_set;
+mod tls;
+mod worker_restart;
