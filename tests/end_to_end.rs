@@ -56,6 +56,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         .expect("get model")
         .into_inner();
     assert_eq!((model.observation_dim, model.action_dim, model.dataset_id), (2, 1, uploaded.id));
+    check_self_check(&model);
 
     let system = LinearGaussian::demo();
     let policies = LinearGaussian::demo_policies();
@@ -104,6 +105,25 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     .unwrap();
     assert_eq!(again.1.value, strong.2);
     service.shutdown().await.expect("shutdown");
+}
+
+/// The model's self-check on its 20 validation episodes (10% of 200). The episodes run the time
+/// limit of 50, so both default horizons (50, 200) become 50. A model fit to 10,000 transitions
+/// of this system must value the behaviour policy within the estimation allowance of the logged
+/// mean, beat the predictor that ignores (s, a), and never predict termination (the data has none).
+fn check_self_check(model: &pb::Model) {
+    let check = model.self_check.as_ref().unwrap_or_else(|| panic!("no self-check: {}", model.self_check_skipped));
+    assert_eq!(check.held_out_episodes, 20);
+    let [behavior] = check.behavior_value.as_slice() else { panic!("one horizon: {:?}", check.behavior_value) };
+    assert_eq!((behavior.horizon, behavior.episodes), (50, 20));
+    let (logged, diff) = (behavior.logged.expect("logged"), behavior.difference.expect("difference"));
+    let slack = allowance(logged.mean) + (diff.high - diff.mean);
+    assert!(diff.mean.abs() <= slack, "behaviour value off by {:.4} (allowed {slack:.4}): {behavior:?}", diff.mean);
+    let transitions = check.transitions.expect("transitions");
+    assert!(transitions.energy_score < transitions.marginal_energy_score, "{transitions:?}");
+    let termination = check.termination.expect("termination");
+    assert_eq!((termination.transitions, termination.terminal_transitions), (20 * 50, 0));
+    assert!(termination.predicted_rate < 1e-3, "{termination:?}");
 }
 
 /// A policy that lives with the client gives the same answer as the same policy sent inline

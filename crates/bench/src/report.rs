@@ -410,6 +410,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
                 opt(e.peak_memory_mib, 0)
             );
         }
+        self_check_table(out, t);
         out.push_str("\nPer policy (estimate [95% interval], and the share of model rollouts that the model terminated where any did):\n\n| policy | true ± se |");
         for e in &t.estimators {
             let _ = write!(out, " {} |", e.estimator);
@@ -437,6 +438,53 @@ fn run_section(out: &mut String, run: &BenchResults) {
         }
         let _ =
             writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));
+    }
+}
+
+/// The models' self-checks on their validation episodes (stored in the training metrics; see
+/// `ope_estimators::SelfCheck`), where the run recorded them: what a user sees without ground
+/// truth, beside the scores above that need it.
+fn self_check_table(out: &mut String, t: &crate::TaskResult) {
+    let checks: Vec<(&str, &serde_json::Value)> = t
+        .estimators
+        .iter()
+        .filter_map(|e| Some((e.estimator.as_str(), e.training.as_ref()?.metrics.get("self_check")?)))
+        .collect();
+    if checks.is_empty() {
+        return;
+    }
+    out.push_str(
+        "\nSelf-check on the validation episodes (behaviour policy fitted to the logged actions, γ = 0.99; energy score in units of each dimension's spread of s' − s):\n\n| estimator | H | episodes | model value [95%] | logged return [95%] | difference [95%] | relative | energy score (ignoring s, a) | termination Brier · AUC |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let num = |v: &serde_json::Value, path: &str| v.pointer(path).and_then(serde_json::Value::as_f64);
+    let interval = |v: &serde_json::Value, side: &str| {
+        format!(
+            "{} [{}, {}]",
+            opt(num(v, &format!("/{side}/mean")), 2),
+            opt(num(v, &format!("/{side}/low")), 2),
+            opt(num(v, &format!("/{side}/high")), 2)
+        )
+    };
+    for (name, check) in checks {
+        let scores = format!(
+            "{} ({})",
+            opt(num(check, "/transitions/energy_score"), 3),
+            opt(num(check, "/transitions/marginal_energy_score"), 3)
+        );
+        let termination =
+            format!("{} · {}", opt(num(check, "/termination/brier"), 5), opt(num(check, "/termination/auc"), 3));
+        for b in check.get("behavior_value").and_then(serde_json::Value::as_array).into_iter().flatten() {
+            let _ = writeln!(
+                out,
+                "| {name} | {} | {} | {} | {} | {} | {} | {scores} | {termination} |",
+                opt(num(b, "/horizon"), 0),
+                opt(num(b, "/episodes"), 0),
+                interval(b, "model"),
+                interval(b, "logged"),
+                interval(b, "difference"),
+                num(b, "/relative_difference").map_or("–".into(), |r| format!("{:+.1}%", 100.0 * r)),
+            );
+        }
     }
 }
 

@@ -110,6 +110,13 @@ async fn quick_pipeline_on_a_generated_task() {
         text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg"),
         "{text}"
     );
+    // Both model kinds trained with validation episodes, so both report a self-check.
+    for kind in ["gaussian", "cdsb"] {
+        assert!(
+            text.lines().any(|l| l.starts_with(&format!("| {kind} | 200 | "))),
+            "no self-check row at H = 200 for {kind}: {text}"
+        );
+    }
     let svg =
         std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");

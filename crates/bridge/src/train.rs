@@ -7,10 +7,10 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
-use ope_core::{Checkpoint, ModelError, TrainingMonitor};
+use ope_core::{BinaryScores, Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::{
-    backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, BinaryScores, PlattScaling,
-    ProgressLog, Trainable, TrainingData,
+    backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, PlattScaling, ProgressLog,
+    Trainable, TrainingData,
 };
 use rand::rngs::StdRng;
 use rand::Rng;

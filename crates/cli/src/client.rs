@@ -556,8 +556,43 @@ pub async fn models(args: ServerArg) -> anyhow::Result<()> {
             m.observation_dim,
             m.action_dim
         );
+        print_self_check(&m);
     }
     Ok(())
+}
+
+/// The model's self-check on its held-out episodes, indented under its line.
+fn print_self_check(m: &pb::Model) {
+    let Some(c) = &m.self_check else {
+        if !m.self_check_skipped.is_empty() {
+            println!("  self-check: none ({})", m.self_check_skipped);
+        }
+        return;
+    };
+    let level = 100.0 * c.confidence_level;
+    println!("  self-check on {} held-out episodes ({level:.0}% intervals):", c.held_out_episodes);
+    for b in &c.behavior_value {
+        let (Some(model), Some(logged), Some(diff)) = (&b.model, &b.logged, &b.difference) else { continue };
+        let relative = b.relative_difference.map_or(String::new(), |r| format!(", {:+.1}%", 100.0 * r));
+        println!(
+            "    behaviour policy, H={} γ={}: model {:.2} [{:.2}, {:.2}] vs logged {:.2} [{:.2}, {:.2}] over {} episodes; difference {:+.2} [{:+.2}, {:+.2}]{relative}",
+            b.horizon, b.gamma, model.mean, model.low, model.high, logged.mean, logged.low, logged.high, b.episodes,
+            diff.mean, diff.low, diff.high
+        );
+    }
+    if let Some(t) = &c.transitions {
+        println!(
+            "    next states: energy score {:.4} (ignoring (s, a): {:.4}) over {} transitions × {} samples; reward RMSE {:.3} sd",
+            t.energy_score, t.marginal_energy_score, t.transitions, t.samples_per_transition, t.relative_reward_rmse
+        );
+    }
+    if let Some(t) = &c.termination {
+        let auc = t.auc.map_or("n/a".to_string(), |a| format!("{a:.3}"));
+        println!(
+            "    termination: Brier {:.5}, AUC {auc}, predicted rate {:.5} vs observed {:.5} ({} of {} transitions)",
+            t.brier_score, t.predicted_rate, t.observed_rate, t.terminal_transitions, t.transitions
+        );
+    }
 }
 
 /// A progress bar over rollouts; `{msg}` shows a running estimate where the caller sets one.

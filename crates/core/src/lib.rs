@@ -21,6 +21,7 @@
 //! ```
 #![deny(missing_docs)]
 
+mod binary_scores;
 mod dataset;
 mod error;
 mod estimate;
@@ -30,6 +31,7 @@ pub mod seeding;
 mod stats;
 mod training;
 
+pub use binary_scores::BinaryScores;
 pub use dataset::{Dataset, EpisodeEnd};
 pub use error::{check_range, DatasetError, ModelError, PolicyError};
 pub use estimate::{

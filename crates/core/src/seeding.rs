@@ -49,6 +49,8 @@ pub enum Stream {
     Termination = 17,
     /// The draws of a policy set's mean returns behind its probabilities of being best.
     PolicySetDraws = 18,
+    /// The draws of a trained model's self-check on its held-out episodes.
+    SelfCheck = 19,
 }
 
 /// SplitMix64 finaliser: a bijective mix, so nearby `(seed, stream, index)` give unrelated seeds.

@@ -22,7 +22,10 @@
 //!   a behaviour policy fitted by maximum likelihood ([`fit_behavior_policy`]);
 //! - [`doubly_robust`] is the per-decision weighted doubly robust estimate (WDR) on the same
 //!   weights, with the [`ControlVariates`] of a fitted Q-function (`ope-fqe`), and
-//!   [`fitted_q_estimate`] the FQE value of start states with a bootstrap interval.
+//!   [`fitted_q_estimate`] the FQE value of start states with a bootstrap interval;
+//! - [`self_check`] scores a trained model on its held-out episodes without ground truth: the
+//!   fitted behaviour policy's model value against the logged returns, the energy score of
+//!   sampled next states, and the termination probabilities' calibration.
 //!
 //! Random draws come from [`ope_core::seeding`] streams of the request's seed, so an evaluation
 //! is reproducible.
@@ -57,6 +60,7 @@ mod fitted_q;
 mod importance;
 mod policy_set;
 mod rollout;
+mod self_check;
 
 pub use behavior::{fit_behavior_policy, FittedBehavior};
 pub use distribution::{check_return_levels, order_statistic_ranks, return_distribution, MAX_RETURN_LEVELS};
@@ -73,3 +77,4 @@ pub use rollout::{
     evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
     RolloutProgress,
 };
+pub use self_check::{self_check, BehaviorValueCheck, MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck};

@@ -11,8 +11,8 @@
 //! - [`dense`]: a dense layer's forward and backward pass on the optimiser's host weights, for
 //!   hand-written training steps that skip candle's autograd;
 //! - [`column_moments`] / [`column_range`]: standardisation constants and clipping ranges;
-//! - [`bce_with_logits`] / [`weighted_bce_with_logits`], and [`PlattScaling`] / [`BinaryScores`]:
-//!   held-out calibration and scores (Brier, log loss, AUC) of a binary classifier;
+//! - [`bce_with_logits`] / [`weighted_bce_with_logits`], and [`PlattScaling`]:
+//!   held-out calibration of a binary classifier (scored by `ope_core::BinaryScores`);
 //! - [`EpisodeSplit`] / [`TrainingData`]: the episode-level validation split and the bootstrap
 //!   resample drawn from the training episodes only;
 //! - [`ProgressLog`] and [`due`]: the progress/checkpoint cadence against a
@@ -45,7 +45,7 @@ use candle_core::{Device, Tensor};
 use ope_core::ModelError;
 
 pub use cadence::{due, ProgressLog};
-pub use calibration::{BinaryScores, PlattScaling};
+pub use calibration::PlattScaling;
 pub use frozen::FrozenLinear;
 pub use init::init_seeded;
 pub use loss::{bce_with_logits, weighted_bce_with_logits};

@@ -123,7 +123,8 @@ pub struct TrainedModel {
     /// The weights.
     pub weights: Vec<u8>,
     /// Training metrics: the kind's own (per member for an ensemble), `training_examples` (rows
-    /// trained on in this run, over all members), `validation_episodes` (ids), `wall_time_s`.
+    /// trained on in this run, over all members), `validation_episodes` (ids), `wall_time_s`,
+    /// and `self_check` (an [`ope_estimators::SelfCheck`]) or `self_check_skipped` (why not).
     pub metrics: serde_json::Value,
     /// Observation dimension.
     pub observation_dim: usize,
@@ -170,6 +171,12 @@ pub fn train(
         m.entry("wall_time_s").or_insert(serde_json::json!(started.elapsed().as_secs_f64()));
     }
     let (config_json, weights) = stored::encode(&members)?;
+    if let Some(m) = metrics.as_object_mut() {
+        match self_check(kind, &config_json, &weights, dataset, &split.validation, seed, monitor)? {
+            Ok(check) => m.insert("self_check".into(), check),
+            Err(skipped) => m.insert("self_check_skipped".into(), serde_json::json!(skipped)),
+        };
+    }
     Ok(TrainedModel {
         kind,
         config_json,
@@ -178,6 +185,37 @@ pub fn train(
         observation_dim: dataset.observation_dim,
         action_dim: dataset.action_dim,
     })
+}
+
+/// The self-check ([`ope_estimators::self_check`]) of a freshly trained transition model on the
+/// validation episodes, run on the model as stored (so it also proves the stored form loads):
+/// `Ok(Ok(json))`, or `Ok(Err(why))` when there is nothing to check it on (a Q-function, no
+/// validation episodes, a behaviour policy that cannot be fitted, a model whose rollouts fail).
+/// A model that does not load from its stored form fails the job. A stop from `monitor` cancels
+/// the job like a stop during training.
+fn self_check(
+    kind: Kind,
+    config_json: &str,
+    weights: &[u8],
+    dataset: &Dataset,
+    validation: &[usize],
+    seed: u64,
+    monitor: &mut dyn TrainingMonitor,
+) -> Result<Result<serde_json::Value, String>, ModelError> {
+    if validation.is_empty() {
+        return Ok(Err("no validation episodes (validation_fraction is 0)".into()));
+    }
+    let LoadedModel::Transition(members) = load(kind, config_json, weights, &LoadOptions::default())? else {
+        return Ok(Err("a Q-function has no transitions to check".into()));
+    };
+    let members: Vec<&dyn TransitionModel> = members.iter().map(|m| m.as_ref()).collect();
+    let config = ope_estimators::SelfCheckConfig { seed, ..Default::default() };
+    match ope_estimators::self_check(&members, dataset, validation, &config, &mut || monitor.should_stop()) {
+        Ok(check) => Ok(Ok(serde_json::to_value(check).map_err(|e| ModelError::Checkpoint(e.to_string()))?)),
+        Err(ope_estimators::EvaluationError::Cancelled) => Err(ModelError::Cancelled),
+        // The model is trained and loads: a check that cannot finish is reported, not fatal.
+        Err(other) => Ok(Err(format!("the self-check failed: {other}"))),
+    }
 }
 
 /// A stored model loaded for use: the members (one for a single model) of a transition model

@@ -5,7 +5,7 @@ use ope_core::{
     DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, MlpPolicy,
     ReturnDistribution, ValueEstimate,
 };
-use ope_estimators::{PolicySetEstimate, RandomNumbers, Weighting};
+use ope_estimators::{MeanWithInterval, PolicySetEstimate, RandomNumbers, SelfCheck, Weighting};
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
 use serde::{Deserialize, Serialize};
@@ -141,6 +141,7 @@ pub(crate) fn evaluation_request_digest(r: &pb::EvaluatePolicyRequest) -> String
 }
 
 pub(crate) fn model(r: &ModelRecord) -> pb::Model {
+    let (self_check, self_check_skipped) = stored_self_check(&r.metrics_json);
     pb::Model {
         id: r.id.0,
         name: r.name.clone(),
@@ -152,6 +153,71 @@ pub(crate) fn model(r: &ModelRecord) -> pb::Model {
         config_json: r.config_json.clone(),
         metrics_json: r.metrics_json.clone(),
         created_at: Some(timestamp(r.created_at)),
+        self_check,
+        self_check_skipped,
+    }
+}
+
+/// The self-check stored in a model's training metrics (see `ope_registry::TrainedModel`), or
+/// why there is none. A stored check that cannot be read is said so, never an error: one bad
+/// row must not break `GetModel` or `ListModels`.
+fn stored_self_check(metrics_json: &str) -> (Option<pb::ModelSelfCheck>, String) {
+    let metrics: serde_json::Value = match serde_json::from_str(metrics_json) {
+        Ok(m) => m,
+        Err(e) => return (None, format!("the stored training metrics are unreadable: {e}")),
+    };
+    if let Some(check) = metrics.get("self_check") {
+        return match serde_json::from_value::<SelfCheck>(check.clone()) {
+            Ok(check) => (Some(self_check(&check)), String::new()),
+            Err(e) => (None, format!("the stored self-check is unreadable: {e}")),
+        };
+    }
+    let skipped = metrics.get("self_check_skipped").and_then(|s| s.as_str());
+    (None, skipped.unwrap_or("the model was stored before self-checks were made").to_string())
+}
+
+fn self_check(c: &SelfCheck) -> pb::ModelSelfCheck {
+    let mean = |m: &MeanWithInterval| pb::MeanWithInterval {
+        mean: m.mean,
+        standard_error: m.standard_error,
+        low: m.low,
+        high: m.high,
+    };
+    let t = &c.termination;
+    pb::ModelSelfCheck {
+        held_out_episodes: c.held_out_episodes as u32,
+        behavior_policy: c.behavior_policy.clone(),
+        behavior_value: c
+            .behavior_value
+            .iter()
+            .map(|b| pb::BehaviorValueCheck {
+                horizon: b.horizon,
+                gamma: b.gamma,
+                episodes: b.episodes as u32,
+                logged: Some(mean(&b.logged)),
+                model: Some(mean(&b.model)),
+                difference: Some(mean(&b.difference)),
+                relative_difference: b.relative_difference,
+            })
+            .collect(),
+        transitions: Some(pb::TransitionCheck {
+            transitions: c.transitions.transitions as u32,
+            samples_per_transition: c.transitions.samples_per_transition as u32,
+            energy_score: c.transitions.energy_score,
+            marginal_energy_score: c.transitions.marginal_energy_score,
+            relative_reward_rmse: c.transitions.relative_reward_rmse,
+        }),
+        termination: Some(pb::TerminationCheck {
+            transitions: t.rows as u64,
+            terminal_transitions: t.positives as u64,
+            brier_score: t.brier,
+            log_loss: t.log_loss,
+            auc: t.auc,
+            predicted_rate: t.predicted_rate,
+            observed_rate: t.observed_rate,
+        }),
+        confidence_level: c.confidence_level,
+        wall_time_s: c.wall_time_s,
     }
 }
 

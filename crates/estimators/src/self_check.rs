@@ -1,0 +1,505 @@
+//! A trained model's self-check on the episodes it never trained on: what a user can learn of its
+//! accuracy without any ground truth.
+//!
+//! - **Behaviour value**: the behaviour policy (fitted to the logged actions by
+//!   [`fit_behavior_policy`]) is rolled out in the model from the start states of the held-out
+//!   episodes and its model value compared with the mean logged return of those episodes, at each
+//!   horizon of [`SelfCheckConfig::horizons`]. The behaviour policy is the one policy whose true
+//!   value the data itself shows, so a gap here is model error a user can see; target policies far
+//!   from the behaviour usually see more of it, never less.
+//! - **Transitions**: the energy score of sampled next states against the logged ones (in units of
+//!   each dimension's spread of `s' − s`), beside the score of a predictor that ignores `(s, a)`
+//!   and draws the change `s' − s` of another held-out transition: a model that does not beat it
+//!   has learned nothing of the dynamics. Also the error of the mean sampled reward.
+//! - **Termination**: the model's termination probabilities against the logged terminal flags
+//!   (Brier score, log loss, AUC, predicted and observed rates).
+//!
+//! A model that selected its weights on the same held-out episodes (early stopping) has seen
+//! them through that choice, so the check is slightly optimistic; it is still data the model
+//! never fitted.
+
+use std::time::Instant;
+
+use ope_core::seeding::{stream_rng, Stream};
+use ope_core::{
+    student_t_quantile, BinaryScores, ControlFlow, Dataset, EpisodeEnd, Interval, RunningMoments, TransitionModel,
+};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::{evaluate_ensemble, fit_behavior_policy, EvaluationError, RolloutConfig};
+
+/// Settings of a self-check.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelfCheckConfig {
+    /// Horizons of the behaviour-value comparison; each is capped at the longest held-out episode.
+    pub horizons: Vec<u32>,
+    /// Discount of the behaviour-value comparison.
+    pub gamma: f64,
+    /// Model rollouts of the behaviour policy per horizon.
+    pub rollouts: u64,
+    /// Held-out transitions whose next state is sampled for the energy score (evenly spaced).
+    pub scored_transitions: usize,
+    /// Next states sampled per scored transition (at least 2).
+    pub samples_per_transition: usize,
+    /// Held-out transitions whose termination probability is scored (evenly spaced): more than
+    /// the energy score's, since terminal steps are rare.
+    pub termination_transitions: usize,
+    /// Seed of every draw.
+    pub seed: u64,
+    /// Level of the intervals.
+    pub confidence_level: f64,
+}
+
+impl Default for SelfCheckConfig {
+    /// Horizons 50 and 200 (the evaluation default) at γ = 0.99, 200 rollouts each (the logged
+    /// side, a few dozen held-out episodes, is the noisier one by far), 1024
+    /// transitions × 8 samples, up to 20 000 transitions for termination, 95% intervals.
+    fn default() -> Self {
+        SelfCheckConfig {
+            horizons: vec![50, 200],
+            gamma: 0.99,
+            rollouts: 200,
+            scored_transitions: 1024,
+            samples_per_transition: 8,
+            termination_transitions: 20_000,
+            seed: 0,
+            confidence_level: 0.95,
+        }
+    }
+}
+
+/// A mean with its standard error and interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeanWithInterval {
+    /// The mean.
+    pub mean: f64,
+    /// Its standard error.
+    pub standard_error: f64,
+    /// Lower end of the interval.
+    pub low: f64,
+    /// Upper end of the interval.
+    pub high: f64,
+}
+
+/// The behaviour policy's value in the model against its logged return, at one horizon.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BehaviorValueCheck {
+    /// Horizon `H`.
+    pub horizon: u32,
+    /// Discount `γ`.
+    pub gamma: f64,
+    /// Held-out episodes compared: those that terminated or ran at least `H` steps (a shorter
+    /// truncated episode's logged return misses its tail).
+    pub episodes: usize,
+    /// Mean logged return `Σ_{t<min(H,T)} γ^t r_t` of those episodes, with a t-interval over them.
+    pub logged: MeanWithInterval,
+    /// The model's value of the behaviour policy from their start states, with the interval of
+    /// the evaluation (Monte Carlo, and the members' spread for an ensemble).
+    pub model: MeanWithInterval,
+    /// `model − logged`, with an interval combining both standard errors: an interval that
+    /// excludes 0 shows model error beyond the noise of this check.
+    pub difference: MeanWithInterval,
+    /// `difference / |logged|`, when the logged mean is not 0.
+    pub relative_difference: Option<f64>,
+}
+
+/// How well sampled next states and rewards match held-out transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TransitionCheck {
+    /// Transitions scored.
+    pub transitions: usize,
+    /// Next states sampled per transition.
+    pub samples_per_transition: usize,
+    /// Mean energy score of the sampled next states (lower is better, 0 is exact), each
+    /// dimension divided by the standard deviation of `s' − s` over the scored transitions.
+    pub energy_score: f64,
+    /// The same score for draws of `s + (s'_j − s_j)` with `j` another scored transition: what a
+    /// model that ignores `(s, a)` would get.
+    pub marginal_energy_score: f64,
+    /// Root mean square error of the mean sampled reward, divided by the standard deviation of the
+    /// logged rewards of the scored transitions.
+    pub relative_reward_rmse: f64,
+}
+
+/// What [`self_check`] found.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SelfCheck {
+    /// Held-out episodes the check used.
+    pub held_out_episodes: usize,
+    /// The behaviour policy rolled out.
+    pub behavior_policy: String,
+    /// The behaviour-value comparison, one entry per horizon.
+    pub behavior_value: Vec<BehaviorValueCheck>,
+    /// Next-state and reward accuracy.
+    pub transitions: TransitionCheck,
+    /// Termination probabilities against the logged terminal flags.
+    pub termination: BinaryScores,
+    /// Level of every interval.
+    pub confidence_level: f64,
+    /// Wall time of the check in seconds.
+    pub wall_time_s: f64,
+}
+
+/// Rows per model call when scoring transitions: the rollout engine's batch size.
+const SCORING_BATCH: usize = RolloutConfig::DEFAULT_BATCH_SIZE;
+
+/// Runs the self-check of the model `members` (one, or a bootstrap ensemble) on the episodes
+/// `held_out` of `dataset`. `should_stop` is polled between batches; `true` cancels with
+/// [`EvaluationError::Cancelled`].
+pub fn self_check(
+    members: &[&dyn TransitionModel],
+    dataset: &Dataset,
+    held_out: &[usize],
+    config: &SelfCheckConfig,
+    should_stop: &mut dyn FnMut() -> bool,
+) -> Result<SelfCheck, EvaluationError> {
+    let started = Instant::now();
+    let invalid = |field, reason: String| EvaluationError::InvalidConfig { field, reason };
+    if held_out.is_empty() {
+        return Err(invalid("held_out", "a self-check needs at least one held-out episode".into()));
+    }
+    if config.samples_per_transition < 2 {
+        return Err(invalid("samples_per_transition", "must be at least 2 for an energy score".into()));
+    }
+    let behavior = fit_behavior_policy(dataset)?;
+    let mut behavior_value = Vec::with_capacity(config.horizons.len());
+    let longest = held_out.iter().map(|&e| dataset.episode_range(e).len()).max().unwrap_or(0) as u32;
+    let mut horizons: Vec<u32> = config.horizons.iter().map(|&h| h.min(longest)).filter(|&h| h > 0).collect();
+    horizons.dedup();
+    for (index, &horizon) in horizons.iter().enumerate() {
+        let episodes: Vec<usize> = held_out
+            .iter()
+            .copied()
+            .filter(|&e| {
+                dataset.episode_end(e) == Some(EpisodeEnd::Terminal)
+                    || dataset.episode_range(e).len() >= horizon as usize
+            })
+            .collect();
+        if episodes.len() < 2 {
+            continue;
+        }
+        let logged = logged_returns(dataset, &episodes, horizon, config.gamma);
+        let logged = mean_with_interval(&logged, config.confidence_level);
+        let starts: Vec<f32> =
+            episodes.iter().flat_map(|&e| dataset.observation(dataset.episode_offsets[e]).to_vec()).collect();
+        let rollout = RolloutConfig {
+            horizon,
+            gamma: config.gamma,
+            rollouts: config.rollouts,
+            seed: ope_core::seeding::stream_seed(config.seed, Stream::SelfCheck, index as u64),
+            confidence_level: config.confidence_level,
+            ..RolloutConfig::default()
+        };
+        let mut policy = behavior.policy.clone();
+        let estimate = evaluate_ensemble(members, &mut policy, &starts, &rollout, &mut |_| {
+            if should_stop() {
+                ControlFlow::Stop
+            } else {
+                ControlFlow::Continue
+            }
+        })?;
+        let model = from_interval(estimate.value, estimate.standard_error, &estimate.interval);
+        behavior_value.push(compare(horizon, config, episodes.len(), logged, model));
+    }
+
+    let transitions_held_out: Vec<usize> = held_out.iter().flat_map(|&e| dataset.episode_range(e)).collect();
+    let transitions = transition_check(members, dataset, &transitions_held_out, config, should_stop)?;
+    let termination = termination_check(members, dataset, &transitions_held_out, config, should_stop)?;
+    Ok(SelfCheck {
+        held_out_episodes: held_out.len(),
+        behavior_policy: format!(
+            "censored linear-Gaussian, fitted by maximum likelihood to the logged actions (noise std per action \
+             dimension {:?}, mean log-likelihood per step {:.4})",
+            behavior.summary.noise_std.iter().map(|s| (s * 1e4).round() / 1e4).collect::<Vec<_>>(),
+            behavior.summary.mean_log_likelihood
+        ),
+        behavior_value,
+        transitions,
+        termination,
+        confidence_level: config.confidence_level,
+        wall_time_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// `Σ_{t<min(H,T)} γ^t r_t` of each episode.
+fn logged_returns(dataset: &Dataset, episodes: &[usize], horizon: u32, gamma: f64) -> Vec<f64> {
+    episodes
+        .iter()
+        .map(|&e| {
+            let range = dataset.episode_range(e);
+            let mut discount = 1.0;
+            let mut total = 0.0;
+            for &r in dataset.rewards[range].iter().take(horizon as usize) {
+                total += discount * r as f64;
+                discount *= gamma;
+            }
+            total
+        })
+        .collect()
+}
+
+fn mean_with_interval(values: &[f64], level: f64) -> MeanWithInterval {
+    let mut moments = RunningMoments::default();
+    values.iter().for_each(|&v| moments.push(v));
+    let (mean, se) = (moments.mean(), moments.standard_error());
+    let half = student_t_quantile((1.0 + level) / 2.0, (values.len() - 1) as f64) * se;
+    MeanWithInterval { mean, standard_error: se, low: mean - half, high: mean + half }
+}
+
+fn from_interval(mean: f64, standard_error: f64, interval: &Interval) -> MeanWithInterval {
+    MeanWithInterval { mean, standard_error, low: interval.low, high: interval.high }
+}
+
+fn compare(
+    horizon: u32,
+    config: &SelfCheckConfig,
+    episodes: usize,
+    logged: MeanWithInterval,
+    model: MeanWithInterval,
+) -> BehaviorValueCheck {
+    let difference = model.mean - logged.mean;
+    let standard_error = logged.standard_error.hypot(model.standard_error);
+    // Each side's interval is a t-interval; their half-widths combine like their standard errors,
+    // which keeps the smaller side's degrees of freedom in play (Welch would be close).
+    let half = (logged.high - logged.mean).hypot(model.high - model.mean);
+    BehaviorValueCheck {
+        horizon,
+        gamma: config.gamma,
+        episodes,
+        logged,
+        model,
+        difference: MeanWithInterval {
+            mean: difference,
+            standard_error,
+            low: difference - half,
+            high: difference + half,
+        },
+        relative_difference: (logged.mean != 0.0).then(|| difference / logged.mean.abs()),
+    }
+}
+
+/// Up to `limit` of `rows`, evenly spaced.
+fn evenly_spaced(rows: &[usize], limit: usize) -> Vec<usize> {
+    if rows.len() <= limit {
+        return rows.to_vec();
+    }
+    (0..limit).map(|k| rows[k * rows.len() / limit]).collect()
+}
+
+/// The member that scores row block `block`: the members take turns, so an ensemble's score is
+/// that of its mixture.
+fn member_for<'a>(members: &[&'a dyn TransitionModel], block: usize) -> &'a dyn TransitionModel {
+    members[block % members.len()]
+}
+
+fn transition_check(
+    members: &[&dyn TransitionModel],
+    dataset: &Dataset,
+    held_out: &[usize],
+    config: &SelfCheckConfig,
+    should_stop: &mut dyn FnMut() -> bool,
+) -> Result<TransitionCheck, EvaluationError> {
+    let (od, ad) = (dataset.observation_dim, dataset.action_dim);
+    let rows = evenly_spaced(held_out, config.scored_transitions);
+    let m = config.samples_per_transition;
+    // Standardise by each dimension's spread of s' − s, so that no dimension's units dominate.
+    let mut change_moments = vec![RunningMoments::default(); od];
+    let mut reward_moments = RunningMoments::default();
+    for &i in &rows {
+        let (s, next) = (dataset.observation(i), dataset.next_observation(i));
+        for d in 0..od {
+            change_moments[d].push((next[d] - s[d]) as f64);
+        }
+        reward_moments.push(dataset.rewards[i] as f64);
+    }
+    let scale: Vec<f64> = change_moments
+        .iter()
+        .map(|c| {
+            let sd = c.sample_variance().sqrt();
+            if sd > 0.0 && sd.is_finite() {
+                sd
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let reward_sd = reward_moments.sample_variance().sqrt();
+
+    let mut rng = stream_rng(config.seed, Stream::SelfCheck, u64::MAX);
+    let rows_per_call = (SCORING_BATCH / m).max(1);
+    let (mut energy, mut marginal, mut reward_sq) = (0.0, 0.0, 0.0);
+    for (block, chunk) in rows.chunks(rows_per_call).enumerate() {
+        if should_stop() {
+            return Err(EvaluationError::Cancelled);
+        }
+        let (mut obs, mut actions) =
+            (Vec::with_capacity(chunk.len() * m * od), Vec::with_capacity(chunk.len() * m * ad));
+        for &i in chunk {
+            for _ in 0..m {
+                obs.extend_from_slice(dataset.observation(i));
+                actions.extend_from_slice(dataset.action(i));
+            }
+        }
+        let out = member_for(members, block).step(&obs, &actions, &mut rng)?;
+        crate::rollout::check_len("next_observations", obs.len() / od, out.next_observations.len(), obs.len())?;
+        crate::rollout::check_len("rewards", obs.len() / od, out.rewards.len(), chunk.len() * m)?;
+        for (k, &i) in chunk.iter().enumerate() {
+            let samples = &out.next_observations[k * m * od..(k + 1) * m * od];
+            let truth = dataset.next_observation(i);
+            energy += energy_score(samples, truth, &scale);
+            // The change of a random other scored transition, applied to this state.
+            let s = dataset.observation(i);
+            let mut baseline = Vec::with_capacity(m * od);
+            for _ in 0..m {
+                let j = rows[rng.random_range(0..rows.len())];
+                let (sj, nj) = (dataset.observation(j), dataset.next_observation(j));
+                baseline.extend((0..od).map(|d| s[d] + (nj[d] - sj[d])));
+            }
+            marginal += energy_score(&baseline, truth, &scale);
+            let mean_reward = out.rewards[k * m..(k + 1) * m].iter().map(|&r| r as f64).sum::<f64>() / m as f64;
+            reward_sq += (mean_reward - dataset.rewards[i] as f64).powi(2);
+        }
+    }
+    let n = rows.len() as f64;
+    let reward_rmse = (reward_sq / n).sqrt();
+    Ok(TransitionCheck {
+        transitions: rows.len(),
+        samples_per_transition: m,
+        energy_score: energy / n,
+        marginal_energy_score: marginal / n,
+        relative_reward_rmse: if reward_sd > 0.0 { reward_rmse / reward_sd } else { reward_rmse },
+    })
+}
+
+/// The fair energy score `mean_i ‖X_i − y‖ − 1/(2m(m−1)) Σ_{i≠j} ‖X_i − X_j‖` of `m` samples
+/// (row-major) against `truth`, each dimension divided by `scale`.
+fn energy_score(samples: &[f32], truth: &[f32], scale: &[f64]) -> f64 {
+    let od = truth.len();
+    let m = samples.len() / od;
+    let distance = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter().zip(b).zip(scale).map(|((&x, &y), &s)| ((x - y) as f64 / s).powi(2)).sum::<f64>().sqrt()
+    };
+    let rows: Vec<&[f32]> = samples.chunks_exact(od).collect();
+    let to_truth = rows.iter().map(|x| distance(x, truth)).sum::<f64>() / m as f64;
+    let mut spread = 0.0;
+    for i in 0..m {
+        for j in (i + 1)..m {
+            spread += distance(rows[i], rows[j]);
+        }
+    }
+    to_truth - spread / (m * (m - 1)) as f64
+}
+
+fn termination_check(
+    members: &[&dyn TransitionModel],
+    dataset: &Dataset,
+    held_out: &[usize],
+    config: &SelfCheckConfig,
+    should_stop: &mut dyn FnMut() -> bool,
+) -> Result<BinaryScores, EvaluationError> {
+    let (od, ad) = (dataset.observation_dim, dataset.action_dim);
+    let rows = evenly_spaced(held_out, config.termination_transitions);
+    let mut rng = stream_rng(config.seed, Stream::SelfCheck, u64::MAX - 1);
+    let (mut probs, mut labels) = (Vec::with_capacity(rows.len()), Vec::with_capacity(rows.len()));
+    for (block, chunk) in rows.chunks(SCORING_BATCH).enumerate() {
+        if should_stop() {
+            return Err(EvaluationError::Cancelled);
+        }
+        let (mut obs, mut actions) = (Vec::with_capacity(chunk.len() * od), Vec::with_capacity(chunk.len() * ad));
+        for &i in chunk {
+            obs.extend_from_slice(dataset.observation(i));
+            actions.extend_from_slice(dataset.action(i));
+        }
+        let out = member_for(members, block).step(&obs, &actions, &mut rng)?;
+        crate::rollout::check_len("terminal_probs", chunk.len(), out.terminal_probs.len(), chunk.len())?;
+        probs.extend_from_slice(&out.terminal_probs);
+        labels.extend(chunk.iter().map(|&i| if dataset.terminals[i] { 1.0f32 } else { 0.0 }));
+    }
+    Ok(BinaryScores::of(&probs, &labels))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ope_core::{ModelError, StepOutput};
+    use ope_envs::{generate_dataset, LinearGaussian};
+
+    /// The reference system's true dynamics with every next state shifted by `bias`: a wrong model.
+    struct Biased(LinearGaussian, f32);
+
+    impl TransitionModel for Biased {
+        fn kind(&self) -> &str {
+            "biased"
+        }
+        fn observation_dim(&self) -> usize {
+            self.0.state_dim()
+        }
+        fn action_dim(&self) -> usize {
+            TransitionModel::action_dim(&self.0)
+        }
+        fn step(&self, obs: &[f32], actions: &[f32], rng: &mut dyn rand::RngCore) -> Result<StepOutput, ModelError> {
+            let mut out = self.0.step(obs, actions, rng)?;
+            out.next_observations.iter_mut().for_each(|x| *x += self.1);
+            Ok(out)
+        }
+    }
+
+    /// 60 episodes of the demo system's behaviour policy; the system itself is a perfect model.
+    fn data() -> (LinearGaussian, Dataset) {
+        let env = LinearGaussian::demo();
+        let mut behavior = LinearGaussian::demo_policies().behavior.to_mlp().unwrap();
+        let dataset = generate_dataset(&env, &mut behavior, 60, 7).unwrap();
+        (env, dataset)
+    }
+
+    #[test]
+    fn a_perfect_model_agrees_with_the_logged_returns_and_beats_the_marginal() {
+        let (env, dataset) = data();
+        let held_out: Vec<usize> = (0..30).collect();
+        let config = SelfCheckConfig { horizons: vec![5, 20], rollouts: 400, ..Default::default() };
+        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
+        assert_eq!(check.held_out_episodes, 30);
+        assert_eq!(check.behavior_value.iter().map(|c| c.horizon).collect::<Vec<_>>(), [5, 20]);
+        for c in &check.behavior_value {
+            // The true model's difference interval covers 0 unless a 5% event happened; with
+            // the seeds fixed, this is checked once and stays.
+            assert!(c.difference.low <= 0.0 && 0.0 <= c.difference.high, "{c:?}");
+            assert_eq!(c.episodes, 30);
+        }
+        // The true conditional law of s' beats the marginal of the changes.
+        let t = check.transitions;
+        assert!(t.energy_score < 0.8 * t.marginal_energy_score, "{t:?}");
+        assert!(check.termination.rows > 0 && check.termination.positives == 0);
+    }
+
+    #[test]
+    fn a_biased_model_shows_its_error_in_every_part_of_the_check() {
+        let (env, dataset) = data();
+        let held_out: Vec<usize> = (0..30).collect();
+        let config = SelfCheckConfig { horizons: vec![20], rollouts: 400, ..Default::default() };
+        let truth = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
+        let biased =
+            self_check(&[&Biased(env.clone(), 1.0) as &dyn TransitionModel], &dataset, &held_out, &config, &mut || {
+                false
+            })
+            .unwrap();
+        let c = &biased.behavior_value[0];
+        assert!(c.difference.high < 0.0 || c.difference.low > 0.0, "a shifted model's value must differ: {c:?}");
+        assert!(biased.transitions.energy_score > truth.transitions.energy_score + 0.1, "{biased:?}");
+    }
+
+    #[test]
+    fn horizons_are_capped_at_the_longest_episode_and_a_stop_cancels() {
+        let (env, dataset) = data();
+        let longest = dataset.episode_range(0).len() as u32;
+        let config = SelfCheckConfig { horizons: vec![longest + 50], rollouts: 50, ..Default::default() };
+        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &[0, 1, 2], &config, &mut || false).unwrap();
+        // Capped at the longest held-out episode.
+        assert_eq!(check.behavior_value[0].horizon, longest);
+        let stopped = self_check(&[&env as &dyn TransitionModel], &dataset, &[0, 1, 2], &config, &mut || true);
+        assert!(matches!(stopped, Err(EvaluationError::Cancelled)), "{stopped:?}");
+        let none = self_check(&[], &dataset, &[], &config, &mut || false);
+        assert!(matches!(none, Err(EvaluationError::InvalidConfig { field: "held_out", .. })));
+    }
+}
