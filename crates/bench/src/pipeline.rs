@@ -171,6 +171,7 @@ async fn evaluate_setting(
             mean_episode_length: e.mean_episode_length,
             termination_rate: e.termination_rate,
             server_wall_s: e.wall_time_seconds,
+            rollouts_leaving_data: e.data_support.map(|d| d.rollouts_leaving),
             importance: e.importance.map(|d| {
                 let bernstein = if setting.per_step { d.normalized_bernstein_interval } else { d.bernstein_interval }
                     .unwrap_or_default();

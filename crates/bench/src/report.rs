@@ -411,7 +411,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
             );
         }
         self_check_table(out, t);
-        out.push_str("\nPer policy (estimate [95% interval], and the share of model rollouts that the model terminated where any did):\n\n| policy | true ± se |");
+        out.push_str("\nPer policy (estimate [95% interval], the share of model rollouts that the model terminated where any did, and the share that left the box of logged states, each dimension's 0.5–99.5% range, where any did):\n\n| policy | true ± se |");
         for e in &t.estimators {
             let _ = write!(out, " {} |", e.estimator);
         }
@@ -425,13 +425,16 @@ fn run_section(out: &mut String, run: &BenchResults) {
                     out.push_str(" not evaluable |");
                     continue;
                 };
-                let ends = match &q.importance {
+                let mut ends = match &q.importance {
                     Some(w) => format!(" · ESS {:.1}", w.effective_sample_size),
                     None if q.termination_rate > 0.0 => {
                         format!(" · {:.0}% of rollouts terminated", 100.0 * q.termination_rate)
                     }
                     None => String::new(),
                 };
+                if let Some(left) = q.rollouts_leaving_data.filter(|&l| l > 0.0) {
+                    let _ = write!(ends, " · {:.0}% left the data", 100.0 * left);
+                }
                 let _ = write!(out, " {:.3} [{:.3}, {:.3}]{ends} |", q.estimate, q.ci_low, q.ci_high);
             }
             out.push('\n');

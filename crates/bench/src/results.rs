@@ -160,6 +160,10 @@ pub struct PolicyEstimate {
     pub termination_rate: f64,
     /// The service's rollout time, in seconds.
     pub server_wall_s: f64,
+    /// Share of model rollouts that left the box of logged states (`ope.v1.DataSupport`), where
+    /// the service reported it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollouts_leaving_data: Option<f64>,
     /// What an importance-sampling estimate adds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub importance: Option<ImportanceSummary>,

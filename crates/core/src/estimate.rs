@@ -121,6 +121,24 @@ pub struct ValueEstimate {
     /// Quantiles and CVaRs of the per-rollout return, when a model-based evaluation asked for them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub return_distribution: Option<ReturnDistribution>,
+    /// How far a model-based evaluation's rollouts left the states the data covers, when the model
+    /// knows that box.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_support: Option<DataSupport>,
+}
+
+/// How far model rollouts went from the logged states: a model is only as good as the data
+/// near where it is used, and a target policy that drives its rollouts outside the logged states
+/// is valued by extrapolation, whatever its interval says.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DataSupport {
+    /// The box is each observation dimension's `[tail, 1 − tail]` quantile range of the logged
+    /// states (e.g. 0.005).
+    pub tail: f64,
+    /// Share of rollouts that sampled at least one next state outside the box.
+    pub rollouts_leaving: f64,
+    /// Share of sampled next states outside the box.
+    pub transitions_outside: f64,
 }
 
 /// How the logging policy's propensities were estimated for a dataset that has none: a

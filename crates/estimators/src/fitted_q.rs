@@ -98,6 +98,7 @@ pub fn fitted_q_estimate(start_values: &[Vec<f64>], config: &FittedQConfig) -> R
         wall_time_s: started.elapsed().as_secs_f64(),
         importance: None,
         return_distribution: None,
+        data_support: None,
     })
 }
 

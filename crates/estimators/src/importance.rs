@@ -509,6 +509,7 @@ fn weighted_estimate(
             behavior_fit,
         }),
         return_distribution: None,
+        data_support: None,
     })
 }
 

@@ -8,7 +8,8 @@
 //!   are dropped from the batch) and returns a [`ope_core::ValueEstimate`] with a two-sided
 //!   Monte Carlo t-interval ([`value_estimate_from_returns`], reusable by other estimators);
 //! - [`evaluate_ensemble`] splits the rollouts between the members of a bootstrap ensemble and
-//!   widens the interval by their spread;
+//!   widens the interval by their spread; both count the rollouts that leave the logged states'
+//!   [`StateBox`] when given one ([`ope_core::DataSupport`]);
 //! - [`evaluate_policy_set`] rolls several policies out with common random numbers (rollout `i`
 //!   of each uses the same start state and noise streams) and ranks them: paired t-intervals on
 //!   every difference, probabilities of being best and expected regrets;
@@ -75,6 +76,6 @@ pub use policy_set::{
 };
 pub use rollout::{
     evaluate, evaluate_ensemble, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
-    RolloutProgress,
+    RolloutProgress, StateBox,
 };
 pub use self_check::{self_check, BehaviorValueCheck, MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck};

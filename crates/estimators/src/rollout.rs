@@ -4,8 +4,8 @@ use std::time::Instant;
 
 use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use ope_core::{
-    student_t_quantile, ControlFlow, Interval, IntervalMethod, IntervalSource, ModelError, Policy, PolicyError,
-    RunningMoments, TransitionModel, ValueEstimate,
+    student_t_quantile, ControlFlow, DataSupport, Dataset, Interval, IntervalMethod, IntervalSource, ModelError,
+    Policy, PolicyError, RunningMoments, TransitionModel, ValueEstimate,
 };
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -141,6 +141,53 @@ pub struct RolloutConfig {
     pub return_quantile_levels: Vec<f64>,
     /// Tail shares in (0, 1) of the lower-tail CVaRs of the per-rollout return to report (default none).
     pub cvar_levels: Vec<f64>,
+    /// The box of logged states: when given, the estimate says how many rollouts left it
+    /// ([`ope_core::DataSupport`]). Not part of a request: the service takes it from the model.
+    #[serde(skip)]
+    pub support: Option<StateBox>,
+}
+
+/// Each observation dimension's `[tail, 1 − tail]` quantile range over a dataset's logged states
+/// (observations and next observations): where the data says something about the dynamics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateBox {
+    /// The share of logged values left outside on each side.
+    pub tail: f64,
+    /// Lower ends, one per observation dimension.
+    pub low: Vec<f32>,
+    /// Upper ends.
+    pub high: Vec<f32>,
+}
+
+impl StateBox {
+    /// 0.5% on each side: a state beyond it is rarer than 1 in 200 of the logged ones in that
+    /// dimension alone.
+    pub const DEFAULT_TAIL: f64 = 0.005;
+
+    /// The box of `dataset`'s logged states at `tail` (in [0, 0.5)); `None` for an empty dataset.
+    pub fn from_dataset(dataset: &Dataset, tail: f64) -> Option<Self> {
+        let od = dataset.observation_dim;
+        let rows = dataset.len() * 2;
+        if rows == 0 || od == 0 {
+            return None;
+        }
+        let (mut low, mut high) = (Vec::with_capacity(od), Vec::with_capacity(od));
+        let mut column = Vec::with_capacity(rows);
+        for d in 0..od {
+            column.clear();
+            column.extend(dataset.observations.iter().skip(d).step_by(od));
+            column.extend(dataset.next_observations.iter().skip(d).step_by(od));
+            column.sort_unstable_by(f32::total_cmp);
+            let at = |q: f64| column[((q * (rows - 1) as f64).round() as usize).min(rows - 1)];
+            low.push(at(tail));
+            high.push(at(1.0 - tail));
+        }
+        Some(StateBox { tail, low, high })
+    }
+
+    fn contains(&self, state: &[f32]) -> bool {
+        state.iter().zip(&self.low).zip(&self.high).all(|((x, lo), hi)| lo <= x && x <= hi)
+    }
 }
 
 impl Default for RolloutConfig {
@@ -154,6 +201,7 @@ impl Default for RolloutConfig {
             batch_size: Self::DEFAULT_BATCH_SIZE,
             return_quantile_levels: Vec::new(),
             cvar_levels: Vec::new(),
+            support: None,
         }
     }
 }
@@ -290,6 +338,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
         wall_time_s: info.wall_time_s,
         importance: None,
         return_distribution: None,
+        data_support: None,
     })
 }
 
@@ -306,6 +355,9 @@ struct BatchResult {
     returns: Vec<f64>,
     steps: u64,
     terminated: u64,
+    /// Rollouts that left `config.support`, and next states outside it.
+    leaving: u64,
+    outside: u64,
 }
 
 /// Simulates `count` rollouts together. Rows that terminate are compacted away, so every model
@@ -329,6 +381,7 @@ fn run_batch(
     let mut alive: Vec<usize> = (0..count).collect();
     let mut returns = vec![0.0f64; count];
     let (mut steps, mut terminated, mut discount) = (0u64, 0u64, 1.0f64);
+    let (mut left, mut outside) = (vec![false; count], 0u64);
     for _ in 0..config.horizon {
         let rows = alive.len();
         if rows == 0 {
@@ -343,6 +396,14 @@ fn run_batch(
         check_len("rewards", rows, out.rewards.len(), rows)?;
         check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
         steps += rows as u64;
+        if let Some(support) = &config.support {
+            for (k, next) in out.next_observations.chunks_exact(od).enumerate() {
+                if !support.contains(next) {
+                    outside += 1;
+                    left[alive[k]] = true;
+                }
+            }
+        }
 
         // Accumulate, draw termination, and compact the survivors' next states to the front.
         let mut next = out.next_observations;
@@ -364,7 +425,8 @@ fn run_batch(
         obs = next;
         discount *= config.gamma;
     }
-    Ok(BatchResult { returns, steps, terminated })
+    let leaving = left.iter().filter(|&&l| l).count() as u64;
+    Ok(BatchResult { returns, steps, terminated, leaving, outside })
 }
 
 /// What the rollouts of one model produced.
@@ -372,6 +434,23 @@ struct Simulated {
     returns: Vec<f64>,
     steps: u64,
     terminated: u64,
+    leaving: u64,
+    outside: u64,
+}
+
+/// What the counts of [`Simulated`] say of `support`, when the rollouts were checked against one.
+fn data_support(
+    support: Option<&StateBox>,
+    rollouts: u64,
+    leaving: u64,
+    steps: u64,
+    outside: u64,
+) -> Option<DataSupport> {
+    support.map(|b| DataSupport {
+        tail: b.tail,
+        rollouts_leaving: leaving as f64 / rollouts.max(1) as f64,
+        transitions_outside: outside as f64 / steps.max(1) as f64,
+    })
 }
 
 /// Refuses a policy of other dimensions than the model's, and start states that are not a
@@ -409,7 +488,7 @@ fn simulate(
     let mut rng = stream_rng(config.seed, Stream::Rollout, 0);
     let mut returns = Vec::with_capacity(config.rollouts as usize);
     let mut moments = RunningMoments::default();
-    let (mut steps, mut terminated) = (0u64, 0u64);
+    let (mut steps, mut terminated, mut leaving, mut outside) = (0u64, 0u64, 0u64, 0u64);
     while (returns.len() as u64) < config.rollouts {
         let count = (config.batch_size as u64).min(config.rollouts - returns.len() as u64) as usize;
         let batch = run_batch(model, policy, start_states, count, config, &mut rng)?;
@@ -420,6 +499,8 @@ fn simulate(
         returns.extend_from_slice(&batch.returns);
         steps += batch.steps;
         terminated += batch.terminated;
+        leaving += batch.leaving;
+        outside += batch.outside;
         let progress = RolloutProgress {
             rollouts_done: returns.len() as u64,
             rollouts_total: config.rollouts,
@@ -430,7 +511,7 @@ fn simulate(
             return Err(EvaluationError::Cancelled);
         }
     }
-    Ok(Simulated { returns, steps, terminated })
+    Ok(Simulated { returns, steps, terminated, leaving, outside })
 }
 
 /// Estimates the value `E[Σ_{t<H} γ^t r_t]` of `policy` by Monte Carlo rollouts in `model`.
@@ -450,7 +531,8 @@ pub fn evaluate(
 ) -> Result<ValueEstimate, EvaluationError> {
     let started = Instant::now();
     config.validate()?;
-    let Simulated { returns, steps, terminated } = simulate(model, policy, start_states, config, on_progress)?;
+    let Simulated { returns, steps, terminated, leaving, outside } =
+        simulate(model, policy, start_states, config, on_progress)?;
     let n = returns.len() as f64;
     let info = EstimateInfo {
         horizon: config.horizon,
@@ -463,7 +545,8 @@ pub fn evaluate(
         wall_time_s: started.elapsed().as_secs_f64(),
     };
     let return_distribution = config.distribution(&returns)?;
-    Ok(ValueEstimate { return_distribution, ..value_estimate_from_returns(&returns, info)? })
+    let data_support = data_support(config.support.as_ref(), returns.len() as u64, leaving, steps, outside);
+    Ok(ValueEstimate { return_distribution, data_support, ..value_estimate_from_returns(&returns, info)? })
 }
 
 /// Estimates the value with a bootstrap ensemble of models, so that the interval accounts for
@@ -501,7 +584,7 @@ pub fn evaluate_ensemble(
     let total = per_member * k as u64;
     let mut member_means = Vec::with_capacity(k);
     let mut pooled = Vec::with_capacity(total as usize);
-    let (mut steps, mut terminated) = (0u64, 0u64);
+    let (mut steps, mut terminated, mut leaving, mut outside) = (0u64, 0u64, 0u64, 0u64);
     for (index, model) in members.iter().enumerate() {
         let member_config = RolloutConfig {
             rollouts: per_member,
@@ -525,6 +608,8 @@ pub fn evaluate_ensemble(
         pooled.extend_from_slice(&member.returns);
         steps += member.steps;
         terminated += member.terminated;
+        leaving += member.leaving;
+        outside += member.outside;
     }
     let mut moments = RunningMoments::default();
     member_means.iter().for_each(|&m| moments.push(m));
@@ -551,13 +636,89 @@ pub fn evaluate_ensemble(
         wall_time_s: started.elapsed().as_secs_f64(),
         importance: None,
         return_distribution: config.distribution(&pooled)?,
+        data_support: data_support(config.support.as_ref(), pooled.len() as u64, leaving, steps, outside),
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ope_core::StepOutput;
+
+    /// `s' = s + 1`, `r = 0`, never terminates.
+    struct Drift;
+
+    impl TransitionModel for Drift {
+        fn kind(&self) -> &str {
+            "drift"
+        }
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(&self, obs: &[f32], _: &[f32], _: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+            Ok(StepOutput {
+                next_observations: obs.iter().map(|s| s + 1.0).collect(),
+                rewards: vec![0.0; obs.len()],
+                terminal_probs: vec![0.0; obs.len()],
+            })
+        }
+    }
+
+    #[test]
+    fn rollouts_leaving_the_logged_states_are_counted() {
+        let mut policy =
+            MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![0.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0])
+                .unwrap();
+        let support = StateBox { tail: 0.005, low: vec![0.0], high: vec![3.5] };
+        // From 0, the next states are 1..=5: the last two of five are outside, in every rollout;
+        // from 10 all five are.
+        let config = RolloutConfig {
+            horizon: 5,
+            gamma: 1.0,
+            rollouts: 50,
+            support: Some(support.clone()),
+            ..Default::default()
+        };
+        let e = evaluate(&Drift, &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        let s = e.data_support.unwrap();
+        assert_eq!((s.tail, s.rollouts_leaving, s.transitions_outside), (0.005, 1.0, 0.4));
+        let members: [&dyn TransitionModel; 2] = [&Drift, &Drift];
+        let e =
+            evaluate_ensemble(&members, &mut policy, &[0.0, 10.0], &config, &mut |_| ControlFlow::Continue).unwrap();
+        let s = e.data_support.unwrap();
+        assert_eq!(s.rollouts_leaving, 1.0);
+        assert!(s.transitions_outside > 0.4 && s.transitions_outside < 1.0, "{s:?}");
+        // Inside a wide box nothing leaves; without a box nothing is reported.
+        let wide = RolloutConfig { support: Some(StateBox { high: vec![100.0], ..support }), ..config.clone() };
+        let s = evaluate(&Drift, &mut policy, &[0.0], &wide, &mut |_| ControlFlow::Continue).unwrap().data_support;
+        assert_eq!(s.map(|s| (s.rollouts_leaving, s.transitions_outside)), Some((0.0, 0.0)));
+        let none = RolloutConfig { support: None, ..config };
+        assert!(evaluate(&Drift, &mut policy, &[0.0], &none, &mut |_| ControlFlow::Continue)
+            .unwrap()
+            .data_support
+            .is_none());
+    }
+
+    #[test]
+    fn the_state_box_holds_all_but_the_tails_of_the_logged_states() {
+        let mut dataset = Dataset::empty(1, 1, false);
+        dataset.observations = (0..1000).map(|i| i as f32).collect();
+        dataset.next_observations = (1..1001).map(|i| i as f32).collect();
+        dataset.actions = vec![0.0; 1000];
+        dataset.rewards = vec![0.0; 1000];
+        dataset.terminals = vec![false; 1000];
+        dataset.truncations = vec![false; 1000];
+        dataset.episode_ids = vec!["0".into()];
+        dataset.episode_offsets = vec![0, 1000];
+        let b = StateBox::from_dataset(&dataset, 0.005).unwrap();
+        // 2000 values, 1..=999 twice and 0 and 1000 once: the 0.5% point (the 11th smallest) is 5,
+        // the 99.5% point 995.
+        assert_eq!((b.low[0], b.high[0]), (5.0, 995.0), "{b:?}");
+        assert!(StateBox::from_dataset(&Dataset::empty(1, 1, false), 0.005).is_none());
+    }
+    use ope_core::{MlpPolicy, StepOutput};
     use rand::RngCore;
     use rand_distr::{Distribution, Normal};
     use std::sync::Mutex;

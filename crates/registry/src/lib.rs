@@ -124,7 +124,8 @@ pub struct TrainedModel {
     pub weights: Vec<u8>,
     /// Training metrics: the kind's own (per member for an ensemble), `training_examples` (rows
     /// trained on in this run, over all members), `validation_episodes` (ids), `wall_time_s`,
-    /// and `self_check` (an [`ope_estimators::SelfCheck`]) or `self_check_skipped` (why not).
+    /// `state_support` (the [`ope_estimators::StateBox`] of the logged states), and `self_check`
+    /// (an [`ope_estimators::SelfCheck`]) or `self_check_skipped` (why not).
     pub metrics: serde_json::Value,
     /// Observation dimension.
     pub observation_dim: usize,
@@ -169,6 +170,9 @@ pub fn train(
         m.insert("validation_episodes".into(), serde_json::json!(ids));
         // Every kind reports the wall time of this attempt, whatever its trainer records.
         m.entry("wall_time_s").or_insert(serde_json::json!(started.elapsed().as_secs_f64()));
+        // Evaluations count the rollouts that leave the logged states (`ope_core::DataSupport`).
+        let support = ope_estimators::StateBox::from_dataset(dataset, ope_estimators::StateBox::DEFAULT_TAIL);
+        m.insert("state_support".into(), serde_json::json!(support));
     }
     let (config_json, weights) = stored::encode(&members)?;
     if let Some(m) = metrics.as_object_mut() {

@@ -5,7 +5,7 @@ use ope_core::{
     DatasetStats, DimStats, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, MlpPolicy,
     ReturnDistribution, ValueEstimate,
 };
-use ope_estimators::{MeanWithInterval, PolicySetEstimate, RandomNumbers, SelfCheck, Weighting};
+use ope_estimators::{MeanWithInterval, PolicySetEstimate, RandomNumbers, SelfCheck, StateBox, Weighting};
 use ope_proto::v1 as pb;
 use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
 use serde::{Deserialize, Serialize};
@@ -174,6 +174,15 @@ fn stored_self_check(metrics_json: &str) -> (Option<pb::ModelSelfCheck>, String)
     }
     let skipped = metrics.get("self_check_skipped").and_then(|s| s.as_str());
     (None, skipped.unwrap_or("the model was stored before self-checks were made").to_string())
+}
+
+/// The box of logged states stored in a model's training metrics, when it has one of
+/// `observation_dim` dimensions (models stored before it existed have none, and are evaluated
+/// without the data-support counts).
+pub(crate) fn state_support(metrics_json: &str, observation_dim: usize) -> Option<StateBox> {
+    let metrics: serde_json::Value = serde_json::from_str(metrics_json).ok()?;
+    let support: StateBox = serde_json::from_value(metrics.get("state_support")?.clone()).ok()?;
+    (support.low.len() == observation_dim && support.high.len() == observation_dim).then_some(support)
 }
 
 fn self_check(c: &SelfCheck) -> pb::ModelSelfCheck {
@@ -421,6 +430,11 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
         dataset_id: r.dataset_id,
         importance: e.importance.as_ref().map(|d| importance(d, &e.interval, k)),
         return_distribution: e.return_distribution.as_ref().map(return_distribution),
+        data_support: e.data_support.map(|d| pb::DataSupport {
+            tail: d.tail,
+            rollouts_leaving: d.rollouts_leaving,
+            transitions_outside: d.transitions_outside,
+        }),
     }
 }
 

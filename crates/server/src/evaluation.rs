@@ -206,7 +206,7 @@ impl Evaluations {
         // defaults to 1 (undiscounted returns).
         let defaults = RolloutConfig::default();
         let rollouts = if r.rollouts == 0 { defaults.rollouts } else { u64::from(r.rollouts) };
-        let config = RolloutConfig {
+        let mut config = RolloutConfig {
             horizon: r.horizon,
             gamma: if r.gamma == 0.0 { 1.0 } else { r.gamma },
             rollouts,
@@ -219,6 +219,7 @@ impl Evaluations {
             },
             return_quantile_levels: r.return_quantile_levels.clone(),
             cvar_levels: r.cvar_levels.clone(),
+            support: None,
         };
         config.validate()?;
         let limits = &self.state.limits;
@@ -252,6 +253,7 @@ impl Evaluations {
             )));
         }
         let obs_dim = model.observation_dim();
+        config.support = convert::state_support(&record.metrics_json, obs_dim);
         let (start_states, start_states_given) = match &r.start_states {
             Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
