@@ -42,6 +42,8 @@
 
 mod builder;
 mod error;
+#[cfg(test)]
+mod fuzz;
 mod mcap_io;
 mod schema;
 

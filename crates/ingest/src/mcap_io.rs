@@ -65,12 +65,119 @@ fn for_each_record(
                 fed += n;
             }
             LinearReadEvent::Record { data, opcode } => {
+                check_record_fields(opcode, data).map_err(|reason| IngestError::Corrupt {
+                    offset: fed,
+                    len: bytes.len(),
+                    reason,
+                })?;
                 let record = mcap::parse_record(opcode, data).map_err(|e| corrupt(fed, e))?;
                 on_record(record, fed)?;
             }
         }
     }
     Ok(())
+}
+
+/// Walks the fields of a record body that the mcap parser trusts: it reserves the length a
+/// string claims (up to 4 GiB) before reading it, and slices an attachment's CRC without checking
+/// that it is there (a panic). Fixed-size fields that are missing are left to the parser, which
+/// reports them without allocating.
+struct RecordFields<'a> {
+    body: &'a [u8],
+    at: usize,
+}
+
+impl RecordFields<'_> {
+    fn remaining(&self) -> usize {
+        self.body.len().saturating_sub(self.at)
+    }
+
+    /// Skips `n` fixed bytes; `false` when the body ends first.
+    fn skip(&mut self, n: usize) -> bool {
+        self.at = self.at.saturating_add(n);
+        self.at <= self.body.len()
+    }
+
+    /// The next little-endian u32, if the body holds one.
+    fn u32(&mut self) -> Option<u32> {
+        let value = self.body.get(self.at..self.at + 4)?;
+        self.at += 4;
+        Some(u32::from_le_bytes(value.try_into().ok()?))
+    }
+
+    /// A string (u32 length, bytes): its length must fit in what is left of the body.
+    /// `Ok(false)` when the body ends before the length.
+    fn string(&mut self, opcode: u8) -> Result<bool, String> {
+        let Some(len) = self.u32() else { return Ok(false) };
+        if len as usize > self.remaining() {
+            return Err(format!(
+                "a string in record 0x{opcode:02x} claims {len} bytes, but only {} remain in the record",
+                self.remaining()
+            ));
+        }
+        Ok(self.skip(len as usize))
+    }
+
+    /// A map of strings (u32 byte length, then key and value strings).
+    fn string_map(&mut self, opcode: u8) -> Result<(), String> {
+        let Some(byte_len) = self.u32() else { return Ok(()) };
+        let end = self.at.saturating_add(byte_len as usize);
+        while self.at < end {
+            if !(self.string(opcode)? && self.string(opcode)?) {
+                break;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What follows a record's leading fixed fields and strings that the parser trusts.
+enum FieldsTail {
+    Unchecked,
+    StringMap,
+    AttachmentCrc,
+}
+
+/// Refuses a record whose strings claim more bytes than the record holds, or an attachment
+/// without room for its CRC, before the mcap parser sees it (see [`RecordFields`]).
+fn check_record_fields(opcode: u8, body: &[u8]) -> Result<(), String> {
+    use mcap::records::op;
+    // Bytes of fixed fields before the first string, number of strings, what follows them.
+    let (fixed, strings, tail) = match opcode {
+        op::HEADER => (0, 2, FieldsTail::Unchecked),
+        op::SCHEMA => (2, 2, FieldsTail::Unchecked),
+        op::CHANNEL => (4, 2, FieldsTail::StringMap),
+        op::CHUNK => (28, 1, FieldsTail::Unchecked),
+        op::CHUNK_INDEX => {
+            // Four u64s, a map of u16 → u64 (its byte length, then whole 10-byte entries until
+            // the parser has passed that length), a u64, then the compression string.
+            let map_len = body.get(32..36).map_or(0, |b| u32::from_le_bytes(b.try_into().unwrap_or_default()));
+            (32 + 4 + (map_len as usize).div_ceil(10) * 10 + 8, 1, FieldsTail::Unchecked)
+        }
+        op::ATTACHMENT => (16, 2, FieldsTail::AttachmentCrc),
+        op::ATTACHMENT_INDEX => (40, 2, FieldsTail::Unchecked),
+        op::METADATA => (0, 1, FieldsTail::StringMap),
+        op::METADATA_INDEX => (16, 1, FieldsTail::Unchecked),
+        _ => return Ok(()),
+    };
+    let mut fields = RecordFields { body, at: 0 };
+    if !fields.skip(fixed) {
+        return Ok(());
+    }
+    for _ in 0..strings {
+        if !fields.string(opcode)? {
+            return Ok(());
+        }
+    }
+    match tail {
+        FieldsTail::Unchecked => Ok(()),
+        FieldsTail::StringMap => fields.string_map(opcode),
+        // The data's u64 length, then the data, then the CRC closes the record.
+        FieldsTail::AttachmentCrc if fields.skip(8) && fields.remaining() < 4 => {
+            Err(format!("attachment record of {} bytes ends before its CRC", body.len()))
+        }
+        FieldsTail::AttachmentCrc => Ok(()),
+    }
 }
 
 /// The records of an uncompressed chunk must tile it exactly. The mcap reader assumes so and
