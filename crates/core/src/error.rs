@@ -126,6 +126,17 @@ pub enum PolicyError {
         /// Action dimension of the model.
         model_act: usize,
     },
+    /// The policy's parameters turned a finite observation into a non-finite action: its mean
+    /// overflowed (huge weights, tiny `obs_std`) or is undefined (`∞ − ∞`).
+    #[error("the policy's action {dimension} for observation row {row} is not finite ({value:e}): its parameters overflow on this observation")]
+    NonFiniteAction {
+        /// 0-based row of the observation batch.
+        row: usize,
+        /// Action dimension.
+        dimension: usize,
+        /// The value computed.
+        value: f64,
+    },
     /// An external policy (one that lives with the client) failed to answer.
     #[error("the policy failed to act: {0}")]
     Failed(String),

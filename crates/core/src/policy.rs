@@ -196,6 +196,12 @@ impl MlpPolicy {
         {
             return invalid(format!("action_low[{j}] must not exceed action_high[{j}]"));
         }
+        // Bounds that admit no finite action (both infinite on the same side).
+        if let Some(j) =
+            (0..act_dim).find(|&j| self.action_low[j] == f64::INFINITY || self.action_high[j] == f64::NEG_INFINITY)
+        {
+            return invalid(format!("action_low[{j}] and action_high[{j}] admit no finite action"));
+        }
         if self.output == OutputTransform::TanhToBounds
             && self.action_low.iter().chain(&self.action_high).any(|b| !b.is_finite())
         {
@@ -295,11 +301,15 @@ impl Policy for MlpPolicy {
             )));
         }
         let mut out = Vec::with_capacity(observations.len() / od * ad);
-        for obs in observations.chunks_exact(od) {
+        for (row, obs) in observations.chunks_exact(od).enumerate() {
             for (j, m) in self.mean_action(obs).into_iter().enumerate() {
                 let eps: f64 = if self.noise_std[j] > 0.0 { StandardNormal.sample(rng) } else { 0.0 };
-                let u = m + self.noise_std[j] * eps;
-                out.push(u.clamp(self.action_low[j], self.action_high[j]) as f32);
+                let u = (m + self.noise_std[j] * eps).clamp(self.action_low[j], self.action_high[j]);
+                // Checked after the cast too: an f64 beyond f32's range becomes infinite.
+                if !(u as f32).is_finite() {
+                    return Err(PolicyError::NonFiniteAction { row, dimension: j, value: u });
+                }
+                out.push(u as f32);
             }
         }
         Ok(out)
@@ -309,6 +319,7 @@ impl Policy for MlpPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
     use rand::SeedableRng;
 
     /// The worked vector of `docs/data-format.md#worked-test-vector` (Pendulum-v1, base_noise0.3, test_vectors[0]).
@@ -400,5 +411,230 @@ mod tests {
         .unwrap();
         assert!((p.mean_action(&[1.0])[0] - 1.0).abs() < 1e-9);
         assert!((p.mean_action(&[0.0])[0] - -1.0).abs() < 1e-9);
+    }
+
+    /// Regression (found by `accepted_policies_act_finitely_or_say_why`): a valid policy whose
+    /// mean overflows on a finite observation acted with an infinite action, which a rollout only
+    /// caught as a non-finite return (an internal error); it is now the policy's error.
+    #[test]
+    fn an_overflowing_mean_is_the_policys_error() {
+        let layer = DenseLayer { weights: vec![1e300], bias: vec![0.0], activation: Activation::Identity };
+        let unbounded = [f64::NEG_INFINITY, f64::INFINITY];
+        let mut p = MlpPolicy::new(
+            vec![0.0],
+            vec![1.0],
+            vec![layer],
+            OutputTransform::Identity,
+            vec![0.0],
+            vec![unbounded[0]],
+            vec![unbounded[1]],
+        )
+        .unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let err = p.act(&[0.0, 1e30], &mut rng).unwrap_err();
+        assert!(matches!(err, PolicyError::NonFiniteAction { row: 1, dimension: 0, .. }), "{err}");
+        // Bounds that both lie at one infinity admit no finite action at all.
+        let at_infinity = MlpPolicy { action_low: vec![f64::INFINITY], action_high: vec![f64::INFINITY], ..p.clone() };
+        let err = MlpPolicy::new(
+            at_infinity.obs_mean,
+            at_infinity.obs_std,
+            at_infinity.layers,
+            at_infinity.output,
+            at_infinity.noise_std,
+            at_infinity.action_low,
+            at_infinity.action_high,
+        )
+        .unwrap_err();
+        assert!(matches!(&err, PolicyError::Invalid(m) if m.contains("no finite action")), "{err}");
+    }
+
+    /// Regression (found by `policy_json_round_trips_and_mutations_never_panic`): JSON read
+    /// 1.8949883158782874 back as 1.8949883158782872 until serde_json parsed floats exactly.
+    #[test]
+    fn a_policy_reads_back_from_json_bit_for_bit() {
+        let mut p = pendulum_policy();
+        p.noise_std = vec![1.8949883158782874];
+        let again: MlpPolicy = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+        assert_eq!(again.noise_std[0].to_bits(), p.noise_std[0].to_bits());
+    }
+
+    /// Numbers a hostile policy may carry: ordinary, huge, tiny, zero, infinite or NaN.
+    fn any_parameter() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            8 => -3.0f64..3.0,
+            1 => prop::sample::select(vec![1e300, -1e300, 1e-300, 0.0, -0.0, f64::MAX, f64::MIN_POSITIVE]),
+            1 => prop::num::f64::ANY,
+        ]
+    }
+
+    /// A length that mostly is `usual` and sometimes is off by one or empty.
+    fn length_around(usual: usize) -> impl Strategy<Value = usize> {
+        prop_oneof![24 => Just(usual), 1 => Just(usual + 1), 1 => Just(usual - 1), 1 => Just(0usize)]
+    }
+
+    fn values(usual: usize) -> impl Strategy<Value = Vec<f64>> {
+        length_around(usual).prop_flat_map(|n| prop::collection::vec(any_parameter(), n))
+    }
+
+    fn bounds(usual: usize) -> impl Strategy<Value = (Vec<f64>, Vec<f64>)> {
+        let bound = prop_oneof![
+            4 => -3.0f64..3.0,
+            1 => prop::sample::select(vec![f64::INFINITY, f64::NEG_INFINITY, f64::NAN, 1e300, -1e300]),
+        ];
+        length_around(usual).prop_flat_map(move |n| {
+            prop::collection::vec((bound.clone(), bound.clone()), n)
+                .prop_map(|pairs| pairs.into_iter().map(|(a, b)| if a <= b { (a, b) } else { (b, a) }).unzip())
+        })
+    }
+
+    fn activation() -> impl Strategy<Value = Activation> {
+        prop::sample::select(vec![
+            Activation::Identity,
+            Activation::Relu,
+            Activation::Tanh,
+            Activation::Sigmoid,
+            Activation::Silu,
+            Activation::Elu,
+        ])
+    }
+
+    /// Policies as a client may describe them: mostly consistent shapes with any numbers, and
+    /// sometimes a vector too long, too short or empty.
+    fn policy_parts() -> impl Strategy<Value = MlpPolicy> {
+        (1usize..4, prop::collection::vec(1usize..4, 1..4)).prop_flat_map(|(obs_dim, widths)| {
+            let act_dim = *widths.last().unwrap();
+            let mut inputs = vec![obs_dim];
+            inputs.extend(&widths[..widths.len() - 1]);
+            let layers: Vec<_> = inputs
+                .iter()
+                .zip(&widths)
+                .map(|(&input, &out)| {
+                    (values(input * out), values(out), activation())
+                        .prop_map(|(weights, bias, activation)| DenseLayer { weights, bias, activation })
+                })
+                .collect();
+            (
+                values(obs_dim),
+                values(obs_dim).prop_map(|v| v.into_iter().map(f64::abs).collect::<Vec<_>>()),
+                layers,
+                prop::sample::select(vec![OutputTransform::Identity, OutputTransform::TanhToBounds]),
+                values(act_dim).prop_map(|v| v.into_iter().map(f64::abs).collect::<Vec<_>>()),
+                bounds(act_dim),
+            )
+                .prop_map(|(obs_mean, obs_std, layers, output, noise_std, (action_low, action_high))| {
+                    MlpPolicy { obs_mean, obs_std, layers, output, noise_std, action_low, action_high }
+                })
+        })
+    }
+
+    /// Finite observations, ordinary or extreme.
+    fn observation_value() -> impl Strategy<Value = f32> {
+        prop_oneof![4 => -10.0f32..10.0, 1 => prop::num::f32::NORMAL | prop::num::f32::ZERO]
+    }
+
+    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
+    fn config(default_cases: u32) -> ProptestConfig {
+        let mut config = ProptestConfig::default();
+        if std::env::var_os("PROPTEST_CASES").is_none() {
+            config.cases = default_cases;
+        }
+        config.failure_persistence = None;
+        config
+    }
+
+    proptest! {
+        #![proptest_config(config(512))]
+
+        /// Whatever a policy's numbers and shapes, `new` refuses it with a message or the
+        /// policy acts on finite observations with finite actions within its bounds (or says
+        /// which action overflowed), and its log-density of its own action is never NaN.
+        #[test]
+        fn accepted_policies_act_finitely_or_say_why(
+            parts in policy_parts(),
+            rows in 1usize..4,
+            observation in prop::collection::vec(observation_value(), 12),
+            seed in any::<u64>(),
+        ) {
+            let built = MlpPolicy::new(
+                parts.obs_mean.clone(),
+                parts.obs_std.clone(),
+                parts.layers.clone(),
+                parts.output,
+                parts.noise_std.clone(),
+                parts.action_low.clone(),
+                parts.action_high.clone(),
+            );
+            let mut policy = match built {
+                Ok(policy) => policy,
+                Err(e) => {
+                    prop_assert!(matches!(&e, PolicyError::Invalid(m) if !m.is_empty()), "{e:?}");
+                    return Ok(());
+                }
+            };
+            prop_assert_eq!(&policy, &parts);
+            let (od, ad) = (policy.observation_dim(), policy.action_dim());
+            let observations = &observation[..(rows * od).min(observation.len()) / od * od];
+            let mut rng = StdRng::seed_from_u64(seed);
+            let actions = match policy.act(observations, &mut rng) {
+                Ok(actions) => actions,
+                Err(e) => {
+                    prop_assert!(matches!(e, PolicyError::NonFiniteAction { .. }), "{e:?}");
+                    prop_assert!(!e.to_string().is_empty());
+                    return Ok(());
+                }
+            };
+            prop_assert_eq!(actions.len(), observations.len() / od * ad);
+            for (k, (obs, action)) in observations.chunks_exact(od).zip(actions.chunks_exact(ad)).enumerate() {
+                for (j, &a) in action.iter().enumerate() {
+                    prop_assert!(a.is_finite(), "row {k} action {j}: {a}");
+                    prop_assert!(
+                        a as f64 >= policy.action_low[j] as f32 as f64 && a as f64 <= policy.action_high[j] as f32 as f64,
+                        "row {k} action {j}: {a} outside [{}, {}]", policy.action_low[j], policy.action_high[j]
+                    );
+                }
+                let mean_finite = policy.mean_action(obs).iter().all(|m| m.is_finite());
+                match policy.log_prob(obs, action) {
+                    Some(lp) => prop_assert!(!lp.is_nan(), "row {k}: log-density NaN"),
+                    None => prop_assert!(policy.noise_std.contains(&0.0) || !mean_finite, "row {k}: no log-density"),
+                }
+            }
+        }
+
+        /// A policy's JSON form parses back to the same policy when its numbers are finite (JSON
+        /// writes the others as `null`, which is refused); JSON cut, widened or spliced anywhere
+        /// is refused with a message or parses to a policy that `new` accepts or refuses.
+        #[test]
+        fn policy_json_round_trips_and_mutations_never_panic(
+            parts in policy_parts(),
+            at in any::<prop::sample::Index>(),
+            removed in 0usize..4,
+            inserted in prop::sample::select(vec!["", "[", "]", "{", "}", ",", ":", "1e400", "-", "null", "\"\"", "0", "[[]]"]),
+        ) {
+            let text = serde_json::to_string(&parts).expect("plain data");
+            let numbers = parts.obs_mean.iter().chain(&parts.obs_std).chain(&parts.noise_std)
+                .chain(&parts.action_low).chain(&parts.action_high)
+                .chain(parts.layers.iter().flat_map(|l| l.weights.iter().chain(&l.bias)));
+            match serde_json::from_str::<MlpPolicy>(&text) {
+                Ok(again) => prop_assert_eq!(&again, &parts),
+                Err(e) => prop_assert!(numbers.clone().any(|x| !x.is_finite()), "{e}"),
+            }
+            // Mutate at a character boundary (the text is ASCII).
+            let at = at.index(text.len() + 1);
+            let mutated = format!("{}{inserted}{}", &text[..at], &text[(at + removed).min(text.len())..]);
+            if let Ok(policy) = serde_json::from_str::<MlpPolicy>(&mutated) {
+                let checked = MlpPolicy::new(
+                    policy.obs_mean.clone(),
+                    policy.obs_std.clone(),
+                    policy.layers.clone(),
+                    policy.output,
+                    policy.noise_std.clone(),
+                    policy.action_low.clone(),
+                    policy.action_high.clone(),
+                );
+                if let Ok(checked) = checked {
+                    prop_assert_eq!(checked, policy);
+                }
+            }
+        }
     }
 }
