@@ -257,4 +257,108 @@ mod tests {
         let err = read_policy(&dir.path().join("missing.json")).unwrap_err();
         assert!(matches!(err, PolicyFileError::Read { .. }), "{err}");
     }
+
+    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
+    fn config(default_cases: u32) -> proptest::test_runner::Config {
+        let mut config = proptest::test_runner::Config::default();
+        if std::env::var_os("PROPTEST_CASES").is_none() {
+            config.cases = default_cases;
+        }
+        config.failure_persistence = None;
+        config
+    }
+
+    /// The linear test file, an unbounded MLP policy (its bounds written as `null`) and a
+    /// two-layer tanh policy, as JSON.
+    fn policy_texts() -> Vec<String> {
+        let unbounded = MlpPolicy::linear(
+            vec![0.0, 1.0],
+            vec![1.0, 2.0],
+            vec![vec![0.5, -0.5]],
+            vec![0.0],
+            vec![0.1],
+            vec![f64::NEG_INFINITY],
+            vec![f64::INFINITY],
+        )
+        .unwrap();
+        let layers = vec![
+            ope_core::DenseLayer {
+                weights: vec![1.0, -1.0],
+                bias: vec![0.0, 0.5],
+                activation: ope_core::Activation::Tanh,
+            },
+            ope_core::DenseLayer {
+                weights: vec![2.0, 1.0],
+                bias: vec![0.1],
+                activation: ope_core::Activation::Identity,
+            },
+        ];
+        let tanh = MlpPolicy::new(
+            vec![0.0],
+            vec![1.0],
+            layers,
+            ope_core::OutputTransform::TanhToBounds,
+            vec![0.2],
+            vec![-1.0],
+            vec![1.0],
+        )
+        .unwrap();
+        vec![LINEAR.to_string(), serde_json::to_string(&unbounded).unwrap(), serde_json::to_string(&tanh).unwrap()]
+    }
+
+    /// Text spliced into a policy file: structure, numbers JSON cannot hold, wrong types.
+    const SPLICES: [&str; 16] =
+        ["", "[", "]", "{", "}", ",", ":", "null", "1e400", "-1e400", "1e-400", "0", "-0", "\"W\":", "[[]]", "\"x\""];
+
+    proptest::proptest! {
+        #![proptest_config(config(512))]
+
+        /// Policy files cut, widened or spliced anywhere (up to three times) parse to a policy
+        /// or are refused with an error naming what is wrong; a policy that validates acts on a
+        /// finite observation with finite actions or says which action overflowed.
+        #[test]
+        fn mutated_policy_files_are_refused_or_act_finitely(
+            file in 0usize..3,
+            edits in proptest::collection::vec(
+                (proptest::prelude::any::<proptest::sample::Index>(), 0usize..4, proptest::sample::select(SPLICES.to_vec())),
+                1..4,
+            ),
+            observation_value in -1e6f32..1e6,
+        ) {
+            let mut text = policy_texts().swap_remove(file);
+            for (at, removed, inserted) in &edits {
+                // The files are ASCII, so every byte is a character boundary.
+                let at = at.index(text.len() + 1);
+                text = format!("{}{inserted}{}", &text[..at], &text[(at + removed).min(text.len())..]);
+            }
+            let parsed = match PolicyFile::from_json(&text) {
+                Ok(parsed) => parsed,
+                Err(e) => {
+                    proptest::prop_assert!(!e.to_string().is_empty());
+                    return Ok(());
+                }
+            };
+            let mut policy = match parsed.to_mlp() {
+                Ok(policy) => policy,
+                Err(e) => {
+                    proptest::prop_assert!(matches!(&e, PolicyError::Invalid(m) if !m.is_empty()), "{e:?}");
+                    return Ok(());
+                }
+            };
+            let observation = vec![observation_value; ope_core::Policy::observation_dim(&policy)];
+            let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
+            match ope_core::Policy::act(&mut policy, &observation, &mut rng) {
+                Ok(actions) => proptest::prop_assert!(actions.iter().all(|a| a.is_finite()), "{actions:?}"),
+                Err(e) => proptest::prop_assert!(matches!(e, PolicyError::NonFiniteAction { .. }), "{e:?}"),
+            }
+        }
+
+        /// Arbitrary text is refused or parsed, never a panic.
+        #[test]
+        fn arbitrary_text_never_panics(text in "\\PC{0,200}") {
+            if let Ok(parsed) = PolicyFile::from_json(&text) {
+                let _ = parsed.to_mlp();
+            }
+        }
+    }
 }
