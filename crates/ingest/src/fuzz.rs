@@ -425,15 +425,14 @@ fn any_f32() -> impl Strategy<Value = f32> {
     ]
 }
 
-/// A width that mostly keeps to `usual`, sometimes drifts, is empty or is wide.
+/// A field that mostly keeps to the `usual` width, sometimes drifts or is empty, and now and then
+/// is wide (plain values there: generating thousands of mixed ones dominated the run time).
 fn values_around(usual: usize) -> impl Strategy<Value = Vec<f32>> {
     prop_oneof![
-        12 => Just(usual),
-        1 => Just(0usize),
-        1 => 1usize..5,
-        1 => 1000usize..3000,
+        24 => prop::collection::vec(any_f32(), usual),
+        2 => prop::collection::vec(any_f32(), 0..5),
+        1 => prop::collection::vec(-100.0f32..100.0, 1000..3000),
     ]
-    .prop_flat_map(|width| prop::collection::vec(any_f32(), width))
 }
 
 /// Where a hostile step claims to be: mostly the next `t` of the current episode or the start of
