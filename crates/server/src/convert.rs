@@ -540,4 +540,65 @@ mod tests {
         };
         assert!(policy(&bad_act).unwrap_err().to_string().contains("layers[0].activation"));
     }
+
+    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
+    fn proptest_config(default_cases: u32) -> proptest::test_runner::Config {
+        let mut config = proptest::test_runner::Config::default();
+        if std::env::var_os("PROPTEST_CASES").is_none() {
+            config.cases = default_cases;
+        }
+        config.failure_persistence = None;
+        config
+    }
+
+    /// The message of an `INVALID_ARGUMENT`, which must start with the field it names.
+    fn invalid_message(e: ApiError) -> String {
+        match e {
+            ApiError::InvalidArgument(message) => message,
+            other => panic!("not INVALID_ARGUMENT: {other:?}"),
+        }
+    }
+
+    /// Text as clients send it: plausible ids, any printable text, decimal numbers.
+    fn client_text() -> impl proptest::strategy::Strategy<Value = String> {
+        use proptest::strategy::Strategy;
+        let regex = |r| proptest::string::string_regex(r).expect("a valid pattern");
+        proptest::prop_oneof![
+            regex("[A-Za-z0-9._:-]{0,140}"),
+            regex("\\PC{0,40}"),
+            proptest::num::i64::ANY.prop_map(|n| n.to_string()),
+        ]
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest_config(512))]
+
+        /// The request fields the client writes as text or numbers: a value, or
+        /// `INVALID_ARGUMENT` naming the field; never a panic.
+        #[test]
+        fn client_fields_convert_or_name_the_field(
+            text in client_text(),
+            number in proptest::num::i32::ANY,
+        ) {
+            match request_id("header.request_id", &text) {
+                Ok(None) => proptest::prop_assert!(text.is_empty()),
+                Ok(Some(id)) => {
+                    proptest::prop_assert_eq!(&id, &text);
+                    proptest::prop_assert!(id.len() <= MAX_REQUEST_ID_LEN);
+                }
+                Err(e) => proptest::prop_assert!(invalid_message(e).starts_with("header.request_id: ")),
+            }
+            match page_token(&text) {
+                Ok(None) => proptest::prop_assert!(text.is_empty()),
+                Ok(Some(id)) => proptest::prop_assert_eq!(id.to_string().parse::<i64>().ok(), Some(id)),
+                Err(e) => proptest::prop_assert!(invalid_message(e).starts_with("page_token: ")),
+            }
+            if let Err(e) = estimator(number) {
+                proptest::prop_assert!(invalid_message(e).starts_with("estimator: "));
+            }
+            if let Err(e) = interval_method(number) {
+                proptest::prop_assert!(invalid_message(e).starts_with("interval_method: "));
+            }
+        }
+    }
 }
