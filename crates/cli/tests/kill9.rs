@@ -621,7 +621,7 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
     for i in 0..TRAINING_KILLS {
         let kill = TrainingKill::draw(i, &mut rng);
         let request = training_request(reference.id, &format!("kill9-train-{i}"));
-        let job = cluster.client().create_training_job(request).await.expect("queue a job").id;
+        let job = cluster.client().create_training_job(request.clone()).await.expect("queue a job").id;
         jobs.push(job);
         let store = &cluster.store;
         let seen = match kill {
@@ -661,6 +661,11 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
         tally.check_integrity(&cluster, &format!("killing in job {job}")).await;
         if server {
             cluster.start_server().await;
+            // A client that lost the answer asks again: it must get the same job, not a second.
+            let again = cluster.client().create_training_job(request).await.expect("queue the job again").id;
+            if again != job {
+                tally.lose(format!("job {job} was queued again as job {again} after the server's kill"));
+            }
         }
         if worker {
             killed.push(KilledJob { job, attempts: at_kill.attempts, checkpoint: at_kill.checkpoint });
@@ -669,8 +674,11 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
     }
     // Every job ends, once, with the uninterrupted run's model; resumed ones from where they died.
     for &job in &jobs {
-        let done = cluster.client().watch_job(job, |_| {}).await.expect("watch a job to its end");
-        match ope_client::model_of(&done) {
+        let Ok(done) = tokio::time::timeout(STUCK, cluster.client().watch_job(job, |_| {})).await else {
+            tally.lose(format!("job {job} did not end within {STUCK:?}: {:?}", view(&cluster.store, job).await));
+            continue;
+        };
+        match ope_client::model_of(&done.expect("watch a job to its end")) {
             Ok(model) => match cluster.store.load_model_weights(ModelId(model)).await {
                 Ok(weights) if weights == reference_weights => {}
                 Ok(_) => tally.lose(format!("job {job}'s model {model} differs from the uninterrupted run's")),
@@ -753,6 +761,11 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
     // 4. After every kill: every acknowledged dataset still bit-exact, nothing stored twice.
     for (sent, id) in &uploads {
         check_dataset_bits(&cluster, &mut tally, sent, *id).await;
+    }
+    let page = pb::ListJobsRequest { page_size: 1000, ..Default::default() };
+    let queued = cluster.client().training().list_jobs(page).await.expect("list jobs").into_inner().jobs.len();
+    if queued != jobs.len() {
+        tally.lose(format!("{queued} jobs queued for {} distinct requests", jobs.len()));
     }
     let datasets = cluster.client().list_datasets().await.expect("list datasets").len();
     if datasets != uploads.len() {
