@@ -82,7 +82,9 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         assert!((estimate.normalized_value - estimate.value / HORIZON as f64).abs() < 1e-9);
         assert_eq!(estimate.mean_episode_length, HORIZON as f64, "the system never terminates");
         let support = estimate.data_support.expect("the model knows the box of its logged states");
-        assert_eq!(support.tail, 0.005);
+        // Two observation dimensions share the 1% of logged states left outside.
+        assert_eq!(support.tail, 0.0025);
+        assert!(support.logged_outside > 0.0 && support.logged_outside <= 0.01, "{support:?}");
         assert!((0.0..=1.0).contains(&support.rollouts_leaving), "{support:?}");
         assert!(support.transitions_outside <= support.rollouts_leaving, "{support:?}");
         let stored = service

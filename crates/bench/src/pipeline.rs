@@ -172,6 +172,7 @@ async fn evaluate_setting(
             termination_rate: e.termination_rate,
             server_wall_s: e.wall_time_seconds,
             rollouts_leaving_data: e.data_support.map(|d| d.rollouts_leaving),
+            states_outside_data: e.data_support.map(|d| (d.transitions_outside, d.logged_outside)),
             importance: e.importance.map(|d| {
                 let bernstein = if setting.per_step { d.normalized_bernstein_interval } else { d.bernstein_interval }
                     .unwrap_or_default();

@@ -411,7 +411,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
             );
         }
         self_check_table(out, t);
-        out.push_str("\nPer policy (estimate [95% interval], the share of model rollouts that the model terminated where any did, and the share that left the box of logged states, each dimension's 0.5–99.5% range, where any did):\n\n| policy | true ± se |");
+        out.push_str("\nPer policy (estimate [95% interval], the share of model rollouts that the model terminated where any did, and the share of sampled states outside the box of logged states that leaves 1% of them outside, beside the logged states' own share):\n\n| policy | true ± se |");
         for e in &t.estimators {
             let _ = write!(out, " {} |", e.estimator);
         }
@@ -432,8 +432,9 @@ fn run_section(out: &mut String, run: &BenchResults) {
                     }
                     None => String::new(),
                 };
-                if let Some(left) = q.rollouts_leaving_data.filter(|&l| l > 0.0) {
-                    let _ = write!(ends, " · {:.0}% left the data", 100.0 * left);
+                if let Some((model, logged)) = q.states_outside_data {
+                    let _ =
+                        write!(ends, " · {:.1}% of states off the data ({:.1}% logged)", 100.0 * model, 100.0 * logged);
                 }
                 let _ = write!(out, " {:.3} [{:.3}, {:.3}]{ends} |", q.estimate, q.ci_low, q.ci_high);
             }

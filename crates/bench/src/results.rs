@@ -164,6 +164,9 @@ pub struct PolicyEstimate {
     /// the service reported it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rollouts_leaving_data: Option<f64>,
+    /// Share of sampled model states outside that box, and of the logged states.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub states_outside_data: Option<(f64, f64)>,
     /// What an importance-sampling estimate adds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub importance: Option<ImportanceSummary>,

@@ -133,11 +133,14 @@ pub struct ValueEstimate {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DataSupport {
     /// The box is each observation dimension's `[tail, 1 − tail]` quantile range of the logged
-    /// states (e.g. 0.005).
+    /// states, the tails chosen so that at most 1% of the logged states are outside.
     pub tail: f64,
+    /// Share of the logged states outside the box: what rollouts that behave like the data show.
+    pub logged_outside: f64,
     /// Share of rollouts that sampled at least one next state outside the box.
     pub rollouts_leaving: f64,
-    /// Share of sampled next states outside the box.
+    /// Share of sampled next states outside the box: far above `logged_outside`, the rollouts
+    /// spend their time where the data is thin.
     pub transitions_outside: f64,
 }
 

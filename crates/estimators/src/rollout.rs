@@ -151,26 +151,32 @@ pub struct RolloutConfig {
 /// (observations and next observations): where the data says something about the dynamics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StateBox {
-    /// The share of logged values left outside on each side.
+    /// The share of logged values left outside on each side, per dimension.
     pub tail: f64,
     /// Lower ends, one per observation dimension.
     pub low: Vec<f32>,
     /// Upper ends.
     pub high: Vec<f32>,
+    /// Share of the logged states outside the box (some dimension beyond its range): the rate a
+    /// rollout that stays like the data would show.
+    pub logged_outside: f64,
 }
 
 impl StateBox {
-    /// 0.5% on each side: a state beyond it is rarer than 1 in 200 of the logged ones in that
-    /// dimension alone.
-    pub const DEFAULT_TAIL: f64 = 0.005;
+    /// At most 1% of the logged states lie outside the default box.
+    pub const DEFAULT_OUTSIDE_SHARE: f64 = 0.01;
 
-    /// The box of `dataset`'s logged states at `tail` (in [0, 0.5)); `None` for an empty dataset.
-    pub fn from_dataset(dataset: &Dataset, tail: f64) -> Option<Self> {
+    /// The box of `dataset`'s logged states that leaves at most `outside_share` (in [0, 1)) of
+    /// them outside: each dimension's tails are `outside_share / (2 · dimensions)`, so that by the
+    /// union bound the dimensions together exclude no more (a per-dimension tail alone would put
+    /// most states of a many-dimensional task outside some range). `None` for an empty dataset.
+    pub fn from_dataset(dataset: &Dataset, outside_share: f64) -> Option<Self> {
         let od = dataset.observation_dim;
         let rows = dataset.len() * 2;
         if rows == 0 || od == 0 {
             return None;
         }
+        let tail = outside_share / (2 * od) as f64;
         let (mut low, mut high) = (Vec::with_capacity(od), Vec::with_capacity(od));
         let mut column = Vec::with_capacity(rows);
         for d in 0..od {
@@ -182,7 +188,15 @@ impl StateBox {
             low.push(at(tail));
             high.push(at(1.0 - tail));
         }
-        Some(StateBox { tail, low, high })
+        let mut state_box = StateBox { tail, low, high, logged_outside: 0.0 };
+        let outside = dataset
+            .observations
+            .chunks_exact(od)
+            .chain(dataset.next_observations.chunks_exact(od))
+            .filter(|s| !state_box.contains(s))
+            .count();
+        state_box.logged_outside = outside as f64 / rows as f64;
+        Some(state_box)
     }
 
     fn contains(&self, state: &[f32]) -> bool {
@@ -448,6 +462,7 @@ fn data_support(
 ) -> Option<DataSupport> {
     support.map(|b| DataSupport {
         tail: b.tail,
+        logged_outside: b.logged_outside,
         rollouts_leaving: leaving as f64 / rollouts.max(1) as f64,
         transitions_outside: outside as f64 / steps.max(1) as f64,
     })
@@ -671,7 +686,7 @@ mod tests {
         let mut policy =
             MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![0.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0])
                 .unwrap();
-        let support = StateBox { tail: 0.005, low: vec![0.0], high: vec![3.5] };
+        let support = StateBox { tail: 0.005, low: vec![0.0], high: vec![3.5], logged_outside: 0.01 };
         // From 0, the next states are 1..=5: the last two of five are outside, in every rollout;
         // from 10 all five are.
         let config = RolloutConfig {
@@ -683,7 +698,7 @@ mod tests {
         };
         let e = evaluate(&Drift, &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap();
         let s = e.data_support.unwrap();
-        assert_eq!((s.tail, s.rollouts_leaving, s.transitions_outside), (0.005, 1.0, 0.4));
+        assert_eq!((s.tail, s.logged_outside, s.rollouts_leaving, s.transitions_outside), (0.005, 0.01, 1.0, 0.4));
         let members: [&dyn TransitionModel; 2] = [&Drift, &Drift];
         let e =
             evaluate_ensemble(&members, &mut policy, &[0.0, 10.0], &config, &mut |_| ControlFlow::Continue).unwrap();
@@ -712,11 +727,23 @@ mod tests {
         dataset.truncations = vec![false; 1000];
         dataset.episode_ids = vec!["0".into()];
         dataset.episode_offsets = vec![0, 1000];
-        let b = StateBox::from_dataset(&dataset, 0.005).unwrap();
+        // One dimension: 0.5% tails.
+        let b = StateBox::from_dataset(&dataset, 0.01).unwrap();
         // 2000 values, 1..=999 twice and 0 and 1000 once: the 0.5% point (the 11th smallest) is 5,
-        // the 99.5% point 995.
-        assert_eq!((b.low[0], b.high[0]), (5.0, 995.0), "{b:?}");
-        assert!(StateBox::from_dataset(&Dataset::empty(1, 1, false), 0.005).is_none());
+        // the 99.5% point 995; 0..=4 and 996..=1000 (18 values) are outside.
+        assert_eq!((b.tail, b.low[0], b.high[0]), (0.005, 5.0, 995.0), "{b:?}");
+        assert!((b.logged_outside - 18.0 / 2000.0).abs() < 1e-12, "{b:?}");
+        // Two dimensions share the 1% between them: each dimension's tails are 0.25%.
+        let wide = Dataset {
+            observation_dim: 2,
+            observations: dataset.observations.iter().flat_map(|&x| [x, 1000.0 - x]).collect(),
+            next_observations: dataset.next_observations.iter().flat_map(|&x| [x, 1000.0 - x]).collect(),
+            ..dataset.clone()
+        };
+        let b = StateBox::from_dataset(&wide, 0.01).unwrap();
+        assert_eq!(b.tail, 0.0025);
+        assert!(b.logged_outside <= 0.01, "{b:?}");
+        assert!(StateBox::from_dataset(&Dataset::empty(1, 1, false), 0.01).is_none());
     }
     use ope_core::{MlpPolicy, StepOutput};
     use rand::RngCore;

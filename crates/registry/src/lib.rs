@@ -171,7 +171,7 @@ pub fn train(
         // Every kind reports the wall time of this attempt, whatever its trainer records.
         m.entry("wall_time_s").or_insert(serde_json::json!(started.elapsed().as_secs_f64()));
         // Evaluations count the rollouts that leave the logged states (`ope_core::DataSupport`).
-        let support = ope_estimators::StateBox::from_dataset(dataset, ope_estimators::StateBox::DEFAULT_TAIL);
+        let support = ope_estimators::StateBox::from_dataset(dataset, ope_estimators::StateBox::DEFAULT_OUTSIDE_SHARE);
         m.insert("state_support".into(), serde_json::json!(support));
     }
     let (config_json, weights) = stored::encode(&members)?;

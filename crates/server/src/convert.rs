@@ -434,6 +434,7 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
             tail: d.tail,
             rollouts_leaving: d.rollouts_leaving,
             transitions_outside: d.transitions_outside,
+            logged_outside: d.logged_outside,
         }),
     }
 }
