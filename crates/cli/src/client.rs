@@ -562,7 +562,7 @@ pub async fn models(args: ServerArg) -> anyhow::Result<()> {
 }
 
 /// The model's self-check on its held-out episodes, indented under its line.
-fn print_self_check(m: &pb::Model) {
+pub(crate) fn print_self_check(m: &pb::Model) {
     let Some(c) = &m.self_check else {
         if !m.self_check_skipped.is_empty() {
             println!("  self-check: none ({})", m.self_check_skipped);

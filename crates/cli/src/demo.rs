@@ -105,6 +105,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         trained.job.id,
         started.elapsed().as_secs_f64()
     );
+    // What a user can see without the closed form: the model against its held-out episodes.
+    crate::client::print_self_check(&trained.model);
 
     println!();
     println!("{:<10} {:>10} {:>10} {:>24} {:>8}", "policy", "true", "estimate", "95% interval", "covered");
