@@ -287,6 +287,21 @@ fn evenly_spaced(rows: &[usize], limit: usize) -> Vec<usize> {
     (0..limit).map(|k| rows[k * rows.len() / limit]).collect()
 }
 
+/// The observations and actions of `rows`, each row `copies` times in a row: one model call
+/// samples `copies` transitions of every row.
+fn repeated_inputs(dataset: &Dataset, rows: &[usize], copies: usize) -> (Vec<f32>, Vec<f32>) {
+    let (od, ad) = (dataset.observation_dim, dataset.action_dim);
+    let (mut obs, mut actions) =
+        (Vec::with_capacity(rows.len() * copies * od), Vec::with_capacity(rows.len() * copies * ad));
+    for &i in rows {
+        for _ in 0..copies {
+            obs.extend_from_slice(dataset.observation(i));
+            actions.extend_from_slice(dataset.action(i));
+        }
+    }
+    (obs, actions)
+}
+
 /// The member that scores row block `block`: the members take turns, so an ensemble's score is
 /// that of its mixture.
 fn member_for<'a>(members: &[&'a dyn TransitionModel], block: usize) -> &'a dyn TransitionModel {
@@ -300,7 +315,7 @@ fn transition_check(
     config: &SelfCheckConfig,
     should_stop: &mut dyn FnMut() -> bool,
 ) -> Result<TransitionCheck, EvaluationError> {
-    let (od, ad) = (dataset.observation_dim, dataset.action_dim);
+    let od = dataset.observation_dim;
     let rows = evenly_spaced(held_out, config.scored_transitions);
     let m = config.samples_per_transition;
     // Standardise by each dimension's spread of s' − s, so that no dimension's units dominate.
@@ -333,14 +348,7 @@ fn transition_check(
         if should_stop() {
             return Err(EvaluationError::Cancelled);
         }
-        let (mut obs, mut actions) =
-            (Vec::with_capacity(chunk.len() * m * od), Vec::with_capacity(chunk.len() * m * ad));
-        for &i in chunk {
-            for _ in 0..m {
-                obs.extend_from_slice(dataset.observation(i));
-                actions.extend_from_slice(dataset.action(i));
-            }
-        }
+        let (obs, actions) = repeated_inputs(dataset, chunk, m);
         let out = member_for(members, block).step(&obs, &actions, &mut rng)?;
         crate::rollout::check_len("next_observations", obs.len() / od, out.next_observations.len(), obs.len())?;
         crate::rollout::check_len("rewards", obs.len() / od, out.rewards.len(), chunk.len() * m)?;
@@ -398,7 +406,6 @@ fn termination_check(
     config: &SelfCheckConfig,
     should_stop: &mut dyn FnMut() -> bool,
 ) -> Result<BinaryScores, EvaluationError> {
-    let (od, ad) = (dataset.observation_dim, dataset.action_dim);
     let rows = evenly_spaced(held_out, config.termination_transitions);
     let mut rng = stream_rng(config.seed, Stream::SelfCheck, u64::MAX - 1);
     let (mut probs, mut labels) = (Vec::with_capacity(rows.len()), Vec::with_capacity(rows.len()));
@@ -406,11 +413,7 @@ fn termination_check(
         if should_stop() {
             return Err(EvaluationError::Cancelled);
         }
-        let (mut obs, mut actions) = (Vec::with_capacity(chunk.len() * od), Vec::with_capacity(chunk.len() * ad));
-        for &i in chunk {
-            obs.extend_from_slice(dataset.observation(i));
-            actions.extend_from_slice(dataset.action(i));
-        }
+        let (obs, actions) = repeated_inputs(dataset, chunk, 1);
         let out = member_for(members, block).step(&obs, &actions, &mut rng)?;
         crate::rollout::check_len("terminal_probs", chunk.len(), out.terminal_probs.len(), chunk.len())?;
         probs.extend_from_slice(&out.terminal_probs);
