@@ -80,6 +80,12 @@ struct RunArgs {
     /// Seed of training and evaluation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// DSM steps of every CDSB variant (default: the mode's).
+    #[arg(long)]
+    cdsb_dsm_steps: Option<u32>,
+    /// Training batch size of every CDSB variant (default: the mode's).
+    #[arg(long)]
+    cdsb_batch_size: Option<u32>,
     /// Output folder for results.json.
     #[arg(long)]
     out: PathBuf,
@@ -178,6 +184,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         settings.rollouts = n;
     }
     settings.secondary_rollouts = args.secondary_rollouts;
+    settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
+    settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     let service = args.service.service().await?;
     let mut results = BenchResults {
         command: command_line(),

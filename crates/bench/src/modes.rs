@@ -35,6 +35,7 @@ impl Mode {
                     bridge_stages: Some(0),
                     sampling_steps: Some(20),
                     head_steps: Some(800),
+                    batch_size: None,
                 },
                 fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
                 rollouts: 200,
@@ -81,6 +82,9 @@ pub struct CdsbSettings {
     pub sampling_steps: Option<u32>,
     /// Reward and termination head steps.
     pub head_steps: Option<u32>,
+    /// Training batch size.
+    #[serde(default)]
+    pub batch_size: Option<u32>,
 }
 
 /// FQE settings sent with each policy's job; `None`/empty takes the service's default.

@@ -99,6 +99,7 @@ impl RunSettings {
                         bridge_stages: if dsm_only { Some(0) } else { self.cdsb.bridge_stages },
                         sampling_steps: self.cdsb.sampling_steps,
                         head_steps: self.cdsb.head_steps,
+                        batch_size: self.cdsb.batch_size,
                         reference: reference as i32,
                         ..Default::default()
                     }),
