@@ -230,3 +230,66 @@ async fn configured_limits_give_resource_exhausted() {
     assert_status(service.client().upload_steps("long", "", steps).await, Code::ResourceExhausted, &["30"]);
     service.shutdown().await.expect("shutdown");
 }
+
+/// `n` steps of one episode, each `width` observation values wide.
+fn wide_steps(episode: &str, n: u32, width: usize) -> Vec<pb::Step> {
+    (0..n).map(|t| step(episode, t, vec![0.25; width], 0.0)).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uploads_are_bounded_by_their_bytes_and_by_their_decoded_size() {
+    const UPLOAD: usize = 64 << 10;
+    const DECODED: usize = 48 << 10;
+    let limits = Limits { max_upload_bytes: UPLOAD, max_dataset_bytes: DECODED, ..Default::default() };
+    let service = common::start(limits, None).await;
+    let client = service.client();
+    let small = wide_steps("0", 10, 2);
+    let good = client.upload_steps("good", "", small.clone()).await.expect("a small upload");
+    let before = common::stored_rows(&service).await;
+
+    // A zstd MCAP file of 200 wide constant steps: a few KiB on the wire, 6.5 MB decoded.
+    let mut builder = ope_ingest::StepsBuilder::new(usize::MAX);
+    for s in wide_steps("0", 200, 4096) {
+        builder.push(s).unwrap();
+    }
+    let bytes = common::mcap_bytes(&builder.finish().unwrap());
+    assert!(bytes.len() < UPLOAD / 4, "the file has {} bytes", bytes.len());
+    let decoded_limit = format!("past the limit of {DECODED} bytes (--max-dataset-mib)");
+    assert_status(
+        client.upload_mcap("zstd", "", &bytes).await,
+        Code::ResourceExhausted,
+        &["would grow the dataset's decoded columns to", &decoded_limit],
+    );
+    // Steps that leave next_observation to the next step decode to about twice what was sent.
+    let mut halves = wide_steps("0", 200, 64);
+    for s in &mut halves {
+        s.next_observation.clear();
+    }
+    let sent: usize = halves.iter().map(prost::Message::encoded_len).sum();
+    assert!(sent < UPLOAD, "{sent} bytes sent");
+    assert_status(
+        client.upload_steps("halves", "", halves).await,
+        Code::ResourceExhausted,
+        &["would grow the dataset's decoded columns to", &decoded_limit],
+    );
+    // A Step stream counts against --max-upload-mib: each step repeats a 1000-byte episode id,
+    // 100 KB sent for 4 KB of columns.
+    assert_status(
+        client.upload_steps("ids", "", wide_steps(&"e".repeat(1000), 100, 2)).await,
+        Code::ResourceExhausted,
+        &["the upload reached", &format!("past the limit of {UPLOAD} bytes (--max-upload-mib)")],
+    );
+    assert_eq!(common::stored_rows(&service).await, before, "a refused upload stores nothing");
+    common::reads_work(client).await;
+    service.shutdown().await.expect("shutdown");
+
+    // The bound is the size the store reports, to the byte.
+    let at = |max_dataset_bytes: u64| Limits { max_dataset_bytes: max_dataset_bytes as usize, ..Default::default() };
+    let exact = common::start(at(good.size_bytes), None).await;
+    let stored = exact.client().upload_steps("exact", "", small.clone()).await.expect("exactly at the bound");
+    assert_eq!(stored.size_bytes, good.size_bytes);
+    let under = common::start(at(good.size_bytes - 1), None).await;
+    let needle = format!("to {} bytes, past the limit of {} bytes", good.size_bytes, good.size_bytes - 1);
+    assert_status(under.client().upload_steps("over", "", small).await, Code::ResourceExhausted, &[&needle]);
+    assert!(under.client().list_datasets().await.unwrap().is_empty());
+}

@@ -119,3 +119,85 @@ pub async fn evaluate(
     let evaluated = client.evaluate(request, |p| progress.push(*p)).await?;
     Ok((progress, evaluated.estimate, evaluated.evaluation_id))
 }
+
+/// One stored value, floats by their bits, so that equal snapshots mean bit-identical data.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Stored {
+    Null,
+    Integer(i64),
+    Real(u64),
+    Text(String),
+    Blob(Vec<u8>),
+}
+
+/// Every row of every table of the service's database (the id counters included, sqlx's own
+/// migration table left out), in a fixed order: two snapshots are equal when nothing stored changed.
+pub async fn stored_rows(service: &RunningService) -> BTreeMap<String, Vec<Vec<Stored>>> {
+    use sqlx::{sqlite::SqliteConnectOptions, Row, TypeInfo, ValueRef};
+    let options = SqliteConnectOptions::new().filename(service.database()).read_only(true);
+    let pool = sqlx::SqlitePool::connect_with(options).await.expect("open the database read-only");
+    let tables: Vec<String> = sqlx::query_scalar(
+        "SELECT name FROM sqlite_master WHERE type = 'table' AND name <> '_sqlx_migrations' ORDER BY name",
+    )
+    .fetch_all(&pool)
+    .await
+    .unwrap();
+    let mut snapshot = BTreeMap::new();
+    for table in tables {
+        let sql = format!("SELECT * FROM \"{table}\"");
+        let mut rows: Vec<Vec<Stored>> = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .fetch_all(&pool)
+            .await
+            .unwrap()
+            .iter()
+            .map(|row| {
+                (0..row.len())
+                    .map(|i| {
+                        let raw = row.try_get_raw(i).unwrap();
+                        if raw.is_null() {
+                            return Stored::Null;
+                        }
+                        match raw.type_info().name() {
+                            "INTEGER" => Stored::Integer(row.get(i)),
+                            "REAL" => Stored::Real(row.get::<f64, _>(i).to_bits()),
+                            "TEXT" => Stored::Text(row.get(i)),
+                            _ => Stored::Blob(row.get(i)),
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        rows.sort_by(|a, b| format!("{a:?}").cmp(&format!("{b:?}")));
+        snapshot.insert(table, rows);
+    }
+    pool.close().await;
+    snapshot
+}
+
+/// Every `Get*` and `List*` call of the API answers, for every stored dataset, job, model and
+/// evaluation.
+pub async fn reads_work(client: &Client) {
+    for dataset in client.list_datasets().await.expect("ListDatasets") {
+        client.datasets().get_dataset(pb::GetDatasetRequest { id: dataset.id }).await.expect("GetDataset");
+    }
+    let jobs = client.training().list_jobs(pb::ListJobsRequest::default()).await.expect("ListJobs").into_inner();
+    for job in jobs.jobs {
+        client.training().get_job(pb::GetJobRequest { id: job.id }).await.expect("GetJob");
+    }
+    for model in client.list_models().await.expect("ListModels") {
+        client.training().get_model(pb::GetModelRequest { id: model.id }).await.expect("GetModel");
+    }
+    let evaluations = client
+        .evaluation()
+        .list_evaluations(pb::ListEvaluationsRequest::default())
+        .await
+        .expect("ListEvaluations")
+        .into_inner();
+    for evaluation in evaluations.evaluations {
+        client
+            .evaluation()
+            .get_evaluation(pb::GetEvaluationRequest { id: evaluation.id })
+            .await
+            .expect("GetEvaluation");
+    }
+}

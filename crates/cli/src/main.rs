@@ -139,12 +139,17 @@ struct ServeArgs {
     /// Largest gRPC message, in MiB.
     #[arg(long, env = "OPE_MAX_MESSAGE_MIB", default_value_t = 64)]
     max_message_mib: usize,
-    /// Largest MCAP upload, in MiB.
+    /// Largest upload, in MiB: the MCAP file, or the encoded Step batches.
     #[arg(long, env = "OPE_MAX_UPLOAD_MIB", default_value_t = 2048)]
     max_upload_mib: usize,
     /// Largest dataset, in steps.
     #[arg(long, env = "OPE_MAX_DATASET_STEPS", default_value_t = 20_000_000)]
     max_dataset_steps: usize,
+    /// Largest dataset, in MiB of its decoded columns (its size_bytes). Twice the default
+    /// --max-upload-mib: steps that leave next_observation to the next step decode to about twice
+    /// their upload, and compressed MCAP chunks to far more.
+    #[arg(long, env = "OPE_MAX_DATASET_MIB", default_value_t = 4096)]
+    max_dataset_mib: usize,
     /// Evaluations that run at once.
     #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
     max_concurrent_evaluations: usize,
@@ -254,6 +259,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_message_bytes: args.max_message_mib << 20,
             max_upload_bytes: args.max_upload_mib << 20,
             max_dataset_steps: args.max_dataset_steps,
+            max_dataset_bytes: args.max_dataset_mib << 20,
             max_concurrent_evaluations: args.max_concurrent_evaluations,
             max_queued_evaluations: args.max_queued_evaluations,
             sampler_threads: args.sampler_threads.unwrap_or(Limits::default().sampler_threads).max(1),

@@ -99,6 +99,21 @@ pub enum DatasetError {
         /// The configured limit.
         limit: usize,
     },
+    /// The dataset's columns, decoded, would take more bytes than the configured limit: what a
+    /// step count alone does not bound when steps are wide or the upload was compressed.
+    #[error("step {index} (episode {episode:?}, t={t}) would grow the dataset's decoded columns to {reached} bytes, past the limit of {limit} bytes")]
+    DecodedTooLarge {
+        /// 0-based index of the step in upload order.
+        index: usize,
+        /// Episode id of the step.
+        episode: String,
+        /// Position of the step in its episode.
+        t: u32,
+        /// The size the columns would reach with this step, in bytes.
+        reached: usize,
+        /// The configured limit, in bytes.
+        limit: usize,
+    },
     /// An observation or action has zero dimensions.
     #[error("field `{field}` is empty on the first step; observations and actions need at least one value")]
     ZeroDimension {

@@ -13,6 +13,9 @@ use ope_proto::v1::Step;
 #[derive(Debug)]
 pub struct StepsBuilder {
     max_steps: usize,
+    max_bytes: usize,
+    /// What the accepted steps' columns take, counted as [`StepsBuilder::with_max_bytes`] says.
+    bytes: usize,
     data: Dataset,
     log_probs: Option<Vec<f64>>,
     seen_episodes: HashSet<String>,
@@ -28,6 +31,8 @@ impl StepsBuilder {
     pub fn new(max_steps: usize) -> Self {
         StepsBuilder {
             max_steps,
+            max_bytes: usize::MAX,
+            bytes: 0,
             data: Dataset::empty(0, 0, false),
             log_probs: None,
             seen_episodes: HashSet::new(),
@@ -35,6 +40,16 @@ impl StepsBuilder {
             last_terminal: false,
             pending_next: None,
         }
+    }
+
+    /// This builder, refusing a step that would grow the dataset's columns past `max_bytes`
+    /// ([`DatasetError::DecodedTooLarge`]). The columns are counted as the store writes them (its
+    /// `size_bytes`): per step 4 bytes per value of the observation, next observation and action,
+    /// 4 for the reward, 1 each for the two flags and 8 for a log-probability; per episode its id
+    /// (4 + its length) and an 8-byte offset, plus one offset more for the end.
+    pub fn with_max_bytes(mut self, max_bytes: usize) -> Self {
+        self.max_bytes = max_bytes;
+        self
     }
 
     /// Number of steps accepted so far.
@@ -124,7 +139,22 @@ impl StepsBuilder {
             }
         }
 
+        let step_bytes = 4 * (2 * od + ad + 1) + 2 + if step.behavior_log_prob.is_some() { 8 } else { 0 };
+        let episode_bytes = if continues { 0 } else { 4 + step.episode_id.len() + 8 };
+        let end_offset = if index == 0 { 8 } else { 0 };
+        let bytes = self.bytes.saturating_add(step_bytes + episode_bytes + end_offset);
+        if bytes > self.max_bytes {
+            return Err(DatasetError::DecodedTooLarge {
+                index,
+                episode: episode.into(),
+                t,
+                reached: bytes,
+                limit: self.max_bytes,
+            });
+        }
+
         // Validated: from here on nothing fails.
+        self.bytes = bytes;
         if continues {
             if let Some(prev) = self.pending_next.take() {
                 self.data.next_observations[prev * od..(prev + 1) * od].copy_from_slice(&step.observation);
@@ -272,6 +302,41 @@ mod tests {
         b.push(step("a", 1)).unwrap();
         assert_eq!(b.push(step("a", 2)), Err(DatasetError::TooLarge { limit: 2 }));
         assert_eq!(b.len(), 2);
+    }
+
+    #[test]
+    fn the_decoded_size_is_bounded_at_the_stored_size() {
+        // Two episodes of 2 and 1 steps, 2 observation and 1 action values, log-probabilities:
+        // 3 · (4·(2·2 + 1 + 1) + 2 + 8) step bytes, ids "a" and "bb", 3 offsets.
+        let steps = || vec![step("a", 0), step("a", 1), step("bb", 0)];
+        let size = 3 * (24 + 2 + 8) + (4 + 1) + (4 + 2) + 3 * 8;
+        let build_within = |max_bytes: usize| {
+            let mut b = StepsBuilder::new(100).with_max_bytes(max_bytes);
+            for s in steps() {
+                b.push(s)?;
+            }
+            b.finish()
+        };
+        assert_eq!(build_within(size).unwrap().len(), 3);
+        let err = build_within(size - 1).unwrap_err();
+        let refused =
+            DatasetError::DecodedTooLarge { index: 2, episode: "bb".into(), t: 0, reached: size, limit: size - 1 };
+        assert_eq!(err, refused);
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "step 2 (episode \"bb\", t=0) would grow the dataset's decoded columns to {size} bytes, past the limit \
+                 of {} bytes",
+                size - 1
+            )
+        );
+        // A refused step leaves the builder as it was: a narrower step still fits.
+        let mut b = StepsBuilder::new(100).with_max_bytes(size - 1);
+        b.push(step("a", 0)).unwrap();
+        b.push(step("a", 1)).unwrap();
+        assert!(b.push(step("bb", 0)).is_err());
+        b.push(step("b", 0)).unwrap();
+        assert_eq!(b.finish().unwrap().episode_ids, ["a", "b"]);
     }
 
     #[test]

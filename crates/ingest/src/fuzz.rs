@@ -77,7 +77,7 @@ fn bounded<T: Send + 'static>(what: &str, work: impl FnOnce() -> T + Send + 'sta
 }
 
 /// The limits the MCAP properties read with: small, so that exceeding them is cheap to reach.
-const LIMITS: McapLimits = McapLimits { max_steps: 500, max_record_bytes: 256 << 10 };
+const LIMITS: McapLimits = McapLimits { max_steps: 500, max_record_bytes: 256 << 10, max_dataset_bytes: 4 << 30 };
 
 /// The most one read of `len` bytes under [`LIMITS`] may ask for at once: buffers of a record
 /// or a chunk (up to the record limit, or the file's size for the pre-pass over uncompressed

@@ -27,12 +27,16 @@ pub struct McapLimits {
     pub max_steps: usize,
     /// Maximum size in bytes of one record (a message, a schema), after decompression.
     pub max_record_bytes: usize,
+    /// Maximum size in bytes of the decoded dataset's columns
+    /// ([`ope_core::DatasetError::DecodedTooLarge`] past that; see
+    /// [`StepsBuilder::with_max_bytes`]), which compressed chunks can make far larger than the file.
+    pub max_dataset_bytes: usize,
 }
 
 impl Default for McapLimits {
-    /// Ten million steps, 64 MiB records.
+    /// Ten million steps, 64 MiB records, 4 GiB of decoded columns.
     fn default() -> Self {
-        McapLimits { max_steps: 10_000_000, max_record_bytes: 64 << 20 }
+        McapLimits { max_steps: 10_000_000, max_record_bytes: 64 << 20, max_dataset_bytes: 4 << 30 }
     }
 }
 
@@ -245,7 +249,7 @@ pub fn read_mcap(bytes: &[u8], limits: McapLimits) -> Result<IngestedMcap, Inges
     let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
     let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
     let mut metadata = BTreeMap::new();
-    let mut builder = StepsBuilder::new(limits.max_steps);
+    let mut builder = StepsBuilder::new(limits.max_steps).with_max_bytes(limits.max_dataset_bytes);
     let mut message_index = 0usize;
     // The summary section repeats schemas and channels; only the data section counts.
     let mut in_summary = false;
@@ -515,6 +519,36 @@ mod tests {
         let bytes = written(&demo_dataset(2));
         let limits = McapLimits { max_steps: 60, ..McapLimits::default() };
         assert_eq!(read_mcap(&bytes, limits), Err(IngestError::Dataset(DatasetError::TooLarge { limit: 60 })));
+    }
+
+    /// A zstd file of wide, constant steps is small; the bound counts what its chunks decode to.
+    #[test]
+    fn compressed_wide_steps_are_bounded_by_their_decoded_size() {
+        let d = demo_dataset(1);
+        let steps: Vec<Step> = crate::steps_from_dataset(&d)
+            .into_iter()
+            .map(|mut s| {
+                s.observation = vec![0.0; 4096];
+                s.next_observation = vec![0.0; 4096];
+                s
+            })
+            .collect();
+        let messages: Vec<Vec<u8>> = steps.iter().map(|s| s.encode_to_vec()).collect();
+        let bytes = custom(Some(Compression::Zstd), step_schema(), PROTOBUF, STEP_TOPIC, &messages);
+        let log_prob = if d.behavior_log_probs.is_some() { 8 } else { 0 };
+        let episode = 4 + d.episode_ids[0].len() + 8;
+        let decoded = steps.len() * (4 * (2 * 4096 + d.action_dim + 1) + 2 + log_prob) + episode + 8;
+        assert!(bytes.len() * 50 < decoded, "{} bytes of file for {decoded} decoded", bytes.len());
+        let limits = McapLimits { max_dataset_bytes: decoded - 1, ..McapLimits::default() };
+        let err = read_mcap(&bytes, limits).unwrap_err();
+        let last = steps.len() - 1;
+        assert!(
+            matches!(err, IngestError::Dataset(DatasetError::DecodedTooLarge { index, reached, .. })
+                if index == last && reached == decoded),
+            "{err}"
+        );
+        let limits = McapLimits { max_dataset_bytes: decoded, ..McapLimits::default() };
+        assert_eq!(read_mcap(&bytes, limits).unwrap().dataset.len(), steps.len());
     }
 
     /// Every truncation and byte flip must give an error (or, where the damage is harmless, a

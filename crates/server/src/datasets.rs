@@ -54,21 +54,31 @@ impl Datasets {
         }
         let mut body = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
-            Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(StepsBuilder::new(limits.max_dataset_steps))),
+            Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(
+                StepsBuilder::new(limits.max_dataset_steps).with_max_bytes(limits.max_dataset_bytes),
+            )),
             _ => return Err(ApiError::invalid("header.format", "must be DATASET_FORMAT_MCAP or DATASET_FORMAT_STEPS")),
         };
         let mut message_index = 0usize;
+        let mut received = 0usize;
         while let Some(message) = stream.next().await {
             message_index += 1;
             let message = message.map_err(|s| ApiError::client_stream(&s, message_index, limits.max_message_bytes))?;
+            // Both formats count: a Step stream is no cheaper to hold than an MCAP file.
+            received += match &message.payload {
+                Some(Payload::McapChunk(chunk)) => chunk.len(),
+                Some(Payload::Steps(batch)) => batch.encoded_len(),
+                _ => 0,
+            };
+            if received > limits.max_upload_bytes {
+                return Err(ApiError::UploadTooLarge {
+                    index: message_index,
+                    received,
+                    limit: limits.max_upload_bytes,
+                });
+            }
             match (&mut body, message.payload) {
                 (Body::Mcap(bytes), Some(Payload::McapChunk(chunk))) => {
-                    if bytes.len() + chunk.len() > limits.max_upload_bytes {
-                        return Err(ApiError::ResourceExhausted(format!(
-                            "the upload exceeds the limit of {} bytes (at message {message_index})",
-                            limits.max_upload_bytes
-                        )));
-                    }
                     digest.update(&chunk);
                     bytes.extend_from_slice(&chunk);
                 }
@@ -96,11 +106,11 @@ impl Datasets {
             }
         }
 
-        let max_steps = limits.max_dataset_steps;
+        let (max_steps, max_dataset_bytes) = (limits.max_dataset_steps, limits.max_dataset_bytes);
         let (dataset, mut metadata) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
             match body {
                 Body::Mcap(bytes) => {
-                    let limits = ope_ingest::McapLimits { max_steps, ..Default::default() };
+                    let limits = ope_ingest::McapLimits { max_steps, max_dataset_bytes, ..Default::default() };
                     let ingested = ope_ingest::read_mcap(&bytes, limits)?;
                     Ok((ingested.dataset, ingested.metadata))
                 }

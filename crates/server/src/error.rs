@@ -26,9 +26,26 @@ pub enum ApiError {
     /// The request is well-formed but the system is not in a state to run it.
     #[error("{0}")]
     FailedPrecondition(String),
-    /// A configured limit was exceeded.
-    #[error("{0}")]
-    ResourceExhausted(String),
+    /// An upload's payload grew past the configured limit.
+    #[error(
+        "the upload reached {received} bytes at message {index}, past the limit of {limit} bytes (--max-upload-mib)"
+    )]
+    UploadTooLarge {
+        /// Which message of the stream (0 the header).
+        index: usize,
+        /// Payload bytes received up to and including that message.
+        received: usize,
+        /// The configured limit, in bytes.
+        limit: usize,
+    },
+    /// An uploaded dataset grew past a configured bound; `flag` names the server's setting.
+    #[error("{source} ({flag})")]
+    DatasetLimit {
+        /// The flag that sets the bound.
+        flag: &'static str,
+        /// Which bound, and where the dataset reached it.
+        source: DatasetError,
+    },
     /// Every compute slot is busy and the queue of evaluations waiting for one is full.
     #[error(
         "all {running} evaluation slots are busy and {waiting} evaluations already wait for one \
@@ -43,10 +60,10 @@ pub enum ApiError {
     },
     /// Uploaded logged steps are invalid.
     #[error("invalid dataset: {0}")]
-    Dataset(#[from] DatasetError),
+    Dataset(DatasetError),
     /// An uploaded MCAP file is invalid.
     #[error("invalid MCAP upload: {0}")]
-    Ingest(#[from] IngestError),
+    Ingest(IngestError),
     /// The storage layer failed or refused.
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -86,6 +103,28 @@ pub enum ApiError {
     Internal(String),
 }
 
+impl From<DatasetError> for ApiError {
+    /// The bounds of a dataset are the server's settings, not faults of the data: they are named.
+    fn from(e: DatasetError) -> Self {
+        match e {
+            DatasetError::TooLarge { .. } => ApiError::DatasetLimit { flag: "--max-dataset-steps", source: e },
+            DatasetError::DecodedTooLarge { .. } => ApiError::DatasetLimit { flag: "--max-dataset-mib", source: e },
+            e => ApiError::Dataset(e),
+        }
+    }
+}
+
+impl From<IngestError> for ApiError {
+    fn from(e: IngestError) -> Self {
+        match e {
+            IngestError::Dataset(e @ (DatasetError::TooLarge { .. } | DatasetError::DecodedTooLarge { .. })) => {
+                e.into()
+            }
+            e => ApiError::Ingest(e),
+        }
+    }
+}
+
 impl ApiError {
     /// What a failed read of message `index` of a client stream means: a message over the size
     /// limit (tonic's decoder answers OUT_OF_RANGE) is the client's, with the limit named;
@@ -105,26 +144,22 @@ impl ApiError {
 
     fn code(&self) -> Code {
         match self {
-            ApiError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
-            ApiError::InvalidArgument(_) | ApiError::Dataset(_) | ApiError::Policy(_) => Code::InvalidArgument,
-            ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
-            ApiError::ResourceExhausted(_) | ApiError::QueueFull { .. } | ApiError::MessageTooLarge { .. } => {
-                Code::ResourceExhausted
+            ApiError::InvalidArgument(_) | ApiError::Dataset(_) | ApiError::Policy(_) | ApiError::Ingest(_) => {
+                Code::InvalidArgument
             }
-            ApiError::Ingest(e) => ingest_code(e),
+            ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
+            // Bounds the server is configured with (gRPC's own code for an oversize message): the
+            // same request is accepted by a service with higher limits.
+            ApiError::UploadTooLarge { .. }
+            | ApiError::DatasetLimit { .. }
+            | ApiError::QueueFull { .. }
+            | ApiError::MessageTooLarge { .. } => Code::ResourceExhausted,
             ApiError::Store(e) => store_code(e),
             ApiError::Model(e) => model_code(e),
             ApiError::StoredModel { .. } | ApiError::Internal(_) => Code::Internal,
             ApiError::Evaluation(e) => evaluation_code(e),
             ApiError::Cancelled(_) => Code::Cancelled,
         }
-    }
-}
-
-fn ingest_code(e: &IngestError) -> Code {
-    match e {
-        IngestError::Dataset(DatasetError::TooLarge { .. }) => Code::ResourceExhausted,
-        _ => Code::InvalidArgument,
     }
 }
 
@@ -246,7 +281,30 @@ mod tests {
         let s = status(EvaluationError::InvalidConfig { field: "horizon", reason: "must be at least 1".into() });
         assert_eq!(s.code(), Code::InvalidArgument);
         assert!(s.message().contains("horizon"), "{}", s.message());
-        assert_eq!(status(DatasetError::TooLarge { limit: 30 }).code(), Code::ResourceExhausted);
+    }
+
+    #[test]
+    fn dataset_bounds_are_resource_exhausted_naming_their_flag() {
+        let s = status(DatasetError::TooLarge { limit: 30 });
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert_eq!(s.message(), "the dataset exceeds the limit of 30 steps (--max-dataset-steps)");
+        let wide = DatasetError::DecodedTooLarge { index: 7, episode: "e".into(), t: 2, reached: 1100, limit: 1024 };
+        for s in [status(wide.clone()), status(IngestError::Dataset(wide))] {
+            assert_eq!(s.code(), Code::ResourceExhausted);
+            assert_eq!(
+                s.message(),
+                "step 7 (episode \"e\", t=2) would grow the dataset's decoded columns to 1100 bytes, past the limit of \
+                 1024 bytes (--max-dataset-mib)"
+            );
+        }
+        let s = status(ApiError::UploadTooLarge { index: 3, received: 5000, limit: 4096 });
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert_eq!(
+            s.message(),
+            "the upload reached 5000 bytes at message 3, past the limit of 4096 bytes (--max-upload-mib)"
+        );
+        // Other faults of the steps stay the client's.
+        assert_eq!(status(IngestError::Dataset(DatasetError::Empty)).code(), Code::InvalidArgument);
     }
 
     #[test]

@@ -61,10 +61,14 @@ pub(crate) use state::AppState;
 pub struct Limits {
     /// Largest gRPC message accepted, in bytes.
     pub max_message_bytes: usize,
-    /// Largest MCAP upload, in bytes.
+    /// Largest upload, in bytes of its payload (the MCAP chunks, or the encoded Step batches).
     pub max_upload_bytes: usize,
     /// Largest dataset, in steps.
     pub max_dataset_steps: usize,
+    /// Largest dataset, in bytes of its decoded columns (as stored: its `size_bytes`), which a
+    /// compressed MCAP file or steps that leave out `next_observation` can make larger than
+    /// the upload.
+    pub max_dataset_bytes: usize,
     /// Largest horizon of an evaluation.
     pub max_horizon: u32,
     /// Most rollouts of one evaluation.
@@ -86,6 +90,7 @@ impl Default for Limits {
             max_message_bytes: 64 << 20,
             max_upload_bytes: 2 << 30,
             max_dataset_steps: 20_000_000,
+            max_dataset_bytes: 4 << 30,
             max_horizon: 10_000,
             max_rollouts: 1_000_000,
             max_concurrent_evaluations: 2,
