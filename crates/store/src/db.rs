@@ -24,6 +24,7 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
     (3, "created_by", include_str!("../../../migrations/0003_created_by.sql")),
     (4, "request_ids", include_str!("../../../migrations/0004_request_ids.sql")),
     (5, "evaluation_request_ids", include_str!("../../../migrations/0005_evaluation_request_ids.sql")),
+    (6, "one_model_per_job", include_str!("../../../migrations/0006_one_model_per_job.sql")),
 ];
 
 /// How hard SQLite makes each commit durable before it answers (`PRAGMA synchronous`).
@@ -341,6 +342,60 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(fresh.id.0, 4, "the deleted evaluation's id 3 is not handed out again");
+    }
+
+    /// A version-5 file at `path` holding one dataset and one job, with a model per entry of
+    /// `models` for that job.
+    async fn version_5_with_models(path: &Path, models: usize) {
+        let connect = SqliteConnectOptions::new().filename(path).create_if_missing(true).foreign_keys(true);
+        let pool = SqlitePool::connect_with(connect).await.unwrap();
+        let first_five = MIGRATIONS[..5]
+            .iter()
+            .map(|&(v, d, sql)| Migration::new(v, d.into(), MigrationType::Simple, sql.into_sql_str(), false))
+            .collect();
+        Migrator::with_migrations(first_five).run(&pool).await.unwrap();
+        let rows = [
+            "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, steps, \
+             episodes, has_behavior_log_probs, size_bytes, created_at) VALUES ('d', '', '{}', '{}', 1, 1, 1, 1, 0, 1, 0)",
+            "INSERT INTO jobs (dataset_id, name, kind, config_json, seed, validation_fraction, state, created_at, \
+             updated_at) VALUES (1, 'j', 'gaussian', '{}', 0, 0.1, 'succeeded', 0, 0)",
+        ];
+        let model = "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
+                     metrics_json, created_at) VALUES (1, 1, 'm', 'gaussian', 1, 1, '{}', '{}', 0)";
+        for statement in rows.into_iter().chain(std::iter::repeat_n(model, models)) {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&pool).await.unwrap();
+        }
+        pool.close().await;
+    }
+
+    /// Version 6 makes one model per job a rule of the schema; a file that breaks it is refused
+    /// with the constraint named and left as it was, and opens once it is repaired.
+    #[tokio::test]
+    async fn a_second_model_of_a_job_is_refused_by_the_schema() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v5.db");
+        version_5_with_models(&path, 2).await;
+        let err = Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap_err();
+        assert!(matches!(err, StoreError::Migrate(_)), "{err}");
+        assert!(err.to_string().contains("UNIQUE constraint failed: models.job_id"), "{err}");
+        let pool = SqlitePool::connect_with(SqliteConnectOptions::new().filename(&path)).await.unwrap();
+        let version: i64 =
+            sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations").fetch_one(&pool).await.unwrap();
+        let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models").fetch_one(&pool).await.unwrap();
+        assert_eq!((version, models), (5, 2), "the failed migration changed nothing");
+        sqlx::query("DELETE FROM models WHERE id = 2").execute(&pool).await.unwrap();
+        pool.close().await;
+
+        let store = Store::open(path.to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        let second = "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
+                      metrics_json, created_at) VALUES (1, 1, 'again', 'gaussian', 1, 1, '{}', '{}', 0)";
+        let refused = sqlx::query(second).execute(&store.pool).await.unwrap_err();
+        assert!(refused.to_string().contains("UNIQUE constraint failed: models.job_id"), "{refused}");
+
+        let fresh = dir.path().join("fresh.db");
+        version_5_with_models(&fresh, 1).await;
+        let store = Store::open(fresh.to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        assert_eq!(store.get_model(crate::ModelId(1)).await.unwrap().name, "m", "a model per job migrates as it was");
     }
 
     #[tokio::test]

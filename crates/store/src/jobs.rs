@@ -406,6 +406,10 @@ impl Store {
     /// with [`StoreError::LeaseLost`] (storing nothing) unless `worker_id` owns the running job.
     /// The model belongs to the job's dataset; the job's checkpoint is dropped, as a finished job
     /// never resumes. A cancellation requested meanwhile does not stop it: the model exists.
+    ///
+    /// A retry by the worker that completed the job (its answer was lost after the commit)
+    /// returns the model stored then, whatever `model` holds: a job has one model, which the
+    /// schema enforces too.
     pub async fn complete_job(
         &self,
         job_id: JobId,
@@ -415,15 +419,25 @@ impl Store {
         let _timed = self.timed("complete_job");
         let now = now_ms();
         let mut tx = self.begin_write().await?;
-        let dataset_id: Option<i64> =
-            sqlx::query_scalar("SELECT dataset_id FROM jobs WHERE id = ? AND worker_id = ? AND state = 'running'")
-                .bind(job_id.0)
-                .bind(worker_id)
-                .fetch_optional(&mut *tx)
-                .await?;
-        let Some(dataset_id) = dataset_id else {
-            drop(tx);
-            return Err(self.not_owner(job_id).await);
+        let owned: Option<(i64, String, Option<i64>)> = sqlx::query_as(
+            "SELECT dataset_id, state, model_id FROM jobs WHERE id = ? AND worker_id = ? \
+             AND state IN ('running', 'succeeded')",
+        )
+        .bind(job_id.0)
+        .bind(worker_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let dataset_id = match owned {
+            Some((dataset_id, state, _)) if state == "running" => dataset_id,
+            Some((_, _, Some(stored))) => {
+                drop(tx);
+                return self.get_model(ModelId(stored)).await;
+            }
+            // Not this worker's, or succeeded but its model deleted since.
+            _ => {
+                drop(tx);
+                return Err(self.not_owner(job_id).await);
+            }
         };
         let row = sqlx::query(
             "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
@@ -719,8 +733,45 @@ mod tests {
         assert_eq!(store.get_model(model.id).await.unwrap(), model);
         assert_eq!(store.load_model_weights(model.id).await.unwrap(), b"trained");
         assert_eq!(store.latest_checkpoint(job.id).await.unwrap(), None);
-        // A finished job cannot be completed twice.
-        assert!(lost(store.complete_job(job.id, "b", new_model(b"again")).await.map(drop)));
+        // The dead worker still cannot complete it.
+        assert!(lost(store.complete_job(job.id, "a", new_model(b"a")).await.map(drop)));
+    }
+
+    #[tokio::test]
+    async fn a_retried_completion_returns_the_stored_model_and_stores_no_second() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let job = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
+        let model = store.complete_job(job.id, "a", new_model(b"trained")).await.unwrap();
+        // The same worker again, as after an answer lost past the commit: the model stored then.
+        assert_eq!(store.complete_job(job.id, "a", new_model(b"again")).await.unwrap(), model);
+        assert_eq!(store.complete_job(job.id, "a", new_model(b"trained")).await.unwrap(), model);
+        assert_eq!(count(&store, "models").await, 1);
+        assert_eq!(store.load_model_weights(model.id).await.unwrap(), b"trained");
+        let done = store.get_job(job.id).await.unwrap();
+        assert_eq!((done.state, done.model_id), (JobState::Succeeded, Some(model.id)));
+        // Any other worker has no lease on it.
+        let other = store.complete_job(job.id, "b", new_model(b"b")).await;
+        assert!(matches!(other, Err(StoreError::LeaseLost { job_id }) if job_id == job.id), "{other:?}");
+        // And the schema refuses a second model of the job whatever the code does.
+        let second = sqlx::query(
+            "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
+             metrics_json, created_at) SELECT job_id, dataset_id, name, kind, observation_dim, action_dim, \
+             config_json, metrics_json, created_at FROM models WHERE id = ?",
+        )
+        .bind(model.id.0)
+        .execute(&store.pool)
+        .await
+        .unwrap_err();
+        assert!(second.to_string().contains("UNIQUE constraint failed: models.job_id"), "{second}");
+        // A failed or cancelled job is not completed by a retry either.
+        let failed = store.create_job(new_job(dataset)).await.unwrap();
+        store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
+        store.fail_job(failed.id, "a", "diverged").await.unwrap();
+        let late = store.complete_job(failed.id, "a", new_model(b"late")).await;
+        assert!(matches!(late, Err(StoreError::LeaseLost { .. })), "{late:?}");
+        assert_eq!(count(&store, "models").await, 1);
     }
 
     #[tokio::test]
