@@ -293,3 +293,143 @@ async fn uploads_are_bounded_by_their_bytes_and_by_their_decoded_size() {
     assert_status(under.client().upload_steps("over", "", small).await, Code::ResourceExhausted, &[&needle]);
     assert!(under.client().list_datasets().await.unwrap().is_empty());
 }
+
+/// A TCP relay to `target` for one connection: forwards both ways and counts the bytes sent up
+/// until `cut` fires, then closes both sockets, as a client's network failing mid-call would.
+async fn relay(
+    target: std::net::SocketAddr,
+) -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>, tokio::sync::oneshot::Sender<()>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let up = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let (cut, mut cut_heard) = tokio::sync::oneshot::channel::<()>();
+    let counted = up.clone();
+    tokio::spawn(async move {
+        let (client, _) = listener.accept().await.unwrap();
+        let server = tokio::net::TcpStream::connect(target).await.unwrap();
+        let (mut client_read, mut client_write) = client.into_split();
+        let (mut server_read, mut server_write) = server.into_split();
+        let upward = async {
+            let mut buffer = vec![0u8; 16 << 10];
+            loop {
+                let n = client_read.read(&mut buffer).await.unwrap_or(0);
+                if n == 0 || server_write.write_all(&buffer[..n]).await.is_err() {
+                    break;
+                }
+                counted.fetch_add(n, std::sync::atomic::Ordering::SeqCst);
+            }
+        };
+        let downward = async {
+            let _ = tokio::io::copy(&mut server_read, &mut client_write).await;
+        };
+        tokio::select! {
+            _ = &mut cut_heard => {}
+            _ = async { tokio::join!(upward, downward) } => {}
+        }
+    });
+    (address, up, cut)
+}
+
+/// The log lines of the tasks of this thread.
+#[derive(Clone, Default)]
+struct Logs(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Logs {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(bytes);
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl tracing_subscriber::fmt::MakeWriter<'_> for Logs {
+    type Writer = Logs;
+
+    fn make_writer(&self) -> Logs {
+        self.clone()
+    }
+}
+
+// One thread, so that the thread's log subscriber hears the server's tasks too.
+#[tokio::test(flavor = "current_thread")]
+async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
+    use std::sync::atomic::Ordering;
+
+    use prost::Message as _;
+    use tracing_subscriber::util::SubscriberInitExt;
+
+    use pb::upload_dataset_request::Payload;
+    let logs = Logs::default();
+    let _heard = tracing_subscriber::fmt().with_writer(logs.clone()).with_ansi(false).finish().set_default();
+    let config = ope_service::ServiceConfig {
+        metrics: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        worker: None,
+        ..Default::default()
+    };
+    let service = ope_service::start(config).await.expect("start");
+    let dataset = common::demo_dataset(200, 1);
+    service.client().upload_mcap("good", "", &common::mcap_bytes(&dataset)).await.expect("a whole upload");
+    let before = common::stored_rows(&service).await;
+
+    let mcap = common::mcap_bytes(&dataset);
+    let steps = ope_ingest::steps_from_dataset(&dataset);
+    let bodies = [
+        (pb::DatasetFormat::Mcap, mcap.chunks(4096).map(|c| Payload::McapChunk(c.to_vec())).collect::<Vec<_>>()),
+        (
+            pb::DatasetFormat::Steps,
+            steps.chunks(100).map(|c| Payload::Steps(pb::StepBatch { steps: c.to_vec() })).collect(),
+        ),
+    ];
+    for (cuts, (format, body)) in bodies.into_iter().enumerate() {
+        let (address, sent_up, cut) = relay(service.address()).await;
+        let client = ope_client::Client::connect(&format!("http://{address}")).await.unwrap();
+        let (send, receive) = tokio::sync::mpsc::channel(body.len() + 1);
+        let mut stub = client.datasets();
+        let call =
+            tokio::spawn(
+                async move { stub.upload_dataset(tokio_stream::wrappers::ReceiverStream::new(receive)).await },
+            );
+        let header = pb::DatasetHeader { name: "cut".into(), format: format as i32, ..Default::default() };
+        let half = &body[..body.len() / 2];
+        let half_bytes: usize =
+            half.iter().map(|p| pb::UploadDatasetRequest { payload: Some(p.clone()) }.encoded_len()).sum();
+        for payload in std::iter::once(Payload::Header(header)).chain(half.iter().cloned()) {
+            send.send(pb::UploadDatasetRequest { payload: Some(payload) }).await.unwrap();
+        }
+        // Half the stream is through the relay and read by the server: then the network fails.
+        while sent_up.load(Ordering::SeqCst) < half_bytes {
+            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+        cut.send(()).unwrap();
+        // The client sees its own transport's error; the stream was never ended.
+        let seen = call.await.unwrap().expect_err("the upload cannot succeed");
+        assert_eq!(seen.code(), Code::Unknown, "{seen:?}");
+        drop(send);
+
+        let cancelled = [
+            ("grpc_service", "ope.v1.DatasetService"),
+            ("grpc_method", "UploadDataset"),
+            ("grpc_type", "client_stream"),
+            ("grpc_code", "CANCELLED"),
+        ];
+        let count = (cuts + 1) as f64;
+        let address = service.metrics_address().unwrap();
+        crate::metrics::scrape::until(address, |s| s.get("ope_grpc_server_handled_total", &cancelled) == Some(count))
+            .await;
+        let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+        let lines: Vec<&str> = text.lines().filter(|l| l.contains("call cancelled")).collect();
+        assert_eq!(lines.len(), cuts + 1, "{text}");
+        let line = lines[cuts];
+        assert!(
+            line.contains("grpc_code=\"CANCELLED\"") && line.contains("the client stream failed at message"),
+            "{line}"
+        );
+        assert_eq!(common::stored_rows(&service).await, before, "nothing of a cut upload is stored");
+        common::reads_work(service.client()).await;
+    }
+}

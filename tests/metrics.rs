@@ -1,7 +1,7 @@
 //! The Prometheus endpoint of the real service: calls counted by method and code, the latency
 //! histogram, what evaluations and training did, scraped over HTTP and parsed.
 
-mod scrape {
+pub(crate) mod scrape {
     use std::{collections::BTreeMap, net::SocketAddr, time::Duration};
 
     use tokio::io::{AsyncReadExt, AsyncWriteExt};

@@ -228,6 +228,11 @@ impl From<ApiError> for Status {
                 tracing::warn!(%reference, error = %e, "request failed; the client may retry");
                 Status::new(code, format!("the service is busy; retry later (reference {reference})"))
             }
+            // The client is gone and will not read this; the log is the only record of why.
+            Code::Cancelled => {
+                tracing::info!(grpc_code = "CANCELLED", reason = %e, "call cancelled");
+                Status::new(code, e.to_string())
+            }
             // Only ownership refuses with this code here (the auth layer answers roles itself).
             Code::PermissionDenied => {
                 Status::new(code, format!("{e}; deleting or cancelling another principal's work needs the admin role"))
@@ -332,6 +337,15 @@ mod tests {
         );
         let gone = Status::from(ApiError::client_stream(&tonic::Status::cancelled("h2 reset"), 1, 4096));
         assert_eq!(gone.code(), Code::Cancelled);
+        // What tonic hands the handler when the client's connection breaks mid-stream
+        // (`tests/bad_input.rs` `an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing`).
+        let broken = tonic::Status::unknown("h2 protocol error: error reading a body from connection");
+        let s = Status::from(ApiError::client_stream(&broken, 70, 4096));
+        assert_eq!(s.code(), Code::Cancelled);
+        assert_eq!(
+            s.message(),
+            "the client stream failed at message 70: h2 protocol error: error reading a body from connection"
+        );
     }
 
     #[test]
