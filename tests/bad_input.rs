@@ -433,3 +433,364 @@ async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
         common::reads_work(service.client()).await;
     }
 }
+
+type Call = std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), tonic::Status>> + Send>>;
+
+/// One known class of bad input: the call, the code it must get, and words its message must hold.
+struct Bad {
+    class: &'static str,
+    code: Code,
+    needles: Vec<&'static str>,
+    call: Call,
+}
+
+fn status_of(e: impl common::Failure) -> tonic::Status {
+    e.status().clone()
+}
+
+/// Every class of bad input the service refuses, sent to a service holding a dataset, a job, its
+/// model and an evaluation: each gets its code and a message naming what was wrong, and after
+/// each, every table is bit-identical to before and every `Get*`/`List*` answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_known_bad_input_is_refused_and_changes_nothing() {
+    use pb::upload_dataset_request::Payload;
+    let service = common::start_with_worker().await;
+    let client = service.client().clone();
+    let bytes = common::mcap_bytes(&common::demo_dataset(20, 1));
+    let good = client.upload_mcap("good", "", &bytes).await.expect("valid upload");
+    let mut job = common::gaussian_job(good.id, 50, 0);
+    job.request_id = "train-1".into();
+    let queued = client.create_training_job(job.clone()).await.expect("job");
+    let model_id = common::watch(&client, queued.id).await.pop().unwrap().model_id.expect("model");
+    let policy = ope_envs::LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
+    let ok = common::request(model_id, "p", &policy, 10, 100, 0);
+    common::evaluate(&client, ok.clone()).await.expect("an evaluation");
+    let before = common::stored_rows(&service).await;
+
+    let mut cases: Vec<Bad> = Vec::new();
+    let mut bad = |class, code, needles: &[&'static str], call: Call| {
+        cases.push(Bad { class, code, needles: needles.to_vec(), call });
+    };
+    let upload = |format: pb::DatasetFormat, request_id: &str, body: Vec<Payload>| -> Call {
+        let c = client.clone();
+        let header = pb::DatasetHeader { format: format as i32, request_id: request_id.into(), ..Default::default() };
+        let messages: Vec<_> = std::iter::once(Payload::Header(header))
+            .chain(body)
+            .map(|p| pb::UploadDatasetRequest { payload: Some(p) })
+            .collect();
+        Box::pin(async move { c.datasets().upload_dataset(tokio_stream::iter(messages)).await.map(drop) })
+    };
+    let steps = |steps: Vec<pb::Step>| vec![Payload::Steps(pb::StepBatch { steps })];
+    let mcap = |b: &[u8]| vec![Payload::McapChunk(b.to_vec())];
+    use pb::DatasetFormat::{Mcap, Steps};
+
+    // Uploads.
+    bad(
+        "truncated MCAP",
+        Code::InvalidArgument,
+        &["MCAP", "truncated or corrupt"],
+        upload(Mcap, "", mcap(&bytes[..bytes.len() / 2])),
+    );
+    let mut flipped = bytes.clone();
+    flipped[200..260].iter_mut().for_each(|b| *b ^= 0x5a);
+    bad("corrupt MCAP", Code::InvalidArgument, &["MCAP"], upload(Mcap, "", mcap(&flipped)));
+    bad(
+        "MCAP without a Step channel",
+        Code::InvalidArgument,
+        &["ope.v1.Step"],
+        upload(Mcap, "", mcap(&foreign_mcap())),
+    );
+    let two = |o: Vec<f32>| vec![step("0", 0, vec![0.0, 0.0], 1.0), step("0", 1, o, 1.0)];
+    bad(
+        "wrong dimensions",
+        Code::InvalidArgument,
+        &["step 1", "`observation` has 3 values, expected 2"],
+        upload(Steps, "", steps(two(vec![0.0; 3]))),
+    );
+    bad(
+        "infinite value",
+        Code::InvalidArgument,
+        &["step 1", "`observation` holds a non-finite value at position 1"],
+        upload(Steps, "", steps(two(vec![0.0, f32::INFINITY]))),
+    );
+    let mut nan = two(vec![0.0, 0.0]);
+    nan[1].reward = f32::NAN;
+    bad("NaN value", Code::InvalidArgument, &["step 1", "`reward`"], upload(Steps, "", steps(nan)));
+    let gap = vec![step("0", 0, vec![0.0], 1.0), step("0", 2, vec![0.0], 1.0)];
+    bad("steps out of order", Code::InvalidArgument, &["expected t=1, got t=2"], upload(Steps, "", steps(gap)));
+    let mut early = two(vec![0.0, 0.0]);
+    early[0].terminal = true;
+    bad("terminal before the end", Code::InvalidArgument, &["step 0", "terminal"], upload(Steps, "", steps(early)));
+    bad("no steps", Code::InvalidArgument, &["empty"], upload(Steps, "", vec![]));
+    let c = client.clone();
+    let headless = vec![pb::UploadDatasetRequest { payload: Some(Payload::McapChunk(bytes.clone())) }];
+    bad(
+        "no header",
+        Code::InvalidArgument,
+        &["payload", "header"],
+        Box::pin(async move { c.datasets().upload_dataset(tokio_stream::iter(headless)).await.map(drop) }),
+    );
+    let second = vec![Payload::Header(pb::DatasetHeader::default())];
+    bad("a second header", Code::InvalidArgument, &["message 1: a second header"], upload(Steps, "", second));
+    bad(
+        "payload of the other format",
+        Code::InvalidArgument,
+        &["expected steps for DATASET_FORMAT_STEPS"],
+        upload(Steps, "", mcap(&bytes)),
+    );
+    bad(
+        "no format",
+        Code::InvalidArgument,
+        &["header.format"],
+        upload(pb::DatasetFormat::Unspecified, "", mcap(&bytes)),
+    );
+    bad("bad request_id", Code::InvalidArgument, &["header.request_id"], upload(Mcap, "a b", mcap(&bytes)));
+
+    // Training jobs.
+    let train = |r: pb::CreateTrainingJobRequest| -> Call {
+        let c = client.clone();
+        Box::pin(async move { c.training().create_training_job(r).await.map(drop) })
+    };
+    let gaussian = |edit: fn(&mut pb::GaussianHyperparameters)| {
+        let mut r = common::gaussian_job(good.id, 10, 0);
+        if let Some(pb::create_training_job_request::Hyperparameters::Gaussian(h)) = &mut r.hyperparameters {
+            edit(h);
+        }
+        r
+    };
+    bad("unknown dataset", Code::NotFound, &["dataset 999 not found"], train(common::gaussian_job(999, 10, 0)));
+    let mut r = common::gaussian_job(good.id, 10, 0);
+    r.validation_fraction = Some(0.9);
+    bad("validation fraction out of range", Code::InvalidArgument, &["validation_fraction"], train(r));
+    bad("zero-width layer", Code::InvalidArgument, &["hidden_sizes[0]"], train(gaussian(|h| h.hidden_sizes = vec![0])));
+    bad(
+        "too wide a layer",
+        Code::InvalidArgument,
+        &["hidden_sizes[1]"],
+        train(gaussian(|h| h.hidden_sizes = vec![8, 5000])),
+    );
+    bad("zero steps", Code::InvalidArgument, &["steps"], train(gaussian(|h| h.steps = Some(0))));
+    let mut r = common::gaussian_job(good.id, 10, 0);
+    r.ensemble_size = Some(33);
+    bad("too large an ensemble", Code::InvalidArgument, &["ensemble_size"], train(r));
+    let mut r = common::gaussian_job(good.id, 10, 0);
+    r.kind = 0;
+    bad("no model kind", Code::InvalidArgument, &["kind"], train(r));
+    let mut r = job.clone();
+    r.seed = 1;
+    bad("request_id reused for another job", Code::AlreadyExists, &["request_id \"train-1\"", "created job"], train(r));
+
+    // Evaluations.
+    let evaluate = |edit: &dyn Fn(&mut pb::EvaluatePolicyRequest)| -> Call {
+        let c = client.clone();
+        let mut r = ok.clone();
+        edit(&mut r);
+        Box::pin(async move { common::evaluate(&c, r).await.map(drop).map_err(status_of) })
+    };
+    bad("unknown model", Code::NotFound, &["model 12345 not found"], evaluate(&|r| r.model_id = 12345));
+    bad("zero horizon", Code::InvalidArgument, &["horizon"], evaluate(&|r| r.horizon = 0));
+    bad(
+        "horizon over the limit",
+        Code::InvalidArgument,
+        &["horizon", "exceeds the limit of 10000"],
+        evaluate(&|r| r.horizon = 10_001),
+    );
+    bad("one rollout", Code::InvalidArgument, &["rollouts"], evaluate(&|r| r.rollouts = 1));
+    bad(
+        "rollouts over the limit",
+        Code::InvalidArgument,
+        &["rollouts", "exceeds the limit of 1000000"],
+        evaluate(&|r| r.rollouts = 1_000_001),
+    );
+    bad(
+        "rollout batch over the limit",
+        Code::InvalidArgument,
+        &["batch_size", "exceeds the limit of 65536"],
+        evaluate(&|r| r.batch_size = 65_537),
+    );
+    bad("gamma out of range", Code::InvalidArgument, &["gamma"], evaluate(&|r| r.gamma = 1.5));
+    bad(
+        "confidence level out of range",
+        Code::InvalidArgument,
+        &["confidence_level"],
+        evaluate(&|r| r.confidence_level = 1.0),
+    );
+    bad(
+        "return quantile level out of range",
+        Code::InvalidArgument,
+        &["return_quantile_levels"],
+        evaluate(&|r| r.return_quantile_levels = vec![1.5]),
+    );
+    bad(
+        "start states of the wrong width",
+        Code::InvalidArgument,
+        &["start_states"],
+        evaluate(&|r| r.start_states = Some(pb::StartStates { observations: vec![0.0; 3] })),
+    );
+    bad(
+        "non-finite start state",
+        Code::InvalidArgument,
+        &["start_states.observations", "not finite"],
+        evaluate(&|r| r.start_states = Some(pb::StartStates { observations: vec![0.0, f32::NAN] })),
+    );
+    bad("no policy", Code::InvalidArgument, &["policy"], evaluate(&|r| r.policy = None));
+    bad(
+        "policy with a NaN weight",
+        Code::InvalidArgument,
+        &["policy.mlp", "must be finite"],
+        evaluate(&|r| {
+            if let Some(pb::policy::Kind::Mlp(mlp)) = &mut r.policy.as_mut().unwrap().kind {
+                mlp.layers[0].weights[0] = f64::NAN;
+            }
+        }),
+    );
+    let wide = ope_core::MlpPolicy::linear(
+        vec![0.0; 3],
+        vec![1.0; 3],
+        vec![vec![0.1; 3]],
+        vec![0.0],
+        vec![0.1],
+        vec![-1.0],
+        vec![1.0],
+    )
+    .unwrap();
+    let wide = ope_client::policy_message("wide", &wide);
+    bad(
+        "policy of other dimensions than the model",
+        Code::InvalidArgument,
+        &["3 observation"],
+        evaluate(&move |r| r.policy = Some(wide.clone())),
+    );
+    bad(
+        "unknown estimator",
+        Code::InvalidArgument,
+        &["estimator", "unknown value 99"],
+        evaluate(&|r| r.estimator = 99),
+    );
+    bad(
+        "dataset_id on a model-based evaluation",
+        Code::InvalidArgument,
+        &["dataset_id"],
+        evaluate(&|r| r.dataset_id = Some(1)),
+    );
+    bad("bad request_id", Code::InvalidArgument, &["request_id"], evaluate(&|r| r.request_id = "x".repeat(200)));
+    let c = client.clone();
+    let single = pb::EvaluatePolicySetRequest {
+        model_id,
+        policies: vec![ok.policy.clone().unwrap()],
+        horizon: 10,
+        rollouts: 100,
+        ..Default::default()
+    };
+    bad(
+        "a policy set of one",
+        Code::InvalidArgument,
+        &["policies", "got 1"],
+        Box::pin(async move { c.evaluation().evaluate_policy_set(single).await.map(drop) }),
+    );
+
+    // Lookups, paging, deletes and cancels.
+    let c = client.clone();
+    bad(
+        "unknown dataset id",
+        Code::NotFound,
+        &["dataset 999"],
+        Box::pin(async move { c.datasets().get_dataset(pb::GetDatasetRequest { id: 999 }).await.map(drop) }),
+    );
+    let c = client.clone();
+    bad(
+        "unknown job id",
+        Code::NotFound,
+        &["job 999"],
+        Box::pin(async move { c.training().get_job(pb::GetJobRequest { id: 999 }).await.map(drop) }),
+    );
+    let c = client.clone();
+    bad(
+        "unknown model id",
+        Code::NotFound,
+        &["model 999"],
+        Box::pin(async move { c.training().get_model(pb::GetModelRequest { id: 999 }).await.map(drop) }),
+    );
+    let c = client.clone();
+    bad(
+        "unknown evaluation id",
+        Code::NotFound,
+        &["evaluation 999"],
+        Box::pin(async move { c.evaluation().get_evaluation(pb::GetEvaluationRequest { id: 999 }).await.map(drop) }),
+    );
+    let c = client.clone();
+    bad(
+        "bad page token",
+        Code::InvalidArgument,
+        &["page_token"],
+        Box::pin(async move {
+            c.datasets()
+                .list_datasets(pb::ListDatasetsRequest { page_size: 10, page_token: "garbage".into() })
+                .await
+                .map(drop)
+        }),
+    );
+    let c = client.clone();
+    bad(
+        "bad page token",
+        Code::InvalidArgument,
+        &["page_token"],
+        Box::pin(async move {
+            c.training()
+                .list_jobs(pb::ListJobsRequest { page_token: "-1x".into(), ..Default::default() })
+                .await
+                .map(drop)
+        }),
+    );
+    let c = client.clone();
+    bad(
+        "bad page token",
+        Code::InvalidArgument,
+        &["page_token"],
+        Box::pin(async move {
+            c.evaluation()
+                .list_evaluations(pb::ListEvaluationsRequest { page_token: "?".into(), ..Default::default() })
+                .await
+                .map(drop)
+        }),
+    );
+    let c = client.clone();
+    bad(
+        "deleting a dataset in use without force",
+        Code::FailedPrecondition,
+        &[],
+        Box::pin(async move {
+            c.datasets().delete_dataset(pb::DeleteDatasetRequest { id: good.id, force: false }).await.map(drop)
+        }),
+    );
+    let c = client.clone();
+    bad(
+        "deleting an unknown dataset",
+        Code::NotFound,
+        &["dataset 999"],
+        Box::pin(async move {
+            c.datasets().delete_dataset(pb::DeleteDatasetRequest { id: 999, force: true }).await.map(drop)
+        }),
+    );
+    let c = client.clone();
+    let finished = queued.id;
+    bad(
+        "cancelling a finished job",
+        Code::FailedPrecondition,
+        &[],
+        Box::pin(async move { c.training().cancel_job(pb::CancelJobRequest { id: finished }).await.map(drop) }),
+    );
+
+    let total = cases.len();
+    for Bad { class, code, needles, call } in cases {
+        let status = call.await.expect_err(class);
+        assert_eq!(status.code(), code, "{class}: {}", status.message());
+        for needle in needles {
+            assert!(status.message().contains(needle), "{class}: {:?} should mention {needle:?}", status.message());
+        }
+        assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
+        common::reads_work(&client).await;
+    }
+    assert_eq!(total, 50, "the classes RELIABILITY.md lists");
+    service.shutdown().await.expect("shutdown");
+}
