@@ -7,10 +7,10 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
-use ope_core::{BinaryScores, Checkpoint, ModelError, TrainingMonitor};
+use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::{
-    backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, PlattScaling, ProgressLog,
-    Trainable, TrainingData,
+    backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, HeldOutCalibration, ProgressLog,
+    StratifiedBatches, Trainable, TrainingData,
 };
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -94,15 +94,9 @@ struct RunState {
 /// How the termination head was calibrated and how well it scores on the validation episodes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TerminationFit {
-    /// The Platt scaling the model applies: fitted on all validation rows, and kept only when
-    /// its cross-fitted log loss beats the raw head's (with few terminal steps held out, a refit
-    /// level can be noisier than the trained one).
-    calibration: Option<PlattScaling>,
-    /// Scores of the raw head on the scored rows.
-    raw: BinaryScores,
-    /// Cross-fitted scores of the calibration: each half of the validation rows scored by a
-    /// scaling fitted on the other half. Absent when calibration is off or nothing is held out.
-    cross_fitted: Option<BinaryScores>,
+    /// The scores and the Platt scaling the model applies (fitted on the validation rows).
+    #[serde(flatten)]
+    fit: HeldOutCalibration,
     /// Which rows were scored: "validation" or, without a validation split, "train".
     split: String,
 }
@@ -665,8 +659,11 @@ impl Trainer {
 
     fn run_heads(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         let Phase::Heads(start) = self.state.phase else { return Ok(()) };
-        let batches =
-            HeadBatches::new(&self.train.terminal, self.cfg.optim.batch_size, self.cfg.head_training.terminal_share);
+        let batches = StratifiedBatches::new(
+            &self.train.terminal,
+            self.cfg.optim.batch_size,
+            self.cfg.head_training.terminal_share,
+        );
         for step in start..self.cfg.head_training.steps {
             let mut rng = stream_rng(self.seed, Stream::HeadBatch, step);
             let (idx, weights) = batches.draw(&mut rng);
@@ -707,29 +704,9 @@ impl Trainer {
             let z = terminal.forward(&tensor(x, idx.len(), dim, &self.dev)?).map_err(backend)?;
             logits.extend(z.flatten_all().and_then(|z| z.to_vec1::<f32>()).map_err(backend)?);
         }
-        let labels = &arrays.terminal;
-        let raw_probs: Vec<f32> = logits.iter().map(|&z| PlattScaling::default().probability(z)).collect();
-        let raw = BinaryScores::of(&raw_probs, labels);
-        let mut fit = TerminationFit { calibration: None, raw, cross_fitted: None, split: split.into() };
-        if !self.cfg.head_training.calibrate_termination || self.val.rows < 2 {
-            return Ok(fit);
-        }
-        // Rows are in episode order, so the two halves split (up to one episode) by episode.
-        let half = arrays.rows / 2;
-        let (first, second) = ((0..half), (half..arrays.rows));
-        let on_first = PlattScaling::fit(&logits[first.clone()], &labels[first.clone()], PLATT_PRIOR);
-        let on_second = PlattScaling::fit(&logits[second.clone()], &labels[second], PLATT_PRIOR);
-        let crossed: Vec<f32> = logits
-            .iter()
-            .enumerate()
-            .map(|(i, &z)| if i < half { on_second.probability(z) } else { on_first.probability(z) })
-            .collect();
-        let cross_fitted = BinaryScores::of(&crossed, labels);
-        if cross_fitted.log_loss < fit.raw.log_loss {
-            fit.calibration = Some(PlattScaling::fit(&logits, labels, PLATT_PRIOR));
-        }
-        fit.cross_fitted = Some(cross_fitted);
-        Ok(fit)
+        let calibrate = self.cfg.head_training.calibrate_termination && self.val.rows >= 2;
+        let fit = HeldOutCalibration::fit(&logits, &arrays.terminal, calibrate, PLATT_PRIOR);
+        Ok(TerminationFit { fit, split: split.into() })
     }
 
     fn finish(self) -> Result<TrainedCdsb, ModelError> {
@@ -737,7 +714,7 @@ impl Trainer {
         let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
         weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.averaged()));
         let mut norm = self.norm.clone();
-        norm.terminal_calibration = self.state.termination.as_ref().and_then(|t| t.calibration);
+        norm.terminal_calibration = self.state.termination.as_ref().and_then(|t| t.fit.calibration);
         let model = CdsbModel::from_parts(self.cfg.clone(), norm, model_weights(&weights)?)?;
         let s = &self.state;
         let dsm_score = s.stages.first().map(|x| x.energy_score);
@@ -764,59 +741,6 @@ impl Trainer {
             "training_examples": self.log.examples(),
         });
         Ok(TrainedCdsb { model, metrics })
-    }
-}
-
-/// Head batches: uniform, or with the terminal rows drawn to a fixed share of each batch and every
-/// row weighted by its class's share of the data over its share of the batch.
-struct HeadBatches {
-    rows: usize,
-    batch: usize,
-    terminal: Vec<usize>,
-    other: Vec<usize>,
-    /// Terminal rows per batch; 0 for uniform batches.
-    terminal_per_batch: usize,
-    /// Weights of a terminal row and of another row.
-    weights: [f32; 2],
-}
-
-impl HeadBatches {
-    fn new(terminal: &[f32], batch: usize, share: f64) -> Self {
-        let (terminal_rows, other): (Vec<usize>, Vec<usize>) = (0..terminal.len()).partition(|&i| terminal[i] > 0.5);
-        let data_share = terminal_rows.len() as f64 / terminal.len().max(1) as f64;
-        let per_batch = ((share * batch as f64).round() as usize).min(batch.saturating_sub(1));
-        let batch_share = per_batch as f64 / batch as f64;
-        // Oversampling only where it adds terminal rows and both classes exist.
-        let stratify = !terminal_rows.is_empty() && !other.is_empty() && batch_share > data_share;
-        HeadBatches {
-            rows: terminal.len(),
-            batch,
-            terminal: terminal_rows,
-            other,
-            terminal_per_batch: if stratify { per_batch } else { 0 },
-            weights: if stratify {
-                [(data_share / batch_share) as f32, ((1.0 - data_share) / (1.0 - batch_share)) as f32]
-            } else {
-                [1.0, 1.0]
-            },
-        }
-    }
-
-    /// One batch's row indices and weights.
-    fn draw(&self, rng: &mut StdRng) -> (Vec<usize>, Vec<f32>) {
-        if self.terminal_per_batch == 0 {
-            let idx: Vec<usize> = (0..self.batch).map(|_| rng.random_range(0..self.rows)).collect();
-            return (idx, vec![1.0; self.batch]);
-        }
-        let k = self.terminal_per_batch;
-        let idx: Vec<usize> = (0..self.batch)
-            .map(|j| {
-                let pool = if j < k { &self.terminal } else { &self.other };
-                pool[rng.random_range(0..pool.len())]
-            })
-            .collect();
-        let weights = (0..self.batch).map(|j| self.weights[usize::from(j >= k)]).collect();
-        (idx, weights)
     }
 }
 

@@ -2,6 +2,9 @@ use ope_core::{check_range, ModelError};
 
 /// Widest hidden layer.
 const MAX_WIDTH: usize = 4096;
+/// Most hidden layers: deeper plain ReLU MLPs do not train without normalisation or skips, and
+/// an unbounded count would let one job exhaust a worker's memory.
+const MAX_LAYERS: usize = 16;
 /// Most optimiser steps (and the longest report or checkpoint interval).
 const MAX_STEPS: u64 = 10_000_000;
 /// Largest mini-batch.
@@ -35,6 +38,15 @@ pub struct GaussianConfig {
     /// Upper bound of the predicted log-variance, in standardised units (default 1: the residual
     /// is never predicted to be much noisier than its marginal spread).
     pub max_log_var: f64,
+    /// Share of each mini-batch drawn from the terminal transitions (default 1/16: 16 terminal
+    /// rows in a batch of 256 where uniform batches see one in six batches on Hopper). The
+    /// dynamics NLL weights every row back to the data's distribution; the termination BCE does
+    /// not, so the rare class shapes the classifier, and its logit is then corrected by the known
+    /// shift of the prior. 0 keeps uniform batches.
+    pub terminal_share: f64,
+    /// Platt-scale the termination logit on the validation episodes, kept only where its
+    /// cross-fitted log loss beats the raw logit's (default true).
+    pub calibrate_termination: bool,
 }
 
 impl Default for GaussianConfig {
@@ -49,6 +61,8 @@ impl Default for GaussianConfig {
             checkpoint_every: 2000,
             min_log_var: -10.0,
             max_log_var: 1.0,
+            terminal_share: 1.0 / 16.0,
+            calibrate_termination: true,
         }
     }
 }
@@ -60,6 +74,7 @@ impl GaussianConfig {
     }
 
     fn check(&self) -> Result<(), String> {
+        check_range("hidden_sizes (layer count)", self.hidden_sizes.len(), 0, MAX_LAYERS)?;
         for (i, &h) in self.hidden_sizes.iter().enumerate() {
             check_range(&format!("hidden_sizes[{i}]"), h, 1, MAX_WIDTH)?;
         }
@@ -69,6 +84,7 @@ impl GaussianConfig {
         check_range("weight_decay", self.weight_decay, 0.0, 1.0)?;
         check_range("eval_every", self.eval_every, 1, MAX_STEPS)?;
         check_range("checkpoint_every", self.checkpoint_every, 1, MAX_STEPS)?;
+        check_range("terminal_share", self.terminal_share, 0.0, 0.5)?;
         if !(self.min_log_var.is_finite() && self.max_log_var.is_finite() && self.min_log_var < self.max_log_var) {
             return Err(format!(
                 "min_log_var ({}) must be finite and below max_log_var ({})",
@@ -95,6 +111,8 @@ mod tests {
     fn invalid_fields_are_named() {
         let c = GaussianConfig { hidden_sizes: vec![8, 0], ..Default::default() };
         assert!(matches!(c.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("hidden_sizes[1]")));
+        let deep = GaussianConfig { hidden_sizes: vec![8; 10_000], ..Default::default() };
+        assert!(matches!(deep.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("layer count")));
         let c = GaussianConfig { learning_rate: -1.0, ..Default::default() };
         assert!(matches!(c.validate(), Err(ModelError::InvalidConfig(m)) if m.contains("learning_rate")));
         let c = GaussianConfig { min_log_var: 2.0, ..Default::default() };

@@ -4,12 +4,16 @@
 //!
 //! - [`train_gaussian`] fits a [`GaussianModel`]: inputs `(s, a)` standardised; a ReLU MLP predicts
 //!   the mean and the soft-clamped log-variance of the standardised residual `s' - s` and of the
-//!   reward (Gaussian NLL) and a termination logit (BCE); AdamW on uniform mini-batches; progress,
+//!   reward (Gaussian NLL) and a termination logit (BCE); AdamW on mini-batches that hold the rare
+//!   terminal transitions at a fixed share, weighted so the loss stays unbiased
+//!   ([`ope_nn::StratifiedBatches`]), then the termination logit Platt-scaled on the validation
+//!   episodes where that helps out of sample ([`ope_nn::HeldOutCalibration`]); progress,
 //!   cancellation and resumable checkpoints through a [`ope_core::TrainingMonitor`]. All
 //!   randomness (weight init, batches) comes from the seed; the episode split is the caller's
 //!   ([`ope_nn::EpisodeSplit`]), the same for every model kind.
 //! - [`GaussianModel`] samples `s' = s + Δ`, `r` from the predicted Gaussians, both clipped to the
-//!   data range, and reports `P(terminal) = sigmoid(logit)`; one batched forward pass per step.
+//!   data range, and reports `P(terminal)` from the (calibrated) logit; one batched forward pass
+//!   per step.
 //!
 //! Training runs on candle's CPU backend, sampling on plain gemm calls; both use as many threads
 //! as `RAYON_NUM_THREADS` allows. On a loaded 2-core machine set it to 1: with 2 threads candle's

@@ -151,7 +151,10 @@ impl GaussianModel {
         for (s, row) in observations.chunks_exact(od).zip(out.rows.chunks_exact(out.width)) {
             // Row layout: mean (td), log-variance (td), termination logit.
             let (m, lv, logit) = (&row[..td], &row[td..2 * td], row[2 * td]);
-            let terminal_prob = if self.state.normalization.terminal_seen { 1.0 / (1.0 + (-logit).exp()) } else { 0.0 };
+            let terminal_prob = match norm.terminal_seen {
+                true => norm.terminal_calibration.unwrap_or_default().probability(logit),
+                false => 0.0,
+            };
             p.terminal_probs.push(terminal_prob);
             for j in 0..od {
                 p.next_observation_mean.push(s[j] + norm.target_mean[j] + norm.target_std[j] * m[j]);

@@ -65,9 +65,23 @@ impl GaussianNet {
 
 /// Mean Gaussian negative log-likelihood per target value.
 pub(crate) fn gaussian_nll(mean: &Tensor, log_var: &Tensor, target: &Tensor) -> Result<Tensor> {
+    per_value_nll(mean, log_var, target)?.mean_all()?.affine(0.5, HALF_LN_2PI)
+}
+
+/// [`gaussian_nll`] with each row weighted by `weights` (`n × 1`), whose mean should be 1.
+pub(crate) fn weighted_gaussian_nll(
+    mean: &Tensor,
+    log_var: &Tensor,
+    target: &Tensor,
+    weights: &Tensor,
+) -> Result<Tensor> {
+    per_value_nll(mean, log_var, target)?.broadcast_mul(weights)?.mean_all()?.affine(0.5, HALF_LN_2PI)
+}
+
+/// `log σ² + (y − μ)²/σ²` per value: twice the NLL without its constant.
+fn per_value_nll(mean: &Tensor, log_var: &Tensor, target: &Tensor) -> Result<Tensor> {
     let sq = (target - mean)?.sqr()?;
-    let per_value = (log_var + (sq * log_var.neg()?.exp()?)?)?;
-    per_value.mean_all()?.affine(0.5, HALF_LN_2PI)
+    log_var + (sq * log_var.neg()?.exp()?)?
 }
 
 #[cfg(test)]
@@ -85,6 +99,12 @@ mod tests {
         // N(1; 0, 1): ½ + ½ln2π; N(1; 1, 2): ½ ln 2 + ½ln2π; mean of the two.
         let expected = 0.5 * (0.5 + 0.5 * 2.0f64.ln()) + HALF_LN_2PI;
         assert!((nll as f64 - expected).abs() < 1e-6, "{nll} {expected}");
+        // Weights (2, 0) on two copies of the row: the same mean NLL as the row alone.
+        let two = |t: &Tensor| Tensor::cat(&[t, t], 0).unwrap();
+        let w = Tensor::new(&[[2.0f32], [0.0]], &dev).unwrap();
+        let weighted: f32 =
+            weighted_gaussian_nll(&two(&mean), &two(&log_var), &two(&target), &w).unwrap().to_scalar().unwrap();
+        assert!((weighted - nll).abs() < 1e-6, "{weighted} {nll}");
     }
 
     #[test]

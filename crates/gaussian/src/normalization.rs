@@ -1,5 +1,5 @@
 use ope_core::Dataset;
-use ope_nn::{column_moments, column_range};
+use ope_nn::{column_moments, column_range, PlattScaling};
 use serde::{Deserialize, Serialize};
 
 /// Standardisation constants and clipping ranges, fitted on the training data.
@@ -22,6 +22,10 @@ pub(crate) struct Normalization {
     /// terminate: a classifier trained on negatives only still leaks a small probability that
     /// would cut rollouts short.
     pub terminal_seen: bool,
+    /// Platt scaling of the termination logit, fitted on the validation episodes once training
+    /// ends (absent: the raw logit, as in models stored before calibration).
+    #[serde(default)]
+    pub terminal_calibration: Option<PlattScaling>,
 }
 
 /// Builds `[s, a]` (and, with `target`, `[s' - s, r]`) rows of `data` without standardising.
@@ -57,6 +61,7 @@ impl Normalization {
         let reward_high = all.rewards.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         Normalization {
             terminal_seen: all.terminals.iter().any(|&t| t),
+            terminal_calibration: None,
             input_mean,
             input_std,
             target_mean,

@@ -6,13 +6,13 @@ use candle_nn::{VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
 use ope_core::{Checkpoint, Dataset, ModelError, TrainingMonitor};
 use ope_nn::{
-    backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, ProgressLog, Trainable, TrainingData,
+    backend, bce_with_logits, due, init_seeded, load_tensors, save_tensors, AdamW, HeldOutCalibration, PlattScaling,
+    ProgressLog, StratifiedBatches, Trainable, TrainingData,
 };
-use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::model::{GaussianModel, GaussianModelState};
-use crate::net::{gaussian_nll, GaussianNet};
+use crate::net::{gaussian_nll, weighted_gaussian_nll, GaussianNet};
 use crate::normalization::Normalization;
 use crate::GaussianConfig;
 
@@ -20,6 +20,8 @@ use crate::GaussianConfig;
 const STAGE: &str = "dynamics";
 /// Rows per validation forward pass, to bound activation memory on large validation sets.
 const VALIDATION_CHUNK: usize = 8192;
+/// Weight of the Platt scaling's prior (see [`ope_nn::PlattScaling::fit`]).
+const PLATT_PRIOR: f64 = 1.0;
 
 /// A trained model and what its training measured.
 #[derive(Debug)]
@@ -28,7 +30,9 @@ pub struct TrainedGaussian {
     pub model: GaussianModel,
     /// Training summary: `steps`, `resumed_from_step`, `train_transitions`,
     /// `validation_transitions`, `final_train_loss`, `validation_nll`, `validation_bce` (null
-    /// without a validation split), `training_examples` (rows trained on in this run),
+    /// without a validation split), `termination` (the termination logit's validation scores and
+    /// calibration, [`ope_nn::HeldOutCalibration`]; null without a validation split or without
+    /// terminal steps), `training_examples` (rows trained on in this run),
     /// `examples_per_second`, `wall_time_s`.
     pub metrics: serde_json::Value,
 }
@@ -47,6 +51,8 @@ struct SplitTensors {
     x: Tensor,
     y: Tensor,
     done: Tensor,
+    /// The termination labels on the host, for the batches and the calibration.
+    labels: Vec<f32>,
     rows: usize,
 }
 
@@ -57,7 +63,8 @@ impl SplitTensors {
         Ok(SplitTensors {
             x: Tensor::from_vec(x, (rows, data.observation_dim + data.action_dim), device)?,
             y: Tensor::from_vec(y, (rows, data.observation_dim + 1), device)?,
-            done: Tensor::from_vec(done, (rows, 1), device)?,
+            done: Tensor::from_vec(done.clone(), (rows, 1), device)?,
+            labels: done,
             rows,
         })
     }
@@ -75,6 +82,16 @@ impl SplitTensors {
                 w * bce_with_logits(&out.terminal_logit, &self.done.narrow(0, start, len)?)?.to_scalar::<f32>()? as f64;
         }
         Ok((nll, bce))
+    }
+
+    /// The termination logits of every row.
+    fn terminal_logits(&self, net: &GaussianNet) -> candle_core::Result<Vec<f32>> {
+        let mut logits = Vec::with_capacity(self.rows);
+        for start in (0..self.rows).step_by(VALIDATION_CHUNK) {
+            let len = VALIDATION_CHUNK.min(self.rows - start);
+            logits.extend(net.forward(&self.x.narrow(0, start, len)?)?.terminal_logit.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(logits)
     }
 }
 
@@ -158,15 +175,19 @@ pub fn train_gaussian(
 
     let mut log = ProgressLog::new(config.steps);
     let mut last_validation: Option<(f64, f64)> = None;
+    let batches = StratifiedBatches::new(&train_t.labels, config.batch_size, config.terminal_share);
     for step in start_step..config.steps {
-        // 1. A uniform mini-batch, drawn from an RNG keyed by the step.
-        let mut rng = stream_rng(seed, Stream::Batch, step);
-        let idx: Vec<u32> = (0..config.batch_size).map(|_| rng.random_range(0..train_t.rows as u32)).collect();
-        // 2. NLL of the residual and reward plus BCE of termination; one AdamW step.
+        // 1. A mini-batch (terminal rows at their share), drawn from an RNG keyed by the step.
+        let (idx, weights) = batches.draw(&mut stream_rng(seed, Stream::Batch, step));
+        // 2. NLL of the residual and reward, weighted back to the data's distribution, plus the
+        //    unweighted BCE of termination (the terminal rows at their batch share, so that they
+        //    weigh in the trunk's features; the prior correction below restores the level).
         let loss = (|| -> candle_core::Result<Tensor> {
-            let idx = Tensor::from_vec(idx, config.batch_size, &device)?;
+            let idx =
+                Tensor::from_vec(idx.into_iter().map(|i| i as u32).collect::<Vec<_>>(), config.batch_size, &device)?;
+            let w = Tensor::from_vec(weights, (config.batch_size, 1), &device)?;
             let out = net.forward(&train_t.x.index_select(&idx, 0)?)?;
-            let nll = gaussian_nll(&out.mean, &out.log_var, &train_t.y.index_select(&idx, 0)?)?;
+            let nll = weighted_gaussian_nll(&out.mean, &out.log_var, &train_t.y.index_select(&idx, 0)?, &w)?;
             let bce = bce_with_logits(&out.terminal_logit, &train_t.done.index_select(&idx, 0)?)?;
             nll + bce
         })()
@@ -193,6 +214,26 @@ pub fn train_gaussian(
         }
     }
 
+    // The termination logit: the batches' prior shift taken out, then Platt-scaled on the
+    // validation episodes (rows in episode order) where that helps out of sample.
+    let mut model_state = model_state;
+    let shift = batches.prior_shift();
+    let prior_corrected = PlattScaling { a: 1.0, b: -shift };
+    model_state.normalization.terminal_calibration = (shift != 0.0).then_some(prior_corrected);
+    let termination = match &val_t {
+        Some(v) if model_state.normalization.terminal_seen => {
+            let logits: Vec<f32> =
+                v.terminal_logits(&net).map_err(backend)?.into_iter().map(|z| z - shift as f32).collect();
+            let fit = HeldOutCalibration::fit(&logits, &v.labels, config.calibrate_termination, PLATT_PRIOR);
+            if let Some(c) = fit.calibration {
+                // σ(a (z − shift) + b): one affine map of the raw logit.
+                model_state.normalization.terminal_calibration = Some(PlattScaling { a: c.a, b: c.b - c.a * shift });
+            }
+            Some(fit)
+        }
+        _ => None,
+    };
+
     let wall = started.elapsed().as_secs_f64();
     let metrics = serde_json::json!({
         "steps": config.steps,
@@ -202,6 +243,7 @@ pub fn train_gaussian(
         "final_train_loss": log.last_train_loss(),
         "validation_nll": last_validation.map(|v| v.0),
         "validation_bce": last_validation.map(|v| v.1),
+        "termination": termination,
         "training_examples": log.examples(),
         "examples_per_second": log.examples() as f64 / wall,
         "wall_time_s": wall,

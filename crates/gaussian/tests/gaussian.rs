@@ -234,3 +234,56 @@ fn evaluates_a_policy_close_to_the_analytic_value() {
     assert!((est.value - truth).abs() < allowed, "{} ± {} vs {truth}", est.value, est.standard_error);
     assert_eq!(est.estimator, "model-based/gaussian");
 }
+
+/// Rare terminations with a known rate: episodes of up to 100 steps, `s, a ~ U(−1, 1)` i.i.d. per
+/// step, and the MDP ends after a step with probability `q(s) = 0.012 u⁴`, `u = (1 + s)/2`: on
+/// average 0.24% of steps (Hopper's data has 0.06%), almost all of them at large `s`.
+fn rare_termination(s: f32) -> f64 {
+    0.012 * ((1.0 + s as f64) / 2.0).powi(4)
+}
+
+#[test]
+fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
+    let (episodes, max_len) = (500, 100);
+    let mut rng = StdRng::seed_from_u64(21);
+    let mut d = empty(1, 1);
+    for _ in 0..episodes {
+        for t in 0..max_len {
+            let (s, a) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
+            let terminal = rng.random::<f64>() < rare_termination(s);
+            let w: f32 = StandardNormal.sample(&mut rng);
+            push_step(&mut d, s, a, 1.0, A * s + B * a + NOISE_STD * w, terminal, !terminal && t == max_len - 1);
+            if terminal {
+                break;
+            }
+        }
+        end_episode(&mut d);
+    }
+    let positives = d.terminals.iter().filter(|&&t| t).count();
+    let trained = train(&d, &tiny_config(1500));
+
+    // Predicted against true probabilities on fresh conditions (the probabilities, not sampled
+    // outcomes, so the comparison carries no fresh binomial noise).
+    let n = 20_000;
+    let mut fresh = StdRng::seed_from_u64(22);
+    let s: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let a: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let p = trained.model.predict(&s, &a).unwrap().terminal_probs;
+    let mean = |keep: &dyn Fn(f32) -> bool, f: &dyn Fn(usize) -> f64| {
+        let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
+        rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
+    };
+    let (predicted, truth) = (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination(s[i])));
+    // The level is learned from about 0.9 × positives training events: relative standard error
+    // 1/√(0.9 positives) ≈ 0.1 at the 110 or so this data has; four of them.
+    let tolerance = 4.0 / (0.9 * positives as f64).sqrt();
+    assert!((predicted / truth - 1.0).abs() < tolerance, "mean P(terminal) {predicted:.5} vs {truth:.5}");
+    // Where s < −0.5 the true rate is below 2% of the average: a classifier that learned only the
+    // base rate would put 100% of it there, so 25% means the risk is placed where it is.
+    let safe = mean(&|s| s < -0.5, &|i| p[i] as f64);
+    assert!(safe < 0.25 * truth, "P(terminal) where it is nearly 0: {safe:.5} against the average {truth:.5}");
+    // Validation scores are reported. The best possible AUC here is E[u | terminal] = 5/6.
+    let scores = &trained.metrics["termination"]["raw"];
+    assert!(scores["auc"].as_f64().unwrap() > 0.65, "{scores}");
+    assert!(scores["positives"].as_u64().unwrap() > 0, "{scores}");
+}

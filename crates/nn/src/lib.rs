@@ -11,8 +11,10 @@
 //! - [`dense`]: a dense layer's forward and backward pass on the optimiser's host weights, for
 //!   hand-written training steps that skip candle's autograd;
 //! - [`column_moments`] / [`column_range`]: standardisation constants and clipping ranges;
-//! - [`bce_with_logits`] / [`weighted_bce_with_logits`], and [`PlattScaling`]:
-//!   held-out calibration of a binary classifier (scored by `ope_core::BinaryScores`);
+//! - [`bce_with_logits`] / [`weighted_bce_with_logits`], [`StratifiedBatches`] (a rare class
+//!   drawn to a fixed share of each batch, with weights that keep the loss unbiased), and
+//!   [`PlattScaling`] / [`HeldOutCalibration`]: held-out calibration of a binary classifier
+//!   (scored by `ope_core::BinaryScores`), kept only where it helps out of sample;
 //! - [`EpisodeSplit`] / [`TrainingData`]: the episode-level validation split and the bootstrap
 //!   resample drawn from the training episodes only;
 //! - [`ProgressLog`] and [`due`]: the progress/checkpoint cadence against a
@@ -28,6 +30,7 @@
 //! ```
 #![deny(missing_docs)]
 
+mod batches;
 mod cadence;
 mod calibration;
 pub mod dense;
@@ -44,8 +47,9 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor};
 use ope_core::ModelError;
 
+pub use batches::StratifiedBatches;
 pub use cadence::{due, ProgressLog};
-pub use calibration::PlattScaling;
+pub use calibration::{HeldOutCalibration, PlattScaling};
 pub use frozen::FrozenLinear;
 pub use init::init_seeded;
 pub use loss::{bce_with_logits, weighted_bce_with_logits};
