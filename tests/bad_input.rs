@@ -569,6 +569,23 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         &["hidden_sizes[1]"],
         train(gaussian(|h| h.hidden_sizes = vec![8, 5000])),
     );
+    let deep = pb::CreateTrainingJobRequest {
+        dataset_id: good.id,
+        kind: pb::ModelKind::Fqe as i32,
+        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Fqe(pb::FqeHyperparameters {
+            policy: Some(ope_client::policy_message("p", &policy)),
+            horizon: 10,
+            hidden_sizes: vec![8; 10_000],
+            ..Default::default()
+        })),
+        ..Default::default()
+    };
+    bad(
+        "too many hidden layers (FQE)",
+        Code::InvalidArgument,
+        &["hidden_sizes (layer count)", "10000 is outside [1, 16]"],
+        train(deep),
+    );
     bad("zero steps", Code::InvalidArgument, &["steps"], train(gaussian(|h| h.steps = Some(0))));
     let mut r = common::gaussian_job(good.id, 10, 0);
     r.ensemble_size = Some(33);
@@ -791,6 +808,6 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
         common::reads_work(&client).await;
     }
-    assert_eq!(total, 50, "the classes RELIABILITY.md lists");
+    assert_eq!(total, 51, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }

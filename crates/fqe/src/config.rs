@@ -4,6 +4,9 @@ use sha2::{Digest, Sha256};
 
 /// Widest hidden layer.
 const MAX_WIDTH: usize = 4096;
+/// Most hidden layers: deeper plain ReLU MLPs do not train without normalisation or skips, and
+/// an unbounded count would let one job exhaust a worker's memory.
+const MAX_LAYERS: usize = 16;
 /// Most optimiser steps (and the longest report, checkpoint or target interval).
 const MAX_STEPS: u64 = 10_000_000;
 /// Largest mini-batch.
@@ -88,6 +91,7 @@ impl FqeConfig {
         if self.hidden_sizes.is_empty() {
             return Err("hidden_sizes: at least one hidden layer is required".into());
         }
+        check_range("hidden_sizes (layer count)", self.hidden_sizes.len(), 1, MAX_LAYERS)?;
         for (i, &h) in self.hidden_sizes.iter().enumerate() {
             check_range(&format!("hidden_sizes[{i}]"), h, 1, MAX_WIDTH)?;
         }
@@ -216,5 +220,8 @@ mod tests {
         assert!(err(with(FqeConfig { horizon: 5, gamma: 0.0, ..Default::default() })).starts_with("gamma:"));
         let c = with(FqeConfig { horizon: 5, next_action_samples: 0, ..Default::default() });
         assert!(err(c).starts_with("next_action_samples:"));
+        let deep = with(FqeConfig { horizon: 5, hidden_sizes: vec![8; 10_000], ..Default::default() });
+        assert_eq!(err(deep), "hidden_sizes (layer count): 10000 is outside [1, 16]");
+        with(FqeConfig { horizon: 5, hidden_sizes: vec![8; 16], ..Default::default() }).check().unwrap();
     }
 }
