@@ -406,7 +406,8 @@ async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
         }
         tokio::time::sleep(std::time::Duration::from_millis(200)).await;
         cut.send(()).unwrap();
-        // The client sees its own transport's error; the stream was never ended.
+        // tonic's stub sees its own transport's error (`ope-client` maps it to `UNAVAILABLE`, see
+        // `a_call_whose_connection_breaks_is_unavailable_to_the_client`); the stream was never ended.
         let seen = call.await.unwrap().expect_err("the upload cannot succeed");
         assert_eq!(seen.code(), Code::Unknown, "{seen:?}");
         drop(send);
@@ -432,6 +433,35 @@ async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "nothing of a cut upload is stored");
         common::reads_work(service.client()).await;
     }
+}
+
+/// A call whose connection breaks reaches the caller of `ope-client` as `UNAVAILABLE` (a transport
+/// failure, worth retrying), not as tonic's `UNKNOWN` "transport error".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_call_whose_connection_breaks_is_unavailable_to_the_client() {
+    let service = common::start_with_worker().await;
+    let bytes = common::mcap_bytes(&common::demo_dataset(20, 1));
+    let good = service.client().upload_mcap("good", "", &bytes).await.expect("valid upload");
+    // Far too long to end while it is watched.
+    let job = service.client().create_training_job(common::gaussian_job(good.id, 1_000_000, 0)).await.expect("job");
+    let (address, _, cut) = relay(service.address()).await;
+    let client = ope_client::Client::connect(&format!("http://{address}")).await.unwrap();
+    let mut cut = Some(cut);
+    let seen = client
+        .watch_job(job.id, |_| {
+            // The network fails once the first state has arrived.
+            if let Some(cut) = cut.take() {
+                cut.send(()).unwrap();
+            }
+        })
+        .await
+        .expect_err("the watch cannot end");
+    let status = common::Failure::status(&seen);
+    assert_eq!(status.code(), Code::Unavailable, "{seen}");
+    assert!(status.message().starts_with("h2 protocol error: error reading a body from connection"), "{seen}");
+    assert!(seen.to_string().starts_with("WatchJob: "), "{seen}");
+    service.client().training().cancel_job(pb::CancelJobRequest { id: job.id }).await.expect("cancel");
+    service.shutdown().await.expect("shutdown");
 }
 
 type Call = std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), tonic::Status>> + Send>>;

@@ -1,6 +1,8 @@
 //! The one error type of the client.
 
-use tonic::Status;
+use std::error::Error as _;
+
+use tonic::{Code, Status};
 
 /// Why a client call failed.
 #[derive(Debug, thiserror::Error)]
@@ -84,6 +86,50 @@ impl ClientError {
     }
 
     pub(crate) fn rpc(call: &'static str) -> impl FnOnce(Status) -> ClientError {
-        move |status| ClientError::Rpc { call, status: Box::new(status) }
+        move |status| ClientError::Rpc { call, status: Box::new(transport_is_unavailable(status)) }
+    }
+}
+
+/// tonic reports a connection that broke or could not carry the call as `UNKNOWN` "transport
+/// error"; by gRPC convention a client sees a transport failure as `UNAVAILABLE` (worth a retry).
+/// tonic gives a source only to a status it made from a local error, never to one the server
+/// sent, so a server's own `UNKNOWN` is kept. The message keeps every cause.
+fn transport_is_unavailable(status: Status) -> Status {
+    match status.source() {
+        Some(source) if status.code() == Code::Unknown => {
+            let causes = causes(source);
+            if causes.starts_with(status.message()) {
+                Status::unavailable(causes)
+            } else {
+                Status::unavailable(format!("{}: {causes}", status.message()))
+            }
+        }
+        _ => status,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seen(status: Status) -> Status {
+        ClientError::rpc("GetDataset")(status).status().unwrap().clone()
+    }
+
+    #[test]
+    fn a_transport_failure_is_unavailable_and_a_servers_unknown_stays_unknown() {
+        let reset = std::io::Error::new(std::io::ErrorKind::ConnectionReset, "connection reset by peer");
+        let local = seen(Status::from_error(Box::new(reset)));
+        assert_eq!(local.code(), Code::Unavailable, "{local:?}");
+        assert_eq!(local.message(), "connection reset by peer");
+
+        // What the server sent, as tonic reads it from the trailers: no source.
+        let mut trailers = tonic::metadata::MetadataMap::new();
+        trailers.insert("grpc-status", "2".parse().unwrap());
+        trailers.insert("grpc-message", "the server's own".parse().unwrap());
+        let sent = seen(Status::from_header_map(&trailers.into_headers()).unwrap());
+        assert_eq!((sent.code(), sent.message()), (Code::Unknown, "the server's own"));
+        // Other codes tonic makes locally are already right.
+        assert_eq!(seen(Status::cancelled("timeout expired")).code(), Code::Cancelled);
     }
 }
