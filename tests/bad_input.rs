@@ -684,10 +684,10 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
     bad(
         "policy with a NaN weight",
         Code::InvalidArgument,
-        &["policy.mlp", "must be finite"],
+        &["policy.mlp: invalid policy: layers[0].weights[0, 1] is NaN: policy parameters must be finite"],
         evaluate(&|r| {
             if let Some(pb::policy::Kind::Mlp(mlp)) = &mut r.policy.as_mut().unwrap().kind {
-                mlp.layers[0].weights[0] = f64::NAN;
+                mlp.layers[0].weights[1] = f64::NAN;
             }
         }),
     );

@@ -207,13 +207,21 @@ impl MlpPolicy {
         {
             return invalid("output transform tanh needs finite action bounds".into());
         }
-        let all_finite = self
-            .obs_mean
-            .iter()
-            .chain(self.layers.iter().flat_map(|l| l.weights.iter().chain(&l.bias)))
-            .all(|x| x.is_finite());
-        if !all_finite {
-            return invalid("policy parameters must be finite".into());
+        // The first non-finite number, named as a client's policy file or message holds it.
+        let not_finite = |at: String, x: f64| invalid(format!("{at} is {x}: policy parameters must be finite"));
+        if let Some(j) = self.obs_mean.iter().position(|x| !x.is_finite()) {
+            return not_finite(format!("obs_mean[{j}]"), self.obs_mean[j]);
+        }
+        let mut in_dim = obs_dim;
+        for (l, layer) in self.layers.iter().enumerate() {
+            if let Some(k) = layer.weights.iter().position(|x| !x.is_finite()) {
+                // Row-major `out × in`: [output, input].
+                return not_finite(format!("layers[{l}].weights[{}, {}]", k / in_dim, k % in_dim), layer.weights[k]);
+            }
+            if let Some(o) = layer.bias.iter().position(|x| !x.is_finite()) {
+                return not_finite(format!("layers[{l}].bias[{o}]"), layer.bias[o]);
+            }
+            in_dim = layer.bias.len();
         }
         Ok(())
     }
@@ -446,6 +454,35 @@ mod tests {
         )
         .unwrap_err();
         assert!(matches!(&err, PolicyError::Invalid(m) if m.contains("no finite action")), "{err}");
+    }
+
+    #[test]
+    fn a_non_finite_number_is_named_by_its_layer_and_position() {
+        let dense = |inputs: usize, outputs: usize| DenseLayer {
+            weights: vec![0.1; inputs * outputs],
+            bias: vec![0.0; outputs],
+            activation: Activation::Tanh,
+        };
+        let build = |obs_mean: Vec<f64>, layers: Vec<DenseLayer>| {
+            let unbounded = (vec![f64::NEG_INFINITY; 4], vec![f64::INFINITY; 4]);
+            let out = OutputTransform::Identity;
+            MlpPolicy::new(obs_mean, vec![1.0; 2], layers, out, vec![0.1; 4], unbounded.0, unbounded.1).unwrap_err()
+        };
+        let message = |e: PolicyError| match e {
+            PolicyError::Invalid(m) => m,
+            other => panic!("{other}"),
+        };
+        // 2 → 8 → 4: the second layer's weights are 4 rows of 8.
+        let mut layers = vec![dense(2, 8), dense(8, 4)];
+        layers[1].weights[3 * 8 + 7] = f64::NAN;
+        assert_eq!(
+            message(build(vec![0.0; 2], layers.clone())),
+            "layers[1].weights[3, 7] is NaN: policy parameters must be finite"
+        );
+        layers[0].bias[5] = f64::NEG_INFINITY;
+        assert_eq!(message(build(vec![0.0; 2], layers)), "layers[0].bias[5] is -inf: policy parameters must be finite");
+        let err = build(vec![0.0, f64::INFINITY], vec![dense(2, 8), dense(8, 4)]);
+        assert_eq!(message(err), "obs_mean[1] is inf: policy parameters must be finite");
     }
 
     /// Regression (found by `policy_json_round_trips_and_mutations_never_panic`): JSON read
