@@ -8,6 +8,7 @@ mod fqe_and_dr;
 mod health_and_reflection;
 mod importance_sampling;
 mod job_lifecycle;
+mod load;
 mod metrics;
 mod policy_set;
 mod tls;

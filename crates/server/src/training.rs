@@ -119,7 +119,12 @@ impl TrainingService for Training {
                 if done {
                     return;
                 }
-                tokio::time::sleep(WATCH_POLL).await;
+                // A client that went away ends the poll now: a job that does not change (queued
+                // behind another, or in a long stage) would otherwise keep it alive.
+                tokio::select! {
+                    _ = tx.closed() => return,
+                    _ = tokio::time::sleep(WATCH_POLL) => {}
+                }
                 record = match store.get_job(id).await {
                     Ok(r) => r,
                     Err(e) => {
