@@ -406,7 +406,8 @@ async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
         }
         tokio::time::sleep(std::time::Duration::from_millis(200)).await;
         cut.send(()).unwrap();
-        // The client sees its own transport's error; the stream was never ended.
+        // tonic's stub sees its own transport's error (`ope-client` maps it to `UNAVAILABLE`, see
+        // `a_call_whose_connection_breaks_is_unavailable_to_the_client`); the stream was never ended.
         let seen = call.await.unwrap().expect_err("the upload cannot succeed");
         assert_eq!(seen.code(), Code::Unknown, "{seen:?}");
         drop(send);
@@ -432,6 +433,35 @@ async fn an_upload_cut_mid_stream_is_cancelled_logged_and_stores_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "nothing of a cut upload is stored");
         common::reads_work(service.client()).await;
     }
+}
+
+/// A call whose connection breaks reaches the caller of `ope-client` as `UNAVAILABLE` (a transport
+/// failure, worth retrying), not as tonic's `UNKNOWN` "transport error".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_call_whose_connection_breaks_is_unavailable_to_the_client() {
+    let service = common::start_with_worker().await;
+    let bytes = common::mcap_bytes(&common::demo_dataset(20, 1));
+    let good = service.client().upload_mcap("good", "", &bytes).await.expect("valid upload");
+    // Far too long to end while it is watched.
+    let job = service.client().create_training_job(common::gaussian_job(good.id, 1_000_000, 0)).await.expect("job");
+    let (address, _, cut) = relay(service.address()).await;
+    let client = ope_client::Client::connect(&format!("http://{address}")).await.unwrap();
+    let mut cut = Some(cut);
+    let seen = client
+        .watch_job(job.id, |_| {
+            // The network fails once the first state has arrived.
+            if let Some(cut) = cut.take() {
+                cut.send(()).unwrap();
+            }
+        })
+        .await
+        .expect_err("the watch cannot end");
+    let status = common::Failure::status(&seen);
+    assert_eq!(status.code(), Code::Unavailable, "{seen}");
+    assert!(status.message().starts_with("h2 protocol error: error reading a body from connection"), "{seen}");
+    assert!(seen.to_string().starts_with("WatchJob: "), "{seen}");
+    service.client().training().cancel_job(pb::CancelJobRequest { id: job.id }).await.expect("cancel");
+    service.shutdown().await.expect("shutdown");
 }
 
 type Call = std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), tonic::Status>> + Send>>;
@@ -569,6 +599,23 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         &["hidden_sizes[1]"],
         train(gaussian(|h| h.hidden_sizes = vec![8, 5000])),
     );
+    let deep = pb::CreateTrainingJobRequest {
+        dataset_id: good.id,
+        kind: pb::ModelKind::Fqe as i32,
+        hyperparameters: Some(pb::create_training_job_request::Hyperparameters::Fqe(pb::FqeHyperparameters {
+            policy: Some(ope_client::policy_message("p", &policy)),
+            horizon: 10,
+            hidden_sizes: vec![8; 10_000],
+            ..Default::default()
+        })),
+        ..Default::default()
+    };
+    bad(
+        "too many hidden layers (FQE)",
+        Code::InvalidArgument,
+        &["hidden_sizes (layer count)", "10000 is outside [1, 16]"],
+        train(deep),
+    );
     bad("zero steps", Code::InvalidArgument, &["steps"], train(gaussian(|h| h.steps = Some(0))));
     let mut r = common::gaussian_job(good.id, 10, 0);
     r.ensemble_size = Some(33);
@@ -637,10 +684,10 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
     bad(
         "policy with a NaN weight",
         Code::InvalidArgument,
-        &["policy.mlp", "must be finite"],
+        &["policy.mlp: invalid policy: layers[0].weights[0, 1] is NaN: policy parameters must be finite"],
         evaluate(&|r| {
             if let Some(pb::policy::Kind::Mlp(mlp)) = &mut r.policy.as_mut().unwrap().kind {
-                mlp.layers[0].weights[0] = f64::NAN;
+                mlp.layers[0].weights[1] = f64::NAN;
             }
         }),
     );
@@ -791,6 +838,6 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
         common::reads_work(&client).await;
     }
-    assert_eq!(total, 50, "the classes RELIABILITY.md lists");
+    assert_eq!(total, 51, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }
