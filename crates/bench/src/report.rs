@@ -124,43 +124,45 @@ const PYTORCH_REFERENCES: &[(&str, &str, f64, f64)] = &[
 /// the RL Unplugged datasets of the DeepMind control suite, not this data, so only a scale.
 const PAPER_CDSB: &[(&str, f64)] = &[("HalfCheetah-v5", 1.276), ("Hopper-v5", 1.0405)];
 
-/// Runs that differ only in their seed (same mode and estimators) summarised over the seeds: per
-/// task and estimator, NAE mean ± sd over seeds and the seeds' mean Spearman, regret@1 and
-/// coverage of the primary setting, beside the PyTorch references in full mode; and the paper's
-/// unit where the runs scored it. Nothing when no two runs share a mode and estimators.
+/// Every mode's runs summarised over their training seeds: per task and estimator, NAE mean ± sd
+/// over the seeds that estimator was run with and the seeds' mean Spearman, regret@1 and coverage
+/// of the primary setting, beside the PyTorch references in full mode; and the paper's unit where
+/// the runs scored it. Where two runs hold the same estimator, task and seed, the one listed first
+/// counts (list the newer run first). Quick-mode rows need two seeds; full-mode rows are shown
+/// with one, since those runs are few and long.
 fn seeds_section(out: &mut String, runs: &[BenchResults]) {
-    let estimators = |r: &BenchResults| -> Vec<String> {
+    let mut modes: Vec<Mode> = Vec::new();
+    for run in runs {
+        if !modes.contains(&run.mode) {
+            modes.push(run.mode);
+        }
+    }
+    for mode in modes {
+        let members: Vec<&BenchResults> = runs.iter().filter(|r| r.mode == mode).collect();
         let mut names: Vec<String> = Vec::new();
-        for e in r.tasks.iter().flat_map(|t| &t.estimators) {
+        for e in members.iter().flat_map(|r| &r.tasks).flat_map(|t| &t.estimators) {
             if !names.contains(&e.estimator) {
                 names.push(e.estimator.clone());
             }
         }
-        names
-    };
-    let mut groups: Vec<(Mode, Vec<String>, Vec<&BenchResults>)> = Vec::new();
-    for run in runs {
-        let key = (run.mode, estimators(run));
-        match groups.iter_mut().find(|(m, e, _)| (*m, e) == (key.0, &key.1)) {
-            Some((_, _, members)) => members.push(run),
-            None => groups.push((key.0, key.1, vec![run])),
-        }
-    }
-    for (mode, names, members) in groups {
         let mut seeds: Vec<u64> = members.iter().map(|r| r.seed).collect();
         seeds.sort_unstable();
         seeds.dedup();
         if seeds.len() < 2 {
             continue;
         }
+        let min_seeds = if mode == Mode::Full { 1 } else { 2 };
         let _ = writeln!(
             out,
-            "## {} mode over {} training seeds ({})\n",
+            "## {} mode over training seeds {}\n",
             mode.as_str(),
-            seeds.len(),
             seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
         );
-        let _ = writeln!(out, "Primary setting; each run's own section below has the details and its command.\n");
+        let _ = writeln!(
+            out,
+            "Primary setting, each estimator over the seeds it was run with; each run's own section below \
+             has the details and its command.\n"
+        );
         out.push_str(
             "| task | estimator | NAE mean ± sd over seeds | Spearman (mean) | regret@1 (mean) | coverage (mean) |\n",
         );
@@ -172,20 +174,29 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
             }
         }
         let per_seed = |task: &str, name: &str, pick: fn(&EstimatorResult) -> Option<&SettingResult>| {
-            members
-                .iter()
-                .flat_map(|r| &r.tasks)
-                .filter(|t| t.task == task)
-                .flat_map(|t| &t.estimators)
-                .filter(|e| e.estimator == name)
-                .filter_map(|e| pick(e).map(|s| s.metrics.clone()))
-                .collect::<Vec<Metrics>>()
+            let mut seen: Vec<u64> = Vec::new();
+            let mut found = Vec::new();
+            for run in &members {
+                let result = run
+                    .tasks
+                    .iter()
+                    .filter(|t| t.task == task)
+                    .flat_map(|t| &t.estimators)
+                    .find(|e| e.estimator == name);
+                if let Some(setting) = result.and_then(pick) {
+                    if !seen.contains(&run.seed) {
+                        seen.push(run.seed);
+                        found.push(setting.metrics.clone());
+                    }
+                }
+            }
+            found
         };
         let mut per_estimator: Vec<(String, Vec<f64>)> = names.iter().map(|n| (n.clone(), Vec::new())).collect();
         for &task in &tasks {
             for (name, task_means) in per_estimator.iter_mut() {
                 let ms = per_seed(task, name, |e| Some(&e.primary));
-                if ms.is_empty() {
+                if ms.len() < min_seeds {
                     continue;
                 }
                 let (nae, sd) = mean_sd(&ms.iter().map(|m| m.nae_mean).collect::<Vec<_>>());
@@ -193,8 +204,9 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                 let of = |f: fn(&Metrics) -> f64| mean_sd(&ms.iter().map(f).collect::<Vec<_>>()).0;
                 let _ = writeln!(
                     out,
-                    "| {task} | {name} ({} seeds) | {nae:.3} ± {sd:.3} | {} | {:.3} | {:.2} |",
-                    ms.len(),
+                    "| {task} | {name} ({}) | {} | {} | {:.3} | {:.2} |",
+                    seed_count(ms.len()),
+                    mean_pm_sd(nae, sd, ms.len()),
                     opt((!rhos.is_empty()).then(|| mean_sd(&rhos).0), 2),
                     of(|m| m.regret_at_1),
                     of(|m| m.coverage)
@@ -208,8 +220,12 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
             }
         }
         for (name, task_means) in per_estimator.iter().filter(|(_, v)| !v.is_empty()) {
-            let _ =
-                writeln!(out, "| median over {} tasks | {name} | {:.3} | | | |", task_means.len(), median(task_means));
+            let _ = writeln!(
+                out,
+                "| median over {} | {name} | {:.3} | | | |",
+                tasks_count(task_means.len()),
+                median(task_means)
+            );
         }
         if mode == Mode::Full {
             out.push_str(
@@ -231,7 +247,7 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
         for &task in &tasks {
             for name in &names {
                 let ms = per_seed(task, name, |e| e.secondary.as_ref());
-                if ms.is_empty() {
+                if ms.len() < min_seeds {
                     continue;
                 }
                 let (mae, mae_sd) = mean_sd(&ms.iter().map(|m| m.abs_error_median).collect::<Vec<_>>());
@@ -239,8 +255,10 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                 let rhos: Vec<f64> = ms.iter().filter_map(|m| m.spearman).collect();
                 let _ = writeln!(
                     out,
-                    "| {task} | {name} ({} seeds) | {mae:.3} ± {mae_sd:.3} | {nae:.3} ± {nae_sd:.3} | {} |",
-                    ms.len(),
+                    "| {task} | {name} ({}) | {} | {} | {} |",
+                    seed_count(ms.len()),
+                    mean_pm_sd(mae, mae_sd, ms.len()),
+                    mean_pm_sd(nae, nae_sd, ms.len()),
                     opt((!rhos.is_empty()).then(|| mean_sd(&rhos).0), 2)
                 );
             }
@@ -252,6 +270,33 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
             }
         }
         out.push('\n');
+    }
+}
+
+/// "1 task", "3 tasks".
+fn tasks_count(n: usize) -> String {
+    if n == 1 {
+        "1 task".into()
+    } else {
+        format!("{n} tasks")
+    }
+}
+
+/// "1 seed", "3 seeds".
+fn seed_count(n: usize) -> String {
+    if n == 1 {
+        "1 seed".into()
+    } else {
+        format!("{n} seeds")
+    }
+}
+
+/// "0.325 ± 0.012" over `n` seeds; the mean alone for one seed, which has no spread.
+fn mean_pm_sd(mean: f64, sd: f64, n: usize) -> String {
+    if n == 1 {
+        format!("{mean:.3}")
+    } else {
+        format!("{mean:.3} ± {sd:.3}")
     }
 }
 

@@ -121,14 +121,17 @@ async fn quick_pipeline_on_a_generated_task() {
         std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
 
-    // Two runs that differ only in the seed get a summary over seeds: the same figures twice
-    // have a standard deviation of zero.
+    // Runs of one mode get a summary over seeds: the same figures twice have a standard deviation
+    // of zero, and a later-listed run of a seed already counted (here with a worse NAE) is left
+    // out, so a superseded run cannot be counted twice.
     let reseeded = BenchResults { seed: 1, ..back.clone() };
-    write_report(&[back.clone(), reseeded], &[], "smoke", &report).unwrap();
+    let mut superseded = back.clone();
+    superseded.tasks[0].estimators[0].primary.metrics.nae_mean += 1.0;
+    write_report(&[back.clone(), reseeded, superseded], &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     let nae = back.tasks[0].estimators[0].primary.metrics.nae_mean;
     let row = format!("| pendulum-smoke | gaussian (2 seeds) | {nae:.3} ± 0.000 |");
-    assert!(text.contains("## quick mode over 2 training seeds (0, 1)") && text.contains(&row), "{text}");
+    assert!(text.contains("## quick mode over training seeds 0, 1") && text.contains(&row), "{text}");
     let paper = &back.tasks[0].estimators[0].secondary.as_ref().unwrap().metrics;
     let paper_row = format!(
         "| pendulum-smoke | gaussian (2 seeds) | {:.3} ± 0.000 | {:.3} ± 0.000 |",
