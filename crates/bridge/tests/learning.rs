@@ -8,6 +8,7 @@ use ope_bridge::{
     TrainedCdsb, TransformerConfig, VeSde, VpSde,
 };
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
+use ope_envs::{rare_termination_dataset, rare_termination_probability};
 use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -414,37 +415,10 @@ fn no_terminal_in_the_data_means_no_termination() {
     assert_eq!(out.terminal_probs, vec![0.0, 0.0]);
 }
 
-/// Rare terminations with a known rate: episodes of up to 100 steps, `s, a ~ U(−1, 1)` i.i.d. per
-/// step, and the MDP ends after a step with probability `q(s) = 0.012 u⁴`, `u = (1 + s)/2`: on
-/// average 0.24% of steps (Hopper's data has 0.06%), almost all of them at large `s`.
-fn rare_termination(s: f32) -> f64 {
-    0.012 * ((1.0 + s as f64) / 2.0).powi(4)
-}
-
 #[test]
 fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
-    let (episodes, max_len) = (500, 100);
-    let mut rng = StdRng::seed_from_u64(21);
-    let mut d = Dataset::empty(1, 1, false);
-    d.episode_offsets.clear();
-    for e in 0..episodes {
-        d.episode_ids.push(format!("e{e}"));
-        d.episode_offsets.push(d.len());
-        for t in 0..max_len {
-            let (s, a) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
-            let terminal = rng.random::<f64>() < rare_termination(s);
-            d.observations.push(s);
-            d.actions.push(a);
-            d.rewards.push(1.0);
-            d.next_observations.push(0.8 * s + 0.5 * a + 0.1 * rng.sample::<f32, _>(StandardNormal));
-            d.terminals.push(terminal);
-            d.truncations.push(!terminal && t == max_len - 1);
-            if terminal {
-                break;
-            }
-        }
-    }
-    d.episode_offsets.push(d.len());
+    // Rare terminations with a known rate (`ope_envs::rare_termination_dataset`).
+    let d = rare_termination_dataset(500, 100, 21);
     let positives = d.terminals.iter().filter(|&&t| t).count();
     let mut c = tiny();
     // The heads read (s, a), so the test measures them and not the sampled next state.
@@ -463,7 +437,8 @@ fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
         let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
         rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
     };
-    let (predicted, truth) = (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination(s[i])));
+    let (predicted, truth) =
+        (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination_probability(s[i])));
     // The level is learned from about 0.8 × positives training events: relative standard error
     // 1/√(0.8 positives) ≈ 0.12 at the 105 or so this data has; four of them.
     let tolerance = 4.0 / (0.8 * positives as f64).sqrt();

@@ -8,7 +8,9 @@
 //!   also a [`ope_core::TransitionModel`] (the exact sampler), to check rollout engines;
 //! - [`Pendulum`] and [`MountainCar`]: gymnasium's `Pendulum-v1` and `MountainCarContinuous-v0`,
 //!   step for step;
-//! - [`BimodalWalk`]: transitions with two modes, where a Gaussian transition model is wrong.
+//! - [`BimodalWalk`]: transitions with two modes, where a Gaussian transition model is wrong;
+//! - [`rare_termination_dataset`]: terminations as rare as Hopper's at a known rate
+//!   ([`rare_termination_probability`]), for termination classifiers.
 //!
 //! ```
 //! use ope_envs::{generate_dataset, monte_carlo_value, LinearGaussian};
@@ -34,6 +36,7 @@ mod linalg;
 mod linear_gaussian;
 mod mountain_car;
 mod pendulum;
+mod rare_termination;
 
 pub use bimodal::BimodalWalk;
 pub use environment::{generate_dataset, monte_carlo_value, EnvStep, Environment};
@@ -41,3 +44,4 @@ pub use error::EnvError;
 pub use linear_gaussian::{DemoPolicies, ExactQ, LinearGaussian, LinearPolicy};
 pub use mountain_car::MountainCar;
 pub use pendulum::Pendulum;
+pub use rare_termination::{rare_termination_dataset, rare_termination_probability};

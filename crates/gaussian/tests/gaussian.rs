@@ -4,6 +4,7 @@
 use ope_core::{
     Checkpoint, ControlFlow, Dataset, MlpPolicy, ModelError, TrainingMonitor, TrainingProgress, TransitionModel,
 };
+use ope_envs::{rare_termination_dataset, rare_termination_probability};
 use ope_estimators::{evaluate, RolloutConfig};
 use ope_gaussian::{train_gaussian, GaussianConfig, GaussianModel, TrainedGaussian};
 use ope_nn::EpisodeSplit;
@@ -235,30 +236,10 @@ fn evaluates_a_policy_close_to_the_analytic_value() {
     assert_eq!(est.estimator, "model-based/gaussian");
 }
 
-/// Rare terminations with a known rate: episodes of up to 100 steps, `s, a ~ U(−1, 1)` i.i.d. per
-/// step, and the MDP ends after a step with probability `q(s) = 0.012 u⁴`, `u = (1 + s)/2`: on
-/// average 0.24% of steps (Hopper's data has 0.06%), almost all of them at large `s`.
-fn rare_termination(s: f32) -> f64 {
-    0.012 * ((1.0 + s as f64) / 2.0).powi(4)
-}
-
 #[test]
 fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
-    let (episodes, max_len) = (500, 100);
-    let mut rng = StdRng::seed_from_u64(21);
-    let mut d = empty(1, 1);
-    for _ in 0..episodes {
-        for t in 0..max_len {
-            let (s, a) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
-            let terminal = rng.random::<f64>() < rare_termination(s);
-            let w: f32 = StandardNormal.sample(&mut rng);
-            push_step(&mut d, s, a, 1.0, A * s + B * a + NOISE_STD * w, terminal, !terminal && t == max_len - 1);
-            if terminal {
-                break;
-            }
-        }
-        end_episode(&mut d);
-    }
+    // Rare terminations with a known rate (`ope_envs::rare_termination_dataset`).
+    let d = rare_termination_dataset(500, 100, 21);
     let positives = d.terminals.iter().filter(|&&t| t).count();
     let trained = train(&d, &tiny_config(1500));
 
@@ -273,7 +254,8 @@ fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
         let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
         rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
     };
-    let (predicted, truth) = (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination(s[i])));
+    let (predicted, truth) =
+        (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination_probability(s[i])));
     // The level is learned from about 0.9 × positives training events: relative standard error
     // 1/√(0.9 positives) ≈ 0.1 at the 110 or so this data has; four of them.
     let tolerance = 4.0 / (0.9 * positives as f64).sqrt();
