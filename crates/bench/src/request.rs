@@ -45,11 +45,13 @@ pub(crate) fn importance_estimator(name: &str) -> Option<pb::Estimator> {
 }
 
 /// The CDSB variant named `name`: `cdsb` (the mode's settings) or `dsm` (no bridge stages: DSM
-/// only), optionally `-linear` (diffusing around the linear reference) or `-residual` (the
-/// standardised residual itself); without a suffix, the service's default reference.
+/// only), optionally `-linear` (diffusing around the linear reference), `-gaussref` (the residual
+/// whitened by a Gaussian model trained first, at the mode's Gaussian settings) or `-residual`
+/// (the standardised residual itself); without a suffix, the service's default reference.
 fn cdsb_variant(name: &str) -> Option<(bool, pb::CdsbReference)> {
     let (base, reference) = match name.rsplit_once('-') {
         Some((base, "linear")) => (base, pb::CdsbReference::Linear),
+        Some((base, "gaussref")) => (base, pb::CdsbReference::Gaussian),
         Some((base, "residual")) => (base, pb::CdsbReference::None),
         _ => (name, pb::CdsbReference::Unspecified),
     };
@@ -64,7 +66,7 @@ impl RunSettings {
     /// The training request of `estimator` on `dataset_id`.
     ///
     /// `estimator` is a model kind (`gaussian`, `cdsb`) or a CDSB variant (`dsm`: no bridge
-    /// stages; `-linear` / `-residual`: the diffused target, as in `dsm-linear`), optionally with a
+    /// stages; `-linear` / `-gaussref` / `-residual`: the diffused target, as in `dsm-linear`), optionally with a
     /// bootstrap ensemble size, as in `gaussian-ensemble5`: its intervals then include model
     /// uncertainty.
     pub fn training_request(
@@ -101,6 +103,8 @@ impl RunSettings {
                         head_steps: self.cdsb.head_steps,
                         batch_size: self.cdsb.batch_size,
                         reference: reference as i32,
+                        reference_hidden_sizes: self.gaussian.hidden.clone(),
+                        reference_steps: self.gaussian.steps,
                         ..Default::default()
                     }),
                 )

@@ -1,6 +1,7 @@
 //! Hyperparameters of the CDSB transition model and its training.
 
-use ope_core::check_range;
+use ope_core::{check_range, ModelError};
+use ope_gaussian::GaussianConfig;
 use ope_nn::AdamW;
 use serde::{Deserialize, Serialize};
 
@@ -228,6 +229,11 @@ pub enum ReferenceMean {
     /// what the linear dynamics miss, at unit scale (the regression-then-diffusion split of
     /// CorrDiff, Mardani et al. 2023, with a closed-form regression).
     Linear,
+    /// Diffuse `z = (y − μ(c)) / σ(c)`, the residual whitened by a Gaussian dynamics model
+    /// `y ~ N(μ(c), diag σ(c)²)` (`reference_model`, trained on the same split before DSM): the
+    /// diffusion corrects the Gaussian model, and whatever the network extrapolates off the data
+    /// reaches the next state scaled by the Gaussian model's σ there.
+    Gaussian,
 }
 
 /// The sampler of a new model: SDE-DPM-Solver++(2M) at 15 log-uniform steps, which scored
@@ -263,6 +269,10 @@ pub struct CdsbConfig {
     /// reference misses. Configs stored without the field diffuse the residual.
     #[serde(default)]
     pub reference: ReferenceMean,
+    /// The Gaussian dynamics model of `"reference": "gaussian"` (the Gaussian kind's defaults);
+    /// unused by the other references.
+    #[serde(default)]
+    pub reference_model: GaussianConfig,
     /// Smallest diffusion time `t0` (the data end of the grid).
     pub t0: f64,
     /// Euler–Maruyama steps N of the bridge stages' trajectory caches, and of sampling when
@@ -303,6 +313,7 @@ impl Default for CdsbConfig {
             sigma_max_from_data: true,
             precondition: true,
             reference: ReferenceMean::None,
+            reference_model: GaussianConfig::default(),
             t0: 1e-3,
             steps: 50,
             sampler: DEFAULT_SAMPLER,
@@ -344,6 +355,12 @@ impl CdsbConfig {
         check_range("head_training.steps", self.head_training.steps, 1, MAX_STEPS)?;
         check_range("head_training.terminal_share", self.head_training.terminal_share, 0.0, 0.5)?;
         self.optim.adamw.validate().map_err(|e| format!("optim.adamw.{e}"))?;
+        if self.reference == ReferenceMean::Gaussian {
+            self.reference_model.validate().map_err(|e| match e {
+                ModelError::InvalidConfig(m) => format!("reference_model.{m}"),
+                other => format!("reference_model: {other}"),
+            })?;
+        }
         let checks: [(bool, &str); 7] = [
             (self.t0 > 0.0 && self.t0 < 1.0, "t0 must lie in (0, 1)"),
             (self.network.time_embed >= 2, "network.time_embed must be at least 2"),

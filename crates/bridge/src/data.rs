@@ -1,7 +1,11 @@
 //! Standardisation of conditions, residual targets and rewards, and the training arrays.
 
-use ope_core::Dataset;
-use ope_nn::{column_moments, column_range, PlattScaling};
+use std::collections::HashMap;
+
+use candle_core::Tensor;
+use ope_core::{Dataset, ModelError};
+use ope_gaussian::GaussianModel;
+use ope_nn::{column_moments, column_range, load_tensors, save_tensors, PlattScaling};
 use serde::{Deserialize, Serialize};
 
 /// Affine maps between data units and the standardised units the networks see, fitted on the
@@ -34,6 +38,88 @@ pub(crate) struct Normalizer {
     /// diffuse the standardised residual itself (and from checkpoints written before it).
     #[serde(default)]
     pub linear_reference: Option<LinearReference>,
+    /// The state (JSON) of the Gaussian reference model, whose weights the model stores under
+    /// `reference.`; absent from models without it.
+    #[serde(default)]
+    pub gaussian_reference: Option<String>,
+}
+
+/// Prefix of the Gaussian reference model's tensors among a CDSB model's weights.
+pub(crate) const GAUSSIAN_REFERENCE_PREFIX: &str = "reference.";
+
+/// The Gaussian dynamics model `y ~ N(μ(c), diag σ(c)²)` the diffused target is whitened by
+/// (`"reference": "gaussian"`), in the standardised residual units of a [`Normalizer`].
+pub(crate) struct GaussianReference {
+    model: GaussianModel,
+    /// The model as stored: its state JSON and its tensors.
+    state: String,
+    tensors: HashMap<String, Tensor>,
+}
+
+impl GaussianReference {
+    /// Wraps a trained Gaussian model.
+    pub fn new(model: GaussianModel) -> Result<Self, ModelError> {
+        let (state, weights) = model.to_checkpoint();
+        Ok(GaussianReference { model, state, tensors: load_tensors(&weights)? })
+    }
+
+    /// The reference stored with a CDSB model: `state` and the `reference.` tensors of `weights`.
+    pub fn load(state: &str, weights: &HashMap<String, Tensor>) -> Result<Self, ModelError> {
+        let tensors: HashMap<String, Tensor> = weights
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix(GAUSSIAN_REFERENCE_PREFIX).map(|k| (k.to_string(), v.clone())))
+            .collect();
+        let model = GaussianModel::from_checkpoint(state, &save_tensors(&tensors)?)?;
+        Ok(GaussianReference { model, state: state.to_string(), tensors })
+    }
+
+    /// The state JSON to store in [`Normalizer::gaussian_reference`].
+    pub fn state(&self) -> &str {
+        &self.state
+    }
+
+    /// The tensors to store with the model, under [`GAUSSIAN_REFERENCE_PREFIX`].
+    pub fn prefixed_tensors(&self) -> impl Iterator<Item = (String, Tensor)> + '_ {
+        self.tensors.iter().map(|(k, v)| (format!("{GAUSSIAN_REFERENCE_PREFIX}{k}"), v.clone()))
+    }
+
+    /// `μ(c)` and `σ(c)` of standardised conditions `cond`, in standardised residual units.
+    fn moments(&self, norm: &Normalizer, cond: &[f32]) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
+        let (od, dc) = (norm.observation_dim, norm.condition_dim());
+        let rows = cond.len() / dc.max(1);
+        let (mut s, mut a) = (Vec::with_capacity(rows * od), Vec::with_capacity(rows * norm.action_dim));
+        for c in cond.chunks_exact(dc) {
+            for (j, &v) in c.iter().enumerate() {
+                let raw = v * norm.cond_std[j] + norm.cond_mean[j];
+                if j < od {
+                    s.push(raw);
+                } else {
+                    a.push(raw);
+                }
+            }
+        }
+        let p = self.model.predict(&s, &a)?;
+        let mut mean = p.next_observation_mean;
+        let mut std = p.next_observation_std;
+        for (i, (m, sd)) in mean.iter_mut().zip(std.iter_mut()).enumerate() {
+            let j = i % od;
+            *m = (*m - s[i] - norm.residual_mean[j]) / norm.residual_std[j];
+            *sd /= norm.residual_std[j];
+        }
+        Ok((mean, std))
+    }
+
+    /// Targets `z = (y − μ) / σ` of standardised residuals `y`.
+    fn whiten(&self, norm: &Normalizer, cond: &[f32], residual: &[f32]) -> Result<Vec<f32>, ModelError> {
+        let (mean, std) = self.moments(norm, cond)?;
+        Ok(residual.iter().zip(mean.iter().zip(&std)).map(|(&y, (&m, &sd))| (y - m) / sd).collect())
+    }
+
+    /// Standardised residuals `y = μ + σ z` of targets `z`.
+    fn colour(&self, norm: &Normalizer, cond: &[f32], target: &[f32]) -> Result<Vec<f32>, ModelError> {
+        let (mean, std) = self.moments(norm, cond)?;
+        Ok(target.iter().zip(mean.iter().zip(&std)).map(|(&z, (&m, &sd))| m + sd * z).collect())
+    }
 }
 
 /// Ridge of the linear reference, per training row: conditions are standardised, so `XᵀX / n` is
@@ -159,31 +245,37 @@ impl Normalizer {
             }),
             terminal_calibration: None,
             linear_reference: None,
+            gaussian_reference: None,
         }
     }
 
-    /// The diffused targets of standardised conditions and residuals: `z` of the linear
-    /// reference, or the residuals themselves without one.
-    pub fn targets(&self, cond: &[f32], residual: &[f32]) -> Vec<f32> {
-        match &self.linear_reference {
-            Some(reference) => reference.whiten(cond, residual),
-            None => residual.to_vec(),
+    /// The diffused targets of standardised conditions and residuals: `z` of the reference
+    /// (`gaussian`, the model's Gaussian reference, or the linear one), or the residuals
+    /// themselves without one.
+    pub fn targets(
+        &self,
+        gaussian: Option<&GaussianReference>,
+        cond: &[f32],
+        residual: &[f32],
+    ) -> Result<Vec<f32>, ModelError> {
+        match (gaussian, &self.linear_reference) {
+            (Some(reference), _) => reference.whiten(self, cond, residual),
+            (None, Some(reference)) => Ok(reference.whiten(cond, residual)),
+            (None, None) => Ok(residual.to_vec()),
         }
     }
 
     /// The standardised residuals of diffused targets (the inverse of [`Normalizer::targets`]).
-    pub fn residuals_of_targets(&self, cond: &[f32], target: &[f32]) -> Vec<f32> {
-        match &self.linear_reference {
-            Some(reference) => reference.colour(cond, target),
-            None => target.to_vec(),
-        }
-    }
-
-    /// How much one unit of each target column is in standardised residual units (`τ`, or 1).
-    pub fn target_scale(&self) -> Vec<f32> {
-        match &self.linear_reference {
-            Some(reference) => reference.scale.clone(),
-            None => vec![1.0; self.observation_dim],
+    pub fn residuals_of_targets(
+        &self,
+        gaussian: Option<&GaussianReference>,
+        cond: &[f32],
+        target: &[f32],
+    ) -> Result<Vec<f32>, ModelError> {
+        match (gaussian, &self.linear_reference) {
+            (Some(reference), _) => reference.colour(self, cond, target),
+            (None, Some(reference)) => Ok(reference.colour(cond, target)),
+            (None, None) => Ok(target.to_vec()),
         }
     }
 
@@ -255,17 +347,17 @@ pub(crate) struct Arrays {
 }
 
 impl Arrays {
-    pub fn new(norm: &Normalizer, d: &Dataset) -> Self {
+    pub fn new(norm: &Normalizer, gaussian: Option<&GaussianReference>, d: &Dataset) -> Result<Self, ModelError> {
         let cond = norm.conditions(&d.observations, &d.actions);
         let residual = norm.residuals(&d.observations, &d.next_observations);
-        Arrays {
+        Ok(Arrays {
             rows: d.len(),
-            target: norm.targets(&cond, &residual),
+            target: norm.targets(gaussian, &cond, &residual)?,
             cond,
             residual,
             reward: d.rewards.iter().map(|&r| (r - norm.reward_mean) / norm.reward_std).collect(),
             terminal: d.terminals.iter().map(|&t| if t { 1.0 } else { 0.0 }).collect(),
-        }
+        })
     }
 }
 
@@ -293,7 +385,7 @@ mod tests {
         assert_eq!(n.residual_mean, vec![1.5]);
         assert_eq!(n.residual_std, vec![0.5]);
         assert_eq!(n.cond_std[1], 1.0);
-        let a = Arrays::new(&n, &d);
+        let a = Arrays::new(&n, None, &d).unwrap();
         assert_eq!(a.target, vec![-1.0, 1.0, -1.0, 1.0]);
         assert_eq!(a.reward, vec![-1.0, 1.0, -1.0, 1.0]);
         assert_eq!(n.next_states(&d.observations, &a.target), d.next_observations);
@@ -303,8 +395,7 @@ mod tests {
         assert_eq!((n.clip_reward(7.0), n.clip_reward(2.0)), (3.0, 2.0));
         assert_eq!(Normalizer { reward_range: None, ..n.clone() }.clip_reward(7.0), 7.0);
         // Without a reference the diffused target is the residual itself.
-        assert_eq!(n.targets(&a.cond, &a.residual), a.residual);
-        assert_eq!(n.target_scale(), vec![1.0]);
+        assert_eq!(n.targets(None, &a.cond, &a.residual).unwrap(), a.residual);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::config::CdsbConfig;
-use crate::data::Normalizer;
+use crate::data::{GaussianReference, Normalizer, GAUSSIAN_REFERENCE_PREFIX};
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
 use crate::policy::{BridgeNetwork, FrozenBridgeNetwork};
 use crate::sampler::Sampler;
@@ -39,6 +39,8 @@ pub struct CdsbModel {
     backward: FrozenBridgeNetwork,
     reward: FrozenHead,
     terminal: FrozenHead,
+    /// The Gaussian reference the diffused target is whitened by, when the config has one.
+    gaussian: Option<GaussianReference>,
     threads: usize,
 }
 
@@ -52,7 +54,8 @@ impl std::fmt::Debug for CdsbModel {
 }
 
 impl CdsbModel {
-    /// Builds the model from its weights (`bwd.*`, `reward.*`, `terminal.*`).
+    /// Builds the model from its weights (`bwd.*`, `reward.*`, `terminal.*`, and `reference.*`
+    /// with a Gaussian reference).
     pub(crate) fn from_parts(
         config: CdsbConfig,
         norm: Normalizer,
@@ -65,8 +68,12 @@ impl CdsbModel {
         let backward = BridgeNetwork::new(&config, dy, dc, vb.pp("bwd")).map_err(check)?.freeze()?;
         let reward = MlpHead::new(&config.heads, head_in, vb.pp("reward")).map_err(check)?.freeze()?;
         let terminal = MlpHead::new(&config.heads, head_in, vb.pp("terminal")).map_err(check)?.freeze()?;
+        let gaussian = match &norm.gaussian_reference {
+            Some(state) => Some(GaussianReference::load(state, &weights)?),
+            None => None,
+        };
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        Ok(CdsbModel { config, norm, weights, backward, reward, terminal, threads })
+        Ok(CdsbModel { config, norm, weights, backward, reward, terminal, gaussian, threads })
     }
 
     /// Decodes a model written by [`CdsbModel::to_checkpoint`].
@@ -105,7 +112,7 @@ impl CdsbModel {
     }
 
     /// Draws diffused targets `n × observation_dim` (standardised residuals, or what the
-    /// linear reference misses of them) for standardised conditions
+    /// reference misses of them) for standardised conditions
     /// `n × (observation_dim + action_dim)`.
     pub(crate) fn sample_targets(&self, cond: &[f32], rng: &mut dyn RngCore) -> Vec<f32> {
         self.sampler().sample(&self.backward, cond, rng, self.threads)
@@ -136,7 +143,8 @@ impl TransitionModel for CdsbModel {
             )));
         }
         let cond = self.norm.conditions(observations, actions);
-        let sampled = self.norm.residuals_of_targets(&cond, &self.sample_targets(&cond, rng));
+        let sampled =
+            self.norm.residuals_of_targets(self.gaussian.as_ref(), &cond, &self.sample_targets(&cond, rng))?;
         let next_observations = self.norm.next_states(observations, &sampled);
         // The heads read the residual of the state the rollout continues from: the clipped one.
         let y = self.norm.residuals(observations, &next_observations);
@@ -173,7 +181,7 @@ impl TransitionModel for CdsbModel {
 /// Keeps only the named modules' tensors, as the model stores them.
 pub(crate) fn model_weights(all: &HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>, ModelError> {
     all.iter()
-        .filter(|(k, _)| ["bwd.", "reward.", "terminal."].iter().any(|p| k.starts_with(p)))
+        .filter(|(k, _)| ["bwd.", "reward.", "terminal.", GAUSSIAN_REFERENCE_PREFIX].iter().any(|p| k.starts_with(p)))
         .map(|(k, t)| Ok((k.clone(), t.to_dtype(DType::F32).map_err(backend)?)))
         .collect()
 }

@@ -7,7 +7,8 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder, VarMap};
 use ope_core::seeding::{stream_rng, Stream};
-use ope_core::{Checkpoint, ModelError, TrainingMonitor};
+use ope_core::{Checkpoint, ControlFlow, ModelError, TrainingMonitor, TrainingProgress};
+use ope_gaussian::train_gaussian;
 use ope_nn::{
     backend, due, init_seeded, load_tensors, save_tensors, weighted_bce_with_logits, HeldOutCalibration, ProgressLog,
     StratifiedBatches, Trainable, TrainingData,
@@ -18,7 +19,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{CdsbConfig, ReferenceMean};
-use crate::data::{Arrays, LinearReference, Normalizer};
+use crate::data::{Arrays, GaussianReference, LinearReference, Normalizer};
 use crate::fused::{DsmBatch, FusedDsm};
 use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
@@ -89,6 +90,12 @@ struct RunState {
     /// The termination head's Platt scaling and its validation scores, once the heads are done.
     #[serde(default)]
     termination: Option<TerminationFit>,
+    /// The Gaussian reference model's state (its tensors are in the blob under `reference.`) and
+    /// its training metrics, with `"reference": "gaussian"`.
+    #[serde(default)]
+    gaussian_reference: Option<String>,
+    #[serde(default)]
+    reference_metrics: Option<serde_json::Value>,
 }
 
 /// How the termination head was calibrated and how well it scores on the validation episodes.
@@ -121,7 +128,15 @@ pub fn train_cdsb(
             "training needs a non-empty training split with observations and actions".into(),
         ));
     }
-    let mut t = Trainer::new(data, config, seed)?;
+    let (gaussian, reference_metrics) = match config.reference {
+        ReferenceMean::Gaussian => {
+            let (reference, metrics) = gaussian_reference(data, config, seed, monitor, resume)?;
+            (Some(reference), metrics)
+        }
+        _ => (None, None),
+    };
+    let mut t = Trainer::new(data, config, seed, gaussian)?;
+    t.state.reference_metrics = reference_metrics;
     if let Some(ck) = resume {
         t.restore(ck)?;
     }
@@ -131,10 +146,47 @@ pub fn train_cdsb(
     t.finish()
 }
 
+/// The Gaussian reference of a run: the one stored in `resume`, or one trained now on the same
+/// split and seed (its progress reported as stage `reference`), with its training metrics.
+fn gaussian_reference(
+    data: &TrainingData,
+    config: &CdsbConfig,
+    seed: u64,
+    monitor: &mut dyn TrainingMonitor,
+    resume: Option<&Checkpoint>,
+) -> Result<(GaussianReference, Option<serde_json::Value>), ModelError> {
+    if let Some(ck) = resume {
+        let state: RunState = serde_json::from_str(&ck.state).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        if let Some(reference) = &state.gaussian_reference {
+            return Ok((GaussianReference::load(reference, &load_tensors(&ck.weights)?)?, state.reference_metrics));
+        }
+    }
+    let trained = train_gaussian(data, &config.reference_model, seed, &mut ReferenceMonitor(monitor), None)?;
+    Ok((GaussianReference::new(trained.model)?, Some(trained.metrics)))
+}
+
+/// Passes the reference model's progress and stop requests on; its checkpoints are dropped, as a
+/// CDSB checkpoint holds the finished reference (a run interrupted before it trains it again).
+struct ReferenceMonitor<'a>(&'a mut dyn TrainingMonitor);
+
+impl TrainingMonitor for ReferenceMonitor<'_> {
+    fn progress(&mut self, progress: &TrainingProgress) -> ControlFlow {
+        self.0.progress(&TrainingProgress { stage: "reference".into(), ..progress.clone() })
+    }
+
+    fn checkpoint(&mut self, _: Checkpoint) {}
+
+    fn should_stop(&mut self) -> bool {
+        self.0.should_stop()
+    }
+}
+
 struct Trainer {
     cfg: CdsbConfig,
     seed: u64,
     norm: Normalizer,
+    /// The Gaussian reference the targets are whitened by (`"reference": "gaussian"`).
+    gaussian: Option<GaussianReference>,
     train: Arrays,
     val: Arrays,
     /// Simulates the trajectory caches of the bridge stages.
@@ -165,7 +217,12 @@ fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor,
 }
 
 impl Trainer {
-    fn new(data: &TrainingData, cfg: &CdsbConfig, seed: u64) -> Result<Self, ModelError> {
+    fn new(
+        data: &TrainingData,
+        cfg: &CdsbConfig,
+        seed: u64,
+        gaussian: Option<GaussianReference>,
+    ) -> Result<Self, ModelError> {
         let mut norm = Normalizer::fit(&data.train);
         if cfg.reference == ReferenceMean::Linear {
             let d = &data.train;
@@ -174,7 +231,8 @@ impl Trainer {
             norm.linear_reference =
                 Some(LinearReference::fit(&cond, &residual, norm.condition_dim(), norm.observation_dim));
         }
-        let (train, val) = (Arrays::new(&norm, &data.train), Arrays::new(&norm, &data.validation));
+        let train = Arrays::new(&norm, gaussian.as_ref(), &data.train)?;
+        let val = Arrays::new(&norm, gaussian.as_ref(), &data.validation)?;
         let mut cfg = cfg.clone();
         if let (true, SdeConfig::Ve(ve)) = (cfg.sigma_max_from_data, &mut cfg.sde) {
             let widest = largest_distance(&train.target, norm.observation_dim, SIGMA_MAX_ROWS);
@@ -214,6 +272,8 @@ impl Trainer {
             adam_steps: [0; 3],
             head_loss: None,
             termination: None,
+            gaussian_reference: gaussian.as_ref().map(|g| g.state().to_string()),
+            reference_metrics: None,
         };
         let adamw = cfg.optim.adamw;
         let opt_bwd = Trainable::new(&vm, &["bwd."], adamw)?;
@@ -227,6 +287,7 @@ impl Trainer {
             cfg: cfg.clone(),
             seed,
             norm,
+            gaussian,
             train,
             val,
             dev,
@@ -268,6 +329,7 @@ impl Trainer {
                 all.insert(format!("{prefix}{k}"), v.clone());
             }
         }
+        all.extend(self.gaussian.iter().flat_map(GaussianReference::prefixed_tensors));
         Ok(Checkpoint {
             step: self.state.global_step,
             weights: save_tensors(&all)?,
@@ -453,8 +515,8 @@ impl Trainer {
 
     /// Energy score of the EMA backward policy, sampled as the model will sample, on validation
     /// rows (training rows when there is no validation split), with fixed sampling noise, in
-    /// standardised residual units whatever the diffused target (a reference's mean `B c` is the
-    /// same for a row's samples and its target, so only the scale `τ` enters).
+    /// standardised residual units whatever the diffused target (samples are mapped back through
+    /// the reference), so that scores compare across references.
     fn energy_score(&self) -> Result<f64, ModelError> {
         let arrays = if self.val.rows > 0 { &self.val } else { &self.train };
         let (dy, dc, k) = (self.norm.observation_dim, self.norm.condition_dim(), self.cfg.metric.samples);
@@ -467,11 +529,9 @@ impl Trainer {
             }
         }
         let mut rng = stream_rng(self.seed, Stream::Metric, 0);
-        let scale = self.norm.target_scale();
-        let in_residual_units =
-            |v: &[f32]| -> Vec<f32> { v.iter().enumerate().map(|(i, &x)| x * scale[i % dy]).collect() };
-        let samples = in_residual_units(&self.sampler.sample(&frozen, &cond, &mut rng, self.threads));
-        Ok(energy_score(&samples, &in_residual_units(&arrays.target[..rows * dy]), dy, k))
+        let sampled = self.sampler.sample(&frozen, &cond, &mut rng, self.threads);
+        let samples = self.norm.residuals_of_targets(self.gaussian.as_ref(), &cond, &sampled)?;
+        Ok(energy_score(&samples, &arrays.residual[..rows * dy], dy, k))
     }
 
     // ---- stages 1..K ----
@@ -713,8 +773,10 @@ impl Trainer {
         let mut weights = self.opt_heads.averaged();
         let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
         weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.averaged()));
+        weights.extend(self.gaussian.iter().flat_map(GaussianReference::prefixed_tensors));
         let mut norm = self.norm.clone();
         norm.terminal_calibration = self.state.termination.as_ref().and_then(|t| t.fit.calibration);
+        norm.gaussian_reference = self.state.gaussian_reference.clone();
         let model = CdsbModel::from_parts(self.cfg.clone(), norm, model_weights(&weights)?)?;
         let s = &self.state;
         let dsm_score = s.stages.first().map(|x| x.energy_score);
@@ -738,6 +800,7 @@ impl Trainer {
             "selected_stage": if self.cfg.bridge.keep_best { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
             "head_validation_loss": s.head_loss,
             "termination": s.termination,
+            "reference_model": s.reference_metrics,
             "training_examples": self.log.examples(),
         });
         Ok(TrainedCdsb { model, metrics })

@@ -9,6 +9,7 @@ use ope_bridge::{
 };
 use ope_core::{Checkpoint, ControlFlow, Dataset, ModelError, TrainingMonitor, TrainingProgress, TransitionModel};
 use ope_envs::{rare_termination_dataset, rare_termination_probability};
+use ope_gaussian::GaussianConfig;
 use ope_nn::EpisodeSplit;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -175,6 +176,67 @@ fn learns_a_linear_gaussian_transition_around_the_linear_reference() {
     assert!(json.contains(r#""linear_reference":{"coef""#), "the reference is stored with the model: {json}");
 }
 
+/// [`tiny`] whitening its targets by a small Gaussian reference model.
+fn tiny_gaussian_reference() -> CdsbConfig {
+    let mut c = tiny();
+    c.reference = ReferenceMean::Gaussian;
+    c.reference_model = GaussianConfig { hidden_sizes: vec![32, 32], steps: 1500, ..Default::default() };
+    c
+}
+
+/// The Gaussian reference is right here (up to its fit), so the diffused target is near
+/// standard noise; the model is stored with it and samples the same after a round trip.
+#[test]
+fn learns_a_linear_gaussian_transition_around_the_gaussian_reference() {
+    let d = dataset(1, |s, a, r| 0.8 * s + 0.5 * a + 0.2 + 0.1 * r.sample::<f32, _>(StandardNormal));
+    let mut recorder = Recorder::default();
+    fit(&d, &tiny_gaussian_reference(), 0.2, 11, &mut recorder, None).unwrap();
+    let stages: Vec<&str> = recorder.progress.iter().map(|p| p.stage.as_str()).collect();
+    assert_eq!(stages.first(), Some(&"reference"), "the reference trains first: {stages:?}");
+    assert!(stages.contains(&"dsm"), "{stages:?}");
+
+    let t = check_linear_gaussian(&tiny_gaussian_reference());
+    assert!(t.metrics["reference_model"]["validation_nll"].is_number(), "{}", t.metrics);
+    let (json, weights) = t.model.to_checkpoint();
+    assert!(json.contains(r#""gaussian_reference":"{"#), "the reference is stored with the model: {json}");
+    let back = CdsbModel::from_checkpoint(&json, &weights).unwrap().with_threads(1);
+    let obs: Vec<f32> = (0..600).map(|i| (i as f32 * 0.01).sin()).collect();
+    let act: Vec<f32> = (0..600).map(|i| (i as f32 * 0.02).cos()).collect();
+    let a = t.model.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap();
+    assert_eq!(a, back.step(&obs, &act, &mut StdRng::seed_from_u64(8)).unwrap());
+    // Without its tensors the reference cannot be rebuilt: a clear error, not a silent default.
+    let mut bare = CdsbModel::from_checkpoint(&json, &weights).unwrap().to_checkpoint();
+    bare.1 = {
+        let mut all = ope_nn::load_tensors(&weights).unwrap();
+        all.retain(|k, _| !k.starts_with("reference."));
+        ope_nn::save_tensors(&all).unwrap()
+    };
+    assert!(matches!(CdsbModel::from_checkpoint(&bare.0, &bare.1), Err(ModelError::Checkpoint(_))));
+}
+
+/// A resumed run reads the reference from its checkpoint instead of training it again, and ends
+/// with the same model as an uninterrupted one.
+#[test]
+fn resumes_with_the_stored_gaussian_reference() {
+    let d = dataset(1, |s, a, r| s + a + 0.1 * r.sample::<f32, _>(StandardNormal));
+    let mut c = tiny_gaussian_reference();
+    c.reference_model.steps = 200;
+    (c.dsm.steps, c.dsm.eval_every, c.head_training.steps) = (120, 40, 40);
+    (c.progress_every, c.checkpoint_every) = (10, 30);
+    let full = fit(&d, &c, 0.2, 5, &mut Recorder::default(), None).unwrap();
+    let mut first = Recorder::default();
+    fit(&d, &c, 0.2, 5, &mut first, None).unwrap();
+    let ck = first.checkpoints.iter().find(|c| c.step > 30 && c.step < 120).expect("a checkpoint inside DSM").clone();
+    let mut resumed_log = Recorder::default();
+    let resumed = fit(&d, &c, 0.2, 5, &mut resumed_log, Some(&ck)).unwrap();
+    assert!(resumed_log.progress.iter().all(|p| p.stage != "reference"), "the reference was trained again");
+    let obs = vec![0.3f32; 300];
+    assert_eq!(
+        full.model.step(&obs, &obs, &mut StdRng::seed_from_u64(2)).unwrap(),
+        resumed.model.step(&obs, &obs, &mut StdRng::seed_from_u64(2)).unwrap()
+    );
+}
+
 #[test]
 fn learns_a_bimodal_transition() {
     check_bimodal(&tiny());
@@ -185,6 +247,12 @@ fn learns_a_bimodal_transition() {
 #[test]
 fn learns_a_bimodal_transition_around_the_linear_reference() {
     check_bimodal(&CdsbConfig { reference: ReferenceMean::Linear, ..tiny() });
+}
+
+/// The Gaussian reference is wrong in the same known way (one wide mode at the centre).
+#[test]
+fn learns_a_bimodal_transition_around_the_gaussian_reference() {
+    check_bimodal(&tiny_gaussian_reference());
 }
 
 fn check_bimodal(c: &CdsbConfig) {

@@ -84,10 +84,15 @@ impl ModelKind for CdsbKind {
         c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
         c.head_training.steps = h.head_steps.map_or(c.head_training.steps, u64::from);
         c.sampler = sampler(c.sampler, h)?;
+        if !h.reference_hidden_sizes.is_empty() {
+            c.reference_model.hidden_sizes = h.reference_hidden_sizes.iter().map(|&w| w as usize).collect();
+        }
+        c.reference_model.steps = h.reference_steps.map_or(c.reference_model.steps, u64::from);
         c.reference = match pb::CdsbReference::try_from(h.reference) {
             Ok(pb::CdsbReference::Unspecified) => c.reference,
             Ok(pb::CdsbReference::None) => ReferenceMean::None,
             Ok(pb::CdsbReference::Linear) => ReferenceMean::Linear,
+            Ok(pb::CdsbReference::Gaussian) => ReferenceMean::Gaussian,
             Err(_) => return Err(format!("cdsb.reference: unknown value {}", h.reference)),
         };
         if h.sigma_min.is_some() || h.sigma_max.is_some() {
@@ -109,9 +114,11 @@ impl ModelKind for CdsbKind {
             let proto = PROTO_FIELDS
                 .iter()
                 .find_map(|(path, name)| message.strip_prefix(&format!("{path}:")).map(|rest| (name, rest)));
-            match proto {
-                Some((name, rest)) => format!("cdsb.{name}:{rest}"),
-                None => format!("cdsb: {message}"),
+            // The reference model's fields are `reference_hidden_sizes` and `reference_steps`.
+            match (proto, message.strip_prefix("reference_model.")) {
+                (Some((name, rest)), _) => format!("cdsb.{name}:{rest}"),
+                (None, Some(rest)) => format!("cdsb.reference_{rest}"),
+                (None, None) => format!("cdsb: {message}"),
             }
         })
     }
@@ -162,7 +169,7 @@ mod tests {
         assert_eq!(default.sampler, CdsbConfig::default().sampler);
         assert_eq!(default.sampler, DEFAULT_SAMPLER);
         let sde = pb::CdsbHyperparameters { sampler: pb::CdsbSampler::DpmSolver2mSde as i32, ..Default::default() };
-        assert_eq!(resolve(sde).unwrap().sampler, DEFAULT_SAMPLER);
+        assert_eq!(resolve(sde.clone()).unwrap().sampler, DEFAULT_SAMPLER);
         let sde_steps = pb::CdsbHyperparameters { sampler_steps: Some(20), ..sde };
         assert_eq!(resolve(sde_steps).unwrap().sampler, SamplerConfig::DpmSolver2MSde { steps: 20, schedule });
         let steps = |n| pb::CdsbHyperparameters {
@@ -181,7 +188,7 @@ mod tests {
             sampling_steps: Some(80),
             ..Default::default()
         };
-        let c = resolve(em).unwrap();
+        let c = resolve(em.clone()).unwrap();
         assert_eq!((c.sampler, c.steps), (SamplerConfig::EulerMaruyama, 80));
         let err = resolve(pb::CdsbHyperparameters { sampler_steps: Some(10), ..em }).unwrap_err();
         assert!(err.starts_with("cdsb.sampler_steps: Euler–Maruyama samples on the sampling_steps grid"), "{err}");
@@ -189,5 +196,22 @@ mod tests {
         assert_eq!(resolve(steps(1001)).unwrap_err(), "cdsb.sampler_steps: 1001 is outside [1, 1000]");
         let unknown = pb::CdsbHyperparameters { sampler: 9, ..Default::default() };
         assert_eq!(resolve(unknown).unwrap_err(), "cdsb.sampler: unknown value 9");
+    }
+
+    #[test]
+    fn the_gaussian_reference_and_its_model_map_onto_the_config_with_named_errors() {
+        let h = pb::CdsbHyperparameters {
+            reference: pb::CdsbReference::Gaussian as i32,
+            reference_hidden_sizes: vec![32, 16],
+            reference_steps: Some(700),
+            ..Default::default()
+        };
+        let c = resolve(h.clone()).unwrap();
+        assert_eq!(c.reference, ReferenceMean::Gaussian);
+        assert_eq!((c.reference_model.hidden_sizes.clone(), c.reference_model.steps), (vec![32, 16], 700));
+        let zero_width = pb::CdsbHyperparameters { reference_hidden_sizes: vec![32, 0], ..h.clone() };
+        assert_eq!(resolve(zero_width).unwrap_err(), "cdsb.reference_hidden_sizes[1]: 0 is outside [1, 4096]");
+        let no_steps = pb::CdsbHyperparameters { reference_steps: Some(0), ..h };
+        assert_eq!(resolve(no_steps).unwrap_err(), "cdsb.reference_steps: 0 is outside [1, 10000000]");
     }
 }
