@@ -595,7 +595,8 @@ values inside the 95 % interval; width / R = mean interval width over R. Ground-
         "**Naming.** A `dsm` row is the diffusion model without bridge stages (DSM only, `bridge.stages` 0), and so \
 is every `cdsb` row in quick mode, which sets no stages; only a full-mode `cdsb` row is the full CDSB method. A \
 `-residual` suffix diffuses the standardised residual `s' − s`, `-linear` what a linear-Gaussian least-squares \
-reference of it misses (`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
+reference of it misses, `-gaussref` the residual whitened by a Gaussian dynamics model trained first \
+(`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
 members.\n\n",
     );
     let _ =
