@@ -841,3 +841,32 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
     assert_eq!(total, 51, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }
+
+/// A Step stream that ends cleanly before the count its header announced is refused, not stored
+/// as a shorter dataset; one that holds exactly that count is stored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_step_upload_shorter_than_its_announced_count_stores_nothing() {
+    use pb::upload_dataset_request::Payload;
+    let service = common::start(Limits::default(), None).await;
+    let steps: Vec<pb::Step> = (0..4).map(|t| step("0", t, vec![0.0, t as f32], 1.0)).collect();
+    let upload = |expected_steps: Option<u64>, steps: Vec<pb::Step>| {
+        let header = pb::DatasetHeader {
+            name: "counted".into(),
+            format: pb::DatasetFormat::Steps as i32,
+            expected_steps,
+            ..Default::default()
+        };
+        [Payload::Header(header), Payload::Steps(pb::StepBatch { steps })]
+            .map(|p| pb::UploadDatasetRequest { payload: Some(p) })
+    };
+    let client = service.client();
+    assert_status(
+        client.datasets().upload_dataset(tokio_stream::iter(upload(Some(4), steps[..2].to_vec()))).await,
+        Code::InvalidArgument,
+        &["header.expected_steps", "holds 2 steps", "announced 4"],
+    );
+    let listed = client.datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list");
+    assert!(listed.into_inner().datasets.is_empty(), "the cut upload stored a dataset");
+    let stored = client.datasets().upload_dataset(tokio_stream::iter(upload(Some(4), steps))).await.expect("upload");
+    assert_eq!(stored.into_inner().statistics.expect("statistics").steps, 4);
+}

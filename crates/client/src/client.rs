@@ -186,7 +186,7 @@ impl Client {
     /// Uploads an MCAP file in chunks. An empty `name` takes the file's metadata name.
     pub async fn upload_mcap(&self, name: &str, description: &str, bytes: &[u8]) -> Result<pb::Dataset, ClientError> {
         let chunks = bytes.chunks(UPLOAD_CHUNK).map(|c| Payload::McapChunk(c.to_vec()));
-        self.upload(pb::DatasetFormat::Mcap, name, description, chunks.collect()).await
+        self.upload(pb::DatasetFormat::Mcap, name, description, None, chunks.collect()).await
     }
 
     /// Uploads logged steps as `Step` messages, in batches.
@@ -196,8 +196,10 @@ impl Client {
         description: &str,
         steps: Vec<pb::Step>,
     ) -> Result<pb::Dataset, ClientError> {
+        // The count lets the service refuse a stream that ends early instead of storing a part.
+        let expected = Some(steps.len() as u64);
         let batches = steps.chunks(UPLOAD_STEPS).map(|c| Payload::Steps(pb::StepBatch { steps: c.to_vec() }));
-        self.upload(pb::DatasetFormat::Steps, name, description, batches.collect()).await
+        self.upload(pb::DatasetFormat::Steps, name, description, expected, batches.collect()).await
     }
 
     async fn upload(
@@ -205,12 +207,14 @@ impl Client {
         format: pb::DatasetFormat,
         name: &str,
         description: &str,
+        expected_steps: Option<u64>,
         body: Vec<Payload>,
     ) -> Result<pb::Dataset, ClientError> {
         let header = Payload::Header(pb::DatasetHeader {
             name: name.to_string(),
             description: description.to_string(),
             format: format as i32,
+            expected_steps,
             ..Default::default()
         });
         let messages = std::iter::once(header).chain(body).map(|p| pb::UploadDatasetRequest { payload: Some(p) });

@@ -120,6 +120,14 @@ impl Datasets {
         .await
         .map_err(|e| ApiError::Internal(format!("decoding task failed: {e}")))??;
 
+        if let Some(expected) = header.expected_steps {
+            if dataset.len() as u64 != expected {
+                return Err(ApiError::invalid(
+                    "header.expected_steps",
+                    format!("the upload holds {} steps, the header announced {expected}", dataset.len()),
+                ));
+            }
+        }
         let request = request_id.map(|request_id| RequestKey { request_id, digest: hex::encode(digest.finalize()) });
         metadata.extend(header.metadata);
         let name =
