@@ -163,8 +163,9 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
 
     let mut remote_request = inline;
     remote_request.policy = None;
+    remote_request.request_id = "remote-1".into();
     let (to_server, outbound) = tokio::sync::mpsc::channel(4);
-    to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(remote_request)) }).await.unwrap();
+    to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(remote_request.clone())) }).await.unwrap();
     let mut events = service
         .client()
         .evaluation()
@@ -174,9 +175,11 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
         .into_inner();
     // The policy is deterministic, so the generator is never drawn from.
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
-    let (mut batches, mut estimate) = (0, None);
+    let (mut batches, mut estimate, mut evaluation_id) = (0, None, 0);
     while let Some(event) = events.next().await {
-        match event.expect("event").event {
+        let event = event.expect("event");
+        evaluation_id = event.evaluation_id;
+        match event.event {
             Some(Event::Observations(batch)) => {
                 assert_eq!(batch.observations.len(), batch.rows as usize * 2);
                 let actions = policy.act(&batch.observations, &mut rng).expect("act");
@@ -202,6 +205,27 @@ async fn a_client_side_policy_matches_the_same_policy_inline() {
     assert!(batches >= 15, "one observation batch per step at least ({batches})");
     assert_eq!(estimate.value, inline_estimate.value);
     assert_eq!(estimate.standard_error, inline_estimate.standard_error);
+
+    // A retry under the same request_id answers with the stored estimate and asks for no actions;
+    // the same key with another horizon is refused.
+    let retry = |request: pb::EvaluatePolicyRequest| {
+        let mut evaluation = service.client().evaluation();
+        async move {
+            let (to_server, outbound) = tokio::sync::mpsc::channel(4);
+            to_server.send(pb::RemotePolicyMessage { message: Some(Message::Request(request)) }).await.unwrap();
+            let events =
+                evaluation.evaluate_remote_policy(tokio_stream::wrappers::ReceiverStream::new(outbound)).await?;
+            let events: Vec<_> = events.into_inner().collect().await;
+            events.into_iter().collect::<Result<Vec<_>, tonic::Status>>()
+        }
+    };
+    let answered = retry(remote_request.clone()).await.expect("retried remote evaluation");
+    assert_eq!(answered.len(), 1, "one message, no observation batches: {answered:?}");
+    assert_eq!(answered[0].evaluation_id, evaluation_id);
+    assert_eq!(answered[0].event, Some(Event::Estimate(estimate)));
+    let refused =
+        retry(pb::EvaluatePolicyRequest { horizon: 16, ..remote_request }).await.expect_err("another horizon");
+    assert_eq!(refused.code(), tonic::Code::AlreadyExists, "{}", refused.message());
     service.shutdown().await.expect("shutdown");
 }
 

@@ -854,13 +854,20 @@ impl EvaluationService for Evaluations {
         if r.policy.is_some() {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
         }
-        if !r.request_id.is_empty() {
-            return Err(ApiError::invalid(
-                "request.request_id",
-                "must be unset: a remote policy's actions are not part of the request, so a retry cannot be told \
-                 from a new evaluation",
-            )
-            .into());
+        let request = convert::request_id("request.request_id", &r.request_id)?
+            .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(&r) });
+        if let Some(key) = &request {
+            // A retry gets the stored answer of the first request and is asked for no actions: the
+            // key is the client's word that its policy is the same one (the service never sees it).
+            if let Some(earlier) =
+                self.state.store.evaluation_for_request(created_by.as_deref(), key).await.map_err(ApiError::from)?
+            {
+                let answer = pb::RemoteEvaluationEvent {
+                    evaluation_id: earlier.id.0,
+                    event: convert::evaluation(&earlier)?.estimate.map(RemoteEvent::Estimate),
+                };
+                return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
+            }
         }
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
@@ -912,7 +919,7 @@ impl EvaluationService for Evaluations {
                 let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
                 progress_tx.blocking_send(Ok(event)).is_ok()
             };
-            let caller = Caller { created_by, request: None };
+            let caller = Caller { created_by, request };
             let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), caller, progress).await;
             let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
                 event: Some(RemoteEvent::Estimate(estimate)),
