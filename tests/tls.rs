@@ -113,6 +113,31 @@ async fn a_client_trusting_another_ca_is_refused_with_a_certificate_error() {
     service.shutdown().await.expect("shutdown");
 }
 
+/// A renewed certificate is presented to new connections within the reload interval, with no
+/// restart; a connection opened before the renewal goes on working.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_renewed_server_certificate_is_served_without_a_restart() {
+    let pki = TestPki::new("test CA");
+    let service = start(&pki, None, over_tls(pki.client_tls(None))).await;
+    connect_and_call(&service, "https", &over_tls(pki.client_tls(None))).await.expect("the first certificate");
+    let open = Client::connect_with(&format!("https://{}", service.address()), &over_tls(pki.client_tls(None)))
+        .await
+        .expect("a connection opened before the renewal");
+    open.list_datasets().await.expect("a call before the renewal");
+
+    let renewed = TestPki::new("renewed CA");
+    pki.renew_server_identity_from(&renewed);
+    tokio::time::sleep(ope_service::tls::RELOAD_CHECK_INTERVAL + Duration::from_millis(200)).await;
+    // The first handshake after the interval looks at the files and presents the new pair.
+    let served = connect_and_call(&service, "https", &over_tls(renewed.client_tls(None))).await;
+    served.expect("the renewed certificate is served");
+    let stale = connect_and_call(&service, "https", &over_tls(pki.client_tls(None))).await;
+    let stale = stale.expect_err("a client trusting only the old CA");
+    assert!(stale.contains("UnknownIssuer"), "{stale}");
+    open.list_datasets().await.expect("the connection opened before the renewal still works");
+    service.shutdown().await.expect("shutdown");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_plain_text_client_gets_nothing_from_a_tls_server_and_tls_settings_need_https() {
     let pki = TestPki::new("test CA");

@@ -9,7 +9,10 @@ use rcgen::{
     BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair,
     KeyUsagePurpose,
 };
-use tonic::transport::{ClientTlsConfig, ServerTlsConfig};
+use std::sync::Arc;
+
+use ope_service::tls::ServerTlsConfig;
+use tonic::transport::ClientTlsConfig;
 
 /// One CA and the certificates it issued.
 pub struct TestPki {
@@ -54,6 +57,14 @@ impl TestPki {
         IdentityFiles { cert: self.path(&format!("{name}.pem")), key: self.path(&format!("{name}.key")) }
     }
 
+    /// Overwrites this CA's server certificate and key with `other`'s, as a renewal would (the
+    /// certificate first, then the key).
+    pub fn renew_server_identity_from(&self, other: &TestPki) {
+        for file in ["server.pem", "server.key"] {
+            std::fs::copy(other.path(file), self.path(file)).expect("copy the renewed file");
+        }
+    }
+
     /// The client certificate and key.
     pub fn client_identity(&self) -> IdentityFiles {
         self.identity("client")
@@ -61,7 +72,7 @@ impl TestPki {
 
     /// The server's TLS with this CA's server certificate; with `client_ca`, clients must show
     /// a certificate that CA issued.
-    pub fn server_tls(&self, client_ca: Option<&TestPki>) -> ServerTlsConfig {
+    pub fn server_tls(&self, client_ca: Option<&TestPki>) -> Arc<ServerTlsConfig> {
         let files = ServerTlsFiles { identity: self.identity("server"), client_ca: client_ca.map(TestPki::ca) };
         ope_service::tls::server_config(&files).expect("server TLS files")
     }

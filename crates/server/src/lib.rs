@@ -38,9 +38,10 @@ mod datasets;
 mod error;
 mod evaluation;
 mod state;
+mod tls;
 mod training;
 
-use std::{future::Future, time::Duration};
+use std::{future::Future, sync::Arc, time::Duration};
 
 use ope_metrics::{GrpcMethods, Metrics};
 use ope_proto::v1::{
@@ -108,9 +109,10 @@ pub struct Security {
     /// open to anyone who can reach it, which is safe only on a loopback address.
     pub authentication: Option<Authentication>,
     /// TLS on every connection, health and reflection included (made by
-    /// `ope_tls::server_config`; with a client CA, mutual TLS); `None`: plain text, so tokens
-    /// and data cross the network readable by anyone on the path.
-    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// `ope_tls::server_config`: the certificate follows its files; with a client CA, mutual
+    /// TLS); `None`: plain text, so tokens and data cross the network readable by anyone on the
+    /// path.
+    pub tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
 }
 
 /// Why the server stopped with an error.
@@ -171,11 +173,7 @@ pub async fn serve(
             .register_encoded_file_descriptor_set(ope_proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
-    let mut server = tonic::transport::Server::builder();
-    if let Some(tls) = security.tls {
-        server = server.tls_config(tls)?;
-    }
-    let router = server
+    let router = tonic::transport::Server::builder()
         .layer(metrics.grpc_layer(methods))
         .layer(AuthLayer::new(security.authentication))
         .add_service(health_service)
@@ -215,6 +213,9 @@ pub async fn serve(
     tokio::spawn(readiness);
 
     tracing::info!(address = ?listener.local_addr().ok(), "serving");
-    let result = router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown).await;
+    let result = match security.tls {
+        Some(tls) => router.serve_with_incoming_shutdown(tls::incoming(listener, tls), shutdown).await,
+        None => router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown).await,
+    };
     result.map_err(ServeError::from)
 }

@@ -1,7 +1,12 @@
-//! Transport security of bridge-ope: PEM files read and checked into tonic's rustls settings,
-//! for the server ([`server_config`]: its certificate and key, and optionally the CA whose
-//! client certificates it requires, which is mutual TLS) and for clients ([`client_config`]: the
-//! CA to trust, optionally a client certificate and a server-name override).
+//! Transport security of bridge-ope: PEM files read and checked into rustls settings, for the
+//! server ([`server_config`]: its certificate and key, and optionally the CA whose client
+//! certificates it requires, which is mutual TLS) and for clients ([`client_config`]: the CA to
+//! trust, optionally a client certificate and a server-name override).
+//!
+//! The server's certificate follows its files: when the certificate or key file changes (a
+//! renewal), the next handshake after at most [`RELOAD_CHECK_INTERVAL`] presents the new pair,
+//! without a restart and without dropping open connections. A pair that does not load (half
+//! written, or a key that does not match) is logged and the last good one kept.
 //!
 //! tonic only checks PEM files when the first connection is made, and then says little; here
 //! every file is read and parsed up front, and an error names the file, what it was meant to
@@ -21,13 +26,23 @@
 #![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
 
+use rustls::ServerConfig;
 use rustls::{
     pki_types::{pem::PemObject, CertificateDer, PrivateKeyDer},
+    server::{ClientHello, ResolvesServerCert, WebPkiClientVerifier},
     sign::CertifiedKey,
     RootCertStore,
 };
-use tonic::transport::{Certificate, ClientTlsConfig, Identity, ServerTlsConfig};
+use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+
+/// The server settings [`server_config`] makes (rustls's), for the server to run its acceptor with.
+pub use rustls::ServerConfig as ServerTlsConfig;
+
+/// How often, at most, a handshake looks at the server's certificate and key files for a change.
+pub const RELOAD_CHECK_INTERVAL: Duration = Duration::from_secs(1);
 
 /// A certificate chain (leaf first) and its private key, both PEM files.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -125,17 +140,28 @@ fn certificates(what: &'static str, path: &Path) -> Result<(Vec<u8>, Vec<Certifi
 }
 
 /// Reads CA certificates and checks that each can be a trust anchor.
-fn trust_anchors(what: &'static str, path: &Path) -> Result<Certificate, TlsError> {
+fn trust_anchors(what: &'static str, path: &Path) -> Result<(Vec<u8>, RootCertStore), TlsError> {
     let (pem, certs) = certificates(what, path)?;
     let mut roots = RootCertStore::empty();
     for cert in certs {
         roots.add(cert).map_err(|e| TlsError::Unusable { what, path: path.to_path_buf(), reason: e.to_string() })?;
     }
-    Ok(Certificate::from_pem(pem))
+    Ok((pem, roots))
+}
+
+/// A certificate and key read from their files and checked to belong together, with the PEM text.
+struct LoadedIdentity {
+    cert_pem: Vec<u8>,
+    key_pem: Vec<u8>,
+    key: CertifiedKey,
 }
 
 /// Reads a certificate and its key and checks that they belong together.
-fn identity(files: &IdentityFiles, cert_what: &'static str, key_what: &'static str) -> Result<Identity, TlsError> {
+fn identity(
+    files: &IdentityFiles,
+    cert_what: &'static str,
+    key_what: &'static str,
+) -> Result<LoadedIdentity, TlsError> {
     let (cert_pem, chain) = certificates(cert_what, &files.cert)?;
     let key_pem = read(key_what, &files.key)?;
     let key = PrivateKeyDer::from_pem_slice(&key_pem).map_err(|e| TlsError::NotPem {
@@ -147,8 +173,9 @@ fn identity(files: &IdentityFiles, cert_what: &'static str, key_what: &'static s
     let unusable = |what, path: &Path, reason: String| TlsError::Unusable { what, path: path.to_path_buf(), reason };
     let signer = rustls::crypto::ring::sign::any_supported_type(&key)
         .map_err(|e| unusable(key_what, &files.key, e.to_string()))?;
-    match CertifiedKey::new(chain, signer).keys_match() {
-        Ok(()) => Ok(Identity::from_pem(cert_pem, key_pem)),
+    let key = CertifiedKey::new(chain, signer);
+    match key.keys_match() {
+        Ok(()) => Ok(LoadedIdentity { cert_pem, key_pem, key }),
         Err(rustls::Error::InconsistentKeys(_)) => {
             Err(TlsError::KeyMismatch { key: files.key.clone(), cert: files.cert.clone() })
         }
@@ -156,25 +183,106 @@ fn identity(files: &IdentityFiles, cert_what: &'static str, key_what: &'static s
     }
 }
 
-/// The server's TLS settings from its files, every file checked.
-pub fn server_config(files: &ServerTlsFiles) -> Result<ServerTlsConfig, TlsError> {
-    let config =
-        ServerTlsConfig::new().identity(identity(&files.identity, "server certificate", "server private key")?);
-    Ok(match &files.client_ca {
-        Some(ca) => config.client_ca_root(trust_anchors("client CA", ca)?),
-        None => config,
-    })
+/// What identifies a version of the two files: their modification times and lengths.
+type FileStamp = [Option<(SystemTime, u64)>; 2];
+
+fn stamp(files: &IdentityFiles) -> FileStamp {
+    [&files.cert, &files.key].map(|path| std::fs::metadata(path).ok().and_then(|m| Some((m.modified().ok()?, m.len()))))
+}
+
+/// The server's certificate, re-read from its files when they change (see the crate docs).
+#[derive(Debug)]
+struct ReloadingIdentity {
+    files: IdentityFiles,
+    state: Mutex<ReloadState>,
+}
+
+#[derive(Debug)]
+struct ReloadState {
+    current: Arc<CertifiedKey>,
+    /// The files' stamp when last read, whether that read succeeded or not.
+    seen: FileStamp,
+    checked: Instant,
+}
+
+impl ReloadingIdentity {
+    fn new(files: &IdentityFiles) -> Result<Self, TlsError> {
+        let seen = stamp(files);
+        let key = identity(files, "server certificate", "server private key")?.key;
+        let state = ReloadState { current: Arc::new(key), seen, checked: Instant::now() };
+        Ok(ReloadingIdentity { files: files.clone(), state: Mutex::new(state) })
+    }
+}
+
+impl ReloadingIdentity {
+    /// The pair to present now, re-read first if the files changed since the last look.
+    fn current(&self) -> Arc<CertifiedKey> {
+        // A poisoned lock only means a panic elsewhere mid-check; the state is still whole.
+        let mut state = self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if state.checked.elapsed() >= RELOAD_CHECK_INTERVAL {
+            state.checked = Instant::now();
+            let now = stamp(&self.files);
+            if now != state.seen {
+                state.seen = now;
+                match identity(&self.files, "server certificate", "server private key") {
+                    Ok(loaded) => {
+                        state.current = Arc::new(loaded.key);
+                        tracing::info!(cert = %self.files.cert.display(), "server certificate reloaded");
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "the changed certificate files do not load; keeping the last good pair")
+                    }
+                }
+            }
+        }
+        state.current.clone()
+    }
+}
+
+impl ResolvesServerCert for ReloadingIdentity {
+    fn resolve(&self, _: ClientHello<'_>) -> Option<Arc<CertifiedKey>> {
+        Some(self.current())
+    }
+}
+
+/// The server's TLS settings from its files, every file checked: HTTP/2 over TLS 1.2 or 1.3,
+/// the certificate re-read when its files change, and with a client CA, client certificates
+/// required (mutual TLS).
+pub fn server_config(files: &ServerTlsFiles) -> Result<Arc<ServerConfig>, TlsError> {
+    // ring, as tonic's `tls-ring` uses (the workspace builds no aws-lc); rustls deprecates it
+    // only for lacking post-quantum key exchange.
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let builder = ServerConfig::builder_with_provider(provider.clone())
+        .with_safe_default_protocol_versions()
+        .expect("ring supports the default protocol versions");
+    let builder = match &files.client_ca {
+        Some(ca) => {
+            let (_, roots) = trust_anchors("client CA", ca)?;
+            let verifier = WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider)
+                .build()
+                .map_err(|e| TlsError::Unusable { what: "client CA", path: ca.clone(), reason: e.to_string() })?;
+            builder.with_client_cert_verifier(verifier)
+        }
+        None => builder.with_no_client_auth(),
+    };
+    let mut config = builder.with_cert_resolver(Arc::new(ReloadingIdentity::new(&files.identity)?));
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    Ok(Arc::new(config))
 }
 
 /// A client's TLS settings from its files, every file checked.
 pub fn client_config(files: &ClientTlsFiles) -> Result<ClientTlsConfig, TlsError> {
     let mut config = match &files.ca {
         // Only the given CA: a server whose certificate it did not issue is refused.
-        Some(ca) => ClientTlsConfig::new().ca_certificate(trust_anchors("CA certificate", ca)?),
+        Some(ca) => {
+            ClientTlsConfig::new().ca_certificate(Certificate::from_pem(trust_anchors("CA certificate", ca)?.0))
+        }
         None => ClientTlsConfig::new().with_native_roots(),
     };
     if let Some(identity_files) = &files.identity {
-        config = config.identity(identity(identity_files, "client certificate", "client private key")?);
+        let loaded = identity(identity_files, "client certificate", "client private key")?;
+        config = config.identity(Identity::from_pem(loaded.cert_pem, loaded.key_pem));
     }
     if let Some(domain) = &files.domain {
         config = config.domain_name(domain.clone());
@@ -216,10 +324,34 @@ mod tests {
             self.dir.path().join(name)
         }
 
-        fn server(&self, cert: &str, key: &str, client_ca: Option<&str>) -> Result<ServerTlsConfig, TlsError> {
+        fn server(&self, cert: &str, key: &str, client_ca: Option<&str>) -> Result<Arc<ServerConfig>, TlsError> {
             let identity = IdentityFiles { cert: self.path(cert), key: self.path(key) };
             server_config(&ServerTlsFiles { identity, client_ca: client_ca.map(|ca| self.path(ca)) })
         }
+    }
+
+    /// A renewed pair is presented after the check interval; a half-written renewal (a key that
+    /// does not match) keeps the last good pair until the files are whole again.
+    #[test]
+    fn the_server_certificate_follows_its_files() {
+        let files = Files::new();
+        let identity = IdentityFiles { cert: files.path("server.pem"), key: files.path("server.key") };
+        let reloading = ReloadingIdentity::new(&identity).unwrap();
+        let first = reloading.current().cert[0].clone();
+
+        let renewed_key = KeyPair::generate().unwrap();
+        let mut params = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
+        params.serial_number = Some(rcgen::SerialNumber::from(vec![7]));
+        let renewed = params.self_signed(&renewed_key).unwrap();
+        // The certificate lands first: until the key follows, the pair does not match.
+        std::fs::write(&identity.cert, renewed.pem()).unwrap();
+        std::thread::sleep(RELOAD_CHECK_INTERVAL + Duration::from_millis(50));
+        assert_eq!(reloading.current().cert[0], first, "a mismatched pair must not replace a good one");
+        std::fs::write(&identity.key, renewed_key.serialize_pem()).unwrap();
+        std::thread::sleep(RELOAD_CHECK_INTERVAL + Duration::from_millis(50));
+        let now = reloading.current();
+        assert_eq!(now.cert[0], *renewed.der(), "the renewed certificate is presented");
+        assert!(now.keys_match().is_ok());
     }
 
     #[test]
@@ -234,7 +366,7 @@ mod tests {
     #[test]
     fn each_bad_file_is_named_with_what_is_wrong() {
         let files = Files::new();
-        let message = |result: Result<ServerTlsConfig, TlsError>| result.expect_err("refused").to_string();
+        let message = |result: Result<Arc<ServerConfig>, TlsError>| result.expect_err("refused").to_string();
 
         let missing = message(files.server("missing.pem", "server.key", None));
         assert!(missing.starts_with("reading the server certificate") && missing.contains("missing.pem"), "{missing}");
