@@ -78,6 +78,13 @@ pub struct BridgeConfig {
     pub keep_best: bool,
 }
 
+impl BridgeConfig {
+    /// Optimiser steps of all stages, both directions and every epoch.
+    pub fn total_steps(&self) -> u64 {
+        self.stages as u64 * 2 * self.epochs as u64 * self.steps_per_epoch
+    }
+}
+
 impl Default for BridgeConfig {
     fn default() -> Self {
         BridgeConfig {

@@ -128,22 +128,50 @@ pub fn train_cdsb(
             "training needs a non-empty training split with observations and actions".into(),
         ));
     }
+    // The reference's steps come first in the job's progress, so that steps only go up.
+    let reference_steps = if config.reference == ReferenceMean::Gaussian { config.reference_model.steps } else { 0 };
+    let cdsb_steps = config.dsm.steps + config.bridge.total_steps() + config.head_training.steps;
+    let mut monitor = StepOffset { inner: monitor, offset: 0, total: reference_steps + cdsb_steps };
     let (gaussian, reference_metrics) = match config.reference {
         ReferenceMean::Gaussian => {
-            let (reference, metrics) = gaussian_reference(data, config, seed, monitor, resume)?;
+            let (reference, metrics) = gaussian_reference(data, config, seed, &mut monitor, resume)?;
             (Some(reference), metrics)
         }
         _ => (None, None),
     };
+    monitor.offset = reference_steps;
     let mut t = Trainer::new(data, config, seed, gaussian)?;
     t.state.reference_metrics = reference_metrics;
     if let Some(ck) = resume {
         t.restore(ck)?;
     }
-    t.run_dsm(monitor)?;
-    t.run_bridge(monitor)?;
-    t.run_heads(monitor)?;
+    t.run_dsm(&mut monitor)?;
+    t.run_bridge(&mut monitor)?;
+    t.run_heads(&mut monitor)?;
     t.finish()
+}
+
+/// Reports a phase's steps as part of the whole run's: `offset` steps done before it, `total` in
+/// all. Checkpoints pass unchanged (their step is the trainer's own).
+struct StepOffset<'a> {
+    inner: &'a mut dyn TrainingMonitor,
+    offset: u64,
+    total: u64,
+}
+
+impl TrainingMonitor for StepOffset<'_> {
+    fn progress(&mut self, progress: &TrainingProgress) -> ControlFlow {
+        let step = self.offset + progress.step;
+        self.inner.progress(&TrainingProgress { step, total_steps: self.total, ..progress.clone() })
+    }
+
+    fn checkpoint(&mut self, checkpoint: Checkpoint) {
+        self.inner.checkpoint(checkpoint)
+    }
+
+    fn should_stop(&mut self) -> bool {
+        self.inner.should_stop()
+    }
 }
 
 /// The Gaussian reference of a run: the one stored in `resume`, or one trained now on the same
@@ -308,8 +336,7 @@ impl Trainer {
     }
 
     fn bridge_total(&self) -> u64 {
-        let b = &self.cfg.bridge;
-        b.stages as u64 * 2 * b.epochs as u64 * b.steps_per_epoch
+        self.cfg.bridge.total_steps()
     }
 
     fn total_steps(&self) -> u64 {

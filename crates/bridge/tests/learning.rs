@@ -194,6 +194,12 @@ fn learns_a_linear_gaussian_transition_around_the_gaussian_reference() {
     let stages: Vec<&str> = recorder.progress.iter().map(|p| p.stage.as_str()).collect();
     assert_eq!(stages.first(), Some(&"reference"), "the reference trains first: {stages:?}");
     assert!(stages.contains(&"dsm"), "{stages:?}");
+    // One count over the whole job: steps only go up, to the reference's and the rest's total.
+    let c = tiny_gaussian_reference();
+    let total = c.reference_model.steps + c.dsm.steps + c.head_training.steps;
+    assert!(recorder.progress.windows(2).all(|w| w[0].step <= w[1].step), "{:?}", recorder.progress);
+    assert!(recorder.progress.iter().all(|p| p.total_steps == total));
+    assert_eq!(recorder.progress.last().unwrap().step, total);
 
     let t = check_linear_gaussian(&tiny_gaussian_reference());
     assert!(t.metrics["reference_model"]["validation_nll"].is_number(), "{}", t.metrics);
