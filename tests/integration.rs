@@ -11,5 +11,6 @@ mod job_lifecycle;
 mod load;
 mod metrics;
 mod policy_set;
+mod python_client;
 mod tls;
 mod worker_restart;

@@ -1,0 +1,71 @@
+"""The whole workflow from NumPy: upload logged transitions, train a model, evaluate a target
+policy inline and the same policy as a remote callable (where a PyTorch policy would go).
+
+    python clients/python/examples/numpy_workflow.py localhost:50051
+
+The data: a one-dimensional linear system s' = 0.9 s + 0.5 a + 0.05 ε, reward −s² − 0.1 a², logged
+by a noisy behaviour policy a = −0.3 s + 0.3 ε over 40 episodes of 50 steps.
+"""
+
+import sys
+
+import numpy as np
+
+from bridge_ope import Client, mlp_policy
+
+
+def logged_data(episodes: int = 40, length: int = 50, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    obs, act, rew, nxt, timeouts = [], [], [], [], []
+    for _ in range(episodes):
+        s = rng.uniform(-1.0, 1.0)
+        for t in range(length):
+            a = -0.3 * s + 0.3 * rng.standard_normal()
+            s_next = 0.9 * s + 0.5 * a + 0.05 * rng.standard_normal()
+            obs.append([s]), act.append([a]), rew.append(-(s * s) - 0.1 * a * a), nxt.append([s_next])
+            timeouts.append(t == length - 1)
+            s = s_next
+    n = len(obs)
+    return dict(
+        observations=np.array(obs, np.float32),
+        actions=np.array(act, np.float32),
+        rewards=np.array(rew, np.float32),
+        next_observations=np.array(nxt, np.float32),
+        terminals=np.zeros(n, bool),
+        timeouts=np.array(timeouts, bool),
+    )
+
+
+def true_value(gain: float, horizon: int, episodes: int = 100_000, seed: int = 1) -> float:
+    """The policy's value in the real system, by simulation (start states as logged)."""
+    rng = np.random.default_rng(seed)
+    s, total = rng.uniform(-1.0, 1.0, episodes), np.zeros(episodes)
+    for _ in range(horizon):
+        a = gain * s
+        total += -(s * s) - 0.1 * a * a
+        s = 0.9 * s + 0.5 * a + 0.05 * rng.standard_normal(episodes)
+    return float(total.mean())
+
+
+def main(target: str) -> None:
+    with Client(target) as client:
+        dataset = client.upload_arrays("linear-system", **logged_data())
+        print(f"uploaded dataset {dataset.id}: {dataset.statistics.steps} steps, {dataset.statistics.episodes} episodes")
+        model = client.train(dataset.id, kind="gaussian", seed=1, hidden_sizes=[32, 32], steps=400)
+        print(f"trained model {model.id} ({model.name or 'unnamed'})")
+
+        # The target policy a = −0.5 s, deterministic: one identity layer.
+        gain = np.array([[-0.5]])
+        inline = client.evaluate(model.id, mlp_policy("gain-0.5", [(gain, np.zeros(1))]), horizon=20, rollouts=200, seed=3)
+        print(f"inline: value {inline.value:.4f} ± {inline.standard_error:.4f}")
+        # The same policy as a callable that stays in this process.
+        remote = client.evaluate_remote(model.id, lambda o: o @ gain.T.astype(np.float32), horizon=20, rollouts=200, seed=3)
+        print(f"remote: value {remote.value:.4f} ± {remote.standard_error:.4f}")
+        # Same model, start states, noise and policy: the two agree.
+        if abs(inline.value - remote.value) > 1e-6 * max(1.0, abs(inline.value)):
+            sys.exit(f"inline {inline.value} and remote {remote.value} differ")
+        print(f"inline and remote agree; the true value is {true_value(-0.5, 20):.4f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "localhost:50051")
