@@ -870,3 +870,30 @@ async fn a_step_upload_shorter_than_its_announced_count_stores_nothing() {
     let stored = client.datasets().upload_dataset(tokio_stream::iter(upload(Some(4), steps))).await.expect("upload");
     assert_eq!(stored.into_inner().statistics.expect("statistics").steps, 4);
 }
+
+/// An NPZ upload that is not a zip archive, or an MCAP file sent as NPZ, is refused naming what is
+/// wrong, and stores nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_npz_upload_is_refused_naming_the_fault() {
+    use pb::upload_dataset_request::Payload;
+    let service = common::start(Limits::default(), None).await;
+    let upload = |bytes: Vec<u8>| {
+        let header =
+            pb::DatasetHeader { name: "npz".into(), format: pb::DatasetFormat::Npz as i32, ..Default::default() };
+        [Payload::Header(header), Payload::NpzChunk(bytes)].map(|p| pb::UploadDatasetRequest { payload: Some(p) })
+    };
+    let client = service.client();
+    assert_status(
+        client.datasets().upload_dataset(tokio_stream::iter(upload(b"not a zip".to_vec()))).await,
+        Code::InvalidArgument,
+        &["NPZ file is not a readable zip archive"],
+    );
+    let mcap = common::mcap_bytes(&common::demo_dataset(5, 1));
+    assert_status(
+        client.datasets().upload_dataset(tokio_stream::iter(upload(mcap))).await,
+        Code::InvalidArgument,
+        &["NPZ"],
+    );
+    let listed = client.datasets().list_datasets(pb::ListDatasetsRequest::default()).await.expect("list");
+    assert!(listed.into_inner().datasets.is_empty(), "a refused upload stored a dataset");
+}

@@ -173,6 +173,24 @@ class Client:
 
         return self.datasets.UploadDataset(messages(), metadata=self._metadata)
 
+    def upload_npz(self, name: str, npz, description: str = "", request_id: str = "") -> dataset_pb2.Dataset:
+        """Uploads an NPZ file (a path or its bytes) of the D4RL/Minari transition arrays:
+        `observations`, `actions`, `rewards`, `next_observations`, `terminals`, optionally
+        `timeouts` and `behavior_log_probs` (as `np.savez` or `np.savez_compressed` write them).
+        The service reads and checks it as it does any upload."""
+        data = npz if isinstance(npz, (bytes, bytearray)) else open(npz, "rb").read()
+        chunk = 1 << 20
+
+        def messages() -> Iterable[dataset_pb2.UploadDatasetRequest]:
+            header = dataset_pb2.DatasetHeader(
+                name=name, description=description, format=dataset_pb2.DATASET_FORMAT_NPZ, request_id=request_id
+            )
+            yield dataset_pb2.UploadDatasetRequest(header=header)
+            for start in range(0, len(data), chunk):
+                yield dataset_pb2.UploadDatasetRequest(npz_chunk=bytes(data[start : start + chunk]))
+
+        return self.datasets.UploadDataset(messages(), metadata=self._metadata)
+
     def train(
         self,
         dataset_id: int,

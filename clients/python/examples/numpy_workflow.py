@@ -1,7 +1,10 @@
 """The whole workflow from NumPy: upload logged transitions, train a model, evaluate a target
 policy inline and the same policy as a remote callable (where a PyTorch policy would go).
 
-    python clients/python/examples/numpy_workflow.py localhost:50051
+    python clients/python/examples/numpy_workflow.py localhost:50051 [--npz PATH]
+
+With --npz the arrays are also saved there with np.savez_compressed and uploaded as that file,
+which must store the same dataset.
 
 The data: a one-dimensional linear system s' = 0.9 s + 0.5 a + 0.05 ε, reward −s² − 0.1 a², logged
 by a noisy behaviour policy a = −0.3 s + 0.3 ε over 40 episodes of 50 steps.
@@ -47,10 +50,17 @@ def true_value(gain: float, horizon: int, episodes: int = 100_000, seed: int = 1
     return float(total.mean())
 
 
-def main(target: str) -> None:
+def main(target: str, npz_path=None) -> None:
+    arrays = logged_data()
     with Client(target) as client:
-        dataset = client.upload_arrays("linear-system", **logged_data())
+        dataset = client.upload_arrays("linear-system", **arrays)
         print(f"uploaded dataset {dataset.id}: {dataset.statistics.steps} steps, {dataset.statistics.episodes} episodes")
+        if npz_path is not None:
+            np.savez_compressed(npz_path, **arrays)
+            from_file = client.upload_npz("linear-system", npz_path)
+            if from_file.statistics != dataset.statistics:
+                sys.exit(f"the NPZ upload stored other statistics:\n{from_file.statistics}\nthan\n{dataset.statistics}")
+            print(f"uploaded {npz_path} as dataset {from_file.id}: the same statistics")
         model = client.train(dataset.id, kind="gaussian", seed=1, hidden_sizes=[32, 32], steps=400)
         print(f"trained model {model.id} ({model.name or 'unnamed'})")
 
@@ -68,4 +78,10 @@ def main(target: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "localhost:50051")
+    import argparse
+
+    parser = argparse.ArgumentParser(description="The bridge-ope workflow from NumPy.")
+    parser.add_argument("target", nargs="?", default="localhost:50051")
+    parser.add_argument("--npz", help="also save the arrays to this NPZ file and upload it")
+    args = parser.parse_args()
+    main(args.target, args.npz)

@@ -1,7 +1,7 @@
 //! Client commands: they talk to a running service over gRPC through `ope-client`, exactly as
 //! any other client would.
 
-use std::{path::PathBuf, time::Duration};
+use std::{collections::BTreeMap, path::PathBuf, time::Duration};
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
@@ -71,12 +71,26 @@ pub struct GenerateArgs {
 }
 
 #[derive(Args)]
+pub struct ConvertArgs {
+    /// NPZ file of the D4RL/Minari transition arrays: observations, actions, rewards,
+    /// next_observations, terminals, and optionally timeouts and behavior_log_probs.
+    pub file: PathBuf,
+    /// Output MCAP file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Dataset name stored in the MCAP metadata (default: the input file's stem).
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+#[derive(Args)]
 pub struct UploadArgs {
     #[command(flatten)]
     pub server: ServerArg,
-    /// MCAP file of ope.v1.Step messages.
+    /// MCAP file of ope.v1.Step messages, or NPZ file of the D4RL/Minari transition arrays (told
+    /// apart by their first bytes).
     pub file: PathBuf,
-    /// Dataset name (default: the MCAP metadata's name, else the file name).
+    /// Dataset name (default: the MCAP metadata's name, else "unnamed").
     #[arg(long)]
     pub name: Option<String>,
     /// Dataset description.
@@ -327,10 +341,35 @@ pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
+    let npz = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
+    let stem = args.file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let metadata = BTreeMap::from([("name".to_string(), args.name.unwrap_or(stem))]);
+    let (bytes, dataset) =
+        ope_client::mcap_from_npz(&npz, &metadata).with_context(|| format!("converting {}", args.file.display()))?;
+    std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "wrote {} ({} steps, {} episodes, {} bytes)",
+        args.out.display(),
+        dataset.len(),
+        dataset.episode_count(),
+        bytes.len()
+    );
+    Ok(())
+}
+
+/// The first bytes of a zip archive, which an NPZ file is.
+pub const ZIP_MAGIC: &[u8] = b"PK\x03\x04";
+
 pub async fn upload(args: UploadArgs) -> anyhow::Result<()> {
     let bytes = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let name = args.name.unwrap_or_default();
-    let dataset = args.server.connect().await?.upload_mcap(&name, &args.description, &bytes).await?;
+    let client = args.server.connect().await?;
+    let dataset = if bytes.starts_with(ZIP_MAGIC) {
+        client.upload_npz(&name, &args.description, &bytes).await?
+    } else {
+        client.upload_mcap(&name, &args.description, &bytes).await?
+    };
     print_dataset(&dataset);
     Ok(())
 }

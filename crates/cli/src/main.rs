@@ -36,7 +36,9 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Write a linear-Gaussian dataset as MCAP (the reference environment with a known answer).
     Generate(client::GenerateArgs),
-    /// Upload an MCAP dataset.
+    /// Convert an NPZ file of D4RL/Minari transition arrays into an MCAP dataset.
+    Convert(client::ConvertArgs),
+    /// Upload a dataset: an MCAP file, or an NPZ file of D4RL/Minari transition arrays.
     Upload(client::UploadArgs),
     /// Queue a training job (and follow it with --watch).
     Train(client::TrainArgs),
@@ -318,6 +320,7 @@ fn main() -> anyhow::Result<()> {
             Command::Worker(a) => worker(a).await,
             Command::Demo(a) => demo::run(a).await,
             Command::Generate(a) => client::generate(a),
+            Command::Convert(a) => client::convert(a),
             Command::Upload(a) => client::upload(a).await,
             Command::Train(a) => client::train(a).await,
             Command::Watch(a) => client::watch(a).await,

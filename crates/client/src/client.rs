@@ -189,6 +189,12 @@ impl Client {
         self.upload(pb::DatasetFormat::Mcap, name, description, None, chunks.collect()).await
     }
 
+    /// Uploads an NPZ file of the D4RL/Minari transition arrays (`DATASET_FORMAT_NPZ`), in chunks.
+    pub async fn upload_npz(&self, name: &str, description: &str, bytes: &[u8]) -> Result<pb::Dataset, ClientError> {
+        let chunks = bytes.chunks(UPLOAD_CHUNK).map(|c| Payload::NpzChunk(c.to_vec()));
+        self.upload(pb::DatasetFormat::Npz, name, description, None, chunks.collect()).await
+    }
+
     /// Uploads logged steps as `Step` messages, in batches.
     pub async fn upload_steps(
         &self,

@@ -12,3 +12,11 @@ pub fn mcap_bytes(dataset: &Dataset, metadata: &BTreeMap<String, String>) -> Res
     ope_ingest::write_mcap(dataset, metadata, &mut out)?;
     Ok(out.into_inner())
 }
+
+/// Converts an NPZ file of the D4RL/Minari transition arrays (see [`ope_ingest::read_npz`]) into
+/// an MCAP file of `ope.v1.Step` messages, with `metadata` as its `ope.dataset` record; the same
+/// checks as an upload, with default limits. Returns the MCAP bytes and the dataset.
+pub fn mcap_from_npz(npz: &[u8], metadata: &BTreeMap<String, String>) -> Result<(Vec<u8>, Dataset), IngestError> {
+    let dataset = ope_ingest::read_npz(npz, ope_ingest::NpzLimits::default())?;
+    Ok((mcap_bytes(&dataset, metadata)?, dataset))
+}

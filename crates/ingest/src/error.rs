@@ -1,7 +1,7 @@
 use ope_core::DatasetError;
 use thiserror::Error;
 
-/// Why an MCAP file could not be turned into a dataset, or a dataset into an MCAP file.
+/// Why an MCAP or NPZ file could not be turned into a dataset, or a dataset into an MCAP file.
 ///
 /// Every variant says what was wrong and where (byte offset, message index, channel), so that the
 /// message can be returned to the user unchanged.
@@ -61,6 +61,28 @@ pub enum IngestError {
         /// Channel topic.
         topic: String,
         /// What the protobuf decoder reported.
+        reason: String,
+    },
+    /// The bytes are not a readable NPZ (zip) archive.
+    #[error("the NPZ file is not a readable zip archive: {reason}")]
+    NpzArchive {
+        /// What the zip reader reported.
+        reason: String,
+    },
+    /// An array of an NPZ dataset decompresses to more than the limit.
+    #[error("NPZ array `{name}` is more than {limit} bytes uncompressed")]
+    NpzArrayTooLarge {
+        /// The array's name in the archive (without `.npy`).
+        name: String,
+        /// The limit, in bytes.
+        limit: usize,
+    },
+    /// An array of an NPZ dataset is missing, or of the wrong type or shape.
+    #[error("NPZ array `{name}` {reason}")]
+    NpzArray {
+        /// The array's name in the archive (without `.npy`).
+        name: String,
+        /// What is wrong with it.
         reason: String,
     },
     /// The steps decode but do not form a valid dataset.

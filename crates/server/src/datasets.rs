@@ -21,6 +21,7 @@ pub struct Datasets {
 /// The payload of an upload, decoded as it arrives.
 enum Body {
     Mcap(Vec<u8>),
+    Npz(Vec<u8>),
     Steps(Box<StepsBuilder>),
 }
 
@@ -54,10 +55,16 @@ impl Datasets {
         }
         let mut body = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
+            Ok(pb::DatasetFormat::Npz) => Body::Npz(Vec::new()),
             Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(
                 StepsBuilder::new(limits.max_dataset_steps).with_max_bytes(limits.max_dataset_bytes),
             )),
-            _ => return Err(ApiError::invalid("header.format", "must be DATASET_FORMAT_MCAP or DATASET_FORMAT_STEPS")),
+            _ => {
+                return Err(ApiError::invalid(
+                    "header.format",
+                    "must be DATASET_FORMAT_MCAP, DATASET_FORMAT_STEPS or DATASET_FORMAT_NPZ",
+                ))
+            }
         };
         let mut message_index = 0usize;
         let mut received = 0usize;
@@ -66,7 +73,7 @@ impl Datasets {
             let message = message.map_err(|s| ApiError::client_stream(&s, message_index, limits.max_message_bytes))?;
             // Both formats count: a Step stream is no cheaper to hold than an MCAP file.
             received += match &message.payload {
-                Some(Payload::McapChunk(chunk)) => chunk.len(),
+                Some(Payload::McapChunk(chunk) | Payload::NpzChunk(chunk)) => chunk.len(),
                 Some(Payload::Steps(batch)) => batch.encoded_len(),
                 _ => 0,
             };
@@ -78,7 +85,8 @@ impl Datasets {
                 });
             }
             match (&mut body, message.payload) {
-                (Body::Mcap(bytes), Some(Payload::McapChunk(chunk))) => {
+                (Body::Mcap(bytes), Some(Payload::McapChunk(chunk)))
+                | (Body::Npz(bytes), Some(Payload::NpzChunk(chunk))) => {
                     digest.update(&chunk);
                     bytes.extend_from_slice(&chunk);
                 }
@@ -97,6 +105,12 @@ impl Datasets {
                         format!("message {message_index}: expected mcap_chunk for DATASET_FORMAT_MCAP"),
                     ));
                 }
+                (Body::Npz(_), _) => {
+                    return Err(ApiError::invalid(
+                        "payload",
+                        format!("message {message_index}: expected npz_chunk for DATASET_FORMAT_NPZ"),
+                    ));
+                }
                 (Body::Steps(_), _) => {
                     return Err(ApiError::invalid(
                         "payload",
@@ -113,6 +127,11 @@ impl Datasets {
                     let limits = ope_ingest::McapLimits { max_steps, max_dataset_bytes, ..Default::default() };
                     let ingested = ope_ingest::read_mcap(&bytes, limits)?;
                     Ok((ingested.dataset, ingested.metadata))
+                }
+                Body::Npz(bytes) => {
+                    let limits =
+                        ope_ingest::NpzLimits { max_steps, max_array_bytes: max_dataset_bytes, max_dataset_bytes };
+                    Ok((ope_ingest::read_npz(&bytes, limits)?, BTreeMap::new()))
                 }
                 Body::Steps(builder) => Ok((builder.finish()?, BTreeMap::new())),
             }

@@ -46,6 +46,14 @@ pub enum ApiError {
         /// Which bound, and where the dataset reached it.
         source: DatasetError,
     },
+    /// An uploaded file holds more than a configured bound allows; `flag` names the setting.
+    #[error("{source} ({flag})")]
+    IngestLimit {
+        /// The flag that sets the bound.
+        flag: &'static str,
+        /// Which bound.
+        source: IngestError,
+    },
     /// Every compute slot is busy and the queue of evaluations waiting for one is full.
     #[error(
         "all {running} evaluation slots are busy and {waiting} evaluations already wait for one \
@@ -120,6 +128,7 @@ impl From<IngestError> for ApiError {
             IngestError::Dataset(e @ (DatasetError::TooLarge { .. } | DatasetError::DecodedTooLarge { .. })) => {
                 e.into()
             }
+            e @ IngestError::NpzArrayTooLarge { .. } => ApiError::IngestLimit { flag: "--max-dataset-mib", source: e },
             e => ApiError::Ingest(e),
         }
     }
@@ -152,6 +161,7 @@ impl ApiError {
             // same request is accepted by a service with higher limits.
             ApiError::UploadTooLarge { .. }
             | ApiError::DatasetLimit { .. }
+            | ApiError::IngestLimit { .. }
             | ApiError::QueueFull { .. }
             | ApiError::MessageTooLarge { .. } => Code::ResourceExhausted,
             ApiError::Store(e) => store_code(e),
