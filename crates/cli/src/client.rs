@@ -318,18 +318,19 @@ pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Writes an MCAP dataset file and says what it holds.
+fn write_dataset_file(out: &std::path::Path, bytes: &[u8], dataset: &ope_core::Dataset) -> anyhow::Result<()> {
+    std::fs::write(out, bytes).with_context(|| format!("writing {}", out.display()))?;
+    let (steps, episodes) = (dataset.len(), dataset.episode_count());
+    println!("wrote {} ({steps} steps, {episodes} episodes, {} bytes)", out.display(), bytes.len());
+    Ok(())
+}
+
 pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
     let demo = ope_envs::LinearGaussian::demo();
     let dataset = crate::demo::generate_dataset(&demo, args.episodes, args.seed);
     let bytes = ope_client::mcap_bytes(&dataset, &crate::demo::metadata("linear-gaussian"))?;
-    std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
-    println!(
-        "wrote {} ({} steps, {} episodes, {} bytes)",
-        args.out.display(),
-        dataset.len(),
-        dataset.episode_count(),
-        bytes.len()
-    );
+    write_dataset_file(&args.out, &bytes, &dataset)?;
     if let Some(folder) = args.policies {
         std::fs::create_dir_all(&folder)?;
         for (name, policy, truth) in crate::demo::targets(&demo) {
@@ -347,14 +348,7 @@ pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
     let metadata = BTreeMap::from([("name".to_string(), args.name.unwrap_or(stem))]);
     let (bytes, dataset) =
         ope_client::mcap_from_npz(&npz, &metadata).with_context(|| format!("converting {}", args.file.display()))?;
-    std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
-    println!(
-        "wrote {} ({} steps, {} episodes, {} bytes)",
-        args.out.display(),
-        dataset.len(),
-        dataset.episode_count(),
-        bytes.len()
-    );
+    write_dataset_file(&args.out, &bytes, &dataset)?;
     Ok(())
 }
 

@@ -84,12 +84,14 @@ fn read_array(
         "'|i1'" => npy.into_vec::<i8>().map(|v| v.into_iter().map(f64::from).collect()),
         "'<i4'" => npy.into_vec::<i32>().map(|v| v.into_iter().map(f64::from).collect()),
         "'<i8'" => npy.into_vec::<i64>().map(|v| v.into_iter().map(|x| x as f64).collect()),
-        other => return Err(array_error(
-            name,
-            format!(
+        other => {
+            return Err(array_error(
+                name,
+                format!(
                 "has dtype {other}; expected little-endian float32/float64, or bool/int8/uint8/int32/int64 for flags"
             ),
-        )),
+            ))
+        }
     }
     .map_err(|e| array_error(name, format!("the data does not decode: {e}")))?;
     Ok(Some(Array { values, shape }))
