@@ -258,16 +258,6 @@ mod tests {
         assert!(matches!(err, PolicyFileError::Read { .. }), "{err}");
     }
 
-    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
-    fn config(default_cases: u32) -> proptest::test_runner::Config {
-        let mut config = proptest::test_runner::Config::default();
-        if std::env::var_os("PROPTEST_CASES").is_none() {
-            config.cases = default_cases;
-        }
-        config.failure_persistence = None;
-        config
-    }
-
     /// The linear test file, an unbounded MLP policy (its bounds written as `null`) and a
     /// two-layer tanh policy, as JSON.
     fn policy_texts() -> Vec<String> {
@@ -311,7 +301,7 @@ mod tests {
         ["", "[", "]", "{", "}", ",", ":", "null", "1e400", "-1e400", "1e-400", "0", "-0", "\"W\":", "[[]]", "\"x\""];
 
     proptest::proptest! {
-        #![proptest_config(config(512))]
+        #![proptest_config(ope_testing::proptest_config(512))]
 
         /// Policy files cut, widened or spliced anywhere (up to three times) parse to a policy
         /// or are refused with an error naming what is wrong; a policy that validates acts on a

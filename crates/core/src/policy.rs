@@ -569,18 +569,8 @@ mod tests {
         prop_oneof![4 => -10.0f32..10.0, 1 => prop::num::f32::NORMAL | prop::num::f32::ZERO]
     }
 
-    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
-    fn config(default_cases: u32) -> ProptestConfig {
-        let mut config = ProptestConfig::default();
-        if std::env::var_os("PROPTEST_CASES").is_none() {
-            config.cases = default_cases;
-        }
-        config.failure_persistence = None;
-        config
-    }
-
     proptest! {
-        #![proptest_config(config(512))]
+        #![proptest_config(ope_testing::proptest_config(512))]
 
         /// Whatever a policy's numbers and shapes, `new` refuses it with a message or the
         /// policy acts on finite observations with finite actions within its bounds (or says

@@ -357,21 +357,10 @@ fn apply(bytes: &mut Vec<u8>, mutation: &Mutation) {
     }
 }
 
-/// Cases of a property in the default run; `PROPTEST_CASES` overrides it for a long run.
-fn config(default_cases: u32) -> ProptestConfig {
-    let mut config = ProptestConfig::default();
-    if std::env::var_os("PROPTEST_CASES").is_none() {
-        config.cases = default_cases;
-    }
-    // Failures are kept as named regression tests, not as files beside the source.
-    config.failure_persistence = None;
-    config
-}
-
 const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
 proptest! {
-    #![proptest_config(config(256))]
+    #![proptest_config(ope_testing::proptest_config(256))]
 
     /// Any finite dataset written by `write_mcap` reads back identically, in every chunk layout.
     #[test]
@@ -524,7 +513,7 @@ fn push_all(steps: Vec<Step>, max_steps: usize) -> (Result<Dataset, DatasetError
 }
 
 proptest! {
-    #![proptest_config(config(256))]
+    #![proptest_config(ope_testing::proptest_config(256))]
 
     /// Any step sequence gives a typed error per refused step and, if anything was accepted in a
     /// consistent shape, a finite dataset holding exactly the accepted steps, which goes back to

@@ -86,16 +86,6 @@ mod tests {
     use prost::Message;
     use rand::SeedableRng;
 
-    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
-    fn config(default_cases: u32) -> ProptestConfig {
-        let mut config = ProptestConfig::default();
-        if std::env::var_os("PROPTEST_CASES").is_none() {
-            config.cases = default_cases;
-        }
-        config.failure_persistence = None;
-        config
-    }
-
     fn number() -> impl Strategy<Value = f64> {
         prop_oneof![
             12 => -3.0f64..3.0,
@@ -168,7 +158,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(config(512))]
+        #![proptest_config(ope_testing::proptest_config(512))]
 
         /// Any policy message gives a policy or an error naming a field under the prefix; an
         /// accepted policy has the shapes the message implies and acts finitely or says why.

@@ -622,16 +622,6 @@ mod tests {
         assert!(policy(&bad_act).unwrap_err().to_string().contains("layers[0].activation"));
     }
 
-    /// Cases in the default run; `PROPTEST_CASES` overrides it for a long run.
-    fn proptest_config(default_cases: u32) -> proptest::test_runner::Config {
-        let mut config = proptest::test_runner::Config::default();
-        if std::env::var_os("PROPTEST_CASES").is_none() {
-            config.cases = default_cases;
-        }
-        config.failure_persistence = None;
-        config
-    }
-
     /// The message of an `INVALID_ARGUMENT`, which must start with the field it names.
     fn invalid_message(e: ApiError) -> String {
         match e {
@@ -652,7 +642,7 @@ mod tests {
     }
 
     proptest::proptest! {
-        #![proptest_config(proptest_config(512))]
+        #![proptest_config(ope_testing::proptest_config(512))]
 
         /// The request fields the client writes as text or numbers: a value, or
         /// `INVALID_ARGUMENT` naming the field; never a panic.
