@@ -340,6 +340,12 @@ impl Default for CdsbConfig {
 }
 
 impl CdsbConfig {
+    /// Optimiser steps of the CDSB trainer itself: DSM, every bridge stage and the heads (the
+    /// Gaussian reference's are its own).
+    pub fn trainer_steps(&self) -> u64 {
+        self.dsm.steps + self.bridge.total_steps() + self.head_training.steps
+    }
+
     /// Checks the settings, naming the first invalid one.
     pub fn validate(&self) -> Result<(), String> {
         self.sde.validate()?;

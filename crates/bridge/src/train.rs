@@ -130,8 +130,12 @@ pub fn train_cdsb(
     }
     // The reference's steps come first in the job's progress, so that steps only go up.
     let reference_steps = if config.reference == ReferenceMean::Gaussian { config.reference_model.steps } else { 0 };
-    let cdsb_steps = config.dsm.steps + config.bridge.total_steps() + config.head_training.steps;
-    let mut monitor = StepOffset { inner: monitor, offset: 0, total: reference_steps + cdsb_steps };
+    let mut monitor = JobProgress {
+        inner: monitor,
+        reference_phase: true,
+        offset: 0,
+        total: reference_steps + config.trainer_steps(),
+    };
     let (gaussian, reference_metrics) = match config.reference {
         ReferenceMean::Gaussian => {
             let (reference, metrics) = gaussian_reference(data, config, seed, &mut monitor, resume)?;
@@ -139,7 +143,7 @@ pub fn train_cdsb(
         }
         _ => (None, None),
     };
-    monitor.offset = reference_steps;
+    (monitor.reference_phase, monitor.offset) = (false, reference_steps);
     let mut t = Trainer::new(data, config, seed, gaussian)?;
     t.state.reference_metrics = reference_metrics;
     if let Some(ck) = resume {
@@ -151,22 +155,31 @@ pub fn train_cdsb(
     t.finish()
 }
 
-/// Reports a phase's steps as part of the whole run's: `offset` steps done before it, `total` in
-/// all. Checkpoints pass unchanged (their step is the trainer's own).
-struct StepOffset<'a> {
+/// Reports each phase's steps as part of the whole job's: `offset` steps done before it, `total`
+/// in all. In the reference phase the stage reads `reference` and checkpoints are dropped, as a
+/// CDSB checkpoint holds the finished reference (a run interrupted before it trains it again);
+/// afterwards checkpoints pass unchanged (their step is the trainer's own).
+struct JobProgress<'a> {
     inner: &'a mut dyn TrainingMonitor,
+    reference_phase: bool,
     offset: u64,
     total: u64,
 }
 
-impl TrainingMonitor for StepOffset<'_> {
+impl TrainingMonitor for JobProgress<'_> {
     fn progress(&mut self, progress: &TrainingProgress) -> ControlFlow {
-        let step = self.offset + progress.step;
-        self.inner.progress(&TrainingProgress { step, total_steps: self.total, ..progress.clone() })
+        let mut progress =
+            TrainingProgress { step: self.offset + progress.step, total_steps: self.total, ..progress.clone() };
+        if self.reference_phase {
+            progress.stage = "reference".into();
+        }
+        self.inner.progress(&progress)
     }
 
     fn checkpoint(&mut self, checkpoint: Checkpoint) {
-        self.inner.checkpoint(checkpoint)
+        if !self.reference_phase {
+            self.inner.checkpoint(checkpoint)
+        }
     }
 
     fn should_stop(&mut self) -> bool {
@@ -175,7 +188,7 @@ impl TrainingMonitor for StepOffset<'_> {
 }
 
 /// The Gaussian reference of a run: the one stored in `resume`, or one trained now on the same
-/// split and seed (its progress reported as stage `reference`), with its training metrics.
+/// split and seed, with its training metrics.
 fn gaussian_reference(
     data: &TrainingData,
     config: &CdsbConfig,
@@ -189,24 +202,8 @@ fn gaussian_reference(
             return Ok((GaussianReference::load(reference, &load_tensors(&ck.weights)?)?, state.reference_metrics));
         }
     }
-    let trained = train_gaussian(data, &config.reference_model, seed, &mut ReferenceMonitor(monitor), None)?;
+    let trained = train_gaussian(data, &config.reference_model, seed, monitor, None)?;
     Ok((GaussianReference::new(trained.model)?, Some(trained.metrics)))
-}
-
-/// Passes the reference model's progress and stop requests on; its checkpoints are dropped, as a
-/// CDSB checkpoint holds the finished reference (a run interrupted before it trains it again).
-struct ReferenceMonitor<'a>(&'a mut dyn TrainingMonitor);
-
-impl TrainingMonitor for ReferenceMonitor<'_> {
-    fn progress(&mut self, progress: &TrainingProgress) -> ControlFlow {
-        self.0.progress(&TrainingProgress { stage: "reference".into(), ..progress.clone() })
-    }
-
-    fn checkpoint(&mut self, _: Checkpoint) {}
-
-    fn should_stop(&mut self) -> bool {
-        self.0.should_stop()
-    }
 }
 
 struct Trainer {
@@ -331,16 +328,12 @@ impl Trainer {
             cache: None,
             fused_dsm,
         };
-        trainer.log = ProgressLog::new(trainer.total_steps());
+        trainer.log = ProgressLog::new(trainer.cfg.trainer_steps());
         Ok(trainer)
     }
 
     fn bridge_total(&self) -> u64 {
         self.cfg.bridge.total_steps()
-    }
-
-    fn total_steps(&self) -> u64 {
-        self.cfg.dsm.steps + self.bridge_total() + self.cfg.head_training.steps
     }
 
     // ---- checkpoints ----

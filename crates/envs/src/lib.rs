@@ -10,7 +10,8 @@
 //!   step for step;
 //! - [`BimodalWalk`]: transitions with two modes, where a Gaussian transition model is wrong;
 //! - [`rare_termination_dataset`]: terminations as rare as Hopper's at a known rate
-//!   ([`rare_termination_probability`]), for termination classifiers.
+//!   ([`rare_termination_probability`]), for termination classifiers, and
+//!   [`rare_termination_scores`] to compare a classifier with it.
 //!
 //! ```
 //! use ope_envs::{generate_dataset, monte_carlo_value, LinearGaussian};
@@ -44,4 +45,6 @@ pub use error::EnvError;
 pub use linear_gaussian::{DemoPolicies, ExactQ, LinearGaussian, LinearPolicy};
 pub use mountain_car::MountainCar;
 pub use pendulum::Pendulum;
-pub use rare_termination::{rare_termination_dataset, rare_termination_probability};
+pub use rare_termination::{
+    rare_termination_dataset, rare_termination_probability, rare_termination_scores, RareTerminationScores,
+};

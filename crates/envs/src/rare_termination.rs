@@ -58,3 +58,38 @@ mod tests {
         }
     }
 }
+
+/// A classifier's mean predicted termination probability against the truth, on fresh conditions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RareTerminationScores {
+    /// Mean predicted probability over all conditions.
+    pub predicted: f64,
+    /// Mean true probability over the same conditions.
+    pub truth: f64,
+    /// Mean predicted probability where `s < −0.5`, where the true rate is below 2% of the
+    /// average: a classifier that learned only the base rate puts 100% of it there.
+    pub predicted_where_safe: f64,
+}
+
+/// Scores `predict` (observations and actions in, one termination probability per row out) on
+/// `n` fresh conditions `s, a ~ U(−1, 1)` drawn from `seed`: probabilities, not sampled
+/// outcomes, so the comparison carries no fresh binomial noise.
+pub fn rare_termination_scores(
+    n: usize,
+    seed: u64,
+    predict: impl FnOnce(&[f32], &[f32]) -> Vec<f32>,
+) -> RareTerminationScores {
+    let mut fresh = StdRng::seed_from_u64(seed);
+    let s: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let a: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
+    let p = predict(&s, &a);
+    let mean = |keep: &dyn Fn(f32) -> bool, f: &dyn Fn(usize) -> f64| {
+        let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
+        rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
+    };
+    RareTerminationScores {
+        predicted: mean(&|_| true, &|i| p[i] as f64),
+        truth: mean(&|_| true, &|i| rare_termination_probability(s[i])),
+        predicted_where_safe: mean(&|s| s < -0.5, &|i| p[i] as f64),
+    }
+}

@@ -4,7 +4,7 @@
 use ope_core::{
     Checkpoint, ControlFlow, Dataset, MlpPolicy, ModelError, TrainingMonitor, TrainingProgress, TransitionModel,
 };
-use ope_envs::{rare_termination_dataset, rare_termination_probability};
+use ope_envs::{rare_termination_dataset, rare_termination_scores};
 use ope_estimators::{evaluate, RolloutConfig};
 use ope_gaussian::{train_gaussian, GaussianConfig, GaussianModel, TrainedGaussian};
 use ope_nn::EpisodeSplit;
@@ -243,29 +243,19 @@ fn learns_a_rare_termination_rate_where_it_is_and_not_elsewhere() {
     let positives = d.terminals.iter().filter(|&&t| t).count();
     let trained = train(&d, &tiny_config(1500));
 
-    // Predicted against true probabilities on fresh conditions (the probabilities, not sampled
-    // outcomes, so the comparison carries no fresh binomial noise).
-    let n = 20_000;
-    let mut fresh = StdRng::seed_from_u64(22);
-    let s: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
-    let a: Vec<f32> = (0..n).map(|_| fresh.random_range(-1.0f32..1.0)).collect();
-    let p = trained.model.predict(&s, &a).unwrap().terminal_probs;
-    let mean = |keep: &dyn Fn(f32) -> bool, f: &dyn Fn(usize) -> f64| {
-        let rows: Vec<usize> = (0..n).filter(|&i| keep(s[i])).collect();
-        rows.iter().map(|&i| f(i)).sum::<f64>() / rows.len() as f64
-    };
-    let (predicted, truth) =
-        (mean(&|_| true, &|i| p[i] as f64), mean(&|_| true, &|i| rare_termination_probability(s[i])));
+    // Predicted against true probabilities on fresh conditions.
+    let scores = rare_termination_scores(20_000, 22, |s, a| trained.model.predict(s, a).unwrap().terminal_probs);
+    let (predicted, truth) = (scores.predicted, scores.truth);
     // The level is learned from about 0.9 × positives training events: relative standard error
     // 1/√(0.9 positives) ≈ 0.1 at the 110 or so this data has; four of them.
     let tolerance = 4.0 / (0.9 * positives as f64).sqrt();
     assert!((predicted / truth - 1.0).abs() < tolerance, "mean P(terminal) {predicted:.5} vs {truth:.5}");
     // Where s < −0.5 the true rate is below 2% of the average: a classifier that learned only the
     // base rate would put 100% of it there, so 25% means the risk is placed where it is.
-    let safe = mean(&|s| s < -0.5, &|i| p[i] as f64);
+    let safe = scores.predicted_where_safe;
     assert!(safe < 0.25 * truth, "P(terminal) where it is nearly 0: {safe:.5} against the average {truth:.5}");
     // Validation scores are reported. The best possible AUC here is E[u | terminal] = 5/6.
-    let scores = &trained.metrics["termination"]["raw"];
-    assert!(scores["auc"].as_f64().unwrap() > 0.65, "{scores}");
-    assert!(scores["positives"].as_u64().unwrap() > 0, "{scores}");
+    let reported = &trained.metrics["termination"]["raw"];
+    assert!(reported["auc"].as_f64().unwrap() > 0.65, "{reported}");
+    assert!(reported["positives"].as_u64().unwrap() > 0, "{reported}");
 }

@@ -41,6 +41,13 @@ struct Caller {
     request: Option<RequestKey>,
 }
 
+/// The retry key of an evaluation request (`field` names its `request_id` in errors): the id and
+/// a digest of everything else in the request.
+fn retry_key(field: &str, r: &pb::EvaluatePolicyRequest) -> Result<Option<RequestKey>, ApiError> {
+    Ok(convert::request_id(field, &r.request_id)?
+        .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(r) }))
+}
+
 /// A validated evaluation request.
 struct Plan {
     /// The compute slot, taken before the model was loaded.
@@ -182,6 +189,20 @@ fn importance_subject(r: &pb::EvaluatePolicyRequest) -> Result<EvaluationSubject
 }
 
 impl Evaluations {
+    /// The stored evaluation (its id and estimate) that an earlier request with this retry key
+    /// created, if any.
+    async fn stored_answer(
+        &self,
+        created_by: Option<&str>,
+        key: Option<&RequestKey>,
+    ) -> Result<Option<(i64, Option<pb::ValueEstimate>)>, ApiError> {
+        let Some(key) = key else { return Ok(None) };
+        match self.state.store.evaluation_for_request(created_by, key).await? {
+            Some(earlier) => Ok(Some((earlier.id.0, convert::evaluation(&earlier)?.estimate))),
+            None => Ok(None),
+        }
+    }
+
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
         if r.dataset_id.is_some() || r.log_weight_clip.is_some() {
             let field = if r.dataset_id.is_some() { "dataset_id" } else { "log_weight_clip" };
@@ -664,19 +685,12 @@ impl EvaluationService for Evaluations {
     ) -> Result<Response<Self::EvaluatePolicyStream>, Status> {
         let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
-        let request = convert::request_id("request_id", &r.request_id)?
-            .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(&r) });
-        if let Some(key) = &request {
+        let request = retry_key("request_id", &r)?;
+        if let Some((evaluation_id, estimate)) = self.stored_answer(created_by.as_deref(), request.as_ref()).await? {
             // A retry gets the stored answer of the first request as its only message.
-            if let Some(earlier) =
-                self.state.store.evaluation_for_request(created_by.as_deref(), key).await.map_err(ApiError::from)?
-            {
-                let answer = pb::EvaluatePolicyResponse {
-                    evaluation_id: earlier.id.0,
-                    event: convert::evaluation(&earlier)?.estimate.map(pb::evaluate_policy_response::Event::Estimate),
-                };
-                return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
-            }
+            let event = estimate.map(pb::evaluate_policy_response::Event::Estimate);
+            let answer = pb::EvaluatePolicyResponse { evaluation_id, event };
+            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
         }
         let caller = Caller { created_by, request };
         let Some(policy_message) = r.policy.as_ref() else {
@@ -854,20 +868,12 @@ impl EvaluationService for Evaluations {
         if r.policy.is_some() {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
         }
-        let request = convert::request_id("request.request_id", &r.request_id)?
-            .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(&r) });
-        if let Some(key) = &request {
+        let request = retry_key("request.request_id", &r)?;
+        if let Some((evaluation_id, estimate)) = self.stored_answer(created_by.as_deref(), request.as_ref()).await? {
             // A retry gets the stored answer of the first request and is asked for no actions: the
             // key is the client's word that its policy is the same one (the service never sees it).
-            if let Some(earlier) =
-                self.state.store.evaluation_for_request(created_by.as_deref(), key).await.map_err(ApiError::from)?
-            {
-                let answer = pb::RemoteEvaluationEvent {
-                    evaluation_id: earlier.id.0,
-                    event: convert::evaluation(&earlier)?.estimate.map(RemoteEvent::Estimate),
-                };
-                return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
-            }
+            let answer = pb::RemoteEvaluationEvent { evaluation_id, event: estimate.map(RemoteEvent::Estimate) };
+            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
         }
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
