@@ -71,6 +71,10 @@ struct RunArgs {
     /// Also score the paper's unit (γ = 0.99 over the time limit); on by default in full mode.
     #[arg(long)]
     secondary: bool,
+    /// Score the primary setting only, also in full mode (the paper's unit doubles the FQE
+    /// models, one per setting).
+    #[arg(long, conflicts_with = "secondary")]
+    primary_only: bool,
     /// Rollouts per evaluation (default: the mode's).
     #[arg(long)]
     rollouts: Option<u32>,
@@ -178,7 +182,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         bail!("no task folders (with dataset.mcap) under {}", args.data.display());
     }
     let mut settings = args.mode.settings(args.estimators.clone());
-    settings.secondary |= args.secondary;
+    settings.secondary = (settings.secondary || args.secondary) && !args.primary_only;
     settings.seed = args.seed;
     if let Some(n) = args.rollouts {
         settings.rollouts = n;
