@@ -149,9 +149,10 @@ async fn call(client: &Client, method: &str, f: &Fixtures) -> Result<(), Status>
             tx.send(first).await.unwrap();
             let mut events =
                 client.evaluation().evaluate_remote_policy(tokio_stream::wrappers::ReceiverStream::new(rx)).await?;
-            // The first event asks for actions: the call was admitted and runs; dropping it ends it.
+            // The first event (its first progress or a request for actions) names the stored
+            // evaluation: the call was admitted and runs; dropping it ends it.
             let event = events.get_mut().next().await.expect("an event")?;
-            assert!(matches!(event.event, Some(pb::remote_evaluation_event::Event::Observations(_))), "{event:?}");
+            assert!(event.evaluation_id > 0, "{event:?}");
             Ok(())
         }
         "EvaluatePolicySet" => {
@@ -171,6 +172,18 @@ async fn call(client: &Client, method: &str, f: &Fixtures) -> Result<(), Status>
         }
         "ListEvaluations" => {
             client.evaluation().list_evaluations(pb::ListEvaluationsRequest::default()).await.map(drop)
+        }
+        "WatchEvaluation" => {
+            let request = pb::WatchEvaluationRequest { id: f.evaluation };
+            let mut stream = client.evaluation().watch_evaluation(request).await?.into_inner();
+            stream.next().await.expect("the stored estimate").map(drop)
+        }
+        "CancelEvaluation" => {
+            // Finished evaluations cannot be cancelled: admitted, the call is FAILED_PRECONDITION.
+            match client.evaluation().cancel_evaluation(pb::CancelEvaluationRequest { id: f.evaluation }).await {
+                Err(s) if s.code() == Code::FailedPrecondition => Ok(()),
+                other => other.map(drop),
+            }
         }
         other => panic!("no call for {other}: add one to this table"),
     }

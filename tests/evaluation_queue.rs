@@ -35,8 +35,8 @@ async fn a_full_queue_refuses_at_once_with_a_retry_hint() {
     holder_tx.send(first).await.unwrap();
     let stream = tokio_stream::wrappers::ReceiverStream::new(holder_rx);
     let mut holder = client.evaluation().evaluate_remote_policy(stream).await.expect("admitted").into_inner();
-    let asked = holder.next().await.expect("an event").expect("observations");
-    assert!(matches!(asked.event, Some(pb::remote_evaluation_event::Event::Observations(_))));
+    let admitted = holder.next().await.expect("an event").expect("its first progress or observations");
+    assert!(admitted.evaluation_id > 0, "admitted and stored: {admitted:?}");
 
     // One more waits for the slot...
     let spawn_waiting = || {

@@ -4,6 +4,7 @@ mod auth;
 mod bad_input;
 mod deploy_files;
 mod end_to_end;
+mod evaluation_lifecycle;
 mod evaluation_queue;
 mod fqe_and_dr;
 mod health_and_reflection;

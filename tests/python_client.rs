@@ -42,6 +42,7 @@ async fn the_python_client_uploads_trains_and_evaluates_inline_and_remote() {
         "the same statistics",
         "trained model",
         "inline: value",
+        "watched again: the same value",
         "remote: value",
         "agree",
     ] {

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import queue
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Callable, Iterable, List, Optional, Sequence
 
 import grpc
 import numpy as np
@@ -243,12 +243,34 @@ class Client:
         request = evaluation_pb2.EvaluatePolicyRequest(
             model_id=model_id, policy=policy, horizon=horizon, gamma=gamma, rollouts=rollouts, seed=seed, **fields
         )
-        for response in self.evaluation.EvaluatePolicy(request, metadata=self._metadata):
-            if response.WhichOneof("event") == "progress" and on_progress is not None:
-                on_progress(response.progress)
-            elif response.WhichOneof("event") == "estimate":
-                return response.estimate
-        raise RuntimeError("the evaluation stream ended without an estimate")
+        return _estimate(self.evaluation.EvaluatePolicy(request, metadata=self._metadata), on_progress)
+
+    def watch_evaluation(
+        self,
+        evaluation_id: int,
+        on_progress: Optional[Callable[[evaluation_pb2.EvaluationProgress], None]] = None,
+    ) -> evaluation_pb2.ValueEstimate:
+        """Follows a stored evaluation to its estimate: one still running (an `evaluate` that was
+        interrupted goes on in the service) or a finished one. A failed or cancelled evaluation
+        raises the grpc.RpcError it ended with."""
+        request = evaluation_pb2.WatchEvaluationRequest(id=evaluation_id)
+        return _estimate(self.evaluation.WatchEvaluation(request, metadata=self._metadata), on_progress)
+
+    def cancel_evaluation(self, evaluation_id: int) -> evaluation_pb2.Evaluation:
+        """Stops a running evaluation (within a rollout step)."""
+        request = evaluation_pb2.CancelEvaluationRequest(id=evaluation_id)
+        return self.evaluation.CancelEvaluation(request, metadata=self._metadata)
+
+    def evaluations(self) -> List[evaluation_pb2.Evaluation]:
+        """Every stored evaluation, with its state, in id order."""
+        found, token = [], ""
+        while True:
+            request = evaluation_pb2.ListEvaluationsRequest(page_size=1000, page_token=token)
+            page = self.evaluation.ListEvaluations(request, metadata=self._metadata)
+            found.extend(page.evaluations)
+            token = page.next_page_token
+            if not token:
+                return found
 
     def evaluate_remote(
         self,
@@ -302,3 +324,13 @@ class Client:
         if estimate is None:
             raise RuntimeError("the evaluation stream ended without an estimate")
         return estimate
+
+
+def _estimate(responses, on_progress) -> evaluation_pb2.ValueEstimate:
+    """The estimate at the end of an EvaluatePolicy or WatchEvaluation stream."""
+    for response in responses:
+        if response.WhichOneof("event") == "progress" and on_progress is not None:
+            on_progress(response.progress)
+        elif response.WhichOneof("event") == "estimate":
+            return response.estimate
+    raise RuntimeError("the evaluation stream ended without an estimate")

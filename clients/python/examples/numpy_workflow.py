@@ -68,6 +68,12 @@ def main(target: str, npz_path=None) -> None:
         gain = np.array([[-0.5]])
         inline = client.evaluate(model.id, mlp_policy("gain-0.5", [(gain, np.zeros(1))]), horizon=20, rollouts=200, seed=3)
         print(f"inline: value {inline.value:.4f} ± {inline.standard_error:.4f}")
+        # Every evaluation is stored; any client can follow one again by its id.
+        stored = client.evaluations()[-1]
+        watched = client.watch_evaluation(stored.id)
+        if watched.value != inline.value:
+            sys.exit(f"evaluation {stored.id} watched again is {watched.value}, not {inline.value}")
+        print(f"evaluation {stored.id} watched again: the same value")
         # The same policy as a callable that stays in this process.
         remote = client.evaluate_remote(model.id, lambda o: o @ gain.T.astype(np.float32), horizon=20, rollouts=200, seed=3)
         print(f"remote: value {remote.value:.4f} ± {remote.standard_error:.4f}")

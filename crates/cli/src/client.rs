@@ -142,6 +142,14 @@ pub struct WatchArgs {
     pub job: i64,
 }
 
+#[derive(Args)]
+pub struct EvaluationArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// Evaluation id (as `evaluate` and `evaluations` print it).
+    pub evaluation: i64,
+}
+
 /// How `evaluate` estimates the value.
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum EstimatorArg {
@@ -508,23 +516,57 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let bar = rollout_bar();
-    let evaluated = args
-        .server
-        .connect()
-        .await?
-        .evaluate(request, |p| {
-            bar.set_length(p.rollouts_total);
-            bar.set_position(p.rollouts_done);
-            bar.set_message(format!("{:.4} ± {:.4}", p.running_estimate, p.running_standard_error));
-        })
-        .await;
+    let evaluated = args.server.connect().await?.evaluate(request, |p| show_progress(&bar, p)).await;
+    bar.finish_and_clear();
+    print_estimate(&policy.name, evaluated?)
+}
+
+/// A rollout progress report on `bar`.
+fn show_progress(bar: &ProgressBar, p: &pb::EvaluationProgress) {
+    bar.set_length(p.rollouts_total);
+    bar.set_position(p.rollouts_done);
+    bar.set_message(format!("{:.4} ± {:.4}", p.running_estimate, p.running_standard_error));
+}
+
+pub async fn watch_evaluation(args: EvaluationArgs) -> anyhow::Result<()> {
+    let bar = rollout_bar();
+    let evaluated = args.server.connect().await?.watch_evaluation(args.evaluation, |p| show_progress(&bar, p)).await;
     bar.finish_and_clear();
     let evaluated = evaluated?;
+    let name = evaluated.estimate.policy_name.clone();
+    print_estimate(&name, evaluated)
+}
+
+pub async fn cancel_evaluation(args: EvaluationArgs) -> anyhow::Result<()> {
+    let evaluation = args.server.connect().await?.cancel_evaluation(args.evaluation).await?;
+    println!("evaluation {}: cancel requested; it stops within a rollout step", evaluation.id);
+    Ok(())
+}
+
+pub async fn evaluations(args: ServerArg) -> anyhow::Result<()> {
+    for e in args.connect().await?.list_evaluations().await? {
+        let state = pb::EvaluationState::try_from(e.state).unwrap_or_default().as_str_name();
+        let state = state.trim_start_matches("EVALUATION_STATE_").to_lowercase();
+        let subject =
+            if e.model_id != 0 { format!("model {}", e.model_id) } else { format!("dataset {}", e.dataset_id) };
+        let outcome = match (&e.estimate, &e.progress) {
+            (Some(v), _) => format!("{} = {:.4} ± {:.4} ({})", v.policy_name, v.value, v.standard_error, v.estimator),
+            (None, Some(p)) => format!("{} of {} rollouts", p.rollouts_done, p.rollouts_total),
+            (None, None) => String::new(),
+        };
+        let error = if e.error.is_empty() { String::new() } else { format!(": {}", e.error) };
+        println!("evaluation {} [{state}] {subject}: {outcome}{error}", e.id);
+    }
+    Ok(())
+}
+
+/// An estimate as `evaluate` and `watch-evaluation` print it.
+fn print_estimate(policy_name: &str, evaluated: ope_client::Evaluated) -> anyhow::Result<()> {
     let (e, id) = (evaluated.estimate, evaluated.evaluation_id);
     let i = e.interval.unwrap_or_default();
     println!(
         "evaluation {id}: {} = {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}] (H = {}, γ = {}, {} rollouts, {}; per-step {:.5}); {:.2}s",
-        policy.name, e.value, e.standard_error, i.level * 100.0, i.low, i.high, e.horizon, e.gamma, e.rollouts, e.estimator, e.normalized_value, e.wall_time_seconds
+        policy_name, e.value, e.standard_error, i.level * 100.0, i.low, i.high, e.horizon, e.gamma, e.rollouts, e.estimator, e.normalized_value, e.wall_time_seconds
     );
     if let Some(w) = e.importance {
         let (b, t) = (w.bernstein_interval.unwrap_or_default(), w.t_interval.unwrap_or_default());

@@ -48,6 +48,13 @@ enum Command {
     Evaluate(client::EvaluateArgs),
     /// Rank several policies (JSON files) in one model with common random numbers.
     EvaluateSet(client::EvaluateSetArgs),
+    /// Follow a stored evaluation (one still running, e.g. after `evaluate` was interrupted)
+    /// to its estimate.
+    WatchEvaluation(client::EvaluationArgs),
+    /// Stop a running evaluation.
+    CancelEvaluation(client::EvaluationArgs),
+    /// List evaluations with their state.
+    Evaluations(client::ServerArg),
     /// List datasets.
     Datasets(client::ServerArg),
     /// List models.
@@ -326,6 +333,9 @@ fn main() -> anyhow::Result<()> {
             Command::Watch(a) => client::watch(a).await,
             Command::Evaluate(a) => client::evaluate(a).await,
             Command::EvaluateSet(a) => client::evaluate_set(a).await,
+            Command::WatchEvaluation(a) => client::watch_evaluation(a).await,
+            Command::CancelEvaluation(a) => client::cancel_evaluation(a).await,
+            Command::Evaluations(a) => client::evaluations(a).await,
             Command::Datasets(a) => client::datasets(a).await,
             Command::Models(a) => client::models(a).await,
             Command::Token(a) => token(a),

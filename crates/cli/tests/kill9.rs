@@ -562,10 +562,11 @@ async fn evaluate(
     (answer, progress)
 }
 
-async fn stored_evaluations(cluster: &Cluster) -> BTreeSet<i64> {
+/// The stored evaluations in `state`.
+async fn stored_evaluations(cluster: &Cluster, state: pb::EvaluationState) -> BTreeSet<i64> {
     let page = pb::ListEvaluationsRequest { page_size: 1000, ..Default::default() };
     let listed = cluster.client().evaluation().list_evaluations(page).await.expect("list evaluations");
-    listed.into_inner().evaluations.iter().map(|e| e.id).collect()
+    listed.into_inner().evaluations.iter().filter(|e| e.state == state as i32).map(|e| e.id).collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -725,6 +726,7 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
     let reference_answer = first.expect("the reference evaluation answers");
     assert!(progress_messages >= 2, "{progress_messages} progress messages leave nothing to kill between");
     let mut evaluations = BTreeSet::from([reference_answer.evaluation_id]);
+    let mut abandoned = BTreeSet::new();
     for i in 0..EVALUATION_KILLS {
         let kill = match i % 2 {
             0 => EvaluationKill::InStream(rng.random_range(1..progress_messages)),
@@ -734,12 +736,22 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
         let (acknowledged, seen) = evaluate(&mut cluster, request.clone(), Some(kill)).await;
         tally.check_integrity(&cluster, &format!("killing evaluation {i}")).await;
         cluster.start_server().await;
-        // The server runs ahead of its client: an evaluation killed in its stream may be stored.
-        let outcome = match (&acknowledged, stored_evaluations(&cluster).await.len() > evaluations.len()) {
+        // Every accepted evaluation is stored at once; the server runs ahead of its client, so one
+        // killed in its stream may have succeeded, and otherwise the restart marks it failed.
+        let succeeded = stored_evaluations(&cluster, pb::EvaluationState::Succeeded).await;
+        let failed = stored_evaluations(&cluster, pb::EvaluationState::Failed).await;
+        let outcome = match (&acknowledged, succeeded.len() > evaluations.len()) {
             (Some(_), _) => "after the estimate",
-            (None, true) => "in the stream, already stored",
-            (None, false) => "in the stream, not stored",
+            (None, true) => "in the stream, already succeeded",
+            (None, false) => "in the stream, marked failed by the restart",
         };
+        if outcome.ends_with("restart") && failed.len() != abandoned.len() + 1 {
+            tally.lose(format!("evaluation {i} killed while it ran: failed {failed:?}, before {abandoned:?}"));
+        }
+        abandoned = failed;
+        if !stored_evaluations(&cluster, pb::EvaluationState::Running).await.is_empty() {
+            tally.lose(format!("evaluation {i}: a restarted server lists evaluations as running"));
+        }
         let detail =
             format!("{kill:?} of {progress_messages} progress messages; seen {seen}, answered {acknowledged:?}");
         tally.kill("evaluation", outcome, detail);
@@ -771,9 +783,16 @@ async fn acknowledged_work_survives_kill_9_at_random_points() {
     if datasets != uploads.len() {
         tally.lose(format!("{datasets} datasets stored for {} distinct uploads", uploads.len()));
     }
-    let stored = stored_evaluations(&cluster).await;
+    let stored = stored_evaluations(&cluster, pb::EvaluationState::Succeeded).await;
     if stored != evaluations {
-        tally.lose(format!("evaluations stored {stored:?}, answered {evaluations:?}"));
+        tally.lose(format!("evaluations succeeded {stored:?}, answered {evaluations:?}"));
+    }
+    for id in &abandoned {
+        let request = pb::GetEvaluationRequest { id: *id };
+        let failed = cluster.client().evaluation().get_evaluation(request).await.expect("get evaluation").into_inner();
+        if !failed.error.contains("the server stopped") {
+            tally.lose(format!("evaluation {id} was abandoned by a killed server, and says {:?}", failed.error));
+        }
     }
     tally.check_integrity(&cluster, "the last kill").await;
 

@@ -110,6 +110,25 @@ pub struct Evaluated {
     pub evaluation_id: i64,
 }
 
+/// Reads the messages of one evaluation (of `method`) to its estimate.
+async fn read_evaluation(
+    mut stream: tonic::Streaming<pb::EvaluatePolicyResponse>,
+    method: &'static str,
+    mut on_progress: impl FnMut(&pb::EvaluationProgress),
+) -> Result<Evaluated, ClientError> {
+    while let Some(message) = stream.next().await {
+        let message = message.map_err(ClientError::rpc(method))?;
+        match message.event {
+            Some(pb::evaluate_policy_response::Event::Progress(p)) => on_progress(&p),
+            Some(pb::evaluate_policy_response::Event::Estimate(estimate)) => {
+                return Ok(Evaluated { estimate, evaluation_id: message.evaluation_id });
+            }
+            None => {}
+        }
+    }
+    Err(ClientError::Protocol("the evaluation stream ended without an estimate".into()))
+}
+
 /// The model of a finished job, or why there is none.
 pub fn model_of(job: &pb::Job) -> Result<i64, ClientError> {
     match job.model_id.filter(|_| job.state == pb::JobState::Succeeded as i32) {
@@ -287,25 +306,47 @@ impl Client {
         Ok(Trained { job, model: model.into_inner() })
     }
 
-    /// Runs `EvaluatePolicy` to its end; `on_progress` sees each progress report.
+    /// Runs `EvaluatePolicy` to its end; `on_progress` sees each progress report. The evaluation
+    /// is stored when it starts and runs on if this call is dropped: follow it again with
+    /// [`Client::watch_evaluation`].
     pub async fn evaluate(
         &self,
         request: pb::EvaluatePolicyRequest,
-        mut on_progress: impl FnMut(&pb::EvaluationProgress),
+        on_progress: impl FnMut(&pb::EvaluationProgress),
     ) -> Result<Evaluated, ClientError> {
         let call = self.evaluation().evaluate_policy(request).await;
-        let mut stream = call.map_err(ClientError::rpc("EvaluatePolicy"))?.into_inner();
-        while let Some(message) = stream.next().await {
-            let message = message.map_err(ClientError::rpc("EvaluatePolicy"))?;
-            match message.event {
-                Some(pb::evaluate_policy_response::Event::Progress(p)) => on_progress(&p),
-                Some(pb::evaluate_policy_response::Event::Estimate(estimate)) => {
-                    return Ok(Evaluated { estimate, evaluation_id: message.evaluation_id });
-                }
-                None => {}
-            }
-        }
-        Err(ClientError::Protocol("the evaluation stream ended without an estimate".into()))
+        let stream = call.map_err(ClientError::rpc("EvaluatePolicy"))?.into_inner();
+        read_evaluation(stream, "EvaluatePolicy", on_progress).await
+    }
+
+    /// Follows a stored evaluation through `WatchEvaluation` to its estimate (at once for a
+    /// finished one); a failed or cancelled one is the status it ended with.
+    pub async fn watch_evaluation(
+        &self,
+        id: i64,
+        on_progress: impl FnMut(&pb::EvaluationProgress),
+    ) -> Result<Evaluated, ClientError> {
+        let call = self.evaluation().watch_evaluation(pb::WatchEvaluationRequest { id }).await;
+        let stream = call.map_err(ClientError::rpc("WatchEvaluation"))?.into_inner();
+        read_evaluation(stream, "WatchEvaluation", on_progress).await
+    }
+
+    /// Asks the service to stop a running evaluation; returns it as it was when asked.
+    pub async fn cancel_evaluation(&self, id: i64) -> Result<pb::Evaluation, ClientError> {
+        let call = self.evaluation().cancel_evaluation(pb::CancelEvaluationRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("CancelEvaluation"))?.into_inner())
+    }
+
+    /// Every stored evaluation, in id order.
+    pub async fn list_evaluations(&self) -> Result<Vec<pb::Evaluation>, ClientError> {
+        all_pages(|page_token| async move {
+            let request = pb::ListEvaluationsRequest { page_size: PAGE_SIZE, page_token, ..Default::default() };
+            let page =
+                self.evaluation().list_evaluations(request).await.map_err(ClientError::rpc("ListEvaluations"))?;
+            let page = page.into_inner();
+            Ok((page.evaluations, page.next_page_token))
+        })
+        .await
     }
 
     /// Runs `EvaluatePolicySet` to its end and returns the ranking; `on_progress` sees each

@@ -226,6 +226,8 @@ pub const METHOD_ROLES: &[(&str, Role)] = &[
     ("/ope.v1.EvaluationService/EvaluatePolicySet", Role::Write),
     ("/ope.v1.EvaluationService/GetEvaluation", Role::Read),
     ("/ope.v1.EvaluationService/ListEvaluations", Role::Read),
+    ("/ope.v1.EvaluationService/WatchEvaluation", Role::Read),
+    ("/ope.v1.EvaluationService/CancelEvaluation", Role::Write),
 ];
 
 /// What a call to `path` (`/package.Service/Method`) needs.

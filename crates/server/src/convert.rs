@@ -7,7 +7,7 @@ use ope_core::{
 };
 use ope_estimators::{MeanWithInterval, PolicySetEstimate, RandomNumbers, SelfCheck, StateBox, Weighting};
 use ope_proto::v1 as pb;
-use ope_store::{DatasetRecord, EvaluationRecord, JobRecord, JobState, ModelRecord};
+use ope_store::{DatasetRecord, EvaluationRecord, EvaluationState, JobRecord, JobState, ModelRecord};
 use serde::{Deserialize, Serialize};
 
 use crate::ApiError;
@@ -440,17 +440,32 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
 }
 
 pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiError> {
-    let result: StoredResult = serde_json::from_str(&r.result_json)
-        .map_err(|e| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id)))?;
-    let result = StoredResult { dataset_id: r.dataset_id.0, ..result };
+    let estimate = match &r.result_json {
+        Some(json) => {
+            let result: StoredResult = serde_json::from_str(json)
+                .map_err(|e| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id)))?;
+            Some(estimate(&StoredResult { dataset_id: r.dataset_id.0, ..result }))
+        }
+        None => None,
+    };
+    let state = match r.state {
+        EvaluationState::Running => pb::EvaluationState::Running,
+        EvaluationState::Succeeded => pb::EvaluationState::Succeeded,
+        EvaluationState::Failed => pb::EvaluationState::Failed,
+        EvaluationState::Cancelled => pb::EvaluationState::Cancelled,
+    };
     Ok(pb::Evaluation {
         id: r.id.0,
         model_id: r.model_id.map_or(0, |m| m.0),
         request_json: r.request_json.clone(),
-        estimate: Some(estimate(&result)),
+        estimate,
         created_at: Some(timestamp(r.created_at)),
         dataset_id: r.dataset_id.0,
         created_by: r.created_by.clone().unwrap_or_default(),
+        state: state as i32,
+        progress: crate::running::stored_progress(r),
+        error: r.error.clone().unwrap_or_default(),
+        finished_at: r.finished_at.map(timestamp),
     })
 }
 
@@ -577,8 +592,14 @@ mod tests {
             dataset_id: ope_store::DatasetId(2),
             model_id: Some(ope_store::ModelId(4)),
             request_json: "{}".into(),
-            result_json: old.into(),
+            state: ope_store::EvaluationState::Succeeded,
+            result_json: Some(old.into()),
+            progress_json: None,
+            error: None,
+            error_code: None,
+            cancel_requested: false,
             created_at: 0,
+            finished_at: Some(0),
             created_by: Some("ann".into()),
         };
         let e = evaluation(&record).unwrap();

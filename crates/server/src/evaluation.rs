@@ -16,7 +16,10 @@ use ope_proto::v1::{
     remote_policy_message::Message as RemoteMessage,
 };
 use ope_registry::{FqeModel, LoadedModel};
-use ope_store::{DatasetId, EvaluationId, EvaluationSubject, ModelId, RequestKey};
+use ope_store::{
+    CreatedEvaluation, DatasetId, EvaluationId, EvaluationRecord, EvaluationState, EvaluationSubject, ModelId,
+    RequestKey,
+};
 use serde::Serialize;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -24,6 +27,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::EstimatorChoice;
 use crate::counting::{counted_members, RolloutCounter};
+use crate::running::{self, Event, Work};
 use crate::state::ComputeSlot;
 use crate::{auth, convert, ApiError, AppState};
 
@@ -48,7 +52,15 @@ fn retry_key(field: &str, r: &pb::EvaluatePolicyRequest) -> Result<Option<Reques
         .map(|request_id| RequestKey { request_id, digest: convert::evaluation_request_digest(r) }))
 }
 
-/// A validated evaluation request.
+/// A validated evaluation with what it needs to run (its compute slot included), ready to store.
+struct Prepared {
+    subject: EvaluationSubject,
+    request_json: String,
+    rollouts_total: u64,
+    work: Work,
+}
+
+/// A validated model-based evaluation request.
 struct Plan {
     /// The compute slot, taken before the model was loaded.
     permit: ComputeSlot,
@@ -189,18 +201,61 @@ fn importance_subject(r: &pb::EvaluatePolicyRequest) -> Result<EvaluationSubject
 }
 
 impl Evaluations {
-    /// The stored evaluation (its id and estimate) that an earlier request with this retry key
-    /// created, if any.
-    async fn stored_answer(
+    /// The evaluation an earlier request with this retry key created, when a retry should follow
+    /// it: running or succeeded (a failed or cancelled one runs again).
+    async fn earlier(
         &self,
         created_by: Option<&str>,
         key: Option<&RequestKey>,
-    ) -> Result<Option<(i64, Option<pb::ValueEstimate>)>, ApiError> {
+    ) -> Result<Option<EvaluationRecord>, ApiError> {
         let Some(key) = key else { return Ok(None) };
-        match self.state.store.evaluation_for_request(created_by, key).await? {
-            Some(earlier) => Ok(Some((earlier.id.0, convert::evaluation(&earlier)?.estimate))),
-            None => Ok(None),
+        let earlier = self.state.store.evaluation_for_request(created_by, key).await?;
+        Ok(earlier.filter(|e| matches!(e.state, EvaluationState::Running | EvaluationState::Succeeded)))
+    }
+
+    /// Stores `prepared` as a running evaluation and runs it; or, when a request with the same
+    /// retry key got there first, drops it (freeing its compute slot) and returns that one.
+    async fn start(&self, prepared: Prepared, caller: Caller) -> Result<EvaluationRecord, ApiError> {
+        let Prepared { subject, request_json, rollouts_total, work } = prepared;
+        let created = self
+            .state
+            .store
+            .create_evaluation(subject, &request_json, caller.created_by.as_deref(), caller.request.as_ref())
+            .await?;
+        match created {
+            CreatedEvaluation::New(record) => {
+                tracing::info!(evaluation = %record.id, "evaluation started");
+                running::launch(self.state.store.clone(), self.state.running.clone(), &record, rollouts_total, work);
+                Ok(record)
+            }
+            CreatedEvaluation::Earlier(record) => Ok(record),
         }
+    }
+
+    /// The `EvaluateRemotePolicy` progress and estimate messages of evaluation `record`.
+    fn follow_remote(&self, record: EvaluationRecord) -> Result<RemoteStream, ApiError> {
+        running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
+            pb::RemoteEvaluationEvent {
+                evaluation_id,
+                event: Some(match event {
+                    Event::Progress(p) => RemoteEvent::Progress(p),
+                    Event::Estimate(e) => RemoteEvent::Estimate(*e),
+                }),
+            }
+        })
+    }
+
+    /// The `EvaluatePolicy` messages of evaluation `record`.
+    fn follow(&self, record: EvaluationRecord) -> Result<EvaluateStream, ApiError> {
+        running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
+            pb::EvaluatePolicyResponse {
+                evaluation_id,
+                event: Some(match event {
+                    Event::Progress(p) => pb::evaluate_policy_response::Event::Progress(p),
+                    Event::Estimate(e) => pb::evaluate_policy_response::Event::Estimate(*e),
+                }),
+            }
+        })
     }
 
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
@@ -282,53 +337,16 @@ impl Evaluations {
         Ok(Plan { permit, model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
     }
 
-    /// Runs a planned evaluation on the compute pool, reporting progress through `progress`
-    /// (which returns false once nobody listens), and stores the result.
-    async fn run(
+    /// The rollouts of a planned evaluation, for [`Self::start`]: on the compute pool, reporting
+    /// progress after every batch and stopping at the next step once cancelled.
+    fn model_based(
         &self,
         plan: Plan,
         policy_name: String,
         inline_policy: Option<MlpPolicy>,
         mut policy: Box<dyn Policy>,
-        caller: Caller,
-        progress: impl FnMut(pb::EvaluationProgress) -> bool + Send + 'static,
-    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+    ) -> Prepared {
         let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
-        let job_config = config.clone();
-        let observation_dim = model.observation_dim();
-        let starts = start_states.clone();
-        let mut progress = progress;
-        let metrics = self.state.metrics.clone();
-        let estimate = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
-            let mut rollouts = RolloutCounter::new(metrics.rollouts());
-            let mut on_progress = |p: &RolloutProgress| {
-                rollouts.update(p.rollouts_done);
-                let message = pb::EvaluationProgress {
-                    rollouts_done: p.rollouts_done,
-                    rollouts_total: p.rollouts_total,
-                    running_estimate: p.mean,
-                    running_standard_error: p.standard_error,
-                };
-                if progress(message) {
-                    ControlFlow::Continue
-                } else {
-                    ControlFlow::Stop
-                }
-            };
-            let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
-            let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
-            ope_estimators::evaluate_ensemble(&members, policy.as_mut(), &starts, &job_config, &mut on_progress)
-        })
-        .await
-        .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
-
-        let result = convert::StoredResult {
-            estimate,
-            model_id: Some(model_id.0),
-            dataset_id: dataset_id.0,
-            policy_name: policy_name.clone(),
-        };
         let request = StoredRequest {
             estimator: "model-based",
             model_id: model_id.0,
@@ -342,35 +360,45 @@ impl Evaluations {
             confidence_level: config.confidence_level,
             batch_size: config.batch_size,
             start_states_given,
-            start_state_count: start_states.len() / observation_dim,
+            start_state_count: start_states.len() / model.observation_dim(),
             return_quantile_levels: &config.return_quantile_levels,
             cvar_levels: &config.cvar_levels,
         };
-        let record = self
-            .state
-            .store
-            .insert_evaluation(
-                EvaluationSubject::Model(model_id),
-                &serde_json::to_string(&request).expect("request serialises"),
-                &serde_json::to_string(&result).expect("result serialises"),
-                caller.created_by.as_deref(),
-                caller.request.as_ref(),
-            )
-            .await?;
-        tracing::info!(evaluation = %record.id, model = %model_id, value = result.estimate.value, "evaluation stored");
-        Ok((convert::estimate(&result), record.id))
+        let request_json = serde_json::to_string(&request).expect("request serialises");
+        let rollouts_total = config.rollouts;
+        let metrics = self.state.metrics.clone();
+        let work: Work = Box::new(move |reporter| {
+            let _permit = permit;
+            let mut rollouts = RolloutCounter::new(metrics.rollouts());
+            let mut on_progress = |p: &RolloutProgress| {
+                rollouts.update(p.rollouts_done);
+                reporter.progress(pb::EvaluationProgress {
+                    rollouts_done: p.rollouts_done,
+                    rollouts_total: p.rollouts_total,
+                    running_estimate: p.mean,
+                    running_standard_error: p.standard_error,
+                })
+            };
+            let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
+            let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
+            let mut policy = reporter.stoppable(policy.as_mut());
+            let estimate =
+                ope_estimators::evaluate_ensemble(&members, &mut policy, &start_states, &config, &mut on_progress)?;
+            tracing::info!(model = %model_id, value = estimate.value, "rollouts done");
+            Ok(convert::StoredResult { estimate, model_id: Some(model_id.0), dataset_id: dataset_id.0, policy_name })
+        });
+        Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total, work }
     }
 
-    /// Validates an importance-sampling request, weights the logged episodes on the compute pool
-    /// and stores the result.
+    /// Validates an importance-sampling request and prepares the weighting of the logged episodes
+    /// on the compute pool.
     async fn importance(
         &self,
         r: &pb::EvaluatePolicyRequest,
         weighting: Weighting,
         policy: MlpPolicy,
         policy_name: String,
-        caller: Caller,
-    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+    ) -> Result<Prepared, ApiError> {
         if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
             return Err(ApiError::invalid(
                 "start_states",
@@ -399,21 +427,10 @@ impl Evaluations {
             EvaluationSubject::Dataset(d) => d,
         };
         let dataset = self.state.store.load_dataset(dataset_id).await?;
-        let job_config = config.clone();
-        let target = policy.clone();
-        let estimate = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
-            ope_estimators::importance_sampling(&dataset, &target, &job_config)
-        })
-        .await
-        .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
-
         let model_id = match subject {
             EvaluationSubject::Model(m) => Some(m.0),
             EvaluationSubject::Dataset(_) => None,
         };
-        let result =
-            convert::StoredResult { estimate, model_id, dataset_id: dataset_id.0, policy_name: policy_name.clone() };
         let request = StoredImportanceRequest {
             estimator: weighting.name(),
             model_id,
@@ -426,33 +443,26 @@ impl Evaluations {
             log_weight_clip: config.log_weight_clip,
             interval_method: config.interval_method,
         };
-        let record = self
-            .state
-            .store
-            .insert_evaluation(
-                subject,
-                &serde_json::to_string(&request).expect("request serialises"),
-                &serde_json::to_string(&result).expect("result serialises"),
-                caller.created_by.as_deref(),
-                caller.request.as_ref(),
-            )
-            .await?;
-        tracing::info!(evaluation = %record.id, dataset = %dataset_id, value = result.estimate.value, "evaluation stored");
-        Ok((convert::estimate(&result), record.id))
+        let request_json = serde_json::to_string(&request).expect("request serialises");
+        let work: Work = Box::new(move |_| {
+            let _permit = permit;
+            let estimate = ope_estimators::importance_sampling(&dataset, &policy, &config)?;
+            Ok(convert::StoredResult { estimate, model_id, dataset_id: dataset_id.0, policy_name })
+        });
+        Ok(Prepared { subject, request_json, rollouts_total: 0, work })
     }
 }
 
 impl Evaluations {
-    /// Validates an FQE or doubly robust request against its FQE model, computes the estimate on
-    /// the compute pool and stores it.
+    /// Validates an FQE or doubly robust request against its FQE model and prepares the estimate
+    /// on the compute pool.
     async fn fitted_q(
         &self,
         r: &pb::EvaluatePolicyRequest,
         choice: EstimatorChoice,
         policy: MlpPolicy,
         policy_name: String,
-        caller: Caller,
-    ) -> Result<(pb::ValueEstimate, EvaluationId), ApiError> {
+    ) -> Result<Prepared, ApiError> {
         let (estimator, name) = match choice {
             EstimatorChoice::DoublyRobust => ("dr", "ESTIMATOR_DR"),
             _ => ("fqe", "ESTIMATOR_FQE"),
@@ -502,64 +512,52 @@ impl Evaluations {
         check_policy_dims(&policy, model.observation_dim(), model.action_dim())?;
         check_fqe_fit(model_id, &members[0], &policy, r.horizon, gamma)?;
         let seed = r.seed;
-        let (estimate, start_states_given, start_state_count) = if choice == EstimatorChoice::DoublyRobust {
-            let config = ImportanceConfig {
-                weighting: Weighting::PerDecision,
-                horizon: r.horizon,
-                gamma,
-                confidence_level,
-                log_weight_clip: r.log_weight_clip,
-                interval_method: importance_interval(r)?,
+        let (compute, start_states_given, start_state_count): (FittedQWork, bool, usize) =
+            if choice == EstimatorChoice::DoublyRobust {
+                let config = ImportanceConfig {
+                    weighting: Weighting::PerDecision,
+                    horizon: r.horizon,
+                    gamma,
+                    confidence_level,
+                    log_weight_clip: r.log_weight_clip,
+                    interval_method: importance_interval(r)?,
+                };
+                let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+                ope_estimators::check_importance_inputs(&dataset, &policy, &config)?;
+                let target = policy.clone();
+                let compute = Box::new(move || {
+                    let parts = members
+                        .iter()
+                        .map(|m| m.control_variates(&dataset, DR_ACTION_SAMPLES, seed))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    let control = ControlVariates::mean(&parts).expect("members of one model value the same dataset");
+                    Ok(ope_estimators::doubly_robust(&dataset, &target, &config, &control)?)
+                });
+                (compute, false, 0)
+            } else {
+                let od = model.observation_dim();
+                let (starts, given) = match given_starts {
+                    Some(s) => (given_start_states(s, od, 2)?, true),
+                    None => (self.state.start_states(record.dataset_id).await?, false),
+                };
+                let config = FittedQConfig {
+                    horizon: r.horizon,
+                    gamma,
+                    confidence_level,
+                    bootstrap_resamples: FQE_BOOTSTRAP_RESAMPLES,
+                    seed,
+                };
+                let count = starts.len() / od;
+                let compute = Box::new(move || {
+                    let values = members
+                        .iter()
+                        .map(|m| m.start_values(&starts, FQE_START_ACTION_SAMPLES, seed))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    Ok(ope_estimators::fitted_q_estimate(&values, &config)?)
+                });
+                (compute, given, count)
             };
-            let dataset = self.state.store.load_dataset(record.dataset_id).await?;
-            ope_estimators::check_importance_inputs(&dataset, &policy, &config)?;
-            let permit = self.state.compute_permit().await?;
-            let target = policy.clone();
-            let estimate = tokio::task::spawn_blocking(move || {
-                let _permit = permit;
-                let parts = members
-                    .iter()
-                    .map(|m| m.control_variates(&dataset, DR_ACTION_SAMPLES, seed))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let control = ControlVariates::mean(&parts).expect("members of one model value the same dataset");
-                ope_estimators::doubly_robust(&dataset, &target, &config, &control)
-            })
-            .await
-            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
-            (estimate, false, 0)
-        } else {
-            let od = model.observation_dim();
-            let (starts, given) = match given_starts {
-                Some(s) => (given_start_states(s, od, 2)?, true),
-                None => (self.state.start_states(record.dataset_id).await?, false),
-            };
-            let config = FittedQConfig {
-                horizon: r.horizon,
-                gamma,
-                confidence_level,
-                bootstrap_resamples: FQE_BOOTSTRAP_RESAMPLES,
-                seed,
-            };
-            let permit = self.state.compute_permit().await?;
-            let count = starts.len() / od;
-            let estimate = tokio::task::spawn_blocking(move || {
-                let _permit = permit;
-                let values = members
-                    .iter()
-                    .map(|m| m.start_values(&starts, FQE_START_ACTION_SAMPLES, seed))
-                    .collect::<Result<Vec<_>, _>>()?;
-                ope_estimators::fitted_q_estimate(&values, &config)
-            })
-            .await
-            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))??;
-            (estimate, given, count)
-        };
-        let result = convert::StoredResult {
-            estimate,
-            model_id: Some(model_id.0),
-            dataset_id: record.dataset_id.0,
-            policy_name: policy_name.clone(),
-        };
+        let permit = self.state.compute_permit().await?;
         let digest = ope_registry::policy_digest(&policy);
         let request = StoredFittedQRequest {
             estimator,
@@ -577,21 +575,19 @@ impl Evaluations {
             log_weight_clip: r.log_weight_clip,
             interval_method: requested_interval,
         };
-        let stored = self
-            .state
-            .store
-            .insert_evaluation(
-                EvaluationSubject::Model(model_id),
-                &serde_json::to_string(&request).expect("request serialises"),
-                &serde_json::to_string(&result).expect("result serialises"),
-                caller.created_by.as_deref(),
-                caller.request.as_ref(),
-            )
-            .await?;
-        tracing::info!(evaluation = %stored.id, model = %model_id, estimator, value = result.estimate.value, "evaluation stored");
-        Ok((convert::estimate(&result), stored.id))
+        let request_json = serde_json::to_string(&request).expect("request serialises");
+        let dataset_id = record.dataset_id;
+        let work: Work = Box::new(move |_| {
+            let _permit = permit;
+            let estimate = compute()?;
+            Ok(convert::StoredResult { estimate, model_id: Some(model_id.0), dataset_id: dataset_id.0, policy_name })
+        });
+        Ok(Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total: 0, work })
     }
 }
+
+/// The FQE or DR computation of [`Evaluations::fitted_q`], before its slot is taken.
+type FittedQWork = Box<dyn FnOnce() -> Result<ope_core::ValueEstimate, ApiError> + Send>;
 
 fn check_policy_dims(policy: &dyn Policy, observation_dim: usize, action_dim: usize) -> Result<(), ApiError> {
     if policy.observation_dim() != observation_dim || policy.action_dim() != action_dim {
@@ -686,11 +682,28 @@ impl EvaluationService for Evaluations {
         let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
         let request = retry_key("request_id", &r)?;
-        if let Some((evaluation_id, estimate)) = self.stored_answer(created_by.as_deref(), request.as_ref()).await? {
-            // A retry gets the stored answer of the first request as its only message.
-            let event = estimate.map(pb::evaluate_policy_response::Event::Estimate);
-            let answer = pb::EvaluatePolicyResponse { evaluation_id, event };
-            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
+        let choice = convert::estimator(r.estimator)?;
+        // Only model-based evaluations report progress; the others answer with the estimate alone.
+        let estimate_only = |stream: EvaluateStream| -> EvaluateStream {
+            Box::pin(stream.filter(|m| {
+                let progress = matches!(
+                    m,
+                    Ok(pb::EvaluatePolicyResponse {
+                        event: Some(pb::evaluate_policy_response::Event::Progress(_)),
+                        ..
+                    })
+                );
+                std::future::ready(!progress)
+            }))
+        };
+        let answer = |record: EvaluationRecord| -> Result<EvaluateStream, ApiError> {
+            let stream = self.follow(record)?;
+            Ok(if choice == EstimatorChoice::ModelBased { stream } else { estimate_only(stream) })
+        };
+        if let Some(earlier) = self.earlier(created_by.as_deref(), request.as_ref()).await? {
+            // A retry follows the first request's evaluation: its stored estimate as the only
+            // message once it succeeded, its progress and estimate while it runs.
+            return Ok(Response::new(answer(earlier)?));
         }
         let caller = Caller { created_by, request };
         let Some(policy_message) = r.policy.as_ref() else {
@@ -702,41 +715,17 @@ impl EvaluationService for Evaluations {
         };
         let policy = convert::policy(policy_message)?;
         let name = policy_message.name.clone();
-        let choice = convert::estimator(r.estimator)?;
-        if choice != EstimatorChoice::ModelBased {
-            // Quick next to a rollout, so no progress: the estimate is the only message.
-            let (estimate, id) = match choice {
-                EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name, caller).await?,
-                _ => self.fitted_q(&r, choice, policy, name, caller).await?,
-            };
-            let last = pb::EvaluatePolicyResponse {
-                event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
-                evaluation_id: id.0,
-            };
-            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(last)))));
-        }
-        let plan = self.plan(&r).await?;
-        check_policy_shape(&policy, &plan.model)?;
-
-        let (tx, rx) = mpsc::channel(64);
-        let this = Evaluations { state: self.state.clone() };
-        tokio::spawn(async move {
-            let progress_tx = tx.clone();
-            let progress = move |p: pb::EvaluationProgress| {
-                let message = pb::EvaluatePolicyResponse {
-                    event: Some(pb::evaluate_policy_response::Event::Progress(p)),
-                    evaluation_id: 0,
-                };
-                progress_tx.blocking_send(Ok(message)).is_ok()
-            };
-            let outcome = this.run(plan, name, Some(policy.clone()), Box::new(policy), caller, progress).await;
-            let last = outcome.map(|(estimate, id)| pb::EvaluatePolicyResponse {
-                event: Some(pb::evaluate_policy_response::Event::Estimate(estimate)),
-                evaluation_id: id.0,
-            });
-            let _ = tx.send(last.map_err(Status::from)).await;
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let prepared = match choice {
+            EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name).await?,
+            EstimatorChoice::FittedQ | EstimatorChoice::DoublyRobust => self.fitted_q(&r, choice, policy, name).await?,
+            EstimatorChoice::ModelBased => {
+                let plan = self.plan(&r).await?;
+                check_policy_shape(&policy, &plan.model)?;
+                self.model_based(plan, name, Some(policy.clone()), Box::new(policy))
+            }
+        };
+        let record = self.start(prepared, caller).await?;
+        Ok(Response::new(answer(record)?))
     }
 
     type EvaluatePolicySetStream = PolicySetStream;
@@ -869,11 +858,10 @@ impl EvaluationService for Evaluations {
             return Err(ApiError::invalid("request.policy", "must be unset: the client answers with actions").into());
         }
         let request = retry_key("request.request_id", &r)?;
-        if let Some((evaluation_id, estimate)) = self.stored_answer(created_by.as_deref(), request.as_ref()).await? {
-            // A retry gets the stored answer of the first request and is asked for no actions: the
-            // key is the client's word that its policy is the same one (the service never sees it).
-            let answer = pb::RemoteEvaluationEvent { evaluation_id, event: estimate.map(RemoteEvent::Estimate) };
-            return Ok(Response::new(Box::pin(tokio_stream::once(Ok(answer)))));
+        if let Some(earlier) = self.earlier(created_by.as_deref(), request.as_ref()).await? {
+            // A retry follows the first request's evaluation and is asked for no actions: the key
+            // is the client's word that its policy is the same one (the service never sees it).
+            return Ok(Response::new(self.follow_remote(earlier)?));
         }
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
@@ -913,27 +901,46 @@ impl EvaluationService for Evaluations {
         let policy = RemotePolicy {
             observation_dim: plan.model.observation_dim(),
             action_dim: plan.model.action_dim(),
-            events: events_tx.clone(),
+            events: events_tx,
             actions: actions_rx,
             next_batch_id: 0,
             timeout: self.state.limits.remote_policy_timeout,
         };
-        let this = Evaluations { state: self.state.clone() };
-        tokio::spawn(async move {
-            let progress_tx = events_tx.clone();
-            let progress = move |p: pb::EvaluationProgress| {
-                let event = pb::RemoteEvaluationEvent { event: Some(RemoteEvent::Progress(p)), evaluation_id: 0 };
-                progress_tx.blocking_send(Ok(event)).is_ok()
-            };
-            let caller = Caller { created_by, request };
-            let outcome = this.run(plan, "remote".to_string(), None, Box::new(policy), caller, progress).await;
-            let last = outcome.map(|(estimate, id)| pb::RemoteEvaluationEvent {
-                event: Some(RemoteEvent::Estimate(estimate)),
-                evaluation_id: id.0,
-            });
-            let _ = events_tx.send(last.map_err(Status::from)).await;
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(events_rx))))
+        let prepared = self.model_based(plan, "remote".to_string(), None, Box::new(policy));
+        let caller = Caller { created_by, request };
+        let record = self.start(prepared, caller).await?;
+        // The policy's observation batches (their stream ends when the rollouts no longer need the
+        // policy) beside the evaluation's progress and estimate.
+        let evaluation_id = record.id.0;
+        let observations = ReceiverStream::new(events_rx)
+            .map(move |event| event.map(|e| pb::RemoteEvaluationEvent { evaluation_id, ..e }));
+        let stream = futures::stream::select(observations, self.follow_remote(record)?);
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn watch_evaluation(
+        &self,
+        request: Request<pb::WatchEvaluationRequest>,
+    ) -> Result<Response<Self::WatchEvaluationStream>, Status> {
+        let id = EvaluationId(request.into_inner().id);
+        let record = self.state.store.get_evaluation(id).await.map_err(ApiError::from)?;
+        Ok(Response::new(self.follow(record)?))
+    }
+
+    type WatchEvaluationStream = EvaluateStream;
+
+    async fn cancel_evaluation(
+        &self,
+        request: Request<pb::CancelEvaluationRequest>,
+    ) -> Result<Response<pb::Evaluation>, Status> {
+        let only_own = auth::only_own(&request);
+        let id = EvaluationId(request.into_inner().id);
+        let record =
+            self.state.store.request_evaluation_cancel(id, only_own.as_deref()).await.map_err(ApiError::from)?;
+        // Heard at once here; a server process that runs it elsewhere hears it from the store.
+        self.state.running.cancel(id);
+        tracing::info!(evaluation = %id, "evaluation cancel requested");
+        Ok(Response::new(convert::evaluation(&record)?))
     }
 
     async fn get_evaluation(

@@ -37,6 +37,7 @@ mod counting;
 mod datasets;
 mod error;
 mod evaluation;
+mod running;
 mod state;
 mod tls;
 mod training;
@@ -128,6 +129,9 @@ pub enum ServeError {
     /// The metrics layer could not read the methods from the descriptors.
     #[error(transparent)]
     Metrics(#[from] ope_metrics::MetricsError),
+    /// The store failed before serving began.
+    #[error("store: {0}")]
+    Store(#[from] ope_store::StoreError),
 }
 
 /// The methods of every service [`serve`] serves (the API, health, reflection v1 and v1alpha),
@@ -165,6 +169,17 @@ pub async fn serve(
         health.set_service_status(name, ServingStatus::NotServing).await;
     }
 
+    // Evaluations run in the server that accepted them: what a stopped server was running is
+    // lost, and is marked so before anyone can wait on it.
+    let abandoned = store
+        .fail_running_evaluations(
+            "the server stopped while the evaluation ran; retry it (with its request_id, the retry runs it again)",
+            tonic::Code::Unavailable as i32,
+        )
+        .await?;
+    if abandoned > 0 {
+        tracing::warn!(evaluations = abandoned, "evaluations a stopped server was running are marked failed");
+    }
     let max = limits.max_message_bytes;
     let methods = served_methods()?;
     let state = AppState::new(store.clone(), limits, metrics.clone());

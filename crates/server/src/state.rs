@@ -14,6 +14,7 @@ use ope_registry::{Kind, LoadOptions, LoadedModel};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use crate::running::RunningEvaluations;
 use crate::{ApiError, Limits};
 
 /// Loaded models by id, with their records.
@@ -58,6 +59,8 @@ pub(crate) struct AppState {
     pub compute: Arc<Semaphore>,
     /// What the service counts for its metrics endpoint.
     pub metrics: Metrics,
+    /// The evaluations this process runs.
+    pub running: RunningEvaluations,
     /// Evaluations waiting for a compute slot.
     waiting: Arc<AtomicUsize>,
     models: Arc<Mutex<ModelCache>>,
@@ -70,6 +73,7 @@ impl AppState {
             store,
             metrics,
             compute: Arc::new(Semaphore::new(limits.max_concurrent_evaluations.max(1))),
+            running: Default::default(),
             waiting: Default::default(),
             limits,
             models: Default::default(),

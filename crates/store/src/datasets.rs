@@ -438,7 +438,8 @@ impl Store {
 mod tests {
     use super::*;
     use crate::test_support::{
-        count, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model, LONG_LEASE,
+        count, finished_evaluation, insert, new_job, sample_dataset, small_dataset, temp_store, trained_model,
+        LONG_LEASE,
     };
     use crate::{EvaluationSubject, NewJob, StoreOptions};
 
@@ -667,7 +668,7 @@ mod tests {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let unused = small_dataset(&store).await;
         // An evaluation of the dataset alone does not hold it: it goes with the dataset.
-        store.insert_evaluation(EvaluationSubject::Dataset(unused), "{}", "{}", None, None).await.unwrap();
+        finished_evaluation(&store, EvaluationSubject::Dataset(unused), "{}", "{}", None).await.unwrap();
         store.delete_dataset(unused, false, None).await.unwrap();
         assert!(matches!(store.get_dataset(unused).await, Err(StoreError::NotFound { .. })));
         assert_eq!(count(&store, "dataset_chunks").await, 0);
@@ -676,7 +677,7 @@ mod tests {
         let used = small_dataset(&store).await;
         let other = small_dataset(&store).await;
         let (job, model) = trained_model(&store, used).await;
-        store.insert_evaluation(EvaluationSubject::Model(model.id), "{}", "{}", None, None).await.unwrap();
+        finished_evaluation(&store, EvaluationSubject::Model(model.id), "{}", "{}", None).await.unwrap();
         let running = store.create_job(new_job(used)).await.unwrap();
         store.claim_job("w", LONG_LEASE, crate::test_support::MAX_ATTEMPTS).await.unwrap().unwrap();
         store
@@ -684,7 +685,7 @@ mod tests {
             .await
             .unwrap();
         let (_, other_model) = trained_model(&store, other).await;
-        store.insert_evaluation(EvaluationSubject::Model(other_model.id), "{}", "{}", None, None).await.unwrap();
+        finished_evaluation(&store, EvaluationSubject::Model(other_model.id), "{}", "{}", None).await.unwrap();
 
         assert!(matches!(store.delete_dataset(used, false, None).await, Err(StoreError::FailedPrecondition(_))));
         assert!(store.get_job(job).await.is_ok());
@@ -733,8 +734,7 @@ mod tests {
 
         // Alice's dataset with Bob's evaluation on it, then Bob's job.
         let alices = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
-        let evaluation =
-            store.insert_evaluation(EvaluationSubject::Dataset(alices), "{}", "{}", Some("bob"), None).await;
+        let evaluation = finished_evaluation(&store, EvaluationSubject::Dataset(alices), "{}", "{}", Some("bob")).await;
         let evaluation = evaluation.unwrap().id;
         assert_eq!(
             not_owner(store.delete_dataset(alices, false, Some("alice")).await),
@@ -751,7 +751,7 @@ mod tests {
 
         // Alice's own work alone goes with an owner-restricted delete; an admin's has no owner.
         let hers = store.insert_dataset(owned_by(Some("alice"))).await.unwrap().id;
-        store.insert_evaluation(EvaluationSubject::Dataset(hers), "{}", "{}", Some("alice"), None).await.unwrap();
+        finished_evaluation(&store, EvaluationSubject::Dataset(hers), "{}", "{}", Some("alice")).await.unwrap();
         store.create_job(NewJob { created_by: Some("alice".into()), ..new_job(hers) }).await.unwrap();
         store.delete_dataset(hers, true, Some("alice")).await.unwrap();
         assert!(matches!(store.get_dataset(hers).await, Err(StoreError::NotFound { .. })));

@@ -25,6 +25,7 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
     (4, "request_ids", include_str!("../../../migrations/0004_request_ids.sql")),
     (5, "evaluation_request_ids", include_str!("../../../migrations/0005_evaluation_request_ids.sql")),
     (6, "one_model_per_job", include_str!("../../../migrations/0006_one_model_per_job.sql")),
+    (7, "evaluation_states", include_str!("../../../migrations/0007_evaluation_states.sql")),
 ];
 
 /// How hard SQLite makes each commit durable before it answers (`PRAGMA synchronous`).
@@ -308,7 +309,8 @@ mod tests {
         b.unwrap().ping().await.unwrap();
     }
 
-    /// A version-1 file keeps its evaluations, their ids and the id counter through version 2.
+    /// A version-1 file keeps its evaluations, their ids and the id counter through versions 2 and 7
+    /// (which rebuild the table), and its evaluations read as succeeded.
     #[tokio::test]
     async fn evaluations_migrate_to_name_their_dataset() {
         let dir = tempfile::tempdir().unwrap();
@@ -337,10 +339,16 @@ mod tests {
         let kept = store.get_evaluation(crate::EvaluationId(2)).await.unwrap();
         assert_eq!((kept.dataset_id.0, kept.model_id.map(|m| m.0), kept.request_json.as_str()), (1, Some(1), "b"));
         assert_eq!(kept.created_at, 6);
-        let fresh = store
-            .insert_evaluation(crate::EvaluationSubject::Dataset(kept.dataset_id), "{}", "{}", None, None)
-            .await
-            .unwrap();
+        assert_eq!((kept.state, kept.result_json.as_deref()), (crate::EvaluationState::Succeeded, Some("2")));
+        let fresh = crate::test_support::finished_evaluation(
+            &store,
+            crate::EvaluationSubject::Dataset(kept.dataset_id),
+            "{}",
+            "{}",
+            None,
+        )
+        .await
+        .unwrap();
         assert_eq!(fresh.id.0, 4, "the deleted evaluation's id 3 is not handed out again");
     }
 

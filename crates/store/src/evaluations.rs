@@ -14,6 +14,66 @@ pub enum EvaluationSubject {
     Dataset(DatasetId),
 }
 
+/// Where an evaluation is in its life: `Running`, then one of the other three for good.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EvaluationState {
+    /// Accepted and computing.
+    Running,
+    /// Finished with a result.
+    Succeeded,
+    /// Stopped on an error, or abandoned by a server that stopped.
+    Failed,
+    /// Stopped on request.
+    Cancelled,
+}
+
+impl EvaluationState {
+    const ALL: [EvaluationState; 4] =
+        [EvaluationState::Running, EvaluationState::Succeeded, EvaluationState::Failed, EvaluationState::Cancelled];
+
+    /// The name stored in the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EvaluationState::Running => "running",
+            EvaluationState::Succeeded => "succeeded",
+            EvaluationState::Failed => "failed",
+            EvaluationState::Cancelled => "cancelled",
+        }
+    }
+
+    fn parse(s: &str) -> Result<EvaluationState, StoreError> {
+        EvaluationState::ALL
+            .into_iter()
+            .find(|state| state.as_str() == s)
+            .ok_or_else(|| StoreError::Corrupt(format!("unknown evaluation state {s:?}")))
+    }
+}
+
+impl std::fmt::Display for EvaluationState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How an evaluation ended, for [`Store::finish_evaluation`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum EvaluationOutcome {
+    /// The value estimate, JSON.
+    Succeeded {
+        /// The result, JSON.
+        result_json: String,
+    },
+    /// The error its callers were sent.
+    Failed {
+        /// The error message.
+        error: String,
+        /// The caller's status code for it (the store keeps it opaque; the server uses gRPC's).
+        error_code: i32,
+    },
+    /// Stopped on request.
+    Cancelled,
+}
+
 /// A stored evaluation of a policy.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvaluationRecord {
@@ -25,23 +85,63 @@ pub struct EvaluationRecord {
     pub model_id: Option<ModelId>,
     /// The request as made (policy parameters included), JSON.
     pub request_json: String,
-    /// The value estimate, JSON.
-    pub result_json: String,
-    /// When it was stored, unix milliseconds.
+    /// Where it is in its life.
+    pub state: EvaluationState,
+    /// The value estimate, JSON; set exactly when it succeeded.
+    pub result_json: Option<String>,
+    /// The last progress saved while it ran, JSON.
+    pub progress_json: Option<String>,
+    /// Why it failed.
+    pub error: Option<String>,
+    /// The status code the failure was reported with.
+    pub error_code: Option<i32>,
+    /// Whether a cancel was requested while it ran.
+    pub cancel_requested: bool,
+    /// When it was accepted, unix milliseconds.
     pub created_at: i64,
+    /// When it finished, unix milliseconds.
+    pub finished_at: Option<i64>,
     /// The principal that ran it; `None` when it ran without authentication.
     pub created_by: Option<String>,
 }
 
+impl EvaluationRecord {
+    /// Whether it will never change again.
+    pub fn is_finished(&self) -> bool {
+        self.state != EvaluationState::Running
+    }
+}
+
+/// What [`Store::create_evaluation`] found or made.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CreatedEvaluation {
+    /// A new running evaluation, for the caller to run.
+    New(EvaluationRecord),
+    /// The evaluation an earlier request with the same key created, running or succeeded: the
+    /// caller follows it instead of running anything.
+    Earlier(EvaluationRecord),
+}
+
+/// The columns [`evaluation_from_row`] reads, as a literal for `concat!`.
+macro_rules! evaluation_columns {
+    () => {
+        "id, dataset_id, model_id, request_json, state, result_json, progress_json, error, error_code, \
+         cancel_requested, created_at, finished_at, created_by"
+    };
+}
+
+/// The evaluation this principal stored under `key`'s request id, if any;
+/// [`StoreError::RequestIdReused`] if it was stored for a different request.
 async fn earlier_evaluation(
     conn: &mut sqlx::SqliteConnection,
     created_by: Option<&str>,
     key: &RequestKey,
 ) -> Result<Option<EvaluationRecord>, StoreError> {
-    let row = sqlx::query(
-        "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by, request_digest \
-         FROM evaluations WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')",
-    )
+    let row = sqlx::query(concat!(
+        "SELECT ",
+        evaluation_columns!(),
+        ", request_digest FROM evaluations WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')"
+    ))
     .bind(&key.request_id)
     .bind(created_by)
     .fetch_optional(&mut *conn)
@@ -65,42 +165,52 @@ fn evaluation_from_row(row: &SqliteRow) -> Result<EvaluationRecord, StoreError> 
         dataset_id: DatasetId(row.try_get("dataset_id")?),
         model_id: row.try_get::<Option<i64>, _>("model_id")?.map(ModelId),
         request_json: row.try_get("request_json")?,
+        state: EvaluationState::parse(row.try_get("state")?)?,
         result_json: row.try_get("result_json")?,
+        progress_json: row.try_get("progress_json")?,
+        error: row.try_get("error")?,
+        error_code: row.try_get("error_code")?,
+        cancel_requested: row.try_get("cancel_requested")?,
         created_at: row.try_get("created_at")?,
+        finished_at: row.try_get("finished_at")?,
         created_by: row.try_get("created_by")?,
     })
 }
 
 impl Store {
-    /// Stores a finished evaluation of `subject`, run by `created_by` (`None` without
+    /// Stores a new running evaluation of `subject`, asked for by `created_by` (`None` without
     /// authentication); [`StoreError::NotFound`] if the subject does not exist. With a
-    /// [`RequestKey`] this principal already used, nothing is stored: the same request gets the
-    /// evaluation stored then (a retry that ran alongside the first), another one
-    /// [`StoreError::RequestIdReused`].
-    pub async fn insert_evaluation(
+    /// [`RequestKey`] this principal already used, the earlier evaluation is returned instead
+    /// when it is running or succeeded (a retry follows it), and a failed or cancelled one gives
+    /// up its key to the new one (a retry runs again, and the failure stays listed); another body
+    /// under the key is [`StoreError::RequestIdReused`].
+    pub async fn create_evaluation(
         &self,
         subject: EvaluationSubject,
         request_json: &str,
-        result_json: &str,
         created_by: Option<&str>,
         request: Option<&RequestKey>,
-    ) -> Result<EvaluationRecord, StoreError> {
-        let _timed = self.timed("insert_evaluation");
+    ) -> Result<CreatedEvaluation, StoreError> {
+        let _timed = self.timed("create_evaluation");
         // Selecting from the subject's table makes the existence check and the insert one statement.
         let (sql, id, entity) = match subject {
             EvaluationSubject::Model(m) => (
-                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at, created_by, \
-                 request_id, request_digest) \
-                 SELECT dataset_id, id, ?, ?, ?, ?, ?, ? FROM models WHERE id = ? \
-                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at, created_by",
+                concat!(
+                    "INSERT INTO evaluations (dataset_id, model_id, request_json, created_at, created_by, request_id, \
+                     request_digest, state) SELECT dataset_id, id, ?, ?, ?, ?, ?, 'running' FROM models WHERE id = ? \
+                     RETURNING ",
+                    evaluation_columns!()
+                ),
                 m.0,
                 "model",
             ),
             EvaluationSubject::Dataset(d) => (
-                "INSERT INTO evaluations (dataset_id, model_id, request_json, result_json, created_at, created_by, \
-                 request_id, request_digest) \
-                 SELECT id, NULL, ?, ?, ?, ?, ?, ? FROM datasets WHERE id = ? \
-                 RETURNING id, dataset_id, model_id, request_json, result_json, created_at, created_by",
+                concat!(
+                    "INSERT INTO evaluations (dataset_id, model_id, request_json, created_at, created_by, request_id, \
+                     request_digest, state) SELECT id, NULL, ?, ?, ?, ?, ?, 'running' FROM datasets WHERE id = ? \
+                     RETURNING ",
+                    evaluation_columns!()
+                ),
                 d.0,
                 "dataset",
             ),
@@ -109,12 +219,21 @@ impl Store {
         let mut tx = self.begin_write().await?;
         if let Some(key) = request {
             if let Some(earlier) = earlier_evaluation(&mut tx, created_by, key).await? {
-                return Ok(earlier);
+                match earlier.state {
+                    EvaluationState::Running | EvaluationState::Succeeded => {
+                        return Ok(CreatedEvaluation::Earlier(earlier))
+                    }
+                    EvaluationState::Failed | EvaluationState::Cancelled => {
+                        sqlx::query("UPDATE evaluations SET request_id = NULL, request_digest = NULL WHERE id = ?")
+                            .bind(earlier.id.0)
+                            .execute(&mut *tx)
+                            .await?;
+                    }
+                }
             }
         }
         let row = sqlx::query(sql)
             .bind(request_json)
-            .bind(result_json)
             .bind(now_ms())
             .bind(created_by)
             .bind(request.map(|k| &k.request_id))
@@ -125,7 +244,117 @@ impl Store {
             .ok_or_else(|| StoreError::not_found(entity, id))?;
         let record = evaluation_from_row(&row)?;
         tx.commit().await?;
-        Ok(record)
+        Ok(CreatedEvaluation::New(record))
+    }
+
+    /// Saves the progress of a running evaluation; returns whether a cancel has been requested
+    /// ([`StoreError::FailedPrecondition`] once it is no longer running).
+    pub async fn save_evaluation_progress(&self, id: EvaluationId, progress_json: &str) -> Result<bool, StoreError> {
+        let _timed = self.timed("save_evaluation_progress");
+        let row = sqlx::query(
+            "UPDATE evaluations SET progress_json = ? WHERE id = ? AND state = 'running' RETURNING cancel_requested",
+        )
+        .bind(progress_json)
+        .bind(id.0)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(row) => Ok(row.try_get("cancel_requested")?),
+            None => Err(self.not_running(id).await),
+        }
+    }
+
+    /// Ends a running evaluation as `outcome`, keeping `progress_json` as its last progress;
+    /// [`StoreError::FailedPrecondition`] if it already ended.
+    pub async fn finish_evaluation(
+        &self,
+        id: EvaluationId,
+        outcome: &EvaluationOutcome,
+        progress_json: Option<&str>,
+    ) -> Result<EvaluationRecord, StoreError> {
+        let _timed = self.timed("finish_evaluation");
+        let (state, result_json, error, error_code) = match outcome {
+            EvaluationOutcome::Succeeded { result_json } => (EvaluationState::Succeeded, Some(result_json), None, None),
+            EvaluationOutcome::Failed { error, error_code } => {
+                (EvaluationState::Failed, None, Some(error), Some(error_code))
+            }
+            EvaluationOutcome::Cancelled => (EvaluationState::Cancelled, None, None, None),
+        };
+        let row = sqlx::query(concat!(
+            "UPDATE evaluations SET state = ?, result_json = ?, error = ?, error_code = ?, \
+             progress_json = COALESCE(?, progress_json), finished_at = ? WHERE id = ? AND state = 'running' RETURNING ",
+            evaluation_columns!()
+        ))
+        .bind(state.as_str())
+        .bind(result_json)
+        .bind(error)
+        .bind(error_code)
+        .bind(progress_json)
+        .bind(now_ms())
+        .bind(id.0)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(row) => evaluation_from_row(&row),
+            None => Err(self.not_running(id).await),
+        }
+    }
+
+    /// Asks the server running an evaluation to stop it. With `only_owner` set (a principal
+    /// without the admin role), only that principal's evaluations; another's is
+    /// [`StoreError::NotOwner`], a finished one [`StoreError::FailedPrecondition`].
+    pub async fn request_evaluation_cancel(
+        &self,
+        id: EvaluationId,
+        only_owner: Option<&str>,
+    ) -> Result<EvaluationRecord, StoreError> {
+        let _timed = self.timed("request_evaluation_cancel");
+        // The owner test is in the same statement, so no other writer comes between check and change.
+        let row = sqlx::query(concat!(
+            "UPDATE evaluations SET cancel_requested = TRUE \
+             WHERE id = ?1 AND state = 'running' AND (?2 IS NULL OR created_by IS ?2) RETURNING ",
+            evaluation_columns!()
+        ))
+        .bind(id.0)
+        .bind(only_owner)
+        .fetch_optional(&self.pool)
+        .await?;
+        if let Some(row) = row {
+            return evaluation_from_row(&row);
+        }
+        let evaluation = self.get_evaluation(id).await?;
+        match only_owner {
+            Some(principal) if evaluation.created_by.as_deref() != Some(principal) => {
+                Err(StoreError::NotOwner { entity: "evaluation", id: id.0, owner: evaluation.created_by })
+            }
+            _ => Err(StoreError::FailedPrecondition(format!("evaluation {id} is already {}", evaluation.state))),
+        }
+    }
+
+    /// Marks every running evaluation failed with `error` (and `error_code`): a server calls it
+    /// when it starts, since evaluations run in the server that accepted them and one that
+    /// stopped took them with it. Returns how many it marked.
+    pub async fn fail_running_evaluations(&self, error: &str, error_code: i32) -> Result<u64, StoreError> {
+        let _timed = self.timed("fail_running_evaluations");
+        let done = sqlx::query(
+            "UPDATE evaluations SET state = 'failed', error = ?, error_code = ?, finished_at = ? WHERE state = 'running'",
+        )
+        .bind(error)
+        .bind(error_code)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// The error for an update of evaluation `id` that matched no running row.
+    async fn not_running(&self, id: EvaluationId) -> StoreError {
+        match self.get_evaluation(id).await {
+            Ok(evaluation) => {
+                StoreError::FailedPrecondition(format!("evaluation {id} is already {}", evaluation.state))
+            }
+            Err(e) => e,
+        }
     }
 
     /// The evaluation that `created_by` stored under `key`'s request id, if any;
@@ -143,13 +372,11 @@ impl Store {
     /// An evaluation by id.
     pub async fn get_evaluation(&self, id: EvaluationId) -> Result<EvaluationRecord, StoreError> {
         let _timed = self.timed("get_evaluation");
-        let row = sqlx::query(
-            "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations WHERE id = ?",
-        )
-        .bind(id.0)
-        .fetch_optional(&self.pool)
-        .await?
-        .ok_or_else(|| StoreError::not_found("evaluation", id.0))?;
+        let row = sqlx::query(concat!("SELECT ", evaluation_columns!(), " FROM evaluations WHERE id = ?"))
+            .bind(id.0)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::not_found("evaluation", id.0))?;
         evaluation_from_row(&row)
     }
 
@@ -164,10 +391,12 @@ impl Store {
     ) -> Result<(Vec<EvaluationRecord>, Option<EvaluationId>), StoreError> {
         let _timed = self.timed("list_evaluations");
         let size = crate::db::page_size(page_size);
-        let rows = sqlx::query(
-            "SELECT id, dataset_id, model_id, request_json, result_json, created_at, created_by FROM evaluations \
-             WHERE id > ?1 AND (?2 IS NULL OR model_id = ?2) AND (?3 IS NULL OR dataset_id = ?3) ORDER BY id LIMIT ?4",
-        )
+        let rows = sqlx::query(concat!(
+            "SELECT ",
+            evaluation_columns!(),
+            " FROM evaluations \
+             WHERE id > ?1 AND (?2 IS NULL OR model_id = ?2) AND (?3 IS NULL OR dataset_id = ?3) ORDER BY id LIMIT ?4"
+        ))
         .bind(after.map_or(0, |a| a.0))
         .bind(model.map(|m| m.0))
         .bind(dataset.map(|d| d.0))
@@ -182,9 +411,21 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{small_dataset, temp_store, trained_model};
+    use crate::test_support::{finished_evaluation, small_dataset, temp_store, trained_model};
     use crate::StoreOptions;
     use EvaluationSubject::{Dataset, Model};
+
+    async fn created(
+        store: &Store,
+        subject: EvaluationSubject,
+        by: Option<&str>,
+        key: Option<&RequestKey>,
+    ) -> EvaluationRecord {
+        match store.create_evaluation(subject, "{}", by, key).await.unwrap() {
+            CreatedEvaluation::New(record) => record,
+            CreatedEvaluation::Earlier(record) => panic!("expected a new evaluation, got {record:?}"),
+        }
+    }
 
     #[tokio::test]
     async fn evaluations_are_stored_listed_and_filtered() {
@@ -193,27 +434,27 @@ mod tests {
         let (_, a) = trained_model(&store, dataset).await;
         let (_, b) = trained_model(&store, dataset).await;
         assert!(matches!(
-            store.insert_evaluation(Model(ModelId(99)), "{}", "{}", None, None).await,
+            store.create_evaluation(Model(ModelId(99)), "{}", None, None).await,
             Err(StoreError::NotFound { entity: "model", id: 99 })
         ));
         assert!(matches!(
-            store.insert_evaluation(Dataset(DatasetId(99)), "{}", "{}", None, None).await,
+            store.create_evaluation(Dataset(DatasetId(99)), "{}", None, None).await,
             Err(StoreError::NotFound { entity: "dataset", id: 99 })
         ));
         let mut of_a = Vec::new();
         for i in 0..3 {
-            of_a.push(
-                store
-                    .insert_evaluation(Model(a.id), &format!(r#"{{"seed":{i}}}"#), r#"{"value":1.5}"#, None, None)
-                    .await
-                    .unwrap(),
-            );
-            store.insert_evaluation(Model(b.id), "{}", "{}", None, None).await.unwrap();
+            let request = format!(r#"{{"seed":{i}}}"#);
+            of_a.push(finished_evaluation(&store, Model(a.id), &request, r#"{"value":1.5}"#, None).await.unwrap());
+            finished_evaluation(&store, Model(b.id), "{}", "{}", None).await.unwrap();
         }
         assert_eq!(store.get_evaluation(of_a[1].id).await.unwrap(), of_a[1]);
         assert_eq!(
             (of_a[1].request_json.as_str(), of_a[1].dataset_id, of_a[1].model_id),
             (r#"{"seed":1}"#, dataset, Some(a.id))
+        );
+        assert_eq!(
+            (of_a[1].state, of_a[1].result_json.as_deref()),
+            (EvaluationState::Succeeded, Some(r#"{"value":1.5}"#))
         );
         let (page, next) = store.list_evaluations(2, None, Some(a.id), None).await.unwrap();
         assert_eq!(page, of_a[..2]);
@@ -224,7 +465,7 @@ mod tests {
 
         // Without a model: listed with its dataset, not with any model.
         let other = small_dataset(&store).await;
-        let alone = store.insert_evaluation(Dataset(other), "{}", "{}", None, None).await.unwrap();
+        let alone = finished_evaluation(&store, Dataset(other), "{}", "{}", None).await.unwrap();
         assert_eq!((alone.dataset_id, alone.model_id), (other, None));
         assert_eq!(store.get_evaluation(alone.id).await.unwrap(), alone);
         assert_eq!(store.list_evaluations(0, None, None, Some(other)).await.unwrap().0, vec![alone]);
@@ -233,19 +474,108 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn a_request_id_finds_the_first_evaluation_and_refuses_another_body() {
+    async fn an_evaluation_runs_saves_progress_and_ends_once() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let running = created(&store, Dataset(dataset), Some("ann"), None).await;
+        assert_eq!(
+            (running.state, running.result_json.as_ref(), running.finished_at),
+            (EvaluationState::Running, None, None)
+        );
+        assert!(!store.save_evaluation_progress(running.id, r#"{"done":5}"#).await.unwrap());
+        let listed = store.list_evaluations(0, None, None, None).await.unwrap().0;
+        assert_eq!(
+            (listed[0].state, listed[0].progress_json.as_deref()),
+            (EvaluationState::Running, Some(r#"{"done":5}"#))
+        );
+
+        // Each outcome stores what it says and keeps the last progress unless given a newer one.
+        let failed = EvaluationOutcome::Failed { error: "policy timed out".into(), error_code: 4 };
+        let ended = store.finish_evaluation(running.id, &failed, None).await.unwrap();
+        assert_eq!(
+            (ended.state, ended.error.as_deref(), ended.error_code, ended.progress_json.as_deref()),
+            (EvaluationState::Failed, Some("policy timed out"), Some(4), Some(r#"{"done":5}"#))
+        );
+        assert!(ended.finished_at.is_some() && ended.is_finished());
+        // Ended means ended: no second outcome, no more progress, no cancel.
+        let succeeded = EvaluationOutcome::Succeeded { result_json: "{}".into() };
+        for refused in [
+            store.finish_evaluation(running.id, &succeeded, None).await.map(drop),
+            store.save_evaluation_progress(running.id, "{}").await.map(drop),
+            store.request_evaluation_cancel(running.id, None).await.map(drop),
+        ] {
+            assert!(
+                matches!(&refused, Err(StoreError::FailedPrecondition(m)) if m.contains("already failed")),
+                "{refused:?}"
+            );
+        }
+        assert!(matches!(
+            store.finish_evaluation(EvaluationId(99), &succeeded, None).await,
+            Err(StoreError::NotFound { entity: "evaluation", id: 99 })
+        ));
+        assert_eq!(store.get_evaluation(running.id).await.unwrap(), ended);
+    }
+
+    #[tokio::test]
+    async fn a_cancel_is_asked_of_the_owner_and_heard_with_the_progress() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let running = created(&store, Dataset(dataset), Some("ann"), None).await;
+        assert!(matches!(
+            store.request_evaluation_cancel(running.id, Some("bob")).await,
+            Err(StoreError::NotOwner { entity: "evaluation", owner: Some(o), .. }) if o == "ann"
+        ));
+        assert!(!store.get_evaluation(running.id).await.unwrap().cancel_requested);
+        assert!(store.request_evaluation_cancel(running.id, Some("ann")).await.unwrap().cancel_requested);
+        assert!(store.save_evaluation_progress(running.id, "{}").await.unwrap(), "the runner hears the cancel");
+        let cancelled =
+            store.finish_evaluation(running.id, &EvaluationOutcome::Cancelled, Some(r#"{"done":7}"#)).await.unwrap();
+        assert_eq!(
+            (cancelled.state, cancelled.progress_json.as_deref()),
+            (EvaluationState::Cancelled, Some(r#"{"done":7}"#))
+        );
+        // An admin (no owner restriction) may cancel anyone's.
+        let other = created(&store, Dataset(dataset), Some("ann"), None).await;
+        assert!(store.request_evaluation_cancel(other.id, None).await.unwrap().cancel_requested);
+    }
+
+    #[tokio::test]
+    async fn a_restart_fails_what_was_running_and_nothing_else() {
+        let (_dir, store) = temp_store(StoreOptions::default()).await;
+        let dataset = small_dataset(&store).await;
+        let done = finished_evaluation(&store, Dataset(dataset), "{}", "{}", None).await.unwrap();
+        let running =
+            [created(&store, Dataset(dataset), None, None).await, created(&store, Dataset(dataset), None, None).await];
+        assert_eq!(store.fail_running_evaluations("the server stopped", 14).await.unwrap(), 2);
+        for r in &running {
+            let after = store.get_evaluation(r.id).await.unwrap();
+            assert_eq!(
+                (after.state, after.error.as_deref(), after.error_code),
+                (EvaluationState::Failed, Some("the server stopped"), Some(14))
+            );
+        }
+        assert_eq!(store.get_evaluation(done.id).await.unwrap(), done);
+        assert_eq!(store.fail_running_evaluations("again", 14).await.unwrap(), 0);
+    }
+
+    #[tokio::test]
+    async fn a_request_id_finds_the_first_evaluation_until_it_fails() {
         let (_dir, store) = temp_store(StoreOptions::default()).await;
         let dataset = small_dataset(&store).await;
         let key = |digest: &str| RequestKey { request_id: "eval-1".into(), digest: digest.into() };
         assert_eq!(store.evaluation_for_request(Some("ann"), &key("d1")).await.unwrap(), None);
-        let first = store.insert_evaluation(Dataset(dataset), "{}", "1", Some("ann"), Some(&key("d1"))).await.unwrap();
+        let first = created(&store, Dataset(dataset), Some("ann"), Some(&key("d1"))).await;
         assert_eq!(store.evaluation_for_request(Some("ann"), &key("d1")).await.unwrap(), Some(first.clone()));
-        // A retry that ran beside the first stores nothing and gets the first.
-        let beside = store.insert_evaluation(Dataset(dataset), "{}", "2", Some("ann"), Some(&key("d1"))).await.unwrap();
-        assert_eq!(beside, first);
+        // A retry while it runs, and once it succeeded, is given the first and stores nothing.
+        let retry = store.create_evaluation(Dataset(dataset), "{}", Some("ann"), Some(&key("d1"))).await.unwrap();
+        assert_eq!(retry, CreatedEvaluation::Earlier(first.clone()));
+        let succeeded = EvaluationOutcome::Succeeded { result_json: "1".into() };
+        let done = store.finish_evaluation(first.id, &succeeded, None).await.unwrap();
+        let retry = store.create_evaluation(Dataset(dataset), "{}", Some("ann"), Some(&key("d1"))).await.unwrap();
+        assert_eq!(retry, CreatedEvaluation::Earlier(done.clone()));
         for refused in [
             store.evaluation_for_request(Some("ann"), &key("d2")).await.map(drop),
-            store.insert_evaluation(Dataset(dataset), "{}", "3", Some("ann"), Some(&key("d2"))).await.map(drop),
+            store.create_evaluation(Dataset(dataset), "{}", Some("ann"), Some(&key("d2"))).await.map(drop),
         ] {
             assert!(
                 matches!(refused, Err(StoreError::RequestIdReused { entity: "evaluation", id, .. }) if id == first.id.0)
@@ -253,6 +583,16 @@ mod tests {
         }
         // Another principal's id is its own.
         assert_eq!(store.evaluation_for_request(Some("bob"), &key("d2")).await.unwrap(), None);
-        assert_eq!(store.list_evaluations(0, None, None, None).await.unwrap().0, vec![first]);
+        assert_eq!(store.list_evaluations(0, None, None, None).await.unwrap().0, vec![done]);
+
+        // A failed evaluation gives its key to the retry, which runs anew; the failure stays listed.
+        let other_key = RequestKey { request_id: "eval-2".into(), digest: "d".into() };
+        let failing = created(&store, Dataset(dataset), Some("ann"), Some(&other_key)).await;
+        let failed = EvaluationOutcome::Failed { error: "boom".into(), error_code: 13 };
+        store.finish_evaluation(failing.id, &failed, None).await.unwrap();
+        let rerun = created(&store, Dataset(dataset), Some("ann"), Some(&other_key)).await;
+        assert!(rerun.id.0 > failing.id.0);
+        assert_eq!(store.evaluation_for_request(Some("ann"), &other_key).await.unwrap(), Some(rerun));
+        assert_eq!(store.get_evaluation(failing.id).await.unwrap().state, EvaluationState::Failed);
     }
 }

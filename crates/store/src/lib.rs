@@ -9,8 +9,10 @@
 //!   [`Checkpoint`](ope_core::Checkpoint)s and finish with [`Store::complete_job`], which stores the
 //!   model in the same transaction. A job whose worker died is claimed again once its lease expires;
 //!   claims are atomic across processes sharing the file;
-//! - models (weights kept apart from their description) and evaluations are immutable once stored;
-//!   an evaluation names the dataset it used and the model, when it used one.
+//! - models (weights kept apart from their description) are immutable once stored;
+//! - evaluations move `Running → Succeeded | Failed | Cancelled` ([`EvaluationState`]): stored
+//!   when accepted ([`Store::create_evaluation`]), their progress saved while they run, ended by
+//!   [`Store::finish_evaluation`]; each names the dataset it used and the model, when it used one.
 //!
 //! Every public operation can be timed by a [`StoreObserver`] ([`Store::with_observer`]): the
 //! service's metrics use it for the store latency histogram.
@@ -65,7 +67,7 @@ pub use db::{
     WAL_SIZE_LIMIT_BYTES,
 };
 pub use error::StoreError;
-pub use evaluations::{EvaluationRecord, EvaluationSubject};
+pub use evaluations::{CreatedEvaluation, EvaluationOutcome, EvaluationRecord, EvaluationState, EvaluationSubject};
 pub use ids::{DatasetId, EvaluationId, JobId, ModelId, RequestKey};
 pub use jobs::{HeartbeatOutcome, JobProgress, JobRecord, JobState, NewJob};
 pub use models::{ModelRecord, NewModel};

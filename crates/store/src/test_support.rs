@@ -107,3 +107,20 @@ pub(crate) async fn count(store: &Store, table: &str) -> i64 {
     let sql = format!("SELECT COUNT(*) FROM {table}");
     sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_one(&store.pool).await.unwrap()
 }
+
+/// A succeeded evaluation of `subject` with `result_json`, by `created_by`.
+pub(crate) async fn finished_evaluation(
+    store: &Store,
+    subject: crate::EvaluationSubject,
+    request_json: &str,
+    result_json: &str,
+    created_by: Option<&str>,
+) -> Result<crate::EvaluationRecord, crate::StoreError> {
+    let crate::CreatedEvaluation::New(created) =
+        store.create_evaluation(subject, request_json, created_by, None).await?
+    else {
+        unreachable!("without a request key every evaluation is new")
+    };
+    let outcome = crate::EvaluationOutcome::Succeeded { result_json: result_json.into() };
+    store.finish_evaluation(created.id, &outcome, None).await
+}
