@@ -159,6 +159,11 @@ struct ServeArgs {
     /// their upload, and compressed MCAP chunks to far more.
     #[arg(long, env = "OPE_MAX_DATASET_MIB", default_value_t = 4096)]
     max_dataset_mib: usize,
+    /// Folder where MCAP and NPZ uploads are held while they arrive, as unnamed files (nothing is
+    /// left behind): each upload in progress takes up to --max-upload-mib of its disk instead of
+    /// memory (default: the system's temporary folder, $TMPDIR or /tmp).
+    #[arg(long, env = "OPE_SPILL_DIR")]
+    spill_dir: Option<PathBuf>,
     /// Evaluations that run at once.
     #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
     max_concurrent_evaluations: usize,
@@ -272,6 +277,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_concurrent_evaluations: args.max_concurrent_evaluations,
             max_queued_evaluations: args.max_queued_evaluations,
             sampler_threads: args.sampler_threads.unwrap_or(Limits::default().sampler_threads).max(1),
+            spill_dir: args.spill_dir.clone().unwrap_or_else(std::env::temp_dir),
             ..Default::default()
         },
         worker: (!args.no_worker).then(|| args.worker.config()),

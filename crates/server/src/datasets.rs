@@ -11,6 +11,7 @@ use prost::Message;
 use sha2::{Digest, Sha256};
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::spill::SpillFile;
 use crate::{auth, convert, ApiError, AppState};
 
 /// The dataset service over the shared application state.
@@ -18,10 +19,11 @@ pub struct Datasets {
     pub(crate) state: AppState,
 }
 
-/// The payload of an upload, decoded as it arrives.
+/// The payload of an upload as it arrives: a file's bytes spilled to disk (decoded once whole),
+/// or steps decoded one by one.
 enum Body {
-    Mcap(Vec<u8>),
-    Npz(Vec<u8>),
+    Mcap(SpillFile),
+    Npz(SpillFile),
     Steps(Box<StepsBuilder>),
 }
 
@@ -54,8 +56,8 @@ impl Datasets {
             digest.update(value);
         }
         let mut body = match pb::DatasetFormat::try_from(header.format) {
-            Ok(pb::DatasetFormat::Mcap) => Body::Mcap(Vec::new()),
-            Ok(pb::DatasetFormat::Npz) => Body::Npz(Vec::new()),
+            Ok(pb::DatasetFormat::Mcap) => Body::Mcap(SpillFile::create(&limits.spill_dir)?),
+            Ok(pb::DatasetFormat::Npz) => Body::Npz(SpillFile::create(&limits.spill_dir)?),
             Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(
                 StepsBuilder::new(limits.max_dataset_steps).with_max_bytes(limits.max_dataset_bytes),
             )),
@@ -85,10 +87,10 @@ impl Datasets {
                 });
             }
             match (&mut body, message.payload) {
-                (Body::Mcap(bytes), Some(Payload::McapChunk(chunk)))
-                | (Body::Npz(bytes), Some(Payload::NpzChunk(chunk))) => {
+                (Body::Mcap(file), Some(Payload::McapChunk(chunk)))
+                | (Body::Npz(file), Some(Payload::NpzChunk(chunk))) => {
                     digest.update(&chunk);
-                    bytes.extend_from_slice(&chunk);
+                    file.append(&chunk)?;
                 }
                 (Body::Steps(builder), Some(Payload::Steps(batch))) => {
                     for step in batch.steps {
@@ -121,20 +123,23 @@ impl Datasets {
         }
 
         let (max_steps, max_dataset_bytes) = (limits.max_dataset_steps, limits.max_dataset_bytes);
-        let (dataset, mut metadata) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
-            match body {
-                Body::Mcap(bytes) => {
+        let (dataset, mut metadata, stats) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
+            let (dataset, metadata) = match body {
+                Body::Mcap(file) => file.decode(|bytes| {
                     let limits = ope_ingest::McapLimits { max_steps, max_dataset_bytes, ..Default::default() };
-                    let ingested = ope_ingest::read_mcap(&bytes, limits)?;
+                    let ingested = ope_ingest::read_mcap(bytes, limits)?;
                     Ok((ingested.dataset, ingested.metadata))
-                }
-                Body::Npz(bytes) => {
+                })?,
+                Body::Npz(file) => file.decode(|bytes| {
                     let limits =
                         ope_ingest::NpzLimits { max_steps, max_array_bytes: max_dataset_bytes, max_dataset_bytes };
-                    Ok((ope_ingest::read_npz(&bytes, limits)?, BTreeMap::new()))
-                }
-                Body::Steps(builder) => Ok((builder.finish()?, BTreeMap::new())),
-            }
+                    Ok((ope_ingest::read_npz(bytes, limits)?, BTreeMap::new()))
+                })?,
+                Body::Steps(builder) => (builder.finish()?, BTreeMap::new()),
+            };
+            // A pass over every column: off the async threads too.
+            let stats = DatasetStats::compute(&dataset);
+            Ok((dataset, metadata, stats))
         })
         .await
         .map_err(|e| ApiError::Internal(format!("decoding task failed: {e}")))??;
@@ -153,7 +158,6 @@ impl Datasets {
             non_empty(header.name).or_else(|| metadata.get("name").cloned()).unwrap_or_else(|| "unnamed".to_string());
         let description =
             non_empty(header.description).or_else(|| metadata.get("description").cloned()).unwrap_or_default();
-        let stats = DatasetStats::compute(&dataset);
         let record = self
             .state
             .store

@@ -96,6 +96,18 @@ pub enum ApiError {
     /// The client went away or cancelled.
     #[error("{0}")]
     Cancelled(String),
+    /// An upload could not be held in the spill folder (`--spill-dir`).
+    #[error(
+        "the upload could not be held on the server's disk: could not {what} in the spill folder {folder}: {source}"
+    )]
+    Spill {
+        /// The folder.
+        folder: String,
+        /// What failed: create a file, write, map.
+        what: String,
+        /// Why.
+        source: std::io::Error,
+    },
     /// A message of a client stream was larger than the server accepts.
     #[error("message {index} of the stream is too large ({detail}); the service accepts messages of at most {limit} bytes (--max-message-mib); send the data in smaller messages")]
     MessageTooLarge {
@@ -169,6 +181,12 @@ impl ApiError {
             ApiError::StoredModel { .. } | ApiError::Internal(_) => Code::Internal,
             ApiError::Evaluation(e) => evaluation_code(e),
             ApiError::Cancelled(_) => Code::Cancelled,
+            // A full disk passes (the same upload fits later or elsewhere); anything else is the
+            // server's configuration.
+            ApiError::Spill { source, .. } => match source.kind() {
+                std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => Code::ResourceExhausted,
+                _ => Code::Internal,
+            },
         }
     }
 }

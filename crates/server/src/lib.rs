@@ -38,6 +38,7 @@ mod datasets;
 mod error;
 mod evaluation;
 mod running;
+mod spill;
 mod state;
 mod tls;
 mod training;
@@ -84,6 +85,9 @@ pub struct Limits {
     pub sampler_threads: usize,
     /// How long a remote policy may take to answer one batch of observations.
     pub remote_policy_timeout: Duration,
+    /// Where MCAP and NPZ uploads are held while they arrive (as unnamed files, so nothing is
+    /// left behind): up to `max_upload_bytes` of disk per upload in progress, instead of memory.
+    pub spill_dir: std::path::PathBuf,
 }
 
 impl Default for Limits {
@@ -99,6 +103,7 @@ impl Default for Limits {
             max_queued_evaluations: 16,
             sampler_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             remote_policy_timeout: Duration::from_secs(60),
+            spill_dir: std::env::temp_dir(),
         }
     }
 }
