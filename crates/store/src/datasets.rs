@@ -3,13 +3,13 @@ use std::collections::BTreeMap;
 use futures::TryStreamExt;
 use ope_core::{Dataset, DatasetStats, DimStats};
 use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::Row;
 
 use crate::codec::{
     decode_bool, decode_f32, decode_f64, decode_str, decode_usize, encode_bool, encode_f32, encode_f64, encode_str,
     encode_usize,
 };
-use crate::db::{now_ms, paginate, to_usize};
+use crate::db::{now_ms, paginate, to_usize, WriteTransaction};
 use crate::{DatasetId, Store, StoreError};
 
 /// A dataset to store.
@@ -151,7 +151,7 @@ fn dataset_from_row(row: &SqliteRow) -> Result<DatasetRecord, StoreError> {
 
 /// Writes `values` as chunks of `elements_per_chunk` values; returns the bytes written.
 async fn insert_column<T>(
-    tx: &mut Transaction<'static, Sqlite>,
+    tx: &mut WriteTransaction,
     dataset_id: i64,
     column: Column,
     values: &[T],

@@ -5,7 +5,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{SqlSafeStr, Sqlite, Transaction};
+use sqlx::{SqlSafeStr, Sqlite, SqliteConnection, Transaction};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::StoreError;
 
@@ -109,6 +110,10 @@ pub struct Store {
     pub(crate) pool: SqlitePool,
     pub(crate) chunk_rows: usize,
     observer: Observer,
+    /// One write transaction of this process at a time, taken before a pooled connection: SQLite
+    /// has one writer anyway, and writers that waited for its lock while holding connections
+    /// could take the whole pool and leave reads waiting seconds for one.
+    writers: Arc<Semaphore>,
 }
 
 impl Store {
@@ -161,7 +166,12 @@ impl Store {
                 other => break other?,
             }
         };
-        let store = Store { pool, chunk_rows: options.chunk_rows, observer: Observer::default() };
+        let store = Store {
+            pool,
+            chunk_rows: options.chunk_rows,
+            observer: Observer::default(),
+            writers: Arc::new(Semaphore::new(1)),
+        };
         store.migrate().await?;
         Ok(store)
     }
@@ -215,8 +225,43 @@ impl Store {
     /// reads stays true until it commits, across connections and processes. (A deferred SQLite
     /// transaction that reads and then writes fails with SQLITE_BUSY instead of waiting when
     /// another writer got in between.)
-    pub(crate) async fn begin_write(&self) -> Result<Transaction<'static, Sqlite>, StoreError> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    /// This process's writers take turns first ([`Store::writers`]); another process's writer
+    /// is waited for by SQLite's busy timeout.
+    pub(crate) async fn begin_write(&self) -> Result<WriteTransaction, StoreError> {
+        let turn = self.writers.clone().acquire_owned().await.map_err(|_| sqlx::Error::PoolClosed)?;
+        Ok(WriteTransaction { tx: self.pool.begin_with("BEGIN IMMEDIATE").await?, _turn: turn })
+    }
+}
+
+/// A transaction that holds SQLite's write lock and this process's writer turn until it commits
+/// or is dropped (rolled back).
+pub(crate) struct WriteTransaction {
+    tx: Transaction<'static, Sqlite>,
+    _turn: OwnedSemaphorePermit,
+}
+
+impl WriteTransaction {
+    pub(crate) async fn commit(self) -> Result<(), StoreError> {
+        Ok(self.tx.commit().await?)
+    }
+
+    #[cfg(test)]
+    pub(crate) async fn rollback(self) -> Result<(), StoreError> {
+        Ok(self.tx.rollback().await?)
+    }
+}
+
+impl std::ops::Deref for WriteTransaction {
+    type Target = SqliteConnection;
+
+    fn deref(&self) -> &SqliteConnection {
+        &self.tx
+    }
+}
+
+impl std::ops::DerefMut for WriteTransaction {
+    fn deref_mut(&mut self) -> &mut SqliteConnection {
+        &mut self.tx
     }
 }
 
@@ -260,6 +305,32 @@ pub(crate) fn to_usize(value: i64, what: &str) -> Result<usize, StoreError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Writers of one process wait for their turn without a pooled connection, so reads find one
+    /// however many writers queue (before the turn, each waiting writer held a connection for up
+    /// to the busy timeout, and a read behind them waited as long).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn queued_writers_leave_connections_for_reads() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ope.db");
+        let options = StoreOptions { max_connections: 2, busy_timeout: Duration::from_secs(20), ..Default::default() };
+        let store = Store::open(path.to_str().unwrap(), options).await.unwrap();
+        let held = store.begin_write().await.unwrap();
+        let waiting: Vec<_> = (0..4)
+            .map(|_| {
+                let store = store.clone();
+                tokio::spawn(async move { store.begin_write().await.map(drop) })
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        // Far below the busy timeout a waiting writer would have held the connection for.
+        let read = tokio::time::timeout(Duration::from_secs(5), store.ping()).await;
+        assert!(matches!(read, Ok(Ok(()))), "a read waited behind queued writers: {read:?}");
+        held.commit().await.unwrap();
+        for writer in waiting {
+            writer.await.unwrap().unwrap();
+        }
+    }
 
     #[tokio::test]
     async fn open_creates_parent_dir_and_pings() {

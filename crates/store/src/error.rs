@@ -102,12 +102,12 @@ mod tests {
         let impatient =
             Store::open(path, StoreOptions { busy_timeout: Duration::ZERO, ..Default::default() }).await.unwrap();
         let held = holder.begin_write().await.unwrap();
-        let busy = impatient.begin_write().await.expect_err("the write lock is held");
+        let Err(busy) = impatient.begin_write().await else { panic!("the write lock is held") };
         assert!(busy.is_transient(), "{busy}");
         // An explicit rollback: a dropped transaction is rolled back only when its connection
         // next returns to the pool, which may be after the next line.
         held.rollback().await.unwrap();
-        impatient.begin_write().await.expect("free again");
+        assert!(impatient.begin_write().await.is_ok(), "free again");
 
         let syntax = StoreError::from(sqlx::query("SELEC 1").execute(&impatient.pool).await.unwrap_err());
         assert!(!syntax.is_transient(), "{syntax}");
