@@ -22,6 +22,7 @@ pub fn fast_worker(id: &str) -> WorkerConfig {
         poll_interval: Duration::from_millis(50),
         cancel_check_interval: Duration::from_secs(1),
         max_job_attempts: ope_service::DEFAULT_MAX_JOB_ATTEMPTS,
+        ..Default::default()
     }
 }
 

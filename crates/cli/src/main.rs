@@ -129,6 +129,10 @@ struct WorkerArgs {
     #[arg(long, env = "OPE_MAX_JOB_ATTEMPTS", default_value_t = DEFAULT_MAX_JOB_ATTEMPTS,
           value_parser = clap::value_parser!(u32).range(1..))]
     max_job_attempts: u32,
+    /// Seconds a trained model whose write finds the database busy is retried (the job's lease
+    /// kept meanwhile) before the job is failed and the model lost.
+    #[arg(long, env = "OPE_MODEL_STORE_PATIENCE_SECONDS", default_value_t = 600)]
+    model_store_patience_seconds: u64,
     /// Serve Prometheus metrics (`GET /metrics`, text format) on this address, e.g.
     /// 127.0.0.1:9464 (an IP address and port; port 0 picks a free one). Off without it.
     #[arg(long, env = "OPE_METRICS_ADDR", value_name = "IP:PORT")]
@@ -198,6 +202,7 @@ impl WorkerArgs {
         let mut config = WorkerConfig {
             lease: Duration::from_secs(self.lease_seconds.max(1)),
             max_job_attempts: self.max_job_attempts,
+            model_store_patience: Duration::from_secs(self.model_store_patience_seconds),
             ..Default::default()
         };
         config.heartbeat_interval = (config.lease / 4).max(Duration::from_millis(100));

@@ -73,26 +73,56 @@ impl TrainingMonitor for ChannelMonitor {
     }
 }
 
-/// Tries of a store write that fails for contention (busy, locked, no free connection).
-const STORE_TRIES: u32 = 6;
-/// The wait before the second try; it doubles for each one after (0.1 + 0.2 + … + 1.6 = 3.1 s).
-const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+/// How a store write that fails for contention (busy, locked, no free connection) is retried:
+/// `tries` in all, waiting `first_backoff` before the second and doubling the wait up to
+/// `max_backoff`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Retries {
+    tries: u32,
+    first_backoff: Duration,
+    max_backoff: Duration,
+}
+
+impl Retries {
+    /// A checkpoint: 6 tries over 3.1 s (0.1 + 0.2 + … + 1.6); one that cannot be saved is
+    /// reported in the progress and training goes on.
+    pub(crate) const CHECKPOINT: Retries =
+        Retries { tries: 6, first_backoff: Duration::from_millis(100), max_backoff: Duration::from_millis(1600) };
+
+    /// The trained model: as a checkpoint at first, then every 5 s until about `patience` has
+    /// been waited, since giving up throws away a whole training run.
+    pub(crate) fn model(patience: Duration) -> Retries {
+        let quick = Retries::CHECKPOINT;
+        let max_backoff = Duration::from_secs(5);
+        let after_quick = patience.saturating_sub(quick.total_wait());
+        let slow_tries = after_quick.as_millis().div_ceil(max_backoff.as_millis()) as u32;
+        Retries { tries: quick.tries + slow_tries, first_backoff: quick.first_backoff, max_backoff }
+    }
+
+    /// The sum of the waits between the tries.
+    fn total_wait(&self) -> Duration {
+        (1..self.tries).map(|k| self.backoff(k)).sum()
+    }
+
+    /// The wait after try `k` (1-based).
+    fn backoff(&self, k: u32) -> Duration {
+        self.first_backoff.saturating_mul(1 << (k - 1).min(20)).min(self.max_backoff)
+    }
+}
 
 /// Runs `write` until it succeeds, fails for a reason that retrying cannot fix, or has been
-/// tried [`STORE_TRIES`] times; between tries it waits, doubling the wait from `first_backoff`.
-async fn with_retries<T, F, Fut>(what: &str, first_backoff: Duration, mut write: F) -> Result<T, StoreError>
+/// tried as `retries` says, waiting between tries.
+async fn with_retries<T, F, Fut>(what: &str, retries: Retries, mut write: F) -> Result<T, StoreError>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, StoreError>>,
 {
-    let mut backoff = first_backoff;
     let mut tries = 1;
     loop {
         match write().await {
-            Err(e) if e.is_transient() && tries < STORE_TRIES => {
+            Err(e) if e.is_transient() && tries < retries.tries => {
                 tracing::info!(error = %e, tries, "{what}: the store is busy; retrying");
-                tokio::time::sleep(backoff).await;
-                backoff *= 2;
+                tokio::time::sleep(retries.backoff(tries)).await;
                 tries += 1;
             }
             other => return other,
@@ -232,7 +262,7 @@ pub(crate) async fn run_job(
 /// Saves a checkpoint, retrying while the store is busy; returns why it could not be saved, for
 /// the job's progress. A lost lease is not an error of the checkpoint: the heartbeat hears of it.
 async fn save_checkpoint(store: &Store, worker: &str, job: &JobRecord, c: &Checkpoint) -> Option<String> {
-    match with_retries("saving a checkpoint", FIRST_BACKOFF, || store.save_checkpoint(job.id, worker, c)).await {
+    match with_retries("saving a checkpoint", Retries::CHECKPOINT, || store.save_checkpoint(job.id, worker, c)).await {
         Ok(()) | Err(StoreError::LeaseLost { .. }) => None,
         Err(e) => {
             tracing::warn!(job = %job.id, step = c.step, error = %e, "could not save the checkpoint");
@@ -300,9 +330,9 @@ fn progress_report(p: &TrainingProgress, started: Instant, start_step: u64) -> J
     }
 }
 
-/// Stores the model and marks the job succeeded (one transaction in the store), retrying while
-/// the store is busy and keeping the lease meanwhile, so that a moment of contention does not
-/// throw away a finished training run.
+/// Stores the model and marks the job succeeded (one transaction in the store), retrying for
+/// `model_store_patience` while the store is busy and keeping the lease meanwhile, so that
+/// contention does not throw away a finished training run.
 async fn finish(store: &Store, config: &WorkerConfig, job: &JobRecord, trained: TrainedModel) -> JobOutcome {
     let worker = config.worker_id.as_str();
     let model = NewModel {
@@ -315,7 +345,8 @@ async fn finish(store: &Store, config: &WorkerConfig, job: &JobRecord, trained: 
         metrics_json: trained.metrics.to_string(),
     };
     let model = &model;
-    let completed = with_retries("storing the model", FIRST_BACKOFF, || async move {
+    let retries = Retries::model(config.model_store_patience);
+    let completed = with_retries("storing the model", retries, || async move {
         let attempt = store.complete_job(job.id, worker, model.clone()).await;
         if matches!(&attempt, Err(e) if e.is_transient()) {
             // The retries must not outlast the lease: another worker would train it all again.
@@ -352,10 +383,25 @@ mod tests {
 
     use super::*;
 
-    const NO_WAIT: Duration = Duration::from_millis(1);
+    const NO_WAIT: Retries =
+        Retries { tries: 6, first_backoff: Duration::from_millis(1), max_backoff: Duration::from_millis(1) };
 
     fn busy() -> StoreError {
         StoreError::Database(sqlx::Error::PoolTimedOut)
+    }
+
+    #[test]
+    fn a_model_is_retried_for_the_patience_a_checkpoint_for_seconds() {
+        assert_eq!(Retries::CHECKPOINT.total_wait(), Duration::from_millis(3100));
+        let model = Retries::model(Duration::from_secs(600));
+        let waited = model.total_wait();
+        assert!(waited >= Duration::from_secs(600) && waited < Duration::from_secs(606), "{waited:?}");
+        assert_eq!(model.backoff(model.tries - 1), Duration::from_secs(5));
+        // A patience shorter than the checkpoints' is theirs.
+        assert_eq!(
+            Retries::model(Duration::ZERO),
+            Retries { max_backoff: Duration::from_secs(5), ..Retries::CHECKPOINT }
+        );
     }
 
     #[tokio::test]
@@ -379,7 +425,7 @@ mod tests {
         })
         .await;
         assert!(written.unwrap_err().is_transient());
-        assert_eq!(tries.get(), STORE_TRIES);
+        assert_eq!(tries.get(), NO_WAIT.tries);
 
         tries.set(0);
         let written: Result<(), _> = with_retries("test", NO_WAIT, || {

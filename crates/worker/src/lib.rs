@@ -47,6 +47,9 @@ pub struct WorkerConfig {
     /// Most claims of one job: a job whose lease expired this many times (each worker died or
     /// stopped before finishing it) is marked failed instead of being claimed again.
     pub max_job_attempts: u32,
+    /// How long a trained model whose write finds the store busy is retried (the lease kept
+    /// meanwhile) before the job is failed and the model lost.
+    pub model_store_patience: Duration,
 }
 
 impl Default for WorkerConfig {
@@ -58,6 +61,7 @@ impl Default for WorkerConfig {
             poll_interval: Duration::from_millis(500),
             cancel_check_interval: Duration::from_secs(1),
             max_job_attempts: DEFAULT_MAX_JOB_ATTEMPTS,
+            model_store_patience: Duration::from_secs(600),
         }
     }
 }
