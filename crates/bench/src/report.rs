@@ -597,7 +597,8 @@ is every `cdsb` row in quick mode, which sets no stages; only a full-mode `cdsb`
 `-residual` suffix diffuses the standardised residual `s' − s`, `-linear` what a linear-Gaussian least-squares \
 reference of it misses, `-gaussref` the residual whitened by a Gaussian dynamics model trained first \
 (`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
-members.\n\n",
+members. A `-10k` suffix marks a full-mode run made when the diffusion models' default was 10 000 DSM steps \
+(it is 30 000 since; quick mode trains 800).\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");

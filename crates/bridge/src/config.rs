@@ -37,7 +37,9 @@ impl Default for OptimConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DsmConfig {
-    /// Maximum optimiser steps.
+    /// Maximum optimiser steps (default 30 000: at 10 000 the validation loss was still falling
+    /// on every development task, and the model drifted off the data in long rollouts; the
+    /// patience below stops a run that stops improving).
     pub steps: u64,
     /// Learning rate.
     pub lr: f64,
@@ -55,7 +57,7 @@ pub struct DsmConfig {
 
 impl Default for DsmConfig {
     fn default() -> Self {
-        DsmConfig { steps: 10_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096, fused: true }
+        DsmConfig { steps: 30_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096, fused: true }
     }
 }
 
@@ -254,8 +256,9 @@ pub const DEFAULT_SAMPLER: SamplerConfig =
 const MAX_SAMPLER_STEPS: usize = 1000;
 
 /// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
-/// Diff-MB reference (residual MLP 256 × 3, VE σmin 0.01 with σmax from the data, N = 50, 10k DSM
-/// steps, EMA), with EDM-style preconditioning.
+/// Diff-MB reference (residual MLP 256 × 3, VE σmin 0.01 with σmax from the data, EMA), with
+/// EDM-style preconditioning, a few-step sampler, and 30k DSM steps of batch 256 where the
+/// reference trains 10k of batch 512 (`DsmConfig::steps`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct CdsbConfig {
