@@ -249,3 +249,34 @@ async fn figures() {
     let held = f.trimmed_rss.saturating_sub(f.baseline_rss);
     assert!(held < (f.peak_rss - f.baseline_rss) / 2, "{held} bytes still held after the load");
 }
+
+/// One connection holds at most `max_streams_per_connection` calls at once: a call beyond them
+/// waits on the client until one of the open streams ends, and then runs.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_holds_at_most_its_stream_limit() {
+    let limits = ope_service::Limits { max_streams_per_connection: 2, ..Default::default() };
+    // No worker: the job stays queued, so its WatchJob streams stay open.
+    let service = common::start(limits, None).await;
+    let client = service.client().clone();
+    let dataset = client.upload_mcap("s", "", &common::mcap_bytes(&common::demo_dataset(5, 1))).await.unwrap();
+    let job = client.create_training_job(common::gaussian_job(dataset.id, 10, 0)).await.unwrap();
+    let mut open = Vec::new();
+    for _ in 0..2 {
+        let mut stream =
+            client.training().watch_job(pb::WatchJobRequest { id: job.id }).await.expect("watch").into_inner();
+        stream.message().await.expect("first event").expect("an event");
+        open.push(stream);
+    }
+    let get = || {
+        let mut datasets = client.datasets();
+        async move { datasets.get_dataset(pb::GetDatasetRequest { id: dataset.id }).await }
+    };
+    let waited = tokio::time::timeout(Duration::from_millis(500), get()).await;
+    assert!(waited.is_err(), "a third call on the connection ran beside two open streams: {waited:?}");
+    open.pop();
+    let answered = tokio::time::timeout(Duration::from_secs(10), get()).await;
+    assert_eq!(answered.expect("runs once a stream ended").expect("GetDataset").into_inner().id, dataset.id);
+    // A graceful shutdown waits for open streams.
+    drop(open);
+    service.shutdown().await.expect("shutdown");
+}

@@ -168,6 +168,14 @@ struct ServeArgs {
     /// memory (default: the system's temporary folder, $TMPDIR or /tmp).
     #[arg(long, env = "OPE_SPILL_DIR")]
     spill_dir: Option<PathBuf>,
+    /// Streams (calls in progress) one client connection may hold open at once; a client opens
+    /// more as earlier ones end.
+    #[arg(long, env = "OPE_MAX_STREAMS_PER_CONNECTION", default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..))]
+    max_streams_per_connection: u32,
+    /// Loaded models kept in memory for later evaluations (the least recently used is dropped
+    /// beyond them, and loaded again from the database when asked for).
+    #[arg(long, env = "OPE_MODEL_CACHE_SIZE", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..))]
+    model_cache_size: u32,
     /// Evaluations that run at once.
     #[arg(long, env = "OPE_MAX_CONCURRENT_EVALUATIONS", default_value_t = 2)]
     max_concurrent_evaluations: usize,
@@ -279,6 +287,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_upload_bytes: args.max_upload_mib << 20,
             max_dataset_steps: args.max_dataset_steps,
             max_dataset_bytes: args.max_dataset_mib << 20,
+            model_cache_size: args.model_cache_size as usize,
+            max_streams_per_connection: args.max_streams_per_connection,
             max_concurrent_evaluations: args.max_concurrent_evaluations,
             max_queued_evaluations: args.max_queued_evaluations,
             sampler_threads: args.sampler_threads.unwrap_or(Limits::default().sampler_threads).max(1),

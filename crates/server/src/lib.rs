@@ -76,6 +76,13 @@ pub struct Limits {
     pub max_horizon: u32,
     /// Most rollouts of one evaluation.
     pub max_rollouts: u64,
+    /// Streams one client connection may hold open at once (HTTP/2 `SETTINGS_MAX_CONCURRENT_STREAMS`):
+    /// a client opens more only as earlier ones end, so one connection cannot hold unbounded
+    /// server tasks.
+    pub max_streams_per_connection: u32,
+    /// Loaded models kept in memory for later evaluations; beyond them the least recently used is
+    /// dropped (and loaded again from the store when asked for).
+    pub model_cache_size: usize,
     /// Evaluations that run at the same time; more wait for a slot.
     pub max_concurrent_evaluations: usize,
     /// Evaluations that may wait for a slot; beyond them a new one gets `RESOURCE_EXHAUSTED` with
@@ -99,6 +106,8 @@ impl Default for Limits {
             max_dataset_bytes: 4 << 30,
             max_horizon: 10_000,
             max_rollouts: 1_000_000,
+            max_streams_per_connection: 200,
+            model_cache_size: 16,
             max_concurrent_evaluations: 2,
             max_queued_evaluations: 16,
             sampler_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -194,6 +203,7 @@ pub async fn serve(
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let router = tonic::transport::Server::builder()
+        .max_concurrent_streams(state.limits.max_streams_per_connection.max(1))
         .layer(metrics.grpc_layer(methods))
         .layer(AuthLayer::new(security.authentication))
         .add_service(health_service)

@@ -17,8 +17,48 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use crate::running::RunningEvaluations;
 use crate::{ApiError, Limits};
 
-/// Loaded models by id, with their records.
-type ModelCache = HashMap<ModelId, (ModelRecord, LoadedModel)>;
+/// Loaded models by id, with their records, at most `--model-cache-size` of them. A model
+/// dropped from the cache still serves the evaluations that hold it (it is shared); the next
+/// one loads it again.
+type ModelCache = Lru<ModelId, (ModelRecord, LoadedModel)>;
+
+/// At most `capacity` entries; inserting beyond drops the least recently used.
+struct Lru<K, V> {
+    capacity: usize,
+    /// Each value with the tick of its last use.
+    entries: HashMap<K, (V, u64)>,
+    tick: u64,
+}
+
+impl<K: std::hash::Hash + Eq + Copy, V: Clone> Lru<K, V> {
+    fn new(capacity: usize) -> Self {
+        Lru { capacity: capacity.max(1), entries: HashMap::new(), tick: 0 }
+    }
+
+    fn get(&mut self, key: K) -> Option<V> {
+        self.tick += 1;
+        let tick = self.tick;
+        self.entries.get_mut(&key).map(|(value, used)| {
+            *used = tick;
+            value.clone()
+        })
+    }
+
+    fn insert(&mut self, key: K, value: V) {
+        self.tick += 1;
+        self.entries.insert(key, (value, self.tick));
+        if self.entries.len() > self.capacity {
+            // A linear scan: the cache holds a few dozen models at most.
+            if let Some(oldest) = self.entries.iter().min_by_key(|(_, (_, used))| *used).map(|(&k, _)| k) {
+                self.entries.remove(&oldest);
+            }
+        }
+    }
+
+    fn retain(&mut self, mut keep: impl FnMut(&V) -> bool) {
+        self.entries.retain(|_, (value, _)| keep(value));
+    }
+}
 
 /// A place among the evaluations waiting for a compute slot, given up on drop.
 struct QueuePlace(Arc<AtomicUsize>, IntGauge);
@@ -75,8 +115,8 @@ impl AppState {
             compute: Arc::new(Semaphore::new(limits.max_concurrent_evaluations.max(1))),
             running: Default::default(),
             waiting: Default::default(),
+            models: Arc::new(Mutex::new(ModelCache::new(limits.model_cache_size))),
             limits,
-            models: Default::default(),
             start_states: Default::default(),
         }
     }
@@ -108,10 +148,10 @@ impl AppState {
         Ok(ComputeSlot::new(permit, &self.metrics))
     }
 
-    /// A loaded model; model ids name immutable checkpoints, so loading once is enough.
+    /// A loaded model; model ids name immutable checkpoints, so a cached one is as good as new.
     pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, LoadedModel), ApiError> {
-        if let Some(hit) = self.models.lock().expect("model cache lock").get(&id) {
-            return Ok(hit.clone());
+        if let Some(hit) = self.models.lock().expect("model cache lock").get(id) {
+            return Ok(hit);
         }
         let record = self.store.get_model(id).await?;
         let weights = self.store.load_model_weights(id).await?;
@@ -142,6 +182,31 @@ impl AppState {
     /// Drops cached data of a deleted dataset and its models.
     pub fn forget_dataset(&self, id: DatasetId) {
         self.start_states.lock().expect("start state cache lock").remove(&id);
-        self.models.lock().expect("model cache lock").retain(|_, (record, _)| record.dataset_id != id);
+        self.models.lock().expect("model cache lock").retain(|(record, _)| record.dataset_id != id);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Lru;
+
+    #[test]
+    fn the_least_recently_used_entry_goes_first() {
+        let mut cache = Lru::new(2);
+        cache.insert(1, "a");
+        cache.insert(2, "b");
+        assert_eq!(cache.get(1), Some("a"));
+        cache.insert(3, "c");
+        assert_eq!(
+            (cache.get(1), cache.get(2), cache.get(3)),
+            (Some("a"), None, Some("c")),
+            "2 was least recently used"
+        );
+        cache.retain(|v| *v != "a");
+        assert_eq!((cache.get(1), cache.entries.len()), (None, 1));
+        let mut one = Lru::new(0);
+        one.insert(1, 1);
+        one.insert(2, 2);
+        assert_eq!((one.get(1), one.get(2)), (None, Some(2)), "a capacity of 0 holds one");
     }
 }
