@@ -11,6 +11,9 @@ use ope_client::{
     Client, ConnectOptions,
 };
 use ope_proto::v1 as pb;
+use serde::Serialize;
+
+use crate::output::Output;
 
 #[derive(Args)]
 pub struct ServerArg {
@@ -143,6 +146,33 @@ pub struct WatchArgs {
 }
 
 #[derive(Args)]
+pub struct DatasetArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// Dataset id.
+    pub dataset: i64,
+}
+
+#[derive(Args)]
+pub struct DeleteDatasetArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// Dataset id.
+    pub dataset: i64,
+    /// Also delete the jobs, models and evaluations built on it (refused without, while any exist).
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Args)]
+pub struct ModelArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// Model id.
+    pub model: i64,
+}
+
+#[derive(Args)]
 pub struct EvaluationArgs {
     #[command(flatten)]
     pub server: ServerArg,
@@ -262,7 +292,7 @@ pub struct EvaluateSetArgs {
     pub independent: bool,
 }
 
-pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
+pub async fn evaluate_set(args: EvaluateSetArgs, out: Output) -> anyhow::Result<()> {
     let policies = args.policies.iter().map(|p| ope_client::read_policy(p)).collect::<Result<Vec<_>, _>>()?;
     let request = pb::EvaluatePolicySetRequest {
         model_id: args.model,
@@ -275,7 +305,7 @@ pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
         independent_streams: args.independent,
         ..Default::default()
     };
-    let bar = rollout_bar();
+    let bar = out.bar(rollout_bar());
     let set = args
         .server
         .connect()
@@ -287,6 +317,10 @@ pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
         .await;
     bar.finish_and_clear();
     let set = set?;
+    out.emit(&set, || print_policy_set(&set))
+}
+
+fn print_policy_set(set: &pb::PolicySetEstimate) {
     let streams = if set.independent_streams { "independent streams" } else { "common random numbers" };
     println!(
         "{} policies, H = {}, γ = {}, {} rollouts each, {}, {}; {:.2}s",
@@ -323,47 +357,100 @@ pub async fn evaluate_set(args: EvaluateSetArgs) -> anyhow::Result<()> {
             d.correlation
         );
     }
-    Ok(())
 }
 
-/// Writes an MCAP dataset file and says what it holds.
-fn write_dataset_file(out: &std::path::Path, bytes: &[u8], dataset: &ope_core::Dataset) -> anyhow::Result<()> {
-    std::fs::write(out, bytes).with_context(|| format!("writing {}", out.display()))?;
-    let (steps, episodes) = (dataset.len(), dataset.episode_count());
-    println!("wrote {} ({steps} steps, {episodes} episodes, {} bytes)", out.display(), bytes.len());
-    Ok(())
+/// A dataset file a command wrote.
+#[derive(Serialize)]
+#[serde(rename_all = "camelCase")]
+struct DatasetFile {
+    path: PathBuf,
+    steps: usize,
+    episodes: usize,
+    bytes: usize,
 }
 
-pub fn generate(args: GenerateArgs) -> anyhow::Result<()> {
+impl DatasetFile {
+    /// Writes an MCAP dataset file.
+    fn write(path: &std::path::Path, bytes: &[u8], dataset: &ope_core::Dataset) -> anyhow::Result<DatasetFile> {
+        std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        Ok(DatasetFile {
+            path: path.to_path_buf(),
+            steps: dataset.len(),
+            episodes: dataset.episode_count(),
+            bytes: bytes.len(),
+        })
+    }
+
+    fn print(&self) {
+        println!(
+            "wrote {} ({} steps, {} episodes, {} bytes)",
+            self.path.display(),
+            self.steps,
+            self.episodes,
+            self.bytes
+        );
+    }
+}
+
+/// A target policy file `generate` wrote, with its true value.
+#[derive(Serialize)]
+#[serde(rename_all = "camelCase")]
+struct PolicyFileWritten {
+    path: PathBuf,
+    name: &'static str,
+    true_value: f64,
+    horizon: u32,
+    gamma: f64,
+}
+
+#[derive(Serialize)]
+#[serde(rename_all = "camelCase")]
+struct Generated {
+    dataset: DatasetFile,
+    policies: Vec<PolicyFileWritten>,
+}
+
+pub fn generate(args: GenerateArgs, out: Output) -> anyhow::Result<()> {
     let demo = ope_envs::LinearGaussian::demo();
     let dataset = crate::demo::generate_dataset(&demo, args.episodes, args.seed);
     let bytes = ope_client::mcap_bytes(&dataset, &crate::demo::metadata("linear-gaussian"))?;
-    write_dataset_file(&args.out, &bytes, &dataset)?;
+    let mut generated = Generated { dataset: DatasetFile::write(&args.out, &bytes, &dataset)?, policies: Vec::new() };
     if let Some(folder) = args.policies {
         std::fs::create_dir_all(&folder)?;
         for (name, policy, truth) in crate::demo::targets(&demo) {
             let path = folder.join(format!("{name}.json"));
             std::fs::write(&path, serde_json::to_string_pretty(&policy)?)?;
-            println!("wrote {} (true value {truth:.4} at H = {}, γ = 1)", path.display(), crate::demo::HORIZON);
+            generated.policies.push(PolicyFileWritten {
+                path,
+                name,
+                true_value: truth,
+                horizon: crate::demo::HORIZON,
+                gamma: 1.0,
+            });
         }
     }
-    Ok(())
+    out.emit(&generated, || {
+        generated.dataset.print();
+        for p in &generated.policies {
+            println!("wrote {} (true value {:.4} at H = {}, γ = 1)", p.path.display(), p.true_value, p.horizon);
+        }
+    })
 }
 
-pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
+pub fn convert(args: ConvertArgs, out: Output) -> anyhow::Result<()> {
     let npz = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let stem = args.file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     let metadata = BTreeMap::from([("name".to_string(), args.name.unwrap_or(stem))]);
     let (bytes, dataset) =
         ope_client::mcap_from_npz(&npz, &metadata).with_context(|| format!("converting {}", args.file.display()))?;
-    write_dataset_file(&args.out, &bytes, &dataset)?;
-    Ok(())
+    let written = DatasetFile::write(&args.out, &bytes, &dataset)?;
+    out.emit(&written, || written.print())
 }
 
 /// The first bytes of a zip archive, which an NPZ file is.
 pub const ZIP_MAGIC: &[u8] = b"PK\x03\x04";
 
-pub async fn upload(args: UploadArgs) -> anyhow::Result<()> {
+pub async fn upload(args: UploadArgs, out: Output) -> anyhow::Result<()> {
     let bytes = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let name = args.name.unwrap_or_default();
     let client = args.server.connect().await?;
@@ -372,8 +459,7 @@ pub async fn upload(args: UploadArgs) -> anyhow::Result<()> {
     } else {
         client.upload_mcap(&name, &args.description, &bytes).await?
     };
-    print_dataset(&dataset);
-    Ok(())
+    out.emit(&dataset, || print_dataset(&dataset))
 }
 
 fn print_dataset(d: &pb::Dataset) {
@@ -393,7 +479,7 @@ fn kind(name: &str) -> anyhow::Result<pb::ModelKind> {
     }
 }
 
-pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
+pub async fn train(args: TrainArgs, out: Output) -> anyhow::Result<()> {
     let client = args.server.connect().await?;
     let kind = kind(&args.kind)?;
     let hyperparameters = match kind {
@@ -435,12 +521,14 @@ pub async fn train(args: TrainArgs) -> anyhow::Result<()> {
             ..Default::default()
         })
         .await?;
-    println!("job {} queued", job.id);
-    if args.watch {
-        let done = watch_job(&client, job.id).await?;
-        report_job(&done)?;
+    if !args.watch {
+        return out.emit(&job, || println!("job {} queued", job.id));
     }
-    Ok(())
+    if out == Output::Text {
+        println!("job {} queued", job.id);
+    }
+    let done = watch_job(&client, job.id, out).await?;
+    report_job(&done, out)
 }
 
 /// A progress bar for training; `update` shows a job's reported progress on it.
@@ -475,24 +563,67 @@ impl Drop for JobBar {
     }
 }
 
-/// Follows a job with a progress bar and returns its final state.
-async fn watch_job(client: &Client, job: i64) -> anyhow::Result<pb::Job> {
-    let bar = JobBar::new(job);
-    Ok(client.watch_job(job, |j| bar.update(j)).await?)
+/// Follows a job (with a progress bar for people) and returns its final state.
+async fn watch_job(client: &Client, job: i64, out: Output) -> anyhow::Result<pb::Job> {
+    let bar = (out == Output::Text).then(|| JobBar::new(job));
+    Ok(client.watch_job(job, |j| bar.iter().for_each(|b| b.update(j))).await?)
 }
 
-fn report_job(job: &pb::Job) -> anyhow::Result<()> {
-    let model = ope_client::model_of(job)?;
-    println!("job {} succeeded: model {model}", job.id);
+/// A finished job: its model, or (as the error) why it has none. In JSON mode the job itself is
+/// printed either way.
+fn report_job(job: &pb::Job, out: Output) -> anyhow::Result<()> {
+    let model = ope_client::model_of(job);
+    out.emit(job, || {
+        if let Ok(model) = &model {
+            println!("job {} succeeded: model {model}", job.id);
+        }
+    })?;
+    model?;
     Ok(())
 }
 
-pub async fn watch(args: WatchArgs) -> anyhow::Result<()> {
-    let job = watch_job(&args.server.connect().await?, args.job).await?;
-    report_job(&job)
+pub async fn watch(args: WatchArgs, out: Output) -> anyhow::Result<()> {
+    let job = watch_job(&args.server.connect().await?, args.job, out).await?;
+    report_job(&job, out)
 }
 
-pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
+pub async fn job(args: WatchArgs, out: Output) -> anyhow::Result<()> {
+    let job = args.server.connect().await?.get_job(args.job).await?;
+    out.emit(&job, || print_job(&job))
+}
+
+pub async fn jobs(args: ServerArg, out: Output) -> anyhow::Result<()> {
+    let jobs = args.connect().await?.list_jobs().await?;
+    out.emit(&jobs, || jobs.iter().for_each(print_job))
+}
+
+pub async fn cancel_job(args: WatchArgs, out: Output) -> anyhow::Result<()> {
+    let job = args.server.connect().await?.cancel_job(args.job).await?;
+    out.emit(&job, || {
+        println!("job {}: cancel requested", job.id);
+        print_job(&job);
+    })
+}
+
+/// One line per job: its state, progress or outcome.
+fn print_job(job: &pb::Job) {
+    let state = pb::JobState::try_from(job.state).unwrap_or_default().as_str_name();
+    let state = state.trim_start_matches("JOB_STATE_").to_lowercase();
+    let kind = pb::ModelKind::try_from(job.kind).unwrap_or_default().as_str_name();
+    let kind = kind.trim_start_matches("MODEL_KIND_").to_lowercase();
+    let outcome = match (job.model_id, &job.progress) {
+        (Some(model), _) => format!(": model {model}"),
+        (None, Some(p)) if p.total_steps > 0 => format!(": {} step {} of {}", p.stage, p.step, p.total_steps),
+        _ => String::new(),
+    };
+    let error = if job.error.is_empty() { String::new() } else { format!(": {}", job.error) };
+    println!(
+        "job {} [{state}] {kind} on dataset {}, seed {}, attempts {}{outcome}{error}",
+        job.id, job.dataset_id, job.seed, job.attempts
+    );
+}
+
+pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
     let policy = ope_client::read_policy(&args.policy)?;
     let model_based = args.estimator == EstimatorArg::ModelBased;
     let request = pb::EvaluatePolicyRequest {
@@ -515,10 +646,25 @@ pub async fn evaluate(args: EvaluateArgs) -> anyhow::Result<()> {
         cvar_levels: args.cvar.clone(),
         ..Default::default()
     };
-    let bar = rollout_bar();
-    let evaluated = args.server.connect().await?.evaluate(request, |p| show_progress(&bar, p)).await;
+    let bar = out.bar(rollout_bar());
+    let client = args.server.connect().await?;
+    let evaluated = client.evaluate(request, |p| show_progress(&bar, p)).await;
     bar.finish_and_clear();
-    print_estimate(&policy.name, evaluated?)
+    report_evaluation(&client, &policy.name, evaluated?, out).await
+}
+
+/// A finished evaluation: its estimate for people, the stored evaluation (`GetEvaluation`'s
+/// message, as `evaluation` prints it) in JSON mode.
+async fn report_evaluation(
+    client: &Client,
+    policy_name: &str,
+    evaluated: ope_client::Evaluated,
+    out: Output,
+) -> anyhow::Result<()> {
+    match out {
+        Output::Text => print_estimate(policy_name, evaluated),
+        Output::Json => out.emit(&client.get_evaluation(evaluated.evaluation_id).await?, || {}),
+    }
 }
 
 /// A rollout progress report on `bar`.
@@ -528,36 +674,43 @@ fn show_progress(bar: &ProgressBar, p: &pb::EvaluationProgress) {
     bar.set_message(format!("{:.4} ± {:.4}", p.running_estimate, p.running_standard_error));
 }
 
-pub async fn watch_evaluation(args: EvaluationArgs) -> anyhow::Result<()> {
-    let bar = rollout_bar();
-    let evaluated = args.server.connect().await?.watch_evaluation(args.evaluation, |p| show_progress(&bar, p)).await;
+pub async fn watch_evaluation(args: EvaluationArgs, out: Output) -> anyhow::Result<()> {
+    let bar = out.bar(rollout_bar());
+    let client = args.server.connect().await?;
+    let evaluated = client.watch_evaluation(args.evaluation, |p| show_progress(&bar, p)).await;
     bar.finish_and_clear();
     let evaluated = evaluated?;
     let name = evaluated.estimate.policy_name.clone();
-    print_estimate(&name, evaluated)
+    report_evaluation(&client, &name, evaluated, out).await
 }
 
-pub async fn cancel_evaluation(args: EvaluationArgs) -> anyhow::Result<()> {
+pub async fn cancel_evaluation(args: EvaluationArgs, out: Output) -> anyhow::Result<()> {
     let evaluation = args.server.connect().await?.cancel_evaluation(args.evaluation).await?;
-    println!("evaluation {}: cancel requested; it stops within a rollout step", evaluation.id);
-    Ok(())
+    out.emit(&evaluation, || println!("evaluation {}: cancel requested; it stops within a rollout step", evaluation.id))
 }
 
-pub async fn evaluations(args: ServerArg) -> anyhow::Result<()> {
-    for e in args.connect().await?.list_evaluations().await? {
-        let state = pb::EvaluationState::try_from(e.state).unwrap_or_default().as_str_name();
-        let state = state.trim_start_matches("EVALUATION_STATE_").to_lowercase();
-        let subject =
-            if e.model_id != 0 { format!("model {}", e.model_id) } else { format!("dataset {}", e.dataset_id) };
-        let outcome = match (&e.estimate, &e.progress) {
-            (Some(v), _) => format!("{} = {:.4} ± {:.4} ({})", v.policy_name, v.value, v.standard_error, v.estimator),
-            (None, Some(p)) => format!("{} of {} rollouts", p.rollouts_done, p.rollouts_total),
-            (None, None) => String::new(),
-        };
-        let error = if e.error.is_empty() { String::new() } else { format!(": {}", e.error) };
-        println!("evaluation {} [{state}] {subject}: {outcome}{error}", e.id);
-    }
-    Ok(())
+pub async fn evaluation(args: EvaluationArgs, out: Output) -> anyhow::Result<()> {
+    let evaluation = args.server.connect().await?.get_evaluation(args.evaluation).await?;
+    out.emit(&evaluation, || print_evaluation(&evaluation))
+}
+
+pub async fn evaluations(args: ServerArg, out: Output) -> anyhow::Result<()> {
+    let evaluations = args.connect().await?.list_evaluations().await?;
+    out.emit(&evaluations, || evaluations.iter().for_each(print_evaluation))
+}
+
+/// One line per evaluation: its state, and its estimate, progress or error.
+fn print_evaluation(e: &pb::Evaluation) {
+    let state = pb::EvaluationState::try_from(e.state).unwrap_or_default().as_str_name();
+    let state = state.trim_start_matches("EVALUATION_STATE_").to_lowercase();
+    let subject = if e.model_id != 0 { format!("model {}", e.model_id) } else { format!("dataset {}", e.dataset_id) };
+    let outcome = match (&e.estimate, &e.progress) {
+        (Some(v), _) => format!("{} = {:.4} ± {:.4} ({})", v.policy_name, v.value, v.standard_error, v.estimator),
+        (None, Some(p)) => format!("{} of {} rollouts", p.rollouts_done, p.rollouts_total),
+        (None, None) => String::new(),
+    };
+    let error = if e.error.is_empty() { String::new() } else { format!(": {}", e.error) };
+    println!("evaluation {} [{state}] {subject}: {outcome}{error}", e.id);
 }
 
 /// An estimate as `evaluate` and `watch-evaluation` print it.
@@ -614,26 +767,48 @@ fn print_estimate(policy_name: &str, evaluated: ope_client::Evaluated) -> anyhow
     Ok(())
 }
 
-pub async fn datasets(args: ServerArg) -> anyhow::Result<()> {
-    args.connect().await?.list_datasets().await?.iter().for_each(print_dataset);
-    Ok(())
+pub async fn datasets(args: ServerArg, out: Output) -> anyhow::Result<()> {
+    let datasets = args.connect().await?.list_datasets().await?;
+    out.emit(&datasets, || datasets.iter().for_each(print_dataset))
 }
 
-pub async fn models(args: ServerArg) -> anyhow::Result<()> {
-    for m in args.connect().await?.list_models().await? {
-        println!(
-            "model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}",
-            m.id,
-            m.name,
-            pb::ModelKind::try_from(m.kind).unwrap_or_default(),
-            m.dataset_id,
-            m.job_id,
-            m.observation_dim,
-            m.action_dim
-        );
-        print_self_check(&m);
-    }
-    Ok(())
+pub async fn dataset(args: DatasetArgs, out: Output) -> anyhow::Result<()> {
+    let dataset = args.server.connect().await?.get_dataset(args.dataset).await?;
+    out.emit(&dataset, || print_dataset(&dataset))
+}
+
+pub async fn delete_dataset(args: DeleteDatasetArgs, out: Output) -> anyhow::Result<()> {
+    args.server.connect().await?.delete_dataset(args.dataset, args.force).await?;
+    let deleted = serde_json::json!({ "deleted": args.dataset.to_string(), "force": args.force });
+    out.emit(&deleted, || {
+        let what = if args.force { " with its jobs, models and evaluations" } else { "" };
+        println!("dataset {} deleted{what}", args.dataset)
+    })
+}
+
+pub async fn models(args: ServerArg, out: Output) -> anyhow::Result<()> {
+    let models = args.connect().await?.list_models().await?;
+    out.emit(&models, || models.iter().for_each(print_model))
+}
+
+pub async fn model(args: ModelArgs, out: Output) -> anyhow::Result<()> {
+    let model = args.server.connect().await?.get_model(args.model).await?;
+    out.emit(&model, || print_model(&model))
+}
+
+/// A model's line and its self-check.
+fn print_model(m: &pb::Model) {
+    println!(
+        "model {} {:?}: kind {:?}, dataset {}, job {}, dims {}/{}",
+        m.id,
+        m.name,
+        pb::ModelKind::try_from(m.kind).unwrap_or_default(),
+        m.dataset_id,
+        m.job_id,
+        m.observation_dim,
+        m.action_dim
+    );
+    print_self_check(m);
 }
 
 /// The model's self-check on its held-out episodes, indented under its line.

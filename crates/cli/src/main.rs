@@ -2,6 +2,7 @@
 
 mod client;
 mod demo;
+mod output;
 
 use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
@@ -13,6 +14,8 @@ use ope_service::{
 };
 use tracing_subscriber::EnvFilter;
 
+use crate::output::{ErrorReport, Output};
+
 /// Off-policy evaluation as a service: learn a transition model from logged data, then estimate
 /// what a new policy would return, with error bars.
 #[derive(Parser)]
@@ -21,6 +24,10 @@ struct Cli {
     /// Log as JSON lines instead of text.
     #[arg(long, global = true, env = "OPE_LOG_JSON")]
     log_json: bool,
+    /// Print the result as one JSON document on stdout (API messages in the proto3 JSON mapping,
+    /// as grpcurl prints them) and an error as a JSON object on stderr; no progress bars.
+    #[arg(long, global = true, env = "OPE_JSON")]
+    json: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -53,10 +60,24 @@ enum Command {
     WatchEvaluation(client::EvaluationArgs),
     /// Stop a running evaluation.
     CancelEvaluation(client::EvaluationArgs),
+    /// Show one evaluation with its state.
+    Evaluation(client::EvaluationArgs),
     /// List evaluations with their state.
     Evaluations(client::ServerArg),
+    /// Show one dataset.
+    Dataset(client::DatasetArgs),
     /// List datasets.
     Datasets(client::ServerArg),
+    /// Delete a dataset (refused while jobs or models use it, unless --force).
+    DeleteDataset(client::DeleteDatasetArgs),
+    /// Show one training job.
+    Job(client::WatchArgs),
+    /// List training jobs with their state.
+    Jobs(client::ServerArg),
+    /// Stop a queued or running training job.
+    CancelJob(client::WatchArgs),
+    /// Show one model with its self-check.
+    Model(client::ModelArgs),
     /// List models.
     Models(client::ServerArg),
     /// Make a new bearer token: prints the token (give it to the client) and its line for the
@@ -321,7 +342,7 @@ async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn token(args: TokenArgs) -> anyhow::Result<()> {
+fn token(args: TokenArgs, out: Output) -> anyhow::Result<()> {
     let role = match args.role {
         RoleArg::Read => Role::Read,
         RoleArg::Write => Role::Write,
@@ -331,24 +352,36 @@ fn token(args: TokenArgs) -> anyhow::Result<()> {
     let line = format!("{} {role} {}", args.name, ope_service::auth::token_digest(&token));
     // Parsing the line checks the name as the server will.
     Tokens::parse(&line, "the new line")?;
-    println!("token (for the client: OPE_TOKEN or --token): {token}");
-    println!("tokens-file line (for the server's --auth-tokens file): {line}");
-    Ok(())
+    let made =
+        serde_json::json!({ "name": args.name, "role": role.to_string(), "token": token, "tokensFileLine": line });
+    out.emit(&made, || {
+        println!("token (for the client: OPE_TOKEN or --token): {token}");
+        println!("tokens-file line (for the server's --auth-tokens file): {line}");
+    })
 }
 
 /// Runs the command; an error is one line on stderr (its causes after colons, no backtrace even
-/// with `RUST_BACKTRACE` set) and exit status 1.
+/// with `RUST_BACKTRACE` set), or with `--json` a JSON object there, and an exit status that says
+/// what failed ([`output::Failure`]; 2 when the command line is not understood).
 fn main() -> std::process::ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    let json = cli.json;
+    match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("Error: {e:#}");
-            std::process::ExitCode::FAILURE
+            let report = ErrorReport::new(&e);
+            if json {
+                eprintln!("{}", serde_json::to_string(&report).unwrap_or_else(|_| report.error.clone()));
+            } else {
+                eprintln!("Error: {}", report.error);
+            }
+            std::process::ExitCode::from(report.exit_status)
         }
     }
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    let out = if cli.json { Output::Json } else { Output::Text };
     // The service logs what it does; the demo and client commands print results and keep quiet.
     let default_level = if matches!(cli.command, Command::Serve(_) | Command::Worker(_)) { "info" } else { "warn" };
     init_logging(cli.log_json, default_level);
@@ -357,20 +390,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         match cli.command {
             Command::Serve(a) => serve(a).await,
             Command::Worker(a) => worker(a).await,
-            Command::Demo(a) => demo::run(a).await,
-            Command::Generate(a) => client::generate(a),
-            Command::Convert(a) => client::convert(a),
-            Command::Upload(a) => client::upload(a).await,
-            Command::Train(a) => client::train(a).await,
-            Command::Watch(a) => client::watch(a).await,
-            Command::Evaluate(a) => client::evaluate(a).await,
-            Command::EvaluateSet(a) => client::evaluate_set(a).await,
-            Command::WatchEvaluation(a) => client::watch_evaluation(a).await,
-            Command::CancelEvaluation(a) => client::cancel_evaluation(a).await,
-            Command::Evaluations(a) => client::evaluations(a).await,
-            Command::Datasets(a) => client::datasets(a).await,
-            Command::Models(a) => client::models(a).await,
-            Command::Token(a) => token(a),
+            Command::Demo(a) => demo::run(a, out).await,
+            Command::Generate(a) => client::generate(a, out),
+            Command::Convert(a) => client::convert(a, out),
+            Command::Upload(a) => client::upload(a, out).await,
+            Command::Train(a) => client::train(a, out).await,
+            Command::Watch(a) => client::watch(a, out).await,
+            Command::Evaluate(a) => client::evaluate(a, out).await,
+            Command::EvaluateSet(a) => client::evaluate_set(a, out).await,
+            Command::WatchEvaluation(a) => client::watch_evaluation(a, out).await,
+            Command::CancelEvaluation(a) => client::cancel_evaluation(a, out).await,
+            Command::Evaluation(a) => client::evaluation(a, out).await,
+            Command::Evaluations(a) => client::evaluations(a, out).await,
+            Command::Dataset(a) => client::dataset(a, out).await,
+            Command::Datasets(a) => client::datasets(a, out).await,
+            Command::DeleteDataset(a) => client::delete_dataset(a, out).await,
+            Command::Job(a) => client::job(a, out).await,
+            Command::Jobs(a) => client::jobs(a, out).await,
+            Command::CancelJob(a) => client::cancel_job(a, out).await,
+            Command::Model(a) => client::model(a, out).await,
+            Command::Models(a) => client::models(a, out).await,
+            Command::Token(a) => token(a, out),
         }
     })
 }

@@ -258,6 +258,48 @@ impl Client {
         .await
     }
 
+    /// One dataset.
+    pub async fn get_dataset(&self, id: i64) -> Result<pb::Dataset, ClientError> {
+        let call = self.datasets().get_dataset(pb::GetDatasetRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("GetDataset"))?.into_inner())
+    }
+
+    /// Deletes a dataset; with `force` also the jobs, models and evaluations built on it.
+    pub async fn delete_dataset(&self, id: i64, force: bool) -> Result<(), ClientError> {
+        let call = self.datasets().delete_dataset(pb::DeleteDatasetRequest { id, force }).await;
+        call.map_err(ClientError::rpc("DeleteDataset"))?;
+        Ok(())
+    }
+
+    /// One model.
+    pub async fn get_model(&self, id: i64) -> Result<pb::Model, ClientError> {
+        let call = self.training().get_model(pb::GetModelRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("GetModel"))?.into_inner())
+    }
+
+    /// Every training job, all pages.
+    pub async fn list_jobs(&self) -> Result<Vec<pb::Job>, ClientError> {
+        all_pages(|page_token| async move {
+            let request = pb::ListJobsRequest { page_size: PAGE_SIZE, page_token, dataset_id: None };
+            let page = self.training().list_jobs(request).await.map_err(ClientError::rpc("ListJobs"))?;
+            let page = page.into_inner();
+            Ok((page.jobs, page.next_page_token))
+        })
+        .await
+    }
+
+    /// One training job.
+    pub async fn get_job(&self, id: i64) -> Result<pb::Job, ClientError> {
+        let call = self.training().get_job(pb::GetJobRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("GetJob"))?.into_inner())
+    }
+
+    /// Asks the service to stop a queued or running job; returns the job as it is then.
+    pub async fn cancel_job(&self, id: i64) -> Result<pb::Job, ClientError> {
+        let call = self.training().cancel_job(pb::CancelJobRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("CancelJob"))?.into_inner())
+    }
+
     /// Every model, all pages.
     pub async fn list_models(&self) -> Result<Vec<pb::Model>, ClientError> {
         all_pages(|page_token| async move {
@@ -335,6 +377,12 @@ impl Client {
     pub async fn cancel_evaluation(&self, id: i64) -> Result<pb::Evaluation, ClientError> {
         let call = self.evaluation().cancel_evaluation(pb::CancelEvaluationRequest { id }).await;
         Ok(call.map_err(ClientError::rpc("CancelEvaluation"))?.into_inner())
+    }
+
+    /// One stored evaluation.
+    pub async fn get_evaluation(&self, id: i64) -> Result<pb::Evaluation, ClientError> {
+        let call = self.evaluation().get_evaluation(pb::GetEvaluationRequest { id }).await;
+        Ok(call.map_err(ClientError::rpc("GetEvaluation"))?.into_inner())
     }
 
     /// Every stored evaluation, in id order.

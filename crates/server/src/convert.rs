@@ -12,8 +12,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::ApiError;
 
-pub(crate) fn timestamp(unix_ms: i64) -> prost_types::Timestamp {
-    prost_types::Timestamp { seconds: unix_ms.div_euclid(1000), nanos: (unix_ms.rem_euclid(1000) * 1_000_000) as i32 }
+pub(crate) fn timestamp(unix_ms: i64) -> pbjson_types::Timestamp {
+    pbjson_types::Timestamp { seconds: unix_ms.div_euclid(1000), nanos: (unix_ms.rem_euclid(1000) * 1_000_000) as i32 }
 }
 
 fn column(s: &DimStats) -> pb::ColumnStats {

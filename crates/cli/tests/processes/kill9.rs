@@ -7,7 +7,7 @@
 //! every acknowledged dataset and evaluation is still there.
 //!
 //! Kill points are drawn from a fixed seed; `KILL9_SEED=n` draws others:
-//! `KILL9_SEED=5 cargo test -p bridge-ope --test kill9 -- --nocapture`.
+//! `KILL9_SEED=5 cargo test -p bridge-ope --test processes kill9 -- --nocapture`.
 
 use std::{
     collections::{BTreeMap, BTreeSet},
