@@ -5,7 +5,8 @@
 use indicatif::ProgressBar;
 use ope_client::ClientError;
 use serde::Serialize;
-use tonic::Code;
+use tonic::{Code, Status};
+use tonic_types::StatusExt;
 
 /// How a command prints its result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -85,11 +86,11 @@ impl Failure {
             _ => Failure::Other,
         }
     }
+}
 
-    /// The gRPC code behind `error`, when the service answered with one.
-    pub fn code_of(error: &anyhow::Error) -> Option<Code> {
-        error.chain().find_map(|cause| cause.downcast_ref::<ClientError>()?.status().map(|s| s.code()))
-    }
+/// The status the service answered with, if it did.
+fn status_of(error: &anyhow::Error) -> Option<&Status> {
+    error.chain().find_map(|cause| cause.downcast_ref::<ClientError>()?.status())
 }
 
 /// What a failed command prints on stderr in JSON mode.
@@ -101,16 +102,43 @@ pub struct ErrorReport {
     /// The gRPC status code's name (`NOT_FOUND`), when the service answered with one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub code: Option<String>,
+    /// The service's name for the failure (`google.rpc.ErrorInfo.reason`, such as
+    /// `EVALUATION_QUEUE_FULL`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// The request fields at fault (`google.rpc.BadRequest`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub field_violations: Vec<FieldViolation>,
+    /// How long to wait before retrying (`google.rpc.RetryInfo`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub retry_after_seconds: Option<f64>,
     /// The exit status.
     pub exit_status: u8,
 }
 
+/// A request field at fault.
+#[derive(Debug, Serialize)]
+pub struct FieldViolation {
+    /// The field, as the API names it.
+    pub field: String,
+    /// What is wrong with it.
+    pub description: String,
+}
+
 impl ErrorReport {
     pub fn new(error: &anyhow::Error) -> ErrorReport {
-        let code = Failure::code_of(error).map(|c| format!("{c:?}"));
+        let status = status_of(error);
+        let details = status.map(|s| s.get_error_details()).unwrap_or_default();
+        let field_violations = details.bad_request().map(|b| b.field_violations.as_slice()).unwrap_or_default();
         ErrorReport {
             error: format!("{error:#}"),
-            code: code.map(screaming_snake),
+            code: status.map(|s| screaming_snake(format!("{:?}", s.code()))),
+            reason: details.error_info().map(|i| i.reason.clone()),
+            field_violations: field_violations
+                .iter()
+                .map(|v| FieldViolation { field: v.field.clone(), description: v.description.clone() })
+                .collect(),
+            retry_after_seconds: details.retry_info().and_then(|r| r.retry_delay).map(|d| d.as_secs_f64()),
             exit_status: Failure::of(error) as u8,
         }
     }

@@ -646,7 +646,7 @@ mod tests {
     /// The message of an `INVALID_ARGUMENT`, which must start with the field it names.
     fn invalid_message(e: ApiError) -> String {
         match e {
-            ApiError::InvalidArgument(message) => message,
+            e @ ApiError::InvalidArgument { .. } => e.to_string(),
             other => panic!("not INVALID_ARGUMENT: {other:?}"),
         }
     }

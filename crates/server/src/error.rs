@@ -6,23 +6,42 @@
 //! that clients retry only what can succeed. Those two answer with a generic message and a
 //! reference; the full error is logged under the same reference, since database and internal error
 //! text is not for clients.
+//!
+//! Every status also carries `google.rpc` error details (`grpc-status-details-bin`): an
+//! `ErrorInfo` whose `reason` names the failure for programs to branch on (domain
+//! [`ERROR_DOMAIN`]), a `BadRequest` field violation where a request field is at fault, and a
+//! `RetryInfo` where retrying later can succeed.
+
+use std::collections::HashMap;
 
 use ope_core::{DatasetError, ModelError, PolicyError};
 use ope_estimators::EvaluationError;
 use ope_ingest::IngestError;
 use ope_store::StoreError;
 use tonic::{metadata::MetadataMap, Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
 
 /// How long a client refused by a full evaluation queue is told to wait (the `retry-after`
 /// metadata, in seconds): about the time a short evaluation takes to free a slot.
 pub const RETRY_AFTER: std::time::Duration = std::time::Duration::from_secs(5);
 
+/// How long a client is told to wait after contention that passes (`UNAVAILABLE`).
+pub const TRANSIENT_RETRY: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// The `ErrorInfo.domain` of every error this service answers with.
+pub const ERROR_DOMAIN: &str = "bridge-ope";
+
 /// Everything a handler can fail with; converted to a [`Status`] at the edge.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
-    /// The request is malformed; the message names the field.
-    #[error("{0}")]
-    InvalidArgument(String),
+    /// A request field is malformed.
+    #[error("{field}: {description}")]
+    InvalidArgument {
+        /// The field, as the proto names it (`horizon`, `policy.layers[0].weights`).
+        field: String,
+        /// What is wrong with it.
+        description: String,
+    },
     /// The request is well-formed but the system is not in a state to run it.
     #[error("{0}")]
     FailedPrecondition(String),
@@ -160,12 +179,12 @@ impl ApiError {
 
     /// Shorthand for an invalid field.
     pub fn invalid(field: &str, why: impl std::fmt::Display) -> Self {
-        ApiError::InvalidArgument(format!("{field}: {why}"))
+        ApiError::InvalidArgument { field: field.to_string(), description: why.to_string() }
     }
 
     fn code(&self) -> Code {
         match self {
-            ApiError::InvalidArgument(_) | ApiError::Dataset(_) | ApiError::Policy(_) | ApiError::Ingest(_) => {
+            ApiError::InvalidArgument { .. } | ApiError::Dataset(_) | ApiError::Policy(_) | ApiError::Ingest(_) => {
                 Code::InvalidArgument
             }
             ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
@@ -188,6 +207,96 @@ impl ApiError {
                 _ => Code::Internal,
             },
         }
+    }
+}
+
+impl ApiError {
+    /// What went wrong, as a stable UPPER_SNAKE name (`ErrorInfo.reason`): programs branch on it
+    /// rather than on messages.
+    fn reason(&self) -> &'static str {
+        match self {
+            ApiError::InvalidArgument { .. } => "INVALID_FIELD",
+            ApiError::FailedPrecondition(_) => "FAILED_PRECONDITION",
+            ApiError::UploadTooLarge { .. } => "UPLOAD_TOO_LARGE",
+            ApiError::DatasetLimit { .. } => "DATASET_TOO_LARGE",
+            ApiError::IngestLimit { .. } => "UPLOAD_ARRAY_TOO_LARGE",
+            ApiError::QueueFull { .. } => "EVALUATION_QUEUE_FULL",
+            ApiError::Dataset(_) => "INVALID_DATASET",
+            ApiError::Ingest(_) => "INVALID_UPLOAD",
+            ApiError::Store(e) => match e {
+                StoreError::NotFound { .. } => "NOT_FOUND",
+                StoreError::FailedPrecondition(_) => "FAILED_PRECONDITION",
+                StoreError::InvalidArgument(_) => "INVALID_ARGUMENT",
+                StoreError::NotOwner { .. } => "NOT_OWNER",
+                StoreError::LeaseLost { .. } => "LEASE_LOST",
+                StoreError::RequestIdReused { .. } => "REQUEST_ID_REUSED",
+                e if e.is_transient() => "STORE_BUSY",
+                _ => "STORE_FAILED",
+            },
+            ApiError::Model(ModelError::InvalidConfig(_)) => "INVALID_HYPERPARAMETERS",
+            ApiError::Model(ModelError::Cancelled) | ApiError::Cancelled(_) => "CANCELLED",
+            ApiError::Model(_) => "MODEL_FAILED",
+            ApiError::StoredModel { .. } => "MODEL_UNLOADABLE",
+            ApiError::Policy(_) => "INVALID_POLICY",
+            ApiError::Evaluation(e) => match e {
+                EvaluationError::Cancelled | EvaluationError::Model(ModelError::Cancelled) => "CANCELLED",
+                EvaluationError::Model(_)
+                | EvaluationError::ModelOutput { .. }
+                | EvaluationError::NonFiniteReturn { .. } => "MODEL_FAILED",
+                EvaluationError::Policy(PolicyError::Failed(_)) => "REMOTE_POLICY_FAILED",
+                EvaluationError::Policy(PolicyError::TimedOut(_)) => "REMOTE_POLICY_TIMED_OUT",
+                EvaluationError::Policy(_) => "INVALID_POLICY",
+                EvaluationError::DeterministicTarget { .. } => "DETERMINISTIC_TARGET",
+                EvaluationError::BehaviorFit { .. } => "BEHAVIOR_FIT_FAILED",
+                EvaluationError::HorizonBeyondData { .. } => "HORIZON_BEYOND_DATA",
+                EvaluationError::InvalidConfig { .. } => "INVALID_FIELD",
+                _ => "INVALID_EVALUATION",
+            },
+            ApiError::Spill { .. } => "SPILL_FAILED",
+            ApiError::MessageTooLarge { .. } => "MESSAGE_TOO_LARGE",
+            ApiError::Internal(_) => "INTERNAL",
+        }
+    }
+
+    /// The request field at fault and what is wrong with it (`BadRequest.field_violations`).
+    fn field_violation(&self) -> Option<(String, String)> {
+        match self {
+            ApiError::InvalidArgument { field, description } => Some((field.clone(), description.clone())),
+            ApiError::Evaluation(EvaluationError::InvalidConfig { field, reason }) => {
+                Some((field.to_string(), reason.clone()))
+            }
+            ApiError::Policy(e)
+            | ApiError::Evaluation(EvaluationError::Policy(e @ PolicyError::ShapeMismatch { .. })) => {
+                Some(("policy".to_string(), e.to_string()))
+            }
+            // The kind's validation names the sub-field (`cdsb.sampler_steps`) in the description.
+            ApiError::Model(ModelError::InvalidConfig(why)) => Some(("hyperparameters".to_string(), why.clone())),
+            _ => None,
+        }
+    }
+
+    /// `ErrorInfo.metadata`: the server setting behind a limit, the entity that was not found.
+    fn error_metadata(&self) -> HashMap<String, String> {
+        let pairs: Vec<(&str, String)> = match self {
+            ApiError::UploadTooLarge { limit, .. } => {
+                vec![("flag", "--max-upload-mib".into()), ("limit_bytes", limit.to_string())]
+            }
+            ApiError::MessageTooLarge { limit, .. } => {
+                vec![("flag", "--max-message-mib".into()), ("limit_bytes", limit.to_string())]
+            }
+            ApiError::DatasetLimit { flag, .. } | ApiError::IngestLimit { flag, .. } => {
+                vec![("flag", flag.to_string())]
+            }
+            ApiError::QueueFull { running, waiting } => vec![
+                ("max_concurrent_evaluations", running.to_string()),
+                ("max_queued_evaluations", waiting.to_string()),
+            ],
+            ApiError::Store(StoreError::NotFound { entity, id } | StoreError::NotOwner { entity, id, .. }) => {
+                vec![("entity", entity.to_string()), ("id", id.to_string())]
+            }
+            _ => Vec::new(),
+        };
+        pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
     }
 }
 
@@ -240,33 +349,45 @@ fn reference() -> String {
 impl From<ApiError> for Status {
     fn from(e: ApiError) -> Self {
         let code = e.code();
+        let mut info = e.error_metadata();
+        let mut metadata = MetadataMap::new();
+        let mut details = ErrorDetails::new();
         if let ApiError::QueueFull { .. } = e {
-            let mut metadata = MetadataMap::new();
             metadata.insert("retry-after", RETRY_AFTER.as_secs().into());
-            return Status::with_metadata(code, e.to_string(), metadata);
+            details.set_retry_info(Some(RETRY_AFTER));
         }
-        match code {
+        if let Some((field, description)) = e.field_violation() {
+            details.add_bad_request_violation(field, description);
+        }
+        let message = match code {
             Code::Internal => {
                 let reference = reference();
                 tracing::error!(%reference, error = %e, "request failed");
-                Status::new(code, format!("internal error; reference {reference}"))
+                let message = format!("internal error; reference {reference}");
+                info.insert("reference".into(), reference);
+                message
             }
             Code::Unavailable => {
                 let reference = reference();
                 tracing::warn!(%reference, error = %e, "request failed; the client may retry");
-                Status::new(code, format!("the service is busy; retry later (reference {reference})"))
+                details.set_retry_info(Some(TRANSIENT_RETRY));
+                let message = format!("the service is busy; retry later (reference {reference})");
+                info.insert("reference".into(), reference);
+                message
             }
             // The client is gone and will not read this; the log is the only record of why.
             Code::Cancelled => {
                 tracing::info!(grpc_code = "CANCELLED", reason = %e, "call cancelled");
-                Status::new(code, e.to_string())
+                e.to_string()
             }
             // Only ownership refuses with this code here (the auth layer answers roles itself).
             Code::PermissionDenied => {
-                Status::new(code, format!("{e}; deleting or cancelling another principal's work needs the admin role"))
+                format!("{e}; deleting or cancelling another principal's work needs the admin role")
             }
-            _ => Status::new(code, e.to_string()),
-        }
+            _ => e.to_string(),
+        };
+        details.set_error_info(e.reason(), ERROR_DOMAIN, info);
+        Status::with_error_details_and_metadata(code, message, details, metadata)
     }
 }
 
@@ -422,6 +543,53 @@ mod tests {
         assert_eq!(s.code(), Code::ResourceExhausted);
         assert!(s.message().starts_with("all 2 evaluation slots are busy and 16 evaluations"), "{}", s.message());
         assert_eq!(s.metadata().get("retry-after").unwrap(), "5");
+    }
+
+    #[test]
+    fn every_status_carries_its_reason_and_where_it_applies_the_field_and_when_to_retry() {
+        let details = |e: ApiError| {
+            let s = Status::from(e);
+            let d = s.get_error_details();
+            let info = d.error_info().cloned().expect("every status has an ErrorInfo");
+            assert_eq!(info.domain, ERROR_DOMAIN);
+            let violations = d.bad_request().map(|b| b.field_violations.clone()).unwrap_or_default();
+            let fields: Vec<(String, String)> = violations.into_iter().map(|v| (v.field, v.description)).collect();
+            (s, info.reason, info.metadata, fields, d.retry_info().and_then(|r| r.retry_delay))
+        };
+        let (s, reason, _, fields, retry) = details(ApiError::invalid("horizon", "must be at least 1"));
+        assert_eq!((s.message(), reason.as_str(), retry), ("horizon: must be at least 1", "INVALID_FIELD", None));
+        assert_eq!(fields, [("horizon".to_string(), "must be at least 1".to_string())]);
+
+        let (s, reason, metadata, fields, retry) = details(ApiError::QueueFull { running: 2, waiting: 16 });
+        assert_eq!((reason.as_str(), retry, fields.len()), ("EVALUATION_QUEUE_FULL", Some(RETRY_AFTER), 0));
+        assert_eq!(metadata["max_queued_evaluations"], "16");
+        assert_eq!(s.metadata().get("retry-after").unwrap(), "5", "the plain metadata stays for simple clients");
+
+        let (s, reason, metadata, _, retry) = details(StoreError::Database(sqlx::Error::PoolTimedOut).into());
+        assert_eq!((reason.as_str(), retry), ("STORE_BUSY", Some(TRANSIENT_RETRY)));
+        assert!(s.message().ends_with(&format!("(reference {})", metadata["reference"])), "{}", s.message());
+        let (s, reason, metadata, _, retry) = details(ApiError::Internal("secret".into()));
+        assert_eq!((reason.as_str(), retry), ("INTERNAL", None));
+        assert!(s.message().ends_with(&metadata["reference"]) && !format!("{metadata:?}").contains("secret"));
+
+        let (_, reason, metadata, _, _) = details(StoreError::NotFound { entity: "model", id: 42 }.into());
+        assert_eq!(
+            (reason.as_str(), metadata["entity"].as_str(), metadata["id"].as_str()),
+            ("NOT_FOUND", "model", "42")
+        );
+        let (_, reason, metadata, _, _) = details(ApiError::UploadTooLarge { index: 3, received: 5000, limit: 4096 });
+        assert_eq!((reason.as_str(), metadata["flag"].as_str()), ("UPLOAD_TOO_LARGE", "--max-upload-mib"));
+        assert_eq!(metadata["limit_bytes"], "4096");
+
+        let shape = PolicyError::ShapeMismatch { policy_obs: 3, policy_act: 1, model_obs: 2, model_act: 1 };
+        let (_, reason, _, fields, _) = details(shape.into());
+        assert_eq!((reason.as_str(), fields[0].0.as_str()), ("INVALID_POLICY", "policy"));
+        let config = EvaluationError::InvalidConfig { field: "rollouts", reason: "must be at least 1".into() };
+        assert_eq!(details(config.into()).3, [("rollouts".to_string(), "must be at least 1".to_string())]);
+        let (_, reason, _, fields, _) = details(ModelError::InvalidConfig("cdsb.hidden_size: 5000".into()).into());
+        assert_eq!((reason.as_str(), fields[0].0.as_str()), ("INVALID_HYPERPARAMETERS", "hyperparameters"));
+        let late = EvaluationError::Policy(PolicyError::TimedOut("no actions within 60 s".into()));
+        assert_eq!(details(late.into()).1, "REMOTE_POLICY_TIMED_OUT");
     }
 
     #[test]

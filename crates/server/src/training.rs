@@ -3,6 +3,7 @@
 use std::{pin::Pin, time::Duration};
 
 use futures::Stream;
+use ope_core::ModelError;
 use ope_proto::v1::{self as pb, training_service_server::TrainingService};
 use ope_registry::{Kind, TrainingSpec};
 use ope_store::{DatasetId, JobId, JobState, ModelId, NewJob, RequestKey};
@@ -32,8 +33,11 @@ impl Training {
         let kind = kind_from_proto(r.kind)?;
         let ensemble_size = r.ensemble_size.unwrap_or(1) as usize;
         // The kind's validation names the field (e.g. `cdsb.hidden_size`) in its message.
-        let spec = TrainingSpec::from_request(kind, r.hyperparameters.as_ref(), ensemble_size)
-            .map_err(|e| ApiError::InvalidArgument(e.to_string()))?;
+        let spec =
+            TrainingSpec::from_request(kind, r.hyperparameters.as_ref(), ensemble_size).map_err(|e| match e {
+                e @ ModelError::InvalidConfig(_) => ApiError::Model(e),
+                e => ApiError::invalid("hyperparameters", e),
+            })?;
         let request = convert::request_id("request_id", &r.request_id)?
             .map(|request_id| RequestKey { request_id, digest: convert::training_request_digest(&r) });
         let validation_fraction = r.validation_fraction.unwrap_or(0.1);

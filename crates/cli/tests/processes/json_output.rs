@@ -109,10 +109,14 @@ async fn commands_print_json_and_exit_with_what_failed() {
 
     // What failed, by exit status and gRPC code.
     let missing = run(d, &call(&["dataset", "99"])).await.error(4);
-    assert_eq!(missing["code"], "NOT_FOUND");
+    assert_eq!((&missing["code"], &missing["reason"]), (&"NOT_FOUND".into(), &"NOT_FOUND".into()));
     assert!(missing["error"].as_str().unwrap().contains("dataset 99"), "{missing}");
     assert_eq!(run(d, &call(&["delete-dataset", "1"])).await.error(3)["code"], "FAILED_PRECONDITION");
     assert_eq!(run(d, &call(&["cancel-job", "1"])).await.error(3)["code"], "FAILED_PRECONDITION");
+    let bad = &call(&["evaluate", "--model", &model, "--policy", "policies/strong.json", "--horizon", "0"]);
+    let bad = run(d, bad).await.error(3);
+    assert_eq!((&bad["code"], &bad["reason"]), (&"INVALID_ARGUMENT".into(), &"INVALID_FIELD".into()), "{bad}");
+    assert_eq!(bad["fieldViolations"][0]["field"], "horizon", "google.rpc.BadRequest crosses the wire: {bad}");
     let no_file = run(d, &call(&["evaluate", "--model", &model, "--policy", "nope.json"])).await.error(1);
     assert!(no_file["error"].as_str().unwrap().contains("nope.json") && no_file.get("code").is_none(), "{no_file}");
     let unreachable = run(d, &["datasets", "--server", "http://127.0.0.1:1", "--json"]).await;
