@@ -14,5 +14,6 @@ mod load;
 mod metrics;
 mod policy_set;
 mod python_client;
+mod readme_grpcurl;
 mod tls;
 mod worker_restart;
