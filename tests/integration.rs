@@ -12,6 +12,7 @@ mod importance_sampling;
 mod job_lifecycle;
 mod load;
 mod metrics;
+mod onnx_policy;
 mod policy_set;
 mod python_client;
 mod readme_grpcurl;

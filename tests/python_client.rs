@@ -27,6 +27,8 @@ async fn the_python_client_uploads_trains_and_evaluates_inline_and_remote() {
             .arg(address)
             .arg("--npz")
             .arg(stubs_dir.join("linear-system.npz"))
+            .arg("--onnx")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../crates/onnx/fixtures/linear_gain.onnx"))
             .env("PYTHONPATH", format!("{}:{client_dir}", stubs_dir.display()))
             .output()
             .expect("python3 runs")
@@ -45,6 +47,8 @@ async fn the_python_client_uploads_trains_and_evaluates_inline_and_remote() {
         "watched again: the same value",
         "remote: value",
         "agree",
+        "onnx: value",
+        "the same as inline",
     ] {
         assert!(stdout.contains(needle), "missing {needle:?} in:\n{stdout}");
     }

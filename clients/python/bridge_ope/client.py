@@ -69,6 +69,31 @@ def mlp_policy(
     return evaluation_pb2.Policy(name=name, mlp=mlp)
 
 
+def onnx_policy(
+    name: str,
+    model,
+    noise_std: Optional[Sequence[float]] = None,
+    action_low: Optional[Sequence[float]] = None,
+    action_high: Optional[Sequence[float]] = None,
+) -> evaluation_pb2.Policy:
+    """A policy given as an ONNX model of the action mean, run inside the service: `model` is the
+    `.onnx` file's path or bytes, a graph from float32 observations `[N, observation_dim]` to
+    action means `[N, action_dim]`, as `torch.onnx.export(net, torch.zeros(1, obs_dim), path,
+    input_names=["observations"], dynamic_axes={"observations": {0: "batch"}})` writes it.
+    `noise_std` and the bounds act as for `mlp_policy`. Model-based evaluations and policy sets
+    take it; importance sampling, FQE and DR need an `mlp_policy`."""
+    if not isinstance(model, (bytes, bytearray)):
+        with open(model, "rb") as f:
+            model = f.read()
+    onnx = evaluation_pb2.OnnxPolicy(
+        model=bytes(model),
+        noise_std=list(noise_std or []),
+        action_low=list(action_low or []),
+        action_high=list(action_high or []),
+    )
+    return evaluation_pb2.Policy(name=name, onnx=onnx)
+
+
 def _column(name: str, values, rows: Optional[int], ndim: int, dtype=np.float32) -> np.ndarray:
     array = np.asarray(values, dtype=dtype)
     if ndim == 2 and array.ndim == 1:

@@ -1,10 +1,11 @@
 """The whole workflow from NumPy: upload logged transitions, train a model, evaluate a target
 policy inline and the same policy as a remote callable (where a PyTorch policy would go).
 
-    python clients/python/examples/numpy_workflow.py localhost:50051 [--npz PATH]
+    python clients/python/examples/numpy_workflow.py localhost:50051 [--npz PATH] [--onnx PATH]
 
 With --npz the arrays are also saved there with np.savez_compressed and uploaded as that file,
-which must store the same dataset.
+which must store the same dataset. With --onnx the policy is also evaluated as that ONNX model
+(crates/onnx/fixtures/linear_gain.onnx is the export of a torch nn.Linear(1, 1) with weight −0.5).
 
 The data: a one-dimensional linear system s' = 0.9 s + 0.5 a + 0.05 ε, reward −s² − 0.1 a², logged
 by a noisy behaviour policy a = −0.3 s + 0.3 ε over 40 episodes of 50 steps.
@@ -14,7 +15,7 @@ import sys
 
 import numpy as np
 
-from bridge_ope import Client, mlp_policy
+from bridge_ope import Client, mlp_policy, onnx_policy
 
 
 def logged_data(episodes: int = 40, length: int = 50, seed: int = 0):
@@ -50,7 +51,7 @@ def true_value(gain: float, horizon: int, episodes: int = 100_000, seed: int = 1
     return float(total.mean())
 
 
-def main(target: str, npz_path=None) -> None:
+def main(target: str, npz_path=None, onnx_path=None) -> None:
     arrays = logged_data()
     with Client(target) as client:
         dataset = client.upload_arrays("linear-system", **arrays)
@@ -81,6 +82,12 @@ def main(target: str, npz_path=None) -> None:
         if abs(inline.value - remote.value) > 1e-6 * max(1.0, abs(inline.value)):
             sys.exit(f"inline {inline.value} and remote {remote.value} differ")
         print(f"inline and remote agree; the true value is {true_value(-0.5, 20):.4f}")
+        if onnx_path is not None:
+            # The same policy as an ONNX model (a PyTorch export), run inside the service.
+            exported = client.evaluate(model.id, onnx_policy("gain-0.5-onnx", onnx_path), horizon=20, rollouts=200, seed=3)
+            if abs(exported.value - inline.value) > 1e-5 * max(1.0, abs(inline.value)):
+                sys.exit(f"ONNX {exported.value} and inline {inline.value} differ")
+            print(f"onnx: value {exported.value:.4f}: the same as inline")
 
 
 if __name__ == "__main__":
@@ -89,5 +96,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="The bridge-ope workflow from NumPy.")
     parser.add_argument("target", nargs="?", default="localhost:50051")
     parser.add_argument("--npz", help="also save the arrays to this NPZ file and upload it")
+    parser.add_argument("--onnx", help="also evaluate the policy a = -0.5 s as this ONNX model")
     args = parser.parse_args()
-    main(args.target, args.npz)
+    main(args.target, args.npz, args.onnx)

@@ -216,6 +216,49 @@ pub enum IntervalArg {
     Bernstein,
 }
 
+/// The noise and bounds of `.onnx` policy files, whose graphs give only the action mean.
+#[derive(Args)]
+pub struct OnnxArgs {
+    /// ONNX policies: Gaussian noise scale per action dimension, comma separated (default: none).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub noise_std: Vec<f64>,
+    /// ONNX policies: lower action bounds, comma separated (default: unbounded).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub action_low: Vec<f64>,
+    /// ONNX policies: upper action bounds, comma separated (default: unbounded).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub action_high: Vec<f64>,
+}
+
+impl OnnxArgs {
+    fn given(&self) -> bool {
+        !(self.noise_std.is_empty() && self.action_low.is_empty() && self.action_high.is_empty())
+    }
+}
+
+/// The policy message of a policy file, with its name: an `.onnx` model of the action mean (with
+/// `onnx`'s noise and bounds), or a JSON file of either format.
+fn policy_file_message(path: &std::path::Path, onnx: &OnnxArgs) -> anyhow::Result<(String, pb::Policy)> {
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("onnx")) {
+        let model = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let message = ope_client::onnx_policy_message(
+            &stem,
+            model,
+            onnx.noise_std.clone(),
+            onnx.action_low.clone(),
+            onnx.action_high.clone(),
+        );
+        return Ok((stem, message));
+    }
+    if onnx.given() {
+        bail!("--noise-std, --action-low and --action-high are for .onnx policies; {} carries its own", path.display());
+    }
+    let policy = ope_client::read_policy(path)?;
+    let message = ope_client::policy_message(&policy.name, &policy.policy);
+    Ok((policy.name, message))
+}
+
 #[derive(Args)]
 pub struct EvaluateArgs {
     #[command(flatten)]
@@ -242,9 +285,12 @@ pub struct EvaluateArgs {
     /// Tail shares of the lower-tail CVaRs of the return to report (model-based), e.g. 0.1.
     #[arg(long, value_delimiter = ',')]
     pub cvar: Vec<f64>,
-    /// Policy JSON file (the shared data's linear format or an MlpPolicy).
+    /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX
+    /// model of the action mean (`.onnx`, with --noise-std and the bounds; model-based only).
     #[arg(long)]
     pub policy: PathBuf,
+    #[command(flatten)]
+    pub onnx: OnnxArgs,
     /// Horizon H.
     #[arg(long, default_value_t = 200)]
     pub horizon: u32,
@@ -269,9 +315,12 @@ pub struct EvaluateSetArgs {
     /// Model id (a transition model).
     #[arg(long)]
     pub model: i64,
-    /// Policy JSON files, 2 to 16 (`--policy a.json --policy b.json`), ranked against each other.
+    /// Policy files, 2 to 16 (`--policy a.json --policy b.onnx`), ranked against each other: JSON,
+    /// or ONNX models of the action mean (all with the same --noise-std and bounds).
     #[arg(long = "policy", required = true, num_args = 1)]
     pub policies: Vec<PathBuf>,
+    #[command(flatten)]
+    pub onnx: OnnxArgs,
     /// Horizon H.
     #[arg(long, default_value_t = 200)]
     pub horizon: u32,
@@ -293,10 +342,11 @@ pub struct EvaluateSetArgs {
 }
 
 pub async fn evaluate_set(args: EvaluateSetArgs, out: Output) -> anyhow::Result<()> {
-    let policies = args.policies.iter().map(|p| ope_client::read_policy(p)).collect::<Result<Vec<_>, _>>()?;
+    let policies =
+        args.policies.iter().map(|p| policy_file_message(p, &args.onnx)).collect::<anyhow::Result<Vec<_>>>()?;
     let request = pb::EvaluatePolicySetRequest {
         model_id: args.model,
-        policies: policies.iter().map(|p| ope_client::policy_message(&p.name, &p.policy)).collect(),
+        policies: policies.into_iter().map(|(_, message)| message).collect(),
         horizon: args.horizon,
         gamma: args.gamma,
         rollouts: args.rollouts,
@@ -624,12 +674,12 @@ fn print_job(job: &pb::Job) {
 }
 
 pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
-    let policy = ope_client::read_policy(&args.policy)?;
+    let (policy_name, policy) = policy_file_message(&args.policy, &args.onnx)?;
     let model_based = args.estimator == EstimatorArg::ModelBased;
     let request = pb::EvaluatePolicyRequest {
         model_id: args.model.unwrap_or(0),
         dataset_id: args.dataset,
-        policy: Some(ope_client::policy_message(&policy.name, &policy.policy)),
+        policy: Some(policy),
         horizon: args.horizon,
         gamma: args.gamma,
         rollouts: if model_based { args.rollouts } else { 0 },
@@ -650,7 +700,7 @@ pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
     let client = args.server.connect().await?;
     let evaluated = client.evaluate(request, |p| show_progress(&bar, p)).await;
     bar.finish_and_clear();
-    report_evaluation(&client, &policy.name, evaluated?, out).await
+    report_evaluation(&client, &policy_name, evaluated?, out).await
 }
 
 /// A finished evaluation: its estimate for people, the stored evaluation (`GetEvaluation`'s

@@ -46,5 +46,5 @@ pub use ope_tls as tls;
 pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, Trained, Transport};
 pub use error::ClientError;
 pub use mcap::{mcap_bytes, mcap_from_npz};
-pub use policy::policy_message;
+pub use policy::{onnx_policy_message, policy_message};
 pub use policy_file::{read_policy, LinearPolicyFile, NamedPolicy, PolicyFile, PolicyFileError};

@@ -36,6 +36,22 @@ pub fn policy_message(name: &str, p: &MlpPolicy) -> pb::Policy {
     }
 }
 
+/// The `ope.v1.Policy` message of an ONNX model of the action mean (the bytes of an `.onnx` file
+/// mapping `[N, observation_dim]` to `[N, action_dim]`), with the noise and bounds the service
+/// adds to it as to an MLP's mean. Empty `noise_std` is deterministic, empty bounds unbounded.
+pub fn onnx_policy_message(
+    name: &str,
+    model: Vec<u8>,
+    noise_std: Vec<f64>,
+    action_low: Vec<f64>,
+    action_high: Vec<f64>,
+) -> pb::Policy {
+    pb::Policy {
+        name: name.to_string(),
+        kind: Some(pb::policy::Kind::Onnx(pb::OnnxPolicy { model, noise_std, action_low, action_high })),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -124,7 +124,9 @@ impl OnnxPolicy {
         if let Some(j) = policy.noise_std.iter().position(|s| !(s.is_finite() && *s >= 0.0)) {
             return Err(OnnxPolicyError::Parameter(format!("noise_std[{j}] must be non-negative and finite")));
         }
-        if let Some(j) = (0..action_dim).find(|&j| policy.action_low[j].partial_cmp(&policy.action_high[j]).is_none_or(|o| o.is_gt())) {
+        if let Some(j) = (0..action_dim)
+            .find(|&j| policy.action_low[j].partial_cmp(&policy.action_high[j]).is_none_or(|o| o.is_gt()))
+        {
             return Err(OnnxPolicyError::Parameter(format!("action_low[{j}] must not exceed action_high[{j}]")));
         }
         Ok(policy)

@@ -32,8 +32,17 @@ fn activation(a: i32, field: impl Fn() -> String) -> Result<Activation, PolicyMe
 /// noise deterministic, empty bounds unbounded.
 pub fn policy_from_proto(p: &pb::Policy, prefix: &str) -> Result<MlpPolicy, PolicyMessageError> {
     let bad = |field: &str, reason: String| PolicyMessageError { field: format!("{prefix}.{field}"), reason };
-    let Some(pb::policy::Kind::Mlp(mlp)) = &p.kind else {
-        return Err(bad("kind", format!("an inline policy ({prefix}.mlp) is required")));
+    let mlp = match &p.kind {
+        Some(pb::policy::Kind::Mlp(mlp)) => mlp,
+        Some(pb::policy::Kind::Onnx(_)) => {
+            return Err(bad(
+                "onnx",
+                "an ONNX policy is evaluated by model-based rollouts (EvaluatePolicy, EvaluatePolicySet) only; \
+                 importance sampling, FQE and DR need the policy's density in closed form: send it as an MlpPolicy"
+                    .into(),
+            ))
+        }
+        None => return Err(bad("kind", format!("an inline policy ({prefix}.mlp or {prefix}.onnx) is required"))),
     };
     let Some(first) = mlp.layers.first() else {
         return Err(bad("mlp.layers", "at least one layer is required".into()));

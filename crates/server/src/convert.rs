@@ -235,6 +235,50 @@ pub(crate) fn policy(p: &pb::Policy) -> Result<MlpPolicy, ApiError> {
     policy_at(p, "policy")
 }
 
+/// An inline policy of a model-based evaluation: an MLP, or an ONNX model of its mean.
+pub(crate) enum TargetPolicy {
+    Mlp(MlpPolicy),
+    Onnx(ope_onnx::OnnxPolicy),
+}
+
+impl TargetPolicy {
+    pub(crate) fn as_policy(&self) -> &dyn ope_core::Policy {
+        match self {
+            TargetPolicy::Mlp(p) => p,
+            TargetPolicy::Onnx(p) => p,
+        }
+    }
+
+    pub(crate) fn as_policy_mut(&mut self) -> &mut dyn ope_core::Policy {
+        match self {
+            TargetPolicy::Mlp(p) => p,
+            TargetPolicy::Onnx(p) => p,
+        }
+    }
+
+    pub(crate) fn into_policy(self) -> Box<dyn ope_core::Policy> {
+        match self {
+            TargetPolicy::Mlp(p) => Box::new(p),
+            TargetPolicy::Onnx(p) => Box::new(p),
+        }
+    }
+}
+
+/// The policy of a model-based evaluation, `field` naming it in errors (`policy`, `policies[2]`).
+/// An ONNX model is loaded and optimised on the blocking pool: that is CPU work of its size.
+pub(crate) async fn target_policy(p: &pb::Policy, field: &str) -> Result<TargetPolicy, ApiError> {
+    let Some(pb::policy::Kind::Onnx(onnx)) = &p.kind else {
+        return policy_at(p, field).map(TargetPolicy::Mlp);
+    };
+    let onnx = onnx.clone();
+    let loaded = tokio::task::spawn_blocking(move || {
+        ope_onnx::OnnxPolicy::from_bytes(&onnx.model, onnx.noise_std, onnx.action_low, onnx.action_high)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("loading an ONNX policy: {e}")))?;
+    loaded.map(TargetPolicy::Onnx).map_err(|e| ApiError::invalid(&format!("{field}.onnx"), e))
+}
+
 /// [`policy`] for a policy that errors name by `field`, e.g. `policies[2]`.
 pub(crate) fn policy_at(p: &pb::Policy, field: &str) -> Result<MlpPolicy, ApiError> {
     ope_registry::policy_from_proto(p, field).map_err(|e| ApiError::invalid(&e.field, e.reason))

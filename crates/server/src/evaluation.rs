@@ -25,7 +25,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::convert::EstimatorChoice;
+use crate::convert::{EstimatorChoice, TargetPolicy};
 use crate::counting::{counted_members, RolloutCounter};
 use crate::running::{self, Event, Work};
 use crate::state::ComputeSlot;
@@ -72,6 +72,16 @@ struct Plan {
     start_states_given: bool,
 }
 
+/// What a stored model-based request records of its policy: an inline MLP whole, an ONNX model
+/// by its digest (the file may be large), a remote policy by that fact alone.
+#[derive(Serialize)]
+struct StoredOnnxPolicy {
+    sha256: String,
+    noise_std: Vec<f64>,
+    action_low: Vec<f64>,
+    action_high: Vec<f64>,
+}
+
 /// The request as stored beside the result.
 #[derive(Serialize)]
 struct StoredRequest<'a> {
@@ -79,6 +89,8 @@ struct StoredRequest<'a> {
     model_id: i64,
     policy_name: &'a str,
     policy: Option<&'a MlpPolicy>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    onnx_policy: Option<StoredOnnxPolicy>,
     remote_policy: bool,
     horizon: u32,
     gamma: f64,
@@ -343,16 +355,29 @@ impl Evaluations {
         &self,
         plan: Plan,
         policy_name: String,
-        inline_policy: Option<MlpPolicy>,
-        mut policy: Box<dyn Policy>,
+        target: Option<TargetPolicy>,
+        remote: Option<RemotePolicy>,
     ) -> Prepared {
         let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
+        let onnx_policy = match &target {
+            Some(TargetPolicy::Onnx(p)) => Some(StoredOnnxPolicy {
+                sha256: p.digest().to_string(),
+                noise_std: p.noise_std().to_vec(),
+                action_low: p.action_low().to_vec(),
+                action_high: p.action_high().to_vec(),
+            }),
+            _ => None,
+        };
         let request = StoredRequest {
             estimator: "model-based",
             model_id: model_id.0,
             policy_name: &policy_name,
-            policy: inline_policy.as_ref(),
-            remote_policy: inline_policy.is_none(),
+            policy: match &target {
+                Some(TargetPolicy::Mlp(p)) => Some(p),
+                _ => None,
+            },
+            onnx_policy,
+            remote_policy: remote.is_some(),
             horizon: config.horizon,
             gamma: config.gamma,
             rollouts: config.rollouts,
@@ -367,6 +392,11 @@ impl Evaluations {
         let request_json = serde_json::to_string(&request).expect("request serialises");
         let rollouts_total = config.rollouts;
         let metrics = self.state.metrics.clone();
+        let mut policy: Box<dyn Policy> = match (target, remote) {
+            (Some(target), _) => target.into_policy(),
+            (None, Some(remote)) => Box::new(remote),
+            (None, None) => unreachable!("a model-based evaluation has an inline or a remote policy"),
+        };
         let work: Work = Box::new(move |reporter| {
             let _permit = permit;
             let mut rollouts = RolloutCounter::new(metrics.rollouts());
@@ -713,15 +743,19 @@ impl EvaluationService for Evaluations {
             )
             .into());
         };
-        let policy = convert::policy(policy_message)?;
         let name = policy_message.name.clone();
         let prepared = match choice {
-            EstimatorChoice::Importance(weighting) => self.importance(&r, weighting, policy, name).await?,
-            EstimatorChoice::FittedQ | EstimatorChoice::DoublyRobust => self.fitted_q(&r, choice, policy, name).await?,
+            EstimatorChoice::Importance(weighting) => {
+                self.importance(&r, weighting, convert::policy(policy_message)?, name).await?
+            }
+            EstimatorChoice::FittedQ | EstimatorChoice::DoublyRobust => {
+                self.fitted_q(&r, choice, convert::policy(policy_message)?, name).await?
+            }
             EstimatorChoice::ModelBased => {
+                let target = convert::target_policy(policy_message, "policy").await?;
                 let plan = self.plan(&r).await?;
-                check_policy_shape(&policy, &plan.model)?;
-                self.model_based(plan, name, Some(policy.clone()), Box::new(policy))
+                check_policy_shape(target.as_policy(), &plan.model)?;
+                self.model_based(plan, name, Some(target), None)
             }
         };
         let record = self.start(prepared, caller).await?;
@@ -754,7 +788,7 @@ impl EvaluationService for Evaluations {
         let mut names = Vec::with_capacity(r.policies.len());
         let mut policies = Vec::with_capacity(r.policies.len());
         for (i, p) in r.policies.iter().enumerate() {
-            policies.push(convert::policy_at(p, &format!("policies[{i}]"))?);
+            policies.push(convert::target_policy(p, &format!("policies[{i}]")).await?);
             names.push(p.name.clone());
         }
         let probability_draws = match r.probability_draws {
@@ -786,7 +820,8 @@ impl EvaluationService for Evaluations {
         let Plan { permit, model_id, dataset_id, model, config: rollout, start_states, .. } =
             self.plan(&single).await?;
         for (i, policy) in policies.iter().enumerate() {
-            check_policy_shape(policy, &model).map_err(|e| ApiError::invalid(&format!("policies[{i}]"), e))?;
+            check_policy_shape(policy.as_policy(), &model)
+                .map_err(|e| ApiError::invalid(&format!("policies[{i}]"), e))?;
         }
         let config = PolicySetConfig { rollout, random_numbers, probability_draws };
         let (tx, rx) = mpsc::channel(64);
@@ -815,7 +850,7 @@ impl EvaluationService for Evaluations {
                 };
                 let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
                 let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
-                let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(|p| p as &mut dyn Policy).collect();
+                let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(TargetPolicy::as_policy_mut).collect();
                 ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &job_config, &mut on_progress)
             })
             .await
@@ -906,7 +941,7 @@ impl EvaluationService for Evaluations {
             next_batch_id: 0,
             timeout: self.state.limits.remote_policy_timeout,
         };
-        let prepared = self.model_based(plan, "remote".to_string(), None, Box::new(policy));
+        let prepared = self.model_based(plan, "remote".to_string(), None, Some(policy));
         let caller = Caller { created_by, request };
         let record = self.start(prepared, caller).await?;
         // The policy's observation batches (their stream ends when the rollouts no longer need the
