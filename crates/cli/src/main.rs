@@ -12,7 +12,10 @@ use ope_service::{
     Authentication, Durability, Limits, Role, Security, ServiceConfig, StoreOptions, Tokens, WorkerConfig,
     DEFAULT_MAX_JOB_ATTEMPTS,
 };
-use tracing_subscriber::EnvFilter;
+use opentelemetry::trace::TracerProvider as _;
+use opentelemetry_otlp::WithExportConfig;
+use opentelemetry_sdk::trace::SdkTracerProvider;
+use tracing_subscriber::{layer::SubscriberExt, util::SubscriberInitExt, EnvFilter, Layer};
 
 use crate::output::{ErrorReport, Output};
 
@@ -158,6 +161,11 @@ struct WorkerArgs {
     /// 127.0.0.1:9464 (an IP address and port; port 0 picks a free one). Off without it.
     #[arg(long, env = "OPE_METRICS_ADDR", value_name = "IP:PORT")]
     metrics_addr: Option<SocketAddr>,
+    /// Export traces (a span per gRPC call, per training job and per evaluation) by OTLP over
+    /// gRPC to this collector, e.g. http://127.0.0.1:4317; service name from OTEL_SERVICE_NAME,
+    /// else bridge-ope. Off without it.
+    #[arg(long, env = "OTEL_EXPORTER_OTLP_ENDPOINT", value_name = "URL")]
+    otlp_endpoint: Option<String>,
 }
 
 #[derive(Args)]
@@ -243,16 +251,30 @@ impl WorkerArgs {
 }
 
 /// Logs go to stderr, filtered by `OPE_LOG` (or `RUST_LOG`); `default_level` applies otherwise.
-fn init_logging(json: bool, default_level: &str) {
+/// With `otlp` the spans that pass the filter are also exported there; the provider returned
+/// must be shut down at exit, which sends what is still batched. Call within the runtime: the
+/// exporter's channel lives on it.
+fn init_logging(json: bool, default_level: &str, otlp: Option<&str>) -> anyhow::Result<Option<SdkTracerProvider>> {
     let filter = EnvFilter::try_from_env("OPE_LOG")
         .or_else(|_| EnvFilter::try_from_default_env())
         .unwrap_or_else(|_| EnvFilter::new(default_level));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    if json {
-        builder.json().init();
-    } else {
-        builder.init();
-    }
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
+    let fmt = if json { fmt.json().boxed() } else { fmt.boxed() };
+    let (traces, provider) = match otlp {
+        Some(endpoint) => {
+            let exporter = opentelemetry_otlp::SpanExporter::builder().with_tonic().with_endpoint(endpoint).build()?;
+            let name = std::env::var("OTEL_SERVICE_NAME").unwrap_or_else(|_| "bridge-ope".to_string());
+            let provider = SdkTracerProvider::builder()
+                .with_batch_exporter(exporter)
+                .with_resource(opentelemetry_sdk::Resource::builder().with_service_name(name).build())
+                .build();
+            let layer = tracing_opentelemetry::layer().with_tracer(provider.tracer("bridge-ope"));
+            (Some(layer), Some(provider))
+        }
+        None => (None, None),
+    };
+    tracing_subscriber::registry().with(filter).with(fmt).with(traces).init();
+    Ok(provider)
 }
 
 async fn shutdown_signal() {
@@ -384,9 +406,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let out = if cli.json { Output::Json } else { Output::Text };
     // The service logs what it does; the demo and client commands print results and keep quiet.
     let default_level = if matches!(cli.command, Command::Serve(_) | Command::Worker(_)) { "info" } else { "warn" };
-    init_logging(cli.log_json, default_level);
+    let otlp = match &cli.command {
+        Command::Serve(a) => a.worker.otlp_endpoint.clone(),
+        Command::Worker(a) => a.otlp_endpoint.clone(),
+        _ => None,
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    runtime.block_on(async move {
+    let traces = {
+        let _runtime = runtime.enter();
+        init_logging(cli.log_json, default_level, otlp.as_deref())?
+    };
+    let outcome = runtime.block_on(async move {
         match cli.command {
             Command::Serve(a) => serve(a).await,
             Command::Worker(a) => worker(a).await,
@@ -412,7 +442,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Command::Models(a) => client::models(a, out).await,
             Command::Token(a) => token(a, out),
         }
-    })
+    });
+    if let Some(provider) = traces {
+        if let Err(e) = provider.shutdown() {
+            eprintln!("Error: the last traces could not be exported: {e}");
+        }
+    }
+    outcome
 }
 
 #[cfg(test)]

@@ -15,6 +15,11 @@
 //!
 //! Paths that are no method of the served services are counted under `unknown` (so that requests
 //! for made-up paths cannot create label values without bound).
+//!
+//! Each call also runs in a `grpc.request` tracing span (OpenTelemetry's RPC conventions:
+//! `otel.name` `service/method`, `otel.kind` server, `rpc.system`, `rpc.service`, `rpc.method`,
+//! and `rpc.grpc.status_code` once known): the handler's log lines are its children, and with
+//! `--otlp-endpoint` the span is exported as a trace.
 
 use std::{
     collections::HashMap,
@@ -126,19 +131,44 @@ fn status_of(headers: &http::HeaderMap) -> Option<&'static str> {
     headers.get("grpc-status").map(|v| code_name(v.as_bytes()))
 }
 
-/// One call in progress: counted exactly once, when its status is known or when it is dropped.
+/// The numeric gRPC code of a name [`code_name`] gives.
+fn code_number(name: &str) -> u32 {
+    (0u8..17).find(|i| code_name(i.to_string().as_bytes()) == name).map_or(2, u32::from)
+}
+
+/// One call in progress: counted exactly once, when its status is known or when it is dropped;
+/// its span ends with it.
 struct Call {
     metrics: Metrics,
     labels: Arc<MethodLabels>,
     started: Instant,
     done: bool,
+    span: tracing::Span,
 }
 
 impl Call {
+    fn new(metrics: Metrics, labels: Arc<MethodLabels>) -> Call {
+        let span = tracing::info_span!(
+            "grpc.request",
+            otel.name = format!("{}/{}", labels.service, labels.method),
+            otel.kind = "server",
+            rpc.system = "grpc",
+            rpc.service = %labels.service,
+            rpc.method = %labels.method,
+            rpc.grpc.status_code = tracing::field::Empty,
+            otel.status_code = tracing::field::Empty,
+        );
+        Call { metrics, labels, started: Instant::now(), done: false, span }
+    }
+
     fn finish(&mut self, code: &str) {
         if !self.done {
             self.done = true;
             self.metrics.rpc_finished(&self.labels, code, self.started.elapsed());
+            self.span.record("rpc.grpc.status_code", code_number(code));
+            if code != "OK" {
+                self.span.record("otel.status_code", "ERROR");
+            }
         }
     }
 }
@@ -193,13 +223,12 @@ where
     }
 
     fn call(&mut self, request: http::Request<B>) -> Self::Future {
-        let call = Call {
-            metrics: self.metrics.clone(),
-            labels: self.methods.labels(request.uri().path()),
-            started: Instant::now(),
-            done: false,
+        let call = Call::new(self.metrics.clone(), self.methods.labels(request.uri().path()));
+        let inner = {
+            let _entered = call.span.enter();
+            self.inner.call(request)
         };
-        ResponseFuture { inner: self.inner.call(request), call: Some(call) }
+        ResponseFuture { inner, call: Some(call) }
     }
 }
 
@@ -221,7 +250,8 @@ where
 
     fn poll(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
         let this = self.project();
-        let result = ready!(this.inner.poll(cx));
+        let span = this.call.as_ref().map(|c| c.span.clone()).unwrap_or_else(tracing::Span::none);
+        let result = ready!(span.in_scope(|| this.inner.poll(cx)));
         let mut call = this.call.take();
         Poll::Ready(match result {
             Ok(response) => {
@@ -284,6 +314,14 @@ impl<B: Body> Body for MeteredBody<B> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn code_numbers_invert_code_names() {
+        assert_eq!(code_number("OK"), 0);
+        assert_eq!(code_number("INVALID_ARGUMENT"), 3);
+        assert_eq!(code_number("UNAUTHENTICATED"), 16);
+        assert_eq!(code_number("no such code"), 2);
+    }
 
     #[test]
     fn status_codes_are_named_as_the_specification_names_them() {

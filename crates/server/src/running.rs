@@ -11,6 +11,7 @@ use std::{
     },
     time::Duration,
 };
+use tracing::Instrument;
 
 use futures::{Stream, StreamExt};
 use ope_core::{ControlFlow, Policy, PolicyError};
@@ -209,7 +210,8 @@ pub(crate) fn launch(
     let cancel = Arc::new(AtomicBool::new(false));
     running.insert(id, Running { updates: watcher.clone(), cancel: cancel.clone() });
     let reporter = Reporter { updates, cancel };
-    tokio::spawn(async move {
+    let span = tracing::info_span!("evaluation", otel.name = "evaluation", evaluation.id = id.0);
+    let task = async move {
         let updates = reporter.updates.clone();
         let cancel = reporter.cancel.clone();
         let mut computation = tokio::task::spawn_blocking(move || {
@@ -259,7 +261,8 @@ pub(crate) fn launch(
         // outcome from the store.
         updates.send_replace(Snapshot::Finished(told));
         running.remove(id);
-    });
+    };
+    tokio::spawn(task.instrument(span));
     watcher
 }
 

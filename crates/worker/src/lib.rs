@@ -20,6 +20,7 @@
 mod job;
 
 use std::time::Duration;
+use tracing::Instrument;
 
 use ope_metrics::Metrics;
 use ope_store::Store;
@@ -84,7 +85,14 @@ pub async fn run_with_metrics(store: Store, config: WorkerConfig, metrics: Metri
             Ok(Some(record)) => {
                 let id = record.id;
                 tracing::info!(job = %id, kind = %record.kind, attempt = record.attempts, "claimed job");
-                let outcome = job::run_job(&store, &config, &metrics, record, stop.clone()).await;
+                let span = tracing::info_span!(
+                    "training.job",
+                    otel.name = "training job",
+                    job.id = %id,
+                    job.kind = %record.kind,
+                    job.attempt = record.attempts,
+                );
+                let outcome = job::run_job(&store, &config, &metrics, record, stop.clone()).instrument(span).await;
                 tracing::info!(job = %id, ?outcome, "job ended");
                 metrics.job_ended(outcome.as_str());
             }

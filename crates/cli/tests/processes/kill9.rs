@@ -11,10 +11,7 @@
 
 use std::{
     collections::{BTreeMap, BTreeSet},
-    fs,
-    net::SocketAddr,
     path::PathBuf,
-    process::{Child, Command, Stdio},
     time::{Duration, Instant},
 };
 
@@ -24,10 +21,11 @@ use ope_envs::LinearGaussian;
 use ope_proto::v1::{self as pb, upload_dataset_request::Payload};
 use ope_store::{JobId, JobProgress, JobState, ModelId, Store};
 use rand::{rngs::StdRng, Rng, SeedableRng};
+
+use crate::process::{Process, STUCK};
 use sqlx::{sqlite::SqliteConnectOptions, ConnectOptions};
 use tokio_stream::wrappers::ReceiverStream;
 
-const BINARY: &str = env!("CARGO_BIN_EXE_bridge-ope");
 const DEFAULT_SEED: u64 = 9;
 
 /// Uploads killed: in the stream, while the server decodes and commits, once it logged the commit,
@@ -51,69 +49,8 @@ const ROLLOUTS: u32 = 4000;
 const ROLLOUT_BATCH: u32 = 100;
 const HORIZON: u32 = 30;
 
-/// How long anything the test waits for may take before the test calls it stuck.
-const STUCK: Duration = Duration::from_secs(60);
 /// How often the test looks at the database while it waits for a kill point.
 const POLL: Duration = Duration::from_millis(2);
-
-/// A `bridge-ope` process; dropping it kills it with SIGKILL and reaps it, so no child outlives
-/// the test, whether it passes or panics.
-struct Process {
-    child: Child,
-    log: PathBuf,
-}
-
-impl Process {
-    fn spawn(args: &[&str], log: PathBuf) -> Process {
-        let stderr = fs::File::create(&log).expect("create the process log");
-        let mut command = Command::new(BINARY);
-        command.arg("--log-json").args(args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(stderr);
-        // The settings of whoever runs the test must not reach the processes.
-        for (key, _) in std::env::vars_os() {
-            if key.to_string_lossy().starts_with("OPE_") {
-                command.env_remove(key);
-            }
-        }
-        command.env("OPE_LOG", "info");
-        Process { child: command.spawn().expect("spawn bridge-ope"), log }
-    }
-
-    /// The fields of its log lines (JSON) so far; a line still being written is read at the
-    /// next look.
-    fn logged(&self) -> Vec<serde_json::Value> {
-        let log = fs::read_to_string(&self.log).unwrap_or_default();
-        let lines = log.lines().filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok());
-        lines.map(|mut line| line["fields"].take()).collect()
-    }
-
-    /// The address the server logged as the one it serves on (it listens on port 0).
-    async fn served_address(&mut self) -> SocketAddr {
-        let deadline = Instant::now() + STUCK;
-        loop {
-            let serving = self.logged().into_iter().find_map(|fields| {
-                let address = fields["address"].as_str()?;
-                let address = address.trim_start_matches("Some(").trim_end_matches(')');
-                (fields["message"] == "serving").then(|| address.to_string())
-            });
-            if let Some(address) = serving {
-                return address.parse().unwrap_or_else(|e| panic!("served address {address:?}: {e}"));
-            }
-            if let Some(status) = self.child.try_wait().expect("look at the server") {
-                panic!("the server exited ({status}) before serving: {:?}", self.logged());
-            }
-            assert!(Instant::now() < deadline, "the server never said where it serves: {:?}", self.logged());
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-    }
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        // Child::kill is SIGKILL on Unix; an exited child only makes it fail, which is fine.
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// The server and the worker on one database, and the test's own view of that database for what
 /// the API does not show (stored dataset columns, checkpoints, model weights).
