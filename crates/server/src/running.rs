@@ -213,46 +213,12 @@ pub(crate) fn launch(
     let span = tracing::info_span!("evaluation", otel.name = "evaluation", evaluation.id = id.0);
     let task = async move {
         let updates = reporter.updates.clone();
-        let cancel = reporter.cancel.clone();
-        let mut computation = tokio::task::spawn_blocking(move || {
-            let result = work(&reporter);
-            (result, reporter.cancelled())
-        });
-        let mut saver = tokio::time::interval(PROGRESS_SAVE_INTERVAL);
-        saver.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let (result, was_cancelled) = loop {
-            tokio::select! {
-                joined = &mut computation => break joined.unwrap_or_else(|e| {
-                    (Err(ApiError::Internal(format!("evaluation task failed: {e}"))), false)
-                }),
-                _ = saver.tick() => {
-                    let Snapshot::Progress(p) = updates.borrow().clone() else { continue };
-                    match store.save_evaluation_progress(id, &progress_json(&p)).await {
-                        Ok(true) => cancel.store(true, Ordering::Release),
-                        Ok(false) => {}
-                        Err(e) => tracing::warn!(evaluation = %id, error = %e, "saving the progress failed"),
-                    }
-                }
-            }
-        };
+        let (result, was_cancelled) = compute_saving_progress(&store, id, work, reporter).await;
         let last_progress = match &*updates.borrow() {
             Snapshot::Progress(p) => Some(progress_json(p)),
             Snapshot::Finished(_) => None,
         };
-        let (outcome, told) = match result {
-            Ok(result) => {
-                let estimate = convert::estimate(&result);
-                let result_json = serde_json::to_string(&result).expect("result serialises");
-                (EvaluationOutcome::Succeeded { result_json }, Ok(Box::new(estimate)))
-            }
-            Err(_) if was_cancelled => (EvaluationOutcome::Cancelled, Err(cancelled(id))),
-            Err(e) => {
-                let status = Status::from(e);
-                let outcome =
-                    EvaluationOutcome::Failed { error: status.message().to_string(), error_code: status.code() as i32 };
-                (outcome, Err(status))
-            }
-        };
+        let (outcome, told) = outcome_of(id, result, was_cancelled);
         match store_outcome(&store, id, &outcome, last_progress.as_deref()).await {
             Ok(record) => tracing::info!(evaluation = %id, state = %record.state, "evaluation ended"),
             Err(e) => tracing::error!(evaluation = %id, error = %e, "storing how the evaluation ended failed"),
@@ -264,6 +230,62 @@ pub(crate) fn launch(
     };
     tokio::spawn(task.instrument(span));
     watcher
+}
+
+/// Runs `work` on the blocking pool and, meanwhile, saves its latest progress every
+/// [`PROGRESS_SAVE_INTERVAL`] (which is also where a cancel requested through another server of
+/// the same database is seen); returns its result and whether it was cancelled.
+async fn compute_saving_progress(
+    store: &Store,
+    id: EvaluationId,
+    work: Work,
+    reporter: Reporter,
+) -> (Result<convert::StoredResult, ApiError>, bool) {
+    let updates = reporter.updates.clone();
+    let cancel = reporter.cancel.clone();
+    let mut computation = tokio::task::spawn_blocking(move || {
+        let result = work(&reporter);
+        (result, reporter.cancelled())
+    });
+    let mut saver = tokio::time::interval(PROGRESS_SAVE_INTERVAL);
+    saver.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            joined = &mut computation => return joined.unwrap_or_else(|e| {
+                (Err(ApiError::Internal(format!("evaluation task failed: {e}"))), false)
+            }),
+            _ = saver.tick() => {
+                let Snapshot::Progress(p) = updates.borrow().clone() else { continue };
+                match store.save_evaluation_progress(id, &progress_json(&p)).await {
+                    Ok(true) => cancel.store(true, Ordering::Release),
+                    Ok(false) => {}
+                    Err(e) => tracing::warn!(evaluation = %id, error = %e, "saving the progress failed"),
+                }
+            }
+        }
+    }
+}
+
+/// What is stored of a finished computation, and what its watchers are told.
+fn outcome_of(
+    id: EvaluationId,
+    result: Result<convert::StoredResult, ApiError>,
+    was_cancelled: bool,
+) -> (EvaluationOutcome, Result<Box<pb::ValueEstimate>, Status>) {
+    match result {
+        Ok(result) => {
+            let estimate = convert::estimate(&result);
+            let result_json = serde_json::to_string(&result).expect("result serialises");
+            (EvaluationOutcome::Succeeded { result_json }, Ok(Box::new(estimate)))
+        }
+        Err(_) if was_cancelled => (EvaluationOutcome::Cancelled, Err(cancelled(id))),
+        Err(e) => {
+            let status = Status::from(e);
+            let outcome =
+                EvaluationOutcome::Failed { error: status.message().to_string(), error_code: status.code() as i32 };
+            (outcome, Err(status))
+        }
+    }
 }
 
 /// Stores the outcome, retrying while the store is busy: a result that was computed is not lost
