@@ -75,8 +75,9 @@ pub struct GenerateArgs {
 
 #[derive(Args)]
 pub struct ConvertArgs {
-    /// NPZ file of the D4RL/Minari transition arrays: observations, actions, rewards,
-    /// next_observations, terminals, and optionally timeouts and behavior_log_probs.
+    /// NPZ or HDF5 (D4RL) file of the D4RL/Minari transition arrays: observations, actions,
+    /// rewards, next_observations, terminals, and optionally timeouts and behavior_log_probs (or
+    /// infos/action_log_probs).
     pub file: PathBuf,
     /// Output MCAP file.
     #[arg(long)]
@@ -90,8 +91,8 @@ pub struct ConvertArgs {
 pub struct UploadArgs {
     #[command(flatten)]
     pub server: ServerArg,
-    /// MCAP file of ope.v1.Step messages, or NPZ file of the D4RL/Minari transition arrays (told
-    /// apart by their first bytes).
+    /// MCAP file of ope.v1.Step messages, or an NPZ or HDF5 (D4RL) file of the D4RL/Minari
+    /// transition arrays (told apart by their first bytes).
     pub file: PathBuf,
     /// Dataset name (default: the MCAP metadata's name, else "unnamed").
     #[arg(long)]
@@ -488,11 +489,15 @@ pub fn generate(args: GenerateArgs, out: Output) -> anyhow::Result<()> {
 }
 
 pub fn convert(args: ConvertArgs, out: Output) -> anyhow::Result<()> {
-    let npz = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
+    let arrays = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let stem = args.file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     let metadata = BTreeMap::from([("name".to_string(), args.name.unwrap_or(stem))]);
-    let (bytes, dataset) =
-        ope_client::mcap_from_npz(&npz, &metadata).with_context(|| format!("converting {}", args.file.display()))?;
+    let converted = if arrays.starts_with(ope_client::HDF5_MAGIC) {
+        ope_client::mcap_from_hdf5(&arrays, &metadata)
+    } else {
+        ope_client::mcap_from_npz(&arrays, &metadata)
+    };
+    let (bytes, dataset) = converted.with_context(|| format!("converting {}", args.file.display()))?;
     let written = DatasetFile::write(&args.out, &bytes, &dataset)?;
     out.emit(&written, || written.print())
 }
@@ -506,6 +511,8 @@ pub async fn upload(args: UploadArgs, out: Output) -> anyhow::Result<()> {
     let client = args.server.connect().await?;
     let dataset = if bytes.starts_with(ZIP_MAGIC) {
         client.upload_npz(&name, &args.description, &bytes).await?
+    } else if bytes.starts_with(ope_client::HDF5_MAGIC) {
+        client.upload_hdf5(&name, &args.description, &bytes).await?
     } else {
         client.upload_mcap(&name, &args.description, &bytes).await?
     };

@@ -46,9 +46,9 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Write a linear-Gaussian dataset as MCAP (the reference environment with a known answer).
     Generate(client::GenerateArgs),
-    /// Convert an NPZ file of D4RL/Minari transition arrays into an MCAP dataset.
+    /// Convert an NPZ or HDF5 (D4RL) file of D4RL/Minari transition arrays into an MCAP dataset.
     Convert(client::ConvertArgs),
-    /// Upload a dataset: an MCAP file, or an NPZ file of D4RL/Minari transition arrays.
+    /// Upload a dataset: an MCAP file, or an NPZ or HDF5 (D4RL) file of D4RL/Minari transition arrays.
     Upload(client::UploadArgs),
     /// Queue a training job (and follow it with --watch).
     Train(client::TrainArgs),

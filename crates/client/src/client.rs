@@ -214,6 +214,12 @@ impl Client {
         self.upload(pb::DatasetFormat::Npz, name, description, None, chunks.collect()).await
     }
 
+    /// Uploads an HDF5 file of the same arrays, as D4RL stores them (see [`ope_ingest::read_hdf5`]).
+    pub async fn upload_hdf5(&self, name: &str, description: &str, bytes: &[u8]) -> Result<pb::Dataset, ClientError> {
+        let chunks = bytes.chunks(UPLOAD_CHUNK).map(|c| Payload::Hdf5Chunk(c.to_vec()));
+        self.upload(pb::DatasetFormat::Hdf5, name, description, None, chunks.collect()).await
+    }
+
     /// Uploads logged steps as `Step` messages, in batches.
     pub async fn upload_steps(
         &self,

@@ -45,6 +45,7 @@ pub use ope_tls as tls;
 
 pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, Trained, Transport};
 pub use error::ClientError;
-pub use mcap::{mcap_bytes, mcap_from_npz};
+pub use mcap::{mcap_bytes, mcap_from_hdf5, mcap_from_npz};
+pub use ope_ingest::HDF5_MAGIC;
 pub use policy::{onnx_policy_message, policy_message};
 pub use policy_file::{read_policy, LinearPolicyFile, NamedPolicy, PolicyFile, PolicyFileError};

@@ -20,3 +20,10 @@ pub fn mcap_from_npz(npz: &[u8], metadata: &BTreeMap<String, String>) -> Result<
     let dataset = ope_ingest::read_npz(npz, ope_ingest::NpzLimits::default())?;
     Ok((mcap_bytes(&dataset, metadata)?, dataset))
 }
+
+/// [`mcap_from_npz`] for an HDF5 file of the same arrays, as D4RL stores them (see
+/// [`ope_ingest::read_hdf5`]).
+pub fn mcap_from_hdf5(hdf5: &[u8], metadata: &BTreeMap<String, String>) -> Result<(Vec<u8>, Dataset), IngestError> {
+    let dataset = ope_ingest::read_hdf5(hdf5, ope_ingest::NpzLimits::default())?;
+    Ok((mcap_bytes(&dataset, metadata)?, dataset))
+}

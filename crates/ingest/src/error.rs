@@ -85,6 +85,20 @@ pub enum IngestError {
         /// What is wrong with it.
         reason: String,
     },
+    /// The bytes are not a readable HDF5 file.
+    #[error("the HDF5 file cannot be read: {reason}")]
+    Hdf5File {
+        /// What the HDF5 decoder reported.
+        reason: String,
+    },
+    /// A dataset of an HDF5 file is missing, too large, or of the wrong type or shape.
+    #[error("HDF5 dataset `{name}` {reason}")]
+    Hdf5Dataset {
+        /// Its path in the file (`observations`, `infos/action_log_probs`).
+        name: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// The steps decode but do not form a valid dataset.
     #[error(transparent)]
     Dataset(#[from] DatasetError),

@@ -5,7 +5,8 @@
 //!   `next_observation` resolved from the following step, log-probabilities on all steps or none;
 //! - [`read_mcap`] decodes an MCAP file of Step messages (zstd or lz4 chunks) and its
 //!   `ope.dataset` metadata, with errors that say what is wrong and where, never a panic;
-//! - [`read_npz`] reads the arrays of the D4RL/Minari transition layout from an NPZ file;
+//! - [`read_npz`] reads the arrays of the D4RL/Minari transition layout from an NPZ file, and
+//!   [`read_hdf5`] from an HDF5 file (D4RL's own format, read by a pure-Rust decoder);
 //! - [`write_mcap`] writes a dataset by the project's MCAP convention, and
 //!   [`steps_from_dataset`] turns one back into Steps for streaming.
 //!
@@ -45,11 +46,14 @@ mod builder;
 mod error;
 #[cfg(test)]
 mod fuzz;
+mod hdf5;
 mod mcap_io;
 mod npz;
 mod schema;
+mod transitions;
 
 pub use builder::{steps_from_dataset, StepsBuilder};
 pub use error::IngestError;
+pub use hdf5::{read_hdf5, HDF5_MAGIC};
 pub use mcap_io::{read_mcap, write_mcap, IngestedMcap, McapLimits, DATASET_METADATA, STEP_SCHEMA, STEP_TOPIC};
 pub use npz::{read_npz, NpzLimits};

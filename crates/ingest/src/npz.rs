@@ -11,15 +11,16 @@
 //! | `timeouts` | `(n,)`, optional | the same (a time limit cut the episode after the step) |
 //! | `behavior_log_probs` or `infos/action_log_probs` | `(n,)`, optional | log μ(a\|s) |
 //!
-//! An episode ends at a terminal or a timeout, or at the last row. The rows then go through
-//! [`StepsBuilder`] as a Step stream would, so the same checks apply and errors name the row.
+//! An episode ends at a terminal or a timeout, or at the last row; the rows go through the same
+//! checks as a Step stream (`crate::transitions`). [`crate::read_hdf5`] reads the same arrays
+//! from an HDF5 file.
 
 use std::io::{Cursor, Read};
 
 use ope_core::Dataset;
-use ope_proto::v1::Step;
 
-use crate::{IngestError, StepsBuilder};
+use crate::transitions::{Array, TransitionArrays};
+use crate::IngestError;
 
 /// Bounds on what [`read_npz`] accepts, so that a hostile file cannot exhaust memory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,12 +38,6 @@ impl Default for NpzLimits {
     fn default() -> Self {
         NpzLimits { max_steps: 10_000_000, max_array_bytes: 4 << 30, max_dataset_bytes: 4 << 30 }
     }
-}
-
-/// One array: its values as `f64` and its shape.
-struct Array {
-    values: Vec<f64>,
-    shape: Vec<u64>,
 }
 
 fn array_error(name: &str, reason: impl std::fmt::Display) -> IngestError {
@@ -97,21 +92,6 @@ fn read_array(
     Ok(Some(Array { values, shape }))
 }
 
-/// `(rows, width)` of an array that must be `(rows,)` or `(rows, width)`.
-fn rows_and_width(name: &str, a: &Array, rows: Option<usize>) -> Result<(usize, usize), IngestError> {
-    let (n, width) = match a.shape[..] {
-        [n] => (n as usize, 1),
-        [n, w] => (n as usize, w as usize),
-        _ => return Err(array_error(name, format!("has shape {:?}; expected (rows,) or (rows, width)", a.shape))),
-    };
-    if let Some(rows) = rows {
-        if n != rows {
-            return Err(array_error(name, format!("has {n} rows; observations has {rows}")));
-        }
-    }
-    Ok((n, width))
-}
-
 /// Reads an NPZ file of the D4RL/Minari transition layout (see the module docs).
 pub fn read_npz(bytes: &[u8], limits: NpzLimits) -> Result<Dataset, IngestError> {
     let mut archive =
@@ -135,47 +115,8 @@ pub fn read_npz(bytes: &[u8], limits: NpzLimits) -> Result<Dataset, IngestError>
         None => read_array(&mut archive, "infos/action_log_probs", &limits)?.map(|a| ("infos/action_log_probs", a)),
     };
 
-    let (rows, od) = rows_and_width("observations", &observations, None)?;
-    let (_, ad) = rows_and_width("actions", &actions, Some(rows))?;
-    let (_, reward_width) = rows_and_width("rewards", &rewards, Some(rows))?;
-    let (_, next_width) = rows_and_width("next_observations", &next_observations, Some(rows))?;
-    if reward_width != 1 {
-        return Err(array_error("rewards", format!("has {reward_width} columns; expected one reward per row")));
-    }
-    if next_width != od {
-        return Err(array_error("next_observations", format!("is {next_width} wide; observations is {od}")));
-    }
-    let flags = [("terminals", Some(&terminals)), ("timeouts", timeouts.as_ref())];
-    for (name, a) in
-        flags.iter().filter_map(|(n, a)| a.map(|a| (*n, a))).chain(log_probs.as_ref().map(|(n, a)| (*n, a)))
-    {
-        let (_, width) = rows_and_width(name, a, Some(rows))?;
-        if width != 1 {
-            return Err(array_error(name, format!("has {width} columns; expected one value per row")));
-        }
-    }
-
-    let mut builder = StepsBuilder::new(limits.max_steps).with_max_bytes(limits.max_dataset_bytes);
-    let (mut episode, mut t) = (0usize, 0u32);
-    let floats = |a: &Array, i: usize, w: usize| a.values[i * w..(i + 1) * w].iter().map(|&v| v as f32).collect();
-    for i in 0..rows {
-        let terminal = terminals.values[i] != 0.0;
-        let timeout = timeouts.as_ref().is_some_and(|a| a.values[i] != 0.0);
-        let ends = terminal || timeout || i + 1 == rows;
-        builder.push(Step {
-            episode_id: episode.to_string(),
-            t,
-            observation: floats(&observations, i, od),
-            action: floats(&actions, i, ad),
-            reward: rewards.values[i] as f32,
-            next_observation: floats(&next_observations, i, od),
-            terminal,
-            truncated: ends && !terminal,
-            behavior_log_prob: log_probs.as_ref().map(|(_, a)| a.values[i]),
-        })?;
-        (episode, t) = if ends { (episode + 1, 0) } else { (episode, t + 1) };
-    }
-    Ok(builder.finish()?)
+    let arrays = TransitionArrays { observations, actions, rewards, next_observations, terminals, timeouts, log_probs };
+    arrays.into_dataset(limits.max_steps, limits.max_dataset_bytes, &|name, reason| array_error(name, reason))
 }
 
 #[cfg(test)]

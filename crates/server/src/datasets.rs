@@ -24,6 +24,7 @@ pub struct Datasets {
 enum Body {
     Mcap(SpillFile),
     Npz(SpillFile),
+    Hdf5(SpillFile),
     Steps(Box<StepsBuilder>),
 }
 
@@ -58,13 +59,14 @@ impl Datasets {
         let mut body = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Mcap) => Body::Mcap(SpillFile::create(&limits.spill_dir)?),
             Ok(pb::DatasetFormat::Npz) => Body::Npz(SpillFile::create(&limits.spill_dir)?),
+            Ok(pb::DatasetFormat::Hdf5) => Body::Hdf5(SpillFile::create(&limits.spill_dir)?),
             Ok(pb::DatasetFormat::Steps) => Body::Steps(Box::new(
                 StepsBuilder::new(limits.max_dataset_steps).with_max_bytes(limits.max_dataset_bytes),
             )),
             _ => {
                 return Err(ApiError::invalid(
                     "header.format",
-                    "must be DATASET_FORMAT_MCAP, DATASET_FORMAT_STEPS or DATASET_FORMAT_NPZ",
+                    "must be DATASET_FORMAT_MCAP, DATASET_FORMAT_STEPS, DATASET_FORMAT_NPZ or DATASET_FORMAT_HDF5",
                 ))
             }
         };
@@ -75,7 +77,7 @@ impl Datasets {
             let message = message.map_err(|s| ApiError::client_stream(&s, message_index, limits.max_message_bytes))?;
             // Both formats count: a Step stream is no cheaper to hold than an MCAP file.
             received += match &message.payload {
-                Some(Payload::McapChunk(chunk) | Payload::NpzChunk(chunk)) => chunk.len(),
+                Some(Payload::McapChunk(chunk) | Payload::NpzChunk(chunk) | Payload::Hdf5Chunk(chunk)) => chunk.len(),
                 Some(Payload::Steps(batch)) => batch.encoded_len(),
                 _ => 0,
             };
@@ -88,7 +90,8 @@ impl Datasets {
             }
             match (&mut body, message.payload) {
                 (Body::Mcap(file), Some(Payload::McapChunk(chunk)))
-                | (Body::Npz(file), Some(Payload::NpzChunk(chunk))) => {
+                | (Body::Npz(file), Some(Payload::NpzChunk(chunk)))
+                | (Body::Hdf5(file), Some(Payload::Hdf5Chunk(chunk))) => {
                     digest.update(&chunk);
                     file.append(&chunk)?;
                 }
@@ -113,6 +116,12 @@ impl Datasets {
                         format!("message {message_index}: expected npz_chunk for DATASET_FORMAT_NPZ"),
                     ));
                 }
+                (Body::Hdf5(_), _) => {
+                    return Err(ApiError::invalid(
+                        "payload",
+                        format!("message {message_index}: expected hdf5_chunk for DATASET_FORMAT_HDF5"),
+                    ));
+                }
                 (Body::Steps(_), _) => {
                     return Err(ApiError::invalid(
                         "payload",
@@ -134,6 +143,11 @@ impl Datasets {
                     let limits =
                         ope_ingest::NpzLimits { max_steps, max_array_bytes: max_dataset_bytes, max_dataset_bytes };
                     Ok((ope_ingest::read_npz(bytes, limits)?, BTreeMap::new()))
+                })?,
+                Body::Hdf5(file) => file.decode(|bytes| {
+                    let limits =
+                        ope_ingest::NpzLimits { max_steps, max_array_bytes: max_dataset_bytes, max_dataset_bytes };
+                    Ok((ope_ingest::read_hdf5(bytes, limits)?, BTreeMap::new()))
                 })?,
                 Body::Steps(builder) => (builder.finish()?, BTreeMap::new()),
             };

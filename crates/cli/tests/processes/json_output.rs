@@ -126,6 +126,16 @@ async fn commands_print_json_and_exit_with_what_failed() {
     assert_eq!(run(d, &call(&["delete-dataset", "1", "--force"])).await.json()["deleted"], "1");
     assert_eq!(run(d, &call(&["datasets"])).await.json(), serde_json::json!([]));
 
+    // D4RL's own format: an HDF5 file as h5py writes it, uploaded and converted offline.
+    let hdf5 = concat!(env!("CARGO_MANIFEST_DIR"), "/../ingest/fixtures/d4rl_small.hdf5");
+    let uploaded = run(d, &call(&["upload", hdf5, "--name", "d4rl"])).await.json();
+    assert_eq!((&uploaded["statistics"]["steps"], &uploaded["statistics"]["episodes"]), (&"60".into(), &"3".into()));
+    assert_eq!(uploaded["statistics"]["hasBehaviorLogProbs"], true, "infos/action_log_probs was read: {uploaded}");
+    let converted = run(d, &["--json", "convert", hdf5, "--out", "d4rl.mcap"]).await.json();
+    assert_eq!((converted["steps"].as_u64(), converted["episodes"].as_u64()), (Some(60), Some(3)));
+    let not_arrays = run(d, &call(&["upload", "d4rl.mcap.missing"])).await.error(1);
+    assert!(not_arrays["error"].as_str().unwrap().contains("d4rl.mcap.missing"), "{not_arrays}");
+
     // Without --json: lines for people, and the error as one line.
     let text = run(d, &["generate", "--out", "again.mcap", "--episodes", "2"]).await;
     assert!(text.stdout.starts_with("wrote again.mcap (100 steps, 2 episodes"), "{}", text.stdout);
