@@ -29,6 +29,8 @@ async fn the_python_client_uploads_trains_and_evaluates_inline_and_remote() {
             .arg(stubs_dir.join("linear-system.npz"))
             .arg("--onnx")
             .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../crates/onnx/fixtures/linear_gain.onnx"))
+            .arg("--hdf5")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../crates/ingest/fixtures/d4rl_small.hdf5"))
             .env("PYTHONPATH", format!("{}:{client_dir}", stubs_dir.display()))
             .output()
             .expect("python3 runs")
@@ -42,6 +44,7 @@ async fn the_python_client_uploads_trains_and_evaluates_inline_and_remote() {
         "uploaded dataset",
         "2000 steps, 40 episodes",
         "the same statistics",
+        "60 steps, 3 episodes",
         "trained model",
         "inline: value",
         "watched again: the same value",

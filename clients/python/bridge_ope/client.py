@@ -203,16 +203,26 @@ class Client:
         `observations`, `actions`, `rewards`, `next_observations`, `terminals`, optionally
         `timeouts` and `behavior_log_probs` (as `np.savez` or `np.savez_compressed` write them).
         The service reads and checks it as it does any upload."""
-        data = npz if isinstance(npz, (bytes, bytearray)) else open(npz, "rb").read()
+        return self._upload_file(name, npz, description, request_id, dataset_pb2.DATASET_FORMAT_NPZ, "npz_chunk")
+
+    def upload_hdf5(self, name: str, hdf5, description: str = "", request_id: str = "") -> dataset_pb2.Dataset:
+        """Uploads an HDF5 file (a path or its bytes) of the same arrays as D4RL ships them
+        (`infos/action_log_probs` read as the behaviour log-probabilities), without h5py."""
+        return self._upload_file(name, hdf5, description, request_id, dataset_pb2.DATASET_FORMAT_HDF5, "hdf5_chunk")
+
+    def _upload_file(self, name, file, description, request_id, format, chunk_field) -> dataset_pb2.Dataset:
+        if isinstance(file, (bytes, bytearray)):
+            data = file
+        else:
+            with open(file, "rb") as f:
+                data = f.read()
         chunk = 1 << 20
 
         def messages() -> Iterable[dataset_pb2.UploadDatasetRequest]:
-            header = dataset_pb2.DatasetHeader(
-                name=name, description=description, format=dataset_pb2.DATASET_FORMAT_NPZ, request_id=request_id
-            )
+            header = dataset_pb2.DatasetHeader(name=name, description=description, format=format, request_id=request_id)
             yield dataset_pb2.UploadDatasetRequest(header=header)
             for start in range(0, len(data), chunk):
-                yield dataset_pb2.UploadDatasetRequest(npz_chunk=bytes(data[start : start + chunk]))
+                yield dataset_pb2.UploadDatasetRequest(**{chunk_field: bytes(data[start : start + chunk])})
 
         return self.datasets.UploadDataset(messages(), metadata=self._metadata)
 

@@ -1,11 +1,12 @@
 """The whole workflow from NumPy: upload logged transitions, train a model, evaluate a target
 policy inline and the same policy as a remote callable (where a PyTorch policy would go).
 
-    python clients/python/examples/numpy_workflow.py localhost:50051 [--npz PATH] [--onnx PATH]
+    python clients/python/examples/numpy_workflow.py localhost:50051 [--npz PATH] [--onnx PATH] [--hdf5 PATH]
 
 With --npz the arrays are also saved there with np.savez_compressed and uploaded as that file,
 which must store the same dataset. With --onnx the policy is also evaluated as that ONNX model
 (crates/onnx/fixtures/linear_gain.onnx is the export of a torch nn.Linear(1, 1) with weight −0.5).
+With --hdf5 that D4RL-layout HDF5 file is uploaded too (crates/ingest/fixtures/d4rl_small.hdf5).
 
 The data: a one-dimensional linear system s' = 0.9 s + 0.5 a + 0.05 ε, reward −s² − 0.1 a², logged
 by a noisy behaviour policy a = −0.3 s + 0.3 ε over 40 episodes of 50 steps.
@@ -51,7 +52,7 @@ def true_value(gain: float, horizon: int, episodes: int = 100_000, seed: int = 1
     return float(total.mean())
 
 
-def main(target: str, npz_path=None, onnx_path=None) -> None:
+def main(target: str, npz_path=None, onnx_path=None, hdf5_path=None) -> None:
     arrays = logged_data()
     with Client(target) as client:
         dataset = client.upload_arrays("linear-system", **arrays)
@@ -62,6 +63,9 @@ def main(target: str, npz_path=None, onnx_path=None) -> None:
             if from_file.statistics != dataset.statistics:
                 sys.exit(f"the NPZ upload stored other statistics:\n{from_file.statistics}\nthan\n{dataset.statistics}")
             print(f"uploaded {npz_path} as dataset {from_file.id}: the same statistics")
+        if hdf5_path is not None:
+            d4rl = client.upload_hdf5("d4rl", hdf5_path)
+            print(f"uploaded {hdf5_path} as dataset {d4rl.id}: {d4rl.statistics.steps} steps, {d4rl.statistics.episodes} episodes")
         model = client.train(dataset.id, kind="gaussian", seed=1, hidden_sizes=[32, 32], steps=400)
         print(f"trained model {model.id} ({model.name or 'unnamed'})")
 
@@ -97,5 +101,6 @@ if __name__ == "__main__":
     parser.add_argument("target", nargs="?", default="localhost:50051")
     parser.add_argument("--npz", help="also save the arrays to this NPZ file and upload it")
     parser.add_argument("--onnx", help="also evaluate the policy a = -0.5 s as this ONNX model")
+    parser.add_argument("--hdf5", help="also upload this D4RL-layout HDF5 file")
     args = parser.parse_args()
-    main(args.target, args.npz, args.onnx)
+    main(args.target, args.npz, args.onnx, args.hdf5)
