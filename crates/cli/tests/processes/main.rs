@@ -6,3 +6,4 @@ mod json_output;
 mod kill9;
 mod otlp;
 mod process;
+mod shared_queue;
