@@ -3,7 +3,7 @@
 //! network sent as an inline MLP, in a policy set the two are the same policy, and what the
 //! service cannot take is refused naming `policy.onnx`.
 
-use ope_core::{Activation, DenseLayer, MlpPolicy, OutputTransform};
+use ope_core::MlpPolicy;
 use ope_integration_tests as common;
 use ope_proto::v1 as pb;
 use tonic_types::StatusExt;
@@ -15,19 +15,8 @@ const NOISE: f64 = 0.2;
 /// The fixture's network as an inline MLP with the same noise and bounds.
 fn same_mlp() -> MlpPolicy {
     let fixture: serde_json::Value = serde_json::from_str(FIXTURE).unwrap();
-    let floats = |v: &serde_json::Value| v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    let layers = fixture["layers"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|l| DenseLayer {
-            weights: floats(&l["weights"]),
-            bias: floats(&l["bias"]),
-            activation: if l["activation"] == "Tanh" { Activation::Tanh } else { Activation::Identity },
-        })
-        .collect();
-    MlpPolicy::new(vec![0.0; 2], vec![1.0; 2], layers, OutputTransform::Identity, vec![NOISE], vec![-1.0], vec![1.0])
-        .unwrap()
+    let base: MlpPolicy = serde_json::from_value(fixture["mlp"].clone()).unwrap();
+    MlpPolicy::new(base.obs_mean, base.obs_std, base.layers, base.output, vec![NOISE], vec![-1.0], vec![1.0]).unwrap()
 }
 
 fn onnx(model: &[u8]) -> pb::Policy {

@@ -1,4 +1,4 @@
-use ope_core::{Activation, DenseLayer, MlpPolicy, OutputTransform};
+use ope_core::MlpPolicy;
 use rand::SeedableRng;
 
 use super::*;
@@ -25,17 +25,8 @@ fn vectors() -> (Vec<f32>, Vec<f64>) {
 
 /// The same network as an inline MLP policy.
 fn as_mlp(noise_std: Vec<f64>, low: Vec<f64>, high: Vec<f64>) -> MlpPolicy {
-    let layers = fixture()["layers"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|l| DenseLayer {
-            weights: floats(&l["weights"]),
-            bias: floats(&l["bias"]),
-            activation: if l["activation"] == "Tanh" { Activation::Tanh } else { Activation::Identity },
-        })
-        .collect();
-    MlpPolicy::new(vec![0.0; 2], vec![1.0; 2], layers, OutputTransform::Identity, noise_std, low, high).unwrap()
+    let base: MlpPolicy = serde_json::from_value(fixture()["mlp"].clone()).unwrap();
+    MlpPolicy::new(base.obs_mean, base.obs_std, base.layers, base.output, noise_std, low, high).unwrap()
 }
 
 #[test]
