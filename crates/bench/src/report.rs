@@ -107,11 +107,15 @@ fn mean_sd(xs: &[f64]) -> (f64, f64) {
 }
 
 /// Reference figures measured outside this service, for the seed tables of full mode: simple
-/// PyTorch implementations on the same development data and the same 2-core machine (H = 200,
-/// γ = 1, nine targets per task; `docs/scoring.md` has the conventions): `(task, estimator, NAE,
-/// Spearman)`. Diff-MB is DSM only: residual MLP 256 × 3 blocks, VE σ 0.01..18, 10k steps of
-/// batch 512, Euler–Maruyama N = 50; MB-Gauss the Kostrikov & Nachum Gaussian recipe.
+/// PyTorch and NumPy implementations on the same development data and the same 2-core machine
+/// (H = 200, γ = 1, nine targets per task; `docs/scoring.md` has the conventions): `(task,
+/// estimator, NAE, Spearman)`. Diff-MB is DSM only: residual MLP 256 × 3 blocks, VE σ 0.01..18, 10k
+/// steps of batch 512, Euler–Maruyama N = 50; MB-Gauss the Kostrikov & Nachum Gaussian recipe;
+/// PDWIS per-decision weighted importance sampling in NumPy.
 const PYTORCH_REFERENCES: &[(&str, &str, f64, f64)] = &[
+    ("HalfCheetah-v5", "NumPy PDWIS", 0.161, 0.87),
+    ("Hopper-v5", "NumPy PDWIS", 0.172, 0.43),
+    ("Pendulum-v1", "NumPy PDWIS", 1.690, 0.98),
     ("HalfCheetah-v5", "PyTorch Diff-MB (DSM only)", 0.273, 0.87),
     ("HalfCheetah-v5", "PyTorch MB-Gauss", 0.224, 0.90),
     ("Hopper-v5", "PyTorch Diff-MB (DSM only)", 0.041, 0.90),
@@ -229,9 +233,12 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
         }
         if mode == Mode::Full {
             out.push_str(
-                "\nThe PyTorch references are simple implementations measured once on the same data and \
-                 machine (Diff-MB: DSM only, residual MLP 256 × 3, 10k steps of batch 512, Euler–Maruyama \
-                 N = 50; MB-Gauss: the Kostrikov & Nachum Gaussian recipe).\n",
+                "\nThe PyTorch and NumPy references are simple implementations measured once on the same data \
+                 and machine (Diff-MB: DSM only, residual MLP 256 × 3, 10k steps of batch 512, Euler–Maruyama \
+                 N = 50; MB-Gauss: the Kostrikov & Nachum Gaussian recipe; PDWIS: per-decision weighted \
+                 importance sampling). The service's `pdwis`, `wis` and `dr` rows score the eight \
+                 stochastic targets (importance sampling cannot weight the deterministic `base_noise0.0`), so \
+                 their range R is that of those eight.\n",
             );
         }
         out.push('\n');
