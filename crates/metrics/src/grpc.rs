@@ -98,32 +98,34 @@ impl GrpcMethods {
     }
 }
 
-/// The name of a gRPC status code as the gRPC specification writes it (`INVALID_ARGUMENT`);
-/// a value outside the specification is `UNKNOWN`, as gRPC reads it.
+/// The gRPC status codes' names as the gRPC specification writes them, by number.
+const CODE_NAMES: [&str; 17] = [
+    "OK",
+    "CANCELLED",
+    "UNKNOWN",
+    "INVALID_ARGUMENT",
+    "DEADLINE_EXCEEDED",
+    "NOT_FOUND",
+    "ALREADY_EXISTS",
+    "PERMISSION_DENIED",
+    "RESOURCE_EXHAUSTED",
+    "FAILED_PRECONDITION",
+    "ABORTED",
+    "OUT_OF_RANGE",
+    "UNIMPLEMENTED",
+    "INTERNAL",
+    "UNAVAILABLE",
+    "DATA_LOSS",
+    "UNAUTHENTICATED",
+];
+
+/// The name of a gRPC status code (`INVALID_ARGUMENT`); a value outside the specification is
+/// `UNKNOWN`, as gRPC reads it.
 pub(crate) fn code_name(value: &[u8]) -> &'static str {
-    const NAMES: [&str; 17] = [
-        "OK",
-        "CANCELLED",
-        "UNKNOWN",
-        "INVALID_ARGUMENT",
-        "DEADLINE_EXCEEDED",
-        "NOT_FOUND",
-        "ALREADY_EXISTS",
-        "PERMISSION_DENIED",
-        "RESOURCE_EXHAUSTED",
-        "FAILED_PRECONDITION",
-        "ABORTED",
-        "OUT_OF_RANGE",
-        "UNIMPLEMENTED",
-        "INTERNAL",
-        "UNAVAILABLE",
-        "DATA_LOSS",
-        "UNAUTHENTICATED",
-    ];
     std::str::from_utf8(value)
         .ok()
         .and_then(|s| s.trim().parse::<usize>().ok())
-        .and_then(|i| NAMES.get(i).copied())
+        .and_then(|i| CODE_NAMES.get(i).copied())
         .unwrap_or("UNKNOWN")
 }
 
@@ -133,7 +135,7 @@ fn status_of(headers: &http::HeaderMap) -> Option<&'static str> {
 
 /// The numeric gRPC code of a name [`code_name`] gives.
 fn code_number(name: &str) -> u32 {
-    (0u8..17).find(|i| code_name(i.to_string().as_bytes()) == name).map_or(2, u32::from)
+    CODE_NAMES.iter().position(|n| *n == name).map_or(2, |i| i as u32)
 }
 
 /// One call in progress: counted exactly once, when its status is known or when it is dropped;
