@@ -55,6 +55,9 @@ pub enum BenchError {
     /// An estimator name is not a model kind of the service, nor an importance-sampling estimator.
     #[error("unknown estimator {0:?} (gaussian, cdsb, KIND-ensembleK, pdwis, wis)")]
     UnknownEstimator(String),
+    /// A `--cdsb-lr-schedule` that the service has no schedule for.
+    #[error("unknown learning-rate schedule {0:?} (constant, cosine)")]
+    UnknownLrSchedule(String),
     /// A set of estimates cannot be scored.
     #[error("scoring: {0}")]
     Score(String),

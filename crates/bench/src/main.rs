@@ -90,6 +90,10 @@ struct RunArgs {
     /// Training batch size of every CDSB variant (default: the mode's).
     #[arg(long)]
     cdsb_batch_size: Option<u32>,
+    /// DSM learning-rate schedule of every CDSB variant, `constant` or `cosine` (default: the
+    /// service's).
+    #[arg(long)]
+    cdsb_lr_schedule: Option<String>,
     /// Output folder for results.json.
     #[arg(long)]
     out: PathBuf,
@@ -190,6 +194,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.secondary_rollouts = args.secondary_rollouts;
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
+    settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);
     let service = args.service.service().await?;
     let mut results = BenchResults {
         command: command_line(),

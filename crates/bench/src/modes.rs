@@ -36,6 +36,7 @@ impl Mode {
                     sampling_steps: Some(20),
                     head_steps: Some(800),
                     batch_size: None,
+                    lr_schedule: None,
                 },
                 fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
                 rollouts: 200,
@@ -85,6 +86,9 @@ pub struct CdsbSettings {
     /// Training batch size.
     #[serde(default)]
     pub batch_size: Option<u32>,
+    /// DSM learning-rate schedule (`constant` or `cosine`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_schedule: Option<String>,
 }
 
 /// FQE settings sent with each policy's job; `None`/empty takes the service's default.

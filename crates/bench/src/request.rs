@@ -48,6 +48,16 @@ pub(crate) fn importance_estimator(name: &str) -> Option<pb::Estimator> {
 /// only), optionally `-linear` (diffusing around the linear reference), `-gaussref` (the residual
 /// whitened by a Gaussian model trained first, at the mode's Gaussian settings) or `-residual`
 /// (the standardised residual itself); without a suffix, the service's default reference.
+/// The proto schedule a `--cdsb-lr-schedule` name stands for.
+fn lr_schedule(name: Option<&str>) -> Result<pb::LearningRateSchedule, BenchError> {
+    match name {
+        None => Ok(pb::LearningRateSchedule::Unspecified),
+        Some("constant") => Ok(pb::LearningRateSchedule::Constant),
+        Some("cosine") => Ok(pb::LearningRateSchedule::Cosine),
+        Some(other) => Err(BenchError::UnknownLrSchedule(other.to_string())),
+    }
+}
+
 fn cdsb_variant(name: &str) -> Option<(bool, pb::CdsbReference)> {
     let (base, reference) = match name.rsplit_once('-') {
         Some((base, "linear")) => (base, pb::CdsbReference::Linear),
@@ -102,6 +112,7 @@ impl RunSettings {
                         sampling_steps: self.cdsb.sampling_steps,
                         head_steps: self.cdsb.head_steps,
                         batch_size: self.cdsb.batch_size,
+                        learning_rate_schedule: lr_schedule(self.cdsb.lr_schedule.as_deref())? as i32,
                         reference: reference as i32,
                         reference_hidden_sizes: self.gaussian.hidden.clone(),
                         reference_steps: self.gaussian.steps,

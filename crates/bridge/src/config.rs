@@ -43,6 +43,10 @@ pub struct DsmConfig {
     pub steps: u64,
     /// Learning rate.
     pub lr: f64,
+    /// How the learning rate changes over the `steps`. A stored config without it (written
+    /// before the schedule existed) trained at a constant rate, and resumes so.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
     /// Evaluate the validation loss every this many steps.
     pub eval_every: u64,
     /// Stop after this many evaluations without improvement (0: never stop early).
@@ -57,7 +61,40 @@ pub struct DsmConfig {
 
 impl Default for DsmConfig {
     fn default() -> Self {
-        DsmConfig { steps: 30_000, lr: 1e-3, eval_every: 500, patience: 6, validation_rows: 4096, fused: true }
+        DsmConfig {
+            steps: 30_000,
+            lr: 1e-3,
+            lr_schedule: LrSchedule::Constant,
+            eval_every: 500,
+            patience: 6,
+            validation_rows: 4096,
+            fused: true,
+        }
+    }
+}
+
+/// The learning rate of a DSM step as a share of [`DsmConfig::lr`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// The same rate at every step.
+    #[default]
+    Constant,
+    /// Half a cosine from the full rate at step 0 to zero at the last step: a fixed budget ends
+    /// at small steps, where the noise of the stochastic gradient no longer dominates the loss.
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The rate at `step` (0-based) of `steps`.
+    pub fn rate(self, lr: f64, step: u64, steps: u64) -> f64 {
+        match self {
+            LrSchedule::Constant => lr,
+            LrSchedule::Cosine => {
+                let progress = step as f64 / steps.max(1) as f64;
+                0.5 * lr * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
     }
 }
 
@@ -401,6 +438,18 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_cosine_schedule_falls_from_the_rate_to_zero_through_half() {
+        let rate = |step| LrSchedule::Cosine.rate(1e-3, step, 1000);
+        assert_eq!(rate(0), 1e-3);
+        assert!((rate(500) - 5e-4).abs() < 1e-15);
+        assert!(rate(999) > 0.0 && rate(999) < 1e-7);
+        assert!((1..1000).all(|s| rate(s) < rate(s - 1)));
+        assert_eq!(LrSchedule::Constant.rate(1e-3, 999, 1000), 1e-3);
+        let json = serde_json::to_value(LrSchedule::Cosine).unwrap();
+        assert_eq!(json, serde_json::json!("cosine"));
+    }
+
+    #[test]
     fn defaults_round_trip_and_partial_json_fills_defaults() {
         let c = CdsbConfig::default();
         assert!(c.validate().is_ok());
@@ -408,6 +457,7 @@ mod tests {
         assert_eq!(back, c);
         let partial: CdsbConfig = serde_json::from_str(r#"{"steps": 20, "dsm": {"steps": 5}}"#).unwrap();
         assert_eq!((partial.steps, partial.dsm.steps, partial.dsm.lr), (20, 5, 1e-3));
+        assert_eq!(partial.dsm.lr_schedule, LrSchedule::Constant);
         assert!(CdsbConfig { t0: 0.0, ..c.clone() }.validate().is_err());
         // Configs stored before preconditioning and the data-derived σmax keep the plain recipe.
         assert!(!partial.precondition && !partial.sigma_max_from_data);

@@ -91,8 +91,8 @@ mod train;
 mod transformer;
 
 pub use config::{
-    BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, MetricConfig, OptimConfig, ReferenceMean, SamplerConfig,
-    SigmaSchedule, DEFAULT_SAMPLER,
+    BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, LrSchedule, MetricConfig, OptimConfig, ReferenceMean,
+    SamplerConfig, SigmaSchedule, DEFAULT_SAMPLER,
 };
 pub use model::{CdsbModel, KIND};
 pub use net::{

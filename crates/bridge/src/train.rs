@@ -467,10 +467,11 @@ impl Trainer {
 
     fn run_dsm(&mut self, monitor: &mut dyn TrainingMonitor) -> Result<(), ModelError> {
         let Phase::Dsm(start) = self.state.phase else { return Ok(()) };
-        let (bs, lr) = (self.cfg.optim.batch_size, self.cfg.dsm.lr);
+        let bs = self.cfg.optim.batch_size;
         let (mut idx, mut batch) = (Vec::with_capacity(bs), DsmBatch::default());
         let mut step = start;
         while step < self.cfg.dsm.steps {
+            let lr = self.cfg.dsm.lr_schedule.rate(self.cfg.dsm.lr, step, self.cfg.dsm.steps);
             let mut rng = stream_rng(self.seed, Stream::Batch, step);
             idx.clear();
             idx.extend((0..bs).map(|_| rng.random_range(0..self.train.rows)));

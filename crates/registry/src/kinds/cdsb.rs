@@ -3,7 +3,8 @@
 use std::sync::Arc;
 
 use ope_bridge::{
-    train_cdsb, CdsbConfig, CdsbModel, ReferenceMean, SamplerConfig, SdeConfig, SigmaSchedule, DEFAULT_SAMPLER,
+    train_cdsb, CdsbConfig, CdsbModel, LrSchedule, ReferenceMean, SamplerConfig, SdeConfig, SigmaSchedule,
+    DEFAULT_SAMPLER,
 };
 use ope_core::{Checkpoint, ModelError, TrainingMonitor};
 use ope_nn::TrainingData;
@@ -82,6 +83,12 @@ impl ModelKind for CdsbKind {
         c.steps = widen(h.sampling_steps).unwrap_or(c.steps);
         c.optim.batch_size = widen(h.batch_size).unwrap_or(c.optim.batch_size);
         c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
+        c.dsm.lr_schedule = match pb::LearningRateSchedule::try_from(h.learning_rate_schedule) {
+            Ok(pb::LearningRateSchedule::Unspecified) => c.dsm.lr_schedule,
+            Ok(pb::LearningRateSchedule::Constant) => LrSchedule::Constant,
+            Ok(pb::LearningRateSchedule::Cosine) => LrSchedule::Cosine,
+            Err(_) => return Err(format!("cdsb.learning_rate_schedule: unknown value {}", h.learning_rate_schedule)),
+        };
         c.head_training.steps = h.head_steps.map_or(c.head_training.steps, u64::from);
         c.sampler = sampler(c.sampler, h)?;
         if !h.reference_hidden_sizes.is_empty() {
@@ -160,6 +167,15 @@ mod tests {
         CdsbKind::apply_hyperparameters(&mut c, &Hyperparameters::Cdsb(h))?;
         CdsbKind::validate(&c)?;
         Ok(c)
+    }
+
+    #[test]
+    fn the_learning_rate_schedule_maps_onto_the_dsm_config() {
+        let schedule = |v: i32| resolve(pb::CdsbHyperparameters { learning_rate_schedule: v, ..Default::default() });
+        assert_eq!(schedule(0).unwrap().dsm.lr_schedule, CdsbConfig::default().dsm.lr_schedule);
+        assert_eq!(schedule(pb::LearningRateSchedule::Constant as i32).unwrap().dsm.lr_schedule, LrSchedule::Constant);
+        assert_eq!(schedule(pb::LearningRateSchedule::Cosine as i32).unwrap().dsm.lr_schedule, LrSchedule::Cosine);
+        assert_eq!(schedule(7).unwrap_err(), "cdsb.learning_rate_schedule: unknown value 7");
     }
 
     #[test]
