@@ -22,6 +22,7 @@ async fn drain(mut stream: Events) -> (Vec<pb::EvaluationProgress>, Result<pb::V
             Ok(Some(pb::EvaluatePolicyResponse { event: Some(event), .. })) => match event {
                 pb::evaluate_policy_response::Event::Progress(p) => progress.push(p),
                 pb::evaluate_policy_response::Event::Estimate(e) => return (progress, Ok(e)),
+                pb::evaluate_policy_response::Event::PolicySet(s) => panic!("not a policy set: {s:?}"),
             },
             Ok(Some(_)) => {}
             Ok(None) => panic!("the stream ended without an estimate or a status"),

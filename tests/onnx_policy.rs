@@ -55,7 +55,7 @@ async fn an_onnx_policy_is_evaluated_as_the_same_inline_mlp() {
         seed: 4,
         ..Default::default()
     };
-    let set = client.evaluate_policy_set(set, |_| {}).await.unwrap();
+    let set = client.evaluate_policy_set(set, |_| {}).await.unwrap().set;
     assert_eq!(set.differences.len(), 1);
     assert!(set.differences[0].difference.abs() < 1e-3, "{:?}", set.differences[0]);
 

@@ -5,6 +5,8 @@ use ope_core::MlpPolicy;
 use ope_envs::LinearGaussian;
 use ope_integration_tests as common;
 use ope_proto::v1 as pb;
+use std::time::Duration;
+
 use tonic::Code;
 
 fn set_request(model_id: i64, policies: &[(&str, MlpPolicy)]) -> pb::EvaluatePolicySetRequest {
@@ -34,7 +36,9 @@ async fn policy_set_is_ranked_over_grpc_and_bad_requests_name_their_field() {
     policies.push(("strong-again", policies[0].1.clone()));
 
     let mut progress = Vec::new();
-    let set = client.evaluate_policy_set(set_request(model, &policies), |p| progress.push(*p)).await.expect("set");
+    let evaluated =
+        client.evaluate_policy_set(set_request(model, &policies), |p| progress.push(*p)).await.expect("set");
+    let set = evaluated.set;
     assert_eq!(progress.last().map(|p| (p.rollouts_done, p.rollouts_total)), Some((4 * 64, 4 * 64)));
     assert_eq!(set.policies.len(), 4);
     assert_eq!(set.differences.len(), 6);
@@ -60,12 +64,22 @@ async fn policy_set_is_ranked_over_grpc_and_bad_requests_name_their_field() {
     }
     let copy = set.differences.iter().find(|d| (d.first, d.second) == (0, 3)).unwrap();
     assert_eq!((copy.difference, copy.standard_error), (0.0, 0.0), "{copy:?}");
+    // Stored as a succeeded evaluation that every read path gives back.
+    let stored = client.get_evaluation(evaluated.evaluation_id).await.expect("stored");
+    assert_eq!((stored.state, stored.model_id), (pb::EvaluationState::Succeeded as i32, model));
+    assert_eq!((stored.policy_set.as_ref(), stored.estimate.as_ref()), (Some(&set), None));
+    assert!(stored.request_json.contains("model-based-policy-set"), "{}", stored.request_json);
+    let watched = client.watch_evaluation(evaluated.evaluation_id, |_| {}).await.expect("watched");
+    let ope_client::Watched::PolicySet(watched) = watched else { panic!("a policy set: {watched:?}") };
+    assert_eq!(watched.set, set);
+    let listed = client.list_evaluations().await.expect("listed");
+    assert!(listed.iter().any(|e| e.id == evaluated.evaluation_id && e.policy_set.is_some()));
     // The same seed gives the same ranking and numbers (timings aside).
-    let again = client.evaluate_policy_set(set_request(model, &policies), |_| {}).await.unwrap();
+    let again = client.evaluate_policy_set(set_request(model, &policies), |_| {}).await.unwrap().set;
     assert_eq!((again.ranking, again.differences), (set.ranking.clone(), set.differences.clone()));
     // Independent streams: the copy no longer matches draw for draw.
     let independent = pb::EvaluatePolicySetRequest { independent_streams: true, ..set_request(model, &policies) };
-    let independent = client.evaluate_policy_set(independent, |_| {}).await.unwrap();
+    let independent = client.evaluate_policy_set(independent, |_| {}).await.unwrap().set;
     assert!(independent.independent_streams);
     assert!(independent.differences.iter().find(|d| (d.first, d.second) == (0, 3)).unwrap().standard_error > 0.0);
 
@@ -91,5 +105,80 @@ async fn policy_set_is_ranked_over_grpc_and_bad_requests_name_their_field() {
     assert!(refused(pdwis).await.contains("estimator"));
     let no_horizon = pb::EvaluatePolicySetRequest { horizon: 0, ..set_request(model, &policies) };
     assert!(refused(no_horizon).await.contains("horizon"));
+    service.shutdown().await.expect("shutdown");
+}
+
+/// Reads a policy set's stream to its end: progress count, then the ranking or the final status.
+async fn drain(
+    mut stream: tonic::Streaming<pb::EvaluatePolicySetResponse>,
+) -> (usize, Result<pb::PolicySetEstimate, tonic::Status>) {
+    let mut progress = 0;
+    loop {
+        match stream.message().await {
+            Ok(Some(pb::EvaluatePolicySetResponse { event: Some(event), .. })) => match event {
+                pb::evaluate_policy_set_response::Event::Progress(_) => progress += 1,
+                pb::evaluate_policy_set_response::Event::Estimate(set) => return (progress, Ok(set)),
+            },
+            Ok(Some(_)) => {}
+            Ok(None) => panic!("the stream ended without a ranking or a status"),
+            Err(status) => return (progress, Err(status)),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_set_outlives_its_caller_and_is_watched_retried_and_cancelled() {
+    let service = common::start_with_worker().await;
+    let client = service.client().clone();
+    let dataset = client.upload_mcap("set", "", &common::mcap_bytes(&common::demo_dataset(40, 3))).await.unwrap();
+    let model = client.train(common::gaussian_job(dataset.id, 50, 0), |_| {}).await.expect("train").model.id;
+    let policies: Vec<(&str, MlpPolicy)> =
+        LinearGaussian::demo_policies().targets.iter().map(|(name, p)| (*name, p.to_mlp().unwrap())).collect();
+    let long = |request_id: &str, rollouts: u32| pb::EvaluatePolicySetRequest {
+        rollouts,
+        horizon: 50,
+        request_id: request_id.into(),
+        ..set_request(model, &policies)
+    };
+    let undisturbed = client.evaluate_policy_set(long("", 2000), |_| {}).await.expect("undisturbed").set;
+
+    // The caller leaves after the first message, which names the stored, running evaluation.
+    let first_id = |request: pb::EvaluatePolicySetRequest| {
+        let client = client.clone();
+        async move {
+            let mut stream = client.evaluation().evaluate_policy_set(request).await.unwrap().into_inner();
+            let opening = stream.message().await.unwrap().expect("a first message");
+            assert!(matches!(opening.event, Some(pb::evaluate_policy_set_response::Event::Progress(_))));
+            opening.evaluation_id
+        }
+    };
+    let id = first_id(long("outlive", 2000)).await;
+    assert!(id > 0);
+    // Followed to its end by WatchEvaluation: the same ranking as the undisturbed run.
+    let watched = client.watch_evaluation(id, |_| {}).await.expect("runs to its end without its caller");
+    let ope_client::Watched::PolicySet(watched) = watched else { panic!("a policy set: {watched:?}") };
+    assert_eq!(watched.evaluation_id, id);
+    assert_eq!((&watched.set.ranking, &watched.set.differences), (&undisturbed.ranking, &undisturbed.differences));
+    // A retry with the same key answers with the stored ranking alone, under the same id.
+    let mut retried = client.evaluation().evaluate_policy_set(long("outlive", 2000)).await.unwrap().into_inner();
+    let message = retried.message().await.unwrap().expect("the stored ranking");
+    assert_eq!(message.evaluation_id, id);
+    assert!(matches!(message.event, Some(pb::evaluate_policy_set_response::Event::Estimate(_))));
+    assert!(retried.message().await.unwrap().is_none());
+    // The same key with another request is refused.
+    let other = client.evaluation().evaluate_policy_set(long("outlive", 1000)).await.unwrap_err();
+    assert_eq!(other.code(), Code::AlreadyExists, "{}", other.message());
+
+    // One too long to finish here: a retry while it runs follows it; a cancel stops it.
+    let cancelled = first_id(long("cancel-me", 1_000_000)).await;
+    assert_eq!(first_id(long("cancel-me", 1_000_000)).await, cancelled);
+    let follower = client.evaluation().evaluate_policy_set(long("cancel-me", 1_000_000)).await.unwrap().into_inner();
+    let follower = tokio::spawn(drain(follower));
+    client.cancel_evaluation(cancelled).await.expect("cancel");
+    let (_, ended) = tokio::time::timeout(Duration::from_secs(30), follower).await.expect("stops soon").unwrap();
+    assert_eq!(ended.expect_err("cancelled").code(), Code::Cancelled);
+    let stored = client.get_evaluation(cancelled).await.unwrap();
+    assert_eq!((stored.state, stored.policy_set.is_none()), (pb::EvaluationState::Cancelled as i32, true));
+    assert!(stored.progress.is_some_and(|p| p.rollouts_total == policies.len() as u64 * 1_000_000), "{stored:?}");
     service.shutdown().await.expect("shutdown");
 }

@@ -357,24 +357,32 @@ pub async fn evaluate_set(args: EvaluateSetArgs, out: Output) -> anyhow::Result<
         ..Default::default()
     };
     let bar = out.bar(rollout_bar());
-    let set = args
-        .server
-        .connect()
-        .await?
+    let client = args.server.connect().await?;
+    let set = client
         .evaluate_policy_set(request, |p| {
             bar.set_length(p.rollouts_total);
             bar.set_position(p.rollouts_done);
         })
         .await;
     bar.finish_and_clear();
-    let set = set?;
-    out.emit(&set, || print_policy_set(&set))
+    report_policy_set(&client, set?, out).await
 }
 
-fn print_policy_set(set: &pb::PolicySetEstimate) {
+/// A finished policy set: its ranking for people, the stored evaluation in JSON mode.
+async fn report_policy_set(client: &Client, evaluated: ope_client::EvaluatedSet, out: Output) -> anyhow::Result<()> {
+    match out {
+        Output::Text => {
+            print_policy_set(evaluated.evaluation_id, &evaluated.set);
+            Ok(())
+        }
+        Output::Json => out.emit(&client.get_evaluation(evaluated.evaluation_id).await?, || {}),
+    }
+}
+
+fn print_policy_set(evaluation_id: i64, set: &pb::PolicySetEstimate) {
     let streams = if set.independent_streams { "independent streams" } else { "common random numbers" };
     println!(
-        "{} policies, H = {}, γ = {}, {} rollouts each, {}, {}; {:.2}s",
+        "evaluation {evaluation_id}: {} policies, H = {}, γ = {}, {} rollouts each, {}, {}; {:.2}s",
         set.policies.len(),
         set.horizon,
         set.gamma,
@@ -734,11 +742,15 @@ fn show_progress(bar: &ProgressBar, p: &pb::EvaluationProgress) {
 pub async fn watch_evaluation(args: EvaluationArgs, out: Output) -> anyhow::Result<()> {
     let bar = out.bar(rollout_bar());
     let client = args.server.connect().await?;
-    let evaluated = client.watch_evaluation(args.evaluation, |p| show_progress(&bar, p)).await;
+    let watched = client.watch_evaluation(args.evaluation, |p| show_progress(&bar, p)).await;
     bar.finish_and_clear();
-    let evaluated = evaluated?;
-    let name = evaluated.estimate.policy_name.clone();
-    report_evaluation(&client, &name, evaluated, out).await
+    match watched? {
+        ope_client::Watched::Policy(evaluated) => {
+            let name = evaluated.estimate.policy_name.clone();
+            report_evaluation(&client, &name, *evaluated, out).await
+        }
+        ope_client::Watched::PolicySet(set) => report_policy_set(&client, set, out).await,
+    }
 }
 
 pub async fn cancel_evaluation(args: EvaluationArgs, out: Output) -> anyhow::Result<()> {
@@ -761,10 +773,15 @@ fn print_evaluation(e: &pb::Evaluation) {
     let state = pb::EvaluationState::try_from(e.state).unwrap_or_default().as_str_name();
     let state = state.trim_start_matches("EVALUATION_STATE_").to_lowercase();
     let subject = if e.model_id != 0 { format!("model {}", e.model_id) } else { format!("dataset {}", e.dataset_id) };
-    let outcome = match (&e.estimate, &e.progress) {
-        (Some(v), _) => format!("{} = {:.4} ± {:.4} ({})", v.policy_name, v.value, v.standard_error, v.estimator),
-        (None, Some(p)) => format!("{} of {} rollouts", p.rollouts_done, p.rollouts_total),
-        (None, None) => String::new(),
+    let outcome = match (&e.estimate, &e.policy_set, &e.progress) {
+        (Some(v), _, _) => format!("{} = {:.4} ± {:.4} ({})", v.policy_name, v.value, v.standard_error, v.estimator),
+        (None, Some(set), _) => {
+            let best = set.ranking.first().and_then(|&j| set.policies.get(j as usize));
+            let best = best.map_or(String::new(), |p| format!(", best {}", p.policy_name));
+            format!("policy set of {} ({}){best}", set.policies.len(), set.estimator)
+        }
+        (None, None, Some(p)) => format!("{} of {} rollouts", p.rollouts_done, p.rollouts_total),
+        (None, None, None) => String::new(),
     };
     let error = if e.error.is_empty() { String::new() } else { format!(": {}", e.error) };
     println!("evaluation {} [{state}] {subject}: {outcome}{error}", e.id);

@@ -110,23 +110,60 @@ pub struct Evaluated {
     pub evaluation_id: i64,
 }
 
-/// Reads the messages of one evaluation (of `method`) to its estimate.
-async fn read_evaluation(
+/// The end of a policy set's evaluation.
+#[derive(Debug, Clone)]
+pub struct EvaluatedSet {
+    /// The ranking.
+    pub set: pb::PolicySetEstimate,
+    /// The id under which the service stored the evaluation.
+    pub evaluation_id: i64,
+}
+
+/// How a watched evaluation ended: one policy's estimate or a policy set's ranking.
+#[derive(Debug, Clone)]
+pub enum Watched {
+    /// An `EvaluatePolicy` or `EvaluateRemotePolicy` evaluation.
+    Policy(Box<Evaluated>),
+    /// An `EvaluatePolicySet` evaluation.
+    PolicySet(EvaluatedSet),
+}
+
+/// Reads the messages of one evaluation (of `method`) to its answer.
+async fn read_answer(
     mut stream: tonic::Streaming<pb::EvaluatePolicyResponse>,
     method: &'static str,
     mut on_progress: impl FnMut(&pb::EvaluationProgress),
-) -> Result<Evaluated, ClientError> {
+) -> Result<Watched, ClientError> {
     while let Some(message) = stream.next().await {
         let message = message.map_err(ClientError::rpc(method))?;
+        let evaluation_id = message.evaluation_id;
         match message.event {
             Some(pb::evaluate_policy_response::Event::Progress(p)) => on_progress(&p),
             Some(pb::evaluate_policy_response::Event::Estimate(estimate)) => {
-                return Ok(Evaluated { estimate, evaluation_id: message.evaluation_id });
+                return Ok(Watched::Policy(Box::new(Evaluated { estimate, evaluation_id })));
+            }
+            Some(pb::evaluate_policy_response::Event::PolicySet(set)) => {
+                return Ok(Watched::PolicySet(EvaluatedSet { set, evaluation_id }));
             }
             None => {}
         }
     }
     Err(ClientError::Protocol("the evaluation stream ended without an estimate".into()))
+}
+
+/// Reads the messages of one policy's evaluation (of `method`) to its estimate.
+async fn read_evaluation(
+    stream: tonic::Streaming<pb::EvaluatePolicyResponse>,
+    method: &'static str,
+    on_progress: impl FnMut(&pb::EvaluationProgress),
+) -> Result<Evaluated, ClientError> {
+    match read_answer(stream, method, on_progress).await? {
+        Watched::Policy(evaluated) => Ok(*evaluated),
+        Watched::PolicySet(set) => Err(ClientError::Protocol(format!(
+            "evaluation {} is a policy set, not one policy's estimate",
+            set.evaluation_id
+        ))),
+    }
 }
 
 /// The model of a finished job, or why there is none.
@@ -373,10 +410,10 @@ impl Client {
         &self,
         id: i64,
         on_progress: impl FnMut(&pb::EvaluationProgress),
-    ) -> Result<Evaluated, ClientError> {
+    ) -> Result<Watched, ClientError> {
         let call = self.evaluation().watch_evaluation(pb::WatchEvaluationRequest { id }).await;
         let stream = call.map_err(ClientError::rpc("WatchEvaluation"))?.into_inner();
-        read_evaluation(stream, "WatchEvaluation", on_progress).await
+        read_answer(stream, "WatchEvaluation", on_progress).await
     }
 
     /// Asks the service to stop a running evaluation; returns it as it was when asked.
@@ -403,19 +440,22 @@ impl Client {
         .await
     }
 
-    /// Runs `EvaluatePolicySet` to its end and returns the ranking; `on_progress` sees each
-    /// progress report.
+    /// Runs `EvaluatePolicySet` to its end and returns the ranking with the evaluation's id;
+    /// `on_progress` sees each progress report.
     pub async fn evaluate_policy_set(
         &self,
         request: pb::EvaluatePolicySetRequest,
         mut on_progress: impl FnMut(&pb::EvaluationProgress),
-    ) -> Result<pb::PolicySetEstimate, ClientError> {
+    ) -> Result<EvaluatedSet, ClientError> {
         let call = self.evaluation().evaluate_policy_set(request).await;
         let mut stream = call.map_err(ClientError::rpc("EvaluatePolicySet"))?.into_inner();
         while let Some(message) = stream.next().await {
-            match message.map_err(ClientError::rpc("EvaluatePolicySet"))?.event {
+            let message = message.map_err(ClientError::rpc("EvaluatePolicySet"))?;
+            match message.event {
                 Some(pb::evaluate_policy_set_response::Event::Progress(p)) => on_progress(&p),
-                Some(pb::evaluate_policy_set_response::Event::Estimate(estimate)) => return Ok(estimate),
+                Some(pb::evaluate_policy_set_response::Event::Estimate(set)) => {
+                    return Ok(EvaluatedSet { set, evaluation_id: message.evaluation_id })
+                }
                 None => {}
             }
         }

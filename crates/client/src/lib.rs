@@ -43,7 +43,7 @@ mod policy_file;
 /// Loading and checking the PEM files of a TLS connection.
 pub use ope_tls as tls;
 
-pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, Trained, Transport};
+pub use client::{model_of, Client, ConnectOptions, Credentials, Evaluated, EvaluatedSet, Trained, Transport, Watched};
 pub use error::ClientError;
 pub use mcap::{mcap_bytes, mcap_from_hdf5, mcap_from_npz};
 pub use ope_ingest::HDF5_MAGIC;

@@ -140,6 +140,14 @@ pub(crate) fn evaluation_request_digest(r: &pb::EvaluatePolicyRequest) -> String
     hex::encode(Sha256::digest(without_id.encode_to_vec()))
 }
 
+/// The same for a policy-set request.
+pub(crate) fn policy_set_request_digest(r: &pb::EvaluatePolicySetRequest) -> String {
+    use prost::Message;
+    use sha2::{Digest, Sha256};
+    let without_id = pb::EvaluatePolicySetRequest { request_id: String::new(), ..r.clone() };
+    hex::encode(Sha256::digest(without_id.encode_to_vec()))
+}
+
 pub(crate) fn model(r: &ModelRecord) -> pb::Model {
     let (self_check, self_check_skipped) = stored_self_check(&r.metrics_json);
     pb::Model {
@@ -483,15 +491,52 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
     }
 }
 
-pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiError> {
-    let estimate = match &r.result_json {
-        Some(json) => {
-            let result: StoredResult = serde_json::from_str(json)
-                .map_err(|e| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id)))?;
-            Some(estimate(&StoredResult { dataset_id: r.dataset_id.0, ..result }))
+/// What a stored policy set's result holds: the answer as the API gave it (its proto JSON).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StoredPolicySet {
+    policy_set: pb::PolicySetEstimate,
+}
+
+/// What the computation of an evaluation gives, to store and to answer with.
+pub(crate) enum Computed {
+    Policy(Box<StoredResult>),
+    PolicySet(Box<pb::PolicySetEstimate>),
+}
+
+impl Computed {
+    /// The result as stored.
+    pub(crate) fn result_json(&self) -> String {
+        match self {
+            Computed::Policy(result) => serde_json::to_string(result),
+            Computed::PolicySet(set) => serde_json::to_string(&StoredPolicySet { policy_set: (**set).clone() }),
         }
-        None => None,
-    };
+        .expect("result serialises")
+    }
+
+    /// The answer its watchers get.
+    pub(crate) fn answer(self) -> crate::running::Answer {
+        use crate::running::Answer;
+        match self {
+            Computed::Policy(result) => Answer::Estimate(Box::new(estimate(&result))),
+            Computed::PolicySet(set) => Answer::PolicySet(set),
+        }
+    }
+}
+
+pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiError> {
+    let (mut estimate, mut policy_set) = (None, None);
+    if let Some(json) = &r.result_json {
+        // Told apart by its key, so that a result that fails to read gives its own error.
+        let unreadable =
+            |e: serde_json::Error| ApiError::Internal(format!("stored evaluation {} is unreadable: {e}", r.id));
+        let is_set = serde_json::from_str::<serde_json::Value>(json).map_err(unreadable)?.get("policy_set").is_some();
+        if is_set {
+            policy_set = Some(serde_json::from_str::<StoredPolicySet>(json).map_err(unreadable)?.policy_set);
+        } else {
+            let result: StoredResult = serde_json::from_str(json).map_err(unreadable)?;
+            estimate = Some(self::estimate(&StoredResult { dataset_id: r.dataset_id.0, ..result }));
+        }
+    }
     let state = match r.state {
         EvaluationState::Running => pb::EvaluationState::Running,
         EvaluationState::Succeeded => pb::EvaluationState::Succeeded,
@@ -510,6 +555,7 @@ pub(crate) fn evaluation(r: &EvaluationRecord) -> Result<pb::Evaluation, ApiErro
         progress: crate::running::stored_progress(r),
         error: r.error.clone().unwrap_or_default(),
         finished_at: r.finished_at.map(timestamp),
+        policy_set,
     })
 }
 

@@ -6,7 +6,7 @@
 use std::{pin::Pin, sync::Arc, time::Duration};
 
 use futures::{Stream, StreamExt};
-use ope_core::{ControlFlow, IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
+use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
     ControlVariates, FittedQConfig, ImportanceConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig,
     RolloutProgress, Weighting,
@@ -27,7 +27,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert::{EstimatorChoice, TargetPolicy};
 use crate::counting::{counted_members, RolloutCounter};
-use crate::running::{self, Event, Work};
+use crate::running::{self, Answer, Event, Work};
 use crate::state::ComputeSlot;
 use crate::{auth, convert, ApiError, AppState};
 
@@ -80,6 +80,49 @@ struct StoredOnnxPolicy {
     noise_std: Vec<f64>,
     action_low: Vec<f64>,
     action_high: Vec<f64>,
+}
+
+/// How a stored request records `target`: an inline MLP whole, or an ONNX model by digest.
+fn stored_policy(target: &TargetPolicy) -> (Option<&MlpPolicy>, Option<StoredOnnxPolicy>) {
+    match target {
+        TargetPolicy::Mlp(p) => (Some(p), None),
+        TargetPolicy::Onnx(p) => (
+            None,
+            Some(StoredOnnxPolicy {
+                sha256: p.digest().to_string(),
+                noise_std: p.noise_std().to_vec(),
+                action_low: p.action_low().to_vec(),
+                action_high: p.action_high().to_vec(),
+            }),
+        ),
+    }
+}
+
+/// One policy of a stored policy-set request.
+#[derive(Serialize)]
+struct StoredSetPolicy<'a> {
+    policy_name: &'a str,
+    policy: Option<&'a MlpPolicy>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    onnx_policy: Option<StoredOnnxPolicy>,
+}
+
+/// A policy-set request as stored beside the result.
+#[derive(Serialize)]
+struct StoredPolicySetRequest<'a> {
+    estimator: &'static str,
+    model_id: i64,
+    policies: Vec<StoredSetPolicy<'a>>,
+    horizon: u32,
+    gamma: f64,
+    rollouts: u64,
+    seed: u64,
+    confidence_level: f64,
+    batch_size: usize,
+    start_states_given: bool,
+    start_state_count: usize,
+    independent_streams: bool,
+    probability_draws: usize,
 }
 
 /// The request as stored beside the result.
@@ -247,26 +290,49 @@ impl Evaluations {
     /// The `EvaluateRemotePolicy` progress and estimate messages of evaluation `record`.
     fn follow_remote(&self, record: EvaluationRecord) -> Result<RemoteStream, ApiError> {
         running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
-            pb::RemoteEvaluationEvent {
-                evaluation_id,
-                event: Some(match event {
-                    Event::Progress(p) => RemoteEvent::Progress(p),
-                    Event::Estimate(e) => RemoteEvent::Estimate(*e),
-                }),
-            }
+            let event = match event {
+                Event::Progress(p) => RemoteEvent::Progress(p),
+                Event::Answer(Answer::Estimate(e)) => RemoteEvent::Estimate(*e),
+                // A retry key names the first request's evaluation, which is a remote one.
+                Event::Answer(Answer::PolicySet(_)) => {
+                    return Err(Status::internal(format!("evaluation {evaluation_id} is a policy set")))
+                }
+            };
+            Ok(pb::RemoteEvaluationEvent { evaluation_id, event: Some(event) })
         })
     }
 
-    /// The `EvaluatePolicy` messages of evaluation `record`.
+    /// The `EvaluatePolicy` (and `WatchEvaluation`) messages of evaluation `record`.
     fn follow(&self, record: EvaluationRecord) -> Result<EvaluateStream, ApiError> {
+        use pb::evaluate_policy_response::Event as Message;
         running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
-            pb::EvaluatePolicyResponse {
-                evaluation_id,
-                event: Some(match event {
-                    Event::Progress(p) => pb::evaluate_policy_response::Event::Progress(p),
-                    Event::Estimate(e) => pb::evaluate_policy_response::Event::Estimate(*e),
+            let event = match event {
+                Event::Progress(p) => Message::Progress(p),
+                Event::Answer(Answer::Estimate(e)) => Message::Estimate(*e),
+                Event::Answer(Answer::PolicySet(set)) => Message::PolicySet(*set),
+            };
+            Ok(pb::EvaluatePolicyResponse { evaluation_id, event: Some(event) })
+        })
+    }
+
+    /// The `EvaluatePolicySet` messages of the policy set `record`.
+    fn follow_set(&self, record: EvaluationRecord) -> Result<PolicySetStream, ApiError> {
+        use pb::evaluate_policy_set_response::Event as Message;
+        running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
+            let event = match event {
+                // Its rollouts count every policy's; a set has no single running value.
+                Event::Progress(p) => Message::Progress(pb::EvaluationProgress {
+                    running_estimate: 0.0,
+                    running_standard_error: 0.0,
+                    ..p
                 }),
-            }
+                Event::Answer(Answer::PolicySet(set)) => Message::Estimate(*set),
+                // A retry key names the first request's evaluation, which is a set.
+                Event::Answer(Answer::Estimate(_)) => {
+                    return Err(Status::internal(format!("evaluation {evaluation_id} is not a policy set")))
+                }
+            };
+            Ok(pb::EvaluatePolicySetResponse { evaluation_id, event: Some(event) })
         })
     }
 
@@ -359,23 +425,12 @@ impl Evaluations {
         remote: Option<RemotePolicy>,
     ) -> Prepared {
         let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
-        let onnx_policy = match &target {
-            Some(TargetPolicy::Onnx(p)) => Some(StoredOnnxPolicy {
-                sha256: p.digest().to_string(),
-                noise_std: p.noise_std().to_vec(),
-                action_low: p.action_low().to_vec(),
-                action_high: p.action_high().to_vec(),
-            }),
-            _ => None,
-        };
+        let (policy, onnx_policy) = target.as_ref().map(stored_policy).unwrap_or_default();
         let request = StoredRequest {
             estimator: "model-based",
             model_id: model_id.0,
             policy_name: &policy_name,
-            policy: match &target {
-                Some(TargetPolicy::Mlp(p)) => Some(p),
-                _ => None,
-            },
+            policy,
             onnx_policy,
             remote_policy: remote.is_some(),
             horizon: config.horizon,
@@ -415,7 +470,12 @@ impl Evaluations {
             let estimate =
                 ope_estimators::evaluate_ensemble(&members, &mut policy, &start_states, &config, &mut on_progress)?;
             tracing::info!(model = %model_id, value = estimate.value, "rollouts done");
-            Ok(convert::StoredResult { estimate, model_id: Some(model_id.0), dataset_id: dataset_id.0, policy_name })
+            Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
+                estimate,
+                model_id: Some(model_id.0),
+                dataset_id: dataset_id.0,
+                policy_name,
+            })))
         });
         Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total, work }
     }
@@ -477,7 +537,12 @@ impl Evaluations {
         let work: Work = Box::new(move |_| {
             let _permit = permit;
             let estimate = ope_estimators::importance_sampling(&dataset, &policy, &config)?;
-            Ok(convert::StoredResult { estimate, model_id, dataset_id: dataset_id.0, policy_name })
+            Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
+                estimate,
+                model_id,
+                dataset_id: dataset_id.0,
+                policy_name,
+            })))
         });
         Ok(Prepared { subject, request_json, rollouts_total: 0, work })
     }
@@ -610,7 +675,12 @@ impl Evaluations {
         let work: Work = Box::new(move |_| {
             let _permit = permit;
             let estimate = compute()?;
-            Ok(convert::StoredResult { estimate, model_id: Some(model_id.0), dataset_id: dataset_id.0, policy_name })
+            Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
+                estimate,
+                model_id: Some(model_id.0),
+                dataset_id: dataset_id.0,
+                policy_name,
+            })))
         });
         Ok(Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total: 0, work })
     }
@@ -768,7 +838,13 @@ impl EvaluationService for Evaluations {
         &self,
         request: Request<pb::EvaluatePolicySetRequest>,
     ) -> Result<Response<Self::EvaluatePolicySetStream>, Status> {
+        let created_by = auth::caller(&request).map(|p| p.name);
         let r = request.into_inner();
+        let request = convert::request_id("request_id", &r.request_id)?
+            .map(|request_id| RequestKey { request_id, digest: convert::policy_set_request_digest(&r) });
+        if let Some(earlier) = self.earlier(created_by.as_deref(), request.as_ref()).await? {
+            return Ok(Response::new(self.follow_set(earlier)?));
+        }
         if convert::estimator(r.estimator)? != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
                 "estimator",
@@ -817,56 +893,68 @@ impl EvaluationService for Evaluations {
             )
             .into());
         }
-        let Plan { permit, model_id, dataset_id, model, config: rollout, start_states, .. } =
+        let Plan { permit, model_id, dataset_id, model, config: rollout, start_states, start_states_given } =
             self.plan(&single).await?;
         for (i, policy) in policies.iter().enumerate() {
             check_policy_shape(policy.as_policy(), &model)
                 .map_err(|e| ApiError::invalid(&format!("policies[{i}]"), e))?;
         }
+        let stored = StoredPolicySetRequest {
+            estimator: "model-based-policy-set",
+            model_id: model_id.0,
+            policies: policies
+                .iter()
+                .zip(&names)
+                .map(|(target, name)| {
+                    let (policy, onnx_policy) = stored_policy(target);
+                    StoredSetPolicy { policy_name: name, policy, onnx_policy }
+                })
+                .collect(),
+            horizon: rollout.horizon,
+            gamma: rollout.gamma,
+            rollouts: rollout.rollouts,
+            seed: rollout.seed,
+            confidence_level: rollout.confidence_level,
+            batch_size: rollout.batch_size,
+            start_states_given,
+            start_state_count: start_states.len() / model.observation_dim(),
+            independent_streams: r.independent_streams,
+            probability_draws,
+        };
+        let request_json = serde_json::to_string(&stored).expect("request serialises");
+        let rollouts_total = rollout.rollouts * policies.len() as u64;
         let config = PolicySetConfig { rollout, random_numbers, probability_draws };
-        let (tx, rx) = mpsc::channel(64);
         let metrics = self.state.metrics.clone();
-        tokio::spawn(async move {
-            let progress_tx = tx.clone();
-            let job_config = config.clone();
-            let outcome = tokio::task::spawn_blocking(move || {
-                let _permit = permit;
-                let mut rollouts = RolloutCounter::new(metrics.rollouts());
-                let mut on_progress = |p: &PolicySetProgress| {
-                    rollouts.update(p.rollouts_done);
-                    let message = pb::EvaluatePolicySetResponse {
-                        event: Some(pb::evaluate_policy_set_response::Event::Progress(pb::EvaluationProgress {
-                            rollouts_done: p.rollouts_done,
-                            rollouts_total: p.rollouts_total,
-                            running_estimate: 0.0,
-                            running_standard_error: 0.0,
-                        })),
-                    };
-                    if progress_tx.blocking_send(Ok(message)).is_ok() {
-                        ControlFlow::Continue
-                    } else {
-                        ControlFlow::Stop
-                    }
-                };
-                let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
-                let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
-                let mut refs: Vec<&mut dyn Policy> = policies.iter_mut().map(TargetPolicy::as_policy_mut).collect();
-                ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &job_config, &mut on_progress)
-            })
-            .await
-            .map_err(|e| ApiError::Internal(format!("evaluation task failed: {e}")))
-            .and_then(|result| result.map_err(ApiError::from));
-            let last = outcome.map(|set| {
-                tracing::info!(model = %model_id, policies = names.len(), "policy set evaluated");
-                let estimate =
-                    convert::policy_set_estimate(&set, &names, model_id.0, dataset_id.0, config.probability_draws);
-                pb::EvaluatePolicySetResponse {
-                    event: Some(pb::evaluate_policy_set_response::Event::Estimate(estimate)),
-                }
-            });
-            let _ = tx.send(last.map_err(Status::from)).await;
+        let work: Work = Box::new(move |reporter| {
+            let _permit = permit;
+            let mut rollouts = RolloutCounter::new(metrics.rollouts());
+            let mut on_progress = |p: &PolicySetProgress| {
+                rollouts.update(p.rollouts_done);
+                reporter.progress(pb::EvaluationProgress {
+                    rollouts_done: p.rollouts_done,
+                    rollouts_total: p.rollouts_total,
+                    running_estimate: 0.0,
+                    running_standard_error: 0.0,
+                })
+            };
+            let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
+            let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
+            let mut stoppable: Vec<_> = policies.iter_mut().map(|p| reporter.stoppable(p.as_policy_mut())).collect();
+            let mut refs: Vec<&mut dyn Policy> = stoppable.iter_mut().map(|p| p as &mut dyn Policy).collect();
+            let set =
+                ope_estimators::evaluate_policy_set(&members, &mut refs, &start_states, &config, &mut on_progress)?;
+            tracing::info!(model = %model_id, policies = names.len(), "policy set evaluated");
+            Ok(convert::Computed::PolicySet(Box::new(convert::policy_set_estimate(
+                &set,
+                &names,
+                model_id.0,
+                dataset_id.0,
+                config.probability_draws,
+            ))))
         });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let prepared = Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total, work };
+        let record = self.start(prepared, Caller { created_by, request }).await?;
+        Ok(Response::new(self.follow_set(record)?))
     }
 
     type EvaluateRemotePolicyStream = RemoteStream;

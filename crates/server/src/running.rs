@@ -30,17 +30,24 @@ pub(crate) const PROGRESS_SAVE_INTERVAL: Duration = Duration::from_secs(2);
 /// How often a watcher polls the store for an evaluation that runs in another process.
 const STORE_POLL_INTERVAL: Duration = Duration::from_secs(1);
 
+/// What a successful evaluation answers: one policy's estimate, or a policy set's ranking.
+#[derive(Debug, Clone)]
+pub(crate) enum Answer {
+    Estimate(Box<pb::ValueEstimate>),
+    PolicySet(Box<pb::PolicySetEstimate>),
+}
+
 /// What the watchers of an evaluation see: its latest progress, then how it ended.
 #[derive(Debug, Clone)]
 pub(crate) enum Snapshot {
     Progress(pb::EvaluationProgress),
-    Finished(Result<Box<pb::ValueEstimate>, Status>),
+    Finished(Result<Answer, Status>),
 }
 
-/// What a watcher is told: progress, or the estimate (the last message).
+/// What a watcher is told: progress, or the answer (the last message).
 pub(crate) enum Event {
     Progress(pb::EvaluationProgress),
-    Estimate(Box<pb::ValueEstimate>),
+    Answer(Answer),
 }
 
 /// Progress as stored with the evaluation. The running figures are `None` before the first batch
@@ -192,7 +199,7 @@ impl Policy for StoppablePolicy<'_> {
 }
 
 /// The computation of one evaluation: runs on the blocking pool and gives the result to store.
-pub(crate) type Work = Box<dyn FnOnce(&Reporter) -> Result<convert::StoredResult, ApiError> + Send>;
+pub(crate) type Work = Box<dyn FnOnce(&Reporter) -> Result<convert::Computed, ApiError> + Send>;
 
 /// Runs `work` as the stored running evaluation `record`, to the end whatever its watchers do:
 /// progress saved every [`PROGRESS_SAVE_INTERVAL`], the outcome stored once, then told to the
@@ -240,7 +247,7 @@ async fn compute_saving_progress(
     id: EvaluationId,
     work: Work,
     reporter: Reporter,
-) -> (Result<convert::StoredResult, ApiError>, bool) {
+) -> (Result<convert::Computed, ApiError>, bool) {
     let updates = reporter.updates.clone();
     let cancel = reporter.cancel.clone();
     let mut computation = tokio::task::spawn_blocking(move || {
@@ -269,14 +276,13 @@ async fn compute_saving_progress(
 /// What is stored of a finished computation, and what its watchers are told.
 fn outcome_of(
     id: EvaluationId,
-    result: Result<convert::StoredResult, ApiError>,
+    result: Result<convert::Computed, ApiError>,
     was_cancelled: bool,
-) -> (EvaluationOutcome, Result<Box<pb::ValueEstimate>, Status>) {
+) -> (EvaluationOutcome, Result<Answer, Status>) {
     match result {
-        Ok(result) => {
-            let estimate = convert::estimate(&result);
-            let result_json = serde_json::to_string(&result).expect("result serialises");
-            (EvaluationOutcome::Succeeded { result_json }, Ok(Box::new(estimate)))
+        Ok(computed) => {
+            let result_json = computed.result_json();
+            (EvaluationOutcome::Succeeded { result_json }, Ok(computed.answer()))
         }
         Err(_) if was_cancelled => (EvaluationOutcome::Cancelled, Err(cancelled(id))),
         Err(e) => {
@@ -313,19 +319,19 @@ async fn store_outcome(
 pub(crate) type Followed<M> = std::pin::Pin<Box<dyn Stream<Item = Result<M, Status>> + Send>>;
 
 /// The messages of one evaluation as the watcher of `record` sees them, built by `message` from
-/// the evaluation id and each progress or estimate; the stream ends with the estimate or the
-/// status the evaluation ended with.
+/// the evaluation id and each progress or answer (a message type without room for the answer
+/// gives a status); the stream ends with the answer or the status the evaluation ended with.
 pub(crate) fn follow<M: Send + 'static>(
     store: Store,
     running: &RunningEvaluations,
     record: EvaluationRecord,
-    message: fn(i64, Event) -> M,
+    message: fn(i64, Event) -> Result<M, Status>,
 ) -> Result<Followed<M>, ApiError> {
     let id = record.id;
     if let Some(updates) = running.updates(id) {
         return Ok(Box::pin(watched(updates).map(move |snapshot| match snapshot {
-            Snapshot::Progress(p) => Ok(message(id.0, Event::Progress(p))),
-            Snapshot::Finished(Ok(estimate)) => Ok(message(id.0, Event::Estimate(estimate))),
+            Snapshot::Progress(p) => message(id.0, Event::Progress(p)),
+            Snapshot::Finished(Ok(answer)) => message(id.0, Event::Answer(answer)),
             Snapshot::Finished(Err(status)) => Err(status),
         })));
     }
@@ -346,11 +352,14 @@ pub(crate) fn follow<M: Send + 'static>(
             let item = match current.state {
                 EvaluationState::Running => {
                     let progress = stored_progress(&current).unwrap_or_default();
-                    return Some((Ok(message(id.0, Event::Progress(progress))), Some(current)));
+                    return Some((message(id.0, Event::Progress(progress)), Some(current)));
                 }
                 EvaluationState::Succeeded => match convert::evaluation(&current) {
                     Ok(pb::Evaluation { estimate: Some(estimate), .. }) => {
-                        Ok(message(id.0, Event::Estimate(Box::new(estimate))))
+                        message(id.0, Event::Answer(Answer::Estimate(Box::new(estimate))))
+                    }
+                    Ok(pb::Evaluation { policy_set: Some(set), .. }) => {
+                        message(id.0, Event::Answer(Answer::PolicySet(Box::new(set))))
                     }
                     Ok(_) => Err(Status::internal(format!("evaluation {id} succeeded without an estimate"))),
                     Err(e) => Err(Status::from(e)),

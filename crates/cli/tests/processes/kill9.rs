@@ -490,6 +490,7 @@ async fn evaluate(
                     }
                     break;
                 }
+                Some(pb::evaluate_policy_response::Event::PolicySet(_)) => panic!("not a policy set"),
                 None => {}
             },
             Ok(None) => panic!("the evaluation stream ended without an estimate"),
