@@ -33,11 +33,22 @@ struct Figures {
     elapsed: Duration,
 }
 
-/// The resident memory of this process, in bytes (`VmRSS` of `/proc/self/status`).
-fn rss() -> u64 {
+/// A memory figure of this process from `/proc/self/status`, in bytes.
+fn status_bytes(field: &str) -> u64 {
     let status = std::fs::read_to_string("/proc/self/status").expect("/proc/self/status");
-    let line = status.lines().find(|l| l.starts_with("VmRSS:")).expect("VmRSS");
+    let line = status.lines().find(|l| l.starts_with(field)).unwrap_or_else(|| panic!("{field}"));
     line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 1024
+}
+
+/// The resident memory of this process (`VmRSS`): anonymous memory and mapped file pages.
+fn rss() -> u64 {
+    status_bytes("VmRSS:")
+}
+
+/// The anonymous part of the resident memory (`RssAnon`): the heap, which a spilled upload's
+/// bytes do not weigh on.
+fn anonymous_rss() -> u64 {
+    status_bytes("RssAnon:")
 }
 
 fn tasks() -> usize {
@@ -248,6 +259,60 @@ async fn figures() {
     );
     let held = f.trimmed_rss.saturating_sub(f.baseline_rss);
     assert!(held < (f.peak_rss - f.baseline_rss) / 2, "{held} bytes still held after the load");
+}
+
+/// The spill's figure: one large MCAP upload, with the peak of the process's anonymous memory
+/// beside the upload's size and its decoded columns' (run alone, as for `figures`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "measures; run alone: cargo test --test integration load::spill_figures -- --ignored --nocapture"]
+async fn spill_figures() {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::Arc;
+    let service = common::start(Default::default(), None).await;
+    let client = service.client().clone();
+    let dataset = common::demo_dataset(20_000, 3);
+    let bytes = common::mcap_bytes(&dataset);
+    let steps = dataset.len();
+    // Observations, next observations, actions and rewards as f32, the log-density as f64.
+    let columns = steps * ((2 * dataset.observation_dim + dataset.action_dim + 1) * 4 + 8);
+    drop(dataset);
+    // SAFETY: malloc_trim only returns free pages to the system.
+    unsafe { libc::malloc_trim(0) };
+    let (baseline_anon, baseline_rss) = (anonymous_rss(), rss());
+    let (peak_anon, peak_rss, done) =
+        (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicBool::new(false)));
+    let sampler = {
+        let (peak_anon, peak_rss, done) = (peak_anon.clone(), peak_rss.clone(), done.clone());
+        std::thread::spawn(move || {
+            while !done.load(Ordering::Acquire) {
+                peak_anon.fetch_max(anonymous_rss(), Ordering::AcqRel);
+                peak_rss.fetch_max(rss(), Ordering::AcqRel);
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        })
+    };
+    let started = Instant::now();
+    let stored = client.upload_mcap("spilled", "", &bytes).await.expect("upload");
+    let took = started.elapsed();
+    done.store(true, Ordering::Release);
+    sampler.join().unwrap();
+    assert_eq!(stored.statistics.map(|s| s.steps as usize), Some(steps));
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    let (anon, resident) = (peak_anon.load(Ordering::Acquire), peak_rss.load(Ordering::Acquire));
+    println!(
+        "spill: one MCAP upload of {:.1} MiB ({steps} steps, {:.1} MiB of decoded columns) in {:.1} s; \
+         anonymous memory {:.0} → peak {:.0} MiB (+{:.0}), resident {:.0} → peak {:.0} MiB (+{:.0})",
+        mib(bytes.len() as u64),
+        mib(columns as u64),
+        took.as_secs_f64(),
+        mib(baseline_anon),
+        mib(anon),
+        mib(anon.saturating_sub(baseline_anon)),
+        mib(baseline_rss),
+        mib(resident),
+        mib(resident.saturating_sub(baseline_rss)),
+    );
+    service.shutdown().await.expect("shutdown");
 }
 
 /// One connection holds at most `max_streams_per_connection` calls at once: a call beyond them
