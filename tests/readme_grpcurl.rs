@@ -79,6 +79,7 @@ async fn the_readme_grpcurl_sequence_runs_as_documented() {
         ("ope.v1.TrainingService/WatchJob", "OK"),
         ("ope.v1.EvaluationService/EvaluatePolicy", "OK"),
         ("ope.v1.EvaluationService/EvaluatePolicySet", "OK"),
+        ("ope.v1.EvaluationService/GetEvaluation", "OK"),
         ("ope.v1.TrainingService/CreateTrainingJob", "OK"),
     ];
     let expected: Vec<(String, String)> = expected.iter().map(|(m, c)| (m.to_string(), c.to_string())).collect();
@@ -100,6 +101,10 @@ async fn the_readme_grpcurl_sequence_runs_as_documented() {
     assert_eq!(last(&calls[15])["estimate"]["estimator"], "fqe", "{}", calls[15]);
     let ranked = last(&calls[16])["estimate"]["policies"].as_array().map(Vec::len);
     assert_eq!(ranked, Some(3), "{}", calls[16]);
+    let set_id = last(&calls[16])["evaluationId"].clone();
+    assert_eq!(set_id, "5", "the README names the set evaluation 5: {}", calls[16]);
+    let stored = last(&calls[17]);
+    assert_eq!(stored["policySet"]["policies"].as_array().map(Vec::len), Some(3), "{stored}");
     service.shutdown().await.expect("shutdown");
 }
 
