@@ -210,3 +210,60 @@ async fn fqe_and_dr_are_trained_as_a_job_and_estimate_the_closed_form_value() {
     assert_eq!(e.interval, e.importance.unwrap().bernstein_interval);
     service.shutdown().await.expect("shutdown");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_based_dr_corrects_a_transition_model_with_the_logged_episodes() {
+    let service = common::start_with_worker().await;
+    let client = service.client();
+    let uploaded = client.upload_mcap("lg", "", &common::mcap_bytes(&common::demo_dataset(300, 21))).await.unwrap();
+    let truth = LinearGaussian::demo().exact_value(&target(), HORIZON as usize, 1.0).unwrap();
+    let policy = target().to_mlp().unwrap();
+    // A Gaussian model trained for a few steps only: its own value is off.
+    let model = client.train(common::gaussian_job(uploaded.id, 30, 2), |_| {}).await.expect("train").model.id;
+    let model_based =
+        pb::EvaluatePolicyRequest { rollouts: 2000, ..request(model, &policy, pb::Estimator::ModelBased) };
+    let (_, plain, _) = common::evaluate(client, model_based).await.unwrap();
+
+    let (progress, dr, id) = common::evaluate(client, request(model, &policy, pb::Estimator::ModelDr)).await.unwrap();
+    // 300 episodes of 50 steps at H = 10: 10 Q, 9 V(s') and one V(s₀) per episode, 4 rollouts each.
+    assert_eq!(progress.last().map(|p| (p.rollouts_done, p.rollouts_total)), Some((24_000, 24_000)));
+    assert_eq!(
+        (dr.estimator.as_str(), dr.model_id, dr.dataset_id),
+        ("doubly-robust/model-gaussian", model, uploaded.id)
+    );
+    let diag = dr.importance.as_ref().expect("the weights' diagnostics");
+    assert!(diag.propensities_logged && diag.effective_sample_size > 50.0, "{diag:?}");
+    // Within 4 of its standard errors of the exact value (an unbiased estimate with a correct
+    // standard error misses that with probability 6·10⁻⁵), and closer than the model's own value.
+    eprintln!("truth {truth:.3}; model {:.3}; model-based DR {:.3} ± {:.3}", plain.value, dr.value, dr.standard_error);
+    assert!(
+        (dr.value - truth).abs() < 4.0 * dr.standard_error,
+        "DR {:.3} ± {:.3} vs {truth:.3}",
+        dr.value,
+        dr.standard_error
+    );
+    assert!((plain.value - truth).abs() > 4.0 * dr.standard_error, "the model alone is off: {:.3}", plain.value);
+    let stored = client.evaluation().get_evaluation(pb::GetEvaluationRequest { id }).await.unwrap().into_inner();
+    assert!(stored.request_json.contains(r#""rollouts_per_value":4"#), "{}", stored.request_json);
+
+    // What it refuses.
+    let refused =
+        |request: pb::EvaluatePolicyRequest| async move { status_of(common::evaluate(client, request).await) };
+    let s = refused(pb::EvaluatePolicyRequest {
+        dataset_id: Some(uploaded.id),
+        ..request(model, &policy, pb::Estimator::ModelDr)
+    })
+    .await;
+    assert_eq!((s.code(), s.message().starts_with("dataset_id:")), (Code::InvalidArgument, true), "{}", s.message());
+    let s =
+        refused(pb::EvaluatePolicyRequest { rollouts: 5000, ..request(model, &policy, pb::Estimator::ModelDr) }).await;
+    assert_eq!((s.code(), s.message().starts_with("rollouts:")), (Code::InvalidArgument, true), "{}", s.message());
+    let deterministic = LinearPolicy { noise_std: vec![0.0], ..target() }.to_mlp().unwrap();
+    let s = refused(request(model, &deterministic, pb::Estimator::ModelDr)).await;
+    assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
+    let fqe = client.train(fqe_job(uploaded.id, &policy, 50), |_| {}).await.expect("fqe").model.id;
+    let s = refused(request(fqe, &policy, pb::Estimator::ModelDr)).await;
+    assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
+    assert!(s.message().contains("transition model"), "{}", s.message());
+    service.shutdown().await.expect("shutdown");
+}

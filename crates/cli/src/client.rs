@@ -194,6 +194,9 @@ pub enum EstimatorArg {
     Fqe,
     /// Per-decision weighted doubly robust with an FQE model's Q (--model).
     Dr,
+    /// The same with a transition model's Q, by rollouts from the logged steps (--model;
+    /// --rollouts per value, default 4).
+    ModelDr,
 }
 
 impl EstimatorArg {
@@ -204,6 +207,7 @@ impl EstimatorArg {
             EstimatorArg::Wis => pb::Estimator::Wis,
             EstimatorArg::Fqe => pb::Estimator::Fqe,
             EstimatorArg::Dr => pb::Estimator::Dr,
+            EstimatorArg::ModelDr => pb::Estimator::ModelDr,
         }
     }
 }
@@ -298,9 +302,10 @@ pub struct EvaluateArgs {
     /// Discount γ.
     #[arg(long, default_value_t = 1.0)]
     pub gamma: f64,
-    /// Monte Carlo rollouts (model-based).
-    #[arg(long, default_value_t = 1000)]
-    pub rollouts: u32,
+    /// Monte Carlo rollouts: model-based, in all (default 1000); model-dr, per Q or V value
+    /// (default 4).
+    #[arg(long)]
+    pub rollouts: Option<u32>,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -690,14 +695,15 @@ fn print_job(job: &pb::Job) {
 
 pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
     let (policy_name, policy) = policy_file_message(&args.policy, &args.onnx)?;
-    let model_based = args.estimator == EstimatorArg::ModelBased;
+    let rolls_out = matches!(args.estimator, EstimatorArg::ModelBased | EstimatorArg::ModelDr);
     let request = pb::EvaluatePolicyRequest {
         model_id: args.model.unwrap_or(0),
         dataset_id: args.dataset,
         policy: Some(policy),
         horizon: args.horizon,
         gamma: args.gamma,
-        rollouts: if model_based { args.rollouts } else { 0 },
+        // Unset, the service's default for the estimator.
+        rollouts: if rolls_out { args.rollouts.unwrap_or(0) } else { 0 },
         seed: args.seed,
         confidence_level: args.level,
         estimator: args.estimator.proto() as i32,

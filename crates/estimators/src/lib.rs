@@ -24,6 +24,8 @@
 //! - [`doubly_robust`] is the per-decision weighted doubly robust estimate (WDR) on the same
 //!   weights, with the [`ControlVariates`] of a fitted Q-function (`ope-fqe`), and
 //!   [`fitted_q_estimate`] the FQE value of start states with a bootstrap interval;
+//!   [`model_control_variates`] gives it the Q-function of a transition model instead, by
+//!   rollouts of the target from every logged step (model-based DR);
 //! - [`self_check`] scores a trained model on its held-out episodes without ground truth: the
 //!   fitted behaviour policy's model value against the logged returns, the energy score of
 //!   sampled next states, and the termination probabilities' calibration.
@@ -59,6 +61,7 @@ mod behavior;
 mod distribution;
 mod fitted_q;
 mod importance;
+mod model_control;
 mod policy_set;
 mod rollout;
 mod self_check;
@@ -70,6 +73,7 @@ pub use importance::{
     check_importance_inputs, default_log_weight_clip, doubly_robust, importance_sampling, ControlVariates,
     ImportanceConfig, Weighting,
 };
+pub use model_control::{control_value_count, model_control_variates, ControlProgress, ModelControlConfig};
 pub use policy_set::{
     evaluate_policy_set, PairwiseDifference, PolicySetConfig, PolicySetEstimate, PolicySetProgress, RandomNumbers,
     RankedPolicy, DEFAULT_PROBABILITY_DRAWS, MAX_POLICIES, MAX_PROBABILITY_DRAWS, MIN_POLICIES,

@@ -357,6 +357,8 @@ pub(crate) enum EstimatorChoice {
     FittedQ,
     /// Per-decision weighted doubly robust over logged episodes with an FQE model's Q.
     DoublyRobust,
+    /// The same with a transition model's Q, by rollouts from the logged steps.
+    ModelDoublyRobust,
 }
 
 /// What `EvaluatePolicyRequest.interval_method` asks for; `None` for the estimator's default.
@@ -378,6 +380,7 @@ pub(crate) fn estimator(value: i32) -> Result<EstimatorChoice, ApiError> {
         Ok(pb::Estimator::Wis) => EstimatorChoice::Importance(Weighting::Trajectory),
         Ok(pb::Estimator::Fqe) => EstimatorChoice::FittedQ,
         Ok(pb::Estimator::Dr) => EstimatorChoice::DoublyRobust,
+        Ok(pb::Estimator::ModelDr) => EstimatorChoice::ModelDoublyRobust,
         Err(_) => return Err(ApiError::invalid("estimator", format!("unknown value {value}"))),
     })
 }

@@ -8,8 +8,8 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 use futures::{Stream, StreamExt};
 use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
-    ControlVariates, FittedQConfig, ImportanceConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig,
-    RolloutProgress, Weighting,
+    ControlProgress, ControlVariates, FittedQConfig, ImportanceConfig, ModelControlConfig, PolicySetConfig,
+    PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
 };
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -686,6 +686,170 @@ impl Evaluations {
     }
 }
 
+/// Rollouts per Q or V value of a model-based DR request that names none.
+const MODEL_DR_ROLLOUTS: u32 = 4;
+/// The most rollouts per value a model-based DR request may ask for.
+const MAX_MODEL_DR_ROLLOUTS: u32 = 1000;
+
+/// A model-based doubly robust request as stored beside the result.
+#[derive(Serialize)]
+struct StoredModelDrRequest<'a> {
+    estimator: &'static str,
+    model_id: i64,
+    dataset_id: i64,
+    policy_name: &'a str,
+    policy: &'a MlpPolicy,
+    horizon: u32,
+    gamma: f64,
+    confidence_level: f64,
+    rollouts_per_value: u32,
+    batch_size: usize,
+    seed: u64,
+    log_weight_clip: Option<f64>,
+    interval_method: IntervalMethod,
+}
+
+impl Evaluations {
+    /// Validates a model-based doubly robust request and prepares, on the compute pool, the
+    /// rollouts of the transition model's Q and V from the logged steps and the weighted estimate.
+    async fn model_doubly_robust(
+        &self,
+        r: &pb::EvaluatePolicyRequest,
+        policy: MlpPolicy,
+        policy_name: String,
+    ) -> Result<Prepared, ApiError> {
+        const NAME: &str = "ESTIMATOR_MODEL_DR";
+        if r.dataset_id.is_some() {
+            return Err(ApiError::invalid(
+                "dataset_id",
+                format!("{NAME} weights the model's training dataset; leave dataset_id unset"),
+            ));
+        }
+        if r.start_states.as_ref().is_some_and(|s| !s.observations.is_empty()) {
+            return Err(ApiError::invalid(
+                "start_states",
+                format!("must be unset: {NAME} weights the logged episodes from their own start states"),
+            ));
+        }
+        no_return_levels(r, NAME)?;
+        let rollouts_per_value = if r.rollouts == 0 { MODEL_DR_ROLLOUTS } else { r.rollouts };
+        if rollouts_per_value > MAX_MODEL_DR_ROLLOUTS {
+            return Err(ApiError::invalid(
+                "rollouts",
+                format!("{NAME} takes 1 to {MAX_MODEL_DR_ROLLOUTS} rollouts per value (got {rollouts_per_value})"),
+            ));
+        }
+        let batch_size = match r.batch_size as usize {
+            0 => RolloutConfig::DEFAULT_BATCH_SIZE,
+            n if n > MAX_BATCH_SIZE => {
+                return Err(ApiError::invalid("batch_size", format!("{n} exceeds the limit of {MAX_BATCH_SIZE}")))
+            }
+            n => n,
+        };
+        let defaults = RolloutConfig::default();
+        let config = ImportanceConfig {
+            weighting: Weighting::PerDecision,
+            horizon: r.horizon,
+            gamma: if r.gamma == 0.0 { 1.0 } else { r.gamma },
+            confidence_level: if r.confidence_level == 0.0 { defaults.confidence_level } else { r.confidence_level },
+            log_weight_clip: r.log_weight_clip,
+            interval_method: importance_interval(r)?,
+        };
+        config.validate()?;
+        let max_horizon = self.state.limits.max_horizon;
+        if config.horizon > max_horizon {
+            return Err(ApiError::invalid("horizon", format!("{} exceeds the limit of {max_horizon}", config.horizon)));
+        }
+        if r.model_id == 0 {
+            return Err(ApiError::invalid("model_id", format!("{NAME} needs the id of a transition model")));
+        }
+        let permit = self.state.compute_permit().await?;
+        let model_id = ModelId(r.model_id);
+        let (record, model) = self.state.model(model_id).await?;
+        if model.transition_members().is_none() {
+            return Err(ApiError::FailedPrecondition(format!(
+                "model {model_id} is a fitted Q-function (kind {}); {NAME} needs a transition model (ESTIMATOR_DR \
+                 takes an FQE model)",
+                record.kind
+            )));
+        }
+        check_policy_dims(&policy, model.observation_dim(), model.action_dim())?;
+        let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+        ope_estimators::check_importance_inputs(&dataset, &policy, &config)?;
+        let control_config = ModelControlConfig {
+            horizon: config.horizon,
+            gamma: config.gamma,
+            rollouts_per_value,
+            batch_size,
+            seed: r.seed,
+        };
+        let rollouts_total =
+            u64::from(rollouts_per_value) * ope_estimators::control_value_count(&dataset, config.horizon) as u64;
+        if rollouts_total > self.state.limits.max_rollouts {
+            return Err(ApiError::invalid(
+                "rollouts",
+                format!(
+                    "{rollouts_per_value} per value make {rollouts_total} rollouts for this dataset and horizon, over \
+                     the limit of {}",
+                    self.state.limits.max_rollouts
+                ),
+            ));
+        }
+        let request = StoredModelDrRequest {
+            estimator: "model-dr",
+            model_id: model_id.0,
+            dataset_id: record.dataset_id.0,
+            policy_name: &policy_name,
+            policy: &policy,
+            horizon: config.horizon,
+            gamma: config.gamma,
+            confidence_level: config.confidence_level,
+            rollouts_per_value,
+            batch_size,
+            seed: r.seed,
+            log_weight_clip: config.log_weight_clip,
+            interval_method: config.interval_method,
+        };
+        let request_json = serde_json::to_string(&request).expect("request serialises");
+        let metrics = self.state.metrics.clone();
+        let dataset_id = record.dataset_id;
+        let work: Work = Box::new(move |reporter| {
+            let _permit = permit;
+            let mut rollouts = RolloutCounter::new(metrics.rollouts());
+            let mut on_progress = |p: &ControlProgress| {
+                rollouts.update(p.rollouts_done);
+                reporter.progress(pb::EvaluationProgress {
+                    rollouts_done: p.rollouts_done,
+                    rollouts_total: p.rollouts_total,
+                    running_estimate: 0.0,
+                    running_standard_error: 0.0,
+                })
+            };
+            let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
+            let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
+            let mut target = policy.clone();
+            let mut stoppable = reporter.stoppable(&mut target);
+            let control = ope_estimators::model_control_variates(
+                &members,
+                &mut stoppable,
+                &dataset,
+                &control_config,
+                &mut on_progress,
+            )?;
+            let mut estimate = ope_estimators::doubly_robust(&dataset, &policy, &config, &control)?;
+            estimate.estimator = format!("doubly-robust/model-{}", members.first().map_or("", |m| m.kind()));
+            tracing::info!(model = %model_id, value = estimate.value, "model-based DR done");
+            Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
+                estimate,
+                model_id: Some(model_id.0),
+                dataset_id: dataset_id.0,
+                policy_name,
+            })))
+        });
+        Ok(Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total, work })
+    }
+}
+
 /// The FQE or DR computation of [`Evaluations::fitted_q`], before its slot is taken.
 type FittedQWork = Box<dyn FnOnce() -> Result<ope_core::ValueEstimate, ApiError> + Send>;
 
@@ -798,7 +962,8 @@ impl EvaluationService for Evaluations {
         };
         let answer = |record: EvaluationRecord| -> Result<EvaluateStream, ApiError> {
             let stream = self.follow(record)?;
-            Ok(if choice == EstimatorChoice::ModelBased { stream } else { estimate_only(stream) })
+            let rolls_out = matches!(choice, EstimatorChoice::ModelBased | EstimatorChoice::ModelDoublyRobust);
+            Ok(if rolls_out { stream } else { estimate_only(stream) })
         };
         if let Some(earlier) = self.earlier(created_by.as_deref(), request.as_ref()).await? {
             // A retry follows the first request's evaluation: its stored estimate as the only
@@ -817,6 +982,9 @@ impl EvaluationService for Evaluations {
         let prepared = match choice {
             EstimatorChoice::Importance(weighting) => {
                 self.importance(&r, weighting, convert::policy(policy_message)?, name).await?
+            }
+            EstimatorChoice::ModelDoublyRobust => {
+                self.model_doubly_robust(&r, convert::policy(policy_message)?, name).await?
             }
             EstimatorChoice::FittedQ | EstimatorChoice::DoublyRobust => {
                 self.fitted_q(&r, choice, convert::policy(policy_message)?, name).await?
