@@ -58,8 +58,9 @@ struct RunArgs {
     service: ServiceArgs,
     /// Estimators to benchmark, comma separated: model kinds (`KIND-ensembleK` trains a bootstrap
     /// ensemble of K), `pdwis` and `wis` (importance sampling of the logged episodes; nothing
-    /// is trained, and deterministic targets are skipped), or `fqe` and `dr` (an FQE model trained
-    /// per target policy, shared by the two; DR skips deterministic targets).
+    /// is trained, and deterministic targets are skipped), `fqe` and `dr` (an FQE model trained
+    /// per target policy, shared by the two; DR skips deterministic targets), or `KIND+dr`
+    /// (model-based DR with the model `KIND` trains, as in `gaussian+dr`).
     #[arg(long, value_delimiter = ',', default_value = "gaussian,cdsb")]
     estimators: Vec<String>,
     /// Quick (small models, 200 rollouts) or full (each kind's defaults, 1000 rollouts).
@@ -81,6 +82,9 @@ struct RunArgs {
     /// Rollouts per evaluation in the paper's unit (default: as `--rollouts`).
     #[arg(long)]
     secondary_rollouts: Option<u32>,
+    /// Rollouts per Q or V value of model-based DR (`KIND+dr`; default: the service's, 4).
+    #[arg(long)]
+    model_dr_rollouts: Option<u32>,
     /// Seed of training and evaluation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -192,6 +196,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         settings.rollouts = n;
     }
     settings.secondary_rollouts = args.secondary_rollouts;
+    settings.model_dr_rollouts = args.model_dr_rollouts;
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);

@@ -42,6 +42,7 @@ impl Mode {
                 rollouts: 200,
                 secondary: false,
                 secondary_rollouts: None,
+                model_dr_rollouts: None,
                 seed: 0,
             },
             Mode::Full => RunSettings {
@@ -53,6 +54,7 @@ impl Mode {
                 rollouts: 1000,
                 secondary: true,
                 secondary_rollouts: None,
+                model_dr_rollouts: None,
                 seed: 0,
             },
         }
@@ -119,6 +121,9 @@ pub struct RunSettings {
     pub fqe: FqeSettings,
     /// Monte Carlo rollouts per evaluation.
     pub rollouts: u32,
+    /// Rollouts per Q or V value of model-based DR (`KIND+dr`); `None` takes the service's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_dr_rollouts: Option<u32>,
     /// Also evaluate in the paper's unit (γ = 0.99 over the time limit).
     pub secondary: bool,
     /// Rollouts per evaluation in the paper's unit, when not `rollouts` (its horizon is the time

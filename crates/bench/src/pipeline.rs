@@ -6,7 +6,7 @@ use ope_proto::v1 as pb;
 
 use std::collections::HashMap;
 
-use crate::request::{fitted_q_estimator, importance_estimator, Subject};
+use crate::request::{fitted_q_estimator, importance_estimator, model_dr_base, Subject};
 use crate::{
     cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
     ImportanceSummary, PolicyEstimate, RunSettings, Service, SettingResult, SkippedPolicy, SpeedResult, Task,
@@ -123,8 +123,10 @@ async fn evaluate_setting(
             }
         };
         let request = settings.evaluation_request(subject, target, setting.horizon, setting.gamma);
-        let weighted =
-            matches!(subject, Subject::Importance { .. } | Subject::FittedQ { estimator: pb::Estimator::Dr, .. });
+        let weighted = matches!(
+            subject,
+            Subject::Importance { .. } | Subject::ModelDr(_) | Subject::FittedQ { estimator: pb::Estimator::Dr, .. }
+        );
         let (e, wall_s) = match evaluate(service, request).await {
             Ok(answer) => answer,
             // Importance sampling and DR refuse what they cannot weight (a deterministic target);
@@ -238,6 +240,11 @@ pub async fn run_task(
         let (subject, training) = match (importance_estimator(estimator), fitted_q_estimator(estimator)) {
             (Some(is), _) => (Some(Subject::Importance { dataset_id: dataset.id, estimator: is }), None),
             (_, Some(_)) => (None, None),
+            _ if model_dr_base(estimator).is_some() => {
+                let base = model_dr_base(estimator).expect("a model-based DR name");
+                let (model_id, training) = train(service, task, settings, base, dataset.id, log).await?;
+                (Some(Subject::ModelDr(model_id)), Some(training))
+            }
             _ => {
                 let (model_id, training) = train(service, task, settings, estimator, dataset.id, log).await?;
                 (Some(Subject::Model(model_id)), Some(training))
@@ -271,7 +278,7 @@ pub async fn run_task(
         estimators.push(EstimatorResult {
             estimator: estimator.clone(),
             model_id: match subject {
-                Some(Subject::Model(id)) => Some(id),
+                Some(Subject::Model(id) | Subject::ModelDr(id)) => Some(id),
                 _ => None,
             },
             training,

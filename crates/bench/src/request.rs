@@ -10,6 +10,8 @@ use crate::{BenchError, RunSettings, TaskPolicy};
 pub(crate) enum Subject {
     /// Rollouts through a trained model.
     Model(i64),
+    /// Model-based doubly robust: the logged episodes weighted, with that model's Q.
+    ModelDr(i64),
     /// Importance sampling (`estimator`) over a dataset's logged episodes.
     Importance {
         /// The uploaded dataset.
@@ -24,6 +26,12 @@ pub(crate) enum Subject {
         /// FQE or DR.
         estimator: pb::Estimator,
     },
+}
+
+/// The model-based estimator behind `name` when it asks for model-based DR (`KIND+dr`, as in
+/// `gaussian+dr`): the transition model is trained as for `KIND`, then weighted.
+pub(crate) fn model_dr_base(name: &str) -> Option<&str> {
+    name.strip_suffix("+dr")
 }
 
 /// The estimator named `name` (`fqe`, `dr`) that needs an FQE model per target policy.
@@ -179,6 +187,13 @@ impl RunSettings {
             Subject::Model(model_id) => {
                 pb::EvaluatePolicyRequest { model_id, rollouts: self.rollouts, seed: self.seed, ..request }
             }
+            Subject::ModelDr(model_id) => pb::EvaluatePolicyRequest {
+                model_id,
+                estimator: pb::Estimator::ModelDr as i32,
+                rollouts: self.model_dr_rollouts.unwrap_or(0),
+                seed: self.seed,
+                ..request
+            },
             // The default log-weight clip; importance sampling draws nothing, so no seed.
             Subject::Importance { dataset_id, estimator } => {
                 pb::EvaluatePolicyRequest { dataset_id: Some(dataset_id), estimator: estimator as i32, ..request }
@@ -240,6 +255,9 @@ mod tests {
         assert_eq!((r.model_id, r.dataset_id, r.estimator, r.rollouts), (0, Some(4), pb::Estimator::Wis as i32, 0));
         let r = settings.evaluation_request(Subject::Model(7), &target, 200, 1.0);
         assert_eq!((r.model_id, r.dataset_id, r.rollouts), (7, None, 200));
+        assert_eq!((model_dr_base("gaussian+dr"), model_dr_base("gaussian")), (Some("gaussian"), None));
+        let r = settings.evaluation_request(Subject::ModelDr(7), &target, 200, 1.0);
+        assert_eq!((r.model_id, r.estimator, r.rollouts), (7, pb::Estimator::ModelDr as i32, 0));
         assert_eq!(fitted_q_estimator("dr"), Some(pb::Estimator::Dr));
         let r = settings.evaluation_request(
             Subject::FittedQ { model_id: 9, estimator: pb::Estimator::Fqe },
