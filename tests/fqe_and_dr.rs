@@ -231,6 +231,7 @@ async fn model_based_dr_corrects_a_transition_model_with_the_logged_episodes() {
         (dr.estimator.as_str(), dr.model_id, dr.dataset_id),
         ("doubly-robust/model-gaussian", model, uploaded.id)
     );
+    assert!(dr.wall_time_seconds > 0.0, "the rollouts are timed");
     let diag = dr.importance.as_ref().expect("the weights' diagnostics");
     assert!(diag.propensities_logged && diag.effective_sample_size > 50.0, "{diag:?}");
     // Within 4 of its standard errors of the exact value (an unbiased estimate with a correct

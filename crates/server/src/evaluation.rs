@@ -815,6 +815,7 @@ impl Evaluations {
         let dataset_id = record.dataset_id;
         let work: Work = Box::new(move |reporter| {
             let _permit = permit;
+            let started = std::time::Instant::now();
             let mut rollouts = RolloutCounter::new(metrics.rollouts());
             let mut on_progress = |p: &ControlProgress| {
                 rollouts.update(p.rollouts_done);
@@ -838,6 +839,8 @@ impl Evaluations {
             )?;
             let mut estimate = ope_estimators::doubly_robust(&dataset, &policy, &config, &control)?;
             estimate.estimator = format!("doubly-robust/model-{}", members.first().map_or("", |m| m.kind()));
+            // The rollouts are most of the work; the weighting alone timed itself.
+            estimate.wall_time_s = started.elapsed().as_secs_f64();
             tracing::info!(model = %model_id, value = estimate.value, "model-based DR done");
             Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
                 estimate,
