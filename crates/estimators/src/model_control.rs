@@ -11,7 +11,7 @@ use ope_core::{ControlFlow, Dataset, EpisodeEnd, Policy, TransitionModel};
 use rand::rngs::StdRng;
 use rand::Rng;
 
-use crate::rollout::{check_len, check_policy_and_starts};
+use crate::rollout::{check_len, check_policy_and_starts, retain_live_rows};
 use crate::{ControlVariates, EvaluationError};
 
 /// Settings of [`model_control_variates`].
@@ -234,22 +234,10 @@ impl RowBatch {
             check_len("rewards", rows, out.rewards.len(), rows)?;
             check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
             let mut next = out.next_observations;
-            let mut kept = 0;
-            for k in 0..rows {
-                let r = alive[k];
+            retain_live_rows(&mut next, &mut alive, od, |k, r| {
                 returns[r] += discount * out.rewards[k] as f64;
-                let ended = rng.random::<f32>() < out.terminal_probs[k] || horizons[r] <= step + 1;
-                if ended {
-                    continue;
-                }
-                if kept != k {
-                    next.copy_within(k * od..(k + 1) * od, kept * od);
-                    alive[kept] = r;
-                }
-                kept += 1;
-            }
-            next.truncate(kept * od);
-            alive.truncate(kept);
+                rng.random::<f32>() < out.terminal_probs[k] || horizons[r] <= step + 1
+            });
             obs = next;
             discount *= gamma;
         }

@@ -421,26 +421,40 @@ fn run_batch(
 
         // Accumulate, draw termination, and compact the survivors' next states to the front.
         let mut next = out.next_observations;
-        let mut kept = 0;
-        for k in 0..rows {
-            returns[alive[k]] += discount * out.rewards[k] as f64;
-            if rng.random::<f32>() < out.terminal_probs[k] {
-                terminated += 1;
-                continue;
-            }
-            if kept != k {
-                next.copy_within(k * od..(k + 1) * od, kept * od);
-                alive[kept] = alive[k];
-            }
-            kept += 1;
-        }
-        next.truncate(kept * od);
-        alive.truncate(kept);
+        retain_live_rows(&mut next, &mut alive, od, |k, rollout| {
+            returns[rollout] += discount * out.rewards[k] as f64;
+            let ends = rng.random::<f32>() < out.terminal_probs[k];
+            terminated += u64::from(ends);
+            ends
+        });
         obs = next;
         discount *= config.gamma;
     }
     let leaving = left.iter().filter(|&&l| l).count() as u64;
     Ok(BatchResult { returns, steps, terminated, leaving, outside })
+}
+
+/// Compacts a batch after a step: row `k` of `next` (`od` values) and `alive` (its rollout) stays,
+/// moved to the front in order, unless `ends(k, alive[k])`, which sees every row once, in order.
+pub(crate) fn retain_live_rows(
+    next: &mut Vec<f32>,
+    alive: &mut Vec<usize>,
+    od: usize,
+    mut ends: impl FnMut(usize, usize) -> bool,
+) {
+    let mut kept = 0;
+    for k in 0..alive.len() {
+        if ends(k, alive[k]) {
+            continue;
+        }
+        if kept != k {
+            next.copy_within(k * od..(k + 1) * od, kept * od);
+            alive[kept] = alive[k];
+        }
+        kept += 1;
+    }
+    next.truncate(kept * od);
+    alive.truncate(kept);
 }
 
 /// What the rollouts of one model produced.

@@ -321,11 +321,7 @@ impl Evaluations {
         running::follow(self.state.store.clone(), &self.state.running, record, |evaluation_id, event| {
             let event = match event {
                 // Its rollouts count every policy's; a set has no single running value.
-                Event::Progress(p) => Message::Progress(pb::EvaluationProgress {
-                    running_estimate: 0.0,
-                    running_standard_error: 0.0,
-                    ..p
-                }),
+                Event::Progress(p) => Message::Progress(p),
                 Event::Answer(Answer::PolicySet(set)) => Message::Estimate(*set),
                 // A retry key names the first request's evaluation, which is a set.
                 Event::Answer(Answer::Estimate(_)) => {
@@ -686,6 +682,12 @@ impl Evaluations {
     }
 }
 
+/// Progress of an evaluation with no single running value (a policy set, model-based DR): the
+/// rollouts done of all, the running figures 0.
+fn rollout_count(rollouts_done: u64, rollouts_total: u64) -> pb::EvaluationProgress {
+    pb::EvaluationProgress { rollouts_done, rollouts_total, running_estimate: 0.0, running_standard_error: 0.0 }
+}
+
 /// Rollouts per Q or V value of a model-based DR request that names none.
 const MODEL_DR_ROLLOUTS: u32 = 4;
 /// The most rollouts per value a model-based DR request may ask for.
@@ -819,12 +821,7 @@ impl Evaluations {
             let mut rollouts = RolloutCounter::new(metrics.rollouts());
             let mut on_progress = |p: &ControlProgress| {
                 rollouts.update(p.rollouts_done);
-                reporter.progress(pb::EvaluationProgress {
-                    rollouts_done: p.rollouts_done,
-                    rollouts_total: p.rollouts_total,
-                    running_estimate: 0.0,
-                    running_standard_error: 0.0,
-                })
+                reporter.progress(rollout_count(p.rollouts_done, p.rollouts_total))
             };
             let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
             let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
@@ -1101,12 +1098,7 @@ impl EvaluationService for Evaluations {
             let mut rollouts = RolloutCounter::new(metrics.rollouts());
             let mut on_progress = |p: &PolicySetProgress| {
                 rollouts.update(p.rollouts_done);
-                reporter.progress(pb::EvaluationProgress {
-                    rollouts_done: p.rollouts_done,
-                    rollouts_total: p.rollouts_total,
-                    running_estimate: 0.0,
-                    running_standard_error: 0.0,
-                })
+                reporter.progress(rollout_count(p.rollouts_done, p.rollouts_total))
             };
             let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
             let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
