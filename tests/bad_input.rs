@@ -657,6 +657,21 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
     );
     bad("gamma out of range", Code::InvalidArgument, &["gamma"], evaluate(&|r| r.gamma = 1.5));
     bad(
+        "sampler steps for a model without a diffusion sampler",
+        Code::InvalidArgument,
+        &["sampler_steps", "is a gaussian model, which has no diffusion sampler"],
+        evaluate(&|r| r.sampler_steps = Some(8)),
+    );
+    bad(
+        "sampler steps for importance sampling",
+        Code::InvalidArgument,
+        &["sampler_steps", "only estimators that sample from a transition model"],
+        evaluate(&|r| {
+            r.estimator = pb::Estimator::Pdwis as i32;
+            r.sampler_steps = Some(8);
+        }),
+    );
+    bad(
         "confidence level out of range",
         Code::InvalidArgument,
         &["confidence_level"],
@@ -838,7 +853,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
         common::reads_work(&client).await;
     }
-    assert_eq!(total, 51, "the classes RELIABILITY.md lists");
+    assert_eq!(total, 53, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }
 

@@ -285,6 +285,26 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
         estimates.push(e.value);
     }
     assert!(estimates[0] > estimates[1], "strong is estimated above passive: {estimates:?}");
+
+    // An evaluation may set the sampler's steps: the trained ones reproduce the default bit for
+    // bit, 3 sample otherwise and are recorded with the evaluation; 0 is refused.
+    let (strong, linear) = &LinearGaussian::demo_policies().targets[0];
+    let at = |sampler_steps: Option<u32>| pb::EvaluatePolicyRequest {
+        sampler_steps,
+        ..common::request(model_id, strong, &linear.to_mlp().unwrap(), HORIZON, 200, 4)
+    };
+    let value = |r| async { common::evaluate(service.client(), r).await.expect("evaluate").1.value };
+    let config: serde_json::Value = serde_json::from_str(&last.config_json).expect("job config");
+    let trained = config["hyperparameters"]["sampler"]["steps"].as_u64().expect("sampler steps") as u32;
+    assert_eq!(value(at(None)).await, value(at(Some(trained))).await);
+    let (_, few, few_id) = common::evaluate(service.client(), at(Some(3))).await.expect("evaluate at 3 steps");
+    assert_ne!(few.value, value(at(None)).await);
+    let stored = service.client().get_evaluation(few_id).await.expect("stored evaluation");
+    assert!(stored.request_json.contains(r#""sampler_steps":3"#), "{}", stored.request_json);
+    let refused = common::evaluate(service.client(), at(Some(0))).await.expect_err("0 steps");
+    let status = common::Failure::status(&refused);
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{}", status.message());
+    assert!(status.message().contains("sampler_steps: 0 is outside [1, 1000]"), "{}", status.message());
     service.shutdown().await.expect("shutdown");
 }
 

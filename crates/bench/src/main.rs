@@ -98,6 +98,10 @@ struct RunArgs {
     /// service's).
     #[arg(long)]
     cdsb_lr_schedule: Option<String>,
+    /// Also evaluate every diffusion model (CDSB variants) at these sampler steps, comma
+    /// separated, on the same trained weights: one more row each, named `KIND@N`.
+    #[arg(long, value_delimiter = ',')]
+    sampler_steps: Vec<u32>,
     /// Output folder for results.json.
     #[arg(long)]
     out: PathBuf,
@@ -197,6 +201,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     settings.secondary_rollouts = args.secondary_rollouts;
     settings.model_dr_rollouts = args.model_dr_rollouts;
+    settings.sampler_steps = args.sampler_steps.clone();
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);

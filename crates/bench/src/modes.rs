@@ -44,6 +44,7 @@ impl Mode {
                 secondary_rollouts: None,
                 model_dr_rollouts: None,
                 seed: 0,
+                sampler_steps: Vec::new(),
             },
             Mode::Full => RunSettings {
                 mode: self,
@@ -56,6 +57,7 @@ impl Mode {
                 secondary_rollouts: None,
                 model_dr_rollouts: None,
                 seed: 0,
+                sampler_steps: Vec::new(),
             },
         }
     }
@@ -132,4 +134,8 @@ pub struct RunSettings {
     pub secondary_rollouts: Option<u32>,
     /// Seed of training and evaluation.
     pub seed: u64,
+    /// Sampler steps at which every diffusion model is evaluated again, beside its trained
+    /// setting (rows `KIND@N`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sampler_steps: Vec<u32>,
 }

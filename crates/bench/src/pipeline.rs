@@ -6,7 +6,9 @@ use ope_proto::v1 as pb;
 
 use std::collections::HashMap;
 
-use crate::request::{fitted_q_estimator, importance_estimator, model_dr_base, Subject};
+use crate::request::{
+    fitted_q_estimator, importance_estimator, is_diffusion, model_dr_base, with_sampler_steps_name, Subject,
+};
 use crate::{
     cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
     ImportanceSummary, PolicyEstimate, RunSettings, Service, SettingResult, SkippedPolicy, SpeedResult, Task,
@@ -198,7 +200,7 @@ async fn evaluate_setting(
         horizon: setting.horizon,
         gamma: setting.gamma,
         unit: if setting.per_step { "per-step" } else { "return" }.into(),
-        rollouts: if matches!(source, Source::Fixed(Subject::Model(_))) { settings.rollouts } else { 0 },
+        rollouts: if matches!(source, Source::Fixed(Subject::Model(..))) { settings.rollouts } else { 0 },
         policies,
         skipped,
         metrics,
@@ -247,45 +249,55 @@ pub async fn run_task(
             }
             _ => {
                 let (model_id, training) = train(service, task, settings, estimator, dataset.id, log).await?;
-                (Some(Subject::Model(model_id)), Some(training))
+                (Some(Subject::Model(model_id, None)), Some(training))
             }
         };
-        let primary = evaluate_setting(
-            service,
-            task,
-            source(subject, estimator, dataset.id, &mut fqe_models),
-            &primary,
-            settings,
-            log,
-        )
-        .await?;
-        let secondary = if settings.secondary {
-            let source = source(subject, estimator, dataset.id, &mut fqe_models);
-            let rollouts = settings.secondary_rollouts.unwrap_or(settings.rollouts);
-            let secondary_settings = RunSettings { rollouts, ..settings.clone() };
-            Some(evaluate_setting(service, task, source, &secondary, &secondary_settings, log).await?)
-        } else {
-            None
-        };
-        let m = &primary.metrics;
-        log(&format!(
-            "{}: {estimator} NAE {:.3}, Spearman {}, coverage {:.2}",
-            task.name,
-            m.nae_mean,
-            m.spearman.map_or("n/a".into(), |s| format!("{s:.2}")),
-            m.coverage
-        ));
-        estimators.push(EstimatorResult {
-            estimator: estimator.clone(),
-            model_id: match subject {
-                Some(Subject::Model(id) | Subject::ModelDr(id)) => Some(id),
-                _ => None,
-            },
-            training,
-            primary,
-            secondary,
-            peak_memory_mib: service.in_process().then(machine::peak_memory_mib).flatten(),
-        });
+        // The same diffusion model again at each of `sampler_steps`, one row each (what training
+        // cost is on the first row).
+        let mut rows = vec![(estimator.clone(), subject, training)];
+        if let Some(Subject::Model(model_id, None)) = subject.filter(|_| is_diffusion(estimator)) {
+            rows.extend(settings.sampler_steps.iter().map(|&steps| {
+                (with_sampler_steps_name(estimator, steps), Some(Subject::Model(model_id, Some(steps))), None)
+            }));
+        }
+        for (name, subject, training) in rows {
+            let primary = evaluate_setting(
+                service,
+                task,
+                source(subject, estimator, dataset.id, &mut fqe_models),
+                &primary,
+                settings,
+                log,
+            )
+            .await?;
+            let secondary = if settings.secondary {
+                let source = source(subject, estimator, dataset.id, &mut fqe_models);
+                let rollouts = settings.secondary_rollouts.unwrap_or(settings.rollouts);
+                let secondary_settings = RunSettings { rollouts, ..settings.clone() };
+                Some(evaluate_setting(service, task, source, &secondary, &secondary_settings, log).await?)
+            } else {
+                None
+            };
+            let m = &primary.metrics;
+            log(&format!(
+                "{}: {name} NAE {:.3}, Spearman {}, coverage {:.2}",
+                task.name,
+                m.nae_mean,
+                m.spearman.map_or("n/a".into(), |s| format!("{s:.2}")),
+                m.coverage
+            ));
+            estimators.push(EstimatorResult {
+                estimator: name,
+                model_id: match subject {
+                    Some(Subject::Model(id, _) | Subject::ModelDr(id)) => Some(id),
+                    _ => None,
+                },
+                training,
+                primary,
+                secondary,
+                peak_memory_mib: service.in_process().then(machine::peak_memory_mib).flatten(),
+            });
+        }
     }
     Ok(TaskResult {
         task: task.name.clone(),
@@ -343,7 +355,7 @@ pub async fn speed_check(
     let trained = service.client.train(settings.training_request(estimator, dataset.id)?, |_| {}).await?;
     let training_wall_s = started.elapsed().as_secs_f64();
     let target = &task.targets[0];
-    let request = settings.evaluation_request(Subject::Model(trained.model.id), target, horizon, 1.0);
+    let request = settings.evaluation_request(Subject::Model(trained.model.id, None), target, horizon, 1.0);
     let (e, wall_s) = evaluate(service, request).await?;
     let transitions_per_s = e.rollouts as f64 * e.mean_episode_length / e.wall_time_seconds;
     Ok(SpeedResult {

@@ -8,8 +8,9 @@ use crate::{BenchError, RunSettings, TaskPolicy};
 /// What an evaluation weighs or rolls out.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Subject {
-    /// Rollouts through a trained model.
-    Model(i64),
+    /// Rollouts through a trained model, with its sampler's steps set for the evaluation when
+    /// given (diffusion models).
+    Model(i64, Option<u32>),
     /// Model-based doubly robust: the logged episodes weighted, with that model's Q.
     ModelDr(i64),
     /// Importance sampling (`estimator`) over a dataset's logged episodes.
@@ -64,6 +65,17 @@ fn lr_schedule(name: Option<&str>) -> Result<pb::LearningRateSchedule, BenchErro
         Some("cosine") => Ok(pb::LearningRateSchedule::Cosine),
         Some(other) => Err(BenchError::UnknownLrSchedule(other.to_string())),
     }
+}
+
+/// Whether the model-based estimator `name` trains a diffusion model (a CDSB variant, alone or
+/// as an ensemble), whose sampler's steps an evaluation may set.
+pub(crate) fn is_diffusion(name: &str) -> bool {
+    cdsb_variant(name.split_once("-ensemble").map_or(name, |(base, _)| base)).is_some()
+}
+
+/// The name of the rows that evaluate `estimator`'s model with `steps` sampler steps.
+pub(crate) fn with_sampler_steps_name(estimator: &str, steps: u32) -> String {
+    format!("{estimator}@{steps}")
 }
 
 fn cdsb_variant(name: &str) -> Option<(bool, pb::CdsbReference)> {
@@ -184,9 +196,13 @@ impl RunSettings {
             ..Default::default()
         };
         match subject {
-            Subject::Model(model_id) => {
-                pb::EvaluatePolicyRequest { model_id, rollouts: self.rollouts, seed: self.seed, ..request }
-            }
+            Subject::Model(model_id, sampler_steps) => pb::EvaluatePolicyRequest {
+                model_id,
+                rollouts: self.rollouts,
+                seed: self.seed,
+                sampler_steps,
+                ..request
+            },
             Subject::ModelDr(model_id) => pb::EvaluatePolicyRequest {
                 model_id,
                 estimator: pb::Estimator::ModelDr as i32,
@@ -253,7 +269,7 @@ mod tests {
         let subject = Subject::Importance { dataset_id: 4, estimator: pb::Estimator::Wis };
         let r = settings.evaluation_request(subject, &target, 200, 1.0);
         assert_eq!((r.model_id, r.dataset_id, r.estimator, r.rollouts), (0, Some(4), pb::Estimator::Wis as i32, 0));
-        let r = settings.evaluation_request(Subject::Model(7), &target, 200, 1.0);
+        let r = settings.evaluation_request(Subject::Model(7, None), &target, 200, 1.0);
         assert_eq!((r.model_id, r.dataset_id, r.rollouts), (7, None, 200));
         assert_eq!((model_dr_base("gaussian+dr"), model_dr_base("gaussian")), (Some("gaussian"), None));
         let r = settings.evaluation_request(Subject::ModelDr(7), &target, 200, 1.0);

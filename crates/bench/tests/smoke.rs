@@ -57,6 +57,8 @@ async fn quick_pipeline_on_a_generated_task() {
     run.cdsb.sampling_steps = Some(8);
     run.rollouts = 40;
     run.secondary = true;
+    // The diffusion model once more at 4 sampler steps: a row of its own, `cdsb@4`.
+    run.sampler_steps = vec![4];
 
     let service = Service::start_in_process(None).await.unwrap();
     let result = run_task(&service, &task, &run, &mut |line| eprintln!("{line}")).await.unwrap();
@@ -64,7 +66,9 @@ async fn quick_pipeline_on_a_generated_task() {
 
     assert_eq!(result.dataset.episodes, 20);
     assert_eq!(result.dataset.steps, 20 * 200);
-    assert_eq!(result.estimators.len(), 3);
+    let names: Vec<&str> = result.estimators.iter().map(|e| e.estimator.as_str()).collect();
+    assert_eq!(names, ["gaussian", "cdsb", "cdsb@4", "pdwis"]);
+    assert_eq!(result.estimators[2].model_id, result.estimators[1].model_id, "the same model at 4 steps");
     for e in &result.estimators {
         match &e.training {
             Some(t) => assert!(
@@ -72,11 +76,12 @@ async fn quick_pipeline_on_a_generated_task() {
                 "{}: {t:?}",
                 e.estimator
             ),
+            None if e.estimator == "cdsb@4" => {}
             None => {
                 assert_eq!(
                     (e.estimator.as_str(), e.model_id),
                     ("pdwis", None),
-                    "only importance sampling trains nothing"
+                    "only importance sampling and re-evaluations train nothing"
                 );
                 assert!(e.primary.policies.iter().all(|p| p.importance.as_ref().is_some_and(|w| w.weights > 0)));
             }
@@ -107,7 +112,7 @@ async fn quick_pipeline_on_a_generated_task() {
     write_report(std::slice::from_ref(&back), &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(
-        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg"),
+        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg"),
         "{text}"
     );
     // Both model kinds trained with validation episodes, so both report a self-check.
@@ -118,7 +123,7 @@ async fn quick_pipeline_on_a_generated_task() {
         );
     }
     let svg =
-        std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_pdwis.svg")).unwrap();
+        std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
 
     // Runs of one mode get a summary over seeds: the same figures twice have a standard deviation

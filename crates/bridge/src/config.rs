@@ -252,6 +252,17 @@ impl SamplerConfig {
         }
     }
 
+    /// The same solver on its schedule with `steps` steps. Euler–Maruyama has no steps of its
+    /// own (it samples on the config's grid), so it is returned unchanged.
+    pub fn with_steps(self, steps: usize) -> Self {
+        match self {
+            SamplerConfig::EulerMaruyama => self,
+            SamplerConfig::DpmSolver2M { schedule, .. } => SamplerConfig::DpmSolver2M { steps, schedule },
+            SamplerConfig::DpmSolver2MSde { schedule, .. } => SamplerConfig::DpmSolver2MSde { steps, schedule },
+            SamplerConfig::Heun { schedule, .. } => SamplerConfig::Heun { steps, schedule },
+        }
+    }
+
     fn validate(&self) -> Result<(), String> {
         match *self {
             SamplerConfig::EulerMaruyama => Ok(()),
@@ -290,7 +301,8 @@ pub const DEFAULT_SAMPLER: SamplerConfig =
     SamplerConfig::DpmSolver2MSde { steps: 15, schedule: SigmaSchedule::LogUniform };
 
 /// Most steps of a few-step solver.
-const MAX_SAMPLER_STEPS: usize = 1000;
+/// Most steps a sampler may take ([`SamplerConfig::validate`], [`crate::CdsbModel::with_sampler_steps`]).
+pub const MAX_SAMPLER_STEPS: usize = 1000;
 
 /// Every hyperparameter of a CDSB transition model. Defaults follow `crates/bridge/README.md` and the PyTorch
 /// Diff-MB reference (residual MLP 256 × 3, VE σmin 0.01 with σmax from the data, EMA), with

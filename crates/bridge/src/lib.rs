@@ -92,7 +92,7 @@ mod transformer;
 
 pub use config::{
     BridgeConfig, CdsbConfig, DsmConfig, HeadTrainingConfig, LrSchedule, MetricConfig, OptimConfig, ReferenceMean,
-    SamplerConfig, SigmaSchedule, DEFAULT_SAMPLER,
+    SamplerConfig, SigmaSchedule, DEFAULT_SAMPLER, MAX_SAMPLER_STEPS,
 };
 pub use model::{CdsbModel, KIND};
 pub use net::{

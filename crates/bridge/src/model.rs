@@ -4,11 +4,11 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use ope_core::{ModelError, StepOutput, TransitionModel};
+use ope_core::{check_range, ModelError, StepOutput, TransitionModel};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::config::CdsbConfig;
+use crate::config::{CdsbConfig, SamplerConfig, MAX_SAMPLER_STEPS};
 use crate::data::{GaussianReference, Normalizer, GAUSSIAN_REFERENCE_PREFIX};
 use crate::net::{FrozenHead, MlpHead, PolicyNetwork};
 use crate::policy::{BridgeNetwork, FrozenBridgeNetwork};
@@ -101,7 +101,19 @@ impl CdsbModel {
         self
     }
 
-    /// The configuration the model was trained with.
+    /// Samples with `steps` steps of its solver instead of the trained setting (for
+    /// Euler–Maruyama, a grid of `steps`): fewer is faster and less exact. `steps` must be in
+    /// [1, [`MAX_SAMPLER_STEPS`]].
+    pub fn with_sampler_steps(mut self, steps: usize) -> Result<Self, ModelError> {
+        check_range("sampler_steps", steps, 1, MAX_SAMPLER_STEPS).map_err(ModelError::InvalidConfig)?;
+        match self.config.sampler {
+            SamplerConfig::EulerMaruyama => self.config.steps = steps,
+            solver => self.config.sampler = solver.with_steps(steps),
+        }
+        Ok(self)
+    }
+
+    /// The configuration the model was trained with (and the sampler it samples with).
     pub fn config(&self) -> &CdsbConfig {
         &self.config
     }

@@ -290,6 +290,10 @@ pub struct EvaluateArgs {
     /// Tail shares of the lower-tail CVaRs of the return to report (model-based), e.g. 0.1.
     #[arg(long, value_delimiter = ',')]
     pub cvar: Vec<f64>,
+    /// Steps of a diffusion (cdsb) model's sampler for this evaluation instead of the trained
+    /// setting (model-based and model-dr): fewer is faster and less exact.
+    #[arg(long)]
+    pub sampler_steps: Option<u32>,
     /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX
     /// model of the action mean (`.onnx`, with --noise-std and the bounds; model-based only).
     #[arg(long)]
@@ -345,6 +349,9 @@ pub struct EvaluateSetArgs {
     /// Give every policy its own random streams (to see what common random numbers gain).
     #[arg(long)]
     pub independent: bool,
+    /// Steps of a diffusion (cdsb) model's sampler instead of the trained setting.
+    #[arg(long)]
+    pub sampler_steps: Option<u32>,
 }
 
 pub async fn evaluate_set(args: EvaluateSetArgs, out: Output) -> anyhow::Result<()> {
@@ -359,6 +366,7 @@ pub async fn evaluate_set(args: EvaluateSetArgs, out: Output) -> anyhow::Result<
         seed: args.seed,
         confidence_level: args.level,
         independent_streams: args.independent,
+        sampler_steps: args.sampler_steps,
         ..Default::default()
     };
     let bar = out.bar(rollout_bar());
@@ -715,6 +723,7 @@ pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
         } as i32,
         return_quantile_levels: args.return_quantiles.clone(),
         cvar_levels: args.cvar.clone(),
+        sampler_steps: args.sampler_steps,
         ..Default::default()
     };
     let bar = out.bar(rollout_bar());

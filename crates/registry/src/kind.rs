@@ -29,11 +29,17 @@ static KINDS: &[&dyn ErasedKind] = &[
 pub struct LoadOptions {
     /// Threads a model may use per sampling step (samples do not depend on it).
     pub sampler_threads: usize,
+    /// Steps of a diffusion sampler instead of the trained setting (kinds with
+    /// [`Kind::has_sampler_steps`] only; the others refuse it).
+    pub sampler_steps: Option<usize>,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        LoadOptions { sampler_threads: std::thread::available_parallelism().map_or(1, |n| n.get()) }
+        LoadOptions {
+            sampler_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            sampler_steps: None,
+        }
     }
 }
 
@@ -67,6 +73,8 @@ pub trait ModelKind: Send + Sync + 'static {
     const NAME: &'static str;
     /// The `ope.v1.ModelKind` value that selects it.
     const PROTO: pb::ModelKind;
+    /// Whether it samples by a diffusion solver whose steps [`LoadOptions::sampler_steps`] sets.
+    const HAS_SAMPLER_STEPS: bool = false;
 
     /// Applies the request's hyperparameters to `config` (the defaults). Hyperparameters of
     /// another kind are an error; the error names the proto field.
@@ -89,6 +97,7 @@ pub trait ModelKind: Send + Sync + 'static {
 trait ErasedKind: Send + Sync {
     fn name(&self) -> &'static str;
     fn proto(&self) -> pb::ModelKind;
+    fn has_sampler_steps(&self) -> bool;
     fn resolve(&self, hyperparameters: Option<&Hyperparameters>) -> Result<serde_json::Value, ModelError>;
     fn check(&self, config: &serde_json::Value) -> Result<(), ModelError>;
     fn train(
@@ -124,6 +133,10 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
         K::PROTO
     }
 
+    fn has_sampler_steps(&self) -> bool {
+        K::HAS_SAMPLER_STEPS
+    }
+
     fn resolve(&self, hyperparameters: Option<&Hyperparameters>) -> Result<serde_json::Value, ModelError> {
         let mut config = K::Config::default();
         if let Some(h) = hyperparameters {
@@ -150,6 +163,9 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
     }
 
     fn load(&self, config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError> {
+        if options.sampler_steps.is_some() && !K::HAS_SAMPLER_STEPS {
+            return Err(ModelError::InvalidConfig(format!("a {} model has no sampler steps to set", K::NAME)));
+        }
         K::load(config_json, weights, options)
     }
 }
@@ -182,6 +198,12 @@ impl Kind {
     /// The `ope.v1.ModelKind` value.
     pub fn proto(self) -> pb::ModelKind {
         self.0.proto()
+    }
+
+    /// Whether its models sample by a diffusion solver whose steps an evaluation may set
+    /// ([`LoadOptions::sampler_steps`]).
+    pub fn has_sampler_steps(self) -> bool {
+        self.0.has_sampler_steps()
     }
 
     /// The kind's config with the request's hyperparameters applied over the defaults, checked.

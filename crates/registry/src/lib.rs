@@ -43,6 +43,7 @@ use ope_proto::v1::create_training_job_request::Hyperparameters;
 use serde::{Deserialize, Serialize};
 
 pub use kind::{Kind, LoadOptions, LoadedMember, ModelKind, TrainedMember, UnknownModelKind};
+pub use ope_bridge::MAX_SAMPLER_STEPS;
 pub use ope_fqe::{policy_digest, FqeModel};
 pub use policy::{policy_from_proto, PolicyMessageError};
 

@@ -235,3 +235,33 @@ fn fqe_requests_need_a_policy_and_a_horizon() {
     assert_eq!(spec.hyperparameters["policy"]["action_low"], serde_json::json!([null]));
     assert_eq!(TrainingSpec::from_json(fqe, &spec.to_json()).unwrap(), spec);
 }
+
+#[test]
+fn an_evaluation_may_set_the_steps_of_a_diffusion_sampler_only() {
+    use rand::SeedableRng;
+    let d = data();
+    let cdsb = Kind::from_name("cdsb").unwrap();
+    assert!(cdsb.has_sampler_steps() && !gaussian().has_sampler_steps());
+    let trained = train(&tiny(cdsb), &d, 0.3, 9, &mut Recorder::default(), None).unwrap();
+    let next_states = |steps: Option<usize>| {
+        let options = LoadOptions { sampler_steps: steps, ..LoadOptions::default() };
+        let loaded = load(cdsb, &trained.config_json, &trained.weights, &options).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let model = &loaded.transition_members().unwrap()[0];
+        model.step(&[0.1, -0.2, 0.3], &[0.0, 0.2, -0.4], &mut rng).unwrap().next_observations
+    };
+    let trained_steps = ope_bridge::DEFAULT_SAMPLER.network_calls(0);
+    assert_eq!(next_states(None), next_states(Some(trained_steps)), "the trained setting is the default");
+    assert_ne!(next_states(None), next_states(Some(2)), "two steps sample otherwise");
+    let zero = LoadOptions { sampler_steps: Some(0), ..LoadOptions::default() };
+    let Err(err) = load(cdsb, &trained.config_json, &trained.weights, &zero) else { panic!("0 steps loaded") };
+    let err = err.to_string();
+    assert!(err.contains("sampler_steps: 0 is outside [1, 1000]"), "{err}");
+    let single = train(&tiny_gaussian(1), &d, 0.1, 3, &mut Recorder::default(), None).unwrap();
+    let three = LoadOptions { sampler_steps: Some(3), ..LoadOptions::default() };
+    let Err(err) = load(gaussian(), &single.config_json, &single.weights, &three) else {
+        panic!("a gaussian model took sampler steps")
+    };
+    let err = err.to_string();
+    assert!(err.contains("a gaussian model has no sampler steps"), "{err}");
+}

@@ -70,6 +70,7 @@ struct Plan {
     config: RolloutConfig,
     start_states: Arc<Vec<f32>>,
     start_states_given: bool,
+    sampler_steps: Option<u32>,
 }
 
 /// What a stored model-based request records of its policy: an inline MLP whole, an ONNX model
@@ -123,6 +124,9 @@ struct StoredPolicySetRequest<'a> {
     start_state_count: usize,
     independent_streams: bool,
     probability_draws: usize,
+    /// The request's sampler override; unset (the trained setting) is not written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sampler_steps: Option<u32>,
 }
 
 /// The request as stored beside the result.
@@ -145,6 +149,9 @@ struct StoredRequest<'a> {
     start_state_count: usize,
     return_quantile_levels: &'a [f64],
     cvar_levels: &'a [f64],
+    /// The request's sampler override; unset (the trained setting) is not written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sampler_steps: Option<u32>,
 }
 
 /// An importance-sampling request as stored beside the result.
@@ -394,7 +401,7 @@ impl Evaluations {
         // Only a request that is valid waits for a slot, and only one that has a slot loads.
         let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
-        let (record, model) = self.state.model(model_id).await?;
+        let (record, model) = self.state.model(model_id, r.sampler_steps).await?;
         if model.transition_members().is_none() {
             return Err(ApiError::FailedPrecondition(format!(
                 "model {model_id} is a fitted Q-function (kind {}) of one policy, not a transition model: evaluate \
@@ -408,7 +415,16 @@ impl Evaluations {
             Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        Ok(Plan { permit, model_id, dataset_id: record.dataset_id, model, config, start_states, start_states_given })
+        Ok(Plan {
+            permit,
+            model_id,
+            dataset_id: record.dataset_id,
+            model,
+            config,
+            start_states,
+            start_states_given,
+            sampler_steps: r.sampler_steps,
+        })
     }
 
     /// The rollouts of a planned evaluation, for [`Self::start`]: on the compute pool, reporting
@@ -420,7 +436,8 @@ impl Evaluations {
         target: Option<TargetPolicy>,
         remote: Option<RemotePolicy>,
     ) -> Prepared {
-        let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given } = plan;
+        let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given, sampler_steps } =
+            plan;
         let (policy, onnx_policy) = target.as_ref().map(stored_policy).unwrap_or_default();
         let request = StoredRequest {
             estimator: "model-based",
@@ -439,6 +456,7 @@ impl Evaluations {
             start_state_count: start_states.len() / model.observation_dim(),
             return_quantile_levels: &config.return_quantile_levels,
             cvar_levels: &config.cvar_levels,
+            sampler_steps,
         };
         let request_json = serde_json::to_string(&request).expect("request serialises");
         let rollouts_total = config.rollouts;
@@ -589,7 +607,7 @@ impl Evaluations {
             ));
         }
         let model_id = ModelId(r.model_id);
-        let (record, model) = self.state.model(model_id).await?;
+        let (record, model) = self.state.model(model_id, None).await?;
         let Some(members) = model.fqe_members().map(<[_]>::to_vec) else {
             return Err(ApiError::FailedPrecondition(format!(
                 "model {model_id} is a {} transition model; {name} needs an FQE model (MODEL_KIND_FQE) trained for the \
@@ -709,6 +727,9 @@ struct StoredModelDrRequest<'a> {
     seed: u64,
     log_weight_clip: Option<f64>,
     interval_method: IntervalMethod,
+    /// The request's sampler override; unset (the trained setting) is not written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sampler_steps: Option<u32>,
 }
 
 impl Evaluations {
@@ -767,7 +788,7 @@ impl Evaluations {
         }
         let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
-        let (record, model) = self.state.model(model_id).await?;
+        let (record, model) = self.state.model(model_id, r.sampler_steps).await?;
         if model.transition_members().is_none() {
             return Err(ApiError::FailedPrecondition(format!(
                 "model {model_id} is a fitted Q-function (kind {}); {NAME} needs a transition model (ESTIMATOR_DR \
@@ -811,6 +832,7 @@ impl Evaluations {
             seed: r.seed,
             log_weight_clip: config.log_weight_clip,
             interval_method: config.interval_method,
+            sampler_steps: r.sampler_steps,
         };
         let request_json = serde_json::to_string(&request).expect("request serialises");
         let metrics = self.state.metrics.clone();
@@ -979,6 +1001,15 @@ impl EvaluationService for Evaluations {
             .into());
         };
         let name = policy_message.name.clone();
+        if r.sampler_steps.is_some()
+            && !matches!(choice, EstimatorChoice::ModelBased | EstimatorChoice::ModelDoublyRobust)
+        {
+            return Err(ApiError::invalid(
+                "sampler_steps",
+                "only estimators that sample from a transition model (ESTIMATOR_MODEL_BASED, ESTIMATOR_MODEL_DR) take it",
+            )
+            .into());
+        }
         let prepared = match choice {
             EstimatorChoice::Importance(weighting) => {
                 self.importance(&r, weighting, convert::policy(policy_message)?, name).await?
@@ -1051,6 +1082,7 @@ impl EvaluationService for Evaluations {
             confidence_level: r.confidence_level,
             start_states: r.start_states.clone(),
             batch_size: r.batch_size,
+            sampler_steps: r.sampler_steps,
             ..Default::default()
         };
         // Refused before waiting for a slot, like every other field.
@@ -1061,8 +1093,16 @@ impl EvaluationService for Evaluations {
             )
             .into());
         }
-        let Plan { permit, model_id, dataset_id, model, config: rollout, start_states, start_states_given } =
-            self.plan(&single).await?;
+        let Plan {
+            permit,
+            model_id,
+            dataset_id,
+            model,
+            config: rollout,
+            start_states,
+            start_states_given,
+            sampler_steps,
+        } = self.plan(&single).await?;
         for (i, policy) in policies.iter().enumerate() {
             check_policy_shape(policy.as_policy(), &model)
                 .map_err(|e| ApiError::invalid(&format!("policies[{i}]"), e))?;
@@ -1088,6 +1128,7 @@ impl EvaluationService for Evaluations {
             start_state_count: start_states.len() / model.observation_dim(),
             independent_streams: r.independent_streams,
             probability_draws,
+            sampler_steps,
         };
         let request_json = serde_json::to_string(&stored).expect("request serialises");
         let rollouts_total = rollout.rollouts * policies.len() as u64;

@@ -10,17 +10,17 @@ use std::{
 };
 
 use ope_metrics::{IntGauge, Metrics};
-use ope_registry::{Kind, LoadOptions, LoadedModel};
+use ope_registry::{Kind, LoadOptions, LoadedModel, MAX_SAMPLER_STEPS};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::running::RunningEvaluations;
 use crate::{ApiError, Limits};
 
-/// Loaded models by id, with their records, at most `--model-cache-size` of them. A model
+/// Loaded models by id and sampler steps (a request's override loads a model of its own), with their records, at most `--model-cache-size` of them. A model
 /// dropped from the cache still serves the evaluations that hold it (it is shared); the next
 /// one loads it again.
-type ModelCache = Lru<ModelId, (ModelRecord, LoadedModel)>;
+type ModelCache = Lru<(ModelId, Option<u32>), (ModelRecord, LoadedModel)>;
 
 /// At most `capacity` entries; inserting beyond drops the least recently used.
 struct Lru<K, V> {
@@ -148,23 +148,40 @@ impl AppState {
         Ok(ComputeSlot::new(permit, &self.metrics))
     }
 
-    /// A loaded model; model ids name immutable checkpoints, so a cached one is as good as new.
-    pub async fn model(&self, id: ModelId) -> Result<(ModelRecord, LoadedModel), ApiError> {
-        if let Some(hit) = self.models.lock().expect("model cache lock").get(id) {
+    /// A loaded model, sampling with `sampler_steps` steps of its diffusion sampler when set
+    /// (the request's field of that name; refused for kinds without one). Model ids name
+    /// immutable checkpoints, so a cached one is as good as new.
+    pub async fn model(&self, id: ModelId, sampler_steps: Option<u32>) -> Result<(ModelRecord, LoadedModel), ApiError> {
+        let key = (id, sampler_steps);
+        if let Some(hit) = self.models.lock().expect("model cache lock").get(key) {
             return Ok(hit);
         }
         let record = self.store.get_model(id).await?;
-        let weights = self.store.load_model_weights(id).await?;
         let kind = Kind::from_name(&record.kind)
             .map_err(|e| ApiError::FailedPrecondition(format!("model {id} cannot be loaded by this build: {e}")))?;
+        if let Some(steps) = sampler_steps {
+            if !kind.has_sampler_steps() {
+                return Err(ApiError::invalid(
+                    "sampler_steps",
+                    format!("model {id} is a {kind} model, which has no diffusion sampler; leave it unset"),
+                ));
+            }
+            if !(1..=MAX_SAMPLER_STEPS as u32).contains(&steps) {
+                return Err(ApiError::invalid("sampler_steps", format!("{steps} is outside [1, {MAX_SAMPLER_STEPS}]")));
+            }
+        }
+        let weights = self.store.load_model_weights(id).await?;
         let config = record.config_json.clone();
-        let options = LoadOptions { sampler_threads: self.limits.sampler_threads };
+        let options = LoadOptions {
+            sampler_threads: self.limits.sampler_threads,
+            sampler_steps: sampler_steps.map(|n| n as usize),
+        };
         let model = tokio::task::spawn_blocking(move || ope_registry::load(kind, &config, &weights, &options))
             .await
             .map_err(|e| ApiError::Internal(format!("model loading task failed: {e}")))?
             .map_err(|source| ApiError::StoredModel { model: id.0, source })?;
         let entry = (record, model);
-        self.models.lock().expect("model cache lock").insert(id, entry.clone());
+        self.models.lock().expect("model cache lock").insert(key, entry.clone());
         Ok(entry)
     }
 

@@ -71,6 +71,7 @@ impl ModelKind for CdsbKind {
     type Config = CdsbConfig;
     const NAME: &'static str = ope_bridge::KIND;
     const PROTO: pb::ModelKind = pb::ModelKind::Cdsb;
+    const HAS_SAMPLER_STEPS: bool = true;
 
     fn apply_hyperparameters(c: &mut CdsbConfig, h: &Hyperparameters) -> Result<(), String> {
         let Hyperparameters::Cdsb(h) = h else { return Err(super::foreign(Self::NAME)) };
@@ -143,9 +144,11 @@ impl ModelKind for CdsbKind {
     }
 
     fn load(config_json: &str, weights: &[u8], options: &LoadOptions) -> Result<LoadedMember, ModelError> {
-        Ok(LoadedMember::Transition(Arc::new(
-            CdsbModel::from_checkpoint(config_json, weights)?.with_threads(options.sampler_threads),
-        )))
+        let mut model = CdsbModel::from_checkpoint(config_json, weights)?.with_threads(options.sampler_threads);
+        if let Some(steps) = options.sampler_steps {
+            model = model.with_sampler_steps(steps)?;
+        }
+        Ok(LoadedMember::Transition(Arc::new(model)))
     }
 }
 
