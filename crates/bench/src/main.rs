@@ -167,6 +167,9 @@ struct SpeedArgs {
     /// The target, in seconds.
     #[arg(long, default_value_t = 30.0)]
     target_s: f64,
+    /// Evaluate with this many sampler steps instead of the trained setting (diffusion models).
+    #[arg(long)]
+    sampler_steps: Option<u32>,
     /// The JSON file to write.
     #[arg(long)]
     out: PathBuf,
@@ -270,7 +273,7 @@ async fn speed(args: SpeedArgs) -> anyhow::Result<()> {
         args.estimator, args.train_steps, args.head_steps
     );
     let service = args.service.service().await?;
-    let result = speed_check(&service, &task, &settings, args.horizon, args.target_s, note).await?;
+    let result = speed_check(&service, &task, &settings, args.horizon, args.target_s, args.sampler_steps, note).await?;
     service.shutdown().await?;
     eprintln!(
         "{} {}: {} rollouts × H = {} in {:.1} s ({:.0} transitions/s, mean length {:.1}); projected {:.1} s for the full {} × {} (target {:.0} s)",

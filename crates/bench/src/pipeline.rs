@@ -339,14 +339,16 @@ async fn train(
 }
 
 /// Times one evaluation of `rollouts` × `horizon` steps of `task`'s first target with a model of
-/// `settings`' first estimator trained on the task. The sampler's cost depends on the architecture
-/// and the number of sampling steps, not on how long the weights were trained.
+/// `settings`' first estimator trained on the task, sampling with `sampler_steps` when given. The
+/// sampler's cost depends on the architecture and the number of sampling steps, not on how long
+/// the weights were trained.
 pub async fn speed_check(
     service: &Service,
     task: &Task,
     settings: &RunSettings,
     horizon: u32,
     target_s: f64,
+    sampler_steps: Option<u32>,
     note: String,
 ) -> Result<SpeedResult, BenchError> {
     let (dataset, _) = upload(service, task).await?;
@@ -355,7 +357,7 @@ pub async fn speed_check(
     let trained = service.client.train(settings.training_request(estimator, dataset.id)?, |_| {}).await?;
     let training_wall_s = started.elapsed().as_secs_f64();
     let target = &task.targets[0];
-    let request = settings.evaluation_request(Subject::Model(trained.model.id, None), target, horizon, 1.0);
+    let request = settings.evaluation_request(Subject::Model(trained.model.id, sampler_steps), target, horizon, 1.0);
     let (e, wall_s) = evaluate(service, request).await?;
     let transitions_per_s = e.rollouts as f64 * e.mean_episode_length / e.wall_time_seconds;
     Ok(SpeedResult {
@@ -364,10 +366,11 @@ pub async fn speed_check(
         date: machine::today_utc(),
         threads: machine::thread_settings(),
         task: task.name.clone(),
-        estimator: estimator.clone(),
+        estimator: sampler_steps.map_or_else(|| estimator.clone(), |n| with_sampler_steps_name(estimator, n)),
         config: cost::parse_json(&trained.job.config_json),
         note,
         training_wall_s,
+        sampler_steps,
         policy: target.name.clone(),
         rollouts: settings.rollouts,
         horizon,

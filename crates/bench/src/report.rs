@@ -572,9 +572,12 @@ fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
     out.push('\n');
     for s in speeds {
         let verdict = if s.projected_full_s <= s.target_s { "meets" } else { "misses" };
-        let arch = ["network", "steps"]
+        // The job's config is {"ensemble_size": K, "hyperparameters": {...}}.
+        let hyperparameters = &s.config["hyperparameters"];
+        let arch = ["network", "sampler"]
             .iter()
-            .filter_map(|k| s.config.get(*k).map(|v| format!("{k} = {v}")))
+            .filter_map(|k| hyperparameters.get(*k).map(|v| format!("{k} = {v}")))
+            .chain(s.sampler_steps.map(|n| format!("evaluated with sampler_steps = {n}")))
             .collect::<Vec<_>>()
             .join(", ");
         let _ = writeln!(
@@ -647,4 +650,44 @@ pub fn write_report(
         }
     }
     std::fs::write(out, markdown(runs, speeds, report_command)).map_err(BenchError::io(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_speed_section_names_the_network_and_the_sampler_it_timed() {
+        let speed = SpeedResult {
+            command: "bench-ope speed".into(),
+            machine: crate::Machine { cpu: "cpu".into(), cores: 2, memory_gib: None, load_average: None },
+            date: "2026-12-23".into(),
+            threads: String::new(),
+            task: "Hopper-v5".into(),
+            estimator: "cdsb@8".into(),
+            config: serde_json::json!({"ensemble_size": 1, "hyperparameters": {
+                "network": {"hidden": 256, "blocks": 3},
+                "sampler": {"solver": "dpm_solver_2m_sde", "steps": 15}}}),
+            note: "note.".into(),
+            training_wall_s: 1.0,
+            sampler_steps: Some(8),
+            policy: "p".into(),
+            rollouts: 1000,
+            horizon: 200,
+            server_wall_s: 9.0,
+            wall_s: 9.5,
+            mean_episode_length: 180.0,
+            transitions_per_s: 20_000.0,
+            projected_full_s: 10.0,
+            target_s: 10.0,
+        };
+        let mut out = String::new();
+        speed_section(&mut out, &[speed]);
+        assert!(out.contains("| Hopper-v5 | cdsb@8 | 1000 × 200 | 9.0 |"), "{out}");
+        assert!(out.contains("meets the 10 s target"), "{out}");
+        assert!(
+            out.contains(r#"network = {"blocks":3,"hidden":256}, sampler = {"solver":"dpm_solver_2m_sde","steps":15}, evaluated with sampler_steps = 8"#),
+            "{out}"
+        );
+    }
 }

@@ -221,6 +221,9 @@ pub struct SpeedResult {
     pub note: String,
     /// Training wall time, in seconds.
     pub training_wall_s: f64,
+    /// The sampler steps the evaluation set, when it did not sample at the trained setting.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sampler_steps: Option<u32>,
     /// The policy evaluated.
     pub policy: String,
     /// Rollouts.

@@ -112,7 +112,8 @@ async fn quick_pipeline_on_a_generated_task() {
     write_report(std::slice::from_ref(&back), &[], "smoke", &report).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(
-        text.contains("pendulum-smoke") && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg"),
+        text.contains("pendulum-smoke")
+            && text.contains("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg"),
         "{text}"
     );
     // Both model kinds trained with validation episodes, so both report a self-check.
@@ -123,7 +124,8 @@ async fn quick_pipeline_on_a_generated_task() {
         );
     }
     let svg =
-        std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg")).unwrap();
+        std::fs::read_to_string(dir.path().join("benchmarks/pendulum-smoke-quick-gaussian_cdsb_cdsb@4_pdwis.svg"))
+            .unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("gaussian"), "plot");
 
     // Runs of one mode get a summary over seeds: the same figures twice have a standard deviation
