@@ -663,6 +663,12 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         evaluate(&|r| r.sampler_steps = Some(8)),
     );
     bad(
+        "sampler steps out of range",
+        Code::InvalidArgument,
+        &["sampler_steps: 1001 is outside [1, 1000]"],
+        evaluate(&|r| r.sampler_steps = Some(1001)),
+    );
+    bad(
         "sampler steps for importance sampling",
         Code::InvalidArgument,
         &["sampler_steps", "only estimators that sample from a transition model"],
@@ -853,7 +859,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
         common::reads_work(&client).await;
     }
-    assert_eq!(total, 53, "the classes RELIABILITY.md lists");
+    assert_eq!(total, 54, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }
 

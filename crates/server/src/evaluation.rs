@@ -45,6 +45,18 @@ struct Caller {
     request: Option<RequestKey>,
 }
 
+/// `sampler_steps` within [1, MAX_SAMPLER_STEPS] when set; checked before the request waits for
+/// a compute slot (whether the model has a sampler is known once its record is read).
+fn check_sampler_steps(steps: Option<u32>) -> Result<(), ApiError> {
+    let max = ope_registry::MAX_SAMPLER_STEPS;
+    match steps {
+        Some(n) if !(1..=max).contains(&(n as usize)) => {
+            Err(ApiError::invalid("sampler_steps", format!("{n} is outside [1, {max}]")))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// The retry key of an evaluation request (`field` names its `request_id` in errors): the id and
 /// a digest of everything else in the request.
 fn retry_key(field: &str, r: &pb::EvaluatePolicyRequest) -> Result<Option<RequestKey>, ApiError> {
@@ -340,6 +352,7 @@ impl Evaluations {
     }
 
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
+        check_sampler_steps(r.sampler_steps)?;
         if r.dataset_id.is_some() || r.log_weight_clip.is_some() {
             let field = if r.dataset_id.is_some() { "dataset_id" } else { "log_weight_clip" };
             return Err(ApiError::invalid(
@@ -786,6 +799,7 @@ impl Evaluations {
         if r.model_id == 0 {
             return Err(ApiError::invalid("model_id", format!("{NAME} needs the id of a transition model")));
         }
+        check_sampler_steps(r.sampler_steps)?;
         let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
         let (record, model) = self.state.model(model_id, r.sampler_steps).await?;

@@ -10,16 +10,16 @@ use std::{
 };
 
 use ope_metrics::{IntGauge, Metrics};
-use ope_registry::{Kind, LoadOptions, LoadedModel, MAX_SAMPLER_STEPS};
+use ope_registry::{Kind, LoadOptions, LoadedModel};
 use ope_store::{DatasetId, ModelId, ModelRecord, Store};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::running::RunningEvaluations;
 use crate::{ApiError, Limits};
 
-/// Loaded models by id and sampler steps (a request's override loads a model of its own), with their records, at most `--model-cache-size` of them. A model
-/// dropped from the cache still serves the evaluations that hold it (it is shared); the next
-/// one loads it again.
+/// Loaded models by id and sampler steps (a request that sets them loads a model of its own),
+/// with their records, at most `--model-cache-size` of them. A model dropped from the cache
+/// still serves the evaluations that hold it (it is shared); the next one loads it again.
 type ModelCache = Lru<(ModelId, Option<u32>), (ModelRecord, LoadedModel)>;
 
 /// At most `capacity` entries; inserting beyond drops the least recently used.
@@ -149,8 +149,9 @@ impl AppState {
     }
 
     /// A loaded model, sampling with `sampler_steps` steps of its diffusion sampler when set
-    /// (the request's field of that name; refused for kinds without one). Model ids name
-    /// immutable checkpoints, so a cached one is as good as new.
+    /// (the request's field of that name, checked against [`ope_registry::MAX_SAMPLER_STEPS`]
+    /// before; refused for kinds without one). Model ids name immutable checkpoints, so a
+    /// cached one is as good as new.
     pub async fn model(&self, id: ModelId, sampler_steps: Option<u32>) -> Result<(ModelRecord, LoadedModel), ApiError> {
         let key = (id, sampler_steps);
         if let Some(hit) = self.models.lock().expect("model cache lock").get(key) {
@@ -159,16 +160,11 @@ impl AppState {
         let record = self.store.get_model(id).await?;
         let kind = Kind::from_name(&record.kind)
             .map_err(|e| ApiError::FailedPrecondition(format!("model {id} cannot be loaded by this build: {e}")))?;
-        if let Some(steps) = sampler_steps {
-            if !kind.has_sampler_steps() {
-                return Err(ApiError::invalid(
-                    "sampler_steps",
-                    format!("model {id} is a {kind} model, which has no diffusion sampler; leave it unset"),
-                ));
-            }
-            if !(1..=MAX_SAMPLER_STEPS as u32).contains(&steps) {
-                return Err(ApiError::invalid("sampler_steps", format!("{steps} is outside [1, {MAX_SAMPLER_STEPS}]")));
-            }
+        if sampler_steps.is_some() && !kind.has_sampler_steps() {
+            return Err(ApiError::invalid(
+                "sampler_steps",
+                format!("model {id} is a {kind} model, which has no diffusion sampler; leave it unset"),
+            ));
         }
         let weights = self.store.load_model_weights(id).await?;
         let config = record.config_json.clone();
