@@ -174,7 +174,9 @@ async fn load(evaluations: usize, upload_episodes: usize) -> Figures {
     drop(streams);
     drop(connections);
     let settled = Instant::now();
-    while tasks() > baseline_tasks && settled.elapsed() < Duration::from_secs(10) {
+    // Generous: on a 2-core machine shared with other work (CI beside a benchmark), the last
+    // calls' tasks took over 10 s to end.
+    while tasks() > baseline_tasks && settled.elapsed() < Duration::from_secs(30) {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let (after_rss, after_tasks) = (rss(), tasks());
