@@ -242,14 +242,14 @@ pub async fn run_task(
         let (subject, training) = match (importance_estimator(estimator), fitted_q_estimator(estimator)) {
             (Some(is), _) => (Some(Subject::Importance { dataset_id: dataset.id, estimator: is }), None),
             (_, Some(_)) => (None, None),
-            _ if model_dr_base(estimator).is_some() => {
-                let base = model_dr_base(estimator).expect("a model-based DR name");
-                let (model_id, training) = train(service, task, settings, base, dataset.id, log).await?;
-                (Some(Subject::ModelDr(model_id)), Some(training))
-            }
             _ => {
-                let (model_id, training) = train(service, task, settings, estimator, dataset.id, log).await?;
-                (Some(Subject::Model(model_id, None)), Some(training))
+                // `KIND+dr` trains `KIND` and weights the logged episodes with it.
+                let dr_base = model_dr_base(estimator);
+                let kind = dr_base.unwrap_or(estimator);
+                let (model_id, training) = train(service, task, settings, kind, dataset.id, log).await?;
+                let subject =
+                    if dr_base.is_some() { Subject::ModelDr(model_id) } else { Subject::Model(model_id, None) };
+                (Some(subject), Some(training))
             }
         };
         // The same diffusion model again at each of `sampler_steps`, one row each (what training

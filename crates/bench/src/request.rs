@@ -53,10 +53,6 @@ pub(crate) fn importance_estimator(name: &str) -> Option<pb::Estimator> {
     }
 }
 
-/// The CDSB variant named `name`: `cdsb` (the mode's settings) or `dsm` (no bridge stages: DSM
-/// only), optionally `-linear` (diffusing around the linear reference), `-gaussref` (the residual
-/// whitened by a Gaussian model trained first, at the mode's Gaussian settings) or `-residual`
-/// (the standardised residual itself); without a suffix, the service's default reference.
 /// The proto schedule a `--cdsb-lr-schedule` name stands for.
 fn lr_schedule(name: Option<&str>) -> Result<pb::LearningRateSchedule, BenchError> {
     match name {
@@ -70,7 +66,12 @@ fn lr_schedule(name: Option<&str>) -> Result<pb::LearningRateSchedule, BenchErro
 /// Whether the model-based estimator `name` trains a diffusion model (a CDSB variant, alone or
 /// as an ensemble), whose sampler's steps an evaluation may set.
 pub(crate) fn is_diffusion(name: &str) -> bool {
-    cdsb_variant(name.split_once("-ensemble").map_or(name, |(base, _)| base)).is_some()
+    cdsb_variant(split_ensemble(name).0).is_some()
+}
+
+/// `KIND-ensembleK` as `(KIND, Some("K"))`; a name without the suffix as `(name, None)`.
+fn split_ensemble(name: &str) -> (&str, Option<&str>) {
+    name.split_once("-ensemble").map_or((name, None), |(base, k)| (base, Some(k)))
 }
 
 /// The name of the rows that evaluate `estimator`'s model with `steps` sampler steps.
@@ -78,6 +79,10 @@ pub(crate) fn with_sampler_steps_name(estimator: &str, steps: u32) -> String {
     format!("{estimator}@{steps}")
 }
 
+/// The CDSB variant named `name`: `cdsb` (the mode's settings) or `dsm` (no bridge stages: DSM
+/// only), optionally `-linear` (diffusing around the linear reference), `-gaussref` (the residual
+/// whitened by a Gaussian model trained first, at the mode's Gaussian settings) or `-residual`
+/// (the standardised residual itself); without a suffix, the service's default reference.
 fn cdsb_variant(name: &str) -> Option<(bool, pb::CdsbReference)> {
     let (base, reference) = match name.rsplit_once('-') {
         Some((base, "linear")) => (base, pb::CdsbReference::Linear),
@@ -104,11 +109,11 @@ impl RunSettings {
         estimator: &str,
         dataset_id: i64,
     ) -> Result<pb::CreateTrainingJobRequest, BenchError> {
-        let (base, ensemble_size) = match estimator.split_once("-ensemble") {
-            Some((base, k)) => {
+        let (base, ensemble_size) = match split_ensemble(estimator) {
+            (base, Some(k)) => {
                 (base, Some(k.parse::<u32>().map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?))
             }
-            None => (estimator, None),
+            (base, None) => (base, None),
         };
         let (kind, hyperparameters) = match base {
             "gaussian" => (
