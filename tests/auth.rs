@@ -70,7 +70,7 @@ impl Fixtures {
         let dataset = owner.upload_mcap("lg", "", &common::mcap_bytes(&common::demo_dataset(40, 3))).await.unwrap();
         // A worker only for the fixture's model, so that later jobs stay queued.
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let database = service.database().to_path_buf();
+        let database = service.database().to_owned();
         let worker = tokio::spawn(async move {
             let shutdown = async move {
                 let _ = stopped.await;

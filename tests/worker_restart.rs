@@ -29,7 +29,7 @@ async fn a_killed_worker_leaves_its_job_to_the_next_one() {
         .expect("job")
         .into_inner();
 
-    let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
+    let store = ope_store::Store::open(service.database(), Default::default()).await.expect("store");
     let (_keep_a, stop_a) = tokio::sync::watch::channel(false);
     let first = tokio::spawn(ope_worker::run(store.clone(), common::fast_worker("doomed"), stop_a));
 
@@ -110,7 +110,7 @@ async fn cancelling_a_queued_or_running_job_stops_it() {
         .await
         .expect("job")
         .into_inner();
-    let store = ope_store::Store::open(&service.database().to_string_lossy(), Default::default()).await.expect("store");
+    let store = ope_store::Store::open(service.database(), Default::default()).await.expect("store");
     let (_keep, stop) = tokio::sync::watch::channel(false);
     let worker = tokio::spawn(ope_worker::run(store, common::fast_worker("canceller"), stop));
     let deadline = Instant::now() + Duration::from_secs(60);

@@ -1,6 +1,6 @@
 # One pod: the gRPC server with its in-process training worker, on the embedded SQLite store in a
 # persistent volume. SQLite is one file on one volume, so this does not scale out: several
-# workers on several machines need the Postgres store, which is not built yet.
+# workers on several machines share a Postgres database instead (deploy/kubernetes/scale-out/).
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:

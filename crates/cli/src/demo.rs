@@ -2,7 +2,7 @@
 //! dataset uploaded over gRPC, a Gaussian model trained by the worker, and target policies
 //! evaluated through `EvaluatePolicy`, each printed beside its closed-form true value.
 
-use std::{collections::BTreeMap, net::SocketAddr, path::PathBuf, time::Instant};
+use std::{collections::BTreeMap, net::SocketAddr, time::Instant};
 
 use clap::Args;
 use ope_core::{Dataset, MlpPolicy};
@@ -18,9 +18,10 @@ pub const HORIZON: u32 = 50;
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Database file for the demo (default: a fresh file in a temporary folder).
+    /// Database for the demo, a SQLite file or a Postgres URL (default: a fresh file in a
+    /// temporary folder).
     #[arg(long)]
-    database: Option<PathBuf>,
+    database: Option<String>,
     /// Address for the demo's server (port 0 picks a free one).
     #[arg(long, default_value = "127.0.0.1:0")]
     listen: SocketAddr,
@@ -94,7 +95,11 @@ pub async fn run(args: DemoArgs, out: Output) -> anyhow::Result<()> {
     let config = ServiceConfig { database: args.database, listen: args.listen, ..Default::default() };
     let service = ope_service::start(config).await?;
     if text {
-        println!("service listening on {}, database {}", service.address(), service.database().display());
+        println!(
+            "service listening on {}, database {}",
+            service.address(),
+            ope_service::Backend::redact(service.database())
+        );
     }
     let client = service.client();
 

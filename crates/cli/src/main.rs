@@ -110,9 +110,11 @@ enum RoleArg {
 
 #[derive(Args)]
 struct StoreArgs {
-    /// SQLite database file (created with its folder if missing).
+    /// The database: a SQLite file (created with its folder if missing), or the URL of an existing
+    /// Postgres database (`postgres://user:password@host:5432/name`), which workers on several
+    /// machines can share.
     #[arg(long, env = "OPE_DATABASE", default_value = "data/bridge-ope.db")]
-    database: PathBuf,
+    database: String,
     /// SQLite `synchronous`: `normal` loses nothing on a process crash, but a power loss or OS
     /// crash can lose the last acknowledged writes; `full` syncs the WAL at every commit, so
     /// acknowledged writes survive power loss too, at the cost of a disk sync per commit.

@@ -21,11 +21,7 @@
 //! ```
 #![deny(missing_docs)]
 
-use std::{
-    future::Future,
-    net::SocketAddr,
-    path::{Path, PathBuf},
-};
+use std::{future::Future, net::SocketAddr};
 
 use ope_client::{Client, ClientError, ConnectOptions};
 use ope_metrics::{Metrics, MetricsError};
@@ -41,15 +37,15 @@ use tokio::{
 pub use ope_tls as tls;
 
 pub use ope_server::{auth, Authentication, Limits, Role, Security, Tokens, TokensError};
-pub use ope_store::{Durability, StoreOptions};
+pub use ope_store::{Backend, Durability, StoreOptions};
 pub use ope_worker::{WorkerConfig, DEFAULT_MAX_JOB_ATTEMPTS};
 
 /// How the service is assembled.
 #[derive(Debug, Clone)]
 pub struct ServiceConfig {
-    /// The SQLite file (created with its folder if missing); `None`: a fresh file in a temporary
-    /// folder, removed when the service is dropped.
-    pub database: Option<PathBuf>,
+    /// The database: a SQLite file (created with its folder if missing) or a `postgres://` URL;
+    /// `None`: a fresh SQLite file in a temporary folder, removed when the service is dropped.
+    pub database: Option<String>,
     /// The address to listen on; port 0 picks a free one.
     pub listen: SocketAddr,
     /// The store's connection pool.
@@ -93,10 +89,10 @@ pub enum ServiceError {
     #[error("creating a temporary folder: {0}")]
     TempDir(std::io::Error),
     /// The database could not be opened or migrated.
-    #[error("opening database {}: {source}", database.display())]
+    #[error("opening database {}: {source}", ope_store::Backend::redact(database))]
     Store {
-        /// The SQLite file.
-        database: PathBuf,
+        /// The SQLite file or Postgres URL.
+        database: String,
         /// The store's error.
         source: StoreError,
     },
@@ -122,28 +118,30 @@ pub enum ServiceError {
     Task(#[from] tokio::task::JoinError),
 }
 
-/// The database of a service: a given file, or a fresh one in a temporary folder kept alive here.
+/// The database of a service: a given file or URL, or a fresh file in a temporary folder kept
+/// alive here.
 struct Database {
-    path: PathBuf,
+    location: String,
     _dir: Option<tempfile::TempDir>,
 }
 
 impl Database {
-    fn new(given: Option<&Path>) -> Result<Database, ServiceError> {
+    fn new(given: Option<&str>) -> Result<Database, ServiceError> {
         Ok(match given {
-            Some(path) => Database { path: path.to_path_buf(), _dir: None },
+            Some(location) => Database { location: location.to_owned(), _dir: None },
             None => {
                 let dir = tempfile::tempdir().map_err(ServiceError::TempDir)?;
-                Database { path: dir.path().join("bridge-ope.db"), _dir: Some(dir) }
+                let location = dir.path().join("bridge-ope.db").to_string_lossy().into_owned();
+                Database { location, _dir: Some(dir) }
             }
         })
     }
 }
 
-async fn open_store(database: &Path, options: StoreOptions, metrics: &Metrics) -> Result<Store, ServiceError> {
-    let store = Store::open(&database.to_string_lossy(), options)
+async fn open_store(database: &str, options: StoreOptions, metrics: &Metrics) -> Result<Store, ServiceError> {
+    let store = Store::open(database, options)
         .await
-        .map_err(|source| ServiceError::Store { database: database.to_path_buf(), source })?;
+        .map_err(|source| ServiceError::Store { database: database.to_owned(), source })?;
     Ok(store.with_observer(metrics.store_observer()))
 }
 
@@ -166,7 +164,7 @@ struct Opened {
 async fn open(config: &ServiceConfig) -> Result<(Database, Opened), ServiceError> {
     let database = Database::new(config.database.as_deref())?;
     let metrics = Metrics::new();
-    let store = open_store(&database.path, config.store.clone(), &metrics).await?;
+    let store = open_store(&database.location, config.store.clone(), &metrics).await?;
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|source| ServiceError::Bind { address: config.listen, source })?;
@@ -233,10 +231,10 @@ pub async fn serve(config: ServiceConfig, shutdown: impl Future<Output = ()>) ->
 }
 
 /// Runs a training worker alone on `database` until `shutdown` completes: the
-/// `bridge-ope worker` process, beside a server on the same file. With `metrics` it serves
+/// `bridge-ope worker` process, beside a server on the same database. With `metrics` it serves
 /// `GET /metrics` there too (the worker's training and store metrics, and the job gauges).
 pub async fn serve_worker(
-    database: &Path,
+    database: &str,
     store: StoreOptions,
     worker: WorkerConfig,
     metrics: Option<SocketAddr>,
@@ -307,9 +305,9 @@ impl RunningService {
         self.metrics_address
     }
 
-    /// Its SQLite file (other processes' workers may open it too).
-    pub fn database(&self) -> &Path {
-        &self.database.path
+    /// Its database, a SQLite file or a Postgres URL (other processes' workers may open it too).
+    pub fn database(&self) -> &str {
+        &self.database.location
     }
 
     /// Stops the server, then the worker, and waits for both.
@@ -358,7 +356,7 @@ mod tests {
         assert_ne!(service.address().port(), 0);
         wait_until_serving(&service).await;
         assert!(service.client().list_datasets().await.unwrap().is_empty());
-        let database = service.database().to_path_buf();
+        let database = std::path::PathBuf::from(service.database());
         assert!(database.exists());
         service.shutdown().await.unwrap();
         assert!(!database.exists(), "the temporary database goes with the service");
@@ -368,9 +366,10 @@ mod tests {
     async fn serves_without_a_worker_on_a_given_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("nested/given.db");
-        let config = ServiceConfig { database: Some(path.clone()), worker: None, ..Default::default() };
+        let location = path.to_str().unwrap().to_owned();
+        let config = ServiceConfig { database: Some(location.clone()), worker: None, ..Default::default() };
         let service = start(config).await.unwrap();
-        assert_eq!(service.database(), path);
+        assert_eq!(service.database(), location);
         wait_until_serving(&service).await;
         service.shutdown().await.unwrap();
         assert!(path.exists(), "a given database is kept");
@@ -381,7 +380,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("file");
         std::fs::write(&file, "").unwrap();
-        let config = ServiceConfig { database: Some(file.join("db")), ..Default::default() };
+        let config =
+            ServiceConfig { database: Some(file.join("db").to_str().unwrap().to_owned()), ..Default::default() };
         let err = start(config).await.err().expect("a database under a file cannot be created");
         assert!(matches!(err, ServiceError::Store { .. }) && err.to_string().contains("file/db"), "{err}");
     }

@@ -2,14 +2,14 @@ use std::collections::BTreeMap;
 
 use futures::TryStreamExt;
 use ope_core::{Dataset, DatasetStats, DimStats};
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use sqlx::Row;
 
 use crate::codec::{
     decode_bool, decode_f32, decode_f64, decode_str, decode_usize, encode_bool, encode_f32, encode_f64, encode_str,
     encode_usize,
 };
-use crate::db::{now_ms, paginate, to_usize, WriteTransaction};
+use crate::db::{flag, now_ms, paginate, to_usize, WriteTransaction};
 use crate::{DatasetId, Store, StoreError};
 
 /// A dataset to store.
@@ -132,7 +132,7 @@ fn corrupt_json(what: &str, id: i64, e: serde_json::Error) -> StoreError {
     StoreError::Corrupt(format!("{what} of dataset {id}: {e}"))
 }
 
-fn dataset_from_row(row: &SqliteRow) -> Result<DatasetRecord, StoreError> {
+fn dataset_from_row(row: &AnyRow) -> Result<DatasetRecord, StoreError> {
     let id: i64 = row.try_get("id")?;
     let metadata: String = row.try_get("metadata_json")?;
     let stats: String = row.try_get("stats_json")?;
@@ -162,7 +162,7 @@ async fn insert_column<T>(
     for (index, chunk) in values.chunks(elements_per_chunk).enumerate() {
         let blob = encode(chunk);
         bytes += blob.len() as u64;
-        sqlx::query("INSERT INTO dataset_chunks (dataset_id, column_name, chunk_index, data) VALUES (?, ?, ?, ?)")
+        sqlx::query("INSERT INTO dataset_chunks (dataset_id, column_name, chunk_index, data) VALUES ($1, $2, $3, $4)")
             .bind(dataset_id)
             .bind(column.name())
             .bind(index as i64)
@@ -189,7 +189,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         if let Some(key) = &new.request {
             let earlier: Option<(i64, Option<String>)> = sqlx::query_as(
-                "SELECT id, request_digest FROM datasets WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')",
+                "SELECT id, request_digest FROM datasets WHERE request_id = $1 AND COALESCE(created_by, '') = COALESCE($2, '')",
             )
             .bind(&key.request_id)
             .bind(&new.created_by)
@@ -211,7 +211,7 @@ impl Store {
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, description, metadata_json, stats_json, observation_dim, action_dim, \
              steps, episodes, has_behavior_log_probs, size_bytes, created_at, created_by, request_id, request_digest) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, ?, ?, ?) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 0, $10, $11, $12, $13) RETURNING id",
         )
         .bind(&new.name)
         .bind(&new.description)
@@ -254,7 +254,7 @@ impl Store {
         size += insert_column(&mut tx, id, Column::EpisodeIds, &d.episode_ids, rows, encode_str).await?;
         size += insert_column(&mut tx, id, Column::EpisodeOffsets, &d.episode_offsets, rows, encode_usize).await?;
 
-        sqlx::query("UPDATE datasets SET size_bytes = ? WHERE id = ?")
+        sqlx::query("UPDATE datasets SET size_bytes = $1 WHERE id = $2")
             .bind(size as i64)
             .bind(id)
             .execute(&mut *tx)
@@ -276,7 +276,7 @@ impl Store {
     pub async fn get_dataset(&self, id: DatasetId) -> Result<DatasetRecord, StoreError> {
         let _timed = self.timed("get_dataset");
         let row = sqlx::query(
-            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets WHERE id = ?",
+            "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets WHERE id = $1",
         )
         .bind(id.0)
         .fetch_optional(&self.pool)
@@ -289,7 +289,8 @@ impl Store {
     pub async fn load_dataset(&self, id: DatasetId) -> Result<Dataset, StoreError> {
         let _timed = self.timed("load_dataset");
         let header = sqlx::query(
-            "SELECT observation_dim, action_dim, steps, episodes, has_behavior_log_probs FROM datasets WHERE id = ?",
+            "SELECT observation_dim, action_dim, steps, episodes, \
+             CAST(has_behavior_log_probs AS INTEGER) AS has_behavior_log_probs FROM datasets WHERE id = $1",
         )
         .bind(id.0)
         .fetch_optional(&self.pool)
@@ -299,7 +300,7 @@ impl Store {
         let action_dim = to_usize(header.try_get("action_dim")?, "action_dim")?;
         let steps = to_usize(header.try_get("steps")?, "steps")?;
         let episodes = to_usize(header.try_get("episodes")?, "episodes")?;
-        let has_log_probs: bool = header.try_get("has_behavior_log_probs")?;
+        let has_log_probs = flag(&header, "has_behavior_log_probs")?;
 
         let mut d = Dataset::empty(observation_dim, action_dim, has_log_probs);
         // The stored offsets column starts with its own 0.
@@ -307,7 +308,7 @@ impl Store {
         // The next chunk index expected per column, to catch missing or repeated chunks.
         let mut next_index = [0i64; Column::ALL.len()];
         let mut chunks = sqlx::query(
-            "SELECT column_name, chunk_index, data FROM dataset_chunks WHERE dataset_id = ? \
+            "SELECT column_name, chunk_index, data FROM dataset_chunks WHERE dataset_id = $1 \
              ORDER BY column_name, chunk_index",
         )
         .bind(id.0)
@@ -362,7 +363,7 @@ impl Store {
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
             "SELECT id, name, description, metadata_json, stats_json, size_bytes, created_at, created_by FROM datasets \
-             WHERE id > ? ORDER BY id LIMIT ?",
+             WHERE id > $1 ORDER BY id LIMIT $2",
         )
         .bind(after.map_or(0, |a| a.0))
         .bind(size + 1)
@@ -381,7 +382,7 @@ impl Store {
     pub async fn delete_dataset(&self, id: DatasetId, force: bool, only_owner: Option<&str>) -> Result<(), StoreError> {
         let _timed = self.timed("delete_dataset");
         let mut tx = self.begin_write().await?;
-        let owner: Option<Option<String>> = sqlx::query_scalar("SELECT created_by FROM datasets WHERE id = ?")
+        let owner: Option<Option<String>> = sqlx::query_scalar("SELECT created_by FROM datasets WHERE id = $1")
             .bind(id.0)
             .fetch_optional(&mut *tx)
             .await?;
@@ -396,11 +397,11 @@ impl Store {
             // refused below anyway.
             const JOBS: (&str, &str) = (
                 "job",
-                "SELECT id, created_by FROM jobs WHERE dataset_id = ? AND created_by IS NOT ? ORDER BY id LIMIT 1",
+                "SELECT id, created_by FROM jobs WHERE dataset_id = $1 AND created_by IS DISTINCT FROM $2 ORDER BY id LIMIT 1",
             );
             const EVALUATIONS: (&str, &str) = (
                 "evaluation",
-                "SELECT id, created_by FROM evaluations WHERE dataset_id = ? AND created_by IS NOT ? ORDER BY id LIMIT 1",
+                "SELECT id, created_by FROM evaluations WHERE dataset_id = $1 AND created_by IS DISTINCT FROM $2 ORDER BY id LIMIT 1",
             );
             let dependents: &[(&'static str, &'static str)] = if force { &[JOBS, EVALUATIONS] } else { &[EVALUATIONS] };
             for &(entity, sql) in dependents {
@@ -411,9 +412,11 @@ impl Store {
                 }
             }
         }
-        let jobs: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE dataset_id = ?").bind(id.0).fetch_one(&mut *tx).await?;
-        let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE dataset_id = ?")
+        let jobs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE dataset_id = $1")
+            .bind(id.0)
+            .fetch_one(&mut *tx)
+            .await?;
+        let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE dataset_id = $1")
             .bind(id.0)
             .fetch_one(&mut *tx)
             .await?;
@@ -425,10 +428,10 @@ impl Store {
         // Order matters for the foreign keys: evaluations refer to models and to the dataset (a
         // model's evaluations name its dataset), models to jobs (and deleting a model clears
         // jobs.model_id), jobs to the dataset.
-        sqlx::query("DELETE FROM evaluations WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
-        sqlx::query("DELETE FROM models WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
-        sqlx::query("DELETE FROM jobs WHERE dataset_id = ?").bind(id.0).execute(&mut *tx).await?;
-        sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM evaluations WHERE dataset_id = $1").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM models WHERE dataset_id = $1").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM jobs WHERE dataset_id = $1").bind(id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM datasets WHERE id = $1").bind(id.0).execute(&mut *tx).await?;
         tx.commit().await?;
         Ok(())
     }
@@ -552,13 +555,19 @@ mod tests {
     async fn failed_insert_leaves_nothing() {
         let (_dir, store) = temp_store(StoreOptions { chunk_rows: 4, ..StoreOptions::default() }).await;
         // Fail the transaction half way: after the dataset row and its first columns are written.
-        sqlx::query(
-            "CREATE TRIGGER fail_rewards BEFORE INSERT ON dataset_chunks WHEN NEW.column_name = 'rewards' \
-             BEGIN SELECT RAISE(ABORT, 'injected failure'); END",
-        )
-        .execute(&store.pool)
-        .await
-        .unwrap();
+        let trigger = match store.backend() {
+            crate::Backend::Sqlite => {
+                "CREATE TRIGGER fail_rewards BEFORE INSERT ON dataset_chunks WHEN (NEW.column_name = 'rewards') \
+                 BEGIN SELECT RAISE(ABORT, 'injected failure'); END"
+            }
+            crate::Backend::Postgres => {
+                "CREATE FUNCTION fail_rewards() RETURNS trigger LANGUAGE plpgsql AS \
+                 $$ BEGIN RAISE EXCEPTION 'injected failure'; END $$; \
+                 CREATE TRIGGER fail_rewards BEFORE INSERT ON dataset_chunks FOR EACH ROW \
+                 WHEN (NEW.column_name = 'rewards') EXECUTE FUNCTION fail_rewards();"
+            }
+        };
+        sqlx::raw_sql(trigger).execute(&store.pool).await.unwrap();
         let d = sample_dataset(10, 2, 1, true);
         let stats = DatasetStats::compute(&d);
         let new = NewDataset {
@@ -575,7 +584,11 @@ mod tests {
         assert_eq!(count(&store, "datasets").await, 0);
         assert_eq!(count(&store, "dataset_chunks").await, 0);
 
-        sqlx::query("DROP TRIGGER fail_rewards").execute(&store.pool).await.unwrap();
+        let drop = match store.backend() {
+            crate::Backend::Sqlite => "DROP TRIGGER fail_rewards",
+            crate::Backend::Postgres => "DROP TRIGGER fail_rewards ON dataset_chunks",
+        };
+        sqlx::query(drop).execute(&store.pool).await.unwrap();
         let id = store.insert_dataset(new).await.unwrap().id;
         assert_eq!(store.load_dataset(id).await.unwrap(), d);
     }
@@ -617,7 +630,8 @@ mod tests {
     async fn damaged_chunks_are_reported_corrupt() {
         let (_dir, store) = temp_store(StoreOptions { chunk_rows: 4, ..StoreOptions::default() }).await;
         let id = insert(&store, "x", &sample_dataset(10, 2, 1, false)).await;
-        sqlx::query("UPDATE dataset_chunks SET data = X'000000' WHERE column_name = 'rewards' AND chunk_index = 1")
+        sqlx::query("UPDATE dataset_chunks SET data = $1 WHERE column_name = 'rewards' AND chunk_index = 1")
+            .bind(vec![0u8; 3])
             .execute(&store.pool)
             .await
             .unwrap();

@@ -3,9 +3,10 @@ use std::str::FromStr;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use sqlx::any::{AnyConnectOptions, AnyPoolOptions, AnyRow};
 use sqlx::migrate::{Migration, MigrationType, Migrator};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{SqlSafeStr, Sqlite, SqliteConnection, Transaction};
+use sqlx::sqlite::SqliteConnectOptions;
+use sqlx::{Any, AnyConnection, AnyPool, AssertSqlSafe, ConnectOptions, Row, SqlSafeStr, Transaction};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::StoreError;
@@ -15,19 +16,83 @@ pub const DEFAULT_PAGE_SIZE: u32 = 50;
 /// Largest page any `list_*` call returns.
 pub const MAX_PAGE_SIZE: u32 = 1000;
 
-/// The migrations in `migrations/`, embedded at compile time. Versions and descriptions follow
-/// the sqlx file naming (`<version>_<description>.sql`), so the sqlx CLI sees the same history.
-/// (`sqlx::migrate!` would do this, but it needs sqlx's `macros` feature, which builds SQLite a
-/// second time for the proc-macro host.)
-const MIGRATIONS: &[(i64, &str, &str)] = &[
-    (1, "init", include_str!("../../../migrations/0001_init.sql")),
-    (2, "dataset_evaluations", include_str!("../../../migrations/0002_dataset_evaluations.sql")),
-    (3, "created_by", include_str!("../../../migrations/0003_created_by.sql")),
-    (4, "request_ids", include_str!("../../../migrations/0004_request_ids.sql")),
-    (5, "evaluation_request_ids", include_str!("../../../migrations/0005_evaluation_request_ids.sql")),
-    (6, "one_model_per_job", include_str!("../../../migrations/0006_one_model_per_job.sql")),
-    (7, "evaluation_states", include_str!("../../../migrations/0007_evaluation_states.sql")),
+/// One migration: version, description, SQL.
+type EmbeddedMigration = (i64, &'static str, &'static str);
+
+/// The migrations of each backend, embedded at compile time: `migrations/sqlite/` and
+/// `migrations/postgres/`, the same versions and descriptions, each leaving the same schema in its
+/// dialect. Versions and descriptions follow the sqlx file naming (`<version>_<description>.sql`),
+/// so the sqlx CLI sees the same history. (`sqlx::migrate!` would do this, but it needs sqlx's
+/// `macros` feature, which builds SQLite a second time for the proc-macro host.)
+const SQLITE_MIGRATIONS: &[EmbeddedMigration] = &[
+    (1, "init", include_str!("../../../migrations/sqlite/0001_init.sql")),
+    (2, "dataset_evaluations", include_str!("../../../migrations/sqlite/0002_dataset_evaluations.sql")),
+    (3, "created_by", include_str!("../../../migrations/sqlite/0003_created_by.sql")),
+    (4, "request_ids", include_str!("../../../migrations/sqlite/0004_request_ids.sql")),
+    (5, "evaluation_request_ids", include_str!("../../../migrations/sqlite/0005_evaluation_request_ids.sql")),
+    (6, "one_model_per_job", include_str!("../../../migrations/sqlite/0006_one_model_per_job.sql")),
+    (7, "evaluation_states", include_str!("../../../migrations/sqlite/0007_evaluation_states.sql")),
 ];
+const POSTGRES_MIGRATIONS: &[EmbeddedMigration] = &[
+    (1, "init", include_str!("../../../migrations/postgres/0001_init.sql")),
+    (2, "dataset_evaluations", include_str!("../../../migrations/postgres/0002_dataset_evaluations.sql")),
+    (3, "created_by", include_str!("../../../migrations/postgres/0003_created_by.sql")),
+    (4, "request_ids", include_str!("../../../migrations/postgres/0004_request_ids.sql")),
+    (5, "evaluation_request_ids", include_str!("../../../migrations/postgres/0005_evaluation_request_ids.sql")),
+    (6, "one_model_per_job", include_str!("../../../migrations/postgres/0006_one_model_per_job.sql")),
+    (7, "evaluation_states", include_str!("../../../migrations/postgres/0007_evaluation_states.sql")),
+];
+
+/// The database server behind a [`Store`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// An embedded SQLite file (or `sqlite::memory:`): the default, one machine.
+    Sqlite,
+    /// A Postgres server, which workers on several machines can share.
+    Postgres,
+}
+
+impl Backend {
+    /// The backend a `Store::open` argument names: a `postgres://` or `postgresql://` URL is
+    /// Postgres, anything else a SQLite path or `sqlite:` URL.
+    pub fn of(path_or_url: &str) -> Backend {
+        if path_or_url.starts_with("postgres://") || path_or_url.starts_with("postgresql://") {
+            Backend::Postgres
+        } else {
+            Backend::Sqlite
+        }
+    }
+
+    /// `path_or_url` as it may be shown in logs and errors: a URL's password replaced by `***`.
+    pub fn redact(path_or_url: &str) -> String {
+        let Some((scheme, rest)) = path_or_url.split_once("://") else { return path_or_url.to_owned() };
+        let authority_end = rest.find('/').unwrap_or(rest.len());
+        match rest[..authority_end].rfind('@').and_then(|at| rest[..at].find(':').map(|colon| (colon, at))) {
+            Some((colon, at)) => format!("{scheme}://{}:***{}", &rest[..colon], &rest[at..]),
+            None => path_or_url.to_owned(),
+        }
+    }
+
+    fn migrations(self) -> &'static [EmbeddedMigration] {
+        match self {
+            Backend::Sqlite => SQLITE_MIGRATIONS,
+            Backend::Postgres => POSTGRES_MIGRATIONS,
+        }
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Backend::Sqlite => "sqlite",
+            Backend::Postgres => "postgres",
+        })
+    }
+}
+
+/// The key of the Postgres advisory lock that write transactions take (see
+/// [`Store::begin_write`]): "bridge-o" in ASCII, unlikely to meet another application's key.
+const POSTGRES_WRITER_LOCK: i64 = 0x6272_6964_6765_2d6f;
 
 /// How hard SQLite makes each commit durable before it answers (`PRAGMA synchronous`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -52,11 +117,13 @@ pub const WAL_AUTOCHECKPOINT_PAGES: u32 = 1000;
 pub struct StoreOptions {
     /// Most pooled connections.
     pub max_connections: u32,
-    /// How long a statement waits for another connection's (or process's) write lock.
+    /// How long a statement waits for another connection's (or process's) write lock: SQLite's
+    /// busy timeout, Postgres's `lock_timeout`.
     pub busy_timeout: Duration,
     /// Rows per stored chunk of each dataset column.
     pub chunk_rows: usize,
-    /// `synchronous` of every connection.
+    /// `synchronous` of every SQLite connection. (A Postgres server's durability is its own
+    /// configuration: `synchronous_commit`, `fsync`.)
     pub durability: Durability,
 }
 
@@ -105,9 +172,14 @@ impl Drop for Timed<'_> {
 }
 
 /// Handle on the database: a connection pool, cheap to clone and share between tasks.
+///
+/// The pool is sqlx's `Any` pool, so that one body of SQL serves both backends: statements use
+/// `$N` placeholders (which SQLite reads too), `IS [NOT] DISTINCT FROM`, and read boolean columns
+/// through `CAST(… AS INTEGER)` (the `Any` driver cannot decode SQLite's BOOLEAN declared type).
 #[derive(Debug, Clone)]
 pub struct Store {
-    pub(crate) pool: SqlitePool,
+    pub(crate) pool: AnyPool,
+    pub(crate) backend: Backend,
     pub(crate) chunk_rows: usize,
     observer: Observer,
     /// One write transaction of this process at a time, taken before a pooled connection: SQLite
@@ -117,57 +189,23 @@ pub struct Store {
 }
 
 impl Store {
-    /// Opens (creating it and its parent directory if missing) the SQLite database at
-    /// `path_or_url`, either a file path or a `sqlite:` URL such as `sqlite::memory:`, and brings
-    /// its schema up to date.
+    /// Opens the database and brings its schema up to date. `path_or_url` is a `postgres://`
+    /// (or `postgresql://`) URL of an existing database on a Postgres server, or a SQLite file
+    /// path or `sqlite:` URL such as `sqlite::memory:` (the file and its parent directory are
+    /// created if missing).
     pub async fn open(path_or_url: &str, options: StoreOptions) -> Result<Store, StoreError> {
         if options.chunk_rows == 0 {
             return Err(StoreError::InvalidArgument("chunk_rows must be positive".into()));
         }
-        let connect = if path_or_url.starts_with("sqlite:") {
-            SqliteConnectOptions::from_str(path_or_url)?
-        } else {
-            SqliteConnectOptions::new().filename(path_or_url)
-        };
-        let connect = connect
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(match options.durability {
-                Durability::Normal => SqliteSynchronous::Normal,
-                Durability::Full => SqliteSynchronous::Full,
-            })
-            // A burst of writes (a large upload) grows the WAL; after the next checkpoint it is
-            // cut back to this size instead of keeping its peak on disk.
-            .pragma("journal_size_limit", WAL_SIZE_LIMIT_BYTES.to_string())
-            .pragma("wal_autocheckpoint", WAL_AUTOCHECKPOINT_PAGES.to_string())
-            .foreign_keys(true)
-            .busy_timeout(options.busy_timeout);
-        if let Some(parent) = Path::new(connect.get_filename()).parent() {
-            if !parent.as_os_str().is_empty() {
-                tokio::fs::create_dir_all(parent).await.map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
-            }
-        }
-        // Two processes opening a fresh file at once both switch it to WAL, which takes a lock
-        // the busy timeout does not wait for: the loser's first connection fails with "database
-        // is locked". A few short retries let the winner finish.
-        let mut attempt = 0;
-        let pool = loop {
-            let opened = SqlitePoolOptions::new()
-                .max_connections(options.max_connections.max(1))
-                .connect_with(connect.clone())
-                .await
-                .map_err(StoreError::from);
-            match opened {
-                Err(e) if e.is_transient() && attempt < OPEN_RETRIES => {
-                    attempt += 1;
-                    tracing::debug!(error = %e, attempt, "opening the database: locked, retrying");
-                    tokio::time::sleep(Duration::from_millis(20 * attempt as u64)).await;
-                }
-                other => break other?,
-            }
+        sqlx::any::install_default_drivers();
+        let backend = Backend::of(path_or_url);
+        let pool = match backend {
+            Backend::Sqlite => open_sqlite(path_or_url, &options).await?,
+            Backend::Postgres => open_postgres(path_or_url, &options).await?,
         };
         let store = Store {
             pool,
+            backend,
             chunk_rows: options.chunk_rows,
             observer: Observer::default(),
             writers: Arc::new(Semaphore::new(1)),
@@ -176,20 +214,27 @@ impl Store {
         Ok(store)
     }
 
+    /// The backend this store runs on.
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
     async fn migrate(&self) -> Result<(), StoreError> {
+        let migrations = self.backend.migrations();
         let migrator = Migrator::with_migrations(
-            MIGRATIONS
+            migrations
                 .iter()
                 .map(|&(version, description, sql)| {
                     Migration::new(version, description.into(), MigrationType::Simple, sql.into_sql_str(), false)
                 })
                 .collect(),
         );
-        // Processes opening a fresh file at once race through the migrations: the loser of a race
-        // fails on what the winner committed ("table already exists", a duplicate version) and,
-        // on retry, finds that migration applied. Each lost race is one more migration applied,
-        // so one retry per migration is enough.
-        let mut retries = MIGRATIONS.len();
+        // Processes opening a fresh SQLite file at once race through the migrations (Postgres
+        // serialises them under sqlx's advisory lock): the loser of a race fails on what the
+        // winner committed ("table already exists", a duplicate version) and, on retry, finds
+        // that migration applied. Each lost race is one more migration applied, so one retry
+        // per migration is enough.
+        let mut retries = migrations.len();
         loop {
             match migrator.run(&self.pool).await {
                 Ok(()) => return Ok(()),
@@ -221,23 +266,144 @@ impl Store {
         Ok(())
     }
 
-    /// Starts a transaction that holds the write lock from its first statement, so that what it
-    /// reads stays true until it commits, across connections and processes. (A deferred SQLite
-    /// transaction that reads and then writes fails with SQLITE_BUSY instead of waiting when
-    /// another writer got in between.)
+    /// Starts a transaction that holds the database's write lock from its first statement, so
+    /// that what it reads stays true until it commits, across connections and processes: on
+    /// SQLite `BEGIN IMMEDIATE` (a deferred transaction that reads and then writes fails with
+    /// SQLITE_BUSY instead of waiting when another writer got in between), on Postgres a
+    /// transaction-scoped advisory lock that every such transaction takes, which gives the same
+    /// one-writer-at-a-time rule. Job claims need no such lock on Postgres (see
+    /// [`Store::claim_job`]); single-statement writes take none on either backend.
     /// This process's writers take turns first ([`Store::writers`]); another process's writer
-    /// is waited for by SQLite's busy timeout.
+    /// is waited for up to the busy timeout.
     pub(crate) async fn begin_write(&self) -> Result<WriteTransaction, StoreError> {
         let turn = self.writers.clone().acquire_owned().await.map_err(|_| sqlx::Error::PoolClosed)?;
-        Ok(WriteTransaction { tx: self.pool.begin_with("BEGIN IMMEDIATE").await?, _turn: turn })
+        let tx = match self.backend {
+            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => {
+                let mut tx = self.pool.begin().await?;
+                sqlx::query("SELECT pg_advisory_xact_lock($1)").bind(POSTGRES_WRITER_LOCK).execute(&mut *tx).await?;
+                tx
+            }
+        };
+        Ok(WriteTransaction { tx, _turn: Some(turn) })
+    }
+
+    /// Starts a plain transaction (`BEGIN`) for statements that are safe without the write lock
+    /// on Postgres because they lock the rows they change; on SQLite it is [`Store::begin_write`].
+    pub(crate) async fn begin_row_locking(&self) -> Result<WriteTransaction, StoreError> {
+        match self.backend {
+            Backend::Sqlite => self.begin_write().await,
+            Backend::Postgres => Ok(WriteTransaction { tx: self.pool.begin().await?, _turn: None }),
+        }
+    }
+
+    /// `" FOR UPDATE SKIP LOCKED"` on Postgres, for claims that pass over rows another claimer holds;
+    /// nothing on SQLite (see [`Store::for_update`]).
+    pub(crate) fn skip_locked(&self) -> &'static str {
+        match self.backend {
+            Backend::Sqlite => "",
+            Backend::Postgres => " FOR UPDATE SKIP LOCKED",
+        }
+    }
+
+    /// `" FOR UPDATE"` on Postgres, where a transaction that reads a row and then writes on what it
+    /// read must lock the row against writers that take no write lock (job claims); nothing on
+    /// SQLite, whose write transactions exclude every other writer.
+    pub(crate) fn for_update(&self) -> &'static str {
+        match self.backend {
+            Backend::Sqlite => "",
+            Backend::Postgres => " FOR UPDATE",
+        }
     }
 }
 
-/// A transaction that holds SQLite's write lock and this process's writer turn until it commits
-/// or is dropped (rolled back).
+/// A SQLite pool on `path_or_url` with the connection settings of `options`.
+async fn open_sqlite(path_or_url: &str, options: &StoreOptions) -> Result<AnyPool, StoreError> {
+    let connect = if path_or_url.starts_with("sqlite:") {
+        SqliteConnectOptions::from_str(path_or_url)?
+    } else {
+        SqliteConnectOptions::new().filename(path_or_url)
+    };
+    let connect = connect.create_if_missing(true);
+    if let Some(parent) = Path::new(connect.get_filename()).parent() {
+        if !parent.as_os_str().is_empty() {
+            tokio::fs::create_dir_all(parent).await.map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
+        }
+    }
+    // An in-memory database has no file to name in a URL: its own URL is passed on as it is.
+    let in_memory =
+        path_or_url.starts_with("sqlite:") && (path_or_url.contains(":memory:") || path_or_url.contains("mode=memory"));
+    let url = if in_memory {
+        AnyConnectOptions::from_str(path_or_url)?
+    } else {
+        AnyConnectOptions::from_url(&connect.to_url_lossy())?
+    };
+    let synchronous = match options.durability {
+        Durability::Normal => "NORMAL",
+        Durability::Full => "FULL",
+    };
+    // The `Any` pool connects from a URL, which carries no pragmas: every new connection sets
+    // them. The busy timeout comes first, so that switching a fresh file to WAL waits for a
+    // concurrent opener's lock.
+    let pragmas = format!(
+        "PRAGMA busy_timeout = {busy_ms}; PRAGMA foreign_keys = ON; PRAGMA journal_mode = WAL; \
+         PRAGMA synchronous = {synchronous}; PRAGMA journal_size_limit = {WAL_SIZE_LIMIT_BYTES}; \
+         PRAGMA wal_autocheckpoint = {WAL_AUTOCHECKPOINT_PAGES};",
+        busy_ms = options.busy_timeout.as_millis(),
+    );
+    // Two processes opening a fresh file at once both switch it to WAL, which takes a lock
+    // the busy timeout does not wait for: the loser's first connection fails with "database
+    // is locked". A few short retries let the winner finish.
+    let mut attempt = 0;
+    loop {
+        let pragmas = pragmas.clone();
+        let opened = AnyPoolOptions::new()
+            .max_connections(options.max_connections.max(1))
+            .after_connect(move |conn, _| {
+                let pragmas = pragmas.clone();
+                Box::pin(async move {
+                    sqlx::raw_sql(AssertSqlSafe(pragmas)).execute(conn).await?;
+                    Ok(())
+                })
+            })
+            .connect_with(url.clone())
+            .await
+            .map_err(StoreError::from);
+        match opened {
+            Err(e) if e.is_transient() && attempt < OPEN_RETRIES => {
+                attempt += 1;
+                tracing::debug!(error = %e, attempt, "opening the database: locked, retrying");
+                tokio::time::sleep(Duration::from_millis(20 * attempt as u64)).await;
+            }
+            other => return other,
+        }
+    }
+}
+
+/// A Postgres pool on the database at `url`; `options.busy_timeout` becomes each connection's
+/// `lock_timeout`, so that a statement waiting for another writer gives up (transiently) as it
+/// would on SQLite.
+async fn open_postgres(url: &str, options: &StoreOptions) -> Result<AnyPool, StoreError> {
+    let lock_timeout = format!("SET lock_timeout = {}", options.busy_timeout.as_millis().max(1));
+    let pool = AnyPoolOptions::new()
+        .max_connections(options.max_connections.max(1))
+        .after_connect(move |conn, _| {
+            let lock_timeout = lock_timeout.clone();
+            Box::pin(async move {
+                sqlx::raw_sql(AssertSqlSafe(lock_timeout)).execute(conn).await?;
+                Ok(())
+            })
+        })
+        .connect(url)
+        .await?;
+    Ok(pool)
+}
+
+/// A transaction of [`Store::begin_write`] (holding the database's write lock and this process's
+/// writer turn) or [`Store::begin_row_locking`] until it commits or is dropped (rolled back).
 pub(crate) struct WriteTransaction {
-    tx: Transaction<'static, Sqlite>,
-    _turn: OwnedSemaphorePermit,
+    tx: Transaction<'static, Any>,
+    _turn: Option<OwnedSemaphorePermit>,
 }
 
 impl WriteTransaction {
@@ -252,17 +418,22 @@ impl WriteTransaction {
 }
 
 impl std::ops::Deref for WriteTransaction {
-    type Target = SqliteConnection;
+    type Target = AnyConnection;
 
-    fn deref(&self) -> &SqliteConnection {
+    fn deref(&self) -> &AnyConnection {
         &self.tx
     }
 }
 
 impl std::ops::DerefMut for WriteTransaction {
-    fn deref_mut(&mut self) -> &mut SqliteConnection {
+    fn deref_mut(&mut self) -> &mut AnyConnection {
         &mut self.tx
     }
+}
+
+/// A boolean column read through `CAST(… AS INTEGER)` (see [`Store`]).
+pub(crate) fn flag(row: &AnyRow, column: &str) -> Result<bool, StoreError> {
+    Ok(row.try_get::<i64, _>(column)? != 0)
 }
 
 /// Retries of a first connection that found a fresh file locked by another process's start.
@@ -304,6 +475,8 @@ pub(crate) fn to_usize(value: i64, what: &str) -> Result<usize, StoreError> {
 
 #[cfg(test)]
 mod tests {
+    use sqlx::sqlite::SqlitePool;
+
     use super::*;
 
     /// Writers of one process wait for their turn without a pooled connection, so reads find one
@@ -388,7 +561,7 @@ mod tests {
         let path = dir.path().join("v1.db");
         let connect = SqliteConnectOptions::new().filename(&path).create_if_missing(true).foreign_keys(true);
         let pool = SqlitePool::connect_with(connect).await.unwrap();
-        let (version, description, sql) = MIGRATIONS[0];
+        let (version, description, sql) = SQLITE_MIGRATIONS[0];
         let first = Migration::new(version, description.into(), MigrationType::Simple, sql.into_sql_str(), false);
         Migrator::with_migrations(vec![first]).run(&pool).await.unwrap();
         for statement in [
@@ -428,7 +601,7 @@ mod tests {
     async fn version_5_with_models(path: &Path, models: usize) {
         let connect = SqliteConnectOptions::new().filename(path).create_if_missing(true).foreign_keys(true);
         let pool = SqlitePool::connect_with(connect).await.unwrap();
-        let first_five = MIGRATIONS[..5]
+        let first_five = SQLITE_MIGRATIONS[..5]
             .iter()
             .map(|&(v, d, sql)| Migration::new(v, d.into(), MigrationType::Simple, sql.into_sql_str(), false))
             .collect();
@@ -482,23 +655,46 @@ mod tests {
         Store::open("sqlite::memory:", StoreOptions::default()).await.unwrap().ping().await.unwrap();
     }
 
+    /// Each backend embeds every file of its folder, and both folders hold the same versions
+    /// and descriptions (a migration added for one backend only would leave the schemas apart).
     #[test]
-    fn every_migration_file_is_embedded() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../migrations");
-        let mut files: Vec<(i64, String, String)> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.extension().is_some_and(|x| x == "sql"))
-            .map(|p| {
-                let stem = p.file_stem().unwrap().to_str().unwrap().to_owned();
-                let (version, description) = stem.split_once('_').unwrap();
-                (version.parse().unwrap(), description.to_owned(), std::fs::read_to_string(&p).unwrap())
-            })
-            .collect();
-        files.sort();
-        let embedded: Vec<(i64, String, String)> =
-            MIGRATIONS.iter().map(|&(v, d, s)| (v, d.to_owned(), s.to_owned())).collect();
-        assert_eq!(files, embedded);
+    fn every_migration_file_is_embedded_for_both_backends() {
+        let read = |folder: &str| -> Vec<(i64, String, String)> {
+            let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../migrations").join(folder);
+            let mut files: Vec<(i64, String, String)> = std::fs::read_dir(dir)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .filter(|p| p.extension().is_some_and(|x| x == "sql"))
+                .map(|p| {
+                    let stem = p.file_stem().unwrap().to_str().unwrap().to_owned();
+                    let (version, description) = stem.split_once('_').unwrap();
+                    (version.parse().unwrap(), description.to_owned(), std::fs::read_to_string(&p).unwrap())
+                })
+                .collect();
+            files.sort();
+            files
+        };
+        let embedded = |migrations: &[EmbeddedMigration]| -> Vec<(i64, String, String)> {
+            migrations.iter().map(|&(v, d, s)| (v, d.to_owned(), s.to_owned())).collect()
+        };
+        assert_eq!(read("sqlite"), embedded(SQLITE_MIGRATIONS));
+        assert_eq!(read("postgres"), embedded(POSTGRES_MIGRATIONS));
+        let history = |m: &[EmbeddedMigration]| m.iter().map(|&(v, d, _)| (v, d)).collect::<Vec<_>>();
+        assert_eq!(history(SQLITE_MIGRATIONS), history(POSTGRES_MIGRATIONS));
+    }
+
+    #[test]
+    fn the_backend_is_named_by_the_url() {
+        assert_eq!(Backend::of("postgres://ope@db.internal/ope"), Backend::Postgres);
+        assert_eq!(Backend::of("postgresql://localhost/ope"), Backend::Postgres);
+        assert_eq!(Backend::of("sqlite::memory:"), Backend::Sqlite);
+        assert_eq!(Backend::of("data/postgres.db"), Backend::Sqlite);
+        assert_eq!(
+            Backend::redact("postgres://ope:s3cr:et@db:5432/ope?sslmode=require"),
+            "postgres://ope:***@db:5432/ope?sslmode=require"
+        );
+        assert_eq!(Backend::redact("postgres://ope@db/ope"), "postgres://ope@db/ope");
+        assert_eq!(Backend::redact("data/a:b@c.db"), "data/a:b@c.db");
     }
 
     #[test]

@@ -67,17 +67,28 @@ pub enum StoreError {
 const SQLITE_BUSY: i64 = 5;
 const SQLITE_LOCKED: i64 = 6;
 
+/// Postgres SQLSTATEs of contention that passes: a lock not granted within `lock_timeout`, a
+/// deadlock or serialisation failure (the transaction was rolled back and may be retried), too
+/// many connections, a server starting up or shutting down.
+const POSTGRES_TRANSIENT: [&str; 6] = ["55P03", "40P01", "40001", "53300", "57P01", "57P03"];
+
 impl StoreError {
     /// Whether the failure is contention that goes away on its own: the database was busy or
-    /// locked by another writer beyond the busy timeout, or no pooled connection came free in
-    /// time (or the pool is closing). Retrying later can succeed; for every other error it cannot.
+    /// locked by another writer beyond the busy timeout (Postgres: `lock_timeout`, or a deadlock
+    /// it broke), or no pooled connection came free in time (or the pool is closing). Retrying
+    /// later can succeed; for every other error it cannot.
     pub fn is_transient(&self) -> bool {
         match self {
             StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed) => true,
-            StoreError::Database(sqlx::Error::Database(e)) => e
-                .code()
-                .and_then(|code| code.parse::<i64>().ok())
-                .is_some_and(|code| matches!(code & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                if let Some(postgres) = e.try_downcast_ref::<sqlx::postgres::PgDatabaseError>() {
+                    POSTGRES_TRANSIENT.contains(&postgres.code())
+                } else {
+                    e.code()
+                        .and_then(|code| code.parse::<i64>().ok())
+                        .is_some_and(|code| matches!(code & 0xff, SQLITE_BUSY | SQLITE_LOCKED))
+                }
+            }
             _ => false,
         }
     }
@@ -113,5 +124,36 @@ mod tests {
         assert!(!syntax.is_transient(), "{syntax}");
         assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_transient());
         assert!(!StoreError::Corrupt("blob".into()).is_transient());
+    }
+
+    /// On Postgres the write lock is an advisory lock; a writer that waited longer than the busy
+    /// timeout (`lock_timeout`) for it fails transiently, and a Postgres error code whose digits
+    /// end like SQLite's busy code (42501, insufficient privilege) is not taken for one.
+    #[tokio::test]
+    async fn on_postgres_a_held_write_lock_is_transient_too() {
+        let Some(database) = ope_testing::fresh_postgres_database().await else {
+            eprintln!("{} is not set: the Postgres case is not run", ope_testing::POSTGRES_VARIABLE);
+            return;
+        };
+        let holder = Store::open(&database, StoreOptions::default()).await.unwrap();
+        let impatient =
+            Store::open(&database, StoreOptions { busy_timeout: Duration::from_millis(50), ..Default::default() })
+                .await
+                .unwrap();
+        let held = holder.begin_write().await.unwrap();
+        let Err(busy) = impatient.begin_write().await else { panic!("the write lock is held") };
+        assert!(busy.is_transient(), "{busy}");
+        held.rollback().await.unwrap();
+        assert!(impatient.begin_write().await.is_ok(), "free again");
+
+        let denied = StoreError::from(
+            sqlx::query("DO $$ BEGIN RAISE EXCEPTION 'denied' USING ERRCODE = '42501'; END $$")
+                .execute(&impatient.pool)
+                .await
+                .unwrap_err(),
+        );
+        let StoreError::Database(sqlx::Error::Database(e)) = &denied else { panic!("{denied:?}") };
+        assert_eq!(e.code().as_deref(), Some("42501"));
+        assert!(!denied.is_transient(), "{denied}");
     }
 }

@@ -1,7 +1,7 @@
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use sqlx::Row;
 
-use crate::db::{now_ms, paginate};
+use crate::db::{flag, now_ms, paginate};
 use crate::{DatasetId, EvaluationId, ModelId, RequestKey, Store, StoreError};
 
 /// What an evaluation used: a model (and so the dataset it was trained on), or a dataset alone
@@ -126,21 +126,21 @@ pub enum CreatedEvaluation {
 macro_rules! evaluation_columns {
     () => {
         "id, dataset_id, model_id, request_json, state, result_json, progress_json, error, error_code, \
-         cancel_requested, created_at, finished_at, created_by"
+         CAST(cancel_requested AS INTEGER) AS cancel_requested, created_at, finished_at, created_by"
     };
 }
 
 /// The evaluation this principal stored under `key`'s request id, if any;
 /// [`StoreError::RequestIdReused`] if it was stored for a different request.
 async fn earlier_evaluation(
-    conn: &mut sqlx::SqliteConnection,
+    conn: &mut sqlx::AnyConnection,
     created_by: Option<&str>,
     key: &RequestKey,
 ) -> Result<Option<EvaluationRecord>, StoreError> {
     let row = sqlx::query(concat!(
         "SELECT ",
         evaluation_columns!(),
-        ", request_digest FROM evaluations WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')"
+        ", request_digest FROM evaluations WHERE request_id = $1 AND COALESCE(created_by, '') = COALESCE($2, '')"
     ))
     .bind(&key.request_id)
     .bind(created_by)
@@ -159,7 +159,7 @@ async fn earlier_evaluation(
     Ok(Some(record))
 }
 
-fn evaluation_from_row(row: &SqliteRow) -> Result<EvaluationRecord, StoreError> {
+fn evaluation_from_row(row: &AnyRow) -> Result<EvaluationRecord, StoreError> {
     Ok(EvaluationRecord {
         id: EvaluationId(row.try_get("id")?),
         dataset_id: DatasetId(row.try_get("dataset_id")?),
@@ -170,7 +170,7 @@ fn evaluation_from_row(row: &SqliteRow) -> Result<EvaluationRecord, StoreError> 
         progress_json: row.try_get("progress_json")?,
         error: row.try_get("error")?,
         error_code: row.try_get("error_code")?,
-        cancel_requested: row.try_get("cancel_requested")?,
+        cancel_requested: flag(row, "cancel_requested")?,
         created_at: row.try_get("created_at")?,
         finished_at: row.try_get("finished_at")?,
         created_by: row.try_get("created_by")?,
@@ -197,7 +197,7 @@ impl Store {
             EvaluationSubject::Model(m) => (
                 concat!(
                     "INSERT INTO evaluations (dataset_id, model_id, request_json, created_at, created_by, request_id, \
-                     request_digest, state) SELECT dataset_id, id, ?, ?, ?, ?, ?, 'running' FROM models WHERE id = ? \
+                     request_digest, state) SELECT dataset_id, id, $1, $2, $3, $4, $5, 'running' FROM models WHERE id = $6 \
                      RETURNING ",
                     evaluation_columns!()
                 ),
@@ -207,7 +207,7 @@ impl Store {
             EvaluationSubject::Dataset(d) => (
                 concat!(
                     "INSERT INTO evaluations (dataset_id, model_id, request_json, created_at, created_by, request_id, \
-                     request_digest, state) SELECT id, NULL, ?, ?, ?, ?, ?, 'running' FROM datasets WHERE id = ? \
+                     request_digest, state) SELECT id, NULL, $1, $2, $3, $4, $5, 'running' FROM datasets WHERE id = $6 \
                      RETURNING ",
                     evaluation_columns!()
                 ),
@@ -224,7 +224,7 @@ impl Store {
                         return Ok(CreatedEvaluation::Earlier(earlier))
                     }
                     EvaluationState::Failed | EvaluationState::Cancelled => {
-                        sqlx::query("UPDATE evaluations SET request_id = NULL, request_digest = NULL WHERE id = ?")
+                        sqlx::query("UPDATE evaluations SET request_id = NULL, request_digest = NULL WHERE id = $1")
                             .bind(earlier.id.0)
                             .execute(&mut *tx)
                             .await?;
@@ -252,14 +252,14 @@ impl Store {
     pub async fn save_evaluation_progress(&self, id: EvaluationId, progress_json: &str) -> Result<bool, StoreError> {
         let _timed = self.timed("save_evaluation_progress");
         let row = sqlx::query(
-            "UPDATE evaluations SET progress_json = ? WHERE id = ? AND state = 'running' RETURNING cancel_requested",
+            "UPDATE evaluations SET progress_json = $1 WHERE id = $2 AND state = 'running' RETURNING CAST(cancel_requested AS INTEGER) AS cancel_requested",
         )
         .bind(progress_json)
         .bind(id.0)
         .fetch_optional(&self.pool)
         .await?;
         match row {
-            Some(row) => Ok(row.try_get("cancel_requested")?),
+            Some(row) => flag(&row, "cancel_requested"),
             None => Err(self.not_running(id).await),
         }
     }
@@ -281,8 +281,8 @@ impl Store {
             EvaluationOutcome::Cancelled => (EvaluationState::Cancelled, None, None, None),
         };
         let row = sqlx::query(concat!(
-            "UPDATE evaluations SET state = ?, result_json = ?, error = ?, error_code = ?, \
-             progress_json = COALESCE(?, progress_json), finished_at = ? WHERE id = ? AND state = 'running' RETURNING ",
+            "UPDATE evaluations SET state = $1, result_json = $2, error = $3, error_code = $4, \
+             progress_json = COALESCE($5, progress_json), finished_at = $6 WHERE id = $7 AND state = 'running' RETURNING ",
             evaluation_columns!()
         ))
         .bind(state.as_str())
@@ -312,7 +312,7 @@ impl Store {
         // The owner test is in the same statement, so no other writer comes between check and change.
         let row = sqlx::query(concat!(
             "UPDATE evaluations SET cancel_requested = TRUE \
-             WHERE id = ?1 AND state = 'running' AND (?2 IS NULL OR created_by IS ?2) RETURNING ",
+             WHERE id = $1 AND state = 'running' AND ($2 IS NULL OR created_by IS NOT DISTINCT FROM $2) RETURNING ",
             evaluation_columns!()
         ))
         .bind(id.0)
@@ -337,7 +337,7 @@ impl Store {
     pub async fn fail_running_evaluations(&self, error: &str, error_code: i32) -> Result<u64, StoreError> {
         let _timed = self.timed("fail_running_evaluations");
         let done = sqlx::query(
-            "UPDATE evaluations SET state = 'failed', error = ?, error_code = ?, finished_at = ? WHERE state = 'running'",
+            "UPDATE evaluations SET state = 'failed', error = $1, error_code = $2, finished_at = $3 WHERE state = 'running'",
         )
         .bind(error)
         .bind(error_code)
@@ -372,7 +372,7 @@ impl Store {
     /// An evaluation by id.
     pub async fn get_evaluation(&self, id: EvaluationId) -> Result<EvaluationRecord, StoreError> {
         let _timed = self.timed("get_evaluation");
-        let row = sqlx::query(concat!("SELECT ", evaluation_columns!(), " FROM evaluations WHERE id = ?"))
+        let row = sqlx::query(concat!("SELECT ", evaluation_columns!(), " FROM evaluations WHERE id = $1"))
             .bind(id.0)
             .fetch_optional(&self.pool)
             .await?
@@ -395,7 +395,7 @@ impl Store {
             "SELECT ",
             evaluation_columns!(),
             " FROM evaluations \
-             WHERE id > ?1 AND (?2 IS NULL OR model_id = ?2) AND (?3 IS NULL OR dataset_id = ?3) ORDER BY id LIMIT ?4"
+             WHERE id > $1 AND ($2 IS NULL OR model_id = $2) AND ($3 IS NULL OR dataset_id = $3) ORDER BY id LIMIT $4"
         ))
         .bind(after.map_or(0, |a| a.0))
         .bind(model.map(|m| m.0))

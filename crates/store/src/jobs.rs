@@ -2,10 +2,10 @@ use std::time::Duration;
 
 use ope_core::Checkpoint;
 use serde::{Deserialize, Serialize};
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use sqlx::any::AnyRow;
+use sqlx::{AssertSqlSafe, Row};
 
-use crate::db::{duration_ms, now_ms, paginate};
+use crate::db::{duration_ms, flag, now_ms, paginate};
 use crate::models::model_from_row;
 use crate::{DatasetId, JobId, ModelId, ModelRecord, NewModel, RequestKey, Store, StoreError};
 
@@ -157,12 +157,13 @@ pub struct HeartbeatOutcome {
 macro_rules! job_columns {
     () => {
         "id, dataset_id, name, kind, config_json, seed, validation_fraction, state, progress_json, error, \
-         model_id, attempts, worker_id, lease_expires_at, cancel_requested, created_at, updated_at, \
+         model_id, attempts, worker_id, lease_expires_at, CAST(cancel_requested AS INTEGER) AS cancel_requested, \
+         created_at, updated_at, \
          created_by"
     };
 }
 
-fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
+fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
     let state: String = row.try_get("state")?;
     let attempts: i64 = row.try_get("attempts")?;
     let seed: i64 = row.try_get("seed")?;
@@ -182,7 +183,7 @@ fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
         seed: seed as u64,
         validation_fraction: row.try_get("validation_fraction")?,
         name: row.try_get("name")?,
-        cancel_requested: row.try_get("cancel_requested")?,
+        cancel_requested: flag(row, "cancel_requested")?,
         worker_id: row.try_get("worker_id")?,
         lease_expires_at: row.try_get("lease_expires_at")?,
         created_by: row.try_get("created_by")?,
@@ -202,7 +203,7 @@ impl Store {
             let earlier = sqlx::query(concat!(
                 "SELECT request_digest, ",
                 job_columns!(),
-                " FROM jobs WHERE request_id = ? AND COALESCE(created_by, '') = COALESCE(?, '')"
+                " FROM jobs WHERE request_id = $1 AND COALESCE(created_by, '') = COALESCE($2, '')"
             ))
             .bind(&key.request_id)
             .bind(&new.created_by)
@@ -225,7 +226,7 @@ impl Store {
         let row = sqlx::query(concat!(
             "INSERT INTO jobs (dataset_id, name, kind, config_json, seed, validation_fraction, state, \
              created_at, updated_at, created_by, request_id, request_digest) \
-             SELECT id, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?, ? FROM datasets WHERE id = ? RETURNING ",
+             SELECT id, $1, $2, $3, $4, $5, 'queued', $6, $7, $8, $9, $10 FROM datasets WHERE id = $11 RETURNING ",
             job_columns!()
         ))
         .bind(&new.name)
@@ -262,22 +263,28 @@ impl Store {
     ) -> Result<Option<JobRecord>, StoreError> {
         let _timed = self.timed("claim_job");
         let now = now_ms();
-        // The write lock taken at BEGIN makes the two updates one atomic step for other claimers.
-        let mut tx = self.begin_write().await?;
-        sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', lease_expires_at = NULL, updated_at = ? \
-             WHERE state = 'running' AND cancel_requested AND lease_expires_at < ?",
-        )
-        .bind(now)
+        // SQLite: the write lock taken at BEGIN makes the three updates one atomic step for other
+        // claimers. Postgres: each statement locks the rows it picks and skips rows that another
+        // claimer's transaction holds (FOR UPDATE SKIP LOCKED), so claimers on many machines never
+        // take the same job and never wait for one another; writers that read a job before they
+        // change it lock its row first (FOR UPDATE, see `complete_job`).
+        let skip_locked = self.skip_locked();
+        let mut tx = self.begin_row_locking().await?;
+        sqlx::query(AssertSqlSafe(format!(
+            "UPDATE jobs SET state = 'cancelled', lease_expires_at = NULL, updated_at = $1 \
+             WHERE id IN (SELECT id FROM jobs WHERE state = 'running' AND cancel_requested \
+                          AND lease_expires_at < $1{skip_locked})"
+        )))
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        let given_up = sqlx::query(
-            "UPDATE jobs SET state = 'failed', lease_expires_at = NULL, updated_at = ?1, \
+        let given_up = sqlx::query(AssertSqlSafe(format!(
+            "UPDATE jobs SET state = 'failed', lease_expires_at = NULL, updated_at = $1, \
              error = 'lease expired ' || attempts || ' times (last held by worker ' || COALESCE(worker_id, '?') || \
-             '); given up after ' || ?2 || ' attempts (--max-job-attempts)' \
-             WHERE state = 'running' AND lease_expires_at < ?1 AND attempts >= ?2",
-        )
+             '); given up after ' || $2 || ' attempts (--max-job-attempts)' \
+             WHERE id IN (SELECT id FROM jobs WHERE state = 'running' AND lease_expires_at < $1 AND attempts >= $2\
+                          {skip_locked})"
+        )))
         .bind(now)
         .bind(i64::from(max_attempts))
         .execute(&mut *tx)
@@ -285,17 +292,16 @@ impl Store {
         if given_up.rows_affected() > 0 {
             tracing::warn!(jobs = given_up.rows_affected(), max_attempts, "failed jobs whose every attempt expired");
         }
-        let row = sqlx::query(concat!(
-            "UPDATE jobs SET state = 'running', worker_id = ?, lease_expires_at = ?, attempts = attempts + 1, \
-             updated_at = ? \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' OR (state = 'running' AND lease_expires_at < ?) \
-                         ORDER BY id LIMIT 1) \
-             RETURNING ",
+        let row = sqlx::query(AssertSqlSafe(format!(
+            "UPDATE jobs SET state = 'running', worker_id = $1, lease_expires_at = $2, attempts = attempts + 1, \
+             updated_at = $3 \
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' OR (state = 'running' AND lease_expires_at < $3) \
+                         ORDER BY id LIMIT 1{skip_locked}) \
+             RETURNING {}",
             job_columns!()
-        ))
+        )))
         .bind(worker_id)
         .bind(now.saturating_add(duration_ms(lease)))
-        .bind(now)
         .bind(now)
         .fetch_optional(&mut *tx)
         .await?;
@@ -322,9 +328,9 @@ impl Store {
     ) -> Result<HeartbeatOutcome, StoreError> {
         let _timed = self.timed("heartbeat");
         let now = now_ms();
-        let cancel: Option<bool> = sqlx::query_scalar(
-            "UPDATE jobs SET lease_expires_at = ?, progress_json = COALESCE(?, progress_json), updated_at = ? \
-             WHERE id = ? AND worker_id = ? AND state = 'running' RETURNING cancel_requested",
+        let cancel: Option<i64> = sqlx::query_scalar(
+            "UPDATE jobs SET lease_expires_at = $1, progress_json = COALESCE($2, progress_json), updated_at = $3 \
+             WHERE id = $4 AND worker_id = $5 AND state = 'running' RETURNING CAST(cancel_requested AS INTEGER)",
         )
         .bind(now.saturating_add(duration_ms(lease)))
         .bind(progress_json)
@@ -333,14 +339,10 @@ impl Store {
         .bind(worker_id)
         .fetch_optional(&self.pool)
         .await?;
-        if let Some(cancel_requested) = cancel {
-            return Ok(HeartbeatOutcome { still_owner: true, cancel_requested });
+        if let Some(cancel) = cancel {
+            return Ok(HeartbeatOutcome { still_owner: true, cancel_requested: cancel != 0 });
         }
-        let cancel_requested: bool = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
-            .bind(job_id.0)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::not_found("job", job_id.0))?;
+        let cancel_requested = self.cancel_requested(job_id).await?;
         Ok(HeartbeatOutcome { still_owner: false, cancel_requested })
     }
 
@@ -356,7 +358,7 @@ impl Store {
         // The WHERE clause also resolves SQLite's INSERT … SELECT … ON CONFLICT parsing ambiguity.
         let done = sqlx::query(
             "INSERT INTO job_checkpoints (job_id, step, weights, state, created_at) \
-             SELECT id, ?, ?, ?, ? FROM jobs WHERE id = ? AND worker_id = ? AND state = 'running' \
+             SELECT id, $1, $2, $3, $4 FROM jobs WHERE id = $5 AND worker_id = $6 AND state = 'running' \
              ON CONFLICT (job_id) DO UPDATE SET step = excluded.step, weights = excluded.weights, \
              state = excluded.state, created_at = excluded.created_at",
         )
@@ -378,11 +380,12 @@ impl Store {
     /// second), between heartbeats, so that a cancel stops training promptly.
     pub async fn cancel_requested(&self, job_id: JobId) -> Result<bool, StoreError> {
         let _timed = self.timed("cancel_requested");
-        sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
+        let cancel: i64 = sqlx::query_scalar("SELECT CAST(cancel_requested AS INTEGER) FROM jobs WHERE id = $1")
             .bind(job_id.0)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::not_found("job", job_id.0))
+            .ok_or_else(|| StoreError::not_found("job", job_id.0))?;
+        Ok(cancel != 0)
     }
 
     /// The job's latest checkpoint, `None` if it has none.
@@ -390,7 +393,7 @@ impl Store {
         let _timed = self.timed("latest_checkpoint");
         let row = sqlx::query(
             "SELECT c.step, c.weights, c.state FROM jobs j LEFT JOIN job_checkpoints c ON c.job_id = j.id \
-             WHERE j.id = ?",
+             WHERE j.id = $1",
         )
         .bind(job_id.0)
         .fetch_optional(&self.pool)
@@ -419,10 +422,13 @@ impl Store {
         let _timed = self.timed("complete_job");
         let now = now_ms();
         let mut tx = self.begin_write().await?;
-        let owned: Option<(i64, String, Option<i64>)> = sqlx::query_as(
-            "SELECT dataset_id, state, model_id FROM jobs WHERE id = ? AND worker_id = ? \
-             AND state IN ('running', 'succeeded')",
-        )
+        // FOR UPDATE on Postgres: a claim (which takes no write lock there) must not take the job
+        // over between this check and the update below.
+        let owned: Option<(i64, String, Option<i64>)> = sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT dataset_id, state, model_id FROM jobs WHERE id = $1 AND worker_id = $2 \
+             AND state IN ('running', 'succeeded'){}",
+            self.for_update()
+        )))
         .bind(job_id.0)
         .bind(worker_id)
         .fetch_optional(&mut *tx)
@@ -441,7 +447,7 @@ impl Store {
         };
         let row = sqlx::query(
             "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
-             metrics_json, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) \
+             metrics_json, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) \
              RETURNING id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
              created_at",
         )
@@ -457,20 +463,20 @@ impl Store {
         .fetch_one(&mut *tx)
         .await?;
         let record = model_from_row(&row)?;
-        sqlx::query("INSERT INTO model_weights (model_id, data) VALUES (?, ?)")
+        sqlx::query("INSERT INTO model_weights (model_id, data) VALUES ($1, $2)")
             .bind(record.id.0)
             .bind(&model.weights)
             .execute(&mut *tx)
             .await?;
         sqlx::query(
-            "UPDATE jobs SET state = 'succeeded', model_id = ?, lease_expires_at = NULL, updated_at = ? WHERE id = ?",
+            "UPDATE jobs SET state = 'succeeded', model_id = $1, lease_expires_at = NULL, updated_at = $2 WHERE id = $3",
         )
         .bind(record.id.0)
         .bind(now)
         .bind(job_id.0)
         .execute(&mut *tx)
         .await?;
-        sqlx::query("DELETE FROM job_checkpoints WHERE job_id = ?").bind(job_id.0).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM job_checkpoints WHERE job_id = $1").bind(job_id.0).execute(&mut *tx).await?;
         tx.commit().await?;
         Ok(record)
     }
@@ -496,8 +502,8 @@ impl Store {
         error: Option<&str>,
     ) -> Result<JobRecord, StoreError> {
         let row = sqlx::query(concat!(
-            "UPDATE jobs SET state = ?, error = ?, lease_expires_at = NULL, updated_at = ? \
-             WHERE id = ? AND worker_id = ? AND state = 'running' RETURNING ",
+            "UPDATE jobs SET state = $1, error = $2, lease_expires_at = NULL, updated_at = $3 \
+             WHERE id = $4 AND worker_id = $5 AND state = 'running' RETURNING ",
             job_columns!()
         ))
         .bind(state.as_str())
@@ -526,8 +532,8 @@ impl Store {
             "UPDATE jobs SET \
              state = CASE WHEN state = 'queued' THEN 'cancelled' ELSE state END, \
              cancel_requested = CASE WHEN state = 'running' THEN TRUE ELSE cancel_requested END, \
-             updated_at = ?1 \
-             WHERE id = ?2 AND state IN ('queued', 'running') AND (?3 IS NULL OR created_by IS ?3) RETURNING ",
+             updated_at = $1 \
+             WHERE id = $2 AND state IN ('queued', 'running') AND ($3 IS NULL OR created_by IS NOT DISTINCT FROM $3) RETURNING ",
             job_columns!()
         ))
         .bind(now_ms())
@@ -552,7 +558,7 @@ impl Store {
     /// A job by id.
     pub async fn get_job(&self, job_id: JobId) -> Result<JobRecord, StoreError> {
         let _timed = self.timed("get_job");
-        let row = sqlx::query(concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = ?"))
+        let row = sqlx::query(concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = $1"))
             .bind(job_id.0)
             .fetch_optional(&self.pool)
             .await?
@@ -573,7 +579,7 @@ impl Store {
         let rows = sqlx::query(concat!(
             "SELECT ",
             job_columns!(),
-            " FROM jobs WHERE id > ?1 AND (?2 IS NULL OR dataset_id = ?2) ORDER BY id LIMIT ?3"
+            " FROM jobs WHERE id > $1 AND ($2 IS NULL OR dataset_id = $2) ORDER BY id LIMIT $3"
         ))
         .bind(after.map_or(0, |a| a.0))
         .bind(dataset.map(|d| d.0))
@@ -758,13 +764,14 @@ mod tests {
         let second = sqlx::query(
             "INSERT INTO models (job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, \
              metrics_json, created_at) SELECT job_id, dataset_id, name, kind, observation_dim, action_dim, \
-             config_json, metrics_json, created_at FROM models WHERE id = ?",
+             config_json, metrics_json, created_at FROM models WHERE id = $1",
         )
         .bind(model.id.0)
         .execute(&store.pool)
         .await
         .unwrap_err();
-        assert!(second.to_string().contains("UNIQUE constraint failed: models.job_id"), "{second}");
+        let violation = second.as_database_error().expect("a database error");
+        assert!(violation.is_unique_violation() && violation.message().contains("models"), "{second}");
         // A failed or cancelled job is not completed by a retry either.
         let failed = store.create_job(new_job(dataset)).await.unwrap();
         store.claim_job("a", LONG_LEASE, MAX_ATTEMPTS).await.unwrap().unwrap();
@@ -939,8 +946,8 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
     async fn concurrent_claimers_never_share_a_job() {
         let (dir, first) = temp_store(StoreOptions::default()).await;
-        // A second pool on the same file stands in for a second process.
-        let second = Store::open(dir.path().join("ope.db").to_str().unwrap(), StoreOptions::default()).await.unwrap();
+        // A second pool on the same database stands in for a second process.
+        let second = Store::open(dir.location(), StoreOptions::default()).await.unwrap();
         let dataset = small_dataset(&first).await;
         let mut created = BTreeSet::new();
         for _ in 0..40 {

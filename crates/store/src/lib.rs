@@ -1,14 +1,17 @@
-//! Storage of bridge-ope: datasets, training jobs, models and evaluations in SQLite.
+//! Storage of bridge-ope: datasets, training jobs, models and evaluations, in an embedded SQLite
+//! file (the default) or a Postgres database that workers on several machines share.
 //!
-//! This crate owns the connection pool, the migrations (`migrations/` at the workspace root,
-//! embedded at compile time) and all SQL. A [`Store`] is a cheap-to-clone pool handle:
+//! This crate owns the connection pool, the migrations (`migrations/sqlite/` and
+//! `migrations/postgres/` at the workspace root, embedded at compile time) and all SQL, written
+//! once for both backends ([`Backend`]; [`Store::open`] picks it from its argument). A [`Store`]
+//! is a cheap-to-clone pool handle:
 //! - datasets are stored as chunked little-endian column blobs, written in one transaction
 //!   ([`Store::insert_dataset`]) and read back bit for bit ([`Store::load_dataset`]);
 //! - jobs move `Queued → Running → Succeeded | Failed | Cancelled` ([`JobState`]); workers claim them
 //!   under a lease ([`Store::claim_job`]), keep it with [`Store::heartbeat`], save resumable
 //!   [`Checkpoint`](ope_core::Checkpoint)s and finish with [`Store::complete_job`], which stores the
 //!   model in the same transaction. A job whose worker died is claimed again once its lease expires;
-//!   claims are atomic across processes sharing the file;
+//!   claims are atomic across processes sharing the database (Postgres: `FOR UPDATE SKIP LOCKED`);
 //! - models (weights kept apart from their description) are immutable once stored;
 //! - evaluations move `Running → Succeeded | Failed | Cancelled` ([`EvaluationState`]): stored
 //!   when accepted ([`Store::create_evaluation`]), their progress saved while they run, ended by
@@ -63,8 +66,8 @@ mod test_support;
 
 pub use datasets::{DatasetRecord, NewDataset};
 pub use db::{
-    Durability, Store, StoreObserver, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, WAL_AUTOCHECKPOINT_PAGES,
-    WAL_SIZE_LIMIT_BYTES,
+    Backend, Durability, Store, StoreObserver, StoreOptions, DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE,
+    WAL_AUTOCHECKPOINT_PAGES, WAL_SIZE_LIMIT_BYTES,
 };
 pub use error::StoreError;
 pub use evaluations::{CreatedEvaluation, EvaluationOutcome, EvaluationRecord, EvaluationState, EvaluationSubject};

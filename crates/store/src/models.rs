@@ -1,4 +1,4 @@
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use sqlx::Row;
 
 use crate::db::{paginate, to_usize};
@@ -48,7 +48,7 @@ pub struct ModelRecord {
     pub created_at: i64,
 }
 
-pub(crate) fn model_from_row(row: &SqliteRow) -> Result<ModelRecord, StoreError> {
+pub(crate) fn model_from_row(row: &AnyRow) -> Result<ModelRecord, StoreError> {
     Ok(ModelRecord {
         id: ModelId(row.try_get("id")?),
         job_id: JobId(row.try_get("job_id")?),
@@ -69,7 +69,7 @@ impl Store {
         let _timed = self.timed("get_model");
         let row = sqlx::query(
             "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
-             created_at FROM models WHERE id = ?",
+             created_at FROM models WHERE id = $1",
         )
         .bind(id.0)
         .fetch_optional(&self.pool)
@@ -81,7 +81,7 @@ impl Store {
     /// The model's weights, as stored by [`Store::complete_job`].
     pub async fn load_model_weights(&self, id: ModelId) -> Result<Vec<u8>, StoreError> {
         let _timed = self.timed("load_model_weights");
-        sqlx::query_scalar("SELECT data FROM model_weights WHERE model_id = ?")
+        sqlx::query_scalar("SELECT data FROM model_weights WHERE model_id = $1")
             .bind(id.0)
             .fetch_optional(&self.pool)
             .await?
@@ -100,7 +100,7 @@ impl Store {
         let size = crate::db::page_size(page_size);
         let rows = sqlx::query(
             "SELECT id, job_id, dataset_id, name, kind, observation_dim, action_dim, config_json, metrics_json, \
-             created_at FROM models WHERE id > ?1 AND (?2 IS NULL OR dataset_id = ?2) ORDER BY id LIMIT ?3",
+             created_at FROM models WHERE id > $1 AND ($2 IS NULL OR dataset_id = $2) ORDER BY id LIMIT $3",
         )
         .bind(after.map_or(0, |a| a.0))
         .bind(dataset.map(|d| d.0))

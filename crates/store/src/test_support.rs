@@ -1,4 +1,8 @@
-//! Fixtures shared by the unit tests: a fresh database file per test, datasets, jobs and models.
+//! Fixtures shared by the unit tests: a fresh database per test, datasets, jobs and models.
+//!
+//! The database is a SQLite file, or, when `BRIDGE_OPE_TEST_POSTGRES` holds the URL of a Postgres
+//! server (whose user may create databases), a new database on that server: `.ci/run` runs this
+//! crate's tests once on each backend.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -8,12 +12,34 @@ use tempfile::TempDir;
 
 use crate::{DatasetId, JobId, ModelRecord, NewDataset, NewJob, NewModel, Store, StoreOptions};
 
-/// A store on a new file in a new temporary directory (kept alive by the returned guard).
-pub(crate) async fn temp_store(options: StoreOptions) -> (TempDir, Store) {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("ope.db");
-    let store = Store::open(path.to_str().unwrap(), options).await.unwrap();
-    (dir, store)
+/// A fresh database for one test: a file in a temporary directory (removed when dropped), or a
+/// new database on the Postgres server of [`ope_testing::POSTGRES_VARIABLE`].
+pub(crate) struct TestDatabase {
+    location: String,
+    _dir: Option<TempDir>,
+}
+
+impl TestDatabase {
+    pub(crate) async fn new() -> TestDatabase {
+        if let Some(url) = ope_testing::fresh_postgres_database().await {
+            return TestDatabase { location: url, _dir: None };
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ope.db").to_str().unwrap().to_owned();
+        TestDatabase { location: path, _dir: Some(dir) }
+    }
+
+    /// What [`Store::open`] takes: the file's path or the database's URL.
+    pub(crate) fn location(&self) -> &str {
+        &self.location
+    }
+}
+
+/// A store on a fresh database (kept alive by the returned guard).
+pub(crate) async fn temp_store(options: StoreOptions) -> (TestDatabase, Store) {
+    let database = TestDatabase::new().await;
+    let store = Store::open(database.location(), options).await.unwrap();
+    (database, store)
 }
 
 /// `rows` steps in episodes of up to 7 steps, with values from a fixed pseudo-random sequence.

@@ -55,7 +55,7 @@ async fn run<S: AsRef<std::ffi::OsStr>>(dir: &Path, args: &[S]) -> Ran {
 async fn commands_print_json_and_exit_with_what_failed() {
     let dir = tempfile::tempdir().unwrap();
     let config = ope_service::ServiceConfig {
-        database: Some(dir.path().join("db.sqlite")),
+        database: Some(dir.path().join("db.sqlite").to_str().unwrap().to_owned()),
         listen: "127.0.0.1:0".parse().unwrap(),
         ..Default::default()
     };

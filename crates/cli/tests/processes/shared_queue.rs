@@ -1,6 +1,8 @@
 //! Several `bridge-ope worker` processes on one database share its job queue: every job is
 //! claimed by exactly one of them, once, and ends with one model; each worker does some of the
-//! work. (SQLite: the workers take turns at the write lock; a claim is one transaction.)
+//! work. (SQLite: the workers take turns at the write lock; a claim is one transaction. Postgres:
+//! a claim locks the job it takes and skips jobs another claimer holds.) The same test runs on
+//! each backend.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -28,7 +30,21 @@ fn gaussian_job(dataset_id: i64, seed: u64) -> pb::CreateTrainingJobRequest {
 async fn two_worker_processes_share_the_queue_without_double_claims() {
     let dir = tempfile::tempdir().unwrap();
     let database = dir.path().join("db.sqlite");
-    let database = database.to_str().unwrap();
+    two_workers_share_the_queue(&dir, database.to_str().unwrap()).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_worker_processes_share_a_postgres_queue_without_double_claims() {
+    let Some(database) = ope_testing::fresh_postgres_database().await else {
+        eprintln!("{} is not set: the Postgres case is not run", ope_testing::POSTGRES_VARIABLE);
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    two_workers_share_the_queue(&dir, &database).await;
+}
+
+/// A server without a worker and two worker processes on `database`, eight jobs.
+async fn two_workers_share_the_queue(dir: &tempfile::TempDir, database: &str) {
     let mut serve = Process::spawn(
         &["serve", "--no-worker", "--listen", "127.0.0.1:0", "--database", database],
         dir.path().join("serve.log"),
