@@ -16,5 +16,6 @@ mod onnx_policy;
 mod policy_set;
 mod python_client;
 mod readme_grpcurl;
+mod sharded;
 mod tls;
 mod worker_restart;

@@ -294,6 +294,10 @@ pub struct EvaluateArgs {
     /// setting (model-based and model-dr): fewer is faster and less exact.
     #[arg(long)]
     pub sampler_steps: Option<u32>,
+    /// Split the rollouts into N shards that the workers sharing the database run in parallel
+    /// beside the server (model-based, an inline MLP policy, a single model; README "Scaling out").
+    #[arg(long)]
+    pub shards: Option<u32>,
     /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX
     /// model of the action mean (`.onnx`, with --noise-std and the bounds; model-based only).
     #[arg(long)]
@@ -724,6 +728,7 @@ pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
         return_quantile_levels: args.return_quantiles.clone(),
         cvar_levels: args.cvar.clone(),
         sampler_steps: args.sampler_steps,
+        shards: args.shards,
         ..Default::default()
     };
     let bar = out.bar(rollout_bar());

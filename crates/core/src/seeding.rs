@@ -51,6 +51,8 @@ pub enum Stream {
     PolicySetDraws = 18,
     /// The draws of a trained model's self-check on its held-out episodes.
     SelfCheck = 19,
+    /// The rollouts of shard `index` of an evaluation split into shards.
+    Shard = 20,
 }
 
 /// SplitMix64 finaliser: a bijective mix, so nearby `(seed, stream, index)` give unrelated seeds.

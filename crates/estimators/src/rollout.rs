@@ -457,16 +457,24 @@ pub(crate) fn retain_live_rows(
     alive.truncate(kept);
 }
 
-/// What the rollouts of one model produced.
-struct Simulated {
-    returns: Vec<f64>,
-    steps: u64,
-    terminated: u64,
-    leaving: u64,
-    outside: u64,
+/// What a run of rollouts of one model produced: a whole evaluation's, or one shard's of an
+/// evaluation split into shards ([`simulate_shard`]), which a worker runs and the evaluation's
+/// server merges ([`estimate_from_shards`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Simulated {
+    /// The discounted return of each rollout, in order.
+    pub returns: Vec<f64>,
+    /// Model steps taken.
+    pub steps: u64,
+    /// Rollouts that ended in a terminal state.
+    pub terminated: u64,
+    /// Rollouts that left `config.support`.
+    pub leaving: u64,
+    /// Next states outside `config.support`.
+    pub outside: u64,
 }
 
-/// What the counts of [`Simulated`] say of `support`, when the rollouts were checked against one.
+/// What the counts of a [`Simulated`] say of `support`, when the rollouts were checked against one.
 fn data_support(
     support: Option<&StateBox>,
     rollouts: u64,
@@ -560,22 +568,122 @@ pub fn evaluate(
 ) -> Result<ValueEstimate, EvaluationError> {
     let started = Instant::now();
     config.validate()?;
-    let Simulated { returns, steps, terminated, leaving, outside } =
-        simulate(model, policy, start_states, config, on_progress)?;
+    let simulated = simulate(model, policy, start_states, config, on_progress)?;
+    estimate_from_simulated(model.kind(), config, simulated, started.elapsed().as_secs_f64())
+}
+
+/// The estimate of a run of rollouts of a model of `kind`.
+fn estimate_from_simulated(
+    kind: &str,
+    config: &RolloutConfig,
+    simulated: Simulated,
+    wall_time_s: f64,
+) -> Result<ValueEstimate, EvaluationError> {
+    let Simulated { returns, steps, terminated, leaving, outside } = simulated;
     let n = returns.len() as f64;
     let info = EstimateInfo {
         horizon: config.horizon,
         gamma: config.gamma,
         confidence_level: config.confidence_level,
         source: IntervalSource::MonteCarlo,
-        estimator: format!("model-based/{}", model.kind()),
+        estimator: format!("model-based/{kind}"),
         mean_episode_length: steps as f64 / n,
         termination_rate: terminated as f64 / n,
-        wall_time_s: started.elapsed().as_secs_f64(),
+        wall_time_s,
     };
     let return_distribution = config.distribution(&returns)?;
     let data_support = data_support(config.support.as_ref(), returns.len() as u64, leaving, steps, outside);
     Ok(ValueEstimate { return_distribution, data_support, ..value_estimate_from_returns(&returns, info)? })
+}
+
+/// Most shards one evaluation may be split into.
+pub const MAX_SHARDS: u32 = 256;
+
+/// The rollouts of each of the `shards` shards of an evaluation of `rollouts` rollouts: as even as
+/// possible, the larger ones first, every shard at least one rollout (`shards` ≤ `rollouts`).
+pub fn shard_sizes(rollouts: u64, shards: u32) -> Vec<u64> {
+    let shards = u64::from(shards.max(1)).min(rollouts.max(1));
+    (0..shards).map(|k| rollouts / shards + u64::from(k < rollouts % shards)).collect()
+}
+
+/// Refuses a shard count outside [1, [`MAX_SHARDS`]] or above the rollouts.
+pub fn check_shards(rollouts: u64, shards: u32) -> Result<(), EvaluationError> {
+    if shards == 0 || shards > MAX_SHARDS || u64::from(shards) > rollouts {
+        return Err(EvaluationError::InvalidConfig {
+            field: "shards",
+            reason: format!(
+                "{shards} shards of {rollouts} rollouts: between 1 and {MAX_SHARDS} shards, at most one per rollout"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Runs shard `index` of the evaluation `config` split into `shards` shards: its
+/// [`shard_sizes`] rollouts on the shard's own random stream, so that a shard gives the same
+/// outcome whichever process runs it (sampler threads do not change samples). `on_progress`
+/// counts this shard's rollouts.
+pub fn simulate_shard(
+    model: &dyn TransitionModel,
+    policy: &mut dyn Policy,
+    start_states: &[f32],
+    config: &RolloutConfig,
+    shards: u32,
+    index: u32,
+    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
+) -> Result<Simulated, EvaluationError> {
+    config.validate()?;
+    check_shards(config.rollouts, shards)?;
+    let sizes = shard_sizes(config.rollouts, shards);
+    let Some(&rollouts) = sizes.get(index as usize) else {
+        return Err(EvaluationError::InvalidConfig {
+            field: "shard",
+            reason: format!("shard {index} of an evaluation in {shards} shards"),
+        });
+    };
+    let shard = RolloutConfig {
+        rollouts,
+        seed: stream_seed(config.seed, Stream::Shard, u64::from(index)),
+        batch_size: config.batch_size.min(rollouts as usize),
+        ..config.clone()
+    };
+    simulate(model, policy, start_states, &shard, on_progress)
+}
+
+/// The estimate of an evaluation of a model of `kind` from the outcomes of all its shards, in
+/// shard order: the rollouts pooled, then estimated as [`evaluate`] estimates one run. (The same
+/// answer in distribution as [`evaluate`]; not the same numbers, since each shard draws its own
+/// random stream.) `wall_time_s` is the whole evaluation's.
+pub fn estimate_from_shards(
+    kind: &str,
+    config: &RolloutConfig,
+    shards: Vec<Simulated>,
+    wall_time_s: f64,
+) -> Result<ValueEstimate, EvaluationError> {
+    config.validate()?;
+    let expected = shard_sizes(config.rollouts, shards.len() as u32);
+    let sizes: Vec<u64> = shards.iter().map(|s| s.returns.len() as u64).collect();
+    if shards.is_empty() || sizes != expected {
+        return Err(EvaluationError::InvalidConfig {
+            field: "shards",
+            reason: format!("shards of {sizes:?} rollouts do not make an evaluation of {}", config.rollouts),
+        });
+    }
+    let mut pooled = Simulated {
+        returns: Vec::with_capacity(config.rollouts as usize),
+        steps: 0,
+        terminated: 0,
+        leaving: 0,
+        outside: 0,
+    };
+    for shard in shards {
+        pooled.returns.extend_from_slice(&shard.returns);
+        pooled.steps += shard.steps;
+        pooled.terminated += shard.terminated;
+        pooled.leaving += shard.leaving;
+        pooled.outside += shard.outside;
+    }
+    estimate_from_simulated(kind, config, pooled, wall_time_s)
 }
 
 /// Estimates the value with a bootstrap ensemble of models, so that the interval accounts for
@@ -889,6 +997,54 @@ mod tests {
             })
             .count();
         assert!((178..=200).contains(&covered), "covered {covered}/200");
+    }
+
+    /// Shards pooled give the estimate of one run in distribution: the known value within the
+    /// Monte Carlo tolerance, all the rollouts, termination counted over every shard. A shard is
+    /// the same whoever runs it (same config and index, same outcome), and shards draw
+    /// different streams.
+    #[test]
+    fn shards_pooled_estimate_the_known_value() {
+        let (p, gamma, horizon) = (0.1f32, 0.95, 40);
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.5, terminal_prob: p };
+        let config = RolloutConfig { horizon, gamma, rollouts: 4001, seed: 3, batch_size: 512, ..Default::default() };
+        let shards = 4;
+        assert_eq!(shard_sizes(config.rollouts, shards), vec![1001, 1000, 1000, 1000]);
+        let starts = [0.0, 1.0, 2.0];
+        let run_shard = |index| {
+            simulate_shard(&model, &mut EchoPolicy, &starts, &config, shards, index, &mut |_| ControlFlow::Continue)
+                .unwrap()
+        };
+        let outcomes: Vec<Simulated> = (0..shards).map(run_shard).collect();
+        assert_eq!(run_shard(2), outcomes[2], "a shard is reproducible");
+        assert_ne!(outcomes[1].returns[..10], outcomes[2].returns[..10], "shards draw their own streams");
+        let est = estimate_from_shards("constant", &config, outcomes, 1.0).unwrap();
+        let truth = geometric(gamma * (1.0 - p as f64), horizon);
+        assert!(
+            (est.value - truth).abs() < 4.0 * est.standard_error,
+            "{} ± {} vs {truth}",
+            est.value,
+            est.standard_error
+        );
+        assert_eq!((est.rollouts, est.estimator.as_str(), est.wall_time_s), (4001, "model-based/constant", 1.0));
+        let term = 1.0 - (1.0 - p as f64).powi(horizon as i32);
+        assert!((est.termination_rate - term).abs() < 0.03, "{}", est.termination_rate);
+    }
+
+    #[test]
+    fn shard_counts_and_incomplete_shards_are_refused() {
+        let model = ConstantModel { reward_mean: 1.0, reward_std: 0.0, terminal_prob: 0.0 };
+        let config = RolloutConfig { horizon: 5, rollouts: 3, ..Default::default() };
+        for shards in [0, 4, MAX_SHARDS + 1] {
+            let err = check_shards(config.rollouts, shards).unwrap_err();
+            assert!(matches!(err, EvaluationError::InvalidConfig { field: "shards", .. }), "{err}");
+        }
+        let shard =
+            |index| simulate_shard(&model, &mut EchoPolicy, &[0.0], &config, 3, index, &mut |_| ControlFlow::Continue);
+        assert!(matches!(shard(3), Err(EvaluationError::InvalidConfig { field: "shard", .. })));
+        let two = vec![shard(0).unwrap(), shard(1).unwrap()];
+        let err = estimate_from_shards("constant", &config, two, 0.0).unwrap_err();
+        assert!(err.to_string().contains("do not make an evaluation of 3"), "{err}");
     }
 
     #[test]

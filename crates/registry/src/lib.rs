@@ -33,6 +33,7 @@ mod ensemble;
 mod kind;
 mod kinds;
 mod policy;
+mod shard;
 mod stored;
 
 use std::sync::Arc;
@@ -46,6 +47,7 @@ pub use kind::{Kind, LoadOptions, LoadedMember, ModelKind, TrainedMember, Unknow
 pub use ope_bridge::MAX_SAMPLER_STEPS;
 pub use ope_fqe::{policy_digest, FqeModel};
 pub use policy::{policy_from_proto, PolicyMessageError};
+pub use shard::ShardSpec;
 
 /// What a training job builds: a model of one kind, or a bootstrap ensemble of them.
 #[derive(Debug, Clone, PartialEq)]

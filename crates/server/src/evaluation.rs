@@ -8,8 +8,8 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 use futures::{Stream, StreamExt};
 use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
-    ControlProgress, ControlVariates, FittedQConfig, ImportanceConfig, ModelControlConfig, PolicySetConfig,
-    PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
+    ControlProgress, ControlVariates, EvaluationError, FittedQConfig, ImportanceConfig, ModelControlConfig,
+    PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
 };
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -83,6 +83,8 @@ struct Plan {
     start_states: Arc<Vec<f32>>,
     start_states_given: bool,
     sampler_steps: Option<u32>,
+    /// Shards to split the rollouts into (more than one: see [`crate::sharded`]).
+    shards: Option<u32>,
 }
 
 /// What a stored model-based request records of its policy: an inline MLP whole, an ONNX model
@@ -164,6 +166,9 @@ struct StoredRequest<'a> {
     /// The request's sampler override; unset (the trained setting) is not written.
     #[serde(skip_serializing_if = "Option::is_none")]
     sampler_steps: Option<u32>,
+    /// Shards the rollouts ran in; unset (one run) is not written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shards: Option<u32>,
 }
 
 /// An importance-sampling request as stored beside the result.
@@ -411,6 +416,12 @@ impl Evaluations {
                 format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
             ));
         }
+        if let Some(shards) = r.shards {
+            ope_estimators::check_shards(config.rollouts, shards).map_err(|e| match e {
+                EvaluationError::InvalidConfig { reason, .. } => ApiError::invalid("shards", reason),
+                other => other.into(),
+            })?;
+        }
         // Only a request that is valid waits for a slot, and only one that has a slot loads.
         let permit = self.state.compute_permit().await?;
         let model_id = ModelId(r.model_id);
@@ -421,6 +432,16 @@ impl Evaluations {
                  it with ESTIMATOR_FQE or ESTIMATOR_DR",
                 record.kind
             )));
+        }
+        let shards = r.shards.filter(|&n| n > 1);
+        if shards.is_some() && ope_registry::ShardSpec::model(&model).is_none() {
+            return Err(ApiError::invalid(
+                "shards",
+                format!(
+                    "model {model_id} is an ensemble of {} members; shards split the rollouts of a single model",
+                    model.transition_members().map_or(0, |m| m.len())
+                ),
+            ));
         }
         let obs_dim = model.observation_dim();
         config.support = convert::state_support(&record.metrics_json, obs_dim);
@@ -437,6 +458,7 @@ impl Evaluations {
             start_states,
             start_states_given,
             sampler_steps: r.sampler_steps,
+            shards,
         })
     }
 
@@ -449,8 +471,17 @@ impl Evaluations {
         target: Option<TargetPolicy>,
         remote: Option<RemotePolicy>,
     ) -> Prepared {
-        let Plan { permit, model_id, dataset_id, model, config, start_states, start_states_given, sampler_steps } =
-            plan;
+        let Plan {
+            permit,
+            model_id,
+            dataset_id,
+            model,
+            config,
+            start_states,
+            start_states_given,
+            sampler_steps,
+            shards,
+        } = plan;
         let (policy, onnx_policy) = target.as_ref().map(stored_policy).unwrap_or_default();
         let request = StoredRequest {
             estimator: "model-based",
@@ -470,10 +501,37 @@ impl Evaluations {
             return_quantile_levels: &config.return_quantile_levels,
             cvar_levels: &config.cvar_levels,
             sampler_steps,
+            shards,
         };
         let request_json = serde_json::to_string(&request).expect("request serialises");
         let rollouts_total = config.rollouts;
         let metrics = self.state.metrics.clone();
+        if let (Some(shards), Some(TargetPolicy::Mlp(policy))) = (shards, &target) {
+            let sharded = crate::sharded::Sharded {
+                store: self.state.store.clone(),
+                metrics,
+                model_id,
+                sampler_steps,
+                model: ope_registry::ShardSpec::model(&model).expect("checked by the plan").clone(),
+                policy: policy.clone(),
+                start_states,
+                config,
+                shards,
+            };
+            let handle = tokio::runtime::Handle::current();
+            let work: Work = Box::new(move |reporter| {
+                let _permit = permit;
+                let estimate = sharded.run(reporter, &handle)?;
+                tracing::info!(model = %model_id, value = estimate.value, shards, "sharded rollouts merged");
+                Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
+                    estimate,
+                    model_id: Some(model_id.0),
+                    dataset_id: dataset_id.0,
+                    policy_name,
+                })))
+            });
+            return Prepared { subject: EvaluationSubject::Model(model_id), request_json, rollouts_total, work };
+        }
         let mut policy: Box<dyn Policy> = match (target, remote) {
             (Some(target), _) => target.into_policy(),
             (None, Some(remote)) => Box::new(remote),
@@ -1024,6 +1082,13 @@ impl EvaluationService for Evaluations {
             )
             .into());
         }
+        if r.shards.is_some() && choice != EstimatorChoice::ModelBased {
+            return Err(ApiError::invalid(
+                "shards",
+                "only the model-based estimator (ESTIMATOR_MODEL_BASED) splits its rollouts into shards",
+            )
+            .into());
+        }
         let prepared = match choice {
             EstimatorChoice::Importance(weighting) => {
                 self.importance(&r, weighting, convert::policy(policy_message)?, name).await?
@@ -1036,6 +1101,13 @@ impl EvaluationService for Evaluations {
             }
             EstimatorChoice::ModelBased => {
                 let target = convert::target_policy(policy_message, "policy").await?;
+                if r.shards.is_some_and(|n| n > 1) && !matches!(target, TargetPolicy::Mlp(_)) {
+                    return Err(ApiError::invalid(
+                        "shards",
+                        "an ONNX policy is not sent to the workers that run shards; shards need an inline MLP policy",
+                    )
+                    .into());
+                }
                 let plan = self.plan(&r).await?;
                 check_policy_shape(target.as_policy(), &plan.model)?;
                 self.model_based(plan, name, Some(target), None)
@@ -1116,6 +1188,7 @@ impl EvaluationService for Evaluations {
             start_states,
             start_states_given,
             sampler_steps,
+            shards: _,
         } = self.plan(&single).await?;
         for (i, policy) in policies.iter().enumerate() {
             check_policy_shape(policy.as_policy(), &model)
@@ -1209,6 +1282,13 @@ impl EvaluationService for Evaluations {
                 "request.estimator",
                 "importance sampling needs the target's log-density, and FQE and DR the policy an FQE model was \
                  trained for, which a client-side policy does not give; send the policy inline with EvaluatePolicy",
+            )
+            .into());
+        }
+        if r.shards.is_some() {
+            return Err(ApiError::invalid(
+                "request.shards",
+                "a client-side policy answers one stream of observations; shards need an inline MLP policy",
             )
             .into());
         }

@@ -38,6 +38,7 @@ mod datasets;
 mod error;
 mod evaluation;
 mod running;
+mod sharded;
 mod spill;
 mod state;
 mod tls;

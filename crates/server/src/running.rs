@@ -148,6 +148,7 @@ impl RunningEvaluations {
 
 /// What the computation of an evaluation is handed: where it reports progress and hears a cancel.
 pub(crate) struct Reporter {
+    evaluation: EvaluationId,
     updates: watch::Sender<Snapshot>,
     cancel: Arc<AtomicBool>,
 }
@@ -163,8 +164,14 @@ impl Reporter {
         }
     }
 
-    fn cancelled(&self) -> bool {
+    /// Whether the evaluation was cancelled.
+    pub(crate) fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::Acquire)
+    }
+
+    /// The stored evaluation this computation is.
+    pub(crate) fn evaluation(&self) -> EvaluationId {
+        self.evaluation
     }
 
     /// `policy`, stopped at its next step once the evaluation is cancelled: rollouts report
@@ -216,7 +223,7 @@ pub(crate) fn launch(
     let (updates, watcher) = watch::channel(Snapshot::Progress(first));
     let cancel = Arc::new(AtomicBool::new(false));
     running.insert(id, Running { updates: watcher.clone(), cancel: cancel.clone() });
-    let reporter = Reporter { updates, cancel };
+    let reporter = Reporter { evaluation: id, updates, cancel };
     let span = tracing::info_span!("evaluation", otel.name = "evaluation", evaluation.id = id.0);
     let task = async move {
         let updates = reporter.updates.clone();

@@ -32,6 +32,7 @@ const SQLITE_MIGRATIONS: &[EmbeddedMigration] = &[
     (5, "evaluation_request_ids", include_str!("../../../migrations/sqlite/0005_evaluation_request_ids.sql")),
     (6, "one_model_per_job", include_str!("../../../migrations/sqlite/0006_one_model_per_job.sql")),
     (7, "evaluation_states", include_str!("../../../migrations/sqlite/0007_evaluation_states.sql")),
+    (8, "evaluation_shards", include_str!("../../../migrations/sqlite/0008_evaluation_shards.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[EmbeddedMigration] = &[
     (1, "init", include_str!("../../../migrations/postgres/0001_init.sql")),
@@ -41,6 +42,7 @@ const POSTGRES_MIGRATIONS: &[EmbeddedMigration] = &[
     (5, "evaluation_request_ids", include_str!("../../../migrations/postgres/0005_evaluation_request_ids.sql")),
     (6, "one_model_per_job", include_str!("../../../migrations/postgres/0006_one_model_per_job.sql")),
     (7, "evaluation_states", include_str!("../../../migrations/postgres/0007_evaluation_states.sql")),
+    (8, "evaluation_shards", include_str!("../../../migrations/postgres/0008_evaluation_shards.sql")),
 ];
 
 /// The database server behind a [`Store`].

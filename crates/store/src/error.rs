@@ -38,6 +38,15 @@ pub enum StoreError {
         /// The job whose lease was lost.
         job_id: JobId,
     },
+    /// The worker no longer owns the evaluation shard: its lease expired and another worker
+    /// claimed it, or the evaluation ended.
+    #[error("shard {index} of evaluation {evaluation_id} lost")]
+    ShardLost {
+        /// The evaluation.
+        evaluation_id: crate::EvaluationId,
+        /// The shard's index.
+        index: u32,
+    },
     /// A create request reused a `request_id` of the same principal with a different body.
     #[error(
         "request_id {request_id:?} was already used for a different request, which created {entity} {id}; \

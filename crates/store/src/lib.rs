@@ -61,6 +61,7 @@ mod evaluations;
 mod ids;
 mod jobs;
 mod models;
+mod shards;
 #[cfg(test)]
 mod test_support;
 
@@ -74,3 +75,4 @@ pub use evaluations::{CreatedEvaluation, EvaluationOutcome, EvaluationRecord, Ev
 pub use ids::{DatasetId, EvaluationId, JobId, ModelId, RequestKey};
 pub use jobs::{HeartbeatOutcome, JobProgress, JobRecord, JobState, NewJob};
 pub use models::{ModelRecord, NewModel};
+pub use shards::{ShardProgress, ShardTask, MAX_SHARD_ATTEMPTS};

@@ -1,5 +1,7 @@
 //! The training worker: claims queued jobs from the store, trains off the async runtime, reports
-//! progress through heartbeats, saves resumable checkpoints and stores the finished model.
+//! progress through heartbeats, saves resumable checkpoints and stores the finished model. It
+//! also runs the shards of evaluations that their servers split into shards, before any job:
+//! someone waits for an evaluation.
 //!
 //! Several workers, in one process or many, can share a database: a job is owned through a lease
 //! that the heartbeat extends. A worker that dies stops heartbeating; once its lease expires the
@@ -18,6 +20,7 @@
 #![deny(missing_docs)]
 
 mod job;
+mod shard;
 
 use std::time::Duration;
 use tracing::Instrument;
@@ -27,6 +30,7 @@ use ope_store::Store;
 use tokio::sync::watch;
 
 pub use job::JobOutcome;
+pub use shard::ShardOutcome;
 
 /// The default of [`WorkerConfig::max_job_attempts`] (`--max-job-attempts`).
 pub const DEFAULT_MAX_JOB_ATTEMPTS: u32 = 3;
@@ -81,6 +85,23 @@ pub async fn run(store: Store, config: WorkerConfig, stop: watch::Receiver<bool>
 pub async fn run_with_metrics(store: Store, config: WorkerConfig, metrics: Metrics, mut stop: watch::Receiver<bool>) {
     tracing::info!(worker = %config.worker_id, "worker started");
     while !*stop.borrow() {
+        match store.claim_shard(&config.worker_id, config.lease, None).await {
+            Ok(Some(task)) => {
+                let (evaluation, index) = (task.evaluation_id, task.index);
+                tracing::info!(evaluation = %evaluation, shard = index, attempt = task.attempts, "claimed shard");
+                let span = tracing::info_span!(
+                    "evaluation.shard",
+                    otel.name = "evaluation shard",
+                    evaluation.id = evaluation.0,
+                    shard.index = index,
+                );
+                let outcome = shard::run_shard(&store, &config, task).instrument(span).await;
+                tracing::info!(evaluation = %evaluation, shard = index, ?outcome, "shard ended");
+                continue;
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!(error = %e, "could not claim a shard"),
+        }
         match store.claim_job(&config.worker_id, config.lease, config.max_job_attempts.max(1)).await {
             Ok(Some(record)) => {
                 let id = record.id;

@@ -98,6 +98,25 @@ async fn two_workers_share_the_queue(dir: &tempfile::TempDir, database: &str) {
     for name in names {
         assert!(claims.values().any(|by| by[0] == name), "{name} claimed nothing: {claims:?}");
     }
+
+    // An evaluation split into shards, which the server and both worker processes may claim.
+    let model_id = *models.iter().next().unwrap();
+    let (name, linear) = &LinearGaussian::demo_policies().targets[0];
+    let request = pb::EvaluatePolicyRequest {
+        model_id,
+        policy: Some(ope_client::policy_message(name, &linear.to_mlp().unwrap())),
+        horizon: 20,
+        rollouts: 800,
+        seed: 1,
+        shards: Some(4),
+        ..Default::default()
+    };
+    let evaluated = client.evaluate(request, |_| {}).await.expect("sharded evaluation");
+    assert_eq!(evaluated.estimate.rollouts, 800);
+    let store = ope_store::Store::open(database, Default::default()).await.unwrap();
+    let ran = store.shard_workers(ope_store::EvaluationId(evaluated.evaluation_id)).await.unwrap();
+    assert_eq!(ran.len(), 4, "{ran:?}");
+    assert!(ran.iter().all(|(_, worker)| worker.is_some()), "every shard was run by someone: {ran:?}");
     drop(client);
     drop(workers);
     serve.terminate();

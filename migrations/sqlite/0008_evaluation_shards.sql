@@ -1,0 +1,25 @@
+-- bridge-ope schema, version 8: evaluations split into shards that workers run.
+--
+-- An evaluation asked to run in shards stores one row per shard: what to run (`task_json`, the
+-- model, policy, start states and rollout settings), then who runs it under a lease as jobs are
+-- run, then its outcome (`result_json`: the shard's returns and counts) or its error. The server
+-- of the evaluation merges the outcomes once every shard is done. Shards go with their
+-- evaluation.
+
+CREATE TABLE evaluation_shards (
+    evaluation_id BIGINT NOT NULL REFERENCES evaluations (id) ON DELETE CASCADE,
+    shard_index BIGINT NOT NULL,
+    task_json TEXT NOT NULL,
+    state TEXT NOT NULL CHECK (state IN ('queued', 'running', 'done', 'failed')),
+    worker_id TEXT,
+    lease_expires_at BIGINT,
+    attempts BIGINT NOT NULL DEFAULT 0,
+    rollouts_done BIGINT NOT NULL DEFAULT 0,
+    result_json TEXT,
+    error TEXT,
+    updated_at BIGINT NOT NULL,
+    PRIMARY KEY (evaluation_id, shard_index)
+);
+
+-- claim_shard scans by state in evaluation and shard order.
+CREATE INDEX evaluation_shards_state ON evaluation_shards (state, evaluation_id, shard_index);
