@@ -333,17 +333,26 @@ impl Store {
 
     /// Marks every running evaluation failed with `error` (and `error_code`): a server calls it
     /// when it starts, since evaluations run in the server that accepted them and one that
-    /// stopped took them with it. Returns how many it marked.
+    /// stopped took them with it. Their shards not done go too (none would be merged). Returns
+    /// how many it marked.
     pub async fn fail_running_evaluations(&self, error: &str, error_code: i32) -> Result<u64, StoreError> {
         let _timed = self.timed("fail_running_evaluations");
+        let mut tx = self.begin_write().await?;
         let done = sqlx::query(
             "UPDATE evaluations SET state = 'failed', error = $1, error_code = $2, finished_at = $3 WHERE state = 'running'",
         )
         .bind(error)
         .bind(error_code)
         .bind(now_ms())
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?;
+        sqlx::query(
+            "DELETE FROM evaluation_shards WHERE state <> 'done' \
+             AND evaluation_id IN (SELECT id FROM evaluations WHERE state <> 'running')",
+        )
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
         Ok(done.rows_affected())
     }
 

@@ -363,6 +363,13 @@ mod tests {
         assert!(matches!(refused, StoreError::FailedPrecondition(_)), "{refused}");
         store.settle_shards(id).await.unwrap();
         assert_eq!(store.shard_progress(id).await.unwrap().total, 0, "nothing done is kept");
+
+        // A restarting server fails what was running, and the shards no one will merge go.
+        let orphaned = running_evaluation(&store).await;
+        store.queue_shards(orphaned, &tasks(2)).await.unwrap();
+        store.claim_shard("a", LONG_LEASE, None).await.unwrap().unwrap();
+        assert_eq!(store.fail_running_evaluations("the server stopped", 14).await.unwrap(), 1);
+        assert_eq!(store.shard_progress(orphaned).await.unwrap().total, 0);
     }
 
     /// Two pools (two processes) claiming at once never share a shard.

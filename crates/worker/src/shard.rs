@@ -33,10 +33,16 @@ enum Failure {
     Lost,
 }
 
-/// Runs `task` to its end and stores what it gave.
-pub(crate) async fn run_shard(store: &Store, config: &WorkerConfig, task: ShardTask) -> ShardOutcome {
+/// Runs `task` to its end and stores what it gave. A worker told to stop leaves the shard to its
+/// lease, as it leaves a job.
+pub(crate) async fn run_shard(
+    store: &Store,
+    config: &WorkerConfig,
+    task: ShardTask,
+    stop: watch::Receiver<bool>,
+) -> ShardOutcome {
     let (evaluation, index, worker) = (task.evaluation_id, task.index, config.worker_id.as_str());
-    let (stored, outcome) = match compute(store, config, &task).await {
+    let (stored, outcome) = match compute(store, config, &task, stop).await {
         Ok((result, rollouts)) => {
             (store.finish_shard(evaluation, index, worker, Ok((&result, rollouts))).await, ShardOutcome::Done)
         }
@@ -58,7 +64,12 @@ pub(crate) async fn run_shard(store: &Store, config: &WorkerConfig, task: ShardT
 
 /// The shard's outcome as JSON ([`ope_estimators::Simulated`]) and its rollouts, renewing its
 /// lease meanwhile.
-async fn compute(store: &Store, config: &WorkerConfig, task: &ShardTask) -> Result<(String, u64), Failure> {
+async fn compute(
+    store: &Store,
+    config: &WorkerConfig,
+    task: &ShardTask,
+    mut stopping: watch::Receiver<bool>,
+) -> Result<(String, u64), Failure> {
     let spec: ShardSpec = serde_json::from_str(&task.task_json)
         .map_err(|e| Failure::Failed(format!("the shard's task does not decode: {e}")))?;
     let model_id = ModelId(spec.model_id);
@@ -110,6 +121,10 @@ async fn compute(store: &Store, config: &WorkerConfig, task: &ShardTask) -> Resu
                     Ok(Err(error)) => Err(Failure::Failed(error)),
                     Err(e) => Err(Failure::Failed(format!("the shard's task failed: {e}"))),
                 };
+            }
+            _ = stopping.changed() => {
+                stop.store(true, Ordering::Release);
+                return Err(Failure::Lost);
             }
             _ = heartbeat.tick() => {
                 let done = *rollouts_seen.borrow();
