@@ -13,13 +13,21 @@ use ope_store::{CreatedEvaluation, EvaluationId, EvaluationSubject, ModelId, Sto
 
 use ope_integration_tests::{self as common, Failure};
 
+use crate::metrics::scrape::{self, Samples};
+
 const HORIZON: u32 = 20;
 const ROLLOUTS: u32 = 2000;
 const SHARDS: u32 = 4;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sharded_evaluations_merge_every_rollout_and_a_worker_computes_a_shard_as_the_server_does() {
-    let service = common::start_with_worker().await;
+    let config = ope_service::ServiceConfig {
+        metrics: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        worker: Some(common::fast_worker("test-worker")),
+        ..Default::default()
+    };
+    let service = ope_service::start(config).await.expect("start");
+    let metrics = service.metrics_address().expect("a metrics endpoint");
     let client = service.client();
     let dataset = common::demo_dataset(200, 11);
     let uploaded = client.upload_mcap("lg", "", &common::mcap_bytes(&dataset)).await.expect("upload");
@@ -79,8 +87,16 @@ async fn sharded_evaluations_merge_every_rollout_and_a_worker_computes_a_shard_a
         index,
     };
     let tasks: Vec<String> = (0..SHARDS).map(|k| serde_json::to_string(&spec(k)).unwrap()).collect();
+    let counted = |samples: &Samples| {
+        (samples.value("ope_evaluation_rollouts_total", &[]), samples.value("ope_evaluation_transitions_total", &[]))
+    };
+    let before = counted(&scrape::metrics(metrics).await);
     store.queue_shards(by_hand.id, &tasks).await.unwrap();
     let done = wait_for_shards(&store, by_hand.id).await;
+    // The worker counts the rollouts and model steps of the shards it ran (here, all of them).
+    let after = counted(&scrape::metrics(metrics).await);
+    let steps = f64::from(ROLLOUTS * HORIZON);
+    assert_eq!((after.0 - before.0, after.1 - before.1), (f64::from(ROLLOUTS), steps));
     let outcomes: Vec<Simulated> = done.iter().map(|json| serde_json::from_str(json).unwrap()).collect();
     let merged = ope_estimators::estimate_from_shards("gaussian", &config, outcomes, 0.0).unwrap();
     assert_eq!((merged.value, merged.standard_error), (sharded.value, sharded.standard_error));

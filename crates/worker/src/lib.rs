@@ -95,7 +95,7 @@ pub async fn run_with_metrics(store: Store, config: WorkerConfig, metrics: Metri
                     evaluation.id = evaluation.0,
                     shard.index = index,
                 );
-                let outcome = shard::run_shard(&store, &config, task, stop.clone()).instrument(span).await;
+                let outcome = shard::run_shard(&store, &config, &metrics, task, stop.clone()).instrument(span).await;
                 tracing::info!(evaluation = %evaluation, shard = index, ?outcome, "shard ended");
                 continue;
             }

@@ -6,6 +6,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use ope_core::ControlFlow;
+use ope_estimators::Simulated;
+use ope_metrics::Metrics;
 use ope_registry::{Kind, LoadOptions, ShardSpec};
 use ope_store::{ModelId, ShardTask, Store, StoreError};
 use tokio::sync::watch;
@@ -35,15 +37,20 @@ enum Failure {
 
 /// Runs `task` to its end and stores what it gave. A worker told to stop leaves the shard to its
 /// lease, as it leaves a job.
+/// A done shard's rollouts and model steps are counted into `metrics`.
 pub(crate) async fn run_shard(
     store: &Store,
     config: &WorkerConfig,
+    metrics: &Metrics,
     task: ShardTask,
     stop: watch::Receiver<bool>,
 ) -> ShardOutcome {
     let (evaluation, index, worker) = (task.evaluation_id, task.index, config.worker_id.as_str());
     let (stored, outcome) = match compute(store, config, &task, stop).await {
-        Ok((result, rollouts)) => {
+        Ok((result, simulated)) => {
+            metrics.rollouts().inc_by(simulated.returns.len() as u64);
+            metrics.transitions().inc_by(simulated.steps);
+            let rollouts = simulated.returns.len() as u64;
             (store.finish_shard(evaluation, index, worker, Ok((&result, rollouts))).await, ShardOutcome::Done)
         }
         Err(Failure::Failed(error)) => {
@@ -62,14 +69,13 @@ pub(crate) async fn run_shard(
     }
 }
 
-/// The shard's outcome as JSON ([`ope_estimators::Simulated`]) and its rollouts, renewing its
-/// lease meanwhile.
+/// The shard's outcome as JSON and as it is, renewing its lease meanwhile.
 async fn compute(
     store: &Store,
     config: &WorkerConfig,
     task: &ShardTask,
     mut stopping: watch::Receiver<bool>,
-) -> Result<(String, u64), Failure> {
+) -> Result<(String, Simulated), Failure> {
     let spec: ShardSpec = serde_json::from_str(&task.task_json)
         .map_err(|e| Failure::Failed(format!("the shard's task does not decode: {e}")))?;
     let model_id = ModelId(spec.model_id);
@@ -107,8 +113,7 @@ async fn compute(
                 }
             })
             .map_err(|e| e.to_string())?;
-        let rollouts = simulated.returns.len() as u64;
-        Ok::<_, String>((serde_json::to_string(&simulated).expect("returns serialise"), rollouts))
+        Ok::<_, String>((serde_json::to_string(&simulated).expect("returns serialise"), simulated))
     });
     let mut heartbeat = tokio::time::interval(config.heartbeat_interval);
     heartbeat.tick().await;
