@@ -3,6 +3,7 @@
 //! even with no worker), waits for those that training workers claimed, and merges the outcomes
 //! into one estimate ([`ope_estimators::estimate_from_shards`]).
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -132,18 +133,32 @@ impl Sharded {
         let model = CountedModel::new(self.model.as_ref(), self.metrics.transitions());
         let mut policy = self.policy.clone();
         let mut policy = reporter.stoppable(&mut policy);
-        let mut beat = Instant::now();
+        // The lease is renewed by a task of its own: one batch of rollouts can outlast the lease,
+        // and progress is reported only between batches.
+        let rollouts_done = Arc::new(AtomicU64::new(0));
+        let (finished, mut finishing) = tokio::sync::oneshot::channel::<()>();
+        let heartbeat = {
+            let (store, claimer, rollouts_done) = (self.store.clone(), claimer.to_string(), rollouts_done.clone());
+            handle.spawn(async move {
+                let mut every = tokio::time::interval(HEARTBEAT_INTERVAL);
+                every.tick().await;
+                loop {
+                    tokio::select! {
+                        _ = &mut finishing => return,
+                        _ = every.tick() => {
+                            let done = rollouts_done.load(Ordering::Relaxed);
+                            if let Err(e) = store.shard_heartbeat(id, index, &claimer, SHARD_LEASE, done).await {
+                                tracing::warn!(evaluation = %id, shard = index, error = %e, "shard heartbeat failed");
+                            }
+                        }
+                    }
+                }
+            })
+        };
         let base = last.rollouts_done;
         let outcome = spec.run(&model, &mut policy, &mut |p| {
             own.rollouts.update(own.done + p.rollouts_done);
-            if beat.elapsed() >= HEARTBEAT_INTERVAL {
-                beat = Instant::now();
-                let renewed =
-                    handle.block_on(self.store.shard_heartbeat(id, index, claimer, SHARD_LEASE, p.rollouts_done));
-                if let Err(e) = renewed {
-                    tracing::warn!(evaluation = %id, shard = index, error = %e, "shard heartbeat failed");
-                }
-            }
+            rollouts_done.store(p.rollouts_done, Ordering::Relaxed);
             // The rollouts of every shard as last seen, this one's as it runs; the running value is
             // this shard's.
             *last = pb::EvaluationProgress {
@@ -154,6 +169,8 @@ impl Sharded {
             };
             reporter.progress(*last)
         });
+        let _ = finished.send(());
+        let _ = handle.block_on(heartbeat);
         let stored = match &outcome {
             Ok(simulated) => {
                 own.done += simulated.returns.len() as u64;
