@@ -299,12 +299,13 @@ impl Store {
         }
     }
 
-    /// `" FOR UPDATE SKIP LOCKED"` on Postgres, for claims that pass over rows another claimer holds;
-    /// nothing on SQLite (see [`Store::for_update`]).
-    pub(crate) fn skip_locked(&self) -> &'static str {
+    /// `" FOR UPDATE OF {rows} SKIP LOCKED"` on Postgres, for claims that pass over rows of
+    /// `rows` (a table or its alias in the query) that another claimer holds; nothing on SQLite
+    /// (see [`Store::for_update`]).
+    pub(crate) fn skip_locked(&self, rows: &str) -> String {
         match self.backend {
-            Backend::Sqlite => "",
-            Backend::Postgres => " FOR UPDATE SKIP LOCKED",
+            Backend::Sqlite => String::new(),
+            Backend::Postgres => format!(" FOR UPDATE OF {rows} SKIP LOCKED"),
         }
     }
 

@@ -268,7 +268,7 @@ impl Store {
         // claimer's transaction holds (FOR UPDATE SKIP LOCKED), so claimers on many machines never
         // take the same job and never wait for one another; writers that read a job before they
         // change it lock its row first (FOR UPDATE, see `complete_job`).
-        let skip_locked = self.skip_locked();
+        let skip_locked = self.skip_locked("jobs");
         let mut tx = self.begin_row_locking().await?;
         sqlx::query(AssertSqlSafe(format!(
             "UPDATE jobs SET state = 'cancelled', lease_expires_at = NULL, updated_at = $1 \

@@ -6,7 +6,7 @@ use std::time::Duration;
 use sqlx::any::AnyRow;
 use sqlx::{AssertSqlSafe, Row};
 
-use crate::db::{duration_ms, now_ms, Backend};
+use crate::db::{duration_ms, now_ms};
 use crate::{EvaluationId, Store, StoreError};
 
 /// Claims of one shard: a shard whose lease expired this many times (each worker died or stopped
@@ -57,7 +57,7 @@ impl Store {
         let now = now_ms();
         let mut tx = self.begin_write().await?;
         for (index, task) in tasks.iter().enumerate() {
-            sqlx::query(
+            let inserted = sqlx::query(
                 "INSERT INTO evaluation_shards (evaluation_id, shard_index, task_json, state, updated_at) \
                  SELECT id, $2, $3, 'queued', $4 FROM evaluations WHERE id = $1 AND state = 'running'",
             )
@@ -66,13 +66,12 @@ impl Store {
             .bind(task)
             .bind(now)
             .execute(&mut *tx)
-            .await?
-            .rows_affected()
-            .eq(&1)
-            .then_some(())
-            .ok_or_else(|| {
-                StoreError::FailedPrecondition(format!("evaluation {evaluation_id} is not running: no shards queued"))
-            })?;
+            .await?;
+            if inserted.rows_affected() != 1 {
+                return Err(StoreError::FailedPrecondition(format!(
+                    "evaluation {evaluation_id} is not running: no shards queued"
+                )));
+            }
         }
         tx.commit().await?;
         Ok(())
@@ -91,10 +90,7 @@ impl Store {
     ) -> Result<Option<ShardTask>, StoreError> {
         let _timed = self.timed("claim_shard");
         let now = now_ms();
-        let skip_locked = match self.backend {
-            Backend::Sqlite => "",
-            Backend::Postgres => " FOR UPDATE OF s SKIP LOCKED",
-        };
+        let skip_locked = self.skip_locked("s");
         let mut tx = self.begin_row_locking().await?;
         sqlx::query(AssertSqlSafe(format!(
             "UPDATE evaluation_shards SET state = 'failed', lease_expires_at = NULL, updated_at = $1, \
