@@ -98,6 +98,16 @@ struct RunArgs {
     /// service's).
     #[arg(long)]
     cdsb_lr_schedule: Option<String>,
+    /// VE σmax of every CDSB variant (default: the service's, from the data). A short σmax with a
+    /// `-gaussref` variant is the informative-reference bridge.
+    #[arg(long)]
+    cdsb_sigma_max: Option<f64>,
+    /// Bridge stages of the `cdsb` variants (default: the mode's).
+    #[arg(long)]
+    cdsb_bridge_stages: Option<u32>,
+    /// Learning rate of the bridge stages (default: the service's).
+    #[arg(long)]
+    cdsb_bridge_lr: Option<f64>,
     /// Also evaluate every diffusion model (CDSB variants) at these sampler steps, comma
     /// separated, on the same trained weights: one more row each, named `KIND@N`.
     #[arg(long, value_delimiter = ',')]
@@ -208,6 +218,9 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);
+    settings.cdsb.sigma_max = args.cdsb_sigma_max.or(settings.cdsb.sigma_max);
+    settings.cdsb.bridge_stages = args.cdsb_bridge_stages.or(settings.cdsb.bridge_stages);
+    settings.cdsb.bridge_lr = args.cdsb_bridge_lr.or(settings.cdsb.bridge_lr);
     let service = args.service.service().await?;
     let mut results = BenchResults {
         command: command_line(),

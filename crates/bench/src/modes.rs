@@ -37,6 +37,8 @@ impl Mode {
                     head_steps: Some(800),
                     batch_size: None,
                     lr_schedule: None,
+                    sigma_max: None,
+                    bridge_lr: None,
                 },
                 fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
                 rollouts: 200,
@@ -93,6 +95,12 @@ pub struct CdsbSettings {
     /// DSM learning-rate schedule (`constant` or `cosine`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lr_schedule: Option<String>,
+    /// VE σmax (the service takes it from the data when unset).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_max: Option<f64>,
+    /// Learning rate of the bridge stages.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bridge_lr: Option<f64>,
 }
 
 /// FQE settings sent with each policy's job; `None`/empty takes the service's default.

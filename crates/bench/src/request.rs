@@ -139,6 +139,8 @@ impl RunSettings {
                         batch_size: self.cdsb.batch_size,
                         learning_rate_schedule: lr_schedule(self.cdsb.lr_schedule.as_deref())? as i32,
                         reference: reference as i32,
+                        sigma_max: self.cdsb.sigma_max,
+                        bridge_learning_rate: self.cdsb.bridge_lr,
                         reference_hidden_sizes: self.gaussian.hidden.clone(),
                         reference_steps: self.gaussian.steps,
                         ..Default::default()

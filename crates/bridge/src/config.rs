@@ -415,6 +415,7 @@ impl CdsbConfig {
         check_range("optim.batch_size", self.optim.batch_size, 1, MAX_BATCH)?;
         check_range("dsm.steps", self.dsm.steps, 1, MAX_STEPS)?;
         check_range("dsm.lr", self.dsm.lr, 1e-8, 1.0)?;
+        check_range("bridge.lr", self.bridge.lr, 1e-8, 1.0)?;
         check_range("bridge.stages", self.bridge.stages, 0, 1000)?;
         check_range("bridge.steps_per_epoch", self.bridge.steps_per_epoch, 1, 1_000_000)?;
         check_range("head_training.steps", self.head_training.steps, 1, MAX_STEPS)?;

@@ -319,6 +319,67 @@ fn bridge_stages_run_and_are_scored() {
     assert!(t.metrics["bridge_improved"].is_boolean());
 }
 
+/// `s' = s + 2 s² − 2/3 + 0.3 a + 0.05 ε`: the linear reference misses the `2 s²` term.
+fn quadratic_mean(s: f32, a: f32) -> f32 {
+    s + 2.0 * s * s - 2.0 / 3.0 + 0.3 * a
+}
+
+/// [`tiny`] around the linear reference on a short VE SDE (σ 0.01 to 0.3, below the whitened
+/// targets' spread): the noised data never reaches the prior, so the bridge has work to do.
+fn tiny_short_reference(stages: usize) -> CdsbConfig {
+    let mut c = tiny();
+    c.sde = SdeConfig::Ve(VeSde { sigma_min: 0.01, sigma_max: 0.3 });
+    c.sigma_max_from_data = false;
+    c.reference = ReferenceMean::Linear;
+    c.steps = 30;
+    c.head_training.steps = 100;
+    (c.bridge.stages, c.bridge.lr, c.bridge.epochs, c.bridge.steps_per_epoch) = (stages, 3e-4, 2, 200);
+    (c.bridge.cache_trajectories, c.bridge.keep_best) = (1024, false);
+    c.metric.rows = 512;
+    c
+}
+
+/// Mean over five conditions of |sampled mean − true mean| and of sampled std / true std.
+fn quadratic_errors(m: &CdsbModel, noise: f64) -> (f64, f64) {
+    let conditions = [(-0.8f32, 0.0f32), (-0.3, 0.5), (0.0, 0.0), (0.4, -0.5), (0.9, 0.3)];
+    let (mut bias, mut ratio) = (0.0, 0.0);
+    for (i, &(s, a)) in conditions.iter().enumerate() {
+        let (mean, std) = mean_std(&samples(m, s, a, 2000, 20 + i as u64));
+        bias += (mean - quadratic_mean(s, a) as f64).abs() / conditions.len() as f64;
+        ratio += std / noise / conditions.len() as f64;
+    }
+    (bias, ratio)
+}
+
+/// The bridge's own work, on a reference that is wrong in a known way. Whitened by the linear
+/// fit, `s'` given `(s, a)` is a narrow Gaussian (std w ≈ 0.084) away from 0, while sampling starts
+/// from the reference's marginal `N(0, 1 + σmax²)`. DSM only learns the score of the noised data
+/// but starts from that wrong marginal: the exact backward SDE from `x₁` ends at
+/// `N(μ + k²(x₁ − μ), w²(1 − k²))` with `k² = w² / (w² + σmax²) ≈ 0.072`, so over the prior its
+/// samples are shrunk 7% towards 0 with std √(w²(1 − k²) + k⁴(1 + σmax²)) ≈ 1.32 w. The
+/// alternating stages learn the forward policy that carries the data to the prior and a backward
+/// policy that carries the prior back: the held-out energy score falls and the samples match the
+/// truth (`crates/bridge/README.md`, "The bridge on a short reference").
+#[test]
+fn bridge_stages_correct_a_short_reference_that_dsm_only_gets_wrong() {
+    let noise = 0.05;
+    let d = dataset(7, |s, a, r| quadratic_mean(s, a) + noise as f32 * r.sample::<f32, _>(StandardNormal));
+    let dsm_only = train(&d, &tiny_short_reference(0));
+    let (dsm_bias, dsm_ratio) = quadratic_errors(&dsm_only.model, noise);
+    assert!(dsm_ratio > 1.2, "DSM only from the wrong marginal is too wide by about 1.32: {dsm_ratio}");
+    assert!(dsm_bias > 0.02, "and shrunk towards the reference: mean |bias| {dsm_bias}");
+
+    let bridge = train(&d, &tiny_short_reference(6));
+    let scores: Vec<f64> =
+        bridge.metrics["stages"].as_array().unwrap().iter().map(|s| s["energy_score"].as_f64().unwrap()).collect();
+    assert_eq!(scores.len(), 7, "{scores:?}");
+    assert!(scores[6] < 0.8 * scores[0], "the stages lower the held-out energy score: {scores:?}");
+    let (bias, ratio) = quadratic_errors(&bridge.model, noise);
+    // Sampling error of a mean is 0.05/√2000 ≈ 0.001 and of a std ratio 1/√4000 ≈ 0.016.
+    assert!(bias < 0.02, "mean |bias| after the stages: {bias} (DSM only {dsm_bias})");
+    assert!((ratio - 1.0).abs() < 0.15, "std / true std after the stages: {ratio} (DSM only {dsm_ratio})");
+}
+
 #[test]
 fn checkpoints_round_trip_bit_for_bit() {
     let d = dataset(1, |s, a, r| s + a + 0.1 * r.sample::<f32, _>(StandardNormal));

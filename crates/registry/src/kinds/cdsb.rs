@@ -27,6 +27,7 @@ const PROTO_FIELDS: &[(&str, &str)] = &[
     ("steps", "sampling_steps"),
     ("optim.batch_size", "batch_size"),
     ("dsm.lr", "learning_rate"),
+    ("bridge.lr", "bridge_learning_rate"),
     ("sde.sigma_max", "sigma_max"),
     ("sde.sigma_min", "sigma_min"),
     ("head_training.steps", "head_steps"),
@@ -84,6 +85,7 @@ impl ModelKind for CdsbKind {
         c.steps = widen(h.sampling_steps).unwrap_or(c.steps);
         c.optim.batch_size = widen(h.batch_size).unwrap_or(c.optim.batch_size);
         c.dsm.lr = h.learning_rate.unwrap_or(c.dsm.lr);
+        c.bridge.lr = h.bridge_learning_rate.unwrap_or(c.bridge.lr);
         c.dsm.lr_schedule = match pb::LearningRateSchedule::try_from(h.learning_rate_schedule) {
             Ok(pb::LearningRateSchedule::Unspecified) => c.dsm.lr_schedule,
             Ok(pb::LearningRateSchedule::Constant) => LrSchedule::Constant,
@@ -179,6 +181,14 @@ mod tests {
         assert_eq!(schedule(pb::LearningRateSchedule::Constant as i32).unwrap().dsm.lr_schedule, LrSchedule::Constant);
         assert_eq!(schedule(pb::LearningRateSchedule::Cosine as i32).unwrap().dsm.lr_schedule, LrSchedule::Cosine);
         assert_eq!(schedule(7).unwrap_err(), "cdsb.learning_rate_schedule: unknown value 7");
+    }
+
+    #[test]
+    fn the_bridge_learning_rate_maps_onto_the_stages_and_is_range_checked() {
+        let lr = |v| resolve(pb::CdsbHyperparameters { bridge_learning_rate: Some(v), ..Default::default() });
+        assert_eq!(resolve(pb::CdsbHyperparameters::default()).unwrap().bridge.lr, CdsbConfig::default().bridge.lr);
+        assert_eq!(lr(3e-4).unwrap().bridge.lr, 3e-4);
+        assert_eq!(lr(2.0).unwrap_err(), "cdsb.bridge_learning_rate: 2 is outside [0.00000001, 1]");
     }
 
     #[test]
