@@ -1,5 +1,5 @@
-//! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512, the fused step and
-//! candle autograd), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
+//! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512: the fused step
+//! with the default rows per diffusion time and with one time per row, and candle autograd), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
 //! and with DPM-Solver++(2M) and SDE-DPM-Solver++(2M) at 15 calls, and the achieved GFLOP/s of each beside a plain large
 //! f32 matmul's measured in the same run.
 //!
@@ -22,7 +22,7 @@ const ACT: usize = 3;
 const ROWS: usize = 20_000;
 const EPISODE: usize = 200;
 const BATCH: usize = 4096;
-const TRAIN_STEPS: u64 = 200;
+const TRAIN_STEPS: u64 = 600;
 
 /// Remembers when each DSM step was reported.
 #[derive(Default)]
@@ -85,11 +85,12 @@ fn matmul_gflops(m: usize, k: usize, n: usize) -> f64 {
 /// Trains `TRAIN_STEPS` DSM steps of the default network at `batch` rows; returns the model and
 /// the examples/s between the first and the last progress report (set-up and the final
 /// validation excluded).
-fn train_rate(data: &Dataset, batch: usize, fused: bool) -> (ope_bridge::CdsbModel, CdsbConfig, f64) {
+fn train_rate(data: &Dataset, batch: usize, fused: bool, rows_per_time: usize) -> (ope_bridge::CdsbModel, CdsbConfig, f64) {
     let mut config = CdsbConfig::default();
     config.dsm.steps = TRAIN_STEPS;
     config.dsm.eval_every = TRAIN_STEPS;
     config.dsm.fused = fused;
+    config.dsm.rows_per_time = rows_per_time;
     config.optim.batch_size = batch;
     (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 1, 10);
     let mut clock = Clock::default();
@@ -110,21 +111,29 @@ fn main() {
     let defaults = CdsbConfig::default();
     let (h, blocks, te) = (defaults.network.hidden, defaults.network.blocks, defaults.network.time_embed);
     // Multiply-adds per example of one DSM step: the forward pass, the weight gradients (as
-    // many), and the input gradients of every layer but the first two.
-    let forward = te * h + (2 * OBS + ACT) * h + blocks * 3 * h * h + h * OBS;
-    let backward_inputs = blocks * 3 * h * h + h * OBS;
-    let train_flops = 2.0 * (2 * forward + backward_inputs) as f64;
+    // many), and the input gradients of every layer but the first two. The time path (the
+    // time layer and each block's time projection) runs once per distinct time in the fused
+    // step, once per row in autograd.
+    let time_path = te * h + blocks * h * h;
+    let rest = (2 * OBS + ACT) * h + blocks * 2 * h * h + h * OBS;
+    let flops = |rows_per_time: usize| {
+        let forward = rest as f64 + time_path as f64 / rows_per_time as f64;
+        let backward_inputs = (blocks * 2 * h * h + h * OBS) as f64 + (blocks * h * h) as f64 / rows_per_time as f64;
+        2.0 * (2.0 * forward + backward_inputs)
+    };
+    let shared = defaults.dsm.rows_per_time;
     let mut trained = None;
     for batch in [256, 512] {
-        for fused in [true, false] {
-            let (model, config, rate) = train_rate(&data, batch, fused);
+        for (fused, rows_per_time) in [(true, shared), (true, 1), (false, shared)] {
+            let (model, config, rate) = train_rate(&data, batch, fused, rows_per_time);
+            let work = if fused { flops(rows_per_time) } else { flops(1) };
             println!(
-                "training (DSM, hidden {h} x {blocks} blocks, batch {batch}, {}): {rate:.0} examples/s ({:.2} ms/step, {:.1} GFLOP/s)",
+                "training (DSM, hidden {h} x {blocks} blocks, batch {batch}, {}, {rows_per_time} rows per time): {rate:.0} examples/s ({:.2} ms/step, {:.1} GFLOP/s)",
                 if fused { "fused" } else { "candle autograd" },
                 batch as f64 * 1e3 / rate,
-                rate * train_flops / 1e9,
+                rate * work / 1e9,
             );
-            if fused && batch == defaults.optim.batch_size {
+            if fused && rows_per_time == shared && batch == defaults.optim.batch_size {
                 trained = Some((model, config));
             }
         }

@@ -57,6 +57,17 @@ pub struct DsmConfig {
     /// candle's autograd, the same loss to f32 rounding; figures in `README.md`); `false` uses
     /// autograd. The transformer always uses autograd.
     pub fused: bool,
+    /// Rows of a batch that share one diffusion time. The batch's times are stratified, one in
+    /// each of `batch_size / rows_per_time` equal slices of `(t0, 1)`, so a batch still spans the
+    /// whole time range, and the fused step runs the time path (a third of the network's
+    /// multiply-adds) once per time instead of once per row (figures in `README.md`). 1 draws
+    /// an independent time per row, as stored configs written before this field did.
+    #[serde(default = "one_row_per_time")]
+    pub rows_per_time: usize,
+}
+
+fn one_row_per_time() -> usize {
+    1
 }
 
 impl Default for DsmConfig {
@@ -69,6 +80,7 @@ impl Default for DsmConfig {
             patience: 6,
             validation_rows: 4096,
             fused: true,
+            rows_per_time: 8,
         }
     }
 }
@@ -415,6 +427,7 @@ impl CdsbConfig {
         check_range("optim.batch_size", self.optim.batch_size, 1, MAX_BATCH)?;
         check_range("dsm.steps", self.dsm.steps, 1, MAX_STEPS)?;
         check_range("dsm.lr", self.dsm.lr, 1e-8, 1.0)?;
+        check_range("dsm.rows_per_time", self.dsm.rows_per_time, 1, MAX_BATCH)?;
         check_range("bridge.lr", self.bridge.lr, 1e-8, 1.0)?;
         check_range("bridge.stages", self.bridge.stages, 0, 1000)?;
         check_range("bridge.steps_per_epoch", self.bridge.steps_per_epoch, 1, 1_000_000)?;
@@ -471,6 +484,11 @@ mod tests {
         let partial: CdsbConfig = serde_json::from_str(r#"{"steps": 20, "dsm": {"steps": 5}}"#).unwrap();
         assert_eq!((partial.steps, partial.dsm.steps, partial.dsm.lr), (20, 5, 1e-3));
         assert_eq!(partial.dsm.lr_schedule, LrSchedule::Constant);
+        // Configs stored before rows shared diffusion times keep one time per row.
+        assert_eq!((partial.dsm.rows_per_time, c.dsm.rows_per_time), (1, 8));
+        let mut shared = c.clone();
+        shared.dsm.rows_per_time = 0;
+        assert!(shared.validate().unwrap_err().to_string().contains("dsm.rows_per_time"));
         assert!(CdsbConfig { t0: 0.0, ..c.clone() }.validate().is_err());
         // Configs stored before preconditioning and the data-derived σmax keep the plain recipe.
         assert!(!partial.precondition && !partial.sigma_max_from_data);

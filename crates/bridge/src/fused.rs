@@ -5,7 +5,10 @@
 //! candle's autograd builds a graph of allocating tensor ops each step, and its elementwise ops
 //! (SiLU, the broadcasts) run one element at a time; for a 256-wide MLP they cost more than the
 //! matmuls. Here every layer is one gemm call on preallocated buffers and SiLU and its derivative
-//! are vectorised passes (`ope_nn::dense`, `ope_nn::kernels`). The batch is split into two halves
+//! are vectorised passes (`ope_nn::dense`, `ope_nn::kernels`). Consecutive rows that share a
+//! diffusion time (`DsmConfig::rows_per_time`) share the time path too: the embedding, the time
+//! layer and each block's time projection run once per distinct time and are broadcast to its
+//! rows, and their gradients are summed over those rows first. The batch is split into two halves
 //! whatever the thread count, each half's gradients are computed on its own thread (when there
 //! are two) and summed in a fixed order, so a seed gives the same weights on any machine.
 //! The tests compare every gradient with candle's autograd on the same weights and batch.
@@ -23,7 +26,7 @@ use crate::policy::{InputScale, NetworkKind};
 /// A DSM mini-batch on the host, reused from step to step.
 #[derive(Debug, Default)]
 pub(crate) struct DsmBatch {
-    /// One diffusion time per row.
+    /// One diffusion time per row; consecutive rows with the same time share its time path.
     pub r: Vec<f32>,
     /// The noised targets `m y + s ε` (`rows × target_dim`), before preconditioning.
     pub noised: Vec<f32>,
@@ -176,11 +179,9 @@ impl FusedDsm {
         let shape = &self.shape;
         let [h0, h1] = &mut self.halves;
         if threads > 1 && rows > split {
-            std::thread::scope(|s| {
-                let other = s.spawn(|| h1.run(shape, weights, &second));
-                h0.run(shape, weights, &first);
-                other.join().expect("DSM gradient thread panicked");
-            });
+            // rayon's threads live on from step to step, and so do gemm's thread-local packing
+            // buffers; a thread spawned per step page-faulted both in anew each time.
+            rayon::join(|| h0.run(shape, weights, &first), || h1.run(shape, weights, &second));
         } else {
             h0.run(shape, weights, &first);
             h1.run(shape, weights, &second);
@@ -219,8 +220,10 @@ struct Half {
 /// Activations kept for the backward pass, and its scratch.
 #[derive(Debug, Default)]
 struct Buffers {
+    /// Each run of rows with one time: its first row and its length.
+    runs: Vec<(usize, usize)>,
+    /// Per run: the embedding, the time layer's pre-activation and `th = silu(·)`.
     emb: Vec<f32>,
-    /// The time layer's pre-activation and `th = silu(·)`.
     time_pre: Vec<f32>,
     th: Vec<f32>,
     /// `[c_in(r) y, c]`.
@@ -236,7 +239,9 @@ struct Buffers {
     out: Vec<f32>,
     dh: Vec<f32>,
     dpre: Vec<f32>,
+    /// Per run: the gradient of `th`, and a block's time projection or its gradient.
     dth: Vec<f32>,
+    per_run: Vec<f32>,
     scratch: Vec<f32>,
 }
 
@@ -249,6 +254,7 @@ impl Half {
         let (h, blocks) = (shape.cfg.hidden, shape.blocks.len());
         let hidden = || vec![0.0f32; rows * h];
         self.buf = Buffers {
+            runs: Vec::with_capacity(rows),
             emb: vec![0.0; rows * shape.cfg.time_embed],
             time_pre: hidden(),
             th: hidden(),
@@ -261,6 +267,7 @@ impl Half {
             dh: hidden(),
             dpre: hidden(),
             dth: hidden(),
+            per_run: hidden(),
             scratch: hidden(),
         };
         self.rows = rows;
@@ -283,24 +290,34 @@ impl Half {
         let b = &mut self.buf;
         let g = &mut self.grads;
 
-        // Forward: th = silu(time(emb(r))); h₀ = input([c_in y, c]) + th.
-        for (row, &r) in b.emb.chunks_exact_mut(te).zip(rows.r) {
-            sinusoid_at(r, shape.cfg.time_scale, &shape.freqs, row);
+        // Forward: th = silu(time(emb(r))) once per run of rows sharing r; h₀ = input([c_in y, c]) + th.
+        b.runs.clear();
+        for (i, &r) in rows.r.iter().enumerate() {
+            match b.runs.last_mut() {
+                Some((start, len)) if rows.r[*start] == r => *len += 1,
+                _ => b.runs.push((i, 1)),
+            }
         }
-        shape.time.dense(w).forward(&b.emb, &mut b.time_pre, n_rows, false, seq);
-        silu_into(&b.time_pre[..n], &mut b.th[..n]);
+        let n_runs = b.runs.len();
+        let nr = n_runs * hidden;
+        for (row, &(start, _)) in b.emb.chunks_exact_mut(te).zip(&b.runs) {
+            sinusoid_at(rows.r[start], shape.cfg.time_scale, &shape.freqs, row);
+        }
+        shape.time.dense(w).forward(&b.emb, &mut b.time_pre, n_runs, false, seq);
+        silu_into(&b.time_pre[..nr], &mut b.th[..nr]);
         for (i, row) in b.input.chunks_exact_mut(dy + dc).take(n_rows).enumerate() {
             let c_in = shape.scale.at(rows.r[i] as f64);
             row[..dy].iter_mut().zip(&rows.noised[i * dy..(i + 1) * dy]).for_each(|(x, &y)| *x = c_in * y);
             row[dy..].copy_from_slice(&rows.cond[i * dc..(i + 1) * dc]);
         }
         shape.input.dense(w).forward(&b.input, &mut b.h[0], n_rows, false, seq);
-        b.h[0][..n].iter_mut().zip(&b.th[..n]).for_each(|(h, &t)| *h += t);
+        broadcast_add(&b.runs, &b.th, &mut b.h[0], hidden);
         // Blocks: u = silu(lin1(silu(h)) + time(th)); h ← h + lin2(u).
         for (l, block) in shape.blocks.iter().enumerate() {
             silu_into(&b.h[l][..n], &mut b.a[l][..n]);
             block.lin1.dense(w).forward(&b.a[l], &mut b.pre[l], n_rows, false, seq);
-            block.time.dense(w).forward(&b.th, &mut b.pre[l], n_rows, true, seq);
+            block.time.dense(w).forward(&b.th, &mut b.per_run, n_runs, false, seq);
+            broadcast_add(&b.runs, &b.per_run, &mut b.pre[l], hidden);
             silu_into(&b.pre[l][..n], &mut b.u[l][..n]);
             let (before, after) = b.h.split_at_mut(l + 1);
             after[0][..n].copy_from_slice(&before[l][..n]);
@@ -323,14 +340,15 @@ impl Half {
         let (gw, gb) = shape.out.grads(g);
         shape.out.dense(w).backward(&b.a[last], &b.out, n_rows, gw, gb, Some((&mut b.dh[..], false)), seq);
         silu_backward(&mut b.dh[..n], &b.h[last][..n]);
-        b.dth[..n].fill(0.0);
+        b.dth[..nr].fill(0.0);
         for (l, block) in shape.blocks.iter().enumerate().rev() {
             // dh reaches h through the residual connection and through lin2 ∘ silu ∘ lin1 ∘ silu.
             let (gw, gb) = block.lin2.grads(g);
             block.lin2.dense(w).backward(&b.u[l], &b.dh, n_rows, gw, gb, Some((&mut b.dpre[..], false)), seq);
             silu_backward(&mut b.dpre[..n], &b.pre[l][..n]);
+            run_sums(&b.runs, &b.dpre, &mut b.per_run, hidden, false);
             let (gw, gb) = block.time.grads(g);
-            block.time.dense(w).backward(&b.th, &b.dpre, n_rows, gw, gb, Some((&mut b.dth[..], true)), seq);
+            block.time.dense(w).backward(&b.th, &b.per_run, n_runs, gw, gb, Some((&mut b.dth[..], true)), seq);
             let (gw, gb) = block.lin1.grads(g);
             block.lin1.dense(w).backward(&b.a[l], &b.dpre, n_rows, gw, gb, Some((&mut b.scratch[..], false)), seq);
             add_silu_backward(&mut b.dh[..n], &b.scratch[..n], &b.h[l][..n]);
@@ -338,10 +356,33 @@ impl Half {
         let (gw, gb) = shape.input.grads(g);
         shape.input.dense(w).backward(&b.input, &b.dh, n_rows, gw, gb, None, seq);
         // th feeds h₀ directly and every block's time layer.
-        b.dth[..n].iter_mut().zip(&b.dh[..n]).for_each(|(t, &d)| *t += d);
-        silu_backward(&mut b.dth[..n], &b.time_pre[..n]);
+        run_sums(&b.runs, &b.dh, &mut b.dth, hidden, true);
+        silu_backward(&mut b.dth[..nr], &b.time_pre[..nr]);
         let (gw, gb) = shape.time.grads(g);
-        shape.time.dense(w).backward(&b.emb, &b.dth, n_rows, gw, gb, None, seq);
+        shape.time.dense(w).backward(&b.emb, &b.dth, n_runs, gw, gb, None, seq);
+    }
+}
+
+/// Adds row `k` of `per_run` (`width` wide) to every row of run `k` of `rows`.
+fn broadcast_add(runs: &[(usize, usize)], per_run: &[f32], rows: &mut [f32], width: usize) {
+    for (k, &(start, len)) in runs.iter().enumerate() {
+        let src = &per_run[k * width..(k + 1) * width];
+        for row in rows[start * width..(start + len) * width].chunks_exact_mut(width) {
+            row.iter_mut().zip(src).for_each(|(r, &s)| *r += s);
+        }
+    }
+}
+
+/// Writes (or with `accumulate` adds) the sum of each run's rows of `rows` into row `k` of `per_run`.
+fn run_sums(runs: &[(usize, usize)], rows: &[f32], per_run: &mut [f32], width: usize, accumulate: bool) {
+    for (k, &(start, len)) in runs.iter().enumerate() {
+        let dst = &mut per_run[k * width..(k + 1) * width];
+        if !accumulate {
+            dst.fill(0.0);
+        }
+        for row in rows[start * width..(start + len) * width].chunks_exact(width) {
+            dst.iter_mut().zip(row).for_each(|(d, &r)| *d += r);
+        }
     }
 }
 
@@ -380,10 +421,18 @@ mod tests {
 
     /// A DSM batch at times spread over (0, 1), the noised targets at their VE marginals.
     fn batch(c: &CdsbConfig, rows: usize, seed: u64) -> DsmBatch {
+        batch_sharing_times(c, rows, 1, seed)
+    }
+
+    /// [`batch`] with each run of `per_time` rows at one time.
+    fn batch_sharing_times(c: &CdsbConfig, rows: usize, per_time: usize, seed: u64) -> DsmBatch {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let mut b = DsmBatch::default();
-        for _ in 0..rows {
-            let r: f64 = rng.random_range(c.t0..1.0);
+        let mut r = 0.0;
+        for row in 0..rows {
+            if row % per_time == 0 {
+                r = rng.random_range(c.t0..1.0);
+            }
             let (m, s) = c.sde.marginal(r);
             b.r.push(r as f32);
             for _ in 0..DY {
@@ -405,10 +454,20 @@ mod tests {
 
     #[test]
     fn gradients_match_candle_autograd() {
+        // Odd, so that the halves differ in size.
+        gradients_match_candle_autograd_on(9, 1);
+    }
+
+    #[test]
+    fn gradients_match_candle_autograd_when_rows_share_times() {
+        // Runs of 3 rows over 14 rows: the halves (7 rows each) cut a run, and the last run is short.
+        gradients_match_candle_autograd_on(14, 3);
+    }
+
+    fn gradients_match_candle_autograd_on(rows: usize, per_time: usize) {
         let c = config();
         let (vm, net, opt) = network(&c);
-        // Odd, so that the halves differ in size.
-        let b = batch(&c, 9, 3);
+        let b = batch_sharing_times(&c, rows, per_time, 3);
         let loss = candle_loss(&net, &b);
         let grads = loss.backward().unwrap();
         let mut fused = FusedDsm::new(&c, DY, DC, &opt, "bwd").unwrap().expect("the residual MLP is covered");

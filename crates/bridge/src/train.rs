@@ -419,8 +419,9 @@ impl Trainer {
     fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rng: &mut StdRng, batch: &mut DsmBatch) {
         let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
         batch.clear();
-        for &i in idx {
-            let ri = rng.random_range(self.cfg.t0..1.0);
+        let mut times = BatchTimes::new(idx.len(), self.cfg.dsm.rows_per_time, self.cfg.t0);
+        for (row, &i) in idx.iter().enumerate() {
+            let ri = times.at(row, rng);
             let (m, s) = self.cfg.sde.marginal(ri);
             batch.r.push(ri as f32);
             for &y in &arrays.target[i * dy..(i + 1) * dy] {
@@ -873,6 +874,34 @@ pub fn energy_score(samples: &[f32], targets: &[f32], dim: usize, k: usize) -> f
     total / rows.max(1) as f64
 }
 
+/// The diffusion times of a DSM batch's rows (`DsmConfig::rows_per_time`): runs of `per_time`
+/// rows share a time, drawn uniformly within its own stratum of `(t0, 1)`; with one row per time
+/// each row draws uniformly on the whole range.
+struct BatchTimes {
+    per_time: usize,
+    strata: f64,
+    t0: f64,
+    current: f64,
+}
+
+impl BatchTimes {
+    fn new(rows: usize, per_time: usize, t0: f64) -> Self {
+        let per_time = per_time.max(1);
+        BatchTimes { per_time, strata: rows.div_ceil(per_time) as f64, t0, current: t0 }
+    }
+
+    /// The time of `row`; rows are asked for in order, each once.
+    fn at(&mut self, row: usize, rng: &mut StdRng) -> f64 {
+        if self.per_time == 1 {
+            self.current = rng.random_range(self.t0..1.0);
+        } else if row % self.per_time == 0 {
+            let stratum = (row / self.per_time) as f64;
+            self.current = self.t0 + (1.0 - self.t0) * (stratum + rng.random::<f64>()) / self.strata;
+        }
+        self.current
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -947,5 +976,22 @@ mod tests {
             assert!((f - a).abs() <= 1e-4 * a, "step {step}: fused {f} vs autograd {a}");
         }
         assert!(fused.last() < fused.first(), "the loss falls: {fused:?}");
+    }
+
+    #[test]
+    fn rows_share_times_one_per_stratum() {
+        let (t0, mut rng) = (1e-3, stream_rng(1, Stream::Batch, 0));
+        // 30 rows in runs of 8: strata of width (1 − t0) / 4, the last run 6 rows long.
+        let mut times = BatchTimes::new(30, 8, t0);
+        let drawn: Vec<f64> = (0..30).map(|row| times.at(row, &mut rng)).collect();
+        for (k, run) in drawn.chunks(8).enumerate() {
+            assert!(run.iter().all(|&r| r == run[0]), "run {k} shares one time: {run:?}");
+            let (lo, hi) = (t0 + (1.0 - t0) * k as f64 / 4.0, t0 + (1.0 - t0) * (k + 1) as f64 / 4.0);
+            assert!(run[0] >= lo && run[0] < hi, "run {k}: {} outside [{lo}, {hi})", run[0]);
+        }
+        // One row per time: every row its own draw on the whole range.
+        let mut times = BatchTimes::new(30, 1, t0);
+        let drawn: Vec<f64> = (0..30).map(|row| times.at(row, &mut rng)).collect();
+        assert!(drawn.windows(2).all(|w| w[0] != w[1]) && drawn.iter().all(|&r| (t0..1.0).contains(&r)));
     }
 }

@@ -12,6 +12,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Tensor, Var};
 use candle_nn::VarMap;
 use ope_core::ModelError;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::backend;
@@ -63,6 +64,57 @@ impl Default for AdamW {
 
 fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
     t.flatten_all().and_then(|t| t.to_dtype(DType::F32)).and_then(|t| t.to_vec1::<f32>()).map_err(backend)
+}
+
+/// Weights per task of the parallel update: large enough that a task outweighs its scheduling,
+/// small enough that the default network's 0.6M weights spread over the cores.
+const UPDATE_CHUNK: usize = 1 << 14;
+
+/// `Σ x²` in f64, in eight lanes so that the loop vectorises.
+fn sum_of_squares(x: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let body = x.chunks_exact(8);
+    let tail: f64 = body.remainder().iter().map(|&v| (v as f64) * (v as f64)).sum();
+    for c in body {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += (v as f64) * (v as f64);
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
+}
+
+/// The scalars of one AdamW + EMA step.
+#[derive(Clone, Copy)]
+struct AdamStep {
+    b1: f32,
+    b2: f32,
+    step_size: f32,
+    sqrt_c2: f32,
+    decay: f32,
+    eps: f32,
+    /// Gradient clipping factor.
+    scale: f32,
+    /// EMA decay of this step.
+    ema: f32,
+}
+
+impl AdamStep {
+    /// Updates one chunk of weights, their moments and (when kept) their EMA shadows.
+    fn apply(&self, w: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], shadow: Option<&mut [f32]>) {
+        let AdamStep { b1, b2, step_size, sqrt_c2, decay, eps, scale, ema } = *self;
+        // Zipped iterators (no bounds checks) so that the loops vectorise.
+        for ((w, (m, v)), &g) in w.iter_mut().zip(m.iter_mut().zip(v.iter_mut())).zip(g) {
+            let g = g * scale;
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *w = *w * decay - step_size * *m / (v.sqrt() / sqrt_c2 + eps);
+        }
+        if let Some(shadow) = shadow {
+            for (e, &w) in shadow.iter_mut().zip(w.iter()) {
+                *e = ema * *e + (1.0 - ema) * w;
+            }
+        }
+    }
 }
 
 /// The variables of one or more modules with their optimiser state.
@@ -179,8 +231,14 @@ impl Trainable {
 
     /// One AdamW + EMA update of the host weights from per-variable gradients (a variable
     /// without one is left alone); returns the gradient norm before clipping.
+    ///
+    /// The update reads and writes five buffers per weight and is bound by memory bandwidth, so
+    /// it runs in fixed chunks on rayon's pool; each weight's arithmetic, and the norm's sum
+    /// (fixed chunks added in order), are the same whatever the thread count.
     fn update(&mut self, gs: &[Option<&[f32]>], lr: f64) -> Result<f64, ModelError> {
-        let norm = gs.iter().flatten().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+        let chunks: Vec<&[f32]> = gs.iter().flatten().flat_map(|g| g.chunks(UPDATE_CHUNK)).collect();
+        let partial: Vec<f64> = chunks.par_iter().map(|g| sum_of_squares(g)).collect();
+        let norm = partial.iter().sum::<f64>().sqrt();
         if !norm.is_finite() {
             return Err(ModelError::Numeric(format!("non-finite gradient norm {norm}")));
         }
@@ -188,28 +246,34 @@ impl Trainable {
         let scale = if p.grad_clip > 0.0 && norm > p.grad_clip { p.grad_clip / norm } else { 1.0 };
         self.steps += 1;
         let t = self.steps.min(i32::MAX as u64) as i32;
-        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
         // Bias corrections folded into the step size and the denominator.
-        let step_size = (lr / (1.0 - p.beta1.powi(t))) as f32;
-        let sqrt_c2 = (1.0 - p.beta2.powi(t)).sqrt() as f32;
-        let (decay, eps, scale) = ((1.0 - lr * p.weight_decay) as f32, p.eps as f32, scale as f32);
-        let ema = p.ema_decay.min((1.0 + self.steps as f64) / (10.0 + self.steps as f64)) as f32;
-        for (i, g) in gs.iter().enumerate() {
+        let step = AdamStep {
+            b1: p.beta1 as f32,
+            b2: p.beta2 as f32,
+            step_size: (lr / (1.0 - p.beta1.powi(t))) as f32,
+            sqrt_c2: (1.0 - p.beta2.powi(t)).sqrt() as f32,
+            decay: (1.0 - lr * p.weight_decay) as f32,
+            eps: p.eps as f32,
+            scale: scale as f32,
+            ema: p.ema_decay.min((1.0 + self.steps as f64) / (10.0 + self.steps as f64)) as f32,
+        };
+        let has_ema = !self.ema.is_empty();
+        let mut shadows = self.ema.iter_mut();
+        let mut work = Vec::new();
+        for (((w, m), v), g) in self.values.iter_mut().zip(&mut self.m).zip(&mut self.v).zip(gs) {
+            let shadow = if has_ema { shadows.next() } else { None };
             let Some(g) = g else { continue };
-            // Zipped iterators (no bounds checks) so that the loop vectorises.
-            let moments = self.m[i].iter_mut().zip(self.v[i].iter_mut());
-            for ((w, (m, v)), &g) in self.values[i].iter_mut().zip(moments).zip(g.iter()) {
-                let g = g * scale;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *w = *w * decay - step_size * *m / (v.sqrt() / sqrt_c2 + eps);
-            }
-            if let Some(shadow) = self.ema.get_mut(i) {
-                for (e, &w) in shadow.iter_mut().zip(&self.values[i]) {
-                    *e = ema * *e + (1.0 - ema) * w;
-                }
+            let mut shadow = shadow.map(|e| e.chunks_mut(UPDATE_CHUNK));
+            for (((w, m), v), g) in w
+                .chunks_mut(UPDATE_CHUNK)
+                .zip(m.chunks_mut(UPDATE_CHUNK))
+                .zip(v.chunks_mut(UPDATE_CHUNK))
+                .zip(g.chunks(UPDATE_CHUNK))
+            {
+                work.push((w, m, v, g, shadow.as_mut().and_then(Iterator::next)));
             }
         }
+        work.into_par_iter().for_each(|(w, m, v, g, shadow)| step.apply(w, m, v, g, shadow));
         Ok(norm)
     }
 
