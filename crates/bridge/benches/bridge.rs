@@ -1,5 +1,6 @@
 //! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512: the fused step
-//! with the default rows per diffusion time and with one time per row, and candle autograd), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
+//! with the default rows per diffusion time and with one time per row, and candle autograd), a
+//! bridge stage's steps/s (fused and autograd, trajectory caches included), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
 //! and with DPM-Solver++(2M) and SDE-DPM-Solver++(2M) at 15 calls, and the achieved GFLOP/s of each beside a plain large
 //! f32 matmul's measured in the same run.
 //!
@@ -24,15 +25,27 @@ const EPISODE: usize = 200;
 const BATCH: usize = 4096;
 const TRAIN_STEPS: u64 = 600;
 
-/// Remembers when each DSM step was reported.
-#[derive(Default)]
+/// Remembers when each step of the stages whose names start with `stage` was reported.
 struct Clock {
+    stage: &'static str,
     marks: Vec<(u64, Instant)>,
+}
+
+impl Clock {
+    fn new(stage: &'static str) -> Self {
+        Clock { stage, marks: Vec::new() }
+    }
+
+    /// Steps per second between the first and the last mark.
+    fn rate(&self) -> f64 {
+        let ((s0, t0), (s1, t1)) = (self.marks[0], *self.marks.last().expect("steps were reported"));
+        (s1 - s0) as f64 / (t1 - t0).as_secs_f64()
+    }
 }
 
 impl TrainingMonitor for Clock {
     fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
-        if p.stage == "dsm" && p.validation_loss.is_none() {
+        if p.stage.starts_with(self.stage) && p.validation_loss.is_none() {
             self.marks.push((p.step, Instant::now()));
         }
         ControlFlow::Continue
@@ -93,12 +106,22 @@ fn train_rate(data: &Dataset, batch: usize, fused: bool, rows_per_time: usize) -
     config.dsm.rows_per_time = rows_per_time;
     config.optim.batch_size = batch;
     (config.bridge.stages, config.head_training.steps, config.progress_every) = (0, 1, 10);
-    let mut clock = Clock::default();
+    let mut clock = Clock::new("dsm");
     let split = EpisodeSplit::new(data.episode_count(), 0.1, 1).expect("split");
     let trained = train_cdsb(&split.select(data), &config, 1, &mut clock, None).expect("training");
-    let ((s0, t0), (s1, t1)) = (clock.marks[0], *clock.marks.last().unwrap());
-    let rate = (s1 - s0) as f64 * batch as f64 / (t1 - t0).as_secs_f64();
-    (trained.model, config, rate)
+    (trained.model, config, clock.rate() * batch as f64)
+}
+
+/// Trains one bridge stage at the default batch, cache size and grid after a few DSM steps;
+/// returns the stage's optimiser steps per second, its trajectory caches' simulation included.
+fn bridge_rate(data: &Dataset, fused: bool) -> f64 {
+    let mut config = CdsbConfig::default();
+    (config.dsm.steps, config.dsm.eval_every, config.dsm.fused) = (20, 20, fused);
+    (config.bridge.stages, config.head_training.steps, config.progress_every) = (1, 1, 10);
+    let mut clock = Clock::new("bridge");
+    let split = EpisodeSplit::new(data.episode_count(), 0.1, 1).expect("split");
+    train_cdsb(&split.select(data), &config, 1, &mut clock, None).expect("training");
+    clock.rate()
 }
 
 fn main() {
@@ -139,6 +162,19 @@ fn main() {
         }
     }
     let (model, config) = trained.expect("the default batch was trained");
+    let b = &defaults.bridge;
+    for fused in [true, false] {
+        let rate = bridge_rate(&data, fused);
+        println!(
+            "bridge stage ({} steps per direction at batch {}, caches of {} trajectories x {} steps, {}): {rate:.1} steps/s, {:.1} s per stage",
+            b.epochs as u64 * b.steps_per_epoch,
+            defaults.optim.batch_size,
+            b.cache_trajectories,
+            defaults.steps,
+            if fused { "fused" } else { "candle autograd" },
+            2.0 * (b.epochs as u64 * b.steps_per_epoch) as f64 / rate,
+        );
+    }
 
     let obs = &data.observations[..BATCH * OBS];
     let act = &data.actions[..BATCH * ACT];

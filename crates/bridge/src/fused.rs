@@ -1,6 +1,8 @@
-//! The DSM training step of the residual MLP ([`crate::ResidualMlp`] behind
+//! The regression step of the residual MLP ([`crate::ResidualMlp`] behind
 //! [`crate::BridgeNetwork`]'s input preconditioning) as a hand-written forward and backward pass
-//! on the optimiser's host weights, without candle tensors.
+//! on the optimiser's host weights, without candle tensors: the DSM step, and with per-row
+//! weights the bridge stages' steps, which regress either policy on targets from a trajectory
+//! cache.
 //!
 //! candle's autograd builds a graph of allocating tensor ops each step, and its elementwise ops
 //! (SiLU, the broadcasts) run one element at a time; for a 256-wide MLP they cost more than the
@@ -9,8 +11,9 @@
 //! diffusion time (`DsmConfig::rows_per_time`) share the time path too: the embedding, the time
 //! layer and each block's time projection run once per distinct time and are broadcast to its
 //! rows, and their gradients are summed over those rows first. The batch is split into two halves
-//! whatever the thread count, each half's gradients are computed on its own thread (when there
-//! are two) and summed in a fixed order, so a seed gives the same weights on any machine.
+//! whatever the thread count, each half's gradients are computed as a task of rayon's pool (on
+//! two threads when it has them) and summed in a fixed order, so a seed gives the same weights
+//! on any machine.
 //! The tests compare every gradient with candle's autograd on the same weights and batch.
 
 use gemm::Parallelism;
@@ -28,12 +31,15 @@ use crate::policy::{InputScale, NetworkKind};
 pub(crate) struct DsmBatch {
     /// One diffusion time per row; consecutive rows with the same time share its time path.
     pub r: Vec<f32>,
-    /// The noised targets `m y + s ε` (`rows × target_dim`), before preconditioning.
+    /// The network input (`rows × target_dim`), before preconditioning: in DSM the noised
+    /// targets `m y + s ε`, in a bridge stage the cached states.
     pub noised: Vec<f32>,
-    /// The noise `ε` the network predicts (`rows × target_dim`).
+    /// What the network regresses on (`rows × target_dim`): in DSM the noise `ε`.
     pub noise: Vec<f32>,
     /// The clean conditions (`rows × condition_dim`).
     pub cond: Vec<f32>,
+    /// Per-row loss weights; empty weighs every row 1.
+    pub weight: Vec<f32>,
 }
 
 impl DsmBatch {
@@ -42,6 +48,7 @@ impl DsmBatch {
         self.noised.clear();
         self.noise.clear();
         self.cond.clear();
+        self.weight.clear();
     }
 }
 
@@ -158,13 +165,14 @@ impl FusedDsm {
         Ok(Some(FusedDsm { shape, halves: [half(), half()] }))
     }
 
-    /// The mean squared error between the network output on `batch` and its noise, at the
-    /// weights `weights` (the optimiser's [`Trainable::values`]); its gradients are then in
+    /// The mean (row-weighted) squared error between the network output on `batch` and its
+    /// targets, at the weights `weights` (the optimiser's [`Trainable::values`]); its gradients are then in
     /// [`FusedDsm::gradients`]. Runs the two halves of the batch on two threads when `threads > 1`.
     pub fn loss_and_gradients(&mut self, weights: &[Vec<f32>], batch: &DsmBatch, threads: usize) -> f64 {
         let (dy, dc) = (self.shape.target_dim, self.shape.condition_dim);
         let rows = batch.r.len();
         assert!(batch.noised.len() == rows * dy && batch.noise.len() == rows * dy && batch.cond.len() == rows * dc);
+        assert!(batch.weight.is_empty() || batch.weight.len() == rows);
         // d loss / d output = 2 (output − ε) / (rows · dy) for the mean over all entries.
         let grad_scale = 2.0 / (rows * dy).max(1) as f32;
         let split = rows.div_ceil(2);
@@ -173,6 +181,7 @@ impl FusedDsm {
             noised: &batch.noised[lo * dy..hi * dy],
             noise: &batch.noise[lo * dy..hi * dy],
             cond: &batch.cond[lo * dc..hi * dc],
+            weight: if batch.weight.is_empty() { &[] } else { &batch.weight[lo..hi] },
             grad_scale,
         };
         let (first, second) = (part(0, split), part(split, rows));
@@ -204,6 +213,8 @@ struct Rows<'a> {
     noised: &'a [f32],
     noise: &'a [f32],
     cond: &'a [f32],
+    /// Empty, or one loss weight per row.
+    weight: &'a [f32],
     grad_scale: f32,
 }
 
@@ -329,10 +340,13 @@ impl Half {
 
         // Loss, and its gradient with respect to the output in place of the output.
         let mut sq_err = 0.0f64;
-        for (o, &e) in b.out[..n_rows * dy].iter_mut().zip(rows.noise) {
-            let d = *o - e;
-            sq_err += (d as f64) * (d as f64);
-            *o = rows.grad_scale * d;
+        for (i, (out, target)) in b.out[..n_rows * dy].chunks_exact_mut(dy).zip(rows.noise.chunks_exact(dy)).enumerate() {
+            let weight = rows.weight.get(i).copied().unwrap_or(1.0);
+            for (o, &e) in out.iter_mut().zip(target) {
+                let d = *o - e;
+                sq_err += weight as f64 * (d as f64) * (d as f64);
+                *o = rows.grad_scale * weight * d;
+            }
         }
         self.sq_err = sq_err;
 
@@ -449,25 +463,37 @@ mod tests {
         let n = b.r.len();
         let t = |v: &[f32], cols| Tensor::from_slice(v, (n, cols), &Device::Cpu).unwrap();
         let pred = net.forward(&b.r, &t(&b.noised, DY), &t(&b.cond, DC)).unwrap();
-        (pred - t(&b.noise, DY)).unwrap().sqr().unwrap().mean_all().unwrap()
+        let sq = (pred - t(&b.noise, DY)).unwrap().sqr().unwrap();
+        let sq = if b.weight.is_empty() { sq } else { sq.broadcast_mul(&t(&b.weight, 1)).unwrap() };
+        sq.mean_all().unwrap()
     }
 
     #[test]
     fn gradients_match_candle_autograd() {
         // Odd, so that the halves differ in size.
-        gradients_match_candle_autograd_on(9, 1);
+        gradients_match_candle_autograd_on(9, 1, false);
     }
 
     #[test]
     fn gradients_match_candle_autograd_when_rows_share_times() {
         // Runs of 3 rows over 14 rows: the halves (7 rows each) cut a run, and the last run is short.
-        gradients_match_candle_autograd_on(14, 3);
+        gradients_match_candle_autograd_on(14, 3, false);
     }
 
-    fn gradients_match_candle_autograd_on(rows: usize, per_time: usize) {
+    #[test]
+    fn gradients_match_candle_autograd_with_row_weights() {
+        // The bridge stages' weighted regression.
+        gradients_match_candle_autograd_on(11, 2, true);
+    }
+
+    fn gradients_match_candle_autograd_on(rows: usize, per_time: usize, weighted: bool) {
         let c = config();
         let (vm, net, opt) = network(&c);
-        let b = batch_sharing_times(&c, rows, per_time, 3);
+        let mut b = batch_sharing_times(&c, rows, per_time, 3);
+        if weighted {
+            // Weights from 0.1 to 4, as the forward phase's (s/g)² spans.
+            b.weight = (0..rows).map(|i| 0.1 + 3.9 * i as f32 / (rows - 1) as f32).collect();
+        }
         let loss = candle_loss(&net, &b);
         let grads = loss.backward().unwrap();
         let mut fused = FusedDsm::new(&c, DY, DC, &opt, "bwd").unwrap().expect("the residual MLP is covered");

@@ -233,8 +233,10 @@ struct Trainer {
     threads: usize,
     log: ProgressLog,
     cache: Option<BridgeCache>,
-    /// The hand-written DSM step of the backward policy (`None`: candle autograd).
-    fused_dsm: Option<FusedDsm>,
+    /// The hand-written regression steps of the backward and forward policies (`None`: candle
+    /// autograd).
+    fused_bwd: Option<FusedDsm>,
+    fused_fwd: Option<FusedDsm>,
 }
 
 fn tensor(v: Vec<f32>, rows: usize, cols: usize, dev: &Device) -> Result<Tensor, ModelError> {
@@ -302,12 +304,14 @@ impl Trainer {
         };
         let adamw = cfg.optim.adamw;
         let opt_bwd = Trainable::new(&vm, &["bwd."], adamw)?;
-        let fused_dsm = FusedDsm::new(cfg, dy, dc, &opt_bwd, "bwd")?;
+        let opt_fwd = Trainable::new(&vm, &["fwd."], adamw)?;
+        let fused_bwd = FusedDsm::new(cfg, dy, dc, &opt_bwd, "bwd")?;
+        let fused_fwd = FusedDsm::new(cfg, dy, dc, &opt_fwd, "fwd")?;
         let mut trainer = Trainer {
             em: EulerMaruyama::new(cfg),
             sampler: Sampler::new(cfg),
             opt_bwd,
-            opt_fwd: Trainable::new(&vm, &["fwd."], adamw)?,
+            opt_fwd,
             opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
             cfg: cfg.clone(),
             seed,
@@ -326,7 +330,8 @@ impl Trainer {
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             log: ProgressLog::default(),
             cache: None,
-            fused_dsm,
+            fused_bwd,
+            fused_fwd,
         };
         trainer.log = ProgressLog::new(trainer.cfg.trainer_steps());
         Ok(trainer)
@@ -477,7 +482,7 @@ impl Trainer {
             idx.clear();
             idx.extend((0..bs).map(|_| rng.random_range(0..self.train.rows)));
             self.dsm_batch(&self.train, &idx, &mut rng, &mut batch);
-            let value = match self.fused_dsm.as_mut() {
+            let value = match self.fused_bwd.as_mut() {
                 Some(fused) => {
                     let loss = fused.loss_and_gradients(self.opt_bwd.values(), &batch, self.threads);
                     self.opt_bwd.step_with_gradients(fused.gradients(), lr)?;
@@ -604,6 +609,9 @@ impl Trainer {
             }
             self.maybe_checkpoint(monitor)?;
         }
+        // The fused steps leave the candle variables behind the host weights.
+        self.opt_bwd.sync_variables()?;
+        self.opt_fwd.sync_variables()?;
         self.state.phase = Phase::Heads(0);
         monitor.checkpoint(self.checkpoint()?);
         Ok(())
@@ -651,16 +659,13 @@ impl Trainer {
         let sqrt_dt = grid.dt().sqrt();
         let mut rng = stream_rng(self.seed, Stream::SecondaryBatch, index);
         let bs = self.cfg.optim.batch_size;
-        let (mut r, mut x, mut target, mut weight, mut cond) = (
-            Vec::with_capacity(bs),
-            Vec::with_capacity(bs * dy),
-            Vec::with_capacity(bs * dy),
-            Vec::with_capacity(bs),
-            Vec::with_capacity(bs * dc),
-        );
-        for _ in 0..bs {
-            let i = rng.random_range(0..cache.rows);
-            let k = rng.random_range(0..n_steps);
+        // (trajectory, step) pairs, ordered by step so that rows at one grid time are
+        // consecutive and share the fused step's time path (the loss is a mean: order is free).
+        let mut pairs: Vec<(usize, usize)> =
+            (0..bs).map(|_| (rng.random_range(0..cache.rows), rng.random_range(0..n_steps))).collect();
+        pairs.sort_by_key(|&(_, k)| k);
+        let mut batch = DsmBatch::default();
+        for (i, k) in pairs {
             // The loss time index and the time at which the step that produced its noise began.
             let (kl, ks) = if backward_phase { (k + 1, k) } else { (k, k + 1) };
             let rl = grid.time(kl);
@@ -669,9 +674,9 @@ impl Trainer {
             let s_over_g = s / sde.diffusion(rl);
             let at = |per_row: usize, kk: usize| (i * per_row + kk) * dy;
             let (xs, ns) = (at(n_steps + 1, kl), at(n_steps, k));
-            r.push(rl as f32);
-            cond.extend_from_slice(&cache.cond[i * dc..(i + 1) * dc]);
-            x.extend_from_slice(&cache.traj.states[xs..xs + dy]);
+            batch.r.push(rl as f32);
+            batch.cond.extend_from_slice(&cache.cond[i * dc..(i + 1) * dc]);
+            batch.noised.extend_from_slice(&cache.traj.states[xs..xs + dy]);
             for j in 0..dy {
                 let opposite = cache.traj.policy[xs + j] as f64;
                 let noise = cache.traj.noise[ns + j] as f64 * ratio / sqrt_dt;
@@ -681,22 +686,31 @@ impl Trainer {
                 } else {
                     -(opposite + noise)
                 };
-                target.push(t as f32);
+                batch.noise.push(t as f32);
             }
-            weight.push(if backward_phase { 1.0 } else { (s_over_g * s_over_g) as f32 });
+            batch.weight.push(if backward_phase { 1.0 } else { (s_over_g * s_over_g) as f32 });
         }
-        let n = r.len();
-        let (xt, ct) = (tensor(x, n, dy, &self.dev)?, tensor(cond, n, dc, &self.dev)?);
-        let net = if backward_phase { &self.bwd } else { &self.fwd };
-        let pred = net.forward(&r, &xt, &ct).map_err(backend)?;
-        let loss = (pred - tensor(target, n, dy, &self.dev)?)
+        let (opt, fused, net) = if backward_phase {
+            (&mut self.opt_bwd, self.fused_bwd.as_mut(), &self.bwd)
+        } else {
+            (&mut self.opt_fwd, self.fused_fwd.as_mut(), &self.fwd)
+        };
+        let lr = self.cfg.bridge.lr;
+        if let Some(fused) = fused {
+            let value = fused.loss_and_gradients(opt.values(), &batch, self.threads);
+            opt.step_with_gradients(fused.gradients(), lr)?;
+            return Ok(value);
+        }
+        let n = batch.r.len();
+        let (xt, ct) = (tensor(batch.noised, n, dy, &self.dev)?, tensor(batch.cond, n, dc, &self.dev)?);
+        let pred = net.forward(&batch.r, &xt, &ct).map_err(backend)?;
+        let loss = (pred - tensor(batch.noise, n, dy, &self.dev)?)
             .and_then(|d| d.sqr())
-            .and_then(|d| d.broadcast_mul(&Tensor::from_vec(weight, (n, 1), &self.dev)?))
+            .and_then(|d| d.broadcast_mul(&Tensor::from_vec(batch.weight, (n, 1), &self.dev)?))
             .and_then(|d| d.mean_all())
             .map_err(backend)?;
         let value = loss.to_scalar::<f32>().map_err(backend)? as f64;
-        let opt = if backward_phase { &mut self.opt_bwd } else { &mut self.opt_fwd };
-        opt.step(&loss, self.cfg.bridge.lr)?;
+        opt.step(&loss, lr)?;
         Ok(value)
     }
 
@@ -910,14 +924,13 @@ mod tests {
 
     use crate::net::ResidualMlpConfig;
 
-    /// The training loss of every DSM step.
-    #[derive(Default)]
-    struct DsmLosses(Vec<f64>);
+    /// The training loss of every step of the stages whose names start with the prefix.
+    struct StepLosses(&'static str, Vec<f64>);
 
-    impl TrainingMonitor for DsmLosses {
+    impl TrainingMonitor for StepLosses {
         fn progress(&mut self, p: &TrainingProgress) -> ControlFlow {
-            if p.stage == "dsm" && p.validation_loss.is_none() {
-                self.0.push(p.train_loss);
+            if p.stage.starts_with(self.0) && p.validation_loss.is_none() {
+                self.1.push(p.train_loss);
             }
             ControlFlow::Continue
         }
@@ -961,9 +974,9 @@ mod tests {
         let losses = |fused: bool| {
             let mut c = c.clone();
             c.dsm.fused = fused;
-            let mut monitor = DsmLosses::default();
+            let mut monitor = StepLosses("dsm", Vec::new());
             train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
-            monitor.0
+            monitor.1
         };
         let (fused, autograd) = (losses(true), losses(false));
         assert_eq!(fused.len(), 12);
@@ -976,6 +989,38 @@ mod tests {
             assert!((f - a).abs() <= 1e-4 * a, "step {step}: fused {f} vs autograd {a}");
         }
         assert!(fused.last() < fused.first(), "the loss falls: {fused:?}");
+    }
+
+    #[test]
+    fn fused_and_autograd_bridge_steps_follow_the_same_loss_trajectory() {
+        let data = dataset();
+        let mut c = CdsbConfig {
+            network: ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() },
+            ..Default::default()
+        };
+        c.heads.hidden = 8;
+        (c.dsm.steps, c.dsm.eval_every, c.head_training.steps) = (20, 20, 1);
+        (c.bridge.stages, c.bridge.epochs, c.bridge.steps_per_epoch, c.bridge.cache_trajectories) = (1, 1, 6, 32);
+        // A learning rate at which 6 steps move the loss.
+        c.bridge.lr = 1e-3;
+        (c.optim.batch_size, c.progress_every, c.steps, c.metric.rows) = (64, 1, 10, 16);
+        let split = EpisodeSplit::new(data.episode_count(), 0.25, 1).unwrap();
+        let losses = |fused: bool| {
+            let mut c = c.clone();
+            c.dsm.fused = fused;
+            let mut monitor = StepLosses("bridge", Vec::new());
+            train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
+            monitor.1
+        };
+        let (fused, autograd) = (losses(true), losses(false));
+        // 6 backward then 6 forward steps; the two runs' DSM stages differ by rounding only
+        // (the test above), so the caches and targets agree closely and the losses stay within
+        // the same 1e-4 relative as the DSM steps' (measured: 2e-7); the forward phase's (s/g)²
+        // weights span orders of magnitude, so a wrong weighting or target is off by O(1).
+        assert_eq!(fused.len(), 12);
+        for (step, (f, a)) in fused.iter().zip(&autograd).enumerate() {
+            assert!((f - a).abs() <= 1e-4 * a, "step {step}: fused {f} vs autograd {a}");
+        }
     }
 
     #[test]

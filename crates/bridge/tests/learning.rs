@@ -181,6 +181,9 @@ fn tiny_gaussian_reference() -> CdsbConfig {
     let mut c = tiny();
     c.reference = ReferenceMean::Gaussian;
     c.reference_model = GaussianConfig { hidden_sizes: vec![32, 32], steps: 1500, ..Default::default() };
+    // The DSM stage corrects what the reference's fit misses (most at the action bounds): 2000
+    // steps left up to 0.03 of it there, at the check's limit; 3000 leave 0.024.
+    c.dsm.steps = 3000;
     c
 }
 
