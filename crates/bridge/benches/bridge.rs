@@ -98,7 +98,12 @@ fn matmul_gflops(m: usize, k: usize, n: usize) -> f64 {
 /// Trains `TRAIN_STEPS` DSM steps of the default network at `batch` rows; returns the model and
 /// the examples/s between the first and the last progress report (set-up and the final
 /// validation excluded).
-fn train_rate(data: &Dataset, batch: usize, fused: bool, rows_per_time: usize) -> (ope_bridge::CdsbModel, CdsbConfig, f64) {
+fn train_rate(
+    data: &Dataset,
+    batch: usize,
+    fused: bool,
+    rows_per_time: usize,
+) -> (ope_bridge::CdsbModel, CdsbConfig, f64) {
     let mut config = CdsbConfig::default();
     config.dsm.steps = TRAIN_STEPS;
     config.dsm.eval_every = TRAIN_STEPS;

@@ -340,7 +340,8 @@ impl Half {
 
         // Loss, and its gradient with respect to the output in place of the output.
         let mut sq_err = 0.0f64;
-        for (i, (out, target)) in b.out[..n_rows * dy].chunks_exact_mut(dy).zip(rows.noise.chunks_exact(dy)).enumerate() {
+        for (i, (out, target)) in b.out[..n_rows * dy].chunks_exact_mut(dy).zip(rows.noise.chunks_exact(dy)).enumerate()
+        {
             let weight = rows.weight.get(i).copied().unwrap_or(1.0);
             for (o, &e) in out.iter_mut().zip(target) {
                 let d = *o - e;

@@ -420,11 +420,12 @@ impl Trainer {
     }
 
     /// Fills `batch` with rows `idx` of `arrays`, their targets noised as `y_r = m y + s ε` at
-    /// random times: the DSM regression inputs.
-    fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rng: &mut StdRng, batch: &mut DsmBatch) {
+    /// random times, runs of `rows_per_time` rows sharing one ([`BatchTimes`]): the DSM
+    /// regression inputs.
+    fn dsm_batch(&self, arrays: &Arrays, idx: &[usize], rows_per_time: usize, rng: &mut StdRng, batch: &mut DsmBatch) {
         let (dy, dc) = (self.norm.observation_dim, self.norm.condition_dim());
         batch.clear();
-        let mut times = BatchTimes::new(idx.len(), self.cfg.dsm.rows_per_time, self.cfg.t0);
+        let mut times = BatchTimes::new(idx.len(), rows_per_time, self.cfg.t0);
         for (row, &i) in idx.iter().enumerate() {
             let ri = times.at(row, rng);
             let (m, s) = self.cfg.sde.marginal(ri);
@@ -464,7 +465,9 @@ impl Trainer {
         let (mut total, mut batch) = (0.0, DsmBatch::default());
         for start in (0..rows).step_by(EVAL_BATCH) {
             let idx: Vec<usize> = (start..(start + EVAL_BATCH).min(rows)).collect();
-            self.dsm_batch(&self.val, &idx, &mut rng, &mut batch);
+            // One time per row whatever the training batches share (the candle pass gains
+            // nothing from sharing), so validation losses compare across settings.
+            self.dsm_batch(&self.val, &idx, 1, &mut rng, &mut batch);
             let loss = self.dsm_loss(&net, &batch)?;
             total += loss.to_scalar::<f32>().map_err(backend)? as f64 * idx.len() as f64;
         }
@@ -481,7 +484,7 @@ impl Trainer {
             let mut rng = stream_rng(self.seed, Stream::Batch, step);
             idx.clear();
             idx.extend((0..bs).map(|_| rng.random_range(0..self.train.rows)));
-            self.dsm_batch(&self.train, &idx, &mut rng, &mut batch);
+            self.dsm_batch(&self.train, &idx, self.cfg.dsm.rows_per_time, &mut rng, &mut batch);
             let value = match self.fused_bwd.as_mut() {
                 Some(fused) => {
                     let loss = fused.loss_and_gradients(self.opt_bwd.values(), &batch, self.threads);
@@ -908,7 +911,7 @@ impl BatchTimes {
     fn at(&mut self, row: usize, rng: &mut StdRng) -> f64 {
         if self.per_time == 1 {
             self.current = rng.random_range(self.t0..1.0);
-        } else if row % self.per_time == 0 {
+        } else if row.is_multiple_of(self.per_time) {
             let stratum = (row / self.per_time) as f64;
             self.current = self.t0 + (1.0 - self.t0) * (stratum + rng.random::<f64>()) / self.strata;
         }
