@@ -611,7 +611,11 @@ members. A `-10k` suffix marks a full-mode run made when the diffusion models' d
 (it is 30 000 since; quick mode trains 800), or run with 10 000 DSM steps. A `-short` suffix marks the short \
 reference: VE σ from 0.01 to 1 in the Gaussian reference's whitened units (`--cdsb-sigma-max 1`), its `cdsb` rows \
 with 6 bridge stages at learning rate 1e-4 (`crates/bridge/README.md`, \"The bridge on a short reference\"); \
-those runs named their rows `dsm-gaussref` and `cdsb-gaussref`, renamed so in their `results.json`.\n\n",
+those runs named their rows `dsm-gaussref` and `cdsb-gaussref`, renamed so in their `results.json`. \
+A `-per-row-time` suffix marks a full-mode DSM run at the 30 000-step default made when every training row drew \
+its own diffusion time (since December 24 runs of 8 rows share one, stratified over the time range: \
+`docs/bridge-method.md`, \"Stage 0 denoising score matching\"); those runs named their rows `dsm`, renamed so in \
+their `results.json`. Every run before then drew one time per row.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
