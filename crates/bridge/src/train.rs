@@ -963,25 +963,34 @@ mod tests {
         }
     }
 
-    #[test]
-    fn fused_and_autograd_dsm_steps_follow_the_same_loss_trajectory() {
-        let data = dataset();
+    /// A small network on [`dataset`] with one progress report per step.
+    fn small_config() -> CdsbConfig {
         let mut c = CdsbConfig {
             network: ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() },
             ..Default::default()
         };
         c.heads.hidden = 8;
-        (c.dsm.steps, c.dsm.eval_every, c.bridge.stages, c.head_training.steps) = (12, 12, 0, 1);
+        c.head_training.steps = 1;
         (c.optim.batch_size, c.progress_every, c.steps, c.metric.rows) = (64, 1, 10, 16);
+        c
+    }
+
+    /// The training losses of the steps of the stages named `stage…`, with the fused step or autograd.
+    fn step_losses(c: &CdsbConfig, stage: &'static str, fused: bool) -> Vec<f64> {
+        let data = dataset();
         let split = EpisodeSplit::new(data.episode_count(), 0.25, 1).unwrap();
-        let losses = |fused: bool| {
-            let mut c = c.clone();
-            c.dsm.fused = fused;
-            let mut monitor = StepLosses("dsm", Vec::new());
-            train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
-            monitor.1
-        };
-        let (fused, autograd) = (losses(true), losses(false));
+        let mut c = c.clone();
+        c.dsm.fused = fused;
+        let mut monitor = StepLosses(stage, Vec::new());
+        train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
+        monitor.1
+    }
+
+    #[test]
+    fn fused_and_autograd_dsm_steps_follow_the_same_loss_trajectory() {
+        let mut c = small_config();
+        (c.dsm.steps, c.dsm.eval_every, c.bridge.stages) = (12, 12, 0);
+        let (fused, autograd) = (step_losses(&c, "dsm", true), step_losses(&c, "dsm", false));
         assert_eq!(fused.len(), 12);
         // The first step sees the same weights, so only f32 summation order (and the fused
         // SiLU's 2e-7 exp) separates the losses, ~1e-6; after it, AdamW's normalised updates carry
@@ -996,26 +1005,12 @@ mod tests {
 
     #[test]
     fn fused_and_autograd_bridge_steps_follow_the_same_loss_trajectory() {
-        let data = dataset();
-        let mut c = CdsbConfig {
-            network: ResidualMlpConfig { hidden: 32, blocks: 2, time_embed: 16, ..Default::default() },
-            ..Default::default()
-        };
-        c.heads.hidden = 8;
-        (c.dsm.steps, c.dsm.eval_every, c.head_training.steps) = (20, 20, 1);
+        let mut c = small_config();
+        (c.dsm.steps, c.dsm.eval_every) = (20, 20);
         (c.bridge.stages, c.bridge.epochs, c.bridge.steps_per_epoch, c.bridge.cache_trajectories) = (1, 1, 6, 32);
         // A learning rate at which 6 steps move the loss.
         c.bridge.lr = 1e-3;
-        (c.optim.batch_size, c.progress_every, c.steps, c.metric.rows) = (64, 1, 10, 16);
-        let split = EpisodeSplit::new(data.episode_count(), 0.25, 1).unwrap();
-        let losses = |fused: bool| {
-            let mut c = c.clone();
-            c.dsm.fused = fused;
-            let mut monitor = StepLosses("bridge", Vec::new());
-            train_cdsb(&split.select(&data), &c, 5, &mut monitor, None).unwrap();
-            monitor.1
-        };
-        let (fused, autograd) = (losses(true), losses(false));
+        let (fused, autograd) = (step_losses(&c, "bridge", true), step_losses(&c, "bridge", false));
         // 6 backward then 6 forward steps; the two runs' DSM stages differ by rounding only
         // (the test above), so the caches and targets agree closely and the losses stay within
         // the same 1e-4 relative as the DSM steps' (measured: 2e-7); the forward phase's (s/g)²
