@@ -19,7 +19,7 @@
 use gemm::Parallelism;
 use ope_core::ModelError;
 use ope_nn::dense::Dense;
-use ope_nn::kernels::{add_silu_backward, silu_backward, silu_into};
+use ope_nn::kernels::{add_silu_backward, column_sums, silu_backward, silu_into};
 use ope_nn::Trainable;
 
 use crate::config::CdsbConfig;
@@ -391,13 +391,7 @@ fn broadcast_add(runs: &[(usize, usize)], per_run: &[f32], rows: &mut [f32], wid
 /// Writes (or with `accumulate` adds) the sum of each run's rows of `rows` into row `k` of `per_run`.
 fn run_sums(runs: &[(usize, usize)], rows: &[f32], per_run: &mut [f32], width: usize, accumulate: bool) {
     for (k, &(start, len)) in runs.iter().enumerate() {
-        let dst = &mut per_run[k * width..(k + 1) * width];
-        if !accumulate {
-            dst.fill(0.0);
-        }
-        for row in rows[start * width..(start + len) * width].chunks_exact(width) {
-            dst.iter_mut().zip(row).for_each(|(d, &r)| *d += r);
-        }
+        column_sums(&rows[start * width..(start + len) * width], &mut per_run[k * width..(k + 1) * width], accumulate);
     }
 }
 
