@@ -166,11 +166,14 @@ struct StepSummary {
 /// by weighted importance sampling (see the module docs for the estimator).
 ///
 /// Two intervals are computed, both kept in the diagnostics, and `config.interval_method` picks
-/// the estimate's own. The t-interval is `V̂ ± t_{(1+level)/2, n−1} · se` with the
+/// the estimate's own. The t-interval is `V̂ ± t_{(1+level)/2, ν} · se` with the
 /// delta-method standard error of the self-normalised estimator,
-/// `se² = n/(n−1) · Σ_i ψ_i²`, `ψ_i = Σ_{t: i∈P_t} γ^t u_{i,t} (r_{i,t} − V̂_t) / Σ_{j∈P_t} u_{j,t}`:
-/// its coverage tends to the nominal level as `n` grows, and it is informative at any `n`. It
-/// undercovers when few episodes carry the weight (a small effective sample size). The
+/// `se² = n/(n−1) · Σ_i ψ_i²`, `ψ_i = Σ_{t: i∈P_t} γ^t u_{i,t} (r_{i,t} − V̂_t) / Σ_{j∈P_t} u_{j,t}`,
+/// and `ν = min(n_eff − 1, n − 1)` degrees of freedom, `n_eff` the smallest effective sample size
+/// `(Σ u)² / Σ u²` over the steps (Kish): its coverage tends to the nominal level as `n_eff`
+/// grows. When few episodes carry the weight `se` collapses (one episode's term has no spread
+/// around itself) and the small `ν` widens the interval instead; at `n_eff ≤ 1` it is the range
+/// of possible values. The
 /// empirical-Bernstein interval of Maurer & Pontil (2009, theorem 4, each
 /// side at `δ/2`) on the unnormalised estimator `X̄`, `X_i = Σ_{t: i∈P_t} γ^t (n/|P_t|) u_{i,t}
 /// r_{i,t}`, whose terms lie in a range of `R = e^b (max(r_max, 0) − min(r_min, 0)) Σ_t γ^t n/|P_t|`
@@ -463,7 +466,15 @@ fn weighted_estimate(
 
     let se = (n as f64 / (n - 1) as f64 * influence.iter().map(|p| p * p).sum::<f64>()).sqrt();
     let level = config.confidence_level;
-    let half_width = student_t_quantile((1.0 + level) / 2.0, (n - 1) as f64) * se;
+    // The weighted means rest on about `min_ess` episodes (Kish), not `n`: with `min_ess − 1`
+    // degrees of freedom an estimate carried by one or two episodes, whose delta-method standard
+    // error collapses towards 0, gets the range of possible values instead of a narrow interval.
+    let degrees_of_freedom = (min_ess - 1.0).min((n - 1) as f64);
+    let half_width = if degrees_of_freedom > 0.0 {
+        student_t_quantile((1.0 + level) / 2.0, degrees_of_freedom) * se
+    } else {
+        f64::INFINITY
+    };
     let interval = |low, high, method| Interval {
         low,
         high,
@@ -474,7 +485,8 @@ fn weighted_estimate(
     let value_range = (reward_low.min(0.0) * discount_sum, reward_high.max(0.0) * discount_sum);
     let term_range = clip.exp() * (term_high.max(0.0) - term_low.min(0.0)) * bernstein_scale + start_range;
     let (low, high) = empirical_bernstein(&bernstein_terms, term_range, 1.0 - level, value_range);
-    let t_interval = interval(value - half_width, value + half_width, IntervalMethod::StudentT);
+    let (t_low, t_high) = if half_width.is_finite() { (value - half_width, value + half_width) } else { value_range };
+    let t_interval = interval(t_low, t_high, IntervalMethod::StudentT);
     let bernstein_interval = interval(low, high, IntervalMethod::EmpiricalBernstein);
 
     let terminated = episodes.iter().filter(|e| e.terminal).count();
@@ -633,7 +645,8 @@ mod tests {
         assert!(close(pdwis.value, 5.0 / 3.0 + 0.5 * 3.0), "{}", pdwis.value);
         // ψ_A = 2(1 − 5/3)/3 + ½·1·(2 − 3)/2 = −25/36 = −ψ_B; se² = 2/1 · 2ψ_A².
         assert!(close(pdwis.standard_error, 2.0 * 25.0 / 36.0), "{}", pdwis.standard_error);
-        let t = student_t_quantile(0.975, 1.0);
+        // Degrees of freedom from the smallest effective sample size, 9/5 at t=0: ν = 4/5.
+        let t = student_t_quantile(0.975, 0.8);
         assert!(close(pdwis.interval.high, pdwis.value + t * pdwis.standard_error));
         assert_eq!(pdwis.estimator, "importance-sampling/pdwis");
         assert_eq!(pdwis.interval.source, IntervalSource::ImportanceSampling);

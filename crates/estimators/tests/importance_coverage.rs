@@ -170,3 +170,35 @@ fn fitted_propensities_are_close_to_the_logged_ones() {
         assert!((summary.noise_std[0] - 0.4).abs() < 5.0 * 0.4 / (2.0 * n).sqrt(), "{summary:?}");
     }
 }
+
+/// With few episodes carrying the weight the delta-method standard error collapses (one episode's
+/// term has no spread around itself), so the t-interval on `n − 1` degrees of freedom
+/// undercovers badly; on the effective sample size's `n_eff − 1` it must reach the band's lower
+/// end again. Regime: 20 episodes, H = 10, the target's noise half the behaviour's, where the
+/// smallest effective sample size averages about 2. The band is that of a 95% interval over
+/// `R = 300` repetitions (285 ± 3 · 3.77, lower end 274).
+#[test]
+fn few_effective_episodes_widen_the_t_interval_instead_of_collapsing_it() {
+    const REPETITIONS: usize = 300;
+    let system = LinearGaussian::demo();
+    let behavior = LinearGaussian::demo_policies().behavior;
+    let sharp = LinearPolicy { gain: vec![vec![-0.3, -0.5]], offset: vec![0.0], noise_std: vec![0.2] };
+    let truth = system.exact_value(&sharp, HORIZON as usize, 1.0).unwrap();
+    let (low, _) = tolerance(REPETITIONS, LEVEL);
+    assert_eq!(low, 274);
+    let (mut covered, mut covered_on_n, mut ess) = (0, 0, 0.0);
+    for seed in 0..REPETITIONS as u64 {
+        let data = generate_dataset(&system, &mut behavior.to_mlp().unwrap(), 20, seed).unwrap();
+        let e = importance_sampling(&data, &sharp.to_mlp().unwrap(), &config(Weighting::PerDecision)).unwrap();
+        ess += e.importance.unwrap().min_effective_sample_size / REPETITIONS as f64;
+        covered += usize::from(e.interval.low <= truth && truth <= e.interval.high);
+        let half_on_n = ope_core::student_t_quantile(0.5 + LEVEL / 2.0, 19.0) * e.standard_error;
+        covered_on_n += usize::from((e.value - truth).abs() <= half_on_n);
+    }
+    eprintln!(
+        "mean smallest ESS {ess:.2}; covered of {REPETITIONS}: {covered} (ν = n_eff − 1), {covered_on_n} (ν = n − 1)"
+    );
+    assert!(ess < 4.0, "the regime is meant to be degenerate: mean smallest ESS {ess:.2}");
+    assert!(covered_on_n < low, "on n − 1 degrees of freedom it covered {covered_on_n}, not below {low}");
+    assert!(covered >= low, "on n_eff − 1 degrees of freedom it covered {covered}, below {low}");
+}
