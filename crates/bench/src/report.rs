@@ -510,7 +510,7 @@ fn self_check_table(out: &mut String, t: &crate::TaskResult) {
         return;
     }
     out.push_str(
-        "\nSelf-check on the validation episodes (behaviour policy fitted to the logged actions, γ = 0.99; energy score in units of each dimension's spread of s' − s):\n\n| estimator | H | episodes | model value [95%] | logged return [95%] | difference [95%] | relative | energy score (ignoring s, a) | termination Brier · AUC |\n|---|---|---|---|---|---|---|---|---|\n",
+        "\nSelf-check on the validation episodes (behaviour policy fitted to the logged actions, γ = 0.99; energy score in units of each dimension's spread of s' − s):\n\n| estimator | H | episodes (windows) | model value [95%] | logged return [95%] | difference [95%] | relative | energy score (ignoring s, a) | termination Brier · AUC |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     let num = |v: &serde_json::Value, path: &str| v.pointer(path).and_then(serde_json::Value::as_f64);
     let interval = |v: &serde_json::Value, side: &str| {
@@ -534,7 +534,10 @@ fn self_check_table(out: &mut String, t: &crate::TaskResult) {
                 out,
                 "| {name} | {} | {} | {} | {} | {} | {} | {scores} | {termination} |",
                 opt(num(b, "/horizon"), 0),
-                opt(num(b, "/episodes"), 0),
+                match num(b, "/windows").filter(|&w| w > 0.0) {
+                    Some(w) => format!("{} ({w})", opt(num(b, "/episodes"), 0)),
+                    None => opt(num(b, "/episodes"), 0),
+                },
                 interval(b, "model"),
                 interval(b, "logged"),
                 interval(b, "difference"),

@@ -919,9 +919,9 @@ pub(crate) fn print_self_check(m: &pb::Model) {
         let (Some(model), Some(logged), Some(diff)) = (&b.model, &b.logged, &b.difference) else { continue };
         let relative = b.relative_difference.map_or(String::new(), |r| format!(", {:+.1}%", 100.0 * r));
         println!(
-            "    behaviour policy, H={} γ={}: model {:.2} [{:.2}, {:.2}] vs logged {:.2} [{:.2}, {:.2}] over {} episodes; difference {:+.2} [{:+.2}, {:+.2}]{relative}",
-            b.horizon, b.gamma, model.mean, model.low, model.high, logged.mean, logged.low, logged.high, b.episodes,
-            diff.mean, diff.low, diff.high
+            "    behaviour policy, H={} γ={}: model {:.2} [{:.2}, {:.2}] vs logged {:.2} [{:.2}, {:.2}] over {} windows of {} episodes; difference {:+.2} [{:+.2}, {:+.2}]{relative}",
+            b.horizon, b.gamma, model.mean, model.low, model.high, logged.mean, logged.low, logged.high, b.windows,
+            b.episodes, diff.mean, diff.low, diff.high
         );
     }
     if let Some(t) = &c.transitions {

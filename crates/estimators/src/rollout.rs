@@ -374,23 +374,28 @@ struct BatchResult {
     outside: u64,
 }
 
-/// Simulates `count` rollouts together. Rows that terminate are compacted away, so every model
-/// and policy call sees only live rollouts.
-fn run_batch(
-    model: &dyn TransitionModel,
-    policy: &mut dyn Policy,
-    start_states: &[f32],
-    count: usize,
-    config: &RolloutConfig,
-    rng: &mut StdRng,
-) -> Result<BatchResult, EvaluationError> {
-    let (od, ad) = (model.observation_dim(), model.action_dim());
+/// The initial states of `count` rollouts, each a row of `start_states` drawn uniformly.
+fn draw_starts(start_states: &[f32], od: usize, count: usize, rng: &mut StdRng) -> Vec<f32> {
     let n_starts = start_states.len() / od;
     let mut obs = Vec::with_capacity(count * od);
     for _ in 0..count {
         let i = rng.random_range(0..n_starts);
         obs.extend_from_slice(&start_states[i * od..(i + 1) * od]);
     }
+    obs
+}
+
+/// Simulates one rollout from each row of `obs` together. Rows that terminate are compacted
+/// away, so every model and policy call sees only live rollouts.
+fn run_batch(
+    model: &dyn TransitionModel,
+    policy: &mut dyn Policy,
+    mut obs: Vec<f32>,
+    config: &RolloutConfig,
+    rng: &mut StdRng,
+) -> Result<BatchResult, EvaluationError> {
+    let (od, ad) = (model.observation_dim(), model.action_dim());
+    let count = obs.len() / od;
     // `alive[k]` is the rollout (index into `returns`) held by row `k` of `obs`.
     let mut alive: Vec<usize> = (0..count).collect();
     let mut returns = vec![0.0f64; count];
@@ -528,7 +533,8 @@ fn simulate(
     let (mut steps, mut terminated, mut leaving, mut outside) = (0u64, 0u64, 0u64, 0u64);
     while (returns.len() as u64) < config.rollouts {
         let count = (config.batch_size as u64).min(config.rollouts - returns.len() as u64) as usize;
-        let batch = run_batch(model, policy, start_states, count, config, &mut rng)?;
+        let starts = draw_starts(start_states, model.observation_dim(), count, &mut rng);
+        let batch = run_batch(model, policy, starts, config, &mut rng)?;
         if let Some(i) = batch.returns.iter().position(|r| !r.is_finite()) {
             return Err(EvaluationError::NonFiniteReturn { rollout: (returns.len() + i) as u64 });
         }
@@ -549,6 +555,47 @@ fn simulate(
         }
     }
     Ok(Simulated { returns, steps, terminated, leaving, outside })
+}
+
+/// The discounted returns of `copies` rollouts of `policy` in `model` from each row of
+/// `start_states`, in order: rollout `j · copies + c` starts from row `j`. A comparison paired by
+/// start state (the self-check's, against logged returns from the same states) needs this order;
+/// `config.rollouts` is ignored. `on_progress` runs after every batch, as in [`evaluate`].
+pub fn returns_from_each_start(
+    model: &dyn TransitionModel,
+    policy: &mut dyn Policy,
+    start_states: &[f32],
+    copies: usize,
+    config: &RolloutConfig,
+    on_progress: &mut dyn FnMut(&RolloutProgress) -> ControlFlow,
+) -> Result<Vec<f64>, EvaluationError> {
+    check_policy_and_starts(model, policy, start_states)?;
+    let od = model.observation_dim();
+    let total = start_states.len() / od * copies;
+    let mut rng = stream_rng(config.seed, Stream::Rollout, 0);
+    let mut returns = Vec::with_capacity(total);
+    let mut moments = RunningMoments::default();
+    while returns.len() < total {
+        let first = returns.len();
+        let count = config.batch_size.max(1).min(total - first);
+        let starts = (first..first + count).flat_map(|r| &start_states[r / copies * od..(r / copies + 1) * od]);
+        let batch = run_batch(model, policy, starts.copied().collect(), config, &mut rng)?;
+        if let Some(i) = batch.returns.iter().position(|r| !r.is_finite()) {
+            return Err(EvaluationError::NonFiniteReturn { rollout: (first + i) as u64 });
+        }
+        batch.returns.iter().for_each(|&r| moments.push(r));
+        returns.extend_from_slice(&batch.returns);
+        let progress = RolloutProgress {
+            rollouts_done: returns.len() as u64,
+            rollouts_total: total as u64,
+            mean: moments.mean(),
+            standard_error: moments.standard_error(),
+        };
+        if on_progress(&progress) == ControlFlow::Stop {
+            return Err(EvaluationError::Cancelled);
+        }
+    }
+    Ok(returns)
 }
 
 /// Estimates the value `E[Σ_{t<H} γ^t r_t]` of `policy` by Monte Carlo rollouts in `model`.

@@ -2,9 +2,11 @@
 //! accuracy without any ground truth.
 //!
 //! - **Behaviour value**: the behaviour policy (fitted to the logged actions by
-//!   [`fit_behavior_policy`]) is rolled out in the model from the start states of the held-out
-//!   episodes and its model value compared with the mean logged return of those episodes, at each
-//!   horizon of [`SelfCheckConfig::horizons`]. The behaviour policy is the one policy whose true
+//!   [`fit_behavior_policy`]) is rolled out in the model from the first state of each window of
+//!   `H` steps along the held-out episodes, and its model value compared with the window's logged
+//!   return, at each horizon `H` of [`SelfCheckConfig::horizons`]. The comparison is paired (each
+//!   window against the model from its own start) and clustered by episode, so neither the spread
+//!   of start states nor the few episodes' return noise swamps it. The behaviour policy is the one policy whose true
 //!   value the data itself shows, so a gap here is model error a user can see; target policies far
 //!   from the behaviour usually see more of it, never less.
 //! - **Transitions**: the energy score of sampled next states against the logged ones (in units of
@@ -21,13 +23,11 @@
 use std::time::Instant;
 
 use ope_core::seeding::{stream_rng, Stream};
-use ope_core::{
-    student_t_quantile, BinaryScores, ControlFlow, Dataset, EpisodeEnd, Interval, RunningMoments, TransitionModel,
-};
+use ope_core::{student_t_quantile, BinaryScores, ControlFlow, Dataset, EpisodeEnd, RunningMoments, TransitionModel};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::{evaluate_ensemble, fit_behavior_policy, EvaluationError, RolloutConfig};
+use crate::{fit_behavior_policy, returns_from_each_start, EvaluationError, RolloutConfig};
 
 /// Settings of a self-check.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,7 +36,8 @@ pub struct SelfCheckConfig {
     pub horizons: Vec<u32>,
     /// Discount of the behaviour-value comparison.
     pub gamma: f64,
-    /// Model rollouts of the behaviour policy per horizon.
+    /// Model rollouts of the behaviour policy per horizon, spread evenly over the windows (at
+    /// least one per window and member).
     pub rollouts: u64,
     /// Held-out transitions whose next state is sampled for the energy score (evenly spaced).
     pub scored_transitions: usize,
@@ -53,7 +54,7 @@ pub struct SelfCheckConfig {
 
 impl Default for SelfCheckConfig {
     /// Horizons 50 and 200 (the evaluation default) at γ = 0.99, 200 rollouts each (the logged
-    /// side, a few dozen held-out episodes, is the noisier one by far), 1024
+    /// side, one return per window, is the noisier one by far), 1024
     /// transitions × 8 samples, up to 20 000 transitions for termination, 95% intervals.
     fn default() -> Self {
         SelfCheckConfig {
@@ -89,16 +90,22 @@ pub struct BehaviorValueCheck {
     pub horizon: u32,
     /// Discount `γ`.
     pub gamma: f64,
-    /// Held-out episodes compared: those that terminated or ran at least `H` steps (a shorter
-    /// truncated episode's logged return misses its tail).
+    /// Held-out episodes with at least one window.
     pub episodes: usize,
-    /// Mean logged return `Σ_{t<min(H,T)} γ^t r_t` of those episodes, with a t-interval over them.
+    /// Windows compared: consecutive stretches of `H` steps along those episodes, each fully
+    /// logged or ended by a terminal step (0 in checks stored before windows existed, which
+    /// compared each episode's first `H` steps).
+    #[serde(default)]
+    pub windows: usize,
+    /// Mean logged return `Σ_{t<H} γ^t r_t` of the windows, with a t-interval clustered by
+    /// episode.
     pub logged: MeanWithInterval,
-    /// The model's value of the behaviour policy from their start states, with the interval of
-    /// the evaluation (Monte Carlo, and the members' spread for an ensemble).
+    /// Mean of the model's value of the behaviour policy from each window's first state (the
+    /// members' average for an ensemble), the same clustered interval.
     pub model: MeanWithInterval,
-    /// `model − logged`, with an interval combining both standard errors: an interval that
-    /// excludes 0 shows model error beyond the noise of this check.
+    /// Mean of `model − logged` window by window, with its clustered t-interval: paired by start
+    /// state, the spread of start states cancels. An interval that excludes 0 shows model error
+    /// beyond the noise of this check.
     pub difference: MeanWithInterval,
     /// `difference / |logged|`, when the logged mean is not 0.
     pub relative_difference: Option<f64>,
@@ -168,39 +175,59 @@ pub fn self_check(
     let mut horizons: Vec<u32> = config.horizons.iter().map(|&h| h.min(longest)).filter(|&h| h > 0).collect();
     horizons.dedup();
     for (index, &horizon) in horizons.iter().enumerate() {
-        let episodes: Vec<usize> = held_out
-            .iter()
-            .copied()
-            .filter(|&e| {
-                dataset.episode_end(e) == Some(EpisodeEnd::Terminal)
-                    || dataset.episode_range(e).len() >= horizon as usize
-            })
-            .collect();
-        if episodes.len() < 2 {
+        let mut windows = behavior_windows(dataset, held_out, horizon as usize);
+        if windows.len() as u64 > config.rollouts {
+            // Evenly thinned to the rollout budget, one rollout each.
+            let keep = config.rollouts as usize;
+            windows = (0..keep).map(|k| windows[k * windows.len() / keep]).collect();
+        }
+        let episodes = windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len();
+        if episodes < 2 {
             continue;
         }
-        let logged = logged_returns(dataset, &episodes, horizon, config.gamma);
-        let logged = mean_with_interval(&logged, config.confidence_level);
-        let starts: Vec<f32> =
-            episodes.iter().flat_map(|&e| dataset.observation(dataset.episode_offsets[e]).to_vec()).collect();
+        let logged: Vec<f64> = windows.iter().map(|w| window_return(dataset, w, config.gamma)).collect();
+        let starts: Vec<f32> = windows.iter().flat_map(|w| dataset.observation(w.first).to_vec()).collect();
         let rollout = RolloutConfig {
             horizon,
             gamma: config.gamma,
-            rollouts: config.rollouts,
             seed: ope_core::seeding::stream_seed(config.seed, Stream::SelfCheck, index as u64),
             confidence_level: config.confidence_level,
             ..RolloutConfig::default()
         };
-        let mut policy = behavior.policy.clone();
-        let estimate = evaluate_ensemble(members, &mut policy, &starts, &rollout, &mut |_| {
-            if should_stop() {
-                ControlFlow::Stop
-            } else {
-                ControlFlow::Continue
+        let copies = (config.rollouts as usize).div_ceil(windows.len()).div_ceil(members.len()).max(1);
+        let mut model = vec![0.0; windows.len()];
+        for (k, member) in members.iter().enumerate() {
+            let member_config = RolloutConfig {
+                seed: ope_core::seeding::stream_seed(rollout.seed, Stream::Member, k as u64),
+                ..rollout.clone()
+            };
+            let mut policy = behavior.policy.clone();
+            let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |_| {
+                if should_stop() {
+                    ControlFlow::Stop
+                } else {
+                    ControlFlow::Continue
+                }
+            })?;
+            for (m, window) in model.iter_mut().zip(returns.chunks_exact(copies)) {
+                *m += window.iter().sum::<f64>() / (copies * members.len()) as f64;
             }
-        })?;
-        let model = from_interval(estimate.value, estimate.standard_error, &estimate.interval);
-        behavior_value.push(compare(horizon, config, episodes.len(), logged, model));
+        }
+        let clusters: Vec<usize> = windows.iter().map(|w| w.episode).collect();
+        let differences: Vec<f64> = model.iter().zip(&logged).map(|(m, g)| m - g).collect();
+        let level = config.confidence_level;
+        let logged = clustered_mean(&logged, &clusters, level);
+        behavior_value.push(BehaviorValueCheck {
+            horizon,
+            gamma: config.gamma,
+            episodes,
+            windows: windows.len(),
+            logged,
+            model: clustered_mean(&model, &clusters, level),
+            difference: clustered_mean(&differences, &clusters, level),
+            relative_difference: (logged.mean != 0.0)
+                .then(|| differences.iter().sum::<f64>() / differences.len() as f64 / logged.mean.abs()),
+        });
     }
 
     let transitions_held_out: Vec<usize> = held_out.iter().flat_map(|&e| dataset.episode_range(e)).collect();
@@ -222,61 +249,62 @@ pub fn self_check(
     })
 }
 
-/// `Σ_{t<min(H,T)} γ^t r_t` of each episode.
-fn logged_returns(dataset: &Dataset, episodes: &[usize], horizon: u32, gamma: f64) -> Vec<f64> {
-    episodes
-        .iter()
-        .map(|&e| {
-            let range = dataset.episode_range(e);
-            let mut discount = 1.0;
-            let mut total = 0.0;
-            for &r in dataset.rewards[range].iter().take(horizon as usize) {
-                total += discount * r as f64;
-                discount *= gamma;
+/// A stretch of a held-out episode whose logged return the model's is compared with.
+#[derive(Clone, Copy)]
+struct Window {
+    /// Index of the episode (a cluster of the comparison's interval).
+    episode: usize,
+    /// Its first step, as a dataset row.
+    first: usize,
+    /// Its logged steps: the horizon, or fewer where the episode terminated first.
+    len: usize,
+}
+
+/// Consecutive windows of `horizon` steps along each held-out episode, starting at its first
+/// step: every window whose return the log shows, i.e. fully logged or cut short by a terminal
+/// step (after which the return is 0), not by truncation. Many starts per episode average the
+/// logged returns' noise down, and the windows of one episode do not overlap.
+fn behavior_windows(dataset: &Dataset, held_out: &[usize], horizon: usize) -> Vec<Window> {
+    let mut windows = Vec::new();
+    for &episode in held_out {
+        let range = dataset.episode_range(episode);
+        let terminal = dataset.episode_end(episode) == Some(EpisodeEnd::Terminal);
+        for offset in (0..range.len()).step_by(horizon) {
+            let len = horizon.min(range.len() - offset);
+            if len == horizon || terminal {
+                windows.push(Window { episode, first: range.start + offset, len });
             }
-            total
-        })
-        .collect()
-}
-
-fn mean_with_interval(values: &[f64], level: f64) -> MeanWithInterval {
-    let mut moments = RunningMoments::default();
-    values.iter().for_each(|&v| moments.push(v));
-    let (mean, se) = (moments.mean(), moments.standard_error());
-    let half = student_t_quantile((1.0 + level) / 2.0, (values.len() - 1) as f64) * se;
-    MeanWithInterval { mean, standard_error: se, low: mean - half, high: mean + half }
-}
-
-fn from_interval(mean: f64, standard_error: f64, interval: &Interval) -> MeanWithInterval {
-    MeanWithInterval { mean, standard_error, low: interval.low, high: interval.high }
-}
-
-fn compare(
-    horizon: u32,
-    config: &SelfCheckConfig,
-    episodes: usize,
-    logged: MeanWithInterval,
-    model: MeanWithInterval,
-) -> BehaviorValueCheck {
-    let difference = model.mean - logged.mean;
-    let standard_error = logged.standard_error.hypot(model.standard_error);
-    // Each side's interval is a t-interval; their half-widths combine like their standard errors,
-    // which keeps the smaller side's degrees of freedom in play (Welch would be close).
-    let half = (logged.high - logged.mean).hypot(model.high - model.mean);
-    BehaviorValueCheck {
-        horizon,
-        gamma: config.gamma,
-        episodes,
-        logged,
-        model,
-        difference: MeanWithInterval {
-            mean: difference,
-            standard_error,
-            low: difference - half,
-            high: difference + half,
-        },
-        relative_difference: (logged.mean != 0.0).then(|| difference / logged.mean.abs()),
+        }
     }
+    windows
+}
+
+/// `Σ_{t<len} γ^t r_t` over a window's logged steps.
+fn window_return(dataset: &Dataset, window: &Window, gamma: f64) -> f64 {
+    let mut discount = 1.0;
+    let mut total = 0.0;
+    for &r in &dataset.rewards[window.first..window.first + window.len] {
+        total += discount * r as f64;
+        discount *= gamma;
+    }
+    total
+}
+
+/// The mean of `values` with a t-interval clustered by `clusters` (sorted or not): windows of
+/// one episode share its noise, so the standard error sums deviations within each episode first,
+/// `se² = C/(C−1) · Σ_c (Σ_{j∈c} (x_j − x̄))² / J²`, on `C − 1` degrees of freedom for `C`
+/// clusters. With one window per episode it is the plain standard error of the mean.
+fn clustered_mean(values: &[f64], clusters: &[usize], level: f64) -> MeanWithInterval {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let mut sums = std::collections::BTreeMap::<usize, f64>::new();
+    for (&x, &c) in values.iter().zip(clusters) {
+        *sums.entry(c).or_default() += x - mean;
+    }
+    let c = sums.len() as f64;
+    let standard_error = (c / (c - 1.0) * sums.values().map(|s| s * s).sum::<f64>()).sqrt() / n;
+    let half = student_t_quantile((1.0 + level) / 2.0, c - 1.0) * standard_error;
+    MeanWithInterval { mean, standard_error, low: mean - half, high: mean + half }
 }
 
 /// Up to `limit` of `rows`, evenly spaced.
@@ -474,6 +502,40 @@ mod tests {
         let t = check.transitions;
         assert!(t.energy_score < 0.8 * t.marginal_energy_score, "{t:?}");
         assert!(check.termination.rows > 0 && check.termination.positives == 0);
+    }
+
+    #[test]
+    fn windows_tile_each_episode_and_pairing_cancels_the_start_states() {
+        let (env, dataset) = data();
+        let length = dataset.episode_range(0).len();
+        let held_out: Vec<usize> = (0..30).collect();
+        // Truncated episodes: only whole windows, consecutive from the first step.
+        let windows = behavior_windows(&dataset, &held_out, 20);
+        assert_eq!(windows.len(), 30 * (length / 20));
+        assert!(windows.iter().all(|w| w.len == 20));
+        assert_eq!(windows[1].first, windows[0].first + 20);
+        let config = SelfCheckConfig { horizons: vec![20], rollouts: 4000, ..Default::default() };
+        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
+        let c = &check.behavior_value[0];
+        assert_eq!((c.episodes, c.windows), (30, windows.len()));
+        // With about 67 rollouts per window the model's side adds little noise, so the paired
+        // difference keeps only the logged returns' noise given their start states, while the
+        // logged mean also carries the spread of the start states' values. Pairing the wrong
+        // windows would add the two spreads instead.
+        assert!(c.difference.standard_error < 0.8 * c.logged.standard_error, "{c:?}");
+    }
+
+    #[test]
+    fn clustered_standard_errors_sum_deviations_within_each_cluster() {
+        // One value per cluster: the plain standard error of the mean, sd/√n.
+        let plain = clustered_mean(&[1.0, 2.0, 3.0, 6.0], &[0, 1, 2, 3], 0.95);
+        let sd = (((1.0f64 - 3.0).powi(2) + 1.0 + 0.0 + 9.0) / 3.0).sqrt();
+        assert!((plain.mean - 3.0).abs() < 1e-12 && (plain.standard_error - sd / 2.0).abs() < 1e-12, "{plain:?}");
+        // Clusters {1, 2} and {3, 6}: deviation sums −3 and +3, so se² = 2/1 · 18 / 16.
+        let clustered = clustered_mean(&[1.0, 2.0, 3.0, 6.0], &[4, 4, 9, 9], 0.95);
+        assert!((clustered.standard_error - (2.0f64 * 18.0 / 16.0).sqrt()).abs() < 1e-12, "{clustered:?}");
+        let t = student_t_quantile(0.975, 1.0);
+        assert!((clustered.high - 3.0 - t * clustered.standard_error).abs() < 1e-12);
     }
 
     #[test]

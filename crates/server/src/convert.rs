@@ -211,6 +211,7 @@ fn self_check(c: &SelfCheck) -> pb::ModelSelfCheck {
                 horizon: b.horizon,
                 gamma: b.gamma,
                 episodes: b.episodes as u32,
+                windows: b.windows as u32,
                 logged: Some(mean(&b.logged)),
                 model: Some(mean(&b.model)),
                 difference: Some(mean(&b.difference)),
