@@ -172,8 +172,8 @@ struct StepSummary {
 /// and `ν = min(n_eff − 1, n − 1)` degrees of freedom, `n_eff` the smallest effective sample size
 /// `(Σ u)² / Σ u²` over the steps (Kish): its coverage tends to the nominal level as `n_eff`
 /// grows. When few episodes carry the weight `se` collapses (one episode's term has no spread
-/// around itself) and the small `ν` widens the interval instead; at `n_eff ≤ 1` it is the range
-/// of possible values. The
+/// around itself) and the small `ν` widens the interval instead; it is intersected with the range
+/// of possible values (below), which it is at `n_eff ≤ 1`. The
 /// empirical-Bernstein interval of Maurer & Pontil (2009, theorem 4, each
 /// side at `δ/2`) on the unnormalised estimator `X̄`, `X_i = Σ_{t: i∈P_t} γ^t (n/|P_t|) u_{i,t}
 /// r_{i,t}`, whose terms lie in a range of `R = e^b (max(r_max, 0) − min(r_min, 0)) Σ_t γ^t n/|P_t|`
@@ -485,7 +485,13 @@ fn weighted_estimate(
     let value_range = (reward_low.min(0.0) * discount_sum, reward_high.max(0.0) * discount_sum);
     let term_range = clip.exp() * (term_high.max(0.0) - term_low.min(0.0)) * bernstein_scale + start_range;
     let (low, high) = empirical_bernstein(&bernstein_terms, term_range, 1.0 - level, value_range);
-    let (t_low, t_high) = if half_width.is_finite() { (value - half_width, value + half_width) } else { value_range };
+    // Like the Bernstein interval, intersected with the range of possible values (the whole range
+    // when the degrees of freedom ran out).
+    let (t_low, t_high) = if half_width.is_finite() {
+        ((value - half_width).max(value_range.0), (value + half_width).min(value_range.1))
+    } else {
+        value_range
+    };
     let t_interval = interval(t_low, t_high, IntervalMethod::StudentT);
     let bernstein_interval = interval(low, high, IntervalMethod::EmpiricalBernstein);
 
@@ -645,9 +651,11 @@ mod tests {
         assert!(close(pdwis.value, 5.0 / 3.0 + 0.5 * 3.0), "{}", pdwis.value);
         // ψ_A = 2(1 − 5/3)/3 + ½·1·(2 − 3)/2 = −25/36 = −ψ_B; se² = 2/1 · 2ψ_A².
         assert!(close(pdwis.standard_error, 2.0 * 25.0 / 36.0), "{}", pdwis.standard_error);
-        // Degrees of freedom from the smallest effective sample size, 9/5 at t=0: ν = 4/5.
+        // Degrees of freedom from the smallest effective sample size, 9/5 at t=0: ν = 4/5; the
+        // interval is cut to the possible values, rewards in [0, 4] over Σγ^t = 3/2 steps.
         let t = student_t_quantile(0.975, 0.8);
-        assert!(close(pdwis.interval.high, pdwis.value + t * pdwis.standard_error));
+        assert!(close(pdwis.interval.low, (pdwis.value - t * pdwis.standard_error).max(0.0)));
+        assert!(close(pdwis.interval.high, (pdwis.value + t * pdwis.standard_error).min(6.0)));
         assert_eq!(pdwis.estimator, "importance-sampling/pdwis");
         assert_eq!(pdwis.interval.source, IntervalSource::ImportanceSampling);
         let diag = pdwis.importance.as_ref().unwrap();
