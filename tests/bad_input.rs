@@ -678,6 +678,33 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         }),
     );
     bad(
+        "model error for importance sampling",
+        Code::InvalidArgument,
+        &["include_model_error", "only the model-based estimator"],
+        evaluate(&|r| {
+            r.estimator = pb::Estimator::Pdwis as i32;
+            r.include_model_error = true;
+        }),
+    );
+    bad(
+        "model error with shards",
+        Code::InvalidArgument,
+        &["include_model_error", "not available with shards"],
+        evaluate(&|r| {
+            r.include_model_error = true;
+            r.shards = Some(2);
+        }),
+    );
+    bad(
+        "model error at a horizon no validation episode spans",
+        Code::FailedPrecondition,
+        &["validation episodes hold a window of 500 steps", "shorter horizon"],
+        evaluate(&|r| {
+            r.include_model_error = true;
+            r.horizon = 500;
+        }),
+    );
+    bad(
         "confidence level out of range",
         Code::InvalidArgument,
         &["confidence_level"],
@@ -859,7 +886,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         assert_eq!(common::stored_rows(&service).await, before, "{class} changed what is stored");
         common::reads_work(&client).await;
     }
-    assert_eq!(total, 54, "the classes RELIABILITY.md lists");
+    assert_eq!(total, 57, "the classes RELIABILITY.md lists");
     service.shutdown().await.expect("shutdown");
 }
 

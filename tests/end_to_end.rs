@@ -99,6 +99,43 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     }
     let (strong, passive) = (results[0], results[1]);
     assert!(strong.1 > passive.1, "the test assumes strong is the better policy");
+
+    // The same evaluation with model error in the interval: the Monte Carlo interval, widened by
+    // the behaviour policy's model error on the 20 validation episodes (one window of H = 20
+    // steps from each, and the next ones along them: the episodes run 50 steps, so two each).
+    let strong_policy = policies.targets.iter().find(|(n, _)| *n == "strong").expect("demo policy").1.to_mlp().unwrap();
+    let with_error = pb::EvaluatePolicyRequest {
+        include_model_error: true,
+        ..common::request(model_id, "strong", &strong_policy, HORIZON, 2000, 5)
+    };
+    let (progress, widened, evaluation_id) = common::evaluate(service.client(), with_error).await.expect("evaluate");
+    assert_eq!(widened.value, strong.2, "the same rollouts give the same value");
+    let (interval, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
+    let base = bound.base_interval.expect("base interval");
+    assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarloAndBehaviorCheck as i32);
+    assert_eq!(base.accounts_for, pb::IntervalSource::MonteCarlo as i32);
+    assert_eq!((bound.episodes, bound.windows), (20, 40));
+    assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
+    assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
+    assert!(
+        (interval.low - (base.low - bound.bound)).abs() < 1e-9
+            && (interval.high - (base.high + bound.bound)).abs() < 1e-9
+    );
+    // A model fit to 10,000 transitions of this system values the behaviour policy within the
+    // same allowance as the targets, so the bound stays small against the value.
+    assert!(bound.bound <= allowance(strong.1) + (bound.difference_high - bound.difference), "{bound:?}");
+    let last = progress.last().expect("progress");
+    assert_eq!(last.rollouts_done, last.rollouts_total, "the check's rollouts are counted: {last:?}");
+    assert!(last.rollouts_total > 2000, "{last:?}");
+    let stored = service
+        .client()
+        .evaluation()
+        .get_evaluation(pb::GetEvaluationRequest { id: evaluation_id })
+        .await
+        .expect("stored")
+        .into_inner();
+    assert!(stored.request_json.contains(r#""include_model_error":true"#), "{}", stored.request_json);
+    assert_eq!(stored.estimate.expect("stored estimate").model_error, Some(bound));
     assert!(strong.2 > passive.2, "the better policy gets the higher estimate: {results:?}");
 
     // Same seed, same answer.

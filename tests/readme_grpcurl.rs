@@ -80,6 +80,8 @@ async fn the_readme_grpcurl_sequence_runs_as_documented() {
         ("ope.v1.EvaluationService/EvaluatePolicy", "OK"),
         ("ope.v1.EvaluationService/EvaluatePolicySet", "OK"),
         ("ope.v1.EvaluationService/GetEvaluation", "OK"),
+        // "fewer than 2 for validation, so this answers FAILED_PRECONDITION"
+        ("ope.v1.EvaluationService/EvaluatePolicy", "FAILED_PRECONDITION"),
         ("ope.v1.TrainingService/CreateTrainingJob", "OK"),
     ];
     let expected: Vec<(String, String)> = expected.iter().map(|(m, c)| (m.to_string(), c.to_string())).collect();

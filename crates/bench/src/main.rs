@@ -112,6 +112,10 @@ struct RunArgs {
     /// separated, on the same trained weights: one more row each, named `KIND@N`.
     #[arg(long, value_delimiter = ',')]
     sampler_steps: Vec<u32>,
+    /// Also evaluate every model-based estimator with the model error of its behaviour check in
+    /// the interval (`include_model_error`): one more row each, named `KIND+model-error`.
+    #[arg(long)]
+    model_error_interval: bool,
     /// Output folder for results.json.
     #[arg(long)]
     out: PathBuf,
@@ -215,6 +219,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.secondary_rollouts = args.secondary_rollouts;
     settings.model_dr_rollouts = args.model_dr_rollouts;
     settings.sampler_steps = args.sampler_steps.clone();
+    settings.model_error_interval = args.model_error_interval;
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);

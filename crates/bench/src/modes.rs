@@ -47,6 +47,7 @@ impl Mode {
                 model_dr_rollouts: None,
                 seed: 0,
                 sampler_steps: Vec::new(),
+                model_error_interval: false,
             },
             Mode::Full => RunSettings {
                 mode: self,
@@ -60,6 +61,7 @@ impl Mode {
                 model_dr_rollouts: None,
                 seed: 0,
                 sampler_steps: Vec::new(),
+                model_error_interval: false,
             },
         }
     }
@@ -146,4 +148,8 @@ pub struct RunSettings {
     /// setting (rows `KIND@N`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sampler_steps: Vec<u32>,
+    /// Every model-based estimator is evaluated again with the behaviour check's model error in
+    /// its interval (rows `KIND+model-error`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub model_error_interval: bool,
 }

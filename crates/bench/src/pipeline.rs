@@ -7,7 +7,8 @@ use ope_proto::v1 as pb;
 use std::collections::HashMap;
 
 use crate::request::{
-    fitted_q_estimator, importance_estimator, is_diffusion, model_dr_base, with_sampler_steps_name, Subject,
+    fitted_q_estimator, importance_estimator, is_diffusion, model_dr_base, with_model_error_name,
+    with_sampler_steps_name, Subject,
 };
 use crate::{
     cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
@@ -200,7 +201,11 @@ async fn evaluate_setting(
         horizon: setting.horizon,
         gamma: setting.gamma,
         unit: if setting.per_step { "per-step" } else { "return" }.into(),
-        rollouts: if matches!(source, Source::Fixed(Subject::Model(..))) { settings.rollouts } else { 0 },
+        rollouts: if matches!(source, Source::Fixed(Subject::Model(..) | Subject::ModelWithError(_))) {
+            settings.rollouts
+        } else {
+            0
+        },
         policies,
         skipped,
         metrics,
@@ -260,6 +265,9 @@ pub async fn run_task(
                 (with_sampler_steps_name(estimator, steps), Some(Subject::Model(model_id, Some(steps))), None)
             }));
         }
+        if let Some(Subject::Model(model_id, None)) = subject.filter(|_| settings.model_error_interval) {
+            rows.push((with_model_error_name(estimator), Some(Subject::ModelWithError(model_id)), None));
+        }
         for (name, subject, training) in rows {
             let primary = evaluate_setting(
                 service,
@@ -289,7 +297,7 @@ pub async fn run_task(
             estimators.push(EstimatorResult {
                 estimator: name,
                 model_id: match subject {
-                    Some(Subject::Model(id, _) | Subject::ModelDr(id)) => Some(id),
+                    Some(Subject::Model(id, _) | Subject::ModelDr(id) | Subject::ModelWithError(id)) => Some(id),
                     _ => None,
                 },
                 training,

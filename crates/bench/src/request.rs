@@ -13,6 +13,9 @@ pub(crate) enum Subject {
     Model(i64, Option<u32>),
     /// Model-based doubly robust: the logged episodes weighted, with that model's Q.
     ModelDr(i64),
+    /// Rollouts through a trained model, the interval widened by the model error its behaviour
+    /// check shows (`include_model_error`).
+    ModelWithError(i64),
     /// Importance sampling (`estimator`) over a dataset's logged episodes.
     Importance {
         /// The uploaded dataset.
@@ -72,6 +75,11 @@ pub(crate) fn is_diffusion(name: &str) -> bool {
 /// `KIND-ensembleK` as `(KIND, Some("K"))`; a name without the suffix as `(name, None)`.
 fn split_ensemble(name: &str) -> (&str, Option<&str>) {
     name.split_once("-ensemble").map_or((name, None), |(base, k)| (base, Some(k)))
+}
+
+/// The name of the rows that evaluate `estimator`'s model with model error in the interval.
+pub(crate) fn with_model_error_name(estimator: &str) -> String {
+    format!("{estimator}+model-error")
 }
 
 /// The name of the rows that evaluate `estimator`'s model with `steps` sampler steps.
@@ -208,6 +216,13 @@ impl RunSettings {
                 rollouts: self.rollouts,
                 seed: self.seed,
                 sampler_steps,
+                ..request
+            },
+            Subject::ModelWithError(model_id) => pb::EvaluatePolicyRequest {
+                model_id,
+                rollouts: self.rollouts,
+                seed: self.seed,
+                include_model_error: true,
                 ..request
             },
             Subject::ModelDr(model_id) => pb::EvaluatePolicyRequest {

@@ -298,6 +298,10 @@ pub struct EvaluateArgs {
     /// beside the server (model-based, an inline MLP policy, a single model; README "Scaling out").
     #[arg(long)]
     pub shards: Option<u32>,
+    /// Widen the interval by the model error the behaviour policy shows on the model's validation
+    /// episodes at this horizon and discount (model-based; README "Error bars").
+    #[arg(long)]
+    pub model_error: bool,
     /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX
     /// model of the action mean (`.onnx`, with --noise-std and the bounds; model-based only).
     #[arg(long)]
@@ -729,6 +733,7 @@ pub async fn evaluate(args: EvaluateArgs, out: Output) -> anyhow::Result<()> {
         cvar_levels: args.cvar.clone(),
         sampler_steps: args.sampler_steps,
         shards: args.shards,
+        include_model_error: args.model_error,
         ..Default::default()
     };
     let bar = out.bar(rollout_bar());
@@ -815,6 +820,14 @@ fn print_estimate(policy_name: &str, evaluated: ope_client::Evaluated) -> anyhow
         "evaluation {id}: {} = {:.4} ± {:.4} (s.e.), {:.0}% interval [{:.4}, {:.4}] (H = {}, γ = {}, {} rollouts, {}; per-step {:.5}); {:.2}s",
         policy_name, e.value, e.standard_error, i.level * 100.0, i.low, i.high, e.horizon, e.gamma, e.rollouts, e.estimator, e.normalized_value, e.wall_time_seconds
     );
+    if let Some(m) = e.model_error {
+        let base = m.base_interval.unwrap_or_default();
+        println!(
+            "  model error: the behaviour policy's model − logged value {:+.4} [{:+.4}, {:+.4}] over {} windows of {} \
+             validation episodes widened the interval by {:.4} on each side (rollouts alone: [{:.4}, {:.4}])",
+            m.difference, m.difference_low, m.difference_high, m.windows, m.episodes, m.bound, base.low, base.high
+        );
+    }
     if let Some(w) = e.importance {
         let (b, t) = (w.bernstein_interval.unwrap_or_default(), w.t_interval.unwrap_or_default());
         println!(

@@ -26,6 +26,13 @@ pub enum IntervalSource {
     /// Fitted Q evaluation with a bootstrap ensemble of Q-functions: the start states plus the
     /// spread between the members (the fitting noise of Q).
     StartStatesAndEnsemble,
+    /// Monte Carlo noise plus the model error the behaviour policy shows on the held-out episodes
+    /// at the same horizon and discount ([`ModelErrorBound`]); not the further error of actions
+    /// the behaviour rarely takes.
+    MonteCarloAndBehaviorCheck,
+    /// The same for a bootstrap ensemble: Monte Carlo noise, the members' spread and the
+    /// behaviour policy's model error.
+    MonteCarloEnsembleAndBehaviorCheck,
 }
 
 /// How an interval was constructed.
@@ -125,6 +132,31 @@ pub struct ValueEstimate {
     /// knows that box.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub data_support: Option<DataSupport>,
+    /// The model error added to a model-based interval, when the evaluation asked for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_error: Option<ModelErrorBound>,
+}
+
+/// The model error a model-based interval was widened by: the behaviour policy's value in the
+/// model against its logged returns on the model's held-out episodes, at the estimate's horizon
+/// and discount (windows of `H` steps, paired by start state, clustered by episode).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelErrorBound {
+    /// `B`, added to each side of the interval: the largest `|model − logged|` inside the
+    /// difference's interval.
+    pub bound: f64,
+    /// Mean model − logged difference of the behaviour policy.
+    pub difference: f64,
+    /// Its interval, at the estimate's level.
+    pub difference_low: f64,
+    /// Its interval's upper end.
+    pub difference_high: f64,
+    /// Windows compared.
+    pub windows: u64,
+    /// Held-out episodes they come from.
+    pub episodes: u64,
+    /// The interval before widening.
+    pub base_interval: Interval,
 }
 
 /// How far model rollouts went from the logged states: a model is only as good as the data

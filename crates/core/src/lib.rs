@@ -35,8 +35,8 @@ pub use binary_scores::BinaryScores;
 pub use dataset::{Dataset, EpisodeEnd};
 pub use error::{check_range, DatasetError, ModelError, PolicyError};
 pub use estimate::{
-    BehaviorFit, DataSupport, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, ReturnCvar,
-    ReturnDistribution, ReturnQuantile, ValueEstimate, ValueUnit,
+    BehaviorFit, DataSupport, ImportanceDiagnostics, Interval, IntervalMethod, IntervalSource, ModelErrorBound,
+    ReturnCvar, ReturnDistribution, ReturnQuantile, ValueEstimate, ValueUnit,
 };
 pub use model::{StepOutput, TransitionModel};
 pub use policy::{log_normal_cdf, Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};

@@ -99,6 +99,7 @@ pub fn fitted_q_estimate(start_values: &[Vec<f64>], config: &FittedQConfig) -> R
         importance: None,
         return_distribution: None,
         data_support: None,
+        model_error: None,
     })
 }
 

@@ -528,6 +528,7 @@ fn weighted_estimate(
         }),
         return_distribution: None,
         data_support: None,
+        model_error: None,
     })
 }
 

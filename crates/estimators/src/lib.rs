@@ -62,6 +62,7 @@ mod distribution;
 mod fitted_q;
 mod importance;
 mod model_control;
+mod model_error;
 mod policy_set;
 mod rollout;
 mod self_check;
@@ -74,6 +75,7 @@ pub use importance::{
     ImportanceConfig, Weighting,
 };
 pub use model_control::{control_value_count, model_control_variates, ControlProgress, ModelControlConfig};
+pub use model_error::add_model_error;
 pub use policy_set::{
     evaluate_policy_set, PairwiseDifference, PolicySetConfig, PolicySetEstimate, PolicySetProgress, RandomNumbers,
     RankedPolicy, DEFAULT_PROBABILITY_DRAWS, MAX_POLICIES, MAX_PROBABILITY_DRAWS, MIN_POLICIES,
@@ -83,4 +85,7 @@ pub use rollout::{
     simulate_shard, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig, RolloutProgress,
     Simulated, StateBox, MAX_SHARDS,
 };
-pub use self_check::{self_check, BehaviorValueCheck, MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck};
+pub use self_check::{
+    behavior_check_rollouts, behavior_value_check, self_check, BehaviorCheckConfig, BehaviorValueCheck,
+    MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck,
+};

@@ -353,6 +353,7 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
         importance: None,
         return_distribution: None,
         data_support: None,
+        model_error: None,
     })
 }
 
@@ -821,6 +822,7 @@ pub fn evaluate_ensemble(
         importance: None,
         return_distribution: config.distribution(&pooled)?,
         data_support: data_support(config.support.as_ref(), pooled.len() as u64, leaving, steps, outside),
+        model_error: None,
     })
 }
 

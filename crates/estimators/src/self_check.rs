@@ -175,59 +175,18 @@ pub fn self_check(
     let mut horizons: Vec<u32> = config.horizons.iter().map(|&h| h.min(longest)).filter(|&h| h > 0).collect();
     horizons.dedup();
     for (index, &horizon) in horizons.iter().enumerate() {
-        let mut windows = behavior_windows(dataset, held_out, horizon as usize);
-        if windows.len() as u64 > config.rollouts {
-            // Evenly thinned to the rollout budget, one rollout each.
-            let keep = config.rollouts as usize;
-            windows = (0..keep).map(|k| windows[k * windows.len() / keep]).collect();
-        }
-        let episodes = windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len();
-        if episodes < 2 {
-            continue;
-        }
-        let logged: Vec<f64> = windows.iter().map(|w| window_return(dataset, w, config.gamma)).collect();
-        let starts: Vec<f32> = windows.iter().flat_map(|w| dataset.observation(w.first).to_vec()).collect();
-        let rollout = RolloutConfig {
+        let check_config = BehaviorCheckConfig {
             horizon,
             gamma: config.gamma,
+            rollouts: config.rollouts,
             seed: ope_core::seeding::stream_seed(config.seed, Stream::SelfCheck, index as u64),
             confidence_level: config.confidence_level,
-            ..RolloutConfig::default()
         };
-        let copies = (config.rollouts as usize).div_ceil(windows.len()).div_ceil(members.len()).max(1);
-        let mut model = vec![0.0; windows.len()];
-        for (k, member) in members.iter().enumerate() {
-            let member_config = RolloutConfig {
-                seed: ope_core::seeding::stream_seed(rollout.seed, Stream::Member, k as u64),
-                ..rollout.clone()
-            };
-            let mut policy = behavior.policy.clone();
-            let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |_| {
-                if should_stop() {
-                    ControlFlow::Stop
-                } else {
-                    ControlFlow::Continue
-                }
-            })?;
-            for (m, window) in model.iter_mut().zip(returns.chunks_exact(copies)) {
-                *m += window.iter().sum::<f64>() / (copies * members.len()) as f64;
-            }
+        if let Some(check) =
+            behavior_value_check(members, dataset, held_out, &behavior.policy, &check_config, should_stop)?
+        {
+            behavior_value.push(check);
         }
-        let clusters: Vec<usize> = windows.iter().map(|w| w.episode).collect();
-        let differences: Vec<f64> = model.iter().zip(&logged).map(|(m, g)| m - g).collect();
-        let level = config.confidence_level;
-        let logged = clustered_mean(&logged, &clusters, level);
-        behavior_value.push(BehaviorValueCheck {
-            horizon,
-            gamma: config.gamma,
-            episodes,
-            windows: windows.len(),
-            logged,
-            model: clustered_mean(&model, &clusters, level),
-            difference: clustered_mean(&differences, &clusters, level),
-            relative_difference: (logged.mean != 0.0)
-                .then(|| differences.iter().sum::<f64>() / differences.len() as f64 / logged.mean.abs()),
-        });
     }
 
     let transitions_held_out: Vec<usize> = held_out.iter().flat_map(|&e| dataset.episode_range(e)).collect();
@@ -247,6 +206,108 @@ pub fn self_check(
         confidence_level: config.confidence_level,
         wall_time_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// Settings of one behaviour-value comparison ([`behavior_value_check`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BehaviorCheckConfig {
+    /// Horizon `H` of the windows and the rollouts.
+    pub horizon: u32,
+    /// Discount `γ`.
+    pub gamma: f64,
+    /// Model rollouts, spread evenly over the windows (at least one per window and member; the
+    /// windows are evenly thinned to this many when there are more).
+    pub rollouts: u64,
+    /// Seed of the rollouts.
+    pub seed: u64,
+    /// Level of the intervals.
+    pub confidence_level: f64,
+}
+
+/// The windows and rollouts per window and member that [`behavior_value_check`] will use.
+fn planned_windows(
+    dataset: &Dataset,
+    held_out: &[usize],
+    config: &BehaviorCheckConfig,
+    members: usize,
+) -> (Vec<Window>, usize) {
+    let mut windows = behavior_windows(dataset, held_out, config.horizon as usize);
+    if windows.len() as u64 > config.rollouts {
+        // Evenly thinned to the rollout budget, one rollout each.
+        let keep = config.rollouts as usize;
+        windows = (0..keep).map(|k| windows[k * windows.len() / keep]).collect();
+    }
+    let copies = (config.rollouts as usize).div_ceil(windows.len().max(1)).div_ceil(members.max(1)).max(1);
+    (windows, copies)
+}
+
+/// How many model rollouts [`behavior_value_check`] runs for these inputs (0 when it has too few
+/// episodes to compare), for progress reports.
+pub fn behavior_check_rollouts(
+    dataset: &Dataset,
+    held_out: &[usize],
+    config: &BehaviorCheckConfig,
+    members: usize,
+) -> u64 {
+    let (windows, copies) = planned_windows(dataset, held_out, config, members);
+    (windows.len() * copies * members) as u64
+}
+
+/// The behaviour policy `behavior` rolled out in the model `members` (one, or an ensemble) from
+/// the first state of each window of `H` steps along the episodes `held_out` of `dataset`,
+/// against the windows' logged returns (see the module docs); `None` when fewer than two
+/// episodes have a window. `should_stop` is polled between batches.
+pub fn behavior_value_check(
+    members: &[&dyn TransitionModel],
+    dataset: &Dataset,
+    held_out: &[usize],
+    behavior: &ope_core::MlpPolicy,
+    config: &BehaviorCheckConfig,
+    should_stop: &mut dyn FnMut() -> bool,
+) -> Result<Option<BehaviorValueCheck>, EvaluationError> {
+    let (windows, copies) = planned_windows(dataset, held_out, config, members.len());
+    let episodes = windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len();
+    if episodes < 2 {
+        return Ok(None);
+    }
+    let logged: Vec<f64> = windows.iter().map(|w| window_return(dataset, w, config.gamma)).collect();
+    let starts: Vec<f32> = windows.iter().flat_map(|w| dataset.observation(w.first).to_vec()).collect();
+    let mut model = vec![0.0; windows.len()];
+    for (k, member) in members.iter().enumerate() {
+        let member_config = RolloutConfig {
+            horizon: config.horizon,
+            gamma: config.gamma,
+            seed: ope_core::seeding::stream_seed(config.seed, Stream::Member, k as u64),
+            confidence_level: config.confidence_level,
+            ..RolloutConfig::default()
+        };
+        let mut policy = behavior.clone();
+        let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |_| {
+            if should_stop() {
+                ControlFlow::Stop
+            } else {
+                ControlFlow::Continue
+            }
+        })?;
+        for (m, window) in model.iter_mut().zip(returns.chunks_exact(copies)) {
+            *m += window.iter().sum::<f64>() / (copies * members.len()) as f64;
+        }
+    }
+    let clusters: Vec<usize> = windows.iter().map(|w| w.episode).collect();
+    let differences: Vec<f64> = model.iter().zip(&logged).map(|(m, g)| m - g).collect();
+    let level = config.confidence_level;
+    let logged = clustered_mean(&logged, &clusters, level);
+    let difference = clustered_mean(&differences, &clusters, level);
+    Ok(Some(BehaviorValueCheck {
+        horizon: config.horizon,
+        gamma: config.gamma,
+        episodes,
+        windows: windows.len(),
+        logged,
+        model: clustered_mean(&model, &clusters, level),
+        difference,
+        relative_difference: (logged.mean != 0.0).then(|| difference.mean / logged.mean.abs()),
+    }))
 }
 
 /// A stretch of a held-out episode whose logged return the model's is compared with.

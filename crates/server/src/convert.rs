@@ -404,6 +404,10 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
             IntervalSource::ImportanceSampling => pb::IntervalSource::ImportanceSampling,
             IntervalSource::StartStates => pb::IntervalSource::FqeStartStates,
             IntervalSource::StartStatesAndEnsemble => pb::IntervalSource::FqeStartStatesAndEnsemble,
+            IntervalSource::MonteCarloAndBehaviorCheck => pb::IntervalSource::MonteCarloAndBehaviorCheck,
+            IntervalSource::MonteCarloEnsembleAndBehaviorCheck => {
+                pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck
+            }
         } as i32,
     }
 }
@@ -491,6 +495,15 @@ pub(crate) fn estimate(r: &StoredResult) -> pb::ValueEstimate {
             rollouts_leaving: d.rollouts_leaving,
             transitions_outside: d.transitions_outside,
             logged_outside: d.logged_outside,
+        }),
+        model_error: e.model_error.map(|m| pb::ModelErrorBound {
+            bound: m.bound,
+            difference: m.difference,
+            difference_low: m.difference_low,
+            difference_high: m.difference_high,
+            windows: m.windows,
+            episodes: m.episodes,
+            base_interval: Some(interval(&m.base_interval, 1.0)),
         }),
     }
 }

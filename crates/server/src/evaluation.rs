@@ -8,8 +8,8 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 use futures::{Stream, StreamExt};
 use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
-    ControlProgress, ControlVariates, EvaluationError, FittedQConfig, ImportanceConfig, ModelControlConfig,
-    PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
+    BehaviorCheckConfig, ControlProgress, ControlVariates, EvaluationError, FittedQConfig, ImportanceConfig,
+    ModelControlConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
 };
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -85,6 +85,41 @@ struct Plan {
     sampler_steps: Option<u32>,
     /// Shards to split the rollouts into (more than one: see [`crate::sharded`]).
     shards: Option<u32>,
+    /// What `include_model_error` needs, when the request set it.
+    model_error: Option<ModelErrorInputs>,
+}
+
+/// The behaviour check behind an interval with model error: the model's training dataset, its
+/// validation episodes (indices into it) and the check's settings.
+struct ModelErrorInputs {
+    dataset: ope_core::Dataset,
+    held_out: Vec<usize>,
+    config: BehaviorCheckConfig,
+    rollouts: u64,
+}
+
+/// The validation episodes of a transition model, as indices into its training dataset, from the
+/// ids its training metrics record.
+fn validation_episodes(
+    model_id: ModelId,
+    metrics_json: &str,
+    dataset: &ope_core::Dataset,
+) -> Result<Vec<usize>, ApiError> {
+    let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
+    let ids: Vec<&str> = metrics
+        .get("validation_episodes")
+        .and_then(serde_json::Value::as_array)
+        .map(|ids| ids.iter().filter_map(serde_json::Value::as_str).collect())
+        .unwrap_or_default();
+    let held_out: Vec<usize> = ids.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)).collect();
+    if held_out.len() < 2 {
+        return Err(ApiError::FailedPrecondition(format!(
+            "model {model_id} records {} validation episodes, and include_model_error compares the behaviour policy on at \
+             least 2 episodes the model never trained on: train it with a validation split",
+            held_out.len()
+        )));
+    }
+    Ok(held_out)
 }
 
 /// What a stored model-based request records of its policy: an inline MLP whole, an ONNX model
@@ -169,6 +204,9 @@ struct StoredRequest<'a> {
     /// Shards the rollouts ran in; unset (one run) is not written.
     #[serde(skip_serializing_if = "Option::is_none")]
     shards: Option<u32>,
+    /// The interval adds the behaviour check's model error; unset (false) is not written.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    include_model_error: bool,
 }
 
 /// An importance-sampling request as stored beside the result.
@@ -416,6 +454,12 @@ impl Evaluations {
                 format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
             ));
         }
+        if r.include_model_error && r.shards.is_some_and(|n| n > 1) {
+            return Err(ApiError::invalid(
+                "include_model_error",
+                "the behaviour check runs on the server; it is not available with shards",
+            ));
+        }
         if let Some(shards) = r.shards {
             ope_estimators::check_shards(config.rollouts, shards).map_err(|e| match e {
                 EvaluationError::InvalidConfig { reason, .. } => ApiError::invalid("shards", reason),
@@ -449,6 +493,29 @@ impl Evaluations {
             Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
+        let model_error = if r.include_model_error {
+            let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+            let held_out = validation_episodes(model_id, &record.metrics_json, &dataset)?;
+            let check = BehaviorCheckConfig {
+                horizon: config.horizon,
+                gamma: config.gamma,
+                rollouts: config.rollouts,
+                seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
+                confidence_level: config.confidence_level,
+            };
+            let members = model.transition_members().map_or(1, |m| m.len());
+            let rollouts = ope_estimators::behavior_check_rollouts(&dataset, &held_out, &check, members);
+            if rollouts == 0 {
+                return Err(ApiError::FailedPrecondition(format!(
+                    "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged \
+                     or ended by a terminal step): include_model_error needs a shorter horizon",
+                    config.horizon
+                )));
+            }
+            Some(ModelErrorInputs { dataset, held_out, config: check, rollouts })
+        } else {
+            None
+        };
         Ok(Plan {
             permit,
             model_id,
@@ -459,6 +526,7 @@ impl Evaluations {
             start_states_given,
             sampler_steps: r.sampler_steps,
             shards,
+            model_error,
         })
     }
 
@@ -481,6 +549,7 @@ impl Evaluations {
             start_states_given,
             sampler_steps,
             shards,
+            model_error,
         } = plan;
         let (policy, onnx_policy) = target.as_ref().map(stored_policy).unwrap_or_default();
         let request = StoredRequest {
@@ -502,9 +571,11 @@ impl Evaluations {
             cvar_levels: &config.cvar_levels,
             sampler_steps,
             shards,
+            include_model_error: model_error.is_some(),
         };
         let request_json = serde_json::to_string(&request).expect("request serialises");
-        let rollouts_total = config.rollouts;
+        let check_rollouts = model_error.as_ref().map_or(0, |m| m.rollouts);
+        let rollouts_total = config.rollouts + check_rollouts;
         let metrics = self.state.metrics.clone();
         if let (Some(shards), Some(TargetPolicy::Mlp(policy))) = (shards, &target) {
             let sharded = crate::sharded::Sharded {
@@ -552,9 +623,27 @@ impl Evaluations {
             let counted = counted_members(model.transition_members().unwrap_or_default(), &metrics.transitions());
             let members: Vec<&dyn TransitionModel> = counted.iter().map(|m| m as &dyn TransitionModel).collect();
             let mut policy = reporter.stoppable(policy.as_mut());
-            let estimate =
+            let mut estimate =
                 ope_estimators::evaluate_ensemble(&members, &mut policy, &start_states, &config, &mut on_progress)?;
             tracing::info!(model = %model_id, value = estimate.value, "rollouts done");
+            if let Some(inputs) = model_error {
+                let behavior = ope_estimators::fit_behavior_policy(&inputs.dataset)?;
+                let check = ope_estimators::behavior_value_check(
+                    &members,
+                    &inputs.dataset,
+                    &inputs.held_out,
+                    &behavior.policy,
+                    &inputs.config,
+                    &mut || reporter.cancelled(),
+                )?
+                .ok_or_else(|| {
+                    ApiError::FailedPrecondition("the behaviour check found fewer than 2 episodes to compare".into())
+                })?;
+                ope_estimators::add_model_error(&mut estimate, &check)?;
+                rollouts.update(config.rollouts + check_rollouts);
+                reporter.progress(rollout_count(config.rollouts + check_rollouts, config.rollouts + check_rollouts));
+                tracing::info!(model = %model_id, bound = check.difference.high.abs().max(check.difference.low.abs()), "behaviour check done");
+            }
             Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
                 estimate,
                 model_id: Some(model_id.0),
@@ -1082,6 +1171,14 @@ impl EvaluationService for Evaluations {
             )
             .into());
         }
+        if r.include_model_error && choice != EstimatorChoice::ModelBased {
+            return Err(ApiError::invalid(
+                "include_model_error",
+                "only the model-based estimator (ESTIMATOR_MODEL_BASED) adds model error to its interval; the others \
+                 say in accounts_for what theirs counts",
+            )
+            .into());
+        }
         if r.shards.is_some() && choice != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
                 "shards",
@@ -1189,6 +1286,7 @@ impl EvaluationService for Evaluations {
             start_states_given,
             sampler_steps,
             shards: _,
+            model_error: _,
         } = self.plan(&single).await?;
         for (i, policy) in policies.iter().enumerate() {
             check_policy_shape(policy.as_policy(), &model)
