@@ -278,7 +278,9 @@ pub async fn run_task(
                 log,
             )
             .await?;
-            let secondary = if settings.secondary {
+            // The model-error rows score the primary setting only: their behaviour check at the
+            // time limit would cost as much again as the paper unit's rollouts.
+            let secondary = if settings.secondary && !matches!(subject, Some(Subject::ModelWithError(_))) {
                 let source = source(subject, estimator, dataset.id, &mut fqe_models);
                 let rollouts = settings.secondary_rollouts.unwrap_or(settings.rollouts);
                 let secondary_settings = RunSettings { rollouts, ..settings.clone() };
