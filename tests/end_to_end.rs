@@ -136,6 +136,22 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         .into_inner();
     assert!(stored.request_json.contains(r#""include_model_error":true"#), "{}", stored.request_json);
     assert_eq!(stored.estimate.expect("stored estimate").model_error, Some(bound));
+    // Another target at the same settings shares the check, kept from the first: no rollouts of
+    // its own for it, the same bound.
+    let passive_policy =
+        policies.targets.iter().find(|(n, _)| *n == "passive").expect("demo policy").1.to_mlp().unwrap();
+    let passive_request = pb::EvaluatePolicyRequest {
+        include_model_error: true,
+        ..common::request(model_id, "passive", &passive_policy, HORIZON, 2000, 5)
+    };
+    let (progress, widened, _) = common::evaluate(service.client(), passive_request).await.expect("evaluate");
+    let kept = widened.model_error.expect("model error");
+    assert_eq!(
+        (kept.bound, kept.difference, kept.difference_low, kept.windows),
+        (bound.bound, bound.difference, bound.difference_low, bound.windows),
+        "the kept check"
+    );
+    assert_eq!(progress.last().expect("progress").rollouts_total, 2000, "{progress:?}");
     assert!(strong.2 > passive.2, "the better policy gets the higher estimate: {results:?}");
 
     // Same seed, same answer.

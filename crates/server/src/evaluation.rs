@@ -28,7 +28,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::convert::{EstimatorChoice, TargetPolicy};
 use crate::counting::{counted_members, RolloutCounter};
 use crate::running::{self, Answer, Event, Work};
-use crate::state::ComputeSlot;
+use crate::state::{BehaviorCheckKey, ComputeSlot};
 use crate::{auth, convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
@@ -89,13 +89,29 @@ struct Plan {
     model_error: Option<ModelErrorInputs>,
 }
 
-/// The behaviour check behind an interval with model error: the model's training dataset, its
-/// validation episodes (indices into it) and the check's settings.
-struct ModelErrorInputs {
-    dataset: ope_core::Dataset,
-    held_out: Vec<usize>,
-    config: BehaviorCheckConfig,
-    rollouts: u64,
+/// The behaviour check behind an interval with model error: one computed before for the same
+/// model and settings, or what computing it takes.
+enum ModelErrorInputs {
+    Kept(ope_estimators::BehaviorValueCheck),
+    /// The model's training dataset, its validation episodes (indices into it), the check's
+    /// settings, its rollouts and the key it is kept under.
+    Run {
+        dataset: Box<ope_core::Dataset>,
+        held_out: Vec<usize>,
+        config: BehaviorCheckConfig,
+        rollouts: u64,
+        key: BehaviorCheckKey,
+    },
+}
+
+impl ModelErrorInputs {
+    /// The rollouts the check still takes.
+    fn rollouts(&self) -> u64 {
+        match self {
+            ModelErrorInputs::Kept(_) => 0,
+            ModelErrorInputs::Run { rollouts, .. } => *rollouts,
+        }
+    }
 }
 
 /// The validation episodes of a transition model, as indices into its training dataset, from the
@@ -494,8 +510,6 @@ impl Evaluations {
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
         let model_error = if r.include_model_error {
-            let dataset = self.state.store.load_dataset(record.dataset_id).await?;
-            let held_out = validation_episodes(model_id, &record.metrics_json, &dataset)?;
             let check = BehaviorCheckConfig {
                 horizon: config.horizon,
                 gamma: config.gamma,
@@ -503,16 +517,31 @@ impl Evaluations {
                 seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
                 confidence_level: config.confidence_level,
             };
-            let members = model.transition_members().map_or(1, |m| m.len());
-            let rollouts = ope_estimators::behavior_check_rollouts(&dataset, &held_out, &check, members);
-            if rollouts == 0 {
-                return Err(ApiError::FailedPrecondition(format!(
-                    "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged \
-                     or ended by a terminal step): include_model_error needs a shorter horizon",
-                    config.horizon
-                )));
-            }
-            Some(ModelErrorInputs { dataset, held_out, config: check, rollouts })
+            let key = BehaviorCheckKey {
+                model: (model_id, r.sampler_steps),
+                horizon: check.horizon,
+                gamma_bits: check.gamma.to_bits(),
+                rollouts: check.rollouts,
+                seed: check.seed,
+                level_bits: check.confidence_level.to_bits(),
+            };
+            Some(match self.state.behavior_check(key) {
+                Some(kept) => ModelErrorInputs::Kept(kept),
+                None => {
+                    let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+                    let held_out = validation_episodes(model_id, &record.metrics_json, &dataset)?;
+                    let members = model.transition_members().map_or(1, |m| m.len());
+                    let rollouts = ope_estimators::behavior_check_rollouts(&dataset, &held_out, &check, members);
+                    if rollouts == 0 {
+                        return Err(ApiError::FailedPrecondition(format!(
+                            "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully \
+                             logged or ended by a terminal step): include_model_error needs a shorter horizon",
+                            config.horizon
+                        )));
+                    }
+                    ModelErrorInputs::Run { dataset: Box::new(dataset), held_out, config: check, rollouts, key }
+                }
+            })
         } else {
             None
         };
@@ -574,7 +603,8 @@ impl Evaluations {
             include_model_error: model_error.is_some(),
         };
         let request_json = serde_json::to_string(&request).expect("request serialises");
-        let check_rollouts = model_error.as_ref().map_or(0, |m| m.rollouts);
+        let check_rollouts = model_error.as_ref().map_or(0, ModelErrorInputs::rollouts);
+        let state = self.state.clone();
         let rollouts_total = config.rollouts + check_rollouts;
         let metrics = self.state.metrics.clone();
         if let (Some(shards), Some(TargetPolicy::Mlp(policy))) = (shards, &target) {
@@ -626,23 +656,34 @@ impl Evaluations {
             let mut estimate =
                 ope_estimators::evaluate_ensemble(&members, &mut policy, &start_states, &config, &mut on_progress)?;
             tracing::info!(model = %model_id, value = estimate.value, "rollouts done");
-            if let Some(inputs) = model_error {
-                let behavior = ope_estimators::fit_behavior_policy(&inputs.dataset)?;
-                let check = ope_estimators::behavior_value_check(
-                    &members,
-                    &inputs.dataset,
-                    &inputs.held_out,
-                    &behavior.policy,
-                    &inputs.config,
-                    &mut || reporter.cancelled(),
-                )?
-                .ok_or_else(|| {
-                    ApiError::FailedPrecondition("the behaviour check found fewer than 2 episodes to compare".into())
-                })?;
+            let check = match model_error {
+                None => None,
+                Some(ModelErrorInputs::Kept(check)) => Some(check),
+                Some(ModelErrorInputs::Run { dataset, held_out, config: check_config, key, .. }) => {
+                    let behavior = ope_estimators::fit_behavior_policy(&dataset)?;
+                    let check = ope_estimators::behavior_value_check(
+                        &members,
+                        &dataset,
+                        &held_out,
+                        &behavior.policy,
+                        &check_config,
+                        &mut || reporter.cancelled(),
+                    )?
+                    .ok_or_else(|| {
+                        ApiError::FailedPrecondition(
+                            "the behaviour check found fewer than 2 episodes to compare".into(),
+                        )
+                    })?;
+                    state.keep_behavior_check(key, check.clone());
+                    rollouts.update(config.rollouts + check_rollouts);
+                    reporter
+                        .progress(rollout_count(config.rollouts + check_rollouts, config.rollouts + check_rollouts));
+                    Some(check)
+                }
+            };
+            if let Some(check) = check {
                 ope_estimators::add_model_error(&mut estimate, &check)?;
-                rollouts.update(config.rollouts + check_rollouts);
-                reporter.progress(rollout_count(config.rollouts + check_rollouts, config.rollouts + check_rollouts));
-                tracing::info!(model = %model_id, bound = check.difference.high.abs().max(check.difference.low.abs()), "behaviour check done");
+                tracing::info!(model = %model_id, windows = check.windows, "interval widened by the behaviour check");
             }
             Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
                 estimate,

@@ -22,6 +22,25 @@ use crate::{ApiError, Limits};
 /// still serves the evaluations that hold it (it is shared); the next one loads it again.
 type ModelCache = Lru<(ModelId, Option<u32>), (ModelRecord, LoadedModel)>;
 
+/// What a behaviour check (`include_model_error`) depends on: the model as loaded, and the
+/// check's horizon, discount (its bits), rollouts, seed and level (its bits).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub(crate) struct BehaviorCheckKey {
+    pub model: (ModelId, Option<u32>),
+    pub horizon: u32,
+    pub gamma_bits: u64,
+    pub rollouts: u64,
+    pub seed: u64,
+    pub level_bits: u64,
+}
+
+/// Behaviour checks by what they depend on: every target evaluated with model error at one
+/// setting shares one (it does not depend on the target), so only the first pays its rollouts.
+type BehaviorCheckCache = Lru<BehaviorCheckKey, ope_estimators::BehaviorValueCheck>;
+
+/// Behaviour checks kept: each is a few numbers.
+const BEHAVIOR_CHECK_CACHE_SIZE: usize = 1024;
+
 /// At most `capacity` entries; inserting beyond drops the least recently used.
 struct Lru<K, V> {
     capacity: usize,
@@ -57,6 +76,10 @@ impl<K: std::hash::Hash + Eq + Copy, V: Clone> Lru<K, V> {
 
     fn retain(&mut self, mut keep: impl FnMut(&V) -> bool) {
         self.entries.retain(|_, (value, _)| keep(value));
+    }
+
+    fn retain_keys(&mut self, mut keep: impl FnMut(&K) -> bool) {
+        self.entries.retain(|key, _| keep(key));
     }
 }
 
@@ -105,6 +128,7 @@ pub(crate) struct AppState {
     waiting: Arc<AtomicUsize>,
     models: Arc<Mutex<ModelCache>>,
     start_states: Arc<Mutex<HashMap<DatasetId, Arc<Vec<f32>>>>>,
+    behavior_checks: Arc<Mutex<BehaviorCheckCache>>,
 }
 
 impl AppState {
@@ -118,7 +142,18 @@ impl AppState {
             models: Arc::new(Mutex::new(ModelCache::new(limits.model_cache_size))),
             limits,
             start_states: Default::default(),
+            behavior_checks: Arc::new(Mutex::new(BehaviorCheckCache::new(BEHAVIOR_CHECK_CACHE_SIZE))),
         }
+    }
+
+    /// A behaviour check computed before for the same model and settings.
+    pub fn behavior_check(&self, key: BehaviorCheckKey) -> Option<ope_estimators::BehaviorValueCheck> {
+        self.behavior_checks.lock().expect("behaviour check cache lock").get(key)
+    }
+
+    /// Keeps a behaviour check for later evaluations of the same model at the same settings.
+    pub fn keep_behavior_check(&self, key: BehaviorCheckKey, check: ope_estimators::BehaviorValueCheck) {
+        self.behavior_checks.lock().expect("behaviour check cache lock").insert(key, check);
     }
 
     /// A slot of the compute pool, held while an evaluation runs. When every slot is taken the
@@ -192,10 +227,12 @@ impl AppState {
         Ok(starts)
     }
 
-    /// Drops cached data of a deleted dataset and its models.
+    /// Drops cached data of a deleted dataset and its models, and every behaviour check.
     pub fn forget_dataset(&self, id: DatasetId) {
         self.start_states.lock().expect("start state cache lock").remove(&id);
         self.models.lock().expect("model cache lock").retain(|(record, _)| record.dataset_id != id);
+        // All of them: a deleted model's id may be given again, and deletions are rare.
+        self.behavior_checks.lock().expect("behaviour check cache lock").retain_keys(|_| false);
     }
 }
 
