@@ -27,8 +27,11 @@
 //!   [`model_control_variates`] gives it the Q-function of a transition model instead, by
 //!   rollouts of the target from every logged step (model-based DR);
 //! - [`self_check`] scores a trained model on its held-out episodes without ground truth: the
-//!   fitted behaviour policy's model value against the logged returns, the energy score of
-//!   sampled next states, and the termination probabilities' calibration.
+//!   fitted behaviour policy's model value against the logged returns ([`behavior_value_check`],
+//!   window by window, paired by start state), the energy score of sampled next states, and the
+//!   termination probabilities' calibration;
+//! - [`add_model_error`] widens a model-based interval by the model error such a behaviour check
+//!   shows at the estimate's own horizon and discount.
 //!
 //! Random draws come from [`ope_core::seeding`] streams of the request's seed, so an evaluation
 //! is reproducible.
