@@ -127,13 +127,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let last = progress.last().expect("progress");
     assert_eq!(last.rollouts_done, last.rollouts_total, "the check's rollouts are counted: {last:?}");
     assert!(last.rollouts_total > 2000, "{last:?}");
-    let stored = service
-        .client()
-        .evaluation()
-        .get_evaluation(pb::GetEvaluationRequest { id: evaluation_id })
-        .await
-        .expect("stored")
-        .into_inner();
+    let stored = service.client().get_evaluation(evaluation_id).await.expect("stored");
     assert!(stored.request_json.contains(r#""include_model_error":true"#), "{}", stored.request_json);
     assert_eq!(stored.estimate.expect("stored estimate").model_error, Some(bound));
     // Another target at the same settings shares the check, kept from the first: no rollouts of
