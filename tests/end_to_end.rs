@@ -430,6 +430,22 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
         assert_eq!(i.accounts_for, pb::IntervalSource::MonteCarloAndEnsemble as i32);
         assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");
         assert!(i.low <= truth && truth <= i.high, "{name}: {truth:.3} outside [{:.3}, {:.3}]", i.low, i.high);
+
+        // With the behaviour check the same ensemble interval widens by the check's bound, which
+        // the members ran together (the check's rollouts are split among them as the target's are).
+        let with_error = pb::EvaluatePolicyRequest {
+            include_model_error: true,
+            ..common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)
+        };
+        let (_, widened, _) = common::evaluate(service.client(), with_error).await.expect("evaluate");
+        let (wide, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
+        let base = bound.base_interval.expect("base interval");
+        assert_eq!(wide.accounts_for, pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck as i32);
+        assert_eq!((base.low, base.high, base.accounts_for), (i.low, i.high, i.accounts_for), "the same rollouts");
+        assert_eq!(widened.value, e.value);
+        assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
+        assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
+        assert!((wide.low - (i.low - bound.bound)).abs() < 1e-9 && (wide.high - (i.high + bound.bound)).abs() < 1e-9);
     }
     let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
     too_big.ensemble_size = Some(100);
