@@ -1,7 +1,8 @@
 //! Throughput of the CDSB model: DSM training (examples/s at batch 256 and 512: the fused step
 //! with the default rows per diffusion time and with one time per row, and candle autograd), a
 //! bridge stage's steps/s (fused and autograd, trajectory caches included), sampling (next states/s at batch 4096) with Euler–Maruyama at the default N
-//! and with DPM-Solver++(2M) and SDE-DPM-Solver++(2M) at 15 calls, and the achieved GFLOP/s of each beside a plain large
+//! and with DPM-Solver++(2M) and SDE-DPM-Solver++(2M) at 15 calls (and the last at batch 200, an
+//! ensemble member's share of the rollouts, on one thread and on all), and the achieved GFLOP/s of each beside a plain large
 //! f32 matmul's measured in the same run.
 //!
 //! `cargo bench -p ope-bridge --bench bridge`; `BENCH_THREADS` (default 2) sets the threads of
@@ -23,6 +24,8 @@ const ACT: usize = 3;
 const ROWS: usize = 20_000;
 const EPISODE: usize = 200;
 const BATCH: usize = 4096;
+/// An ensemble member's share of 1000 rollouts with 5 members.
+const SMALL_BATCH: usize = 200;
 const TRAIN_STEPS: u64 = 600;
 
 /// Remembers when each step of the stages whose names start with `stage` was reported.
@@ -219,6 +222,30 @@ fn main() {
         config.steps,
         rates[1] / rates[0],
         rates[2] / rates[0]
+    );
+    // A member of a 5-member ensemble samples 200 of the 1000 rollouts a step: the batch is cut
+    // into several chunks so that every thread has rows to work on.
+    meta["config"]["sampler"] = serde_json::to_value(dpm_sde).expect("sampler config");
+    let mut small_rates = Vec::new();
+    for small_threads in [1, threads] {
+        let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(small_threads);
+        let mut rng = StdRng::seed_from_u64(3);
+        let (obs, act) = (&obs[..SMALL_BATCH * OBS], &act[..SMALL_BATCH * ACT]);
+        model.step(obs, act, &mut rng).unwrap();
+        let reps = 20;
+        let t = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
+        }
+        let rate = (SMALL_BATCH * reps) as f64 / t.elapsed().as_secs_f64();
+        println!(
+            "sampling, SDE-DPM-Solver++(2M) (batch {SMALL_BATCH}, {small_threads} threads): {rate:.0} next states/s"
+        );
+        small_rates.push(rate);
+    }
+    println!(
+        "batch {SMALL_BATCH}: {threads} threads give {:.2}x one thread's next states/s",
+        small_rates[1] / small_rates[0]
     );
     let plain = matmul_gflops(2048, 1024, 1024);
     let layer = matmul_gflops(4096, 256, 256);

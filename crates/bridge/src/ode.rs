@@ -78,7 +78,7 @@ impl FewStepSampler {
     }
 
     /// Draws one `y ~ p(y | c)` per row of `conditions` (`n × condition_dim`); returns
-    /// `n × target_dim` values. Each chunk of [`crate::SAMPLE_CHUNK`] rows draws its prior from
+    /// `n × target_dim` values. Each chunk of at most [`crate::SAMPLE_CHUNK`] rows draws its prior from
     /// its own generator, seeded from `rng` in chunk order: the result depends on `rng` only.
     pub fn sample<P: FrozenPolicy>(
         &self,

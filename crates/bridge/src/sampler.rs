@@ -14,8 +14,23 @@ use crate::net::FrozenPolicy;
 use crate::ode::{FewStepMethod, FewStepSampler};
 use crate::sde::{Sde, SdeConfig, TimeGrid};
 
-/// Rows per independently seeded chunk. Fixed, so that samples do not depend on the thread count.
+/// Most rows per independently seeded chunk.
 pub const SAMPLE_CHUNK: usize = 256;
+
+/// Fewest chunks a batch is cut into, while its chunks keep at least [`MIN_CHUNK_ROWS`] rows: a
+/// small batch (an ensemble member's share of the rollouts, the rollouts still running late in a
+/// task that terminates) still keeps a few cores busy.
+const MIN_CHUNKS: usize = 4;
+
+/// Fewest rows per chunk, where a chunk's matrix products stop paying for its thread.
+const MIN_CHUNK_ROWS: usize = 32;
+
+/// Rows per chunk of a batch of `n` rows: a function of `n` alone, so that samples do not depend
+/// on the thread count. A multiple of 8 (the f32 lanes of an AVX register) up to [`SAMPLE_CHUNK`];
+/// batches of 993 rows and more keep chunks of [`SAMPLE_CHUNK`].
+pub(crate) fn chunk_rows(n: usize) -> usize {
+    n.div_ceil(MIN_CHUNKS).next_multiple_of(8).clamp(MIN_CHUNK_ROWS, SAMPLE_CHUNK)
+}
 
 /// `Ẑ = −(g/s) · n̂`: the backward network predicts the DSM noise `ε`, whose optimum is `−s ∇log p`.
 pub(crate) fn backward_scale(sde: &SdeConfig, r: f64) -> f64 {
@@ -33,7 +48,7 @@ pub(crate) fn prior_std(config: &CdsbConfig) -> f64 {
     }
 }
 
-/// Runs `chunk` on every block of [`SAMPLE_CHUNK`] rows of `conditions` (with the block's row
+/// Runs `chunk` on every block of [`chunk_rows`] rows of `conditions` (with the block's row
 /// range, its conditions and its own seed, drawn from `rng` in block order) on up to `threads`
 /// threads, and returns the results in block order: they depend on `rng`, never on `threads`.
 pub(crate) fn for_each_chunk<P, T, F>(
@@ -50,19 +65,20 @@ where
 {
     let dc = policy.condition_dim();
     let n = conditions.len().checked_div(dc).unwrap_or(0);
-    let chunks = n.div_ceil(SAMPLE_CHUNK);
+    let rows_per_chunk = chunk_rows(n);
+    let chunks = n.div_ceil(rows_per_chunk);
     let seeds: Vec<u64> = (0..chunks).map(|_| rng.next_u64()).collect();
     let next = AtomicUsize::new(0);
     let threads = threads.clamp(1, chunks.max(1));
     let run = || {
-        let mut ws = policy.workspace(SAMPLE_CHUNK);
+        let mut ws = policy.workspace(rows_per_chunk);
         let mut done = Vec::new();
         loop {
             let ci = next.fetch_add(1, Ordering::Relaxed);
             if ci >= chunks {
                 return done;
             }
-            let rows = ci * SAMPLE_CHUNK..((ci + 1) * SAMPLE_CHUNK).min(n);
+            let rows = ci * rows_per_chunk..((ci + 1) * rows_per_chunk).min(n);
             let c = &conditions[rows.start * dc..rows.end * dc];
             done.push((ci, chunk(&mut ws, rows, c, seeds[ci])));
         }
@@ -126,7 +142,7 @@ impl EulerMaruyama {
     /// Draws one `y ~ p(y | c)` per row of `conditions` (`n × condition_dim`) by integrating the
     /// backward SDE with `Ẑ` from the prior at `r = 1` to `r = t0`. Returns `n × target_dim` values.
     ///
-    /// Each chunk of [`SAMPLE_CHUNK`] rows draws its noise from its own generator, seeded from
+    /// Each chunk of at most [`SAMPLE_CHUNK`] rows draws its noise from its own generator, seeded from
     /// `rng` in chunk order, and chunks run on up to `threads` threads: the result depends on
     /// `rng` only.
     pub fn sample<P: FrozenPolicy>(
@@ -294,6 +310,29 @@ impl Sampler {
         match self {
             Sampler::EulerMaruyama(em) => em.sample(policy, conditions, rng, threads),
             Sampler::FewStep(few) => few.sample(policy, conditions, rng, threads),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_batches_are_cut_into_several_chunks_and_large_ones_keep_the_full_size() {
+        // The default evaluation's 1000 rollouts keep chunks of 256 rows.
+        assert_eq!(chunk_rows(1000), SAMPLE_CHUNK);
+        assert_eq!(chunk_rows(100_000), SAMPLE_CHUNK);
+        // An ensemble member's 200 rollouts: four chunks (56, 56, 56, 32) for the cores.
+        assert_eq!(chunk_rows(200), 56);
+        assert_eq!(200usize.div_ceil(chunk_rows(200)), MIN_CHUNKS);
+        assert_eq!(chunk_rows(1), MIN_CHUNK_ROWS);
+        for n in 1..3000 {
+            let rows = chunk_rows(n);
+            assert!(rows.is_multiple_of(8) && (MIN_CHUNK_ROWS..=SAMPLE_CHUNK).contains(&rows), "{n}: {rows}");
+            if n >= MIN_CHUNKS * MIN_CHUNK_ROWS {
+                assert!(n.div_ceil(rows) >= MIN_CHUNKS, "{n}: {rows}");
+            }
         }
     }
 }
