@@ -641,11 +641,14 @@ impl Evaluations {
         let work: Work = Box::new(move |reporter| {
             let _permit = permit;
             let mut rollouts = RolloutCounter::new(metrics.rollouts());
+            // The total counts the behaviour check's rollouts, which run after the target's, from
+            // the first report on: a watcher sees only the latest report, so the one the check
+            // sends at its end may be replaced by the result before anyone reads it.
             let mut on_progress = |p: &RolloutProgress| {
                 rollouts.update(p.rollouts_done);
                 reporter.progress(pb::EvaluationProgress {
                     rollouts_done: p.rollouts_done,
-                    rollouts_total: p.rollouts_total,
+                    rollouts_total: p.rollouts_total + check_rollouts,
                     running_estimate: p.mean,
                     running_standard_error: p.standard_error,
                 })
@@ -675,9 +678,9 @@ impl Evaluations {
                         )
                     })?;
                     state.keep_behavior_check(key, check.clone());
-                    rollouts.update(config.rollouts + check_rollouts);
-                    reporter
-                        .progress(rollout_count(config.rollouts + check_rollouts, config.rollouts + check_rollouts));
+                    let all = estimate.rollouts + check_rollouts;
+                    rollouts.update(all);
+                    reporter.progress(rollout_count(all, all));
                     Some(check)
                 }
             };
