@@ -115,12 +115,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarloAndBehaviorCheck as i32);
     assert_eq!(base.accounts_for, pb::IntervalSource::MonteCarlo as i32);
     assert_eq!((bound.episodes, bound.windows), (20, 40));
-    assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
-    assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
-    assert!(
-        (interval.low - (base.low - bound.bound)).abs() < 1e-9
-            && (interval.high - (base.high + bound.bound)).abs() < 1e-9
-    );
+    assert_widened_by_the_check(&interval, &base, &bound);
     // A model fit to 10,000 transitions of this system values the behaviour policy within the
     // same allowance as the targets, so the bound stays small against the value.
     assert!(bound.bound <= allowance(strong.1) + (bound.difference_high - bound.difference), "{bound:?}");
@@ -396,6 +391,19 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
     service.shutdown().await.expect("shutdown");
 }
 
+/// `interval` is `base` grown on each side by the behaviour check's bound, the largest gap the
+/// check's interval on the model-minus-logged difference allows.
+fn assert_widened_by_the_check(interval: &pb::Interval, base: &pb::Interval, bound: &pb::ModelErrorBound) {
+    assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
+    assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
+    assert!(
+        (interval.low - (base.low - bound.bound)).abs() < 1e-9
+            && (interval.high - (base.high + bound.bound)).abs() < 1e-9,
+        "{interval:?} is not {base:?} ± {}",
+        bound.bound
+    );
+}
+
 /// A bootstrap ensemble puts model uncertainty into the interval: the closed-form true values
 /// lie inside it with no extra allowance, and the interval says what it accounts for.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -443,9 +451,7 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
         assert_eq!(wide.accounts_for, pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck as i32);
         assert_eq!((base.low, base.high, base.accounts_for), (i.low, i.high, i.accounts_for), "the same rollouts");
         assert_eq!(widened.value, e.value);
-        assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
-        assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
-        assert!((wide.low - (i.low - bound.bound)).abs() < 1e-9 && (wide.high - (i.high + bound.bound)).abs() < 1e-9);
+        assert_widened_by_the_check(&wide, &base, &bound);
     }
     let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
     too_big.ensemble_size = Some(100);

@@ -98,6 +98,17 @@ fn matmul_gflops(m: usize, k: usize, n: usize) -> f64 {
     2.0 * (m * k * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// Seconds per `step` of `model` on the rows `obs`, `act`, averaged over `reps` after one warm-up.
+fn seconds_per_step(model: &CdsbModel, obs: &[f32], act: &[f32], reps: usize) -> f64 {
+    let mut rng = StdRng::seed_from_u64(2);
+    model.step(obs, act, &mut rng).unwrap();
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
+    }
+    t.elapsed().as_secs_f64() / reps as f64
+}
+
 /// Trains `TRAIN_STEPS` DSM steps of the default network at `batch` rows; returns the model and
 /// the examples/s between the first and the last progress report (set-up and the final
 /// validation excluded).
@@ -198,14 +209,7 @@ fn main() {
         meta["config"]["sampler"] = serde_json::to_value(sampler).expect("sampler config");
         let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(threads);
         let n = model.sampler().network_calls();
-        let mut rng = StdRng::seed_from_u64(2);
-        model.step(obs, act, &mut rng).unwrap();
-        let reps = 3;
-        let t = Instant::now();
-        for _ in 0..reps {
-            std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
-        }
-        let secs = t.elapsed().as_secs_f64() / reps as f64;
+        let secs = seconds_per_step(&model, obs, act, 3);
         // Multiply-adds per row: input y part and output layer per call, 2 h×h layers per block
         // per call, and the condition part once.
         let per_row = n * (2 * OBS * h + blocks * 2 * h * h) + (OBS + ACT) * h;
@@ -229,15 +233,8 @@ fn main() {
     let mut small_rates = Vec::new();
     for small_threads in [1, threads] {
         let model = CdsbModel::from_checkpoint(&meta.to_string(), &weights).expect("model").with_threads(small_threads);
-        let mut rng = StdRng::seed_from_u64(3);
         let (obs, act) = (&obs[..SMALL_BATCH * OBS], &act[..SMALL_BATCH * ACT]);
-        model.step(obs, act, &mut rng).unwrap();
-        let reps = 20;
-        let t = Instant::now();
-        for _ in 0..reps {
-            std::hint::black_box(model.step(obs, act, &mut rng).unwrap());
-        }
-        let rate = (SMALL_BATCH * reps) as f64 / t.elapsed().as_secs_f64();
+        let rate = SMALL_BATCH as f64 / seconds_per_step(&model, obs, act, 20);
         println!(
             "sampling, SDE-DPM-Solver++(2M) (batch {SMALL_BATCH}, {small_threads} threads): {rate:.0} next states/s"
         );
