@@ -88,6 +88,12 @@ struct RunArgs {
     /// Seed of training and evaluation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Residual MLP width of every CDSB variant (default: the mode's).
+    #[arg(long)]
+    cdsb_hidden_size: Option<u32>,
+    /// Residual blocks of every CDSB variant (default: the mode's).
+    #[arg(long)]
+    cdsb_blocks: Option<u32>,
     /// DSM steps of every CDSB variant (default: the mode's).
     #[arg(long)]
     cdsb_dsm_steps: Option<u32>,
@@ -221,6 +227,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.model_dr_rollouts = args.model_dr_rollouts;
     settings.sampler_steps = args.sampler_steps.clone();
     settings.model_error_interval = args.model_error_interval;
+    settings.cdsb.hidden_size = args.cdsb_hidden_size.or(settings.cdsb.hidden_size);
+    settings.cdsb.blocks = args.cdsb_blocks.or(settings.cdsb.blocks);
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
     settings.cdsb.batch_size = args.cdsb_batch_size.or(settings.cdsb.batch_size);
     settings.cdsb.lr_schedule = args.cdsb_lr_schedule.clone().or(settings.cdsb.lr_schedule);

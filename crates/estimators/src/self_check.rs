@@ -182,8 +182,9 @@ pub fn self_check(
             seed: ope_core::seeding::stream_seed(config.seed, Stream::SelfCheck, index as u64),
             confidence_level: config.confidence_level,
         };
+        let mut on_progress = |_done: u64| if should_stop() { ControlFlow::Stop } else { ControlFlow::Continue };
         if let Some(check) =
-            behavior_value_check(members, dataset, held_out, &behavior.policy, &check_config, should_stop)?
+            behavior_value_check(members, dataset, held_out, &behavior.policy, &check_config, &mut on_progress)?
         {
             behavior_value.push(check);
         }
@@ -256,14 +257,16 @@ pub fn behavior_check_rollouts(
 /// The behaviour policy `behavior` rolled out in the model `members` (one, or an ensemble) from
 /// the first state of each window of `H` steps along the episodes `held_out` of `dataset`,
 /// against the windows' logged returns (see the module docs); `None` when fewer than two
-/// episodes have a window. `should_stop` is polled between batches.
+/// episodes have a window. `on_progress` gets the rollouts done so far, of
+/// [`behavior_check_rollouts`], after every batch; [`ControlFlow::Stop`] cancels with
+/// [`EvaluationError::Cancelled`].
 pub fn behavior_value_check(
     members: &[&dyn TransitionModel],
     dataset: &Dataset,
     held_out: &[usize],
     behavior: &ope_core::MlpPolicy,
     config: &BehaviorCheckConfig,
-    should_stop: &mut dyn FnMut() -> bool,
+    on_progress: &mut dyn FnMut(u64) -> ControlFlow,
 ) -> Result<Option<BehaviorValueCheck>, EvaluationError> {
     let (windows, copies) = planned_windows(dataset, held_out, config, members.len());
     let episodes = windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len();
@@ -282,12 +285,9 @@ pub fn behavior_value_check(
             ..RolloutConfig::default()
         };
         let mut policy = behavior.clone();
-        let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |_| {
-            if should_stop() {
-                ControlFlow::Stop
-            } else {
-                ControlFlow::Continue
-            }
+        let done_before = (k * windows.len() * copies) as u64;
+        let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |p| {
+            on_progress(done_before + p.rollouts_done)
         })?;
         for (m, window) in model.iter_mut().zip(returns.chunks_exact(copies)) {
             *m += window.iter().sum::<f64>() / (copies * members.len()) as f64;
@@ -584,6 +584,30 @@ mod tests {
         // logged mean also carries the spread of the start states' values. Pairing the wrong
         // windows would add the two spreads instead.
         assert!(c.difference.standard_error < 0.8 * c.logged.standard_error, "{c:?}");
+    }
+
+    #[test]
+    fn the_behaviour_check_reports_its_rollouts_over_all_members_and_a_stop_cancels() {
+        let (env, dataset) = data();
+        let held_out: Vec<usize> = (0..10).collect();
+        let members = [&env as &dyn TransitionModel, &env as &dyn TransitionModel];
+        let behavior = fit_behavior_policy(&dataset).unwrap().policy;
+        let config = BehaviorCheckConfig { horizon: 20, gamma: 1.0, rollouts: 600, seed: 3, confidence_level: 0.95 };
+        let total = behavior_check_rollouts(&dataset, &held_out, &config, members.len());
+        let mut reports = Vec::new();
+        let check = behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |done| {
+            reports.push(done);
+            ControlFlow::Continue
+        })
+        .unwrap();
+        assert!(check.is_some());
+        // The second member's reports continue from the first's total, up to the planned count.
+        assert!(reports.len() >= 2 && reports.windows(2).all(|w| w[0] < w[1]), "{reports:?}");
+        assert!(reports.contains(&(total / 2)), "{reports:?} of {total}");
+        assert_eq!(reports.last(), Some(&total));
+        let stopped =
+            behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |_| ControlFlow::Stop);
+        assert!(matches!(stopped, Err(EvaluationError::Cancelled)), "{stopped:?}");
     }
 
     #[test]

@@ -664,13 +664,24 @@ impl Evaluations {
                 Some(ModelErrorInputs::Kept(check)) => Some(check),
                 Some(ModelErrorInputs::Run { dataset, held_out, config: check_config, key, .. }) => {
                     let behavior = ope_estimators::fit_behavior_policy(&dataset)?;
+                    let all = estimate.rollouts + check_rollouts;
+                    // The target's estimate stays the running one while the check runs.
+                    let mut on_check_progress = |done: u64| {
+                        rollouts.update(estimate.rollouts + done);
+                        reporter.progress(pb::EvaluationProgress {
+                            rollouts_done: estimate.rollouts + done,
+                            rollouts_total: all,
+                            running_estimate: estimate.value,
+                            running_standard_error: estimate.standard_error,
+                        })
+                    };
                     let check = ope_estimators::behavior_value_check(
                         &members,
                         &dataset,
                         &held_out,
                         &behavior.policy,
                         &check_config,
-                        &mut || reporter.cancelled(),
+                        &mut on_check_progress,
                     )?
                     .ok_or_else(|| {
                         ApiError::FailedPrecondition(
@@ -678,9 +689,6 @@ impl Evaluations {
                         )
                     })?;
                     state.keep_behavior_check(key, check.clone());
-                    let all = estimate.rollouts + check_rollouts;
-                    rollouts.update(all);
-                    reporter.progress(rollout_count(all, all));
                     Some(check)
                 }
             };
