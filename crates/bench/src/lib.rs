@@ -44,7 +44,7 @@ mod task;
 
 pub use error::BenchError;
 pub use generate::{generate_task, EnvKind, GenerateSettings};
-pub use machine::{command_line, peak_memory_mib, thread_settings, today_utc, Machine};
+pub use machine::{command_line, peak_memory_mib, rerunnable, thread_settings, today_utc, Machine};
 pub use modes::{CdsbSettings, GaussianSettings, Mode, RunSettings};
 pub use pipeline::{run_task, speed_check};
 pub use plot::plot_task;

@@ -56,9 +56,25 @@ pub fn peak_memory_mib() -> Option<f64> {
     kib_field(&status, "VmHWM:").map(|k| k / 1024.0)
 }
 
-/// The command line of this process, arguments separated by spaces.
+/// The binary as the repository builds it (`cargo build --release -p ope-bench`).
+const BINARY: &str = "target/release/bench-ope";
+
+/// The command line of this process, arguments separated by spaces, its program named as the
+/// repository builds it: a report's commands then re-run from a checkout whatever copy of the
+/// binary ran them.
 pub fn command_line() -> String {
-    std::env::args().collect::<Vec<_>>().join(" ")
+    rerunnable(&std::env::args().collect::<Vec<_>>().join(" "))
+}
+
+/// `command` (a recorded bench command line) with its program named as the repository builds it;
+/// runs recorded before [`command_line`] did so keep the path that ran them.
+pub fn rerunnable(command: &str) -> String {
+    match command.split_once(' ') {
+        Some((program, args)) if program.rsplit('/').next().is_some_and(|name| name.starts_with("bench-ope")) => {
+            format!("{BINARY} {args}")
+        }
+        _ => command.to_string(),
+    }
 }
 
 /// The thread settings that change the timings: `RAYON_NUM_THREADS` and `OPE_SAMPLER_THREADS`.
@@ -106,5 +122,16 @@ mod tests {
         assert_eq!(kib_field("VmPeak:\t  100 kB\nVmHWM:\t   2048 kB\n", "VmHWM:"), Some(2048.0));
         assert!(peak_memory_mib().is_some_and(|m| m > 0.0));
         assert!(Machine::detect().cores >= 1);
+    }
+
+    #[test]
+    fn recorded_commands_name_the_binary_the_repository_builds() {
+        assert_eq!(rerunnable("/work/runs/bench-ope-s17 run --seed 0"), "target/release/bench-ope run --seed 0");
+        assert_eq!(
+            rerunnable("./target/release/bench-ope report --out B.md"),
+            "target/release/bench-ope report --out B.md"
+        );
+        // Not a bench command: kept as it is.
+        assert_eq!(rerunnable("cargo bench -p ope-bridge"), "cargo bench -p ope-bridge");
     }
 }

@@ -4,7 +4,8 @@
 use std::{fmt::Write, path::Path};
 
 use crate::{
-    plot_task, score::median, BenchError, BenchResults, EstimatorResult, Metrics, Mode, SettingResult, SpeedResult,
+    plot_task, rerunnable, score::median, BenchError, BenchResults, EstimatorResult, Metrics, Mode, SettingResult,
+    SpeedResult,
 };
 
 /// The load average at the start, as text.
@@ -363,7 +364,7 @@ fn estimator_configs(run: &BenchResults) -> Vec<(String, String)> {
 fn run_section(out: &mut String, run: &BenchResults) {
     let m = &run.machine;
     let _ = writeln!(out, "## {} mode ({})\n", run.mode.as_str(), run.date);
-    let _ = writeln!(out, "- command: `{}`", run.command);
+    let _ = writeln!(out, "- command: `{}`", rerunnable(&run.command));
     let _ = writeln!(
         out,
         "- machine: {} ({} cores, {} GiB memory){}; {}",
@@ -569,7 +570,7 @@ fn speed_section(out: &mut String, speeds: &[SpeedResult]) {
             s.machine.cores,
             load(&s.machine),
             s.threads,
-            s.command
+            rerunnable(&s.command)
         );
     }
     out.push('\n');
@@ -622,10 +623,10 @@ their `results.json`. Every run before then drew one time per row.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
-    // The commands that made the runs, as they recorded them, then this report's own.
+    // The commands that made the runs, then this report's own.
     out.push_str("```sh\ncargo build --release -p ope-bench\n");
     for command in runs.iter().map(|r| &r.command).chain(speeds.iter().map(|s| &s.command)) {
-        let _ = writeln!(out, "{command}");
+        let _ = writeln!(out, "{}", rerunnable(command));
     }
     let _ = writeln!(out, "{report_command}\n```\n");
 
