@@ -619,7 +619,9 @@ those runs named their rows `dsm-gaussref` and `cdsb-gaussref`, renamed so in th
 A `-per-row-time` suffix marks a full-mode DSM run at the 30 000-step default made when every training row drew \
 its own diffusion time (since December 24 runs of 8 rows share one, stratified over the time range: \
 `docs/bridge-method.md`, \"Stage 0 denoising score matching\"); those runs named their rows `dsm`, renamed so in \
-their `results.json`. Every run before then drew one time per row.\n\n",
+their `results.json`. Every run before then drew one time per row. A `-w192` suffix marks a residual MLP 192 \
+wide instead of the default 256 (`--cdsb-hidden-size 192`); that run named its rows `cdsb`, renamed so in its \
+`results.json`.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
