@@ -50,8 +50,8 @@ pub use pipeline::{run_task, speed_check};
 pub use plot::plot_task;
 pub use report::{markdown, write_report};
 pub use results::{
-    BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, ImportanceSummary, PolicyEstimate, SettingResult,
-    SkippedPolicy, SpeedResult, TaskResult, TrainingCost,
+    score_policies, BenchResults, DatasetSummary, EstimatorResult, EvaluationCost, ImportanceSummary, PolicyEstimate,
+    SettingResult, SkippedPolicy, SpeedResult, TaskResult, TrainingCost,
 };
 pub use score::{score, Metrics};
 pub use service::Service;

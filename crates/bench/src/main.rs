@@ -267,7 +267,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
 }
 
 fn report(args: ReportArgs) -> anyhow::Result<()> {
-    let runs: Vec<BenchResults> = args.json.iter().map(read_json).collect::<anyhow::Result<_>>()?;
+    let mut runs: Vec<BenchResults> = args.json.iter().map(read_json).collect::<anyhow::Result<_>>()?;
+    for (run, path) in runs.iter_mut().zip(&args.json) {
+        run.rescore().with_context(|| format!("scoring {}", path.display()))?;
+    }
     let speeds: Vec<SpeedResult> = args.speed.iter().map(read_json).collect::<anyhow::Result<_>>()?;
     write_report(&runs, &speeds, &command_line(), &args.out)?;
     eprintln!("wrote {}", args.out.display());

@@ -11,7 +11,7 @@ use crate::request::{
     with_sampler_steps_name, Subject,
 };
 use crate::{
-    cost, machine, score, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
+    cost, machine, score_policies, task::primary_horizon, BenchError, DatasetSummary, EstimatorResult, EvaluationCost,
     ImportanceSummary, PolicyEstimate, RunSettings, Service, SettingResult, SkippedPolicy, SpeedResult, Task,
     TaskResult,
 };
@@ -139,7 +139,7 @@ async fn evaluate_setting(
             {
                 let reason = c.status().map(|s| s.message().to_string()).unwrap_or_default();
                 log(&format!("  {:<22} skipped: {reason}", target.name));
-                skipped.push(SkippedPolicy { policy: target.name.clone(), reason });
+                skipped.push(SkippedPolicy { policy: target.name.clone(), reason, truth: Some(truth.mean * scale) });
                 continue;
             }
             Err(other) => return Err(other),
@@ -193,10 +193,7 @@ async fn evaluate_setting(
             }),
         });
     }
-    let truths: Vec<f64> = policies.iter().map(|p| p.truth).collect();
-    let estimates: Vec<f64> = policies.iter().map(|p| p.estimate).collect();
-    let intervals: Vec<(f64, f64)> = policies.iter().map(|p| (p.ci_low, p.ci_high)).collect();
-    let metrics = score(&truths, &estimates, &intervals)?;
+    let metrics = score_policies(&policies, &skipped)?;
     Ok(SettingResult {
         horizon: setting.horizon,
         gamma: setting.gamma,

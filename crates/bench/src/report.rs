@@ -238,8 +238,8 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                  and machine (Diff-MB: DSM only, residual MLP 256 × 3, 10k steps of batch 512, Euler–Maruyama \
                  N = 50; MB-Gauss: the Kostrikov & Nachum Gaussian recipe; PDWIS: per-decision weighted \
                  importance sampling). The service's `pdwis`, `wis` and `dr` rows score the eight \
-                 stochastic targets (importance sampling cannot weight the deterministic `base_noise0.0`), so \
-                 their range R is that of those eight.\n",
+                 stochastic targets (importance sampling cannot weight the deterministic `base_noise0.0`); \
+                 their range R is still that of all nine, as for every other row.\n",
             );
         }
         out.push('\n');

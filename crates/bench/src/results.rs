@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Machine, Metrics, Mode};
+use crate::{score, BenchError, Machine, Metrics, Mode};
 
 /// Everything one `bench-ope run` measured.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -135,6 +135,35 @@ pub struct SettingResult {
     pub evaluation: EvaluationCost,
 }
 
+impl BenchResults {
+    /// Scores every setting again ([`SettingResult::rescore`]).
+    pub fn rescore(&mut self) -> Result<(), BenchError> {
+        let estimators = self.tasks.iter_mut().flat_map(|t| &mut t.estimators);
+        for setting in estimators.flat_map(|e| std::iter::once(&mut e.primary).chain(e.secondary.as_mut())) {
+            setting.rescore()?;
+        }
+        Ok(())
+    }
+}
+
+impl SettingResult {
+    /// Scores the estimates again under the current definitions, so the report scores runs of
+    /// every date alike.
+    pub fn rescore(&mut self) -> Result<(), BenchError> {
+        self.metrics = score_policies(&self.policies, &self.skipped)?;
+        Ok(())
+    }
+}
+
+/// Scores `policies`, with the true values of the `skipped` targets (where recorded) in `R`.
+pub fn score_policies(policies: &[PolicyEstimate], skipped: &[SkippedPolicy]) -> Result<Metrics, BenchError> {
+    let truths: Vec<f64> = policies.iter().map(|p| p.truth).collect();
+    let estimates: Vec<f64> = policies.iter().map(|p| p.estimate).collect();
+    let intervals: Vec<(f64, f64)> = policies.iter().map(|p| (p.ci_low, p.ci_high)).collect();
+    let unscored: Vec<f64> = skipped.iter().filter_map(|s| s.truth).collect();
+    score(&truths, &estimates, &intervals, &unscored)
+}
+
 /// One target's estimate beside its true value.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PolicyEstimate {
@@ -179,6 +208,10 @@ pub struct SkippedPolicy {
     pub policy: String,
     /// Why, as the service said it.
     pub reason: String,
+    /// Its true value in the setting's unit: it still counts in the task's range `R`. Runs before
+    /// December 24 did not record it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<f64>,
 }
 
 /// The weights behind an importance-sampling estimate, in the setting's unit.

@@ -4,7 +4,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::BenchError;
 
-/// The scores of one estimator on one task and setting. `R = max V − min V` over the targets.
+/// The scores of one estimator on one task and setting. `R = max V − min V` over all the task's
+/// targets, the ones the estimator could not evaluate included, so that every estimator of a task
+/// is normalised alike.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// Targets scored.
@@ -82,8 +84,14 @@ fn regret_at(k: usize, g: &[f64], estimates: &[f64]) -> f64 {
     1.0 - order.iter().take(k).map(|&i| g[i]).fold(f64::NEG_INFINITY, f64::max)
 }
 
-/// Scores `estimates` (with intervals `(low, high)`) against `truth`, all in the same unit.
-pub fn score(truth: &[f64], estimates: &[f64], intervals: &[(f64, f64)]) -> Result<Metrics, BenchError> {
+/// Scores `estimates` (with intervals `(low, high)`) against `truth`, all in the same unit;
+/// `unscored_truth` holds the true values of the task's other targets, which only widen `R`.
+pub fn score(
+    truth: &[f64],
+    estimates: &[f64],
+    intervals: &[(f64, f64)],
+    unscored_truth: &[f64],
+) -> Result<Metrics, BenchError> {
     let n = truth.len();
     if n < 2 || estimates.len() != n || intervals.len() != n {
         return Err(BenchError::Score(format!(
@@ -92,12 +100,13 @@ pub fn score(truth: &[f64], estimates: &[f64], intervals: &[(f64, f64)]) -> Resu
             intervals.len()
         )));
     }
-    let all = truth.iter().chain(estimates).chain(intervals.iter().flat_map(|(l, h)| [l, h]));
+    let all = truth.iter().chain(unscored_truth).chain(estimates).chain(intervals.iter().flat_map(|(l, h)| [l, h]));
     if all.clone().any(|x| !x.is_finite()) {
         return Err(BenchError::Score("a value, estimate or interval is not finite".into()));
     }
-    let worst = truth.iter().copied().fold(f64::INFINITY, f64::min);
-    let best = truth.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let every_truth = || truth.iter().chain(unscored_truth).copied();
+    let worst = every_truth().fold(f64::INFINITY, f64::min);
+    let best = every_truth().fold(f64::NEG_INFINITY, f64::max);
     let range = best - worst;
     if range <= 0.0 {
         return Err(BenchError::Score("all true values are equal: nothing to normalise by".into()));
@@ -143,7 +152,7 @@ mod tests {
         let truth = [0.0, 5.0, 10.0];
         let estimates = [1.0, 12.0, 7.0];
         let intervals = [(0.5, 1.5), (4.0, 14.0), (6.0, 11.0)];
-        let m = score(&truth, &estimates, &intervals).unwrap();
+        let m = score(&truth, &estimates, &intervals, &[]).unwrap();
         assert_eq!(m.value_range, 10.0);
         assert!((m.abs_error_mean - 11.0 / 3.0).abs() < 1e-12);
         assert_eq!(m.abs_error_median, 3.0);
@@ -161,16 +170,28 @@ mod tests {
 
     #[test]
     fn clips_wild_estimates_at_two() {
-        let m = score(&[0.0, 1.0], &[0.0, 100.0], &[(0.0, 0.0), (0.0, 0.0)]).unwrap();
+        let m = score(&[0.0, 1.0], &[0.0, 100.0], &[(0.0, 0.0), (0.0, 0.0)], &[]).unwrap();
         assert_eq!(m.nae_clipped_mean, 0.5);
         assert_eq!(m.nae_mean, 99.0 / 2.0);
     }
 
     #[test]
+    fn targets_left_unscored_still_set_the_range() {
+        // The third target (true value 20) was not evaluated: R is 20, not 10.
+        let m = score(&[0.0, 10.0], &[2.0, 10.0], &[(0.0, 3.0), (9.0, 11.0)], &[20.0]).unwrap();
+        assert_eq!((m.n, m.value_range), (2, 20.0));
+        assert!((m.nae_mean - 0.05).abs() < 1e-12);
+        // g = [0, 0.5]; the best scored target is half the range short of the best target.
+        assert!((m.regret_at_1 - 0.5).abs() < 1e-12);
+        assert!((m.mean_normalised_width - (0.15 + 0.1) / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
     fn rejects_what_cannot_be_scored() {
-        assert!(score(&[1.0, 1.0], &[0.0, 2.0], &[(0.0, 1.0); 2]).is_err());
-        assert!(score(&[0.0, 1.0], &[f64::NAN, 2.0], &[(0.0, 1.0); 2]).is_err());
-        assert!(score(&[0.0], &[0.0], &[(0.0, 1.0)]).is_err());
+        assert!(score(&[1.0, 1.0], &[0.0, 2.0], &[(0.0, 1.0); 2], &[]).is_err());
+        assert!(score(&[0.0, 1.0], &[f64::NAN, 2.0], &[(0.0, 1.0); 2], &[]).is_err());
+        assert!(score(&[0.0, 1.0], &[0.0, 2.0], &[(0.0, 1.0); 2], &[f64::NAN]).is_err());
+        assert!(score(&[0.0], &[0.0], &[(0.0, 1.0)], &[5.0]).is_err());
     }
 
     #[test]
