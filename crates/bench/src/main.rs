@@ -88,6 +88,12 @@ struct RunArgs {
     /// Seed of training and evaluation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Layer normalisation in FQE's Q-network, `true` or `false` (default: the service's).
+    #[arg(long)]
+    fqe_layer_norm: Option<bool>,
+    /// FQE optimiser steps (default: the mode's).
+    #[arg(long)]
+    fqe_steps: Option<u32>,
     /// Residual MLP width of every CDSB variant (default: the mode's).
     #[arg(long)]
     cdsb_hidden_size: Option<u32>,
@@ -227,6 +233,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.model_dr_rollouts = args.model_dr_rollouts;
     settings.sampler_steps = args.sampler_steps.clone();
     settings.model_error_interval = args.model_error_interval;
+    settings.fqe.layer_norm = args.fqe_layer_norm.or(settings.fqe.layer_norm);
+    settings.fqe.steps = args.fqe_steps.or(settings.fqe.steps);
     settings.cdsb.hidden_size = args.cdsb_hidden_size.or(settings.cdsb.hidden_size);
     settings.cdsb.blocks = args.cdsb_blocks.or(settings.cdsb.blocks);
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);

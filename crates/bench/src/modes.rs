@@ -40,7 +40,12 @@ impl Mode {
                     sigma_max: None,
                     bridge_lr: None,
                 },
-                fqe: FqeSettings { hidden: vec![64, 64], steps: Some(4000), target_update_every: Some(20) },
+                fqe: FqeSettings {
+                    hidden: vec![64, 64],
+                    steps: Some(4000),
+                    target_update_every: Some(20),
+                    layer_norm: None,
+                },
                 rollouts: 200,
                 secondary: false,
                 secondary_rollouts: None,
@@ -114,6 +119,9 @@ pub struct FqeSettings {
     pub steps: Option<u32>,
     /// Steps between target-network copies (at most steps / H, so that the backup spans H).
     pub target_update_every: Option<u32>,
+    /// Layer normalisation in the Q-network (absent from results written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer_norm: Option<bool>,
 }
 
 /// How a run trains and evaluates.

@@ -186,6 +186,7 @@ impl RunSettings {
                 hidden_sizes: self.fqe.hidden.clone(),
                 steps: self.fqe.steps,
                 target_update_every: self.fqe.target_update_every,
+                layer_norm: self.fqe.layer_norm,
                 ..Default::default()
             })),
             seed: self.seed,

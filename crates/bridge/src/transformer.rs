@@ -9,17 +9,15 @@
 //! scaled by `1/sqrt(layers)`, and a zero-initialised head reads one value per target token.
 
 use candle_core::{DType, Module, Result as CResult, Tensor, D};
-use candle_nn::{Embedding, Init, Linear, VarBuilder};
+use candle_nn::{Embedding, Linear, VarBuilder};
 use ope_core::ModelError;
 use serde::{Deserialize, Serialize};
 
 use crate::net::{sinusoid, FrozenPolicy, PolicyNetwork};
 use ope_nn::backend;
 use ope_nn::kernels::{exp_approx, fill_rows, sigmoid, silu_inplace};
-use ope_nn::FrozenLinear;
+use ope_nn::{FrozenLayerNorm, FrozenLinear, LayerNorm};
 
-// PyTorch's `LayerNorm` default, used by CSDI's encoder layers.
-const LAYER_NORM_EPS: f32 = 1e-5;
 // The two input channels of a token: condition value and noisy target value.
 const INPUT_CHANNELS: usize = 2;
 
@@ -83,27 +81,6 @@ impl TransformerConfig {
     }
 }
 
-/// Layer normalisation over the last dimension with `layer_norm_slow`: candle's fused kernel
-/// drops gradients.
-#[derive(Debug, Clone)]
-struct Norm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Norm {
-    fn new(size: usize, vb: VarBuilder) -> CResult<Self> {
-        Ok(Norm {
-            weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?,
-            bias: vb.get_with_hints(size, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> CResult<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, LAYER_NORM_EPS)
-    }
-}
-
 /// One residual layer (keys `time`, `attn_in`, `attn_out`, `norm1`, `ff1`, `ff2`, `norm2`, `mid`,
 /// `side`, `output`).
 #[derive(Debug, Clone)]
@@ -111,10 +88,10 @@ pub struct TransformerLayer {
     time: Linear,
     attn_in: Linear,
     attn_out: Linear,
-    norm1: Norm,
+    norm1: LayerNorm,
     ff1: Linear,
     ff2: Linear,
-    norm2: Norm,
+    norm2: LayerNorm,
     mid: Linear,
     side: Linear,
     output: Linear,
@@ -128,10 +105,10 @@ impl TransformerLayer {
             time: candle_nn::linear(cfg.time_embed, ch, vb.pp("time"))?,
             attn_in: candle_nn::linear(ch, 3 * ch, vb.pp("attn_in"))?,
             attn_out: candle_nn::linear(ch, ch, vb.pp("attn_out"))?,
-            norm1: Norm::new(ch, vb.pp("norm1"))?,
+            norm1: LayerNorm::new(ch, vb.pp("norm1"))?,
             ff1: candle_nn::linear(ch, cfg.feedforward, vb.pp("ff1"))?,
             ff2: candle_nn::linear(cfg.feedforward, ch, vb.pp("ff2"))?,
-            norm2: Norm::new(ch, vb.pp("norm2"))?,
+            norm2: LayerNorm::new(ch, vb.pp("norm2"))?,
             mid: candle_nn::linear(ch, 2 * ch, vb.pp("mid"))?,
             side: candle_nn::linear(cfg.feature_embed + 1, 2 * ch, vb.pp("side"))?,
             output: candle_nn::linear(ch, 2 * ch, vb.pp("output"))?,
@@ -270,20 +247,14 @@ pub struct FrozenTransformer {
 }
 
 #[derive(Debug, Clone)]
-struct FrozenNorm {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-}
-
-#[derive(Debug, Clone)]
 struct FrozenLayer {
     time: FrozenLinear,
     attn_in: FrozenLinear,
     attn_out: FrozenLinear,
-    norm1: FrozenNorm,
+    norm1: FrozenLayerNorm,
     ff1: FrozenLinear,
     ff2: FrozenLinear,
-    norm2: FrozenNorm,
+    norm2: FrozenLayerNorm,
     // `mid` without bias; its bias and the projected side information, `tokens × 2ch`, are added
     // per token.
     mid: FrozenLinear,
@@ -293,25 +264,6 @@ struct FrozenLayer {
 
 fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
     t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>()).map_err(backend)
-}
-
-impl FrozenNorm {
-    fn new(n: &Norm) -> Result<Self, ModelError> {
-        Ok(FrozenNorm { weight: host(&n.weight)?, bias: host(&n.bias)? })
-    }
-
-    /// Normalises every row of `x` in place.
-    fn apply(&self, x: &mut [f32]) {
-        let n = self.weight.len();
-        for row in x.chunks_exact_mut(n) {
-            let mean = row.iter().sum::<f32>() / n as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
-            let inv = 1.0 / (var + LAYER_NORM_EPS).sqrt();
-            for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
-                *v = (*v - mean) * inv * w + b;
-            }
-        }
-    }
 }
 
 // Abramowitz & Stegun 7.1.26: erf to 1.5e-7 absolute error.
@@ -374,10 +326,10 @@ impl FrozenTransformer {
                     time: lin(&l.time)?,
                     attn_in: lin(&l.attn_in)?,
                     attn_out: lin(&l.attn_out)?,
-                    norm1: FrozenNorm::new(&l.norm1)?,
+                    norm1: l.norm1.frozen()?,
                     ff1: lin(&l.ff1)?,
                     ff2: lin(&l.ff2)?,
-                    norm2: FrozenNorm::new(&l.norm2)?,
+                    norm2: l.norm2.frozen()?,
                     mid,
                     token_bias,
                     output: lin(&l.output)?,

@@ -127,6 +127,9 @@ pub struct TrainArgs {
     /// FQE: the discount γ (default 1).
     #[arg(long)]
     pub gamma: Option<f64>,
+    /// FQE: layer normalisation in the Q-network, `true` or `false` (default: the service's).
+    #[arg(long)]
+    pub layer_norm: Option<bool>,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -591,6 +594,7 @@ pub async fn train(args: TrainArgs, out: Output) -> anyhow::Result<()> {
                 gamma: args.gamma,
                 hidden_sizes: args.hidden.clone(),
                 steps: args.steps,
+                layer_norm: args.layer_norm,
                 ..Default::default()
             }))
         }

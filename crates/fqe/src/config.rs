@@ -34,6 +34,12 @@ pub struct FqeConfig {
     pub gamma: f64,
     /// Widths of the ReLU hidden layers (default `[256, 256]`).
     pub hidden_sizes: Vec<usize>,
+    /// Layer normalisation of each hidden layer before its ReLU (default off). It bounds what the
+    /// network can output for inputs far from the data (the output is at most the last layer's
+    /// norm times `√width`), which is where a target's actions send the bootstrap. Models stored
+    /// before the option existed read as off.
+    #[serde(default)]
+    pub layer_norm: bool,
     /// Optimiser steps (default 20 000).
     pub steps: u64,
     /// Transitions per mini-batch, drawn uniformly with replacement (default 256).
@@ -63,6 +69,7 @@ impl Default for FqeConfig {
             horizon: 0,
             gamma: 1.0,
             hidden_sizes: vec![256, 256],
+            layer_norm: false,
             steps: 20_000,
             batch_size: 256,
             learning_rate: 3e-4,
@@ -188,6 +195,13 @@ mod tests {
             vec![f64::INFINITY],
         )
         .unwrap()
+    }
+
+    #[test]
+    fn a_stored_config_without_layer_norm_reads_as_unnormalised() {
+        let stored: FqeConfig = serde_json::from_str(r#"{"horizon": 5, "hidden_sizes": [8]}"#).unwrap();
+        assert!(!stored.layer_norm);
+        assert_eq!((stored.horizon, stored.hidden_sizes.clone()), (5, vec![8]));
     }
 
     #[test]

@@ -151,7 +151,7 @@ impl std::fmt::Debug for FqeModel {
 impl FqeModel {
     pub(crate) fn from_parts(state: FqeModelState, tensors: HashMap<String, Tensor>) -> Result<Self, ModelError> {
         let input = state.observation_dim + state.action_dim + 1;
-        let net = FrozenQNet::new(&state.config.hidden_sizes, input, &tensors)?;
+        let net = FrozenQNet::new(&state.config.hidden_sizes, state.config.layer_norm, input, &tensors)?;
         Ok(FqeModel { state, tensors, net })
     }
 

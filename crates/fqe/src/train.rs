@@ -198,7 +198,7 @@ pub fn train_fqe(
 
     let device = Device::Cpu;
     let varmap = VarMap::new();
-    let net = QNet::new(&config.hidden_sizes, input_dim, VarBuilder::from_varmap(&varmap, DType::F32, &device))
+    let net = QNet::new(&config.hidden_sizes, config.layer_norm, input_dim, VarBuilder::from_varmap(&varmap, DType::F32, &device))
         .map_err(backend)?;
     init_seeded(&varmap, "", &[OUTPUT], &mut stream_rng(seed, Stream::Init, 0))?;
     let params = AdamW { grad_clip: config.grad_clip, ..AdamW::new(config.weight_decay) };
@@ -216,7 +216,7 @@ pub fn train_fqe(
         }
         _ => (0, optimizer.averaged()),
     };
-    let mut target = FrozenQNet::new(&config.hidden_sizes, input_dim, &target_weights)?;
+    let mut target = FrozenQNet::new(&config.hidden_sizes, config.layer_norm, input_dim, &target_weights)?;
 
     let mut policy = config.target().clone();
     let horizon = config.horizon;
@@ -254,7 +254,7 @@ pub fn train_fqe(
         // 3. The target network follows the online one periodically.
         if due(done, config.target_update_every) {
             target_weights = optimizer.averaged();
-            target = FrozenQNet::new(&config.hidden_sizes, input_dim, &target_weights)?;
+            target = FrozenQNet::new(&config.hidden_sizes, config.layer_norm, input_dim, &target_weights)?;
             target_updates += 1;
         }
         // 4. Reports and snapshots.

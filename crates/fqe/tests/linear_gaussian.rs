@@ -76,11 +76,13 @@ fn fqe_recovers_the_closed_form_values_of_the_demo_targets() {
     // less ranks and separates them; 0.15 of the spread is far below the gaps between them.
     let high = exact.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let tolerance = 0.15 * (high - exact.iter().cloned().fold(f64::INFINITY, f64::min));
-    for ((name, target), truth) in targets.iter().zip(&exact) {
-        let model = fit(&data, &small_config(target.to_mlp().unwrap(), HORIZON));
+    // The second target's Q-network is layer-normalised: that variant must pass the same bar.
+    for (((name, target), truth), layer_norm) in targets.iter().zip(&exact).zip([false, true, false]) {
+        let config = FqeConfig { layer_norm, ..small_config(target.to_mlp().unwrap(), HORIZON) };
+        let model = fit(&data, &config);
         let starts = model.start_values(&data.start_observations(), 32, SEED).unwrap();
         let e = fitted_q_estimate(&[starts], &fqe_config(HORIZON)).unwrap();
-        eprintln!("{name}: exact {truth:.3}, fqe {:.3} ± {:.3}", e.value, e.standard_error);
+        eprintln!("{name} (layer norm {layer_norm}): exact {truth:.3}, fqe {:.3} ± {:.3}", e.value, e.standard_error);
         assert!(
             (e.value - truth).abs() < tolerance,
             "{name}: FQE {} vs exact {truth} (tolerance {tolerance})",
@@ -139,6 +141,12 @@ fn doubly_robust_with_the_fitted_q_recovers_the_closed_form_value() {
 
 #[test]
 fn training_resumes_exactly_and_stops_when_asked() {
+    for layer_norm in [false, true] {
+        resumes_exactly_and_stops(layer_norm);
+    }
+}
+
+fn resumes_exactly_and_stops(layer_norm: bool) {
     let (_, data) = logged();
     let policy = LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
     let config = FqeConfig {
@@ -147,6 +155,7 @@ fn training_resumes_exactly_and_stops_when_asked() {
         eval_every: 10,
         target_update_every: 7,
         hidden_sizes: vec![8],
+        layer_norm,
         ..small_config(policy, HORIZON)
     };
     let split = EpisodeSplit::new(data.episode_count(), 0.1, SEED).unwrap();

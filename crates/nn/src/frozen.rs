@@ -22,7 +22,7 @@ pub struct FrozenLinear {
     pub fan_in: usize,
 }
 
-fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
+pub(crate) fn host(t: &Tensor) -> Result<Vec<f32>, ModelError> {
     t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>()).map_err(backend)
 }
 

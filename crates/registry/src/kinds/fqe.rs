@@ -30,6 +30,7 @@ impl ModelKind for FqeKind {
         if !h.hidden_sizes.is_empty() {
             c.hidden_sizes = h.hidden_sizes.iter().map(|&n| n as usize).collect();
         }
+        c.layer_norm = h.layer_norm.unwrap_or(c.layer_norm);
         c.steps = h.steps.map_or(c.steps, u64::from);
         c.batch_size = h.batch_size.map_or(c.batch_size, |v| v as usize);
         c.learning_rate = h.learning_rate.unwrap_or(c.learning_rate);
