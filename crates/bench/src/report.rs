@@ -621,7 +621,9 @@ its own diffusion time (since December 24 runs of 8 rows share one, stratified o
 `docs/bridge-method.md`, \"Stage 0 denoising score matching\"); those runs named their rows `dsm`, renamed so in \
 their `results.json`. Every run before then drew one time per row. A `-w192` suffix marks a residual MLP 192 \
 wide instead of the default 256 (`--cdsb-hidden-size 192`); that run named its rows `cdsb`, renamed so in its \
-`results.json`.\n\n",
+`results.json`. A `-layer-norm` suffix marks FQE, and the DR built on its Q-functions, with layer normalisation in \
+the Q-network (`--fqe-layer-norm true`, `crates/fqe/README.md`); that run named its rows `fqe` and `dr`, renamed \
+so in its `results.json`.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
