@@ -129,8 +129,13 @@ mod tests {
         let dev = Device::Cpu;
         let varmap = VarMap::new();
         let net = QNet::new(&[16, 8], layer_norm, 4, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
-        ope_nn::init_seeded(&varmap, "", &[], &mut ope_core::seeding::stream_rng(3, ope_core::seeding::Stream::Init, 0))
-            .unwrap();
+        ope_nn::init_seeded(
+            &varmap,
+            "",
+            &[],
+            &mut ope_core::seeding::stream_rng(3, ope_core::seeding::Stream::Init, 0),
+        )
+        .unwrap();
         let tensors: HashMap<String, Tensor> =
             varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
         let frozen = FrozenQNet::new(&[16, 8], layer_norm, 4, &tensors).unwrap();

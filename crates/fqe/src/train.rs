@@ -198,8 +198,13 @@ pub fn train_fqe(
 
     let device = Device::Cpu;
     let varmap = VarMap::new();
-    let net = QNet::new(&config.hidden_sizes, config.layer_norm, input_dim, VarBuilder::from_varmap(&varmap, DType::F32, &device))
-        .map_err(backend)?;
+    let net = QNet::new(
+        &config.hidden_sizes,
+        config.layer_norm,
+        input_dim,
+        VarBuilder::from_varmap(&varmap, DType::F32, &device),
+    )
+    .map_err(backend)?;
     init_seeded(&varmap, "", &[OUTPUT], &mut stream_rng(seed, Stream::Init, 0))?;
     let params = AdamW { grad_clip: config.grad_clip, ..AdamW::new(config.weight_decay) };
     let mut optimizer = Trainable::new(&varmap, &[""], params)?;

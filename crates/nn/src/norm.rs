@@ -89,12 +89,18 @@ mod tests {
         let norm = LayerNorm::new(5, VarBuilder::from_varmap(&varmap, DType::F32, &dev).pp("n")).unwrap();
         // A non-trivial scale and shift.
         for (k, v) in varmap.data().lock().unwrap().iter() {
-            let values: Vec<f32> = (0..5).map(|i| if k.ends_with("weight") { 0.5 + i as f32 } else { i as f32 - 2.0 }).collect();
+            let values: Vec<f32> =
+                (0..5).map(|i| if k.ends_with("weight") { 0.5 + i as f32 } else { i as f32 - 2.0 }).collect();
             v.set(&Tensor::from_vec(values, 5, &dev).unwrap()).unwrap();
         }
         let x: Vec<f32> = (0..15).map(|i| (i as f32 * 0.73).sin() * 3.0 + i as f32).collect();
-        let want: Vec<f32> =
-            norm.forward(&Tensor::from_vec(x.clone(), (3, 5), &dev).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = norm
+            .forward(&Tensor::from_vec(x.clone(), (3, 5), &dev).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let tensors: HashMap<String, Tensor> =
             varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
         let frozen = FrozenLayerNorm::from_tensors(&tensors, "n", 5).unwrap();
