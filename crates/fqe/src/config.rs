@@ -35,9 +35,9 @@ pub struct FqeConfig {
     /// Widths of the ReLU hidden layers (default `[256, 256]`).
     pub hidden_sizes: Vec<usize>,
     /// Layer normalisation of each hidden layer before its ReLU (default off). It bounds what the
-    /// network can output for inputs far from the data (the output is at most the last layer's
-    /// norm times `√width`), which is where a target's actions send the bootstrap. Models stored
-    /// before the option existed read as off.
+    /// network can output for inputs far from the data (by the last normalisation's scale and
+    /// shift and the output layer's weights, whatever the input), which is where a target's
+    /// actions send the bootstrap. Models stored before the option existed read as off.
     #[serde(default)]
     pub layer_norm: bool,
     /// Optimiser steps (default 20 000).
