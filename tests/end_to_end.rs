@@ -100,8 +100,8 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let (strong, passive) = (results[0], results[1]);
     assert!(strong.1 > passive.1, "the test assumes strong is the better policy");
 
-    // The same evaluation with model error in the interval: the Monte Carlo interval, widened by
-    // the behaviour policy's model error on the 20 validation episodes (one window of H = 20
+    // The same evaluation with model error in the interval: the bias-aware interval at the
+    // behaviour policy's model error on the 20 validation episodes (one window of H = 20
     // steps from each, and the next ones along them: the episodes run 50 steps, so two each).
     let strong_policy = policies.targets.iter().find(|(n, _)| *n == "strong").expect("demo policy").1.to_mlp().unwrap();
     let with_error = pb::EvaluatePolicyRequest {
@@ -110,12 +110,12 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     };
     let (progress, widened, evaluation_id) = common::evaluate(service.client(), with_error).await.expect("evaluate");
     assert_eq!(widened.value, strong.2, "the same rollouts give the same value");
+    assert_widened_by_the_check(&widened, 2000.0 - 1.0);
     let (interval, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
     let base = bound.base_interval.expect("base interval");
     assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarloAndBehaviorCheck as i32);
     assert_eq!(base.accounts_for, pb::IntervalSource::MonteCarlo as i32);
     assert_eq!((bound.episodes, bound.windows), (20, 40));
-    assert_widened_by_the_check(&interval, &base, &bound);
     // A model fit to 10,000 transitions of this system values the behaviour policy within the
     // same allowance as the targets, so the bound stays small against the value.
     assert!(bound.bound <= allowance(strong.1) + (bound.difference_high - bound.difference), "{bound:?}");
@@ -393,14 +393,25 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
 
 /// `interval` is `base` grown on each side by the behaviour check's bound, the largest gap the
 /// check's interval on the model-minus-logged difference allows.
-fn assert_widened_by_the_check(interval: &pb::Interval, base: &pb::Interval, bound: &pb::ModelErrorBound) {
+fn assert_widened_by_the_check(estimate: &pb::ValueEstimate, degrees_of_freedom: f64) {
+    let interval = estimate.interval.as_ref().expect("interval");
+    let bound = estimate.model_error.as_ref().expect("model error");
+    let base = bound.base_interval.as_ref().expect("base interval");
     assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
     assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
+    // The bias-aware interval at the bound: centred on the estimate, longer than either the bound
+    // or the plain interval, shorter than the plain interval widened by the bound on each side.
+    let se = estimate.standard_error;
+    let half = se * ope_core::bias_aware_critical_value(interval.level, degrees_of_freedom, bound.bound / se);
+    let base_half = (base.high - base.low) / 2.0;
     assert!(
-        (interval.low - (base.low - bound.bound)).abs() < 1e-9
-            && (interval.high - (base.high + bound.bound)).abs() < 1e-9,
-        "{interval:?} is not {base:?} ± {}",
-        bound.bound
+        (interval.low - (estimate.value - half)).abs() < 1e-9 && (interval.high - (estimate.value + half)).abs() < 1e-9,
+        "{interval:?} is not {} ± {half}",
+        estimate.value
+    );
+    assert!(
+        half >= bound.bound.max(base_half) && half <= base_half + bound.bound + 1e-9,
+        "{interval:?} {base:?} {bound:?}"
     );
 }
 
@@ -439,19 +450,19 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
         assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");
         assert!(i.low <= truth && truth <= i.high, "{name}: {truth:.3} outside [{:.3}, {:.3}]", i.low, i.high);
 
-        // With the behaviour check the same ensemble interval widens by the check's bound, which
+        // With the behaviour check the same ensemble interval becomes bias-aware at the check's bound, which
         // the members ran together (the check's rollouts are split among them as the target's are).
         let with_error = pb::EvaluatePolicyRequest {
             include_model_error: true,
             ..common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)
         };
         let (_, widened, _) = common::evaluate(service.client(), with_error).await.expect("evaluate");
+        assert_widened_by_the_check(&widened, 3.0);
         let (wide, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
         let base = bound.base_interval.expect("base interval");
         assert_eq!(wide.accounts_for, pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck as i32);
         assert_eq!((base.low, base.high, base.accounts_for), (i.low, i.high, i.accounts_for), "the same rollouts");
         assert_eq!(widened.value, e.value);
-        assert_widened_by_the_check(&wide, &base, &bound);
     }
     let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
     too_big.ensemble_size = Some(100);

@@ -13,8 +13,8 @@ pub(crate) enum Subject {
     Model(i64, Option<u32>),
     /// Model-based doubly robust: the logged episodes weighted, with that model's Q.
     ModelDr(i64),
-    /// Rollouts through a trained model, the interval widened by the model error its behaviour
-    /// check shows (`include_model_error`).
+    /// Rollouts through a trained model, the interval counting the model error its behaviour
+    /// check shows as a bias bound (`include_model_error`).
     ModelWithError(i64),
     /// Importance sampling (`estimator`) over a dataset's logged episodes.
     Importance {

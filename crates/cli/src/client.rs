@@ -301,8 +301,8 @@ pub struct EvaluateArgs {
     /// beside the server (model-based, an inline MLP policy, a single model; README "Scaling out").
     #[arg(long)]
     pub shards: Option<u32>,
-    /// Widen the interval by the model error the behaviour policy shows on the model's validation
-    /// episodes at this horizon and discount (model-based; README "Error bars").
+    /// Count the model error the behaviour policy shows on the model's validation episodes at this
+    /// horizon and discount in the interval, as a bound on the bias (model-based; README "Error bars").
     #[arg(long)]
     pub model_error: bool,
     /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX

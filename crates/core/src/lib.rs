@@ -41,6 +41,7 @@ pub use estimate::{
 pub use model::{StepOutput, TransitionModel};
 pub use policy::{log_normal_cdf, Activation, DenseLayer, MlpPolicy, OutputTransform, Policy};
 pub use stats::{
-    binomial_cdf, normal_quantile, student_t_quantile, DatasetStats, DimStats, RunningMoments, SummaryStats,
+    bias_aware_critical_value, binomial_cdf, normal_quantile, student_t_quantile, DatasetStats, DimStats,
+    RunningMoments, SummaryStats,
 };
 pub use training::{Checkpoint, ControlFlow, TrainingMonitor, TrainingProgress};

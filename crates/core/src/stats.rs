@@ -172,6 +172,34 @@ pub fn student_t_quantile(p: f64, df: f64) -> f64 {
     StudentsT::new(0.0, 1.0, df).map(|t| t.inverse_cdf(p)).unwrap_or_else(|_| normal_quantile(p))
 }
 
+/// The critical value `c` of a bias-aware interval `estimate ± c · se` (Armstrong & Kolesár,
+/// "Simple and honest confidence intervals in nonparametric regression", 2020): the `c` with
+/// `P(|T + ratio| ≤ c) = level` for `T` Student's t on `df` degrees of freedom (normal when `df` is
+/// infinite), where `ratio = B / se` bounds the estimate's bias in standard errors. It is the
+/// `(1 + level)/2` quantile at `ratio` 0 and tends to `ratio` plus the one-sided `level` quantile
+/// as `ratio` grows: shorter than adding the bias bound to the plain interval, whose coverage at
+/// the largest bias is `(1 + level)/2` instead of `level`.
+pub fn bias_aware_critical_value(level: f64, df: f64, ratio: f64) -> f64 {
+    let ratio = ratio.abs();
+    let plain = student_t_quantile((1.0 + level) / 2.0, df);
+    let t = StudentsT::new(0.0, 1.0, df).ok().filter(|_| df.is_finite());
+    let normal = Normal::standard();
+    let cdf = |x: f64| t.as_ref().map_or_else(|| normal.cdf(x), |t| t.cdf(x));
+    // P(|T + r| ≤ c) grows with c; it is below `level` at the plain quantile (for r > 0) and at
+    // least `level` at r + the plain quantile, so bisection between the two finds c.
+    let covered = |c: f64| cdf(c - ratio) - cdf(-c - ratio);
+    let (mut low, mut high) = (plain, ratio + plain);
+    for _ in 0..100 {
+        let mid = 0.5 * (low + high);
+        if covered(mid) < level {
+            low = mid;
+        } else {
+            high = mid;
+        }
+    }
+    high
+}
+
 /// `P(B ≤ k)` for `B ~ Binomial(n, p)`, `p` in [0, 1].
 pub fn binomial_cdf(k: u64, n: u64, p: f64) -> f64 {
     Binomial::new(p, n).map_or(f64::NAN, |b| b.cdf(k))
@@ -190,6 +218,27 @@ mod tests {
         // Binomial(4, ½): P(B ≤ 1) = (1 + 4)/16.
         assert!((binomial_cdf(1, 4, 0.5) - 5.0 / 16.0).abs() < 1e-12);
         assert_eq!(binomial_cdf(4, 4, 0.3), 1.0);
+    }
+
+    #[test]
+    fn bias_aware_critical_values_match_their_definition() {
+        // No bias: the plain two-sided quantile.
+        assert!((bias_aware_critical_value(0.95, f64::INFINITY, 0.0) - 1.959964).abs() < 1e-5);
+        assert!((bias_aware_critical_value(0.95, 4.0, 0.0) - student_t_quantile(0.975, 4.0)).abs() < 1e-9);
+        // Armstrong & Kolesár's table: cv_0.05(1) = 2.65; the closed form Φ(c − 1) − Φ(−c − 1) = 0.95.
+        let c = bias_aware_critical_value(0.95, f64::INFINITY, 1.0);
+        let phi = |x: f64| Normal::standard().cdf(x);
+        assert!((phi(c - 1.0) - phi(-c - 1.0) - 0.95).abs() < 1e-9 && (c - 2.6461).abs() < 1e-3, "{c}");
+        // Large bias: the bound plus the one-sided quantile, whichever side the bias is on (up to
+        // the far tail's P(T < −2 · 10 − 2.1) ≈ 2e-5 on 4 degrees of freedom).
+        let far = bias_aware_critical_value(0.95, 4.0, -10.0);
+        assert!((far - (10.0 + student_t_quantile(0.95, 4.0))).abs() < 1e-3, "{far}");
+        // Always shorter than adding the bound to the plain interval, and never below it.
+        for ratio in [0.1, 0.5, 1.0, 2.0, 5.0] {
+            let c = bias_aware_critical_value(0.95, 9.0, ratio);
+            let plain = student_t_quantile(0.975, 9.0);
+            assert!(c > plain.max(ratio) && c < ratio + plain, "ratio {ratio}: {c}");
+        }
     }
 
     #[test]

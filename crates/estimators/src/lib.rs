@@ -84,9 +84,9 @@ pub use policy_set::{
     RankedPolicy, DEFAULT_PROBABILITY_DRAWS, MAX_POLICIES, MAX_PROBABILITY_DRAWS, MIN_POLICIES,
 };
 pub use rollout::{
-    check_shards, estimate_from_shards, evaluate, evaluate_ensemble, returns_from_each_start, shard_sizes,
-    simulate_shard, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig, RolloutProgress,
-    Simulated, StateBox, MAX_SHARDS,
+    check_shards, estimate_from_shards, evaluate, evaluate_ensemble, interval_degrees_of_freedom,
+    returns_from_each_start, shard_sizes, simulate_shard, value_estimate_from_returns, EstimateInfo, EvaluationError,
+    RolloutConfig, RolloutProgress, Simulated, StateBox, MAX_SHARDS,
 };
 pub use self_check::{
     behavior_check_rollouts, behavior_value_check, self_check, BehaviorCheckConfig, BehaviorValueCheck,

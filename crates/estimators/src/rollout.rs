@@ -332,7 +332,9 @@ pub fn value_estimate_from_returns(returns: &[f64], info: EstimateInfo) -> Resul
     let mut moments = RunningMoments::default();
     returns.iter().for_each(|&r| moments.push(r));
     let (mean, se) = (moments.mean(), moments.standard_error());
-    let half_width = student_t_quantile((1.0 + info.confidence_level) / 2.0, (returns.len() - 1) as f64) * se;
+    let half_width =
+        student_t_quantile((1.0 + info.confidence_level) / 2.0, interval_degrees_of_freedom(1, returns.len() as u64))
+            * se;
     Ok(ValueEstimate {
         value: mean,
         standard_error: se,
@@ -734,6 +736,16 @@ pub fn estimate_from_shards(
     estimate_from_simulated(kind, config, pooled, wall_time_s)
 }
 
+/// Degrees of freedom of the Student t-interval that [`evaluate_ensemble`] returns for `members`
+/// models and `rollouts` rollouts in all: `K − 1` for an ensemble of `K`, whose spread between
+/// members is the standard error, and `n − 1` for one model's `n` rollouts.
+pub fn interval_degrees_of_freedom(members: usize, rollouts: u64) -> f64 {
+    match members {
+        0 | 1 => rollouts.saturating_sub(1) as f64,
+        k => (k - 1) as f64,
+    }
+}
+
 /// Estimates the value with a bootstrap ensemble of models, so that the interval accounts for
 /// model uncertainty as well as Monte Carlo noise.
 ///
@@ -800,7 +812,8 @@ pub fn evaluate_ensemble(
     member_means.iter().for_each(|&m| moments.push(m));
     let mean = moments.mean();
     let se = (moments.sample_variance() * (1.0 + 1.0 / k as f64)).sqrt();
-    let half_width = student_t_quantile((1.0 + config.confidence_level) / 2.0, (k - 1) as f64) * se;
+    let half_width =
+        student_t_quantile((1.0 + config.confidence_level) / 2.0, interval_degrees_of_freedom(k, total)) * se;
     let n = pooled.len() as f64;
     Ok(ValueEstimate {
         value: mean,

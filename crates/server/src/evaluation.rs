@@ -693,8 +693,9 @@ impl Evaluations {
                 }
             };
             if let Some(check) = check {
-                ope_estimators::add_model_error(&mut estimate, &check)?;
-                tracing::info!(model = %model_id, windows = check.windows, "interval widened by the behaviour check");
+                let degrees_of_freedom = ope_estimators::interval_degrees_of_freedom(members.len(), estimate.rollouts);
+                ope_estimators::add_model_error(&mut estimate, &check, degrees_of_freedom)?;
+                tracing::info!(model = %model_id, windows = check.windows, "interval made bias-aware at the behaviour check's bound");
             }
             Ok(convert::Computed::Policy(Box::new(convert::StoredResult {
                 estimate,
