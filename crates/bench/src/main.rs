@@ -94,6 +94,9 @@ struct RunArgs {
     /// FQE optimiser steps (default: the mode's).
     #[arg(long)]
     fqe_steps: Option<u32>,
+    /// FQE steps between target-network copies (default: the mode's).
+    #[arg(long)]
+    fqe_target_update_every: Option<u32>,
     /// Residual MLP width of every CDSB variant (default: the mode's).
     #[arg(long)]
     cdsb_hidden_size: Option<u32>,
@@ -235,6 +238,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.model_error_interval = args.model_error_interval;
     settings.fqe.layer_norm = args.fqe_layer_norm.or(settings.fqe.layer_norm);
     settings.fqe.steps = args.fqe_steps.or(settings.fqe.steps);
+    settings.fqe.target_update_every = args.fqe_target_update_every.or(settings.fqe.target_update_every);
     settings.cdsb.hidden_size = args.cdsb_hidden_size.or(settings.cdsb.hidden_size);
     settings.cdsb.blocks = args.cdsb_blocks.or(settings.cdsb.blocks);
     settings.cdsb.dsm_steps = args.cdsb_dsm_steps.or(settings.cdsb.dsm_steps);
