@@ -169,9 +169,9 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
              has the details and its command.\n"
         );
         out.push_str(
-            "| task | estimator | NAE mean ± sd over seeds | Spearman (mean) | regret@1 (mean) | coverage (mean) |\n",
+            "| task | estimator | NAE mean ± sd over seeds | Spearman (mean) | regret@1 (mean) | coverage (mean) | width / R (mean) |\n",
         );
-        out.push_str("|---|---|---|---|---|---|\n");
+        out.push_str("|---|---|---|---|---|---|---|\n");
         let mut tasks: Vec<&str> = Vec::new();
         for t in members.iter().flat_map(|r| &r.tasks) {
             if !tasks.contains(&t.task.as_str()) {
@@ -209,25 +209,26 @@ fn seeds_section(out: &mut String, runs: &[BenchResults]) {
                 let of = |f: fn(&Metrics) -> f64| mean_sd(&ms.iter().map(f).collect::<Vec<_>>()).0;
                 let _ = writeln!(
                     out,
-                    "| {task} | {name} ({}) | {} | {} | {:.3} | {:.2} |",
+                    "| {task} | {name} ({}) | {} | {} | {:.3} | {:.2} | {:.2} |",
                     seed_count(ms.len()),
                     mean_pm_sd(nae, sd, ms.len()),
                     opt((!rhos.is_empty()).then(|| mean_sd(&rhos).0), 2),
                     of(|m| m.regret_at_1),
-                    of(|m| m.coverage)
+                    of(|m| m.coverage),
+                    of(|m| m.mean_normalised_width)
                 );
                 task_means.push(nae);
             }
             if mode == Mode::Full {
                 for (_, reference, nae, rho) in PYTORCH_REFERENCES.iter().filter(|r| r.0 == task) {
-                    let _ = writeln!(out, "| {task} | {reference} (reference, one run) | {nae:.3} | {rho:.2} | | |");
+                    let _ = writeln!(out, "| {task} | {reference} (reference, one run) | {nae:.3} | {rho:.2} | | | |");
                 }
             }
         }
         for (name, task_means) in per_estimator.iter().filter(|(_, v)| !v.is_empty()) {
             let _ = writeln!(
                 out,
-                "| median over {} | {name} | {:.3} | | | |",
+                "| median over {} | {name} | {:.3} | | | | |",
                 tasks_count(task_means.len()),
                 median(task_means)
             );
