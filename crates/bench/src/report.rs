@@ -624,7 +624,8 @@ their `results.json`. Every run before then drew one time per row. A `-w192` suf
 wide instead of the default 256 (`--cdsb-hidden-size 192`); that run named its rows `cdsb`, renamed so in its \
 `results.json`. A `-layer-norm` suffix marks FQE, and the DR built on its Q-functions, with layer normalisation in \
 the Q-network (`--fqe-layer-norm true`, `crates/fqe/README.md`); that run named its rows `fqe` and `dr`, renamed \
-so in its `results.json`.\n\n",
+so in its `results.json`. A `-tue50` suffix marks FQE (and its DR) with a target-network copy every 50 steps \
+instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed so in its `results.json`.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
