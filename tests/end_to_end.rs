@@ -110,7 +110,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     };
     let (progress, widened, evaluation_id) = common::evaluate(service.client(), with_error).await.expect("evaluate");
     assert_eq!(widened.value, strong.2, "the same rollouts give the same value");
-    assert_widened_by_the_check(&widened, 2000.0 - 1.0);
+    assert_bias_aware_at_the_check(&widened, 2000.0 - 1.0);
     let (interval, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
     let base = bound.base_interval.expect("base interval");
     assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarloAndBehaviorCheck as i32);
@@ -391,9 +391,9 @@ async fn step_streams_and_mcap_files_store_the_same_dataset_and_pages_cover_all(
     service.shutdown().await.expect("shutdown");
 }
 
-/// `interval` is `base` grown on each side by the behaviour check's bound, the largest gap the
-/// check's interval on the model-minus-logged difference allows.
-fn assert_widened_by_the_check(estimate: &pb::ValueEstimate, degrees_of_freedom: f64) {
+/// The estimate's interval is the bias-aware one at the behaviour check's bound, the largest gap
+/// the check's interval on the model-minus-logged difference allows.
+fn assert_bias_aware_at_the_check(estimate: &pb::ValueEstimate, degrees_of_freedom: f64) {
     let interval = estimate.interval.as_ref().expect("interval");
     let bound = estimate.model_error.as_ref().expect("model error");
     let base = bound.base_interval.as_ref().expect("base interval");
@@ -457,7 +457,7 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
             ..common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)
         };
         let (_, widened, _) = common::evaluate(service.client(), with_error).await.expect("evaluate");
-        assert_widened_by_the_check(&widened, 3.0);
+        assert_bias_aware_at_the_check(&widened, 3.0);
         let (wide, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
         let base = bound.base_interval.expect("base interval");
         assert_eq!(wide.accounts_for, pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck as i32);

@@ -828,7 +828,8 @@ fn print_estimate(policy_name: &str, evaluated: ope_client::Evaluated) -> anyhow
         let base = m.base_interval.unwrap_or_default();
         println!(
             "  model error: the behaviour policy's model − logged value {:+.4} [{:+.4}, {:+.4}] over {} windows of {} \
-             validation episodes widened the interval by {:.4} on each side (rollouts alone: [{:.4}, {:.4}])",
+             validation episodes bound the bias by {:.4}; the interval is the bias-aware one at that bound (rollouts alone: \
+             [{:.4}, {:.4}])",
             m.difference, m.difference_low, m.difference_high, m.windows, m.episodes, m.bound, base.low, base.high
         );
     }

@@ -72,9 +72,9 @@ fn solve3(mut m: [[f64; 3]; 3], mut v: [f64; 3]) -> [f64; 3] {
         m.swap(col, pivot);
         v.swap(col, pivot);
         for row in col + 1..3 {
-            let f = m[row][col] / m[col][col];
-            for k in col..3 {
-                m[row][k] -= f * m[col][k];
+            let (f, pivot_row) = (m[row][col] / m[col][col], m[col]);
+            for (x, p) in m[row].iter_mut().zip(pivot_row).skip(col) {
+                *x -= f * p;
             }
             v[row] -= f * v[col];
         }
