@@ -397,6 +397,8 @@ fn assert_bias_aware_at_the_check(estimate: &pb::ValueEstimate, degrees_of_freed
     let interval = estimate.interval.as_ref().expect("interval");
     let bound = estimate.model_error.as_ref().expect("model error");
     let base = bound.base_interval.as_ref().expect("base interval");
+    assert_eq!(interval.method, pb::IntervalMethod::BiasAware as i32);
+    assert_eq!(base.method, pb::IntervalMethod::StudentT as i32);
     assert!(bound.difference_low <= bound.difference && bound.difference <= bound.difference_high, "{bound:?}");
     assert_eq!(bound.bound, bound.difference_low.abs().max(bound.difference_high.abs()));
     // The bias-aware interval at the bound: centred on the estimate, longer than either the bound

@@ -48,6 +48,10 @@ pub enum IntervalMethod {
     /// Two order statistics of the sample chosen by the binomial distribution: distribution-free,
     /// with coverage at least the level for a continuous distribution.
     OrderStatistics,
+    /// `estimate ± c · se` with `c` the bias-aware critical value at a bound on the bias
+    /// ([`crate::bias_aware_critical_value`], Armstrong & Kolesár 2020): covers at the level for
+    /// any bias within the bound.
+    BiasAware,
 }
 
 /// A two-sided confidence interval.

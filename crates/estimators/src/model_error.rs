@@ -11,7 +11,7 @@
 //! that take actions the behaviour rarely takes see more (`docs/scoring.md` measures how much on
 //! the development data), so the widened interval is a floor on the uncertainty, not a bound.
 
-use ope_core::{bias_aware_critical_value, Interval, IntervalSource, ModelErrorBound, ValueEstimate};
+use ope_core::{bias_aware_critical_value, Interval, IntervalMethod, IntervalSource, ModelErrorBound, ValueEstimate};
 
 use crate::{BehaviorValueCheck, EvaluationError};
 
@@ -58,8 +58,13 @@ pub fn add_model_error(
         true => se * bias_aware_critical_value(base.level, degrees_of_freedom, bound / se),
         false => bound,
     };
-    estimate.interval =
-        Interval { low: estimate.value - half_width, high: estimate.value + half_width, source, ..base };
+    estimate.interval = Interval {
+        low: estimate.value - half_width,
+        high: estimate.value + half_width,
+        source,
+        method: Some(IntervalMethod::BiasAware),
+        ..base
+    };
     estimate.model_error = Some(ModelErrorBound {
         bound,
         difference: difference.mean,
@@ -76,7 +81,6 @@ pub fn add_model_error(
 mod tests {
     use super::*;
     use crate::MeanWithInterval;
-    use ope_core::IntervalMethod;
 
     fn estimate(source: IntervalSource) -> ValueEstimate {
         ValueEstimate {
@@ -121,6 +125,7 @@ mod tests {
         assert_eq!((e.interval.low, e.interval.high), (10.0 - half, 10.0 + half));
         assert!(half < 3.0 + 1.96, "shorter than the plain interval widened by the bound");
         assert_eq!(e.interval.source, IntervalSource::MonteCarloAndBehaviorCheck);
+        assert_eq!(e.interval.method, Some(IntervalMethod::BiasAware));
         let bound = e.model_error.unwrap();
         assert_eq!((bound.bound, bound.difference, bound.windows, bound.episodes), (3.0, -1.0, 30, 10));
         assert_eq!((bound.base_interval.low, bound.base_interval.high), (8.0, 12.0));

@@ -370,6 +370,7 @@ pub(crate) fn interval_method(value: i32) -> Result<Option<IntervalMethod>, ApiE
         Ok(pb::IntervalMethod::EmpiricalBernstein) => Some(IntervalMethod::EmpiricalBernstein),
         Ok(pb::IntervalMethod::BootstrapPercentile) => Some(IntervalMethod::BootstrapPercentile),
         Ok(pb::IntervalMethod::OrderStatistics) => Some(IntervalMethod::OrderStatistics),
+        Ok(pb::IntervalMethod::BiasAware) => Some(IntervalMethod::BiasAware),
         Err(_) => return Err(ApiError::invalid("interval_method", format!("unknown value {value}"))),
     })
 }
@@ -397,6 +398,7 @@ fn interval(i: &Interval, scale: f64) -> pb::Interval {
             Some(IntervalMethod::EmpiricalBernstein) => pb::IntervalMethod::EmpiricalBernstein,
             Some(IntervalMethod::BootstrapPercentile) => pb::IntervalMethod::BootstrapPercentile,
             Some(IntervalMethod::OrderStatistics) => pb::IntervalMethod::OrderStatistics,
+            Some(IntervalMethod::BiasAware) => pb::IntervalMethod::BiasAware,
         } as i32,
         accounts_for: match i.source {
             IntervalSource::MonteCarlo => pb::IntervalSource::MonteCarlo,
