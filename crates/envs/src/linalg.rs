@@ -30,6 +30,10 @@ impl Mat {
         Some(Mat { rows: rows.len(), cols, data: rows.concat() })
     }
 
+    pub fn to_rows(&self) -> Vec<Vec<f64>> {
+        self.data.chunks(self.cols).map(<[f64]>::to_vec).collect()
+    }
+
     pub fn at(&self, i: usize, j: usize) -> f64 {
         self.data[i * self.cols + j]
     }

@@ -161,6 +161,26 @@ impl LinearGaussian {
         .expect("the demo system is valid")
     }
 
+    /// The same rewards, start and time limit with other dynamics `s' = A s + B a + N(0, Σ)`,
+    /// validated as [`LinearGaussian::new`] does: a fitted model of this system.
+    pub fn with_dynamics(
+        &self,
+        a: Vec<Vec<f64>>,
+        b: Vec<Vec<f64>>,
+        noise_cov: Vec<Vec<f64>>,
+    ) -> Result<Self, EnvError> {
+        let (q, r, start_cov) = (self.q.to_rows(), self.r.to_rows(), self.start_cov.to_rows());
+        LinearGaussian::new(a, b, noise_cov, q, r, self.start_mean.clone(), start_cov, self.time_limit)
+    }
+
+    /// The same system started from `N(start_mean, start_cov)`; a zero `start_cov` starts every
+    /// episode at `start_mean`.
+    pub fn with_start(&self, start_mean: Vec<f64>, start_cov: Vec<Vec<f64>>) -> Result<Self, EnvError> {
+        let (a, b, noise_cov) = (self.a.to_rows(), self.b.to_rows(), self.noise_cov.to_rows());
+        let (q, r) = (self.q.to_rows(), self.r.to_rows());
+        LinearGaussian::new(a, b, noise_cov, q, r, start_mean, start_cov, self.time_limit)
+    }
+
     /// The behaviour policy and targets of [`LinearGaussian::demo`]. At H = 50, γ = 1 the exact
     /// values are ordered `strong > behavior > passive > biased`, gaps of many Monte Carlo
     /// standard errors at a thousand episodes.
@@ -553,6 +573,23 @@ mod tests {
         let mut clipped = normalised;
         clipped.action_high = vec![1.0];
         assert!(matches!(LinearPolicy::from_mlp(&clipped), Err(EnvError::NotLinearGaussian(_))));
+    }
+
+    #[test]
+    fn with_dynamics_and_with_start_replace_only_their_parts() {
+        let demo = LinearGaussian::demo();
+        let pi = LinearGaussian::demo_policies().behavior;
+        let same = demo.with_dynamics(demo.a.to_rows(), demo.b.to_rows(), demo.noise_cov.to_rows()).unwrap();
+        assert_eq!(same, demo);
+        let point = demo.with_start(vec![0.5, 0.5], vec![vec![0.0; 2]; 2]).unwrap();
+        assert_eq!((point.a.clone(), point.q.clone(), point.time_limit), (demo.a.clone(), demo.q.clone(), 50));
+        // Without the start's spread the value loses its `tr(Q P)` terms, so it is higher.
+        let (spread, at_point) = (demo.exact_value(&pi, 20, 1.0).unwrap(), point.exact_value(&pi, 20, 1.0).unwrap());
+        assert!(at_point > spread, "{at_point} vs {spread}");
+        let bad = demo.with_dynamics(vec![vec![1.0]], demo.b.to_rows(), demo.noise_cov.to_rows());
+        assert!(matches!(bad, Err(EnvError::InvalidParameter { name: "a" | "b", .. })));
+        let bad_start = demo.with_start(vec![0.0], vec![vec![0.0; 2]; 2]);
+        assert!(matches!(bad_start, Err(EnvError::InvalidParameter { name: "start_mean", .. })));
     }
 
     #[test]

@@ -22,27 +22,10 @@ const START: [f32; 2] = [0.5, 0.5];
 const HORIZON: u32 = 20;
 const GAMMA: f64 = 0.95;
 
-/// The demo's dynamics and rewards from a point start; `a` and `b` replaceable, for the fits.
-fn system_with(a: Vec<Vec<f64>>, b: Vec<Vec<f64>>, noise_cov: Vec<Vec<f64>>) -> LinearGaussian {
-    LinearGaussian::new(
-        a,
-        b,
-        noise_cov,
-        vec![vec![1.0, 0.0], vec![0.0, 1.0]],
-        vec![vec![0.1]],
-        START.iter().map(|&x| x as f64).collect(),
-        vec![vec![0.0, 0.0], vec![0.0, 0.0]],
-        50,
-    )
-    .unwrap()
-}
-
+/// The demo system started at a point, so that every repetition's value is the same number.
 fn system() -> LinearGaussian {
-    system_with(
-        vec![vec![0.9, 0.1], vec![-0.1, 0.9]],
-        vec![vec![0.1], vec![0.5]],
-        vec![vec![0.02, 0.0], vec![0.0, 0.02]],
-    )
+    let start = START.iter().map(|&x| x as f64).collect();
+    LinearGaussian::demo().with_start(start, vec![vec![0.0; 2]; 2]).unwrap()
 }
 
 fn target() -> LinearPolicy {
@@ -118,7 +101,8 @@ fn fit(data: &Dataset, episodes: &[usize]) -> LinearGaussian {
             }
         }
     }
-    system_with(theta.iter().map(|t| vec![t[0], t[1]]).collect(), theta.iter().map(|t| vec![t[2]]).collect(), noise)
+    let (a, b) = (theta.iter().map(|t| vec![t[0], t[1]]).collect(), theta.iter().map(|t| vec![t[2]]).collect());
+    system().with_dynamics(a, b, noise).unwrap()
 }
 
 #[test]

@@ -14,18 +14,10 @@ use ope_estimators::{
 
 const START: [f32; 2] = [0.5, 0.5];
 
+/// The demo system started at a point, so that the exact values are those of one start state.
 fn system() -> LinearGaussian {
-    LinearGaussian::new(
-        vec![vec![0.9, 0.1], vec![-0.1, 0.9]],
-        vec![vec![0.1], vec![0.5]],
-        vec![vec![0.02, 0.0], vec![0.0, 0.02]],
-        vec![vec![1.0, 0.0], vec![0.0, 1.0]],
-        vec![vec![0.1]],
-        START.iter().map(|&x| x as f64).collect(),
-        vec![vec![0.0, 0.0], vec![0.0, 0.0]],
-        50,
-    )
-    .unwrap()
+    let start = START.iter().map(|&x| x as f64).collect();
+    LinearGaussian::demo().with_start(start, vec![vec![0.0; 2]; 2]).unwrap()
 }
 
 /// `a = c · (−0.4, −0.8) s + 0.2 ε`: from doing nothing (c = 0) to the demo's strong controller
