@@ -626,11 +626,11 @@ wide instead of the default 256 (`--cdsb-hidden-size 192`); that run named its r
 the Q-network (`--fqe-layer-norm true`, `crates/fqe/README.md`); that run named its rows `fqe` and `dr`, renamed \
 so in its `results.json`. A `-tue50` suffix marks FQE (and its DR) with a target-network copy every 50 steps \
 instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed so in its `results.json`. A \
-`+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`): \
-the bias-aware interval at the check's bound in `full-gaussian-ensemble5-seed0`, \
-`full-cdsb-model-error-Pendulum-v1-seed0` and later runs; in `full-cdsb-model-error-seed0`, \
-`full-cdsb-ensemble5-seed0` and `full-cdsb-ensemble5-Pendulum-v1-seed0`, made before it, the plain interval \
-widened by the bound on each side (`docs/scoring.md`, \"Intervals\", works the new one out for them).\n\n",
+`+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`), \
+the bias-aware interval at the check's bound; `+model-error-widened` marks the rule before it, the plain \
+interval widened by the bound on each side, in `full-cdsb-model-error-seed0`, `full-cdsb-ensemble5-seed0` and \
+`full-cdsb-ensemble5-Pendulum-v1-seed0`, whose rows were named `+model-error` and are renamed so in their \
+`results.json` (`docs/scoring.md`, \"Intervals\", works the bias-aware one out for them).\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
