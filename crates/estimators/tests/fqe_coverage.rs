@@ -9,6 +9,9 @@
 //! fit to the full data, and the t-interval on the members should cover as well. Each test
 //! accepts a coverage within 3 binomial standard deviations of the nominal 95%.
 
+mod common;
+
+use common::accepted_coverage;
 use ope_envs::{Environment, LinearGaussian};
 use ope_estimators::{fitted_q_estimate, FittedQConfig};
 use rand::rngs::StdRng;
@@ -18,10 +21,6 @@ use rand_distr::{Distribution, Normal};
 const HORIZON: usize = 20;
 const GAMMA: f64 = 0.95;
 const REPETITIONS: usize = 200;
-
-fn tolerance(repetitions: usize) -> f64 {
-    3.0 * (0.95f64 * 0.05 / repetitions as f64).sqrt()
-}
 
 fn config(seed: u64) -> FittedQConfig {
     FittedQConfig { horizon: HORIZON as u32, gamma: GAMMA, confidence_level: 0.95, bootstrap_resamples: 1000, seed }
@@ -48,7 +47,7 @@ fn one_exact_q_covers_the_start_distributions_value() {
     }
     let coverage = covered as f64 / REPETITIONS as f64;
     println!("one exact Q, 100 start states: {covered} of {REPETITIONS} covered ({coverage:.3})");
-    assert!((coverage - 0.95).abs() <= tolerance(REPETITIONS), "{coverage}");
+    assert!(accepted_coverage(REPETITIONS, 0.95).contains(&covered), "{coverage}");
 }
 
 #[test]
@@ -73,5 +72,5 @@ fn an_ensemble_of_q_functions_with_fitting_error_covers_the_value() {
     }
     let coverage = covered as f64 / REPETITIONS as f64;
     println!("{members} Q-functions: {covered} of {REPETITIONS} covered ({coverage:.3})");
-    assert!((coverage - 0.95).abs() <= tolerance(REPETITIONS), "{coverage}");
+    assert!(accepted_coverage(REPETITIONS, 0.95).contains(&covered), "{coverage}");
 }

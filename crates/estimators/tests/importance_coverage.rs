@@ -21,6 +21,9 @@
 //! stays in the hundreds (the test asserts it stays above 50), so the bias is a small fraction
 //! of the standard error and the band is an honest test; at a few dozen episodes it would not be.
 
+mod common;
+
+use common::accepted_coverage;
 use ope_core::{Dataset, Interval};
 use ope_envs::{generate_dataset, ExactQ, LinearGaussian, LinearPolicy};
 use ope_estimators::{doubly_robust, importance_sampling, ControlVariates, ImportanceConfig, Weighting};
@@ -29,13 +32,6 @@ const REPETITIONS: usize = 500;
 const EPISODES: usize = 200;
 const HORIZON: u32 = 10;
 const LEVEL: f64 = 0.95;
-
-/// `(low, high)` of the accepted number of covering repetitions: mean ± 3 sd of Binomial(R, level).
-fn tolerance(repetitions: usize, level: f64) -> (usize, usize) {
-    let r = repetitions as f64;
-    let (mean, sd) = (r * level, (r * level * (1.0 - level)).sqrt());
-    ((mean - 3.0 * sd).ceil() as usize, ((mean + 3.0 * sd).floor() as usize).min(repetitions))
-}
 
 /// A stronger controller with less noise than the behaviour policy (gain [-0.2, -0.4], σ 0.4).
 fn target() -> LinearPolicy {
@@ -88,7 +84,7 @@ fn intervals_cover_the_closed_form_value_at_their_level() {
     let truth = system.exact_value(&target(), HORIZON as usize, 1.0).unwrap();
     let wrong_q = system.exact_q(&behavior, HORIZON as usize, 1.0).unwrap();
     let target_mlp = target().to_mlp().unwrap();
-    let (low, high) = tolerance(REPETITIONS, LEVEL);
+    let (low, high) = accepted_coverage(REPETITIONS, LEVEL).into_inner();
     assert_eq!((low, high), (461, 489));
 
     let names = ["PDWIS", "WIS", "DR", "PDWIS, fitted propensities"];
@@ -184,7 +180,7 @@ fn few_effective_episodes_widen_the_t_interval_instead_of_collapsing_it() {
     let behavior = LinearGaussian::demo_policies().behavior;
     let sharp = LinearPolicy { gain: vec![vec![-0.3, -0.5]], offset: vec![0.0], noise_std: vec![0.2] };
     let truth = system.exact_value(&sharp, HORIZON as usize, 1.0).unwrap();
-    let (low, _) = tolerance(REPETITIONS, LEVEL);
+    let low = *accepted_coverage(REPETITIONS, LEVEL).start();
     assert_eq!(low, 274);
     let (mut covered, mut covered_on_n, mut ess) = (0, 0, 0.0);
     for seed in 0..REPETITIONS as u64 {

@@ -12,6 +12,9 @@
 //! distribution the system's. Each test accepts a coverage within 3 binomial standard deviations
 //! of the nominal 95% at its number of repetitions.
 
+mod common;
+
+use common::accepted_coverage;
 use ope_core::{ControlFlow, Dataset, MlpPolicy, TransitionModel, ValueEstimate};
 use ope_envs::{generate_dataset, LinearGaussian, LinearPolicy};
 use ope_estimators::{evaluate, evaluate_ensemble, RolloutConfig};
@@ -34,10 +37,6 @@ fn target() -> LinearPolicy {
 
 fn behavior() -> LinearPolicy {
     LinearPolicy { gain: vec![vec![-0.2, -0.4]], offset: vec![0.0], noise_std: vec![0.4] }
-}
-
-fn tolerance(repetitions: usize) -> f64 {
-    3.0 * (0.95f64 * 0.05 / repetitions as f64).sqrt()
 }
 
 fn covers(e: &ValueEstimate, truth: f64) -> bool {
@@ -119,7 +118,7 @@ fn the_monte_carlo_interval_of_an_exact_model_covers_at_its_level() {
         .count();
     let coverage = covered as f64 / repetitions as f64;
     println!("exact model: {covered} of {repetitions} covered ({coverage:.3})");
-    assert!((coverage - 0.95).abs() <= tolerance(repetitions), "{coverage}");
+    assert!(accepted_coverage(repetitions, 0.95).contains(&covered), "{coverage}");
 }
 
 #[test]
@@ -144,5 +143,5 @@ fn a_bootstrap_ensemble_of_fitted_models_covers_at_its_level() {
     }
     let coverage = covered as f64 / repetitions as f64;
     println!("bootstrap ensemble of {members}: {covered} of {repetitions} covered ({coverage:.3}), mean width {width:.4}, truth {truth:.4}");
-    assert!((coverage - 0.95).abs() <= tolerance(repetitions), "{coverage}");
+    assert!(accepted_coverage(repetitions, 0.95).contains(&covered), "{coverage}");
 }

@@ -6,6 +6,9 @@
 //! state makes the rollout engine's start distribution exactly the system's and the exact values
 //! are the truth the estimates aim at.
 
+mod common;
+
+use common::accepted_coverage;
 use ope_core::{ControlFlow, MlpPolicy, Policy, TransitionModel};
 use ope_envs::{LinearGaussian, LinearPolicy};
 use ope_estimators::{
@@ -142,7 +145,7 @@ fn policy_set_paired_intervals_cover_the_true_difference() {
         })
         .count();
     println!("covered {covered}/200");
-    assert!((181..=199).contains(&covered), "covered {covered}/200");
+    assert!(accepted_coverage(200, 0.95).contains(&covered), "covered {covered}/200");
 }
 
 #[test]
