@@ -683,7 +683,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         &["include_model_error", "only the model-based estimator"],
         evaluate(&|r| {
             r.estimator = pb::Estimator::Pdwis as i32;
-            r.include_model_error = true;
+            r.include_model_error = Some(true);
         }),
     );
     bad(
@@ -691,7 +691,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         Code::InvalidArgument,
         &["include_model_error", "not available with shards"],
         evaluate(&|r| {
-            r.include_model_error = true;
+            r.include_model_error = Some(true);
             r.shards = Some(2);
         }),
     );
@@ -700,7 +700,7 @@ async fn every_known_bad_input_is_refused_and_changes_nothing() {
         Code::FailedPrecondition,
         &["validation episodes hold a window of 500 steps", "shorter horizon"],
         evaluate(&|r| {
-            r.include_model_error = true;
+            r.include_model_error = Some(true);
             r.horizon = 500;
         }),
     );

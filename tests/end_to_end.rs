@@ -64,7 +64,11 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     for name in ["strong", "passive"] {
         let linear = &policies.targets.iter().find(|(n, _)| *n == name).expect("demo policy").1;
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).expect("closed form");
-        let request = common::request(model_id, name, &linear.to_mlp().expect("mlp"), HORIZON, 2000, 5);
+        // The plain interval first: the rollouts' noise alone.
+        let request = pb::EvaluatePolicyRequest {
+            include_model_error: Some(false),
+            ..common::request(model_id, name, &linear.to_mlp().expect("mlp"), HORIZON, 2000, 5)
+        };
         let (progress, estimate, evaluation_id) = common::evaluate(service.client(), request).await.expect("evaluate");
         assert!(!progress.is_empty(), "progress messages before the estimate");
         let interval = estimate.interval.expect("interval");
@@ -100,15 +104,13 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let (strong, passive) = (results[0], results[1]);
     assert!(strong.1 > passive.1, "the test assumes strong is the better policy");
 
-    // The same evaluation with model error in the interval: the bias-aware interval at the
-    // behaviour policy's model error on the 20 validation episodes (one window of H = 20
-    // steps from each, and the next ones along them: the episodes run 50 steps, so two each).
+    // The same evaluation with the default interval, which adds model error: the bias-aware
+    // interval at the behaviour policy's model error on the 20 validation episodes (one window of
+    // H = 20 steps from each, and the next ones along them: the episodes run 50 steps, so two each).
     let strong_policy = policies.targets.iter().find(|(n, _)| *n == "strong").expect("demo policy").1.to_mlp().unwrap();
-    let with_error = pb::EvaluatePolicyRequest {
-        include_model_error: true,
-        ..common::request(model_id, "strong", &strong_policy, HORIZON, 2000, 5)
-    };
-    let (progress, widened, evaluation_id) = common::evaluate(service.client(), with_error).await.expect("evaluate");
+    let by_default = common::request(model_id, "strong", &strong_policy, HORIZON, 2000, 5);
+    assert_eq!(by_default.include_model_error, None);
+    let (progress, widened, evaluation_id) = common::evaluate(service.client(), by_default).await.expect("evaluate");
     assert_eq!(widened.value, strong.2, "the same rollouts give the same value");
     assert_bias_aware_at_the_check(&widened, 2000.0 - 1.0);
     let (interval, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));
@@ -130,7 +132,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let passive_policy =
         policies.targets.iter().find(|(n, _)| *n == "passive").expect("demo policy").1.to_mlp().unwrap();
     let passive_request = pb::EvaluatePolicyRequest {
-        include_model_error: true,
+        include_model_error: Some(true),
         ..common::request(model_id, "passive", &passive_policy, HORIZON, 2000, 5)
     };
     let (progress, widened, _) = common::evaluate(service.client(), passive_request).await.expect("evaluate");
@@ -152,6 +154,18 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     .await
     .unwrap();
     assert_eq!(again.1.value, strong.2);
+
+    // At a horizon no validation episode spans (they run 50 steps) the default keeps the plain
+    // interval and says so; asking for the check there is refused.
+    let long = common::request(model_id, "strong", &strong_policy, 60, 200, 5);
+    let (_, plain, _) = common::evaluate(service.client(), long.clone()).await.expect("evaluate");
+    assert_eq!(plain.interval.expect("interval").accounts_for, pb::IntervalSource::MonteCarlo as i32);
+    assert_eq!(plain.model_error, None);
+    let refused =
+        common::evaluate(service.client(), pb::EvaluatePolicyRequest { include_model_error: Some(true), ..long })
+            .await
+            .expect_err("no window of 60 steps");
+    assert_eq!(refused.status().map(tonic::Status::code), Some(tonic::Code::FailedPrecondition), "{refused}");
     service.shutdown().await.expect("shutdown");
 }
 
@@ -441,23 +455,19 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
         LinearGaussian::demo_policies().targets.iter().filter(|(n, _)| *n == "strong" || *n == "passive")
     {
         let truth = system.exact_value(linear, HORIZON as usize, 1.0).unwrap();
-        let (_, e, _) = common::evaluate(
-            service.client(),
-            common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6),
-        )
-        .await
-        .expect("evaluate");
+        let plain = pb::EvaluatePolicyRequest {
+            include_model_error: Some(false),
+            ..common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)
+        };
+        let (_, e, _) = common::evaluate(service.client(), plain).await.expect("evaluate");
         let i = e.interval.expect("interval");
         assert_eq!(i.accounts_for, pb::IntervalSource::MonteCarloAndEnsemble as i32);
         assert_eq!(e.estimator, "model-based/gaussian-ensemble-4");
         assert!(i.low <= truth && truth <= i.high, "{name}: {truth:.3} outside [{:.3}, {:.3}]", i.low, i.high);
 
-        // With the behaviour check the same ensemble interval becomes bias-aware at the check's bound, which
-        // the members ran together (the check's rollouts are split among them as the target's are).
-        let with_error = pb::EvaluatePolicyRequest {
-            include_model_error: true,
-            ..common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6)
-        };
+        // With the behaviour check, the default, the same ensemble interval becomes bias-aware at the check's
+        // bound, which the members ran together (the check's rollouts are split among them as the target's are).
+        let with_error = common::request(model_id, name, &linear.to_mlp().unwrap(), HORIZON, 2000, 6);
         let (_, widened, _) = common::evaluate(service.client(), with_error).await.expect("evaluate");
         assert_bias_aware_at_the_check(&widened, 3.0);
         let (wide, bound) = (widened.interval.expect("interval"), widened.model_error.expect("model error"));

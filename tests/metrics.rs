@@ -167,7 +167,11 @@ async fn calls_evaluations_training_and_the_store_are_counted_and_scraped() {
     let trained = client.train(common::gaussian_job(uploaded.id, 60, 3), |_| {}).await.expect("train");
     let policy = ope_envs::LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
     let (rollouts, horizon) = (96, 7);
-    let request = common::request(trained.model.id, "target", &policy, horizon, rollouts, 5);
+    // Without the behaviour check, so that the counters hold this target's rollouts alone.
+    let request = pb::EvaluatePolicyRequest {
+        include_model_error: Some(false),
+        ..common::request(trained.model.id, "target", &policy, horizon, rollouts, 5)
+    };
     let (_, estimate, _) = common::evaluate(client, request).await.expect("evaluate");
 
     let evaluate_ok = call("ope.v1.EvaluationService", "EvaluatePolicy", "server_stream", "OK");

@@ -128,8 +128,9 @@ struct RunArgs {
     #[arg(long, value_delimiter = ',')]
     sampler_steps: Vec<u32>,
     /// Also evaluate every model-based estimator with the model error of its behaviour check in
-    /// the interval (`include_model_error`): one more row each, named `KIND+model-error`, in the
-    /// primary setting only.
+    /// the interval (`include_model_error` true, the service's default): one more row each, named
+    /// `KIND+model-error`, in the primary setting only. The unsuffixed rows ask for the Monte Carlo
+    /// interval alone.
     #[arg(long)]
     model_error_interval: bool,
     /// Output folder for results.json.

@@ -627,7 +627,9 @@ the Q-network (`--fqe-layer-norm true`, `crates/fqe/README.md`); that run named 
 so in its `results.json`. A `-tue50` suffix marks FQE (and its DR) with a target-network copy every 50 steps \
 instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed so in its `results.json`. A \
 `+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`), \
-the bias-aware interval at the check's bound; `+model-error-widened` marks the rule before it, the plain \
+the bias-aware interval at the check's bound, which is the service's default interval for a model-based estimate \
+since December 24; the unsuffixed model-based rows ask for the Monte Carlo interval alone (`include_model_error` \
+false). `+model-error-widened` marks the rule before it, the plain \
 interval widened by the bound on each side, in `full-cdsb-model-error-seed0`, `full-cdsb-ensemble5-seed0` and \
 `full-cdsb-ensemble5-Pendulum-v1-seed0`, whose rows were named `+model-error` and are renamed so in their \
 `results.json` (`docs/scoring.md`, \"Intervals\", works the bias-aware one out for them).\n\n",

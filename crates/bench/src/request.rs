@@ -217,13 +217,15 @@ impl RunSettings {
                 rollouts: self.rollouts,
                 seed: self.seed,
                 sampler_steps,
+                // The plain rows are the Monte Carlo interval alone, whatever the server's default.
+                include_model_error: Some(false),
                 ..request
             },
             Subject::ModelWithError(model_id) => pb::EvaluatePolicyRequest {
                 model_id,
                 rollouts: self.rollouts,
                 seed: self.seed,
-                include_model_error: true,
+                include_model_error: Some(true),
                 ..request
             },
             Subject::ModelDr(model_id) => pb::EvaluatePolicyRequest {

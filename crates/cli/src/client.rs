@@ -302,9 +302,11 @@ pub struct EvaluateArgs {
     #[arg(long)]
     pub shards: Option<u32>,
     /// Count the model error the behaviour policy shows on the model's validation episodes at this
-    /// horizon and discount in the interval, as a bound on the bias (model-based; README "Error bars").
-    #[arg(long)]
-    pub model_error: bool,
+    /// horizon and discount in the interval, as a bound on the bias (model-based; README "Error
+    /// bars"): `true` requires it, `false` gives the Monte Carlo interval alone; unset, the server
+    /// counts it wherever the model's validation episodes allow.
+    #[arg(long, value_name = "BOOL")]
+    pub model_error: Option<bool>,
     /// Policy file: JSON (the linear format of docs/data-format.md or an MlpPolicy), or an ONNX
     /// model of the action mean (`.onnx`, with --noise-std and the bounds; model-based only).
     #[arg(long)]

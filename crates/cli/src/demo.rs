@@ -177,11 +177,10 @@ pub async fn run(args: DemoArgs, out: Output) -> anyhow::Result<()> {
         }
         evaluations.push(DemoEvaluation { policy: name, true_value: truth, covered, estimate: e });
     }
-    let accounts_for = if args.ensemble > 1 {
-        "Monte Carlo noise and model uncertainty (the ensemble's spread)"
-    } else {
-        "Monte Carlo noise only"
-    };
+    let accounts_for = evaluations
+        .first()
+        .and_then(|e| e.estimate.interval)
+        .map_or("nothing (no estimate)", |i| counted(i.accounts_for));
     let wall_seconds = started.elapsed().as_secs_f64();
     let report = DemoReport { dataset: uploaded, job: trained.job, model: trained.model, evaluations, wall_seconds };
     out.emit(&report, || {
@@ -192,4 +191,21 @@ pub async fn run(args: DemoArgs, out: Output) -> anyhow::Result<()> {
 
     service.shutdown().await?;
     Ok(())
+}
+
+/// What an interval counts, in words, from its `accounts_for`.
+fn counted(accounts_for: i32) -> &'static str {
+    use pb::IntervalSource as Source;
+    match Source::try_from(accounts_for).unwrap_or_default() {
+        Source::MonteCarlo => "Monte Carlo noise only",
+        Source::MonteCarloAndEnsemble => "Monte Carlo noise and model uncertainty (the ensemble's spread)",
+        Source::MonteCarloAndBehaviorCheck => {
+            "Monte Carlo noise and the model error the behaviour policy shows on the held-out episodes"
+        }
+        Source::MonteCarloEnsembleAndBehaviorCheck => {
+            "Monte Carlo noise, model uncertainty (the ensemble's spread) and the model error the behaviour policy \
+             shows on the held-out episodes"
+        }
+        _ => "what their accounts_for says",
+    }
 }

@@ -85,7 +85,7 @@ struct Plan {
     sampler_steps: Option<u32>,
     /// Shards to split the rollouts into (more than one: see [`crate::sharded`]).
     shards: Option<u32>,
-    /// What `include_model_error` needs, when the request set it.
+    /// What the behaviour check of `include_model_error` needs, when the interval takes it.
     model_error: Option<ModelErrorInputs>,
 }
 
@@ -111,6 +111,26 @@ impl ModelErrorInputs {
             ModelErrorInputs::Kept(_) => 0,
             ModelErrorInputs::Run { rollouts, .. } => *rollouts,
         }
+    }
+}
+
+/// The validation episodes the behaviour check of `model_id` runs on and the rollouts it takes,
+/// or why it cannot run.
+fn behavior_check_windows(
+    model_id: ModelId,
+    metrics_json: &str,
+    dataset: &ope_core::Dataset,
+    check: &BehaviorCheckConfig,
+    members: usize,
+) -> Result<(Vec<usize>, u64), ApiError> {
+    let held_out = validation_episodes(model_id, metrics_json, dataset)?;
+    match ope_estimators::behavior_check_rollouts(dataset, &held_out, check, members) {
+        0 => Err(ApiError::FailedPrecondition(format!(
+            "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged or ended \
+             by a terminal step): include_model_error needs a shorter horizon",
+            check.horizon
+        ))),
+        rollouts => Ok((held_out, rollouts)),
     }
 }
 
@@ -470,7 +490,7 @@ impl Evaluations {
                 format!("{} exceeds the limit of {MAX_BATCH_SIZE}", config.batch_size),
             ));
         }
-        if r.include_model_error && r.shards.is_some_and(|n| n > 1) {
+        if r.include_model_error == Some(true) && r.shards.is_some_and(|n| n > 1) {
             return Err(ApiError::invalid(
                 "include_model_error",
                 "the behaviour check runs on the server; it is not available with shards",
@@ -509,7 +529,9 @@ impl Evaluations {
             Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        let model_error = if r.include_model_error {
+        // Unset, the check is added where it can run; asked for, it is required.
+        let model_error_required = r.include_model_error == Some(true);
+        let model_error = if r.include_model_error.unwrap_or(shards.is_none()) {
             let check = BehaviorCheckConfig {
                 horizon: config.horizon,
                 gamma: config.gamma,
@@ -525,23 +547,27 @@ impl Evaluations {
                 seed: check.seed,
                 level_bits: check.confidence_level.to_bits(),
             };
-            Some(match self.state.behavior_check(key) {
-                Some(kept) => ModelErrorInputs::Kept(kept),
+            match self.state.behavior_check(key) {
+                Some(kept) => Some(ModelErrorInputs::Kept(kept)),
                 None => {
                     let dataset = self.state.store.load_dataset(record.dataset_id).await?;
-                    let held_out = validation_episodes(model_id, &record.metrics_json, &dataset)?;
                     let members = model.transition_members().map_or(1, |m| m.len());
-                    let rollouts = ope_estimators::behavior_check_rollouts(&dataset, &held_out, &check, members);
-                    if rollouts == 0 {
-                        return Err(ApiError::FailedPrecondition(format!(
-                            "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully \
-                             logged or ended by a terminal step): include_model_error needs a shorter horizon",
-                            config.horizon
-                        )));
+                    let checkable = behavior_check_windows(model_id, &record.metrics_json, &dataset, &check, members);
+                    match checkable {
+                        Ok((held_out, rollouts)) => Some(ModelErrorInputs::Run {
+                            dataset: Box::new(dataset),
+                            held_out,
+                            config: check,
+                            rollouts,
+                            key,
+                        }),
+                        Err(e) if model_error_required => return Err(e),
+                        // By default a model the check cannot run on keeps the plain interval,
+                        // and accounts_for says so.
+                        Err(_) => None,
                     }
-                    ModelErrorInputs::Run { dataset: Box::new(dataset), held_out, config: check, rollouts, key }
                 }
-            })
+            }
         } else {
             None
         };
@@ -1224,7 +1250,7 @@ impl EvaluationService for Evaluations {
             )
             .into());
         }
-        if r.include_model_error && choice != EstimatorChoice::ModelBased {
+        if r.include_model_error == Some(true) && choice != EstimatorChoice::ModelBased {
             return Err(ApiError::invalid(
                 "include_model_error",
                 "only the model-based estimator (ESTIMATOR_MODEL_BASED) adds model error to its interval; the others \
@@ -1319,6 +1345,8 @@ impl EvaluationService for Evaluations {
             start_states: r.start_states.clone(),
             batch_size: r.batch_size,
             sampler_steps: r.sampler_steps,
+            // A set's intervals are on paired differences, which the behaviour check does not bound.
+            include_model_error: Some(false),
             ..Default::default()
         };
         // Refused before waiting for a slot, like every other field.
