@@ -169,6 +169,27 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     service.shutdown().await.expect("shutdown");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_without_validation_episodes_keeps_the_plain_interval_by_default() {
+    let service = common::start_with_worker().await;
+    let client = service.client();
+    // Five episodes: the default 10% validation split holds fewer than the check's 2.
+    let uploaded = client.upload_mcap("tiny", "", &common::mcap_bytes(&common::demo_dataset(5, 2))).await.unwrap();
+    let trained = client.train(common::gaussian_job(uploaded.id, 50, 1), |_| {}).await.expect("train");
+    let policy = LinearGaussian::demo_policies().targets[0].1.to_mlp().unwrap();
+    let request = common::request(trained.model.id, "strong", &policy, HORIZON, 200, 3);
+    let (_, e, _) = common::evaluate(client, request.clone()).await.expect("evaluate");
+    assert_eq!(e.interval.expect("interval").accounts_for, pb::IntervalSource::MonteCarlo as i32);
+    assert_eq!(e.model_error, None);
+    let refused = common::evaluate(client, pb::EvaluatePolicyRequest { include_model_error: Some(true), ..request })
+        .await
+        .expect_err("no validation episodes to check on");
+    let status = refused.status().expect("the service's status");
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    assert!(status.message().contains("train it with a validation split"), "{}", status.message());
+    service.shutdown().await.expect("shutdown");
+}
+
 /// The model's self-check on its 20 validation episodes (10% of 200). The episodes run the time
 /// limit of 50, so both default horizons (50, 200) become 50. A model fit to 10,000 transitions
 /// of this system must value the behaviour policy within the estimation allowance of the logged

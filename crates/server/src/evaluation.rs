@@ -134,6 +134,16 @@ fn behavior_check_windows(
     }
 }
 
+/// The ids of the validation episodes a model's training metrics record.
+fn validation_episode_ids(metrics_json: &str) -> Vec<String> {
+    let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
+    metrics
+        .get("validation_episodes")
+        .and_then(serde_json::Value::as_array)
+        .map(|ids| ids.iter().filter_map(serde_json::Value::as_str).map(str::to_owned).collect())
+        .unwrap_or_default()
+}
+
 /// The validation episodes of a transition model, as indices into its training dataset, from the
 /// ids its training metrics record.
 fn validation_episodes(
@@ -141,12 +151,7 @@ fn validation_episodes(
     metrics_json: &str,
     dataset: &ope_core::Dataset,
 ) -> Result<Vec<usize>, ApiError> {
-    let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
-    let ids: Vec<&str> = metrics
-        .get("validation_episodes")
-        .and_then(serde_json::Value::as_array)
-        .map(|ids| ids.iter().filter_map(serde_json::Value::as_str).collect())
-        .unwrap_or_default();
+    let ids = validation_episode_ids(metrics_json);
     let held_out: Vec<usize> = ids.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)).collect();
     if held_out.len() < 2 {
         return Err(ApiError::FailedPrecondition(format!(
@@ -549,6 +554,9 @@ impl Evaluations {
             };
             match self.state.behavior_check(key) {
                 Some(kept) => Some(ModelErrorInputs::Kept(kept)),
+                // By default, a model trained without a validation split keeps the plain interval
+                // without loading its dataset to find that out.
+                None if !model_error_required && validation_episode_ids(&record.metrics_json).len() < 2 => None,
                 None => {
                     let dataset = self.state.store.load_dataset(record.dataset_id).await?;
                     let members = model.transition_members().map_or(1, |m| m.len());
