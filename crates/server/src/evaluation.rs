@@ -18,7 +18,7 @@ use ope_proto::v1::{
 use ope_registry::{FqeModel, LoadedModel};
 use ope_store::{
     CreatedEvaluation, DatasetId, EvaluationId, EvaluationRecord, EvaluationState, EvaluationSubject, ModelId,
-    RequestKey,
+    ModelRecord, RequestKey,
 };
 use serde::Serialize;
 use tokio::sync::mpsc;
@@ -118,12 +118,12 @@ impl ModelErrorInputs {
 /// or why it cannot run.
 fn behavior_check_windows(
     model_id: ModelId,
-    metrics_json: &str,
+    ids: &[String],
     dataset: &ope_core::Dataset,
     check: &BehaviorCheckConfig,
     members: usize,
 ) -> Result<(Vec<usize>, u64), ApiError> {
-    let held_out = validation_episodes(model_id, metrics_json, dataset)?;
+    let held_out = validation_episodes(model_id, ids, dataset)?;
     match ope_estimators::behavior_check_rollouts(dataset, &held_out, check, members) {
         0 => Err(ApiError::FailedPrecondition(format!(
             "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged or ended \
@@ -146,12 +146,7 @@ fn validation_episode_ids(metrics_json: &str) -> Vec<String> {
 
 /// The validation episodes of a transition model, as indices into its training dataset, from the
 /// ids its training metrics record.
-fn validation_episodes(
-    model_id: ModelId,
-    metrics_json: &str,
-    dataset: &ope_core::Dataset,
-) -> Result<Vec<usize>, ApiError> {
-    let ids = validation_episode_ids(metrics_json);
+fn validation_episodes(model_id: ModelId, ids: &[String], dataset: &ope_core::Dataset) -> Result<Vec<usize>, ApiError> {
     let held_out: Vec<usize> = ids.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)).collect();
     if held_out.len() < 2 {
         return Err(ApiError::FailedPrecondition(format!(
@@ -435,6 +430,53 @@ impl Evaluations {
         })
     }
 
+    /// What the behaviour check of `include_model_error` needs: one kept from before, or the
+    /// episodes and rollouts it takes. Where it cannot run, `required` refuses the request and
+    /// the default keeps the plain interval (`None`), which `accounts_for` then says.
+    async fn model_error_inputs(
+        &self,
+        model_id: ModelId,
+        sampler_steps: Option<u32>,
+        record: &ModelRecord,
+        model: &LoadedModel,
+        config: &RolloutConfig,
+        required: bool,
+    ) -> Result<Option<ModelErrorInputs>, ApiError> {
+        let check = BehaviorCheckConfig {
+            horizon: config.horizon,
+            gamma: config.gamma,
+            rollouts: config.rollouts,
+            seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
+            confidence_level: config.confidence_level,
+        };
+        let key = BehaviorCheckKey {
+            model: (model_id, sampler_steps),
+            horizon: check.horizon,
+            gamma_bits: check.gamma.to_bits(),
+            rollouts: check.rollouts,
+            seed: check.seed,
+            level_bits: check.confidence_level.to_bits(),
+        };
+        if let Some(kept) = self.state.behavior_check(key) {
+            return Ok(Some(ModelErrorInputs::Kept(kept)));
+        }
+        let ids = validation_episode_ids(&record.metrics_json);
+        // A model trained without a validation split is known not to allow the check before its
+        // dataset is loaded.
+        if ids.len() < 2 && !required {
+            return Ok(None);
+        }
+        let dataset = self.state.store.load_dataset(record.dataset_id).await?;
+        let members = model.transition_members().map_or(1, |m| m.len());
+        match behavior_check_windows(model_id, &ids, &dataset, &check, members) {
+            Ok((held_out, rollouts)) => {
+                Ok(Some(ModelErrorInputs::Run { dataset: Box::new(dataset), held_out, config: check, rollouts, key }))
+            }
+            Err(e) if required => Err(e),
+            Err(_) => Ok(None),
+        }
+    }
+
     async fn plan(&self, r: &pb::EvaluatePolicyRequest) -> Result<Plan, ApiError> {
         check_sampler_steps(r.sampler_steps)?;
         if r.dataset_id.is_some() || r.log_weight_clip.is_some() {
@@ -534,50 +576,13 @@ impl Evaluations {
             Some(s) if !s.observations.is_empty() => (given_start_states(s, obs_dim, 1)?, true),
             _ => (self.state.start_states(record.dataset_id).await?, false),
         };
-        // Unset, the check is added where it can run; asked for, it is required.
-        let model_error_required = r.include_model_error == Some(true);
-        let model_error = if r.include_model_error.unwrap_or(shards.is_none()) {
-            let check = BehaviorCheckConfig {
-                horizon: config.horizon,
-                gamma: config.gamma,
-                rollouts: config.rollouts,
-                seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
-                confidence_level: config.confidence_level,
-            };
-            let key = BehaviorCheckKey {
-                model: (model_id, r.sampler_steps),
-                horizon: check.horizon,
-                gamma_bits: check.gamma.to_bits(),
-                rollouts: check.rollouts,
-                seed: check.seed,
-                level_bits: check.confidence_level.to_bits(),
-            };
-            match self.state.behavior_check(key) {
-                Some(kept) => Some(ModelErrorInputs::Kept(kept)),
-                // By default, a model trained without a validation split keeps the plain interval
-                // without loading its dataset to find that out.
-                None if !model_error_required && validation_episode_ids(&record.metrics_json).len() < 2 => None,
-                None => {
-                    let dataset = self.state.store.load_dataset(record.dataset_id).await?;
-                    let members = model.transition_members().map_or(1, |m| m.len());
-                    let checkable = behavior_check_windows(model_id, &record.metrics_json, &dataset, &check, members);
-                    match checkable {
-                        Ok((held_out, rollouts)) => Some(ModelErrorInputs::Run {
-                            dataset: Box::new(dataset),
-                            held_out,
-                            config: check,
-                            rollouts,
-                            key,
-                        }),
-                        Err(e) if model_error_required => return Err(e),
-                        // By default a model the check cannot run on keeps the plain interval,
-                        // and accounts_for says so.
-                        Err(_) => None,
-                    }
-                }
+        // Unset, the check is added where it can run (never to shards); true requires it.
+        let model_error = match r.include_model_error.unwrap_or(shards.is_none()) {
+            true => {
+                let required = r.include_model_error == Some(true);
+                self.model_error_inputs(model_id, r.sampler_steps, &record, &model, &config, required).await?
             }
-        } else {
-            None
+            false => None,
         };
         Ok(Plan {
             permit,
