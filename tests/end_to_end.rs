@@ -156,16 +156,21 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     assert_eq!(again.1.value, strong.2);
 
     // At a horizon no validation episode spans (they run 50 steps) the default keeps the plain
-    // interval and says so; asking for the check there is refused.
+    // interval and says so, every time (the second from the answer kept from the first); asking
+    // for the check there is refused, with the reason found the first time.
     let long = common::request(model_id, "strong", &strong_policy, 60, 200, 5);
-    let (_, plain, _) = common::evaluate(service.client(), long.clone()).await.expect("evaluate");
-    assert_eq!(plain.interval.expect("interval").accounts_for, pb::IntervalSource::MonteCarlo as i32);
-    assert_eq!(plain.model_error, None);
+    for _ in 0..2 {
+        let (_, plain, _) = common::evaluate(service.client(), long.clone()).await.expect("evaluate");
+        assert_eq!(plain.interval.expect("interval").accounts_for, pb::IntervalSource::MonteCarlo as i32);
+        assert_eq!(plain.model_error, None);
+    }
     let refused =
         common::evaluate(service.client(), pb::EvaluatePolicyRequest { include_model_error: Some(true), ..long })
             .await
             .expect_err("no window of 60 steps");
-    assert_eq!(refused.status().map(tonic::Status::code), Some(tonic::Code::FailedPrecondition), "{refused}");
+    let status = refused.status().expect("the service's status");
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    assert!(status.message().contains("hold a window of 60 steps"), "{}", status.message());
     service.shutdown().await.expect("shutdown");
 }
 

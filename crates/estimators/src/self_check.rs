@@ -238,8 +238,17 @@ fn planned_windows(
         let keep = config.rollouts as usize;
         windows = (0..keep).map(|k| windows[k * windows.len() / keep]).collect();
     }
-    let copies = (config.rollouts as usize).div_ceil(windows.len().max(1)).div_ceil(members.max(1)).max(1);
+    if compared_episodes(&windows) < 2 {
+        return (Vec::new(), 0);
+    }
+    let copies = (config.rollouts as usize).div_ceil(windows.len()).div_ceil(members.max(1)).max(1);
     (windows, copies)
+}
+
+/// How many episodes the windows come from: the check's interval is clustered by episode, so it
+/// needs two.
+fn compared_episodes(windows: &[Window]) -> usize {
+    windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len()
 }
 
 /// How many model rollouts [`behavior_value_check`] runs for these inputs (0 when it has too few
@@ -269,8 +278,7 @@ pub fn behavior_value_check(
     on_progress: &mut dyn FnMut(u64) -> ControlFlow,
 ) -> Result<Option<BehaviorValueCheck>, EvaluationError> {
     let (windows, copies) = planned_windows(dataset, held_out, config, members.len());
-    let episodes = windows.iter().map(|w| w.episode).collect::<std::collections::BTreeSet<_>>().len();
-    if episodes < 2 {
+    if windows.is_empty() {
         return Ok(None);
     }
     let logged: Vec<f64> = windows.iter().map(|w| window_return(dataset, w, config.gamma)).collect();
@@ -301,7 +309,7 @@ pub fn behavior_value_check(
     Ok(Some(BehaviorValueCheck {
         horizon: config.horizon,
         gamma: config.gamma,
-        episodes,
+        episodes: compared_episodes(&windows),
         windows: windows.len(),
         logged,
         model: clustered_mean(&model, &clusters, level),
@@ -608,6 +616,32 @@ mod tests {
         let stopped =
             behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |_| ControlFlow::Stop);
         assert!(matches!(stopped, Err(EvaluationError::Cancelled)), "{stopped:?}");
+    }
+
+    #[test]
+    fn a_check_whose_windows_come_from_one_episode_plans_no_rollouts() {
+        let (env, dataset) = data();
+        let behavior = fit_behavior_policy(&dataset).unwrap().policy;
+        let config = BehaviorCheckConfig { horizon: 20, gamma: 1.0, rollouts: 600, seed: 3, confidence_level: 0.95 };
+        let run = |held_out: &[usize], config: &BehaviorCheckConfig| {
+            let planned = behavior_check_rollouts(&dataset, held_out, config, 1);
+            let check = behavior_value_check(
+                &[&env as &dyn TransitionModel],
+                &dataset,
+                held_out,
+                &behavior,
+                config,
+                &mut |_| ControlFlow::Continue,
+            )
+            .unwrap();
+            (planned, check.is_some())
+        };
+        // Many windows of one episode are one cluster: no interval, so nothing to plan.
+        assert_eq!(run(&[4], &config), (0, false));
+        // A budget of one rollout thins two episodes' windows to one.
+        assert_eq!(run(&[4, 5], &BehaviorCheckConfig { rollouts: 1, ..config.clone() }), (0, false));
+        let (planned, ran) = run(&[4, 5], &config);
+        assert!(planned >= 600 && ran, "{planned}");
     }
 
     #[test]

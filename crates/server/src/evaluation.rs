@@ -28,7 +28,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::convert::{EstimatorChoice, TargetPolicy};
 use crate::counting::{counted_members, RolloutCounter};
 use crate::running::{self, Answer, Event, Work};
-use crate::state::{BehaviorCheckKey, ComputeSlot};
+use crate::state::{BehaviorCheckKey, ComputeSlot, KeptBehaviorCheck};
 use crate::{auth, convert, ApiError, AppState};
 
 /// The evaluation service over the shared application state.
@@ -122,14 +122,14 @@ fn behavior_check_windows(
     dataset: &ope_core::Dataset,
     check: &BehaviorCheckConfig,
     members: usize,
-) -> Result<(Vec<usize>, u64), ApiError> {
+) -> Result<(Vec<usize>, u64), String> {
     let held_out = validation_episodes(model_id, ids, dataset)?;
     match ope_estimators::behavior_check_rollouts(dataset, &held_out, check, members) {
-        0 => Err(ApiError::FailedPrecondition(format!(
+        0 => Err(format!(
             "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged or ended \
-             by a terminal step): include_model_error needs a shorter horizon",
-            check.horizon
-        ))),
+             by a terminal step) among the {} rollouts: include_model_error needs a shorter horizon",
+            check.horizon, check.rollouts
+        )),
         rollouts => Ok((held_out, rollouts)),
     }
 }
@@ -146,14 +146,14 @@ fn validation_episode_ids(metrics_json: &str) -> Vec<String> {
 
 /// The validation episodes of a transition model, as indices into its training dataset, from the
 /// ids its training metrics record.
-fn validation_episodes(model_id: ModelId, ids: &[String], dataset: &ope_core::Dataset) -> Result<Vec<usize>, ApiError> {
+fn validation_episodes(model_id: ModelId, ids: &[String], dataset: &ope_core::Dataset) -> Result<Vec<usize>, String> {
     let held_out: Vec<usize> = ids.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)).collect();
     if held_out.len() < 2 {
-        return Err(ApiError::FailedPrecondition(format!(
+        return Err(format!(
             "model {model_id} records {} validation episodes, and include_model_error compares the behaviour policy on at \
              least 2 episodes the model never trained on: train it with a validation split",
             held_out.len()
-        )));
+        ));
     }
     Ok(held_out)
 }
@@ -457,8 +457,11 @@ impl Evaluations {
             seed: check.seed,
             level_bits: check.confidence_level.to_bits(),
         };
-        if let Some(kept) = self.state.behavior_check(key) {
-            return Ok(Some(ModelErrorInputs::Kept(kept)));
+        let cannot_run = |reason: String| if required { Err(ApiError::FailedPrecondition(reason)) } else { Ok(None) };
+        match self.state.behavior_check(key) {
+            Some(KeptBehaviorCheck::Ran(kept)) => return Ok(Some(ModelErrorInputs::Kept(kept))),
+            Some(KeptBehaviorCheck::CannotRun(reason)) => return cannot_run(reason),
+            None => {}
         }
         let ids = validation_episode_ids(&record.metrics_json);
         // A model trained without a validation split is known not to allow the check before its
@@ -472,8 +475,10 @@ impl Evaluations {
             Ok((held_out, rollouts)) => {
                 Ok(Some(ModelErrorInputs::Run { dataset: Box::new(dataset), held_out, config: check, rollouts, key }))
             }
-            Err(e) if required => Err(e),
-            Err(_) => Ok(None),
+            Err(reason) => {
+                self.state.keep_behavior_check(key, KeptBehaviorCheck::CannotRun(reason.clone()));
+                cannot_run(reason)
+            }
         }
     }
 
@@ -723,11 +728,10 @@ impl Evaluations {
                         &mut on_check_progress,
                     )?
                     .ok_or_else(|| {
-                        ApiError::FailedPrecondition(
-                            "the behaviour check found fewer than 2 episodes to compare".into(),
-                        )
+                        // Planning counted its rollouts only where two episodes have windows.
+                        ApiError::Internal("the planned behaviour check found fewer than 2 episodes to compare".into())
                     })?;
-                    state.keep_behavior_check(key, check.clone());
+                    state.keep_behavior_check(key, KeptBehaviorCheck::Ran(check.clone()));
                     Some(check)
                 }
             };

@@ -34,9 +34,18 @@ pub(crate) struct BehaviorCheckKey {
     pub level_bits: u64,
 }
 
+/// What a behaviour check came to for one model at one setting.
+#[derive(Debug, Clone)]
+pub(crate) enum KeptBehaviorCheck {
+    Ran(ope_estimators::BehaviorValueCheck),
+    /// Why it cannot run there (too few validation episodes hold a window of the horizon): a
+    /// default evaluation keeps the plain interval without loading the dataset again.
+    CannotRun(String),
+}
+
 /// Behaviour checks by what they depend on: every target evaluated with model error at one
 /// setting shares one (it does not depend on the target), so only the first pays its rollouts.
-type BehaviorCheckCache = Lru<BehaviorCheckKey, ope_estimators::BehaviorValueCheck>;
+type BehaviorCheckCache = Lru<BehaviorCheckKey, KeptBehaviorCheck>;
 
 /// Behaviour checks kept: each is a few numbers.
 const BEHAVIOR_CHECK_CACHE_SIZE: usize = 1024;
@@ -146,13 +155,14 @@ impl AppState {
         }
     }
 
-    /// A behaviour check computed before for the same model and settings.
-    pub fn behavior_check(&self, key: BehaviorCheckKey) -> Option<ope_estimators::BehaviorValueCheck> {
+    /// What a behaviour check came to before for the same model and settings.
+    pub fn behavior_check(&self, key: BehaviorCheckKey) -> Option<KeptBehaviorCheck> {
         self.behavior_checks.lock().expect("behaviour check cache lock").get(key)
     }
 
-    /// Keeps a behaviour check for later evaluations of the same model at the same settings.
-    pub fn keep_behavior_check(&self, key: BehaviorCheckKey, check: ope_estimators::BehaviorValueCheck) {
+    /// Keeps what a behaviour check came to for later evaluations of the same model at the same
+    /// settings.
+    pub fn keep_behavior_check(&self, key: BehaviorCheckKey, check: KeptBehaviorCheck) {
         self.behavior_checks.lock().expect("behaviour check cache lock").insert(key, check);
     }
 
