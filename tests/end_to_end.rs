@@ -106,7 +106,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
 
     // The same evaluation with the default interval, which adds model error: the bias-aware
     // interval at the behaviour policy's model error on the 20 validation episodes (one window of
-    // H = 20 steps from each, and the next ones along them: the episodes run 50 steps, so two each).
+    // H = 20 steps from each episode's first state, where the evaluation starts too).
     let strong_policy = policies.targets.iter().find(|(n, _)| *n == "strong").expect("demo policy").1.to_mlp().unwrap();
     let by_default = common::request(model_id, "strong", &strong_policy, HORIZON, 2000, 5);
     assert_eq!(by_default.include_model_error, None);
@@ -117,7 +117,7 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     let base = bound.base_interval.expect("base interval");
     assert_eq!(interval.accounts_for, pb::IntervalSource::MonteCarloAndBehaviorCheck as i32);
     assert_eq!(base.accounts_for, pb::IntervalSource::MonteCarlo as i32);
-    assert_eq!((bound.episodes, bound.windows), (20, 40));
+    assert_eq!((bound.episodes, bound.windows), (20, 20));
     // A model fit to 10,000 transitions of this system values the behaviour policy within the
     // same allowance as the targets, so the bound stays small against the value.
     assert!(bound.bound <= allowance(strong.1) + (bound.difference_high - bound.difference), "{bound:?}");
@@ -144,6 +144,15 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
     );
     assert_eq!(progress.last().expect("progress").rollouts_total, 2000, "{progress:?}");
     assert!(strong.2 > passive.2, "the better policy gets the higher estimate: {results:?}");
+    // From given start states, which no window starts at, the check stands in with every window
+    // along the validation episodes (they run 50 steps: two of 20 each).
+    let from_given = pb::EvaluatePolicyRequest {
+        start_states: Some(pb::StartStates { observations: vec![0.0, 0.0] }),
+        ..common::request(model_id, "strong", &strong_policy, HORIZON, 2000, 5)
+    };
+    let (_, given, _) = common::evaluate(service.client(), from_given).await.expect("evaluate");
+    let tiled = given.model_error.expect("model error");
+    assert_eq!((tiled.episodes, tiled.windows), (20, 40));
 
     // Same seed, same answer.
     let linear = &policies.targets[0].1;

@@ -89,6 +89,6 @@ pub use rollout::{
     RolloutConfig, RolloutProgress, Simulated, StateBox, MAX_SHARDS,
 };
 pub use self_check::{
-    behavior_check_rollouts, behavior_value_check, self_check, BehaviorCheckConfig, BehaviorValueCheck,
+    behavior_check_rollouts, behavior_value_check, self_check, BehaviorCheckConfig, BehaviorValueCheck, CheckWindows,
     MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck,
 };

@@ -181,6 +181,8 @@ pub fn self_check(
             rollouts: config.rollouts,
             seed: ope_core::seeding::stream_seed(config.seed, Stream::SelfCheck, index as u64),
             confidence_level: config.confidence_level,
+            // A diagnosis of the model along the held-out episodes.
+            windows: CheckWindows::Tiled,
         };
         let mut on_progress = |_done: u64| if should_stop() { ControlFlow::Stop } else { ControlFlow::Continue };
         if let Some(check) =
@@ -223,6 +225,22 @@ pub struct BehaviorCheckConfig {
     pub seed: u64,
     /// Level of the intervals.
     pub confidence_level: f64,
+    /// Where the windows start.
+    pub windows: CheckWindows,
+}
+
+/// Where the windows of a behaviour-value comparison start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CheckWindows {
+    /// At each episode's first state only: the start states of an evaluation from the dataset's
+    /// episode starts, so the comparison measures the model's error where such an evaluation
+    /// starts. Later windows start in states the episodes reached (on HalfCheetah-v5, a cheetah
+    /// already flipped on its back) and miss the error the model makes on the way there.
+    EpisodeStarts,
+    /// Every `H` steps along each episode: more windows per episode (their average has less of
+    /// the logged returns' noise), from the states the data visits, for a diagnosis of the model
+    /// along the data or an evaluation from other start states.
+    Tiled,
 }
 
 /// The windows and rollouts per window and member that [`behavior_value_check`] will use.
@@ -232,7 +250,7 @@ fn planned_windows(
     config: &BehaviorCheckConfig,
     members: usize,
 ) -> (Vec<Window>, usize) {
-    let mut windows = behavior_windows(dataset, held_out, config.horizon as usize);
+    let mut windows = behavior_windows(dataset, held_out, config.horizon as usize, config.windows);
     if windows.len() as u64 > config.rollouts {
         // Evenly thinned to the rollout budget, one rollout each.
         let keep = config.rollouts as usize;
@@ -330,15 +348,19 @@ struct Window {
 }
 
 /// Consecutive windows of `horizon` steps along each held-out episode, starting at its first
-/// step: every window whose return the log shows, i.e. fully logged or cut short by a terminal
-/// step (after which the return is 0), not by truncation. Many starts per episode average the
-/// logged returns' noise down, and the windows of one episode do not overlap.
-fn behavior_windows(dataset: &Dataset, held_out: &[usize], horizon: usize) -> Vec<Window> {
+/// step (only that one with [`CheckWindows::EpisodeStarts`]): every window whose return the log
+/// shows, i.e. fully logged or cut short by a terminal step (after which the return is 0), not by
+/// truncation. The windows of one episode do not overlap.
+fn behavior_windows(dataset: &Dataset, held_out: &[usize], horizon: usize, starts: CheckWindows) -> Vec<Window> {
     let mut windows = Vec::new();
     for &episode in held_out {
         let range = dataset.episode_range(episode);
         let terminal = dataset.episode_end(episode) == Some(EpisodeEnd::Terminal);
-        for offset in (0..range.len()).step_by(horizon) {
+        let offsets = match starts {
+            CheckWindows::EpisodeStarts => 0..range.len().min(1),
+            CheckWindows::Tiled => 0..range.len(),
+        };
+        for offset in offsets.step_by(horizon) {
             let len = horizon.min(range.len() - offset);
             if len == horizon || terminal {
                 windows.push(Window { episode, first: range.start + offset, len });
@@ -579,10 +601,16 @@ mod tests {
         let length = dataset.episode_range(0).len();
         let held_out: Vec<usize> = (0..30).collect();
         // Truncated episodes: only whole windows, consecutive from the first step.
-        let windows = behavior_windows(&dataset, &held_out, 20);
+        let windows = behavior_windows(&dataset, &held_out, 20, CheckWindows::Tiled);
         assert_eq!(windows.len(), 30 * (length / 20));
         assert!(windows.iter().all(|w| w.len == 20));
         assert_eq!(windows[1].first, windows[0].first + 20);
+        // From episode starts: one window each, at the episode's first step.
+        let starts = behavior_windows(&dataset, &held_out, 20, CheckWindows::EpisodeStarts);
+        assert_eq!(starts.len(), 30);
+        for (w, &episode) in starts.iter().zip(&held_out) {
+            assert_eq!((w.episode, w.first, w.len), (episode, dataset.episode_range(episode).start, 20));
+        }
         let config = SelfCheckConfig { horizons: vec![20], rollouts: 4000, ..Default::default() };
         let check = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
         let c = &check.behavior_value[0];
@@ -600,7 +628,14 @@ mod tests {
         let held_out: Vec<usize> = (0..10).collect();
         let members = [&env as &dyn TransitionModel, &env as &dyn TransitionModel];
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
-        let config = BehaviorCheckConfig { horizon: 20, gamma: 1.0, rollouts: 600, seed: 3, confidence_level: 0.95 };
+        let config = BehaviorCheckConfig {
+            horizon: 20,
+            gamma: 1.0,
+            rollouts: 600,
+            seed: 3,
+            confidence_level: 0.95,
+            windows: CheckWindows::Tiled,
+        };
         let total = behavior_check_rollouts(&dataset, &held_out, &config, members.len());
         let mut reports = Vec::new();
         let check = behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |done| {
@@ -622,7 +657,14 @@ mod tests {
     fn a_check_whose_windows_come_from_one_episode_plans_no_rollouts() {
         let (env, dataset) = data();
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
-        let config = BehaviorCheckConfig { horizon: 20, gamma: 1.0, rollouts: 600, seed: 3, confidence_level: 0.95 };
+        let config = BehaviorCheckConfig {
+            horizon: 20,
+            gamma: 1.0,
+            rollouts: 600,
+            seed: 3,
+            confidence_level: 0.95,
+            windows: CheckWindows::Tiled,
+        };
         let run = |held_out: &[usize], config: &BehaviorCheckConfig| {
             let planned = behavior_check_rollouts(&dataset, held_out, config, 1);
             let check = behavior_value_check(

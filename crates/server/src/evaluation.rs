@@ -8,8 +8,9 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 use futures::{Stream, StreamExt};
 use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
-    BehaviorCheckConfig, ControlProgress, ControlVariates, EvaluationError, FittedQConfig, ImportanceConfig,
-    ModelControlConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig, RolloutProgress, Weighting,
+    BehaviorCheckConfig, CheckWindows, ControlProgress, ControlVariates, EvaluationError, FittedQConfig,
+    ImportanceConfig, ModelControlConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig,
+    RolloutProgress, Weighting,
 };
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -111,6 +112,21 @@ impl ModelErrorInputs {
             ModelErrorInputs::Kept(_) => 0,
             ModelErrorInputs::Run { rollouts, .. } => *rollouts,
         }
+    }
+}
+
+/// The behaviour check of an evaluation with `config`.
+fn behavior_check_config(config: &RolloutConfig, start_states_given: bool) -> BehaviorCheckConfig {
+    BehaviorCheckConfig {
+        horizon: config.horizon,
+        gamma: config.gamma,
+        rollouts: config.rollouts,
+        seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
+        confidence_level: config.confidence_level,
+        // The check measures the model's error from where the evaluation starts: the episodes'
+        // first states, as by default; given start states are not among the logged ones, so
+        // every window along the episodes stands in for them.
+        windows: if start_states_given { CheckWindows::Tiled } else { CheckWindows::EpisodeStarts },
     }
 }
 
@@ -439,16 +455,9 @@ impl Evaluations {
         sampler_steps: Option<u32>,
         record: &ModelRecord,
         model: &LoadedModel,
-        config: &RolloutConfig,
+        check: BehaviorCheckConfig,
         required: bool,
     ) -> Result<Option<ModelErrorInputs>, ApiError> {
-        let check = BehaviorCheckConfig {
-            horizon: config.horizon,
-            gamma: config.gamma,
-            rollouts: config.rollouts,
-            seed: ope_core::seeding::stream_seed(config.seed, ope_core::seeding::Stream::SelfCheck, 0),
-            confidence_level: config.confidence_level,
-        };
         let key = BehaviorCheckKey {
             model: (model_id, sampler_steps),
             horizon: check.horizon,
@@ -456,6 +465,7 @@ impl Evaluations {
             rollouts: check.rollouts,
             seed: check.seed,
             level_bits: check.confidence_level.to_bits(),
+            windows: check.windows,
         };
         let cannot_run = |reason: String| if required { Err(ApiError::FailedPrecondition(reason)) } else { Ok(None) };
         match self.state.behavior_check(key) {
@@ -585,7 +595,8 @@ impl Evaluations {
         let model_error = match r.include_model_error.unwrap_or(shards.is_none()) {
             true => {
                 let required = r.include_model_error == Some(true);
-                self.model_error_inputs(model_id, r.sampler_steps, &record, &model, &config, required).await?
+                let check = behavior_check_config(&config, start_states_given);
+                self.model_error_inputs(model_id, r.sampler_steps, &record, &model, check, required).await?
             }
             false => None,
         };

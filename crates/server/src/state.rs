@@ -23,7 +23,7 @@ use crate::{ApiError, Limits};
 type ModelCache = Lru<(ModelId, Option<u32>), (ModelRecord, LoadedModel)>;
 
 /// What a behaviour check (`include_model_error`) depends on: the model as loaded, and the
-/// check's horizon, discount (its bits), rollouts, seed and level (its bits).
+/// check's horizon, discount (its bits), rollouts, seed, level (its bits) and windows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub(crate) struct BehaviorCheckKey {
     pub model: (ModelId, Option<u32>),
@@ -32,6 +32,7 @@ pub(crate) struct BehaviorCheckKey {
     pub rollouts: u64,
     pub seed: u64,
     pub level_bits: u64,
+    pub windows: ope_estimators::CheckWindows,
 }
 
 /// What a behaviour check came to for one model at one setting.
