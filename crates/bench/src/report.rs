@@ -632,7 +632,11 @@ since December 24; the unsuffixed model-based rows ask for the Monte Carlo inter
 false). `+model-error-widened` marks the rule before it, the plain \
 interval widened by the bound on each side, in `full-cdsb-model-error-seed0`, `full-cdsb-ensemble5-seed0` and \
 `full-cdsb-ensemble5-Pendulum-v1-seed0`, whose rows were named `+model-error` and are renamed so in their \
-`results.json` (`docs/scoring.md`, \"Intervals\", works the bias-aware one out for them).\n\n",
+`results.json` (`docs/scoring.md`, \"Intervals\", works the bias-aware one out for them). `+model-error-tiled` marks \
+the check on windows tiling the validation episodes (one every H steps), its rule until December 25, in the \
+HalfCheetah and Hopper rows made before then (renamed so in their `results.json`); since then it starts at each \
+validation episode's first state, where the evaluations start. Pendulum's episodes are H = 200 steps long, so both \
+rules place the same windows there and its rows keep the name.\n\n",
     );
     let _ =
         writeln!(out, "This file was written by `{report_command}` from the runs' `results.json`. To regenerate it:\n");
