@@ -567,6 +567,18 @@ mod tests {
         }
     }
 
+    /// A behaviour check at H = 20 over windows tiling the episodes.
+    fn tiled_check() -> BehaviorCheckConfig {
+        BehaviorCheckConfig {
+            horizon: 20,
+            gamma: 1.0,
+            rollouts: 600,
+            seed: 3,
+            confidence_level: 0.95,
+            windows: CheckWindows::Tiled,
+        }
+    }
+
     /// 60 episodes of the demo system's behaviour policy; the system itself is a perfect model.
     fn data() -> (LinearGaussian, Dataset) {
         let env = LinearGaussian::demo();
@@ -628,14 +640,7 @@ mod tests {
         let held_out: Vec<usize> = (0..10).collect();
         let members = [&env as &dyn TransitionModel, &env as &dyn TransitionModel];
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
-        let config = BehaviorCheckConfig {
-            horizon: 20,
-            gamma: 1.0,
-            rollouts: 600,
-            seed: 3,
-            confidence_level: 0.95,
-            windows: CheckWindows::Tiled,
-        };
+        let config = tiled_check();
         let total = behavior_check_rollouts(&dataset, &held_out, &config, members.len());
         let mut reports = Vec::new();
         let check = behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |done| {
@@ -657,14 +662,7 @@ mod tests {
     fn a_check_whose_windows_come_from_one_episode_plans_no_rollouts() {
         let (env, dataset) = data();
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
-        let config = BehaviorCheckConfig {
-            horizon: 20,
-            gamma: 1.0,
-            rollouts: 600,
-            seed: 3,
-            confidence_level: 0.95,
-            windows: CheckWindows::Tiled,
-        };
+        let config = tiled_check();
         let run = |held_out: &[usize], config: &BehaviorCheckConfig| {
             let planned = behavior_check_rollouts(&dataset, held_out, config, 1);
             let check = behavior_value_check(
@@ -680,6 +678,10 @@ mod tests {
         };
         // Many windows of one episode are one cluster: no interval, so nothing to plan.
         assert_eq!(run(&[4], &config), (0, false));
+        assert_eq!(
+            run(&[4], &BehaviorCheckConfig { windows: CheckWindows::EpisodeStarts, ..config.clone() }),
+            (0, false)
+        );
         // A budget of one rollout thins two episodes' windows to one.
         assert_eq!(run(&[4, 5], &BehaviorCheckConfig { rollouts: 1, ..config.clone() }), (0, false));
         let (planned, ran) = run(&[4, 5], &config);
