@@ -1,7 +1,7 @@
 //! Malformed requests get the right status and a message that says what was wrong and where,
 //! and nothing already stored is lost or changed.
 
-use ope_integration_tests as common;
+use ope_integration_tests::{self as common, assert_status};
 use ope_proto::v1 as pb;
 use ope_service::Limits;
 use tonic::Code;
@@ -17,15 +17,6 @@ fn step(episode: &str, t: u32, obs: Vec<f32>, reward: f32) -> pb::Step {
         terminal: false,
         truncated: false,
         behavior_log_prob: None,
-    }
-}
-
-fn assert_status<T: std::fmt::Debug>(result: Result<T, impl common::Failure>, code: Code, needles: &[&str]) {
-    let failure = result.expect_err("the request must fail");
-    let status = failure.status();
-    assert_eq!(status.code(), code, "unexpected code for: {}", status.message());
-    for needle in needles {
-        assert!(status.message().contains(needle), "message {:?} should mention {needle:?}", status.message());
     }
 }
 

@@ -174,12 +174,8 @@ async fn mcap_upload_train_and_evaluate_against_the_closed_form() {
         assert_eq!(plain.model_error, None);
     }
     let refused =
-        common::evaluate(service.client(), pb::EvaluatePolicyRequest { include_model_error: Some(true), ..long })
-            .await
-            .expect_err("no window of 60 steps");
-    let status = refused.status().expect("the service's status");
-    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
-    assert!(status.message().contains("hold a window of 60 steps"), "{}", status.message());
+        common::evaluate(service.client(), pb::EvaluatePolicyRequest { include_model_error: Some(true), ..long }).await;
+    common::assert_status(refused, tonic::Code::FailedPrecondition, &["hold a window of 60 steps"]);
     service.shutdown().await.expect("shutdown");
 }
 
@@ -195,12 +191,9 @@ async fn a_model_without_validation_episodes_keeps_the_plain_interval_by_default
     let (_, e, _) = common::evaluate(client, request.clone()).await.expect("evaluate");
     assert_eq!(e.interval.expect("interval").accounts_for, pb::IntervalSource::MonteCarlo as i32);
     assert_eq!(e.model_error, None);
-    let refused = common::evaluate(client, pb::EvaluatePolicyRequest { include_model_error: Some(true), ..request })
-        .await
-        .expect_err("no validation episodes to check on");
-    let status = refused.status().expect("the service's status");
-    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
-    assert!(status.message().contains("train it with a validation split"), "{}", status.message());
+    let refused =
+        common::evaluate(client, pb::EvaluatePolicyRequest { include_model_error: Some(true), ..request }).await;
+    common::assert_status(refused, tonic::Code::FailedPrecondition, &["train it with a validation split"]);
     service.shutdown().await.expect("shutdown");
 }
 

@@ -7,7 +7,7 @@
 
 use ope_core::MlpPolicy;
 use ope_envs::{LinearGaussian, LinearPolicy};
-use ope_integration_tests as common;
+use ope_integration_tests::{self as common, status_of};
 use ope_proto::v1 as pb;
 use tonic::Code;
 
@@ -35,10 +35,6 @@ fn request(
         estimator: estimator as i32,
         ..Default::default()
     }
-}
-
-fn status_of<T: std::fmt::Debug>(result: Result<T, impl common::Failure>) -> tonic::Status {
-    result.expect_err("the request must fail").status().clone()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

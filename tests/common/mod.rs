@@ -53,6 +53,20 @@ impl Failure for ClientError {
     }
 }
 
+/// The status a call that must fail answered with.
+pub fn status_of<T: std::fmt::Debug>(result: Result<T, impl Failure>) -> Status {
+    result.expect_err("the request must fail").status().clone()
+}
+
+/// Asserts that a call failed with `code` and a message that mentions every one of `needles`.
+pub fn assert_status<T: std::fmt::Debug>(result: Result<T, impl Failure>, code: tonic::Code, needles: &[&str]) {
+    let status = status_of(result);
+    assert_eq!(status.code(), code, "unexpected code for: {}", status.message());
+    for needle in needles {
+        assert!(status.message().contains(needle), "message {:?} should mention {needle:?}", status.message());
+    }
+}
+
 /// The demo linear-Gaussian system's logged dataset.
 pub fn demo_dataset(episodes: usize, seed: u64) -> Dataset {
     let mut behavior = LinearGaussian::demo_policies().behavior.to_mlp().expect("behaviour policy");

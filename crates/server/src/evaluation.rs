@@ -458,15 +458,7 @@ impl Evaluations {
         check: BehaviorCheckConfig,
         required: bool,
     ) -> Result<Option<ModelErrorInputs>, ApiError> {
-        let key = BehaviorCheckKey {
-            model: (model_id, sampler_steps),
-            horizon: check.horizon,
-            gamma_bits: check.gamma.to_bits(),
-            rollouts: check.rollouts,
-            seed: check.seed,
-            level_bits: check.confidence_level.to_bits(),
-            windows: check.windows,
-        };
+        let key = BehaviorCheckKey::new((model_id, sampler_steps), &check);
         let cannot_run = |reason: String| if required { Err(ApiError::FailedPrecondition(reason)) } else { Ok(None) };
         match self.state.behavior_check(key) {
             Some(KeptBehaviorCheck::Ran(kept)) => return Ok(Some(ModelErrorInputs::Kept(kept))),

@@ -26,13 +26,28 @@ type ModelCache = Lru<(ModelId, Option<u32>), (ModelRecord, LoadedModel)>;
 /// check's horizon, discount (its bits), rollouts, seed, level (its bits) and windows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub(crate) struct BehaviorCheckKey {
-    pub model: (ModelId, Option<u32>),
-    pub horizon: u32,
-    pub gamma_bits: u64,
-    pub rollouts: u64,
-    pub seed: u64,
-    pub level_bits: u64,
-    pub windows: ope_estimators::CheckWindows,
+    model: (ModelId, Option<u32>),
+    horizon: u32,
+    gamma_bits: u64,
+    rollouts: u64,
+    seed: u64,
+    level_bits: u64,
+    windows: ope_estimators::CheckWindows,
+}
+
+impl BehaviorCheckKey {
+    /// The key of `check` on the model `(id, sampler steps)`.
+    pub fn new(model: (ModelId, Option<u32>), check: &ope_estimators::BehaviorCheckConfig) -> Self {
+        BehaviorCheckKey {
+            model,
+            horizon: check.horizon,
+            gamma_bits: check.gamma.to_bits(),
+            rollouts: check.rollouts,
+            seed: check.seed,
+            level_bits: check.confidence_level.to_bits(),
+            windows: check.windows,
+        }
+    }
 }
 
 /// What a behaviour check came to for one model at one setting.
