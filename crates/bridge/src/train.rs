@@ -70,6 +70,19 @@ struct StageScore {
     forward_loss: Option<f64>,
 }
 
+/// Where a bridge stage's gradients overflowed, ending the bridge training.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct BridgeDivergence {
+    /// The stage that diverged (its weights are discarded).
+    stage: usize,
+    /// Its direction, `backward` or `forward`.
+    direction: String,
+    /// The bridge step (from 0, over all stages) whose gradient was not finite.
+    step: u64,
+    /// The optimiser's message.
+    reason: String,
+}
+
 /// The trainer state written into checkpoints (with the weights in the safetensors blob).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct RunState {
@@ -85,6 +98,9 @@ struct RunState {
     dsm_validation: Vec<(u64, f64)>,
     stages: Vec<StageScore>,
     best_stage: usize,
+    /// Set when a bridge stage diverged; the model then keeps the best stage before it.
+    #[serde(default)]
+    bridge_divergence: Option<BridgeDivergence>,
     adam_steps: [u64; 3],
     head_loss: Option<f64>,
     /// The termination head's Platt scaling and its validation scores, once the heads are done.
@@ -296,6 +312,7 @@ impl Trainer {
             dsm_validation: Vec::new(),
             stages: Vec::new(),
             best_stage: 0,
+            bridge_divergence: None,
             adam_steps: [0; 3],
             head_loss: None,
             termination: None,
@@ -579,8 +596,23 @@ impl Trainer {
             if self.cache.as_ref().map(|c| c.id) != Some(cache_id) {
                 self.cache = Some(self.simulate_cache(backward, cache_id)?);
             }
-            let name = format!("bridge-{stage}/{}", if backward { "backward" } else { "forward" });
-            let value = self.bridge_step(backward, index)?;
+            let direction = if backward { "backward" } else { "forward" };
+            let name = format!("bridge-{stage}/{direction}");
+            let value = match self.bridge_step(backward, index) {
+                // An overflowing gradient means the stage diverged (the optimiser refused the
+                // step): the bridge ends here and the model keeps the best stage scored so far
+                // (stage 0, the DSM model, if none improved on it) rather than failing the job.
+                Err(ModelError::Numeric(reason)) if self.best_stage.is_some() => {
+                    let best = self.best_stage.as_ref().expect("checked by the guard");
+                    self.opt_bwd.load_weights(best)?;
+                    tracing::warn!(stage, direction, step = index, %reason, best_stage = self.state.best_stage,
+                        "bridge stage diverged; keeping the best stage before it");
+                    self.state.bridge_divergence =
+                        Some(BridgeDivergence { stage, direction: direction.into(), step: index, reason });
+                    break;
+                }
+                other => other?,
+            };
             if backward {
                 loss_b.push(value)
             } else {
@@ -810,7 +842,8 @@ impl Trainer {
 
     fn finish(self) -> Result<TrainedCdsb, ModelError> {
         let mut weights = self.opt_heads.averaged();
-        let chosen = if self.cfg.bridge.keep_best { self.best_stage.clone() } else { None };
+        let diverged = self.state.bridge_divergence.is_some();
+        let chosen = if self.cfg.bridge.keep_best || diverged { self.best_stage.clone() } else { None };
         weights.extend(chosen.unwrap_or_else(|| self.opt_bwd.averaged()));
         weights.extend(self.gaussian.iter().flat_map(GaussianReference::prefixed_tensors));
         let mut norm = self.norm.clone();
@@ -836,7 +869,8 @@ impl Trainer {
             "dsm_energy_score": dsm_score,
             "best_bridge_energy_score": best_bridge,
             "bridge_improved": match (dsm_score, best_bridge) { (Some(d), Some(b)) => Some(b < d), _ => None },
-            "selected_stage": if self.cfg.bridge.keep_best { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
+            "selected_stage": if self.cfg.bridge.keep_best || diverged { s.best_stage } else { s.stages.last().map_or(0, |x| x.stage) },
+            "bridge_divergence": s.bridge_divergence,
             "head_validation_loss": s.head_loss,
             "termination": s.termination,
             "reference_model": s.reference_metrics,
@@ -1019,6 +1053,60 @@ mod tests {
         for (step, (f, a)) in fused.iter().zip(&autograd).enumerate() {
             assert!((f - a).abs() <= 1e-4 * a, "step {step}: fused {f} vs autograd {a}");
         }
+    }
+
+    /// Keeps every checkpoint the trainer hands over.
+    struct Checkpoints(Vec<Checkpoint>);
+
+    impl TrainingMonitor for Checkpoints {
+        fn progress(&mut self, _: &TrainingProgress) -> ControlFlow {
+            ControlFlow::Continue
+        }
+        fn checkpoint(&mut self, checkpoint: Checkpoint) {
+            self.0.push(checkpoint);
+        }
+    }
+
+    #[test]
+    fn a_diverging_bridge_stage_ends_the_bridge_at_the_best_stage_before_it() {
+        use ope_core::TransitionModel;
+        let whole = dataset();
+        let data = EpisodeSplit::new(whole.episode_count(), 0.25, 1).unwrap().select(&whole);
+        let mut c = small_config();
+        (c.dsm.steps, c.dsm.eval_every, c.checkpoint_every) = (20, 20, 22);
+        (c.bridge.stages, c.bridge.epochs, c.bridge.steps_per_epoch, c.bridge.cache_trajectories) = (2, 1, 4, 32);
+        let mut saved = Checkpoints(Vec::new());
+        train_cdsb(&data, &c, 5, &mut saved, None).unwrap();
+        // The checkpoint after 20 DSM steps and 2 bridge steps, with the backward policy's live
+        // weights scaled by 1e20: its next forward pass overflows f32, as a diverging stage's does.
+        let mut checkpoint = saved.0.into_iter().find(|k| k.step == 22).expect("a checkpoint in stage 1");
+        let mut tensors = ope_nn::load_tensors(&checkpoint.weights).unwrap();
+        for (name, tensor) in tensors.iter_mut() {
+            if name.starts_with("param.bwd.") {
+                *tensor = (&*tensor * 1e20).unwrap();
+            }
+        }
+        checkpoint.weights = ope_nn::save_tensors(&tensors).unwrap();
+        let diverged = train_cdsb(&data, &c, 5, &mut Checkpoints(Vec::new()), Some(&checkpoint)).unwrap();
+        let divergence = &diverged.metrics["bridge_divergence"];
+        assert_eq!(
+            (divergence["stage"].as_u64(), divergence["direction"].as_str(), divergence["step"].as_u64()),
+            (Some(1), Some("backward"), Some(2))
+        );
+        assert_eq!(diverged.metrics["selected_stage"], 0);
+        assert_eq!(diverged.metrics["stages"].as_array().map(Vec::len), Some(1), "only the DSM stage was scored");
+
+        // The model kept is the DSM model: it samples exactly what the same training without
+        // bridge stages samples.
+        c.bridge.stages = 0;
+        let dsm_only = train_cdsb(&data, &c, 5, &mut Checkpoints(Vec::new()), None).unwrap();
+        assert!(dsm_only.metrics["bridge_divergence"].is_null());
+        let (obs, actions) = (&whole.observations[..8], &whole.actions[..4]);
+        let sample =
+            |m: &CdsbModel| m.step(obs, actions, &mut stream_rng(9, Stream::Metric, 0)).unwrap().next_observations;
+        let kept = sample(&diverged.model);
+        assert!(kept.iter().all(|x| x.is_finite()), "{kept:?}");
+        assert_eq!(kept, sample(&dsm_only.model));
     }
 
     #[test]
