@@ -19,7 +19,8 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::rollout::{
-    check_len, check_policy_and_starts, value_estimate_from_returns, EstimateInfo, EvaluationError, RolloutConfig,
+    check_finite_states, check_len, check_policy_and_starts, value_estimate_from_returns, EstimateInfo,
+    EvaluationError, RolloutConfig,
 };
 
 /// Fewest policies in a set: a ranking needs two.
@@ -217,7 +218,7 @@ fn run_rows(
     let mut alive: Vec<usize> = (0..count).collect();
     let mut returns = vec![0.0f64; count];
     let (mut steps, mut terminated, mut discount) = (0u64, 0u64, 1.0f64);
-    for _ in 0..config.rollout.horizon {
+    for step in 0..config.rollout.horizon {
         let rows = alive.len();
         if rows == 0 {
             break;
@@ -228,6 +229,7 @@ fn run_rows(
         }
         let out = model.step_per_row(&obs, &actions, &mut streams.model)?;
         check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
+        check_finite_states(&out.next_observations, od, step)?;
         check_len("rewards", rows, out.rewards.len(), rows)?;
         check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
         steps += rows as u64;

@@ -62,6 +62,19 @@ pub enum EvaluationError {
         /// Index of the rollout.
         rollout: u64,
     },
+    /// The model sampled a NaN or infinite next state (a model that broke down where the rollout
+    /// took it; without this check the policy would be blamed for acting on the state).
+    #[error(
+        "the model sampled a non-finite next state (dimension {dimension} is {value}) at step {step} of a rollout"
+    )]
+    NonFiniteState {
+        /// The step, from 0.
+        step: u32,
+        /// The first non-finite observation dimension.
+        dimension: usize,
+        /// Its value.
+        value: f32,
+    },
     /// The model failed.
     #[error(transparent)]
     Model(#[from] ModelError),
@@ -404,7 +417,7 @@ fn run_batch(
     let mut returns = vec![0.0f64; count];
     let (mut steps, mut terminated, mut discount) = (0u64, 0u64, 1.0f64);
     let (mut left, mut outside) = (vec![false; count], 0u64);
-    for _ in 0..config.horizon {
+    for step in 0..config.horizon {
         let rows = alive.len();
         if rows == 0 {
             break;
@@ -415,6 +428,7 @@ fn run_batch(
         }
         let out = model.step(&obs, &actions, rng)?;
         check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
+        check_finite_states(&out.next_observations, od, step)?;
         check_len("rewards", rows, out.rewards.len(), rows)?;
         check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
         steps += rows as u64;
@@ -440,6 +454,14 @@ fn run_batch(
     }
     let leaving = left.iter().filter(|&&l| l).count() as u64;
     Ok(BatchResult { returns, steps, terminated, leaving, outside })
+}
+
+/// Refuses a step whose sampled next states (`od` values per row) hold a NaN or infinity.
+pub(crate) fn check_finite_states(next_observations: &[f32], od: usize, step: u32) -> Result<(), EvaluationError> {
+    match next_observations.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(EvaluationError::NonFiniteState { step, dimension: i % od.max(1), value: next_observations[i] }),
+    }
 }
 
 /// Compacts a batch after a step: row `k` of `next` (`od` values) and `alive` (its rollout) stays,
@@ -863,6 +885,43 @@ mod tests {
                 terminal_probs: vec![0.0; obs.len()],
             })
         }
+    }
+
+    /// [`Drift`] that breaks down from state 2 on: its next state there is NaN.
+    struct Breaking;
+
+    impl TransitionModel for Breaking {
+        fn kind(&self) -> &str {
+            "breaking"
+        }
+        fn observation_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(&self, obs: &[f32], act: &[f32], rng: &mut dyn RngCore) -> Result<StepOutput, ModelError> {
+            let mut out = Drift.step(obs, act, rng)?;
+            for (next, s) in out.next_observations.iter_mut().zip(obs) {
+                if *s >= 2.0 {
+                    *next = f32::NAN;
+                }
+            }
+            Ok(out)
+        }
+    }
+
+    #[test]
+    fn a_model_that_samples_a_non_finite_state_fails_the_evaluation_as_the_model() {
+        let mut policy =
+            MlpPolicy::linear(vec![0.0], vec![1.0], vec![vec![1.0]], vec![0.0], vec![0.0], vec![-1.0], vec![1.0])
+                .unwrap();
+        let config = RolloutConfig { horizon: 5, gamma: 1.0, rollouts: 4, ..Default::default() };
+        // States 0, 1, 2, then NaN: the policy would act on the NaN (its weight is 1) and be blamed.
+        let err = evaluate(&Breaking, &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).unwrap_err();
+        assert!(matches!(err, EvaluationError::NonFiniteState { step: 2, dimension: 0, .. }), "{err}");
+        let config = RolloutConfig { horizon: 2, ..config };
+        assert!(evaluate(&Breaking, &mut policy, &[0.0], &config, &mut |_| ControlFlow::Continue).is_ok());
     }
 
     #[test]

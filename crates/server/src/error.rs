@@ -243,7 +243,8 @@ impl ApiError {
                 EvaluationError::Cancelled | EvaluationError::Model(ModelError::Cancelled) => "CANCELLED",
                 EvaluationError::Model(_)
                 | EvaluationError::ModelOutput { .. }
-                | EvaluationError::NonFiniteReturn { .. } => "MODEL_FAILED",
+                | EvaluationError::NonFiniteReturn { .. }
+                | EvaluationError::NonFiniteState { .. } => "MODEL_FAILED",
                 EvaluationError::Policy(PolicyError::Failed(_)) => "REMOTE_POLICY_FAILED",
                 EvaluationError::Policy(PolicyError::TimedOut(_)) => "REMOTE_POLICY_TIMED_OUT",
                 EvaluationError::Policy(_) => "INVALID_POLICY",
@@ -328,10 +329,11 @@ fn model_code(e: &ModelError) -> Code {
 fn evaluation_code(e: &EvaluationError) -> Code {
     match e {
         EvaluationError::Cancelled | EvaluationError::Model(ModelError::Cancelled) => Code::Cancelled,
-        // The model failing mid-rollout, or producing wrong shapes or a non-finite reward.
-        EvaluationError::Model(_) | EvaluationError::ModelOutput { .. } | EvaluationError::NonFiniteReturn { .. } => {
-            Code::Internal
-        }
+        // The model failing mid-rollout, or producing wrong shapes, a non-finite reward or state.
+        EvaluationError::Model(_)
+        | EvaluationError::ModelOutput { .. }
+        | EvaluationError::NonFiniteReturn { .. }
+        | EvaluationError::NonFiniteState { .. } => Code::Internal,
         EvaluationError::Policy(PolicyError::Failed(_)) => Code::Aborted,
         EvaluationError::Policy(PolicyError::TimedOut(_)) => Code::DeadlineExceeded,
         // Importance sampling cannot weight this policy or this data; the message says why.
@@ -515,6 +517,8 @@ mod tests {
         assert_generic(&Status::from(loading), Code::Internal, "stored JSON");
         assert_generic(&status(EvaluationError::Model(ModelError::Backend("oom".into()))), Code::Internal, "oom");
         assert_generic(&status(EvaluationError::NonFiniteReturn { rollout: 5 }), Code::Internal, "rollout 5");
+        let state = EvaluationError::NonFiniteState { step: 7, dimension: 2, value: f32::NAN };
+        assert_generic(&status(state), Code::Internal, "step 7");
         assert_eq!(status(EvaluationError::Policy(PolicyError::Failed("closed".into()))).code(), Code::Aborted);
         let late = EvaluationError::Policy(PolicyError::TimedOut("no actions within 60 s".into()));
         assert_eq!(status(late).code(), Code::DeadlineExceeded);
