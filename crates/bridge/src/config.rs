@@ -312,7 +312,6 @@ pub enum ReferenceMean {
 pub const DEFAULT_SAMPLER: SamplerConfig =
     SamplerConfig::DpmSolver2MSde { steps: 15, schedule: SigmaSchedule::LogUniform };
 
-/// Most steps of a few-step solver.
 /// Most steps a sampler may take ([`SamplerConfig::validate`], [`crate::CdsbModel::with_sampler_steps`]).
 pub const MAX_SAMPLER_STEPS: usize = 1000;
 
