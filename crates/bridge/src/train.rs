@@ -598,20 +598,19 @@ impl Trainer {
             }
             let direction = if backward { "backward" } else { "forward" };
             let name = format!("bridge-{stage}/{direction}");
-            let value = match self.bridge_step(backward, index) {
+            let value = match (self.bridge_step(backward, index), &self.best_stage) {
                 // An overflowing gradient means the stage diverged (the optimiser refused the
                 // step): the bridge ends here and the model keeps the best stage scored so far
-                // (stage 0, the DSM model, if none improved on it) rather than failing the job.
-                Err(ModelError::Numeric(reason)) if self.best_stage.is_some() => {
-                    let best = self.best_stage.as_ref().expect("checked by the guard");
-                    self.opt_bwd.load_weights(best)?;
+                // (stage 0, the DSM model, if none improved on it; `finish` picks it) rather than
+                // failing the job.
+                (Err(ModelError::Numeric(reason)), Some(_)) => {
                     tracing::warn!(stage, direction, step = index, %reason, best_stage = self.state.best_stage,
                         "bridge stage diverged; keeping the best stage before it");
                     self.state.bridge_divergence =
                         Some(BridgeDivergence { stage, direction: direction.into(), step: index, reason });
                     break;
                 }
-                other => other?,
+                (other, _) => other?,
             };
             if backward {
                 loss_b.push(value)

@@ -11,7 +11,7 @@ use ope_core::{ControlFlow, Dataset, EpisodeEnd, Policy, TransitionModel};
 use rand::rngs::StdRng;
 use rand::Rng;
 
-use crate::rollout::{check_finite_states, check_len, check_policy_and_starts, retain_live_rows};
+use crate::rollout::{check_policy_and_starts, check_step_output, retain_live_rows};
 use crate::{ControlVariates, EvaluationError};
 
 /// Settings of [`model_control_variates`].
@@ -230,10 +230,7 @@ impl RowBatch {
                 }
             }
             let out = model.step(&obs, &actions, rng)?;
-            check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
-            check_len("rewards", rows, out.rewards.len(), rows)?;
-            check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
-            check_finite_states(&out.next_observations, od, step)?;
+            check_step_output(&out, rows, od, step)?;
             let mut next = out.next_observations;
             retain_live_rows(&mut next, &mut alive, od, |k, r| {
                 returns[r] += discount * out.rewards[k] as f64;

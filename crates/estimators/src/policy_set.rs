@@ -19,8 +19,8 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::rollout::{
-    check_finite_states, check_len, check_policy_and_starts, value_estimate_from_returns, EstimateInfo,
-    EvaluationError, RolloutConfig,
+    check_policy_and_starts, check_step_output, value_estimate_from_returns, EstimateInfo, EvaluationError,
+    RolloutConfig,
 };
 
 /// Fewest policies in a set: a ranking needs two.
@@ -228,10 +228,7 @@ fn run_rows(
             return Err(EvaluationError::PolicyOutput { rows, got: actions.len(), expected: rows * ad });
         }
         let out = model.step_per_row(&obs, &actions, &mut streams.model)?;
-        check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
-        check_finite_states(&out.next_observations, od, step)?;
-        check_len("rewards", rows, out.rewards.len(), rows)?;
-        check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
+        check_step_output(&out, rows, od, step)?;
         steps += rows as u64;
         let mut next = out.next_observations;
         let mut kept = 0;

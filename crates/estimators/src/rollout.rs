@@ -5,7 +5,7 @@ use std::time::Instant;
 use ope_core::seeding::{stream_rng, stream_seed, Stream};
 use ope_core::{
     student_t_quantile, ControlFlow, DataSupport, Dataset, Interval, IntervalMethod, IntervalSource, ModelError,
-    Policy, PolicyError, RunningMoments, TransitionModel, ValueEstimate,
+    Policy, PolicyError, RunningMoments, StepOutput, TransitionModel, ValueEstimate,
 };
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -427,10 +427,7 @@ fn run_batch(
             return Err(EvaluationError::PolicyOutput { rows, got: actions.len(), expected: rows * ad });
         }
         let out = model.step(&obs, &actions, rng)?;
-        check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
-        check_finite_states(&out.next_observations, od, step)?;
-        check_len("rewards", rows, out.rewards.len(), rows)?;
-        check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
+        check_step_output(&out, rows, od, step)?;
         steps += rows as u64;
         if let Some(support) = &config.support {
             for (k, next) in out.next_observations.chunks_exact(od).enumerate() {
@@ -456,11 +453,18 @@ fn run_batch(
     Ok(BatchResult { returns, steps, terminated, leaving, outside })
 }
 
-/// Refuses a step whose sampled next states (`od` values per row) hold a NaN or infinity.
-pub(crate) fn check_finite_states(next_observations: &[f32], od: usize, step: u32) -> Result<(), EvaluationError> {
-    match next_observations.iter().position(|x| !x.is_finite()) {
+/// Refuses a rollout step's model output for `rows` states of `od` values unless every field has
+/// one entry per row (`od` next-state values) and the next states are finite: a NaN state is the
+/// model breaking down, which the policy acting on it next would otherwise be blamed for.
+pub(crate) fn check_step_output(out: &StepOutput, rows: usize, od: usize, step: u32) -> Result<(), EvaluationError> {
+    check_len("next_observations", rows, out.next_observations.len(), rows * od)?;
+    check_len("rewards", rows, out.rewards.len(), rows)?;
+    check_len("terminal_probs", rows, out.terminal_probs.len(), rows)?;
+    match out.next_observations.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(EvaluationError::NonFiniteState { step, dimension: i % od.max(1), value: next_observations[i] }),
+        Some(i) => {
+            Err(EvaluationError::NonFiniteState { step, dimension: i % od.max(1), value: out.next_observations[i] })
+        }
     }
 }
 
