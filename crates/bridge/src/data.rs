@@ -8,6 +8,8 @@ use ope_gaussian::GaussianModel;
 use ope_nn::{column_moments, column_range, load_tensors, save_tensors, PlattScaling};
 use serde::{Deserialize, Serialize};
 
+use crate::sampler::DenoisedBounds;
+
 /// Affine maps between data units and the standardised units the networks see, fitted on the
 /// training split, plus the range next states are clipped to.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +44,10 @@ pub(crate) struct Normalizer {
     /// `reference.`; absent from models without it.
     #[serde(default)]
     pub gaussian_reference: Option<String>,
+    /// The bounds the sampler keeps its denoised estimates in, from the diffused training
+    /// targets; absent from checkpoints written before them, which sample unbounded.
+    #[serde(default)]
+    pub denoised_bounds: Option<DenoisedBounds>,
 }
 
 /// Prefix of the Gaussian reference model's tensors among a CDSB model's weights.
@@ -246,6 +252,7 @@ impl Normalizer {
             terminal_calibration: None,
             linear_reference: None,
             gaussian_reference: None,
+            denoised_bounds: None,
         }
     }
 

@@ -101,7 +101,7 @@ pub use net::{
 };
 pub use ode::{FewStepMethod, FewStepSampler};
 pub use policy::{BridgeNetwork, BridgeWorkspace, FrozenBridgeNetwork, NetworkKind};
-pub use sampler::{EulerMaruyama, Sampler, SAMPLE_CHUNK};
+pub use sampler::{DenoisedBounds, EulerMaruyama, Sampler, DENOISED_BOUNDS_MARGIN, SAMPLE_CHUNK};
 pub use sde::{Sde, SdeConfig, TimeGrid, VeSde, VpSde};
 pub use train::{energy_score, train_cdsb, TrainedCdsb};
 pub use transformer::{

@@ -34,7 +34,7 @@ struct ModelMeta {
 /// `P(terminal)` from the termination head (both on `(s, a)` and, by default, the sampled `Δ`).
 pub struct CdsbModel {
     config: CdsbConfig,
-    norm: Normalizer,
+    pub(crate) norm: Normalizer,
     weights: HashMap<String, Tensor>,
     backward: FrozenBridgeNetwork,
     reward: FrozenHead,
@@ -118,9 +118,9 @@ impl CdsbModel {
         &self.config
     }
 
-    /// The sampler the model's config selects, on its SDE.
+    /// The sampler the model's config selects, on its SDE, with the model's denoised bounds.
     pub fn sampler(&self) -> Sampler {
-        Sampler::new(&self.config)
+        Sampler::new(&self.config).with_denoised_bounds(self.norm.denoised_bounds.clone())
     }
 
     /// Draws diffused targets `n × observation_dim` (standardised residuals, or what the

@@ -13,7 +13,7 @@ use rand_distr::StandardNormal;
 
 use crate::config::{CdsbConfig, SigmaSchedule};
 use crate::net::FrozenPolicy;
-use crate::sampler::{for_each_chunk, prior_std};
+use crate::sampler::{for_each_chunk, prior_std, DenoisedBounds};
 use crate::sde::{Sde, SdeConfig};
 
 /// ρ of EDM's schedule (Karras et al. 2022, the value they found best for few steps).
@@ -49,6 +49,8 @@ pub struct FewStepSampler {
     pub prior_std: f64,
     /// Diffusion times `r_i` of the σ levels visited, from 1 down to `t0`.
     pub times: Vec<f64>,
+    /// Bounds on the denoised estimates (none: unbounded).
+    pub denoised_bounds: Option<DenoisedBounds>,
 }
 
 impl FewStepSampler {
@@ -66,7 +68,7 @@ impl FewStepSampler {
                 _ => time_of_scaled_sigma(&sde, sigma, config.t0),
             })
             .collect();
-        FewStepSampler { sde, method, prior_std: prior_std(config), times }
+        FewStepSampler { sde, method, prior_std: prior_std(config), times, denoised_bounds: None }
     }
 
     /// Network calls per sample.
@@ -117,6 +119,9 @@ impl FewStepSampler {
                 FewStepMethod::DpmSolver2M | FewStepMethod::DpmSolver2MSde => {
                     let sig = sigma as f32;
                     denoised.iter_mut().zip(&x).zip(&noise).for_each(|((d, &xv), &nv)| *d = xv - sig * nv);
+                    if let Some(bounds) = &self.denoised_bounds {
+                        bounds.clamp(&mut denoised);
+                    }
                     // Second order once a previous estimate exists, except for the last step to
                     // σ̃ = 0 (h = ∞), where the update is the denoised estimate itself.
                     let (w_now, w_prev) = if i > 0 && next > 0.0 {
@@ -142,9 +147,15 @@ impl FewStepSampler {
                 FewStepMethod::Heun => {
                     // dx̃/dσ̃ = n̂: an Euler step, then (except to σ̃ = 0) the trapezoidal correction.
                     let dsig = (next - sigma) as f32;
+                    if let Some(bounds) = &self.denoised_bounds {
+                        bounds.bound_noise(&x, &mut noise, 1.0, sigma as f32);
+                    }
                     previous.iter_mut().zip(&x).zip(&noise).for_each(|((p, &xv), &nv)| *p = xv + dsig * nv);
                     if next > 0.0 {
                         predict(ws, self.times[i + 1], &previous, &mut denoised);
+                        if let Some(bounds) = &self.denoised_bounds {
+                            bounds.bound_noise(&previous, &mut denoised, 1.0, next as f32);
+                        }
                         for ((xv, &n0), &n1) in x.iter_mut().zip(&noise).zip(&denoised) {
                             *xv += 0.5 * dsig * (n0 + n1);
                         }
@@ -199,7 +210,7 @@ mod tests {
 
     use super::*;
     use crate::config::SamplerConfig;
-    use crate::sampler::Sampler;
+    use crate::sampler::{Sampler, DENOISED_BOUNDS_MARGIN};
     use crate::sde::{VeSde, VpSde};
 
     /// The exact noise prediction `E[ε | x_r]` for targets `y ~ N(μ_j + c, v_j)` per dimension `j`
@@ -381,6 +392,121 @@ mod tests {
             assert_eq!(one, draw(&sampler, &policy, &conditions, 4, 3));
             assert_ne!(one, draw(&sampler, &policy, &conditions, 5, 1));
         }
+    }
+
+    /// The exact noise prediction of a [`GaussianTarget`], except on inputs beyond
+    /// `3` standard deviations of the noisy marginal, where it extrapolates as badly as a network
+    /// can: `−1000 ×` the exact prediction, a denoised value a thousand times the noise level
+    /// away, on the far side of the target.
+    struct ExtrapolatesBadly(GaussianTarget);
+
+    impl FrozenPolicy for ExtrapolatesBadly {
+        type Workspace = Vec<f32>;
+        fn target_dim(&self) -> usize {
+            self.0.target_dim()
+        }
+        fn condition_dim(&self) -> usize {
+            1
+        }
+        fn workspace(&self, rows: usize) -> Vec<f32> {
+            self.0.workspace(rows)
+        }
+        fn set_condition(&self, ws: &mut Vec<f32>, c: &[f32]) {
+            self.0.set_condition(ws, c)
+        }
+        fn evaluate(&self, ws: &mut Vec<f32>, r: f32, y: &[f32], out: &mut [f32]) {
+            self.0.evaluate(ws, r, y, out);
+            let (m, s) = self.0.sde.marginal(r as f64);
+            let dim = self.0.mean.len();
+            for (i, (o, &x)) in out.iter_mut().zip(y).enumerate() {
+                let sd = (m * m * self.0.var[i % dim] + s * s).sqrt();
+                if (x as f64 - m * (self.0.mean[i % dim] + ws[i / dim] as f64)).abs() > 3.0 * sd {
+                    *o *= -1000.0;
+                }
+            }
+        }
+    }
+
+    /// Every sampler the bounds apply to: the three few-step solvers at 15 steps and
+    /// Euler–Maruyama on the default grid.
+    fn all_samplers(sde: SdeConfig) -> Vec<Sampler> {
+        let schedule = SigmaSchedule::LogUniform;
+        [
+            SamplerConfig::DpmSolver2M { steps: 15, schedule },
+            SamplerConfig::DpmSolver2MSde { steps: 15, schedule },
+            SamplerConfig::Heun { steps: 15, schedule },
+            SamplerConfig::EulerMaruyama,
+        ]
+        .into_iter()
+        .map(|solver| Sampler::new(&config(sde, solver)))
+        .collect()
+    }
+
+    /// Bounds `width` target standard deviations either side of each dimension's mean.
+    fn bounds_around(policy: &GaussianTarget, width: f64) -> DenoisedBounds {
+        let at = |sign: f64| -> Vec<f32> {
+            policy.mean.iter().zip(&policy.var).map(|(&m, &v)| (m + sign * width * v.sqrt()) as f32).collect()
+        };
+        DenoisedBounds { low: at(-1.0), high: at(1.0) }
+    }
+
+    #[test]
+    fn bounded_denoising_keeps_a_network_that_extrapolates_badly_from_overflowing() {
+        let n = 4000;
+        for sde in [ve(), vp()] {
+            let policy = ExtrapolatesBadly(target(sde));
+            let bounds = bounds_around(&policy.0, 6.0);
+            for sampler in all_samplers(sde) {
+                let name = format!("{sde:?} {sampler:?}");
+                let free = sampler.sample(&policy, &vec![0.0; n], &mut StdRng::seed_from_u64(1), 2);
+                let runaway = free.iter().filter(|v| !v.is_finite() || v.abs() >= 1e6).count();
+                assert!(runaway > 0, "{name}: the unbounded sampler should run away on some tail draws");
+                let bounded = sampler.clone().with_denoised_bounds(Some(bounds.clone()));
+                let x = bounded.sample(&policy, &vec![0.0; n], &mut StdRng::seed_from_u64(1), 2);
+                // The samples are finite and inside the bounds: a few-step solver's last step
+                // returns the denoised estimate itself. Euler–Maruyama's last state is a step
+                // towards it, off by its discretisation, so it is only held from running away:
+                // within the bounds' own width of them.
+                let em = matches!(sampler, Sampler::EulerMaruyama(_));
+                for (i, v) in x.iter().enumerate() {
+                    let j = i % 2;
+                    let slack = if em { bounds.high[j] - bounds.low[j] } else { 1e-4 };
+                    assert!(v.is_finite(), "{name}: sample {i} is {v}");
+                    assert!(
+                        *v >= bounds.low[j] - slack && *v <= bounds.high[j] + slack,
+                        "{name}: sample {i} = {v} outside [{}, {}]",
+                        bounds.low[j],
+                        bounds.high[j]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_the_exact_denoiser_keeps_within_change_no_sample() {
+        let conditions: Vec<f32> = (0..2000).map(|i| (i % 5) as f32 * 0.1).collect();
+        for sde in [ve(), vp()] {
+            let policy = target(sde);
+            // The targets' means move with the condition by up to 0.4; 12 standard deviations
+            // of room hold every posterior mean the exact denoiser gives.
+            let bounds = bounds_around(&policy, 12.0);
+            for sampler in all_samplers(sde) {
+                let free = draw(&sampler, &policy, &conditions, 2, 2);
+                let bounded =
+                    draw(&sampler.clone().with_denoised_bounds(Some(bounds.clone())), &policy, &conditions, 2, 2);
+                assert_eq!(free, bounded, "{sde:?} {sampler:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_of_targets_widen_their_range_by_the_margin() {
+        let targets = [0.0, -1.0, 2.0, 1.0, 1.0, 3.0];
+        let bounds = DenoisedBounds::of_targets(&targets, 2);
+        let m = DENOISED_BOUNDS_MARGIN;
+        assert_eq!(bounds.low, vec![-2.0 * m, -1.0 - 4.0 * m]);
+        assert_eq!(bounds.high, vec![2.0 + 2.0 * m, 3.0 + 4.0 * m]);
     }
 
     #[test]

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rand::rngs::SmallRng;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
 
 use crate::config::{CdsbConfig, SamplerConfig};
 use crate::net::FrozenPolicy;
@@ -30,6 +31,64 @@ const MIN_CHUNK_ROWS: usize = 32;
 /// batches of 993 rows and more keep chunks of [`SAMPLE_CHUNK`].
 pub(crate) fn chunk_rows(n: usize) -> usize {
     n.div_ceil(MIN_CHUNKS).next_multiple_of(8).clamp(MIN_CHUNK_ROWS, SAMPLE_CHUNK)
+}
+
+/// Share of the diffused training targets' range that [`DenoisedBounds`] adds on each side: room
+/// for targets the training rows did not reach.
+pub const DENOISED_BOUNDS_MARGIN: f32 = 0.1;
+
+/// Per-dimension bounds on a sampler's denoised estimate `D = E[y | x]` (in the scaled variables
+/// of `crate::ode`): the range of the diffused training targets, widened by
+/// [`DENOISED_BOUNDS_MARGIN`] of its width on each side.
+///
+/// The exact denoiser is a posterior mean of targets, so it lies in the targets' range and the
+/// bound costs a network that has learnt it nothing. It stops one that extrapolates badly: on a
+/// far tail draw of the prior a network can predict a denoised value hundreds of times the data's
+/// scale, the solver steps towards it, the next input is further out still, and within the
+/// sampler's steps the sample overflows to NaN (`crates/bridge/README.md`, "Sampler").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DenoisedBounds {
+    /// Lower bound per target dimension.
+    pub low: Vec<f32>,
+    /// Upper bound per target dimension.
+    pub high: Vec<f32>,
+}
+
+impl DenoisedBounds {
+    /// The bounds of `targets` (rows of `dim` values), widened by [`DENOISED_BOUNDS_MARGIN`].
+    pub fn of_targets(targets: &[f32], dim: usize) -> Self {
+        let (mut low, mut high) = ope_nn::column_range(targets, dim);
+        for (l, h) in low.iter_mut().zip(high.iter_mut()) {
+            let room = DENOISED_BOUNDS_MARGIN * (*h - *l);
+            (*l, *h) = (*l - room, *h + room);
+        }
+        DenoisedBounds { low, high }
+    }
+
+    /// Clamps rows of denoised estimates into the bounds.
+    pub(crate) fn clamp(&self, denoised: &mut [f32]) {
+        for row in denoised.chunks_exact_mut(self.low.len()) {
+            for ((d, &l), &h) in row.iter_mut().zip(&self.low).zip(&self.high) {
+                *d = d.clamp(l, h);
+            }
+        }
+    }
+
+    /// Bounds the denoiser a noise prediction `n̂` implies at a state `x = m y + s ε`
+    /// (`D = (x − s n̂) / m`): where `D` lies outside, `n̂` becomes the prediction whose `D` is
+    /// the bound.
+    pub(crate) fn bound_noise(&self, x: &[f32], noise: &mut [f32], m: f32, s: f32) {
+        let dim = self.low.len();
+        for (xr, nr) in x.chunks_exact(dim).zip(noise.chunks_exact_mut(dim)) {
+            for (((&xv, n), &l), &h) in xr.iter().zip(nr.iter_mut()).zip(&self.low).zip(&self.high) {
+                let d = (xv - s * *n) / m;
+                let bounded = d.clamp(l, h);
+                if bounded != d {
+                    *n = (xv - m * bounded) / s;
+                }
+            }
+        }
+    }
 }
 
 /// `Ẑ = −(g/s) · n̂`: the backward network predicts the DSM noise `ε`, whose optimum is `−s ∇log p`.
@@ -119,7 +178,7 @@ pub(crate) struct Trajectories {
 pub(crate) type ChunkResult = (Vec<f32>, Option<Trajectories>);
 
 /// Euler–Maruyama integrator of the bridge's SDEs on a fixed time grid.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EulerMaruyama {
     /// The reference SDE.
     pub sde: SdeConfig,
@@ -127,6 +186,9 @@ pub struct EulerMaruyama {
     pub grid: TimeGrid,
     /// Standard deviation of the Gaussian prior the backward SDE starts from.
     pub prior_std: f64,
+    /// Bounds on the denoiser the backward policy implies, in every backward simulation (samples
+    /// and the bridge's cached trajectories, so that they record the process the model samples).
+    pub denoised_bounds: Option<DenoisedBounds>,
 }
 
 impl EulerMaruyama {
@@ -136,6 +198,7 @@ impl EulerMaruyama {
             sde: config.sde,
             grid: TimeGrid { t0: config.t0, steps: config.steps },
             prior_std: prior_std(config),
+            denoised_bounds: None,
         }
     }
 
@@ -220,6 +283,10 @@ impl EulerMaruyama {
         for &k in &order {
             let r = self.grid.time(k);
             policy.evaluate(ws, r as f32, &x, &mut p);
+            if let (Some(bounds), Direction::Backward) = (&self.denoised_bounds, direction) {
+                let (m, s) = self.sde.marginal(r);
+                bounds.bound_noise(&x, &mut p, m as f32, s as f32);
+            }
             let (a, g) = (self.sde.drift_coef(r), self.sde.diffusion(r));
             for v in xi.iter_mut() {
                 *v = rng.sample(StandardNormal);
@@ -287,6 +354,14 @@ impl Sampler {
             SamplerConfig::Heun { steps, schedule } => {
                 Sampler::FewStep(FewStepSampler::new(config, FewStepMethod::Heun, steps, schedule))
             }
+        }
+    }
+
+    /// The sampler with its denoised estimates bounded by `bounds` (none: unbounded).
+    pub fn with_denoised_bounds(self, bounds: Option<DenoisedBounds>) -> Self {
+        match self {
+            Sampler::EulerMaruyama(em) => Sampler::EulerMaruyama(EulerMaruyama { denoised_bounds: bounds, ..em }),
+            Sampler::FewStep(few) => Sampler::FewStep(FewStepSampler { denoised_bounds: bounds, ..few }),
         }
     }
 

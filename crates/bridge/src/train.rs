@@ -24,7 +24,7 @@ use crate::fused::{DsmBatch, FusedDsm};
 use crate::model::{model_weights, CdsbModel};
 use crate::net::{MlpHead, PolicyNetwork};
 use crate::policy::BridgeNetwork;
-use crate::sampler::{Direction, EulerMaruyama, Sampler, Trajectories};
+use crate::sampler::{DenoisedBounds, Direction, EulerMaruyama, Sampler, Trajectories};
 use crate::sde::{Sde, SdeConfig};
 
 // Rows the data-derived σmax looks at (evenly spaced over the training split): the largest
@@ -276,6 +276,7 @@ impl Trainer {
         }
         let train = Arrays::new(&norm, gaussian.as_ref(), &data.train)?;
         let val = Arrays::new(&norm, gaussian.as_ref(), &data.validation)?;
+        norm.denoised_bounds = Some(DenoisedBounds::of_targets(&train.target, norm.observation_dim));
         let mut cfg = cfg.clone();
         if let (true, SdeConfig::Ve(ve)) = (cfg.sigma_max_from_data, &mut cfg.sde) {
             let widest = largest_distance(&train.target, norm.observation_dim, SIGMA_MAX_ROWS);
@@ -325,8 +326,8 @@ impl Trainer {
         let fused_bwd = FusedDsm::new(cfg, dy, dc, &opt_bwd, "bwd")?;
         let fused_fwd = FusedDsm::new(cfg, dy, dc, &opt_fwd, "fwd")?;
         let mut trainer = Trainer {
-            em: EulerMaruyama::new(cfg),
-            sampler: Sampler::new(cfg),
+            em: EulerMaruyama { denoised_bounds: norm.denoised_bounds.clone(), ..EulerMaruyama::new(cfg) },
+            sampler: Sampler::new(cfg).with_denoised_bounds(norm.denoised_bounds.clone()),
             opt_bwd,
             opt_fwd,
             opt_heads: Trainable::new(&vm, &["reward.", "terminal."], adamw)?,
@@ -1106,6 +1107,31 @@ mod tests {
         let kept = sample(&diverged.model);
         assert!(kept.iter().all(|x| x.is_finite()), "{kept:?}");
         assert_eq!(kept, sample(&dsm_only.model));
+    }
+
+    #[test]
+    fn a_trained_model_bounds_its_denoiser_by_the_training_targets_and_old_models_stay_unbounded() {
+        let whole = dataset();
+        let data = EpisodeSplit::new(whole.episode_count(), 0.25, 1).unwrap().select(&whole);
+        let mut c = small_config();
+        (c.dsm.steps, c.dsm.eval_every, c.bridge.stages) = (4, 4, 0);
+        let model = train_cdsb(&data, &c, 5, &mut Checkpoints(Vec::new()), None).unwrap().model;
+        let bounds = model.norm.denoised_bounds.clone().expect("a trained model has bounds");
+        // Without a reference the diffused targets are the standardised residuals.
+        let residuals = model.norm.residuals(&data.train.observations, &data.train.next_observations);
+        for row in residuals.chunks_exact(2) {
+            for j in 0..2 {
+                assert!(bounds.low[j] < row[j] && row[j] < bounds.high[j], "{row:?} outside {bounds:?}");
+            }
+        }
+        assert_eq!(model.sampler(), Sampler::new(model.config()).with_denoised_bounds(Some(bounds)));
+
+        // A model stored before the bounds existed loads without them and samples unbounded.
+        let (config, weights) = model.to_checkpoint();
+        let mut meta: serde_json::Value = serde_json::from_str(&config).unwrap();
+        meta["normalizer"].as_object_mut().unwrap().remove("denoised_bounds").expect("the field is stored");
+        let old = CdsbModel::from_checkpoint(&meta.to_string(), &weights).unwrap();
+        assert_eq!(old.sampler(), Sampler::new(model.config()));
     }
 
     #[test]
