@@ -613,9 +613,11 @@ is every `cdsb` row in quick mode, which sets no stages; only a full-mode `cdsb`
 reference of it misses, `-gaussref` the residual whitened by a Gaussian dynamics model trained first \
 (`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
 members. A `-10k` suffix marks a full-mode run made when the diffusion models' default was 10 000 DSM steps \
-(it is 30 000 since; quick mode trains 800), or run with 10 000 DSM steps; a `-60k` suffix one run with 60 000 \
-(`--cdsb-dsm-steps 60000`, `crates/bridge/README.md`, \"Training length\"), whose rows were named `cdsb`, renamed \
-so in their `results.json`; Pendulum-v1 has no `-60k` row at seed 1, whose model sampled non-finite states. A `-short` suffix marks the short \
+(quick mode trains 800), or run with 10 000 DSM steps; full-mode `cdsb` and `dsm` rows without a step suffix \
+were trained at 30 000, the default from then until December 25, and a `-60k` suffix marks a run with 60 000 \
+(`--cdsb-dsm-steps 60000`, the default since: `crates/bridge/README.md`, \"Training length\"), whose rows were \
+named `cdsb`, renamed so in their `results.json`; the runs in folders named `-bounded` sampled with the bounded \
+denoiser (`crates/bridge/README.md`, \"Bounded denoising\"), which every model trained since does. A `-short` suffix marks the short \
 reference: VE σ from 0.01 to 1 in the Gaussian reference's whitened units (`--cdsb-sigma-max 1`), its `cdsb` rows \
 with 6 bridge stages at learning rate 1e-4 (`crates/bridge/README.md`, \"The bridge on a short reference\"); \
 those runs named their rows `dsm-gaussref` and `cdsb-gaussref`, renamed so in their `results.json`. \

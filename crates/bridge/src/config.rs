@@ -37,9 +37,9 @@ impl Default for OptimConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DsmConfig {
-    /// Maximum optimiser steps (default 30 000: at 10 000 the validation loss was still falling
-    /// on every development task, and the model drifted off the data in long rollouts; the
-    /// patience below stops a run that stops improving).
+    /// Maximum optimiser steps (default 60 000: at 10 000 and at 30 000 the validation loss was
+    /// still falling on every development task, and the values followed; the patience below
+    /// stops a run that stops improving; `crates/bridge/README.md`, "Training length").
     pub steps: u64,
     /// Learning rate.
     pub lr: f64,
@@ -73,7 +73,7 @@ fn one_row_per_time() -> usize {
 impl Default for DsmConfig {
     fn default() -> Self {
         DsmConfig {
-            steps: 30_000,
+            steps: 60_000,
             lr: 1e-3,
             lr_schedule: LrSchedule::Constant,
             eval_every: 500,
