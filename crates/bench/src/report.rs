@@ -1,7 +1,7 @@
 //! The Markdown report: per run (mode), the median over tasks, per-task tables and plots, the
 //! CDSB-versus-Gaussian verdict and the sampler speed checks.
 
-use std::{fmt::Write, path::Path};
+use std::{collections::HashMap, fmt::Write, path::Path};
 
 use crate::{
     plot_task, rerunnable, score::median, BenchError, BenchResults, EstimatorResult, Metrics, Mode, SettingResult,
@@ -17,7 +17,8 @@ fn opt(x: Option<f64>, digits: usize) -> String {
     x.map_or("n/a".into(), |v| format!("{v:.digits$}"))
 }
 
-/// The file name of a task's plot for one run.
+/// The file name of a task's plot for one run, before [`plot_names`] tells apart runs that would
+/// share it.
 fn plot_name(task: &str, run: &BenchResults) -> String {
     let safe: String = task
         .chars()
@@ -32,7 +33,30 @@ fn plot_name(task: &str, run: &BenchResults) -> String {
         .collect();
     // Nor runs that differ in the seed alone (seed 0 keeps the names of earlier reports).
     let seed = if run.seed == 0 { String::new() } else { format!("-seed{}", run.seed) };
-    format!("{safe}-{}-{}{seed}.svg", run.mode.as_str(), estimators.join("_"))
+    format!("{safe}-{}-{}{seed}", run.mode.as_str(), estimators.join("_"))
+}
+
+/// The plot file of every task of every run, indexed like `runs[i].tasks[j]`. Runs that differ
+/// only in settings their rows do not name (a rerun with a fixed sampler, say) would share a
+/// name; the second and later of them get `-2`, `-3`, … so that each section shows its own plot.
+fn plot_names(runs: &[BenchResults]) -> Vec<Vec<String>> {
+    let mut seen: HashMap<String, usize> = HashMap::new();
+    runs.iter()
+        .map(|run| {
+            run.tasks
+                .iter()
+                .map(|t| {
+                    let base = plot_name(&t.task, run);
+                    let count = seen.entry(base.clone()).or_insert(0);
+                    *count += 1;
+                    match *count {
+                        1 => format!("{base}.svg"),
+                        n => format!("{base}-{n}.svg"),
+                    }
+                })
+                .collect()
+        })
+        .collect()
 }
 
 fn metrics_header(out: &mut String) {
@@ -362,7 +386,7 @@ fn estimator_configs(run: &BenchResults) -> Vec<(String, String)> {
     seen
 }
 
-fn run_section(out: &mut String, run: &BenchResults) {
+fn run_section(out: &mut String, run: &BenchResults, plots: &[String]) {
     let m = &run.machine;
     let _ = writeln!(out, "## {} mode ({})\n", run.mode.as_str(), run.date);
     let _ = writeln!(out, "- command: `{}`", rerunnable(&run.command));
@@ -406,7 +430,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
     }
     verdict(out, run);
 
-    for t in &run.tasks {
+    for (task_index, t) in run.tasks.iter().enumerate() {
         let d = &t.dataset;
         let _ = writeln!(
             out,
@@ -494,8 +518,7 @@ fn run_section(out: &mut String, run: &BenchResults) {
             }
             out.push('\n');
         }
-        let _ =
-            writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plot_name(&t.task, run));
+        let _ = writeln!(out, "\n![{} estimates against true values](benchmarks/{})\n", t.task, plots[task_index]);
     }
 }
 
@@ -658,8 +681,8 @@ in the same format from the reference environments of `crates/envs` (Monte Carlo
 the linear-Gaussian system); CI runs the quick pipeline on such a task (`crates/bench/tests/smoke.rs`).\n\n",
     );
     seeds_section(&mut out, runs);
-    for run in runs {
-        run_section(&mut out, run);
+    for (run, plots) in runs.iter().zip(plot_names(runs)) {
+        run_section(&mut out, run, &plots);
     }
     speed_section(&mut out, speeds);
     out
@@ -674,11 +697,11 @@ pub fn write_report(
 ) -> Result<(), BenchError> {
     let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).join("benchmarks");
     std::fs::create_dir_all(&dir).map_err(BenchError::io(&dir))?;
-    for run in runs {
-        for t in &run.tasks {
+    for (run, plots) in runs.iter().zip(plot_names(runs)) {
+        for (t, plot) in run.tasks.iter().zip(plots) {
             let title =
                 format!("{} ({} mode): estimates and 95% intervals against the true value", t.task, run.mode.as_str());
-            plot_task(t, &title, &dir.join(plot_name(&t.task, run)))?;
+            plot_task(t, &title, &dir.join(plot))?;
         }
     }
     std::fs::write(out, markdown(runs, speeds, report_command)).map_err(BenchError::io(out))
@@ -687,6 +710,27 @@ pub fn write_report(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_that_would_share_a_plot_get_their_own_and_the_first_keeps_the_plain_name() {
+        let run: BenchResults = serde_json::from_str(include_str!("../../../benchmarks/quick/results.json")).unwrap();
+        let mut reseeded = run.clone();
+        reseeded.seed = 7;
+        let runs = [run.clone(), run.clone(), reseeded];
+        let names = plot_names(&runs);
+        let task = &run.tasks[0].task;
+        let first = &names[0][0];
+        assert_eq!(first, &format!("{}.svg", plot_name(task, &run)));
+        assert_eq!(names[1][0], format!("{}-2.svg", plot_name(task, &run)));
+        assert!(names[2][0].ends_with("-seed7.svg"), "{}", names[2][0]);
+        let all: Vec<&String> = names.iter().flatten().collect();
+        let distinct: std::collections::HashSet<&&String> = all.iter().collect();
+        assert_eq!(distinct.len(), all.len(), "{all:?}");
+        let report = markdown(&runs, &[], "bench-ope report");
+        for name in all {
+            assert!(report.contains(&format!("(benchmarks/{name})")), "{name} is not referenced");
+        }
+    }
 
     #[test]
     fn the_speed_section_names_the_network_and_the_sampler_it_timed() {
