@@ -133,6 +133,10 @@ struct RunArgs {
     /// interval alone.
     #[arg(long)]
     model_error_interval: bool,
+    /// Share of episodes held out from every model-based training, whose behaviour check they
+    /// carry (default: the service's).
+    #[arg(long)]
+    validation_fraction: Option<f64>,
     /// Output folder for results.json.
     #[arg(long)]
     out: PathBuf,
@@ -237,6 +241,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.model_dr_rollouts = args.model_dr_rollouts;
     settings.sampler_steps = args.sampler_steps.clone();
     settings.model_error_interval = args.model_error_interval;
+    settings.validation_fraction = args.validation_fraction;
     settings.fqe.layer_norm = args.fqe_layer_norm.or(settings.fqe.layer_norm);
     settings.fqe.steps = args.fqe_steps.or(settings.fqe.steps);
     settings.fqe.target_update_every = args.fqe_target_update_every.or(settings.fqe.target_update_every);

@@ -53,6 +53,7 @@ impl Mode {
                 seed: 0,
                 sampler_steps: Vec::new(),
                 model_error_interval: false,
+                validation_fraction: None,
             },
             Mode::Full => RunSettings {
                 mode: self,
@@ -67,6 +68,7 @@ impl Mode {
                 seed: 0,
                 sampler_steps: Vec::new(),
                 model_error_interval: false,
+                validation_fraction: None,
             },
         }
     }
@@ -160,4 +162,8 @@ pub struct RunSettings {
     /// its interval (rows `KIND+model-error`).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub model_error_interval: bool,
+    /// Share of episodes every model-based training holds out (the behaviour check's episodes);
+    /// `None` takes the service's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation_fraction: Option<f64>,
 }

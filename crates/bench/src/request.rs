@@ -163,6 +163,7 @@ impl RunSettings {
             seed: self.seed,
             name: format!("bench-{}-{estimator}", self.mode.as_str()),
             ensemble_size,
+            validation_fraction: self.validation_fraction,
             ..Default::default()
         })
     }
@@ -258,6 +259,16 @@ mod tests {
         assert_eq!(settings.training_request("gaussian-ensemble5", 1).unwrap().ensemble_size, Some(5));
         assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, None);
         assert!(settings.training_request("gaussian-ensembleX", 1).is_err());
+    }
+
+    #[test]
+    fn a_validation_fraction_reaches_every_model_request() {
+        let mut settings = Mode::Full.settings(vec![]);
+        assert_eq!(settings.training_request("cdsb", 1).unwrap().validation_fraction, None);
+        settings.validation_fraction = Some(0.2);
+        for kind in ["cdsb", "dsm", "gaussian-ensemble5"] {
+            assert_eq!(settings.training_request(kind, 1).unwrap().validation_fraction, Some(0.2), "{kind}");
+        }
     }
 
     #[test]
