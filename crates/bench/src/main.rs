@@ -21,7 +21,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the benchmark on every task folder under --data and write results.json (and a report).
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Write the Markdown report (and its SVG plots in benchmarks/ beside it) from results files.
     Report(ReportArgs),
     /// Write a task folder in the shared-data format from a reference environment.
@@ -336,7 +336,7 @@ fn main() -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async move {
         match cli.command {
-            Command::Run(a) => run(a).await,
+            Command::Run(a) => run(*a).await,
             Command::Report(a) => report(a),
             Command::Generate(a) => generate(a),
             Command::Speed(a) => speed(a).await,
