@@ -653,6 +653,9 @@ wide instead of the default 256 (`--cdsb-hidden-size 192`); that run named its r
 the Q-network (`--fqe-layer-norm true`, `crates/fqe/README.md`); that run named its rows `fqe` and `dr`, renamed \
 so in its `results.json`. A `-tue50` suffix marks FQE (and its DR) with a target-network copy every 50 steps \
 instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed so in its `results.json`. A \
+`-val0.2` suffix marks a model trained with a fifth of the episodes held out for validation and the behaviour \
+check instead of a tenth (`--validation-fraction 0.2`, `docs/scoring.md`, \"Intervals\"); those runs named their \
+rows `cdsb`, renamed so in their `results.json`. A \
 `+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`), \
 the bias-aware interval at the check's bound, which is the service's default interval for a model-based estimate \
 since December 24; the unsuffixed model-based rows ask for the Monte Carlo interval alone (`include_model_error` \
