@@ -477,6 +477,8 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     assert_eq!(last.state, pb::JobState::Succeeded as i32, "job error: {}", last.error);
     assert!(events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.stage.starts_with("member 4/4"))));
     let model_id = last.model_id.expect("model");
+    let model = service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.expect("model");
+    let validation = model.into_inner().self_check.expect("self-check").held_out_episodes as u64;
 
     let system = LinearGaussian::demo();
     for (name, linear) in
@@ -503,6 +505,9 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
         assert_eq!(wide.accounts_for, pb::IntervalSource::MonteCarloEnsembleAndBehaviorCheck as i32);
         assert_eq!((base.low, base.high, base.accounts_for), (i.low, i.high, i.accounts_for), "the same rollouts");
         assert_eq!(widened.value, e.value);
+        // Each member is compared on the validation split and on the training episodes its
+        // resample left out: with four members nearly every training episode is among them.
+        assert!(bound.episodes > 2 * validation, "{} episodes compared, {validation} held out", bound.episodes);
     }
     let mut too_big = common::gaussian_job(uploaded.id, 10, 0);
     too_big.ensemble_size = Some(100);

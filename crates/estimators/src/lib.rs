@@ -90,5 +90,5 @@ pub use rollout::{
 };
 pub use self_check::{
     behavior_check_rollouts, behavior_value_check, self_check, BehaviorCheckConfig, BehaviorValueCheck, CheckWindows,
-    MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck,
+    CheckedEpisodes, MeanWithInterval, SelfCheck, SelfCheckConfig, TransitionCheck,
 };

@@ -90,7 +90,8 @@ pub struct BehaviorValueCheck {
     pub horizon: u32,
     /// Discount `γ`.
     pub gamma: f64,
-    /// Held-out episodes with at least one window.
+    /// Compared episodes with at least one window: held-out ones (for an ensemble checked on
+    /// [`CheckedEpisodes::PerMember`], also its members' out-of-bag ones).
     pub episodes: usize,
     /// Windows compared: consecutive stretches of `H` steps along those episodes, each fully
     /// logged or ended by a terminal step (0 in checks stored before windows existed, which
@@ -100,8 +101,9 @@ pub struct BehaviorValueCheck {
     /// Mean logged return `Σ_{t<H} γ^t r_t` of the windows, with a t-interval clustered by
     /// episode.
     pub logged: MeanWithInterval,
-    /// Mean of the model's value of the behaviour policy from each window's first state (the
-    /// members' average for an ensemble), the same clustered interval.
+    /// Mean of the model's value of the behaviour policy from each window's first state (for an
+    /// ensemble, the average of the members compared on the window's episode), the same
+    /// clustered interval.
     pub model: MeanWithInterval,
     /// Mean of `model − logged` window by window, with its clustered t-interval: paired by start
     /// state, the spread of start states cancels. An interval that excludes 0 shows model error
@@ -185,9 +187,14 @@ pub fn self_check(
             windows: CheckWindows::Tiled,
         };
         let mut on_progress = |_done: u64| if should_stop() { ControlFlow::Stop } else { ControlFlow::Continue };
-        if let Some(check) =
-            behavior_value_check(members, dataset, held_out, &behavior.policy, &check_config, &mut on_progress)?
-        {
+        if let Some(check) = behavior_value_check(
+            members,
+            dataset,
+            CheckedEpisodes::Shared(held_out),
+            &behavior.policy,
+            &check_config,
+            &mut on_progress,
+        )? {
             behavior_value.push(check);
         }
     }
@@ -243,24 +250,77 @@ pub enum CheckWindows {
     Tiled,
 }
 
-/// The windows and rollouts per window and member that [`behavior_value_check`] will use.
+/// The episodes of the logged data each member of a model is compared on: episodes it never
+/// trained on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CheckedEpisodes<'a> {
+    /// The same held-out episodes for every member: a single model's validation split, or an
+    /// ensemble's where its members' resamples are not known.
+    Shared(&'a [usize]),
+    /// One list per member, in the members' order: the validation split and the training episodes
+    /// that member's bootstrap resample left out (its out-of-bag episodes). Every episode some
+    /// member never trained on is compared, by the members that did not train on it, so the
+    /// logged side of the comparison averages over several times the validation split's episodes.
+    PerMember(&'a [Vec<usize>]),
+}
+
+impl CheckedEpisodes<'_> {
+    /// Member `k`'s episodes.
+    fn of_member(&self, k: usize) -> &[usize] {
+        match self {
+            CheckedEpisodes::Shared(episodes) => episodes,
+            CheckedEpisodes::PerMember(lists) => lists.get(k).map_or(&[], Vec::as_slice),
+        }
+    }
+
+    /// Every episode some member is compared on, ascending.
+    fn union(&self, members: usize) -> Vec<usize> {
+        let all: std::collections::BTreeSet<usize> =
+            (0..members.max(1)).flat_map(|k| self.of_member(k).iter().copied()).collect();
+        all.into_iter().collect()
+    }
+}
+
+/// What [`behavior_value_check`] will roll out: the windows, for each member the windows of its
+/// episodes (indices into the windows), and the rollouts per member and window.
+struct CheckPlan {
+    windows: Vec<Window>,
+    by_member: Vec<Vec<usize>>,
+    copies: usize,
+}
+
+impl CheckPlan {
+    fn rollouts(&self) -> u64 {
+        (self.by_member.iter().map(Vec::len).sum::<usize>() * self.copies) as u64
+    }
+}
+
+/// The plan of [`behavior_value_check`]; no windows when fewer than two episodes have one.
 fn planned_windows(
     dataset: &Dataset,
-    held_out: &[usize],
+    episodes: CheckedEpisodes,
     config: &BehaviorCheckConfig,
     members: usize,
-) -> (Vec<Window>, usize) {
-    let mut windows = behavior_windows(dataset, held_out, config.horizon as usize, config.windows);
+) -> CheckPlan {
+    let empty = CheckPlan { windows: Vec::new(), by_member: Vec::new(), copies: 0 };
+    let mut windows = behavior_windows(dataset, &episodes.union(members), config.horizon as usize, config.windows);
     if windows.len() as u64 > config.rollouts {
         // Evenly thinned to the rollout budget, one rollout each.
         let keep = config.rollouts as usize;
         windows = (0..keep).map(|k| windows[k * windows.len() / keep]).collect();
     }
     if compared_episodes(&windows) < 2 {
-        return (Vec::new(), 0);
+        return empty;
     }
-    let copies = (config.rollouts as usize).div_ceil(windows.len()).div_ceil(members.max(1)).max(1);
-    (windows, copies)
+    let by_member: Vec<Vec<usize>> = (0..members.max(1))
+        .map(|k| {
+            let own: std::collections::BTreeSet<usize> = episodes.of_member(k).iter().copied().collect();
+            (0..windows.len()).filter(|&w| own.contains(&windows[w].episode)).collect()
+        })
+        .collect();
+    let pairs: usize = by_member.iter().map(Vec::len).sum();
+    let copies = (config.rollouts as usize).div_ceil(pairs.max(1)).max(1);
+    CheckPlan { windows, by_member, copies }
 }
 
 /// How many episodes the windows come from: the check's interval is clustered by episode, so it
@@ -273,36 +333,48 @@ fn compared_episodes(windows: &[Window]) -> usize {
 /// episodes to compare), for progress reports.
 pub fn behavior_check_rollouts(
     dataset: &Dataset,
-    held_out: &[usize],
+    episodes: CheckedEpisodes,
     config: &BehaviorCheckConfig,
     members: usize,
 ) -> u64 {
-    let (windows, copies) = planned_windows(dataset, held_out, config, members);
-    (windows.len() * copies * members) as u64
+    planned_windows(dataset, episodes, config, members).rollouts()
 }
 
 /// The behaviour policy `behavior` rolled out in the model `members` (one, or an ensemble) from
-/// the first state of each window of `H` steps along the episodes `held_out` of `dataset`,
-/// against the windows' logged returns (see the module docs); `None` when fewer than two
-/// episodes have a window. `on_progress` gets the rollouts done so far, of
-/// [`behavior_check_rollouts`], after every batch; [`ControlFlow::Stop`] cancels with
+/// the first state of each window of `H` steps along the `episodes` of `dataset` (each member
+/// from the windows of its own), against the windows' logged returns (see the module docs);
+/// `None` when fewer than two episodes have a window. A window's model value is the mean over
+/// the members that roll it out of their mean return. `on_progress` gets the rollouts done so
+/// far, of [`behavior_check_rollouts`], after every batch; [`ControlFlow::Stop`] cancels with
 /// [`EvaluationError::Cancelled`].
 pub fn behavior_value_check(
     members: &[&dyn TransitionModel],
     dataset: &Dataset,
-    held_out: &[usize],
+    episodes: CheckedEpisodes,
     behavior: &ope_core::MlpPolicy,
     config: &BehaviorCheckConfig,
     on_progress: &mut dyn FnMut(u64) -> ControlFlow,
 ) -> Result<Option<BehaviorValueCheck>, EvaluationError> {
-    let (windows, copies) = planned_windows(dataset, held_out, config, members.len());
+    if let CheckedEpisodes::PerMember(lists) = episodes {
+        if lists.len() != members.len() {
+            return Err(EvaluationError::InvalidConfig {
+                field: "episodes",
+                reason: format!("{} lists of checked episodes for {} members", lists.len(), members.len()),
+            });
+        }
+    }
+    let plan = planned_windows(dataset, episodes, config, members.len());
+    let windows = &plan.windows;
     if windows.is_empty() {
         return Ok(None);
     }
     let logged: Vec<f64> = windows.iter().map(|w| window_return(dataset, w, config.gamma)).collect();
-    let starts: Vec<f32> = windows.iter().flat_map(|w| dataset.observation(w.first).to_vec()).collect();
-    let mut model = vec![0.0; windows.len()];
-    for (k, member) in members.iter().enumerate() {
+    let (mut sums, mut counts) = (vec![0.0; windows.len()], vec![0usize; windows.len()]);
+    let mut done_before = 0u64;
+    for (k, (member, own)) in members.iter().zip(&plan.by_member).enumerate() {
+        if own.is_empty() {
+            continue;
+        }
         let member_config = RolloutConfig {
             horizon: config.horizon,
             gamma: config.gamma,
@@ -310,15 +382,18 @@ pub fn behavior_value_check(
             confidence_level: config.confidence_level,
             ..RolloutConfig::default()
         };
+        let starts: Vec<f32> = own.iter().flat_map(|&w| dataset.observation(windows[w].first).to_vec()).collect();
         let mut policy = behavior.clone();
-        let done_before = (k * windows.len() * copies) as u64;
-        let returns = returns_from_each_start(*member, &mut policy, &starts, copies, &member_config, &mut |p| {
+        let returns = returns_from_each_start(*member, &mut policy, &starts, plan.copies, &member_config, &mut |p| {
             on_progress(done_before + p.rollouts_done)
         })?;
-        for (m, window) in model.iter_mut().zip(returns.chunks_exact(copies)) {
-            *m += window.iter().sum::<f64>() / (copies * members.len()) as f64;
+        for (&w, window) in own.iter().zip(returns.chunks_exact(plan.copies)) {
+            sums[w] += window.iter().sum::<f64>() / plan.copies as f64;
+            counts[w] += 1;
         }
+        done_before += (own.len() * plan.copies) as u64;
     }
+    let model: Vec<f64> = sums.iter().zip(&counts).map(|(s, &c)| s / c as f64).collect();
     let clusters: Vec<usize> = windows.iter().map(|w| w.episode).collect();
     let differences: Vec<f64> = model.iter().zip(&logged).map(|(m, g)| m - g).collect();
     let level = config.confidence_level;
@@ -327,7 +402,7 @@ pub fn behavior_value_check(
     Ok(Some(BehaviorValueCheck {
         horizon: config.horizon,
         gamma: config.gamma,
-        episodes: compared_episodes(&windows),
+        episodes: compared_episodes(windows),
         windows: windows.len(),
         logged,
         model: clustered_mean(&model, &clusters, level),
@@ -641,21 +716,79 @@ mod tests {
         let members = [&env as &dyn TransitionModel, &env as &dyn TransitionModel];
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
         let config = tiled_check();
-        let total = behavior_check_rollouts(&dataset, &held_out, &config, members.len());
+        let total = behavior_check_rollouts(&dataset, CheckedEpisodes::Shared(&held_out), &config, members.len());
         let mut reports = Vec::new();
-        let check = behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |done| {
-            reports.push(done);
-            ControlFlow::Continue
-        })
+        let check = behavior_value_check(
+            &members,
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &behavior,
+            &config,
+            &mut |done| {
+                reports.push(done);
+                ControlFlow::Continue
+            },
+        )
         .unwrap();
         assert!(check.is_some());
         // The second member's reports continue from the first's total, up to the planned count.
         assert!(reports.len() >= 2 && reports.windows(2).all(|w| w[0] < w[1]), "{reports:?}");
         assert!(reports.contains(&(total / 2)), "{reports:?} of {total}");
         assert_eq!(reports.last(), Some(&total));
-        let stopped =
-            behavior_value_check(&members, &dataset, &held_out, &behavior, &config, &mut |_| ControlFlow::Stop);
+        let stopped = behavior_value_check(
+            &members,
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &behavior,
+            &config,
+            &mut |_| ControlFlow::Stop,
+        );
         assert!(matches!(stopped, Err(EvaluationError::Cancelled)), "{stopped:?}");
+    }
+
+    #[test]
+    fn each_member_is_compared_only_on_its_own_episodes() {
+        let (env, dataset) = data();
+        let behavior = fit_behavior_policy(&dataset).unwrap().policy;
+        let config = BehaviorCheckConfig { windows: CheckWindows::EpisodeStarts, ..tiled_check() };
+        // The exact model on episodes 0..20, a model 1.0 too high per step on 20..40 (and both on
+        // the shared 40..45): the difference is the biased member's share, window by window.
+        let biased = Biased(env.clone(), 1.0);
+        let members = [&env as &dyn TransitionModel, &biased as &dyn TransitionModel];
+        let lists = vec![(0..20).chain(40..45).collect::<Vec<usize>>(), (20..45).collect()];
+        let episodes = CheckedEpisodes::PerMember(&lists);
+        let planned = behavior_check_rollouts(&dataset, episodes, &config, 2);
+        let mut done = 0;
+        let check = behavior_value_check(&members, &dataset, episodes, &behavior, &config, &mut |d| {
+            done = d;
+            ControlFlow::Continue
+        })
+        .unwrap()
+        .unwrap();
+        assert_eq!((check.episodes, check.windows), (45, 45));
+        // 50 windows rolled (25 per member), 12 rollouts each, reported to the end.
+        assert_eq!((planned, done), (600, 600));
+        // Episodes 20..40 carry the biased member's whole error, 40..45 half of it, 0..20 none.
+        let only_biased = behavior_value_check(
+            &[&biased as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&lists[1]),
+            &behavior,
+            &config,
+            &mut |_| ControlFlow::Continue,
+        )
+        .unwrap()
+        .unwrap();
+        let bias = only_biased.difference;
+        assert!(bias.low > 0.0 || bias.high < 0.0, "the shifted model must be visibly off: {bias:?}");
+        let expected = (20.0 + 5.0 / 2.0) * bias.mean / 45.0;
+        let tolerance = 4.0 * (check.difference.standard_error + bias.standard_error);
+        assert!((check.difference.mean - expected).abs() < tolerance, "{check:?}, expected about {expected}");
+        // Had the biased member rolled every window, the difference would be its own.
+        assert!((check.difference.mean - bias.mean).abs() > tolerance, "{check:?} against {bias:?}");
+        let mismatched =
+            behavior_value_check(&members[..1], &dataset, episodes, &behavior, &config, &mut |_| ControlFlow::Continue);
+        assert!(matches!(mismatched, Err(EvaluationError::InvalidConfig { field: "episodes", .. })), "{mismatched:?}");
     }
 
     #[test]
@@ -664,11 +797,11 @@ mod tests {
         let behavior = fit_behavior_policy(&dataset).unwrap().policy;
         let config = tiled_check();
         let run = |held_out: &[usize], config: &BehaviorCheckConfig| {
-            let planned = behavior_check_rollouts(&dataset, held_out, config, 1);
+            let planned = behavior_check_rollouts(&dataset, CheckedEpisodes::Shared(held_out), config, 1);
             let check = behavior_value_check(
                 &[&env as &dyn TransitionModel],
                 &dataset,
-                held_out,
+                CheckedEpisodes::Shared(held_out),
                 &behavior,
                 config,
                 &mut |_| ControlFlow::Continue,

@@ -126,7 +126,9 @@ pub struct TrainedModel {
     /// The weights.
     pub weights: Vec<u8>,
     /// Training metrics: the kind's own (per member for an ensemble), `training_examples` (rows
-    /// trained on in this run, over all members), `validation_episodes` (ids), `wall_time_s`,
+    /// trained on in this run, over all members), `validation_episodes` (ids),
+    /// `out_of_bag_episodes` (an ensemble's: per member, the ids of the training episodes its
+    /// resample left out), `wall_time_s`,
     /// `state_support` (the [`ope_estimators::StateBox`] of the logged states), and `self_check`
     /// (an [`ope_estimators::SelfCheck`]) or `self_check_skipped` (why not).
     pub metrics: serde_json::Value,
@@ -134,6 +136,18 @@ pub struct TrainedModel {
     pub observation_dim: usize,
     /// Action dimension.
     pub action_dim: usize,
+}
+
+/// For each member of an ensemble trained on `split` with `seed`, the ids of the training
+/// episodes its bootstrap resample left out: episodes that member never trained on, which the
+/// behaviour check of `include_model_error` compares it on beside the validation split.
+fn out_of_bag_episodes(split: &EpisodeSplit, dataset: &Dataset, seed: u64, members: usize) -> Vec<Vec<String>> {
+    (0..members)
+        .map(|k| {
+            let drawn: std::collections::BTreeSet<usize> = split.bootstrap(seed, k).train.into_iter().collect();
+            split.train.iter().filter(|e| !drawn.contains(e)).map(|&e| dataset.episode_ids[e].clone()).collect()
+        })
+        .collect()
 }
 
 /// Trains what `spec` asks for on `dataset`, resuming from `resume` when given.
@@ -165,6 +179,7 @@ pub fn train(
             "bootstrap": "training episodes resampled with replacement, one resample per member; validation episodes held out first",
             "members": members.iter().map(|m| m.metrics.clone()).collect::<Vec<_>>(),
             "training_examples": examples,
+            "out_of_bag_episodes": out_of_bag_episodes(&split, dataset, seed, spec.ensemble_size),
         });
         (members, metrics)
     };

@@ -145,6 +145,29 @@ fn no_ensemble_member_trains_on_a_validation_episode() {
 }
 
 #[test]
+fn each_member_records_the_training_episodes_its_resample_left_out() {
+    let d = data();
+    let split = EpisodeSplit::new(d.episode_count(), 0.3, 4).unwrap();
+    let training: std::collections::BTreeSet<String> = split.train.iter().map(|&e| d.episode_ids[e].clone()).collect();
+    let mut seen = Vec::new();
+    ensemble::train(3, &split, &d, 4, &mut Recorder::default(), None, |data, _, _, _| {
+        seen.push(data.train.episode_ids.iter().cloned().collect::<std::collections::BTreeSet<String>>());
+        Ok(TrainedMember { config_json: "{}".into(), weights: vec![], metrics: serde_json::json!({}) })
+    })
+    .unwrap();
+    let out_of_bag = crate::out_of_bag_episodes(&split, &d, 4, 3);
+    assert_eq!(out_of_bag.len(), 3);
+    for (trained_on, left_out) in seen.iter().zip(&out_of_bag) {
+        assert!(!left_out.is_empty(), "a resample of {} episodes leaves some out", split.train.len());
+        assert!(left_out.iter().all(|id| !trained_on.contains(id)), "{left_out:?} were trained on");
+        let union: std::collections::BTreeSet<String> = trained_on.iter().chain(left_out).cloned().collect();
+        assert_eq!(union, training);
+    }
+    let trained = train(&tiny_gaussian(2), &d, 0.1, 3, &mut Recorder::default(), None).unwrap();
+    assert_eq!(trained.metrics["out_of_bag_episodes"].as_array().map(Vec::len), Some(2), "{}", trained.metrics);
+}
+
+#[test]
 fn ensembles_train_store_load_and_resume() {
     let d = data();
     let mut log = Recorder::default();

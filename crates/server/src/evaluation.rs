@@ -8,9 +8,9 @@ use std::{pin::Pin, sync::Arc, time::Duration};
 use futures::{Stream, StreamExt};
 use ope_core::{IntervalMethod, MlpPolicy, Policy, PolicyError, TransitionModel};
 use ope_estimators::{
-    BehaviorCheckConfig, CheckWindows, ControlProgress, ControlVariates, EvaluationError, FittedQConfig,
-    ImportanceConfig, ModelControlConfig, PolicySetConfig, PolicySetProgress, RandomNumbers, RolloutConfig,
-    RolloutProgress, Weighting,
+    BehaviorCheckConfig, CheckWindows, CheckedEpisodes, ControlProgress, ControlVariates, EvaluationError,
+    FittedQConfig, ImportanceConfig, ModelControlConfig, PolicySetConfig, PolicySetProgress, RandomNumbers,
+    RolloutConfig, RolloutProgress, Weighting,
 };
 use ope_proto::v1::{
     self as pb, evaluation_service_server::EvaluationService, remote_evaluation_event::Event as RemoteEvent,
@@ -94,11 +94,11 @@ struct Plan {
 /// model and settings, or what computing it takes.
 enum ModelErrorInputs {
     Kept(ope_estimators::BehaviorValueCheck),
-    /// The model's training dataset, its validation episodes (indices into it), the check's
+    /// The model's training dataset, the episodes its members are compared on, the check's
     /// settings, its rollouts and the key it is kept under.
     Run {
         dataset: Box<ope_core::Dataset>,
-        held_out: Vec<usize>,
+        episodes: CheckEpisodes,
         config: BehaviorCheckConfig,
         rollouts: u64,
         key: BehaviorCheckKey,
@@ -130,24 +130,75 @@ fn behavior_check_config(config: &RolloutConfig, start_states_given: bool) -> Be
     }
 }
 
-/// The validation episodes the behaviour check of `model_id` runs on and the rollouts it takes,
-/// or why it cannot run.
+/// The episodes (indices into the model's dataset) a behaviour check compares the members of a
+/// model on.
+enum CheckEpisodes {
+    /// The validation split, for every member.
+    Shared(Vec<usize>),
+    /// An ensemble's: per member, the validation split and the training episodes its resample
+    /// left out.
+    PerMember(Vec<Vec<usize>>),
+}
+
+impl CheckEpisodes {
+    fn borrowed(&self) -> CheckedEpisodes<'_> {
+        match self {
+            CheckEpisodes::Shared(episodes) => CheckedEpisodes::Shared(episodes),
+            CheckEpisodes::PerMember(lists) => CheckedEpisodes::PerMember(lists),
+        }
+    }
+}
+
+/// The episodes the behaviour check of `model_id` runs on and the rollouts it takes, or why it
+/// cannot run: the validation episodes `ids`, and for an ensemble whose metrics record them each
+/// member's out-of-bag episodes `out_of_bag` beside them.
 fn behavior_check_windows(
     model_id: ModelId,
     ids: &[String],
+    out_of_bag: &[Vec<String>],
     dataset: &ope_core::Dataset,
     check: &BehaviorCheckConfig,
     members: usize,
-) -> Result<(Vec<usize>, u64), String> {
+) -> Result<(CheckEpisodes, u64), String> {
     let held_out = validation_episodes(model_id, ids, dataset)?;
-    match ope_estimators::behavior_check_rollouts(dataset, &held_out, check, members) {
+    let episodes = if members > 1 && out_of_bag.len() == members {
+        CheckEpisodes::PerMember(
+            out_of_bag
+                .iter()
+                .map(|left_out| {
+                    let mut own = held_out.clone();
+                    own.extend(left_out.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)));
+                    own
+                })
+                .collect(),
+        )
+    } else {
+        CheckEpisodes::Shared(held_out)
+    };
+    match ope_estimators::behavior_check_rollouts(dataset, episodes.borrowed(), check, members) {
         0 => Err(format!(
             "fewer than 2 of model {model_id}'s validation episodes hold a window of {} steps (fully logged or ended \
              by a terminal step) among the {} rollouts: include_model_error needs a shorter horizon",
             check.horizon, check.rollouts
         )),
-        rollouts => Ok((held_out, rollouts)),
+        rollouts => Ok((episodes, rollouts)),
     }
+}
+
+/// Per member of an ensemble, the ids of the training episodes its resample left out, as its
+/// training metrics record them (none for a single model, or an ensemble trained before they were
+/// recorded).
+fn out_of_bag_episode_ids(metrics_json: &str) -> Vec<Vec<String>> {
+    let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
+    let Some(members) = metrics.get("out_of_bag_episodes").and_then(serde_json::Value::as_array) else {
+        return Vec::new();
+    };
+    members
+        .iter()
+        .map(|ids| {
+            ids.as_array().into_iter().flatten().filter_map(serde_json::Value::as_str).map(str::to_owned).collect()
+        })
+        .collect()
 }
 
 /// The ids of the validation episodes a model's training metrics record.
@@ -473,9 +524,10 @@ impl Evaluations {
         }
         let dataset = self.state.store.load_dataset(record.dataset_id).await?;
         let members = model.transition_members().map_or(1, |m| m.len());
-        match behavior_check_windows(model_id, &ids, &dataset, &check, members) {
-            Ok((held_out, rollouts)) => {
-                Ok(Some(ModelErrorInputs::Run { dataset: Box::new(dataset), held_out, config: check, rollouts, key }))
+        let out_of_bag = out_of_bag_episode_ids(&record.metrics_json);
+        match behavior_check_windows(model_id, &ids, &out_of_bag, &dataset, &check, members) {
+            Ok((episodes, rollouts)) => {
+                Ok(Some(ModelErrorInputs::Run { dataset: Box::new(dataset), episodes, config: check, rollouts, key }))
             }
             Err(reason) => {
                 self.state.keep_behavior_check(key, KeptBehaviorCheck::CannotRun(reason.clone()));
@@ -709,7 +761,7 @@ impl Evaluations {
             let check = match model_error {
                 None => None,
                 Some(ModelErrorInputs::Kept(check)) => Some(check),
-                Some(ModelErrorInputs::Run { dataset, held_out, config: check_config, key, .. }) => {
+                Some(ModelErrorInputs::Run { dataset, episodes, config: check_config, key, .. }) => {
                     let behavior = ope_estimators::fit_behavior_policy(&dataset)?;
                     let all = estimate.rollouts + check_rollouts;
                     // The target's estimate stays the running one while the check runs.
@@ -725,7 +777,7 @@ impl Evaluations {
                     let check = ope_estimators::behavior_value_check(
                         &members,
                         &dataset,
-                        &held_out,
+                        episodes.borrowed(),
                         &behavior.policy,
                         &check_config,
                         &mut on_check_progress,
