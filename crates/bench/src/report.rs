@@ -655,7 +655,10 @@ so in its `results.json`. A `-tue50` suffix marks FQE (and its DR) with a target
 instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed so in its `results.json`. A \
 `-val0.2` suffix marks a model trained with a fifth of the episodes held out for validation and the behaviour \
 check instead of a tenth (`--validation-fraction 0.2`, `docs/scoring.md`, \"Intervals\"); those runs named their \
-rows `cdsb`, renamed so in their `results.json`. A \
+rows `cdsb`, renamed so in their `results.json`. A `-120k` suffix marks 120 000 DSM steps \
+(`--cdsb-dsm-steps 120000`, `crates/bridge/README.md`, \"Training length\"), renamed so in its `results.json`. \
+A `-oob` folder marks an ensemble whose behaviour check compared each member on its out-of-bag episodes too \
+(since December 25; earlier ensembles were compared on the validation split alone). A \
 `+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`), \
 the bias-aware interval at the check's bound, which is the service's default interval for a model-based estimate \
 since December 24; the unsuffixed model-based rows ask for the Monte Carlo interval alone (`include_model_error` \
