@@ -8,6 +8,9 @@
 //!   logged episodes, drawn with replacement; the members' spread is then the estimation error of
 //!   the dynamics, which the ensemble's interval claims to count.
 //!
+//! - the behaviour check of such an ensemble on its members' out-of-bag episodes: its difference
+//!   interval against the members' closed-form error on the behaviour policy.
+//!
 //! The system starts at one point, so that one start state makes the rollout engine's start
 //! distribution the system's. Each test accepts a coverage within 3 binomial standard deviations
 //! of the nominal 95% at its number of repetitions.
@@ -17,7 +20,10 @@ mod common;
 use common::accepted_coverage;
 use ope_core::{ControlFlow, Dataset, MlpPolicy, TransitionModel, ValueEstimate};
 use ope_envs::{generate_dataset, LinearGaussian, LinearPolicy};
-use ope_estimators::{evaluate, evaluate_ensemble, RolloutConfig};
+use ope_estimators::{
+    behavior_value_check, evaluate, evaluate_ensemble, BehaviorCheckConfig, CheckWindows, CheckedEpisodes,
+    RolloutConfig,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -143,5 +149,67 @@ fn a_bootstrap_ensemble_of_fitted_models_covers_at_its_level() {
     }
     let coverage = covered as f64 / repetitions as f64;
     println!("bootstrap ensemble of {members}: {covered} of {repetitions} covered ({coverage:.3}), mean width {width:.4}, truth {truth:.4}");
+    assert!(accepted_coverage(repetitions, 0.95).contains(&covered), "{coverage}");
+}
+
+/// The behaviour check of a bootstrap ensemble compared on its out-of-bag episodes
+/// (`CheckedEpisodes::PerMember`): each window's logged return against the mean of the members
+/// that never trained on its episode. What its difference interval estimates is known in closed
+/// form: the average over the windows of those members' exact values of the behaviour policy,
+/// less the system's. The interval should cover that at its level.
+#[test]
+fn an_out_of_bag_behaviour_check_covers_the_members_error_at_its_level() {
+    let (truth_system, repetitions, members, episodes, held_out) = (system(), 100, 5, 40, 4);
+    let truth = truth_system.exact_value(&behavior(), HORIZON as usize, GAMMA).unwrap();
+    let (mut covered, mut compared) = (0, 0);
+    for repetition in 0..repetitions as u64 {
+        let mut logging = behavior().to_mlp().unwrap();
+        let data = generate_dataset(&truth_system, &mut logging, episodes, repetition).unwrap();
+        let mut rng = StdRng::seed_from_u64(2000 + repetition);
+        let training = held_out..episodes;
+        let (mut fits, mut lists) = (Vec::new(), Vec::new());
+        for _ in 0..members {
+            let drawn: Vec<usize> = training.clone().map(|_| rng.random_range(training.clone())).collect();
+            fits.push(fit(&data, &drawn));
+            lists.push((0..episodes).filter(|e| *e < held_out || !drawn.contains(e)).collect::<Vec<usize>>());
+        }
+        let values: Vec<f64> =
+            fits.iter().map(|m| m.exact_value(&behavior(), HORIZON as usize, GAMMA).unwrap()).collect();
+        let estimand = (0..episodes)
+            .filter_map(|e| {
+                let own: Vec<f64> = (0..members).filter(|&k| lists[k].contains(&e)).map(|k| values[k]).collect();
+                (!own.is_empty()).then(|| own.iter().sum::<f64>() / own.len() as f64 - truth)
+            })
+            .collect::<Vec<f64>>();
+        let estimand_mean = estimand.iter().sum::<f64>() / estimand.len() as f64;
+        let refs: Vec<&dyn TransitionModel> = fits.iter().map(|m| m as &dyn TransitionModel).collect();
+        let config = BehaviorCheckConfig {
+            horizon: HORIZON,
+            gamma: GAMMA,
+            rollouts: 2000,
+            seed: repetition,
+            confidence_level: 0.95,
+            windows: CheckWindows::EpisodeStarts,
+        };
+        let check = behavior_value_check(
+            &refs,
+            &data,
+            CheckedEpisodes::PerMember(&lists),
+            &behavior().to_mlp().unwrap(),
+            &config,
+            &mut |_| ControlFlow::Continue,
+        )
+        .unwrap()
+        .expect("every episode has a window");
+        assert_eq!(check.episodes, estimand.len());
+        compared += check.episodes;
+        let d = check.difference;
+        covered += (d.low <= estimand_mean && estimand_mean <= d.high) as usize;
+    }
+    let coverage = covered as f64 / repetitions as f64;
+    println!(
+        "out-of-bag behaviour check of {members}: {covered} of {repetitions} covered ({coverage:.3}), {:.1} of {episodes} episodes compared",
+        compared as f64 / repetitions as f64
+    );
     assert!(accepted_coverage(repetitions, 0.95).contains(&covered), "{coverage}");
 }
