@@ -657,8 +657,10 @@ instead of 100 (`--fqe-target-update-every 50`, `crates/fqe/README.md`), renamed
 check instead of a tenth (`--validation-fraction 0.2`, `docs/scoring.md`, \"Intervals\"); those runs named their \
 rows `cdsb`, renamed so in their `results.json`. A `-120k` suffix marks 120 000 DSM steps \
 (`--cdsb-dsm-steps 120000`, `crates/bridge/README.md`, \"Training length\"), renamed so in its `results.json`. \
-A `-oob` folder marks an ensemble whose behaviour check compared each member on its out-of-bag episodes too \
-(since December 25; earlier ensembles were compared on the validation split alone). A \
+`+model-error-oob` marks an ensemble's interval whose behaviour check compared each member on its out-of-bag \
+episodes too (`docs/scoring.md`, \"Intervals\"; the service's rule for ensembles since December 25, whose earlier \
+`+model-error` rows compared on the validation split alone); those runs named their rows `cdsb-ensemble5` and \
+`cdsb-ensemble5+model-error`, renamed `cdsb-60k-ensemble5` (60 000 DSM steps) and so in their `results.json`. A \
 `+model-error` suffix marks the interval with the behaviour check (`include_model_error`, `--model-error-interval`), \
 the bias-aware interval at the check's bound, which is the service's default interval for a model-based estimate \
 since December 24; the unsuffixed model-based rows ask for the Monte Carlo interval alone (`include_model_error` \
