@@ -12,15 +12,12 @@
 //! check starts at the episodes' first states, at γ = 1, as an evaluation from the dataset's
 //! episode starts does.
 
-use std::path::Path;
+mod stored;
 
-use ope_bench::load_task;
 use ope_core::{ControlFlow, TransitionModel};
 use ope_estimators::{
     behavior_value_check, fit_behavior_policy, BehaviorCheckConfig, BehaviorValueCheck, CheckWindows, CheckedEpisodes,
 };
-use ope_ingest::{read_mcap, McapLimits};
-use ope_registry::{load, Kind, LoadOptions, LoadedModel};
 
 fn ids(value: &serde_json::Value) -> Vec<String> {
     value.as_array().into_iter().flatten().filter_map(|v| v.as_str().map(str::to_owned)).collect()
@@ -40,7 +37,7 @@ fn print(label: &str, check: &BehaviorValueCheck) {
     );
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+fn main() -> Result<(), stored::Error> {
     let args: Vec<String> = std::env::args().collect();
     let [_, task_dir, kind, config, weights, metrics, rest @ ..] = args.as_slice() else {
         return Err("usage: ensemble_check TASK_DIR KIND CONFIG.json WEIGHTS METRICS.json [H [ROLLOUTS [SEED]]]".into());
@@ -48,17 +45,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let horizon: u32 = rest.first().map(|r| r.parse()).transpose()?.unwrap_or(200);
     let rollouts: u64 = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(1000);
     let seed: u64 = rest.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0);
-    let task = load_task(Path::new(task_dir))?;
-    let data = read_mcap(&std::fs::read(&task.dataset)?, McapLimits::default())?.dataset;
-    let LoadedModel::Transition(members) = load(
-        kind.parse::<Kind>()?,
-        &std::fs::read_to_string(config)?,
-        &std::fs::read(weights)?,
-        &LoadOptions::default(),
-    )?
-    else {
-        return Err("not a transition model".into());
-    };
+    let (_, data) = stored::task_and_data(task_dir)?;
+    let members = stored::transition_members(kind, config, weights)?;
     let metrics: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(metrics)?)?;
     let index = |id: &String| data.episode_ids.iter().position(|e| e == id);
     let held_out: Vec<usize> = ids(&metrics["validation_episodes"]).iter().filter_map(index).collect();

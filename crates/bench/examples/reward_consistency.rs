@@ -15,12 +15,9 @@
 //!
 //! The arguments are those of the `rollout_drift` example.
 
-use std::path::Path;
+mod stored;
 
-use ope_bench::load_task;
 use ope_core::Policy;
-use ope_ingest::{read_mcap, McapLimits};
-use ope_registry::{load, Kind, LoadOptions, LoadedModel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -71,25 +68,16 @@ fn dot(w: &[f64], phi: &[f64]) -> f64 {
     w.iter().zip(phi).map(|(a, b)| a * b).sum()
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+fn main() -> Result<(), stored::Error> {
     let args: Vec<String> = std::env::args().collect();
     let [_, task_dir, kind, config, weights, rest @ ..] = args.as_slice() else {
         return Err("usage: reward_consistency TASK_DIR KIND CONFIG.json WEIGHTS [ROLLOUTS [H]]".into());
     };
     let rollouts: usize = rest.first().map(|r| r.parse()).transpose()?.unwrap_or(200);
     let horizon: usize = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(200);
-    let task = load_task(Path::new(task_dir))?;
-    let data = read_mcap(&std::fs::read(&task.dataset)?, McapLimits::default())?.dataset;
+    let (task, data) = stored::task_and_data(task_dir)?;
     let (od, ad) = (data.observation_dim, data.action_dim);
-    let LoadedModel::Transition(members) = load(
-        kind.parse::<Kind>()?,
-        &std::fs::read_to_string(config)?,
-        &std::fs::read(weights)?,
-        &LoadOptions::default(),
-    )?
-    else {
-        return Err("not a transition model".into());
-    };
+    let members = stored::transition_members(kind, config, weights)?;
     let model = &members[0];
 
     let steps = data.rewards.len();

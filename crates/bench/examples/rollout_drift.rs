@@ -11,34 +11,22 @@
 //! `models` and `model_weights` tables of the service's database); `KIND` is `gaussian` or
 //! `cdsb`. Rollouts start from the logged episodes' first states, as evaluations do.
 
-use std::path::Path;
+mod stored;
 
-use ope_bench::load_task;
 use ope_core::Policy;
-use ope_ingest::{read_mcap, McapLimits};
-use ope_registry::{load, Kind, LoadOptions, LoadedModel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+fn main() -> Result<(), stored::Error> {
     let args: Vec<String> = std::env::args().collect();
     let [_, task_dir, kind, config, weights, rest @ ..] = args.as_slice() else {
         return Err("usage: rollout_drift TASK_DIR KIND CONFIG.json WEIGHTS [ROLLOUTS [H]]".into());
     };
     let rollouts: usize = rest.first().map(|r| r.parse()).transpose()?.unwrap_or(200);
     let horizon: usize = rest.get(1).map(|r| r.parse()).transpose()?.unwrap_or(200);
-    let task = load_task(Path::new(task_dir))?;
-    let data = read_mcap(&std::fs::read(&task.dataset)?, McapLimits::default())?.dataset;
+    let (task, data) = stored::task_and_data(task_dir)?;
     let od = data.observation_dim;
-    let LoadedModel::Transition(members) = load(
-        kind.parse::<Kind>()?,
-        &std::fs::read_to_string(config)?,
-        &std::fs::read(weights)?,
-        &LoadOptions::default(),
-    )?
-    else {
-        return Err("not a transition model".into());
-    };
+    let members = stored::transition_members(kind, config, weights)?;
     let model = &members[0];
 
     // The logged states' 0.5% and 99.5% quantiles per coordinate.
