@@ -97,15 +97,10 @@ fn main() -> Result<(), stored::Error> {
     let residual: f64 = phis.iter().zip(&y).map(|(phi, r)| (r - dot(&w, phi)).powi(2)).sum();
     println!("reward proxy on the logged transitions: R² {:.5}\n", 1.0 - residual / total);
 
-    let starts: Vec<&[f32]> = data.episode_offsets[..data.episode_offsets.len() - 1]
-        .iter()
-        .map(|&o| &data.observations[o * od..(o + 1) * od])
-        .collect();
     for target in &task.targets {
         let mut policy = target.policy.clone();
         let mut rng = StdRng::seed_from_u64(0);
-        let mut obs: Vec<f32> =
-            (0..rollouts).flat_map(|_| starts[rng.random_range(0..starts.len())].to_vec()).collect();
+        let mut obs = stored::episode_starts(&data, rollouts, &mut rng);
         let mut alive = vec![true; rollouts];
         let (mut head_return, mut proxy_return) = (0.0f64, 0.0f64);
         let (mut head_window, mut proxy_window, mut window_steps) = (0.0f64, 0.0f64, 0usize);

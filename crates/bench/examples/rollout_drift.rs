@@ -38,16 +38,11 @@ fn main() -> Result<(), stored::Error> {
             (col[rows / 200], col[rows - 1 - rows / 200])
         })
         .unzip();
-    let starts: Vec<&[f32]> = data.episode_offsets[..data.episode_offsets.len() - 1]
-        .iter()
-        .map(|&o| &data.observations[o * od..(o + 1) * od])
-        .collect();
 
     for target in &task.targets {
         let mut policy = target.policy.clone();
         let mut rng = StdRng::seed_from_u64(0);
-        let mut obs: Vec<f32> =
-            (0..rollouts).flat_map(|_| starts[rng.random_range(0..starts.len())].to_vec()).collect();
+        let mut obs = stored::episode_starts(&data, rollouts, &mut rng);
         let mut alive = vec![true; rollouts];
         let mut total = vec![0.0f64; rollouts];
         println!("## {} ({kind})", target.name);

@@ -2,6 +2,9 @@
 //! stored by the service (its `config_json` and weights blob, from the `models` and
 //! `model_weights` tables of its database) loaded back.
 
+// Every example compiles this module on its own and uses only part of it.
+#![allow(dead_code)]
+
 use std::path::Path;
 use std::sync::Arc;
 
@@ -31,4 +34,17 @@ pub fn transition_members(kind: &str, config: &str, weights: &str) -> Result<Vec
         LoadedModel::Transition(members) => Ok(members),
         _ => Err("not a transition model".into()),
     }
+}
+
+/// `rollouts` start states drawn with `rng` from the first states of `data`'s episodes, as an
+/// evaluation from the dataset's episode starts draws them (row-major).
+pub fn episode_starts(data: &Dataset, rollouts: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
+    let od = data.observation_dim;
+    let starts = &data.episode_offsets[..data.episode_offsets.len() - 1];
+    (0..rollouts)
+        .flat_map(|_| {
+            let o = starts[rng.random_range(0..starts.len())];
+            data.observations[o * od..(o + 1) * od].to_vec()
+        })
+        .collect()
 }
