@@ -265,19 +265,16 @@ pub enum CheckedEpisodes<'a> {
 }
 
 impl CheckedEpisodes<'_> {
-    /// Member `k`'s episodes.
-    fn of_member(&self, k: usize) -> &[usize] {
+    /// Every episode some member is compared on: a shared list as given, per-member lists
+    /// merged in ascending order.
+    fn union(&self) -> Vec<usize> {
         match self {
-            CheckedEpisodes::Shared(episodes) => episodes,
-            CheckedEpisodes::PerMember(lists) => lists.get(k).map_or(&[], Vec::as_slice),
+            CheckedEpisodes::Shared(episodes) => episodes.to_vec(),
+            CheckedEpisodes::PerMember(lists) => {
+                let all: std::collections::BTreeSet<usize> = lists.iter().flatten().copied().collect();
+                all.into_iter().collect()
+            }
         }
-    }
-
-    /// Every episode some member is compared on, ascending.
-    fn union(&self, members: usize) -> Vec<usize> {
-        let all: std::collections::BTreeSet<usize> =
-            (0..members.max(1)).flat_map(|k| self.of_member(k).iter().copied()).collect();
-        all.into_iter().collect()
     }
 }
 
@@ -303,7 +300,7 @@ fn planned_windows(
     members: usize,
 ) -> CheckPlan {
     let empty = CheckPlan { windows: Vec::new(), by_member: Vec::new(), copies: 0 };
-    let mut windows = behavior_windows(dataset, &episodes.union(members), config.horizon as usize, config.windows);
+    let mut windows = behavior_windows(dataset, &episodes.union(), config.horizon as usize, config.windows);
     if windows.len() as u64 > config.rollouts {
         // Evenly thinned to the rollout budget, one rollout each.
         let keep = config.rollouts as usize;
@@ -312,12 +309,16 @@ fn planned_windows(
     if compared_episodes(&windows) < 2 {
         return empty;
     }
-    let by_member: Vec<Vec<usize>> = (0..members.max(1))
-        .map(|k| {
-            let own: std::collections::BTreeSet<usize> = episodes.of_member(k).iter().copied().collect();
-            (0..windows.len()).filter(|&w| own.contains(&windows[w].episode)).collect()
-        })
-        .collect();
+    let by_member: Vec<Vec<usize>> = match episodes {
+        CheckedEpisodes::Shared(_) => vec![(0..windows.len()).collect(); members.max(1)],
+        CheckedEpisodes::PerMember(lists) => lists
+            .iter()
+            .map(|own| {
+                let own: std::collections::BTreeSet<usize> = own.iter().copied().collect();
+                (0..windows.len()).filter(|&w| own.contains(&windows[w].episode)).collect()
+            })
+            .collect(),
+    };
     let pairs: usize = by_member.iter().map(Vec::len).sum();
     let copies = (config.rollouts as usize).div_ceil(pairs.max(1)).max(1);
     CheckPlan { windows, by_member, copies }

@@ -160,17 +160,13 @@ fn behavior_check_windows(
     check: &BehaviorCheckConfig,
     members: usize,
 ) -> Result<(CheckEpisodes, u64), String> {
-    let held_out = validation_episodes(model_id, ids, dataset)?;
+    let index: std::collections::HashMap<&str, usize> =
+        dataset.episode_ids.iter().enumerate().map(|(i, id)| (id.as_str(), i)).collect();
+    let indices = |ids: &[String]| ids.iter().filter_map(|id| index.get(id.as_str()).copied()).collect::<Vec<_>>();
+    let held_out = validation_episodes(model_id, indices(ids))?;
     let episodes = if members > 1 && out_of_bag.len() == members {
         CheckEpisodes::PerMember(
-            out_of_bag
-                .iter()
-                .map(|left_out| {
-                    let mut own = held_out.clone();
-                    own.extend(left_out.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)));
-                    own
-                })
-                .collect(),
+            out_of_bag.iter().map(|left_out| [held_out.as_slice(), &indices(left_out)].concat()).collect(),
         )
     } else {
         CheckEpisodes::Shared(held_out)
@@ -185,36 +181,22 @@ fn behavior_check_windows(
     }
 }
 
-/// Per member of an ensemble, the ids of the training episodes its resample left out, as its
-/// training metrics record them (none for a single model, or an ensemble trained before they were
-/// recorded).
-fn out_of_bag_episode_ids(metrics_json: &str) -> Vec<Vec<String>> {
+/// The episode ids a model's training metrics record: `validation_episodes`, and per member of an
+/// ensemble `out_of_bag_episodes`, the training episodes its resample left out (none for a single
+/// model, or an ensemble trained before they were recorded).
+fn checked_episode_ids(metrics_json: &str) -> (Vec<String>, Vec<Vec<String>>) {
     let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
-    let Some(members) = metrics.get("out_of_bag_episodes").and_then(serde_json::Value::as_array) else {
-        return Vec::new();
+    let ids = |list: &serde_json::Value| -> Vec<String> {
+        list.as_array().into_iter().flatten().filter_map(serde_json::Value::as_str).map(str::to_owned).collect()
     };
-    members
-        .iter()
-        .map(|ids| {
-            ids.as_array().into_iter().flatten().filter_map(serde_json::Value::as_str).map(str::to_owned).collect()
-        })
-        .collect()
+    let out_of_bag =
+        metrics.get("out_of_bag_episodes").and_then(serde_json::Value::as_array).map(|m| m.iter().map(ids).collect());
+    (ids(&metrics["validation_episodes"]), out_of_bag.unwrap_or_default())
 }
 
-/// The ids of the validation episodes a model's training metrics record.
-fn validation_episode_ids(metrics_json: &str) -> Vec<String> {
-    let metrics: serde_json::Value = serde_json::from_str(metrics_json).unwrap_or_default();
-    metrics
-        .get("validation_episodes")
-        .and_then(serde_json::Value::as_array)
-        .map(|ids| ids.iter().filter_map(serde_json::Value::as_str).map(str::to_owned).collect())
-        .unwrap_or_default()
-}
-
-/// The validation episodes of a transition model, as indices into its training dataset, from the
-/// ids its training metrics record.
-fn validation_episodes(model_id: ModelId, ids: &[String], dataset: &ope_core::Dataset) -> Result<Vec<usize>, String> {
-    let held_out: Vec<usize> = ids.iter().filter_map(|id| dataset.episode_ids.iter().position(|e| e == id)).collect();
+/// The validation episodes of a transition model (indices into its training dataset of the ids
+/// its training metrics record), or why the check cannot run on so few.
+fn validation_episodes(model_id: ModelId, held_out: Vec<usize>) -> Result<Vec<usize>, String> {
     if held_out.len() < 2 {
         return Err(format!(
             "model {model_id} records {} validation episodes, and include_model_error compares the behaviour policy on at \
@@ -516,7 +498,7 @@ impl Evaluations {
             Some(KeptBehaviorCheck::CannotRun(reason)) => return cannot_run(reason),
             None => {}
         }
-        let ids = validation_episode_ids(&record.metrics_json);
+        let (ids, out_of_bag) = checked_episode_ids(&record.metrics_json);
         // A model trained without a validation split is known not to allow the check before its
         // dataset is loaded.
         if ids.len() < 2 && !required {
@@ -524,7 +506,6 @@ impl Evaluations {
         }
         let dataset = self.state.store.load_dataset(record.dataset_id).await?;
         let members = model.transition_members().map_or(1, |m| m.len());
-        let out_of_bag = out_of_bag_episode_ids(&record.metrics_json);
         match behavior_check_windows(model_id, &ids, &out_of_bag, &dataset, &check, members) {
             Ok((episodes, rollouts)) => {
                 Ok(Some(ModelErrorInputs::Run { dataset: Box::new(dataset), episodes, config: check, rollouts, key }))
