@@ -478,7 +478,11 @@ async fn ensemble_intervals_cover_the_closed_form_without_an_allowance() {
     assert!(events.iter().any(|j| j.progress.as_ref().is_some_and(|p| p.stage.starts_with("member 4/4"))));
     let model_id = last.model_id.expect("model");
     let model = service.client().training().get_model(pb::GetModelRequest { id: model_id }).await.expect("model");
-    let validation = model.into_inner().self_check.expect("self-check").held_out_episodes as u64;
+    let self_check = model.into_inner().self_check.expect("self-check");
+    let validation = self_check.held_out_episodes as u64;
+    // The stored self-check compares the members on their out-of-bag episodes as well.
+    let compared = self_check.behavior_value[0].episodes as u64;
+    assert!(compared > 2 * validation, "self-check compared {compared} episodes, {validation} held out");
 
     let system = LinearGaussian::demo();
     for (name, linear) in

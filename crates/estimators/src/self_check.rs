@@ -134,7 +134,8 @@ pub struct TransitionCheck {
 /// What [`self_check`] found.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SelfCheck {
-    /// Held-out episodes the check used.
+    /// Held-out episodes the transitions and termination were scored on: the episodes no member
+    /// trained on (the validation split).
     pub held_out_episodes: usize,
     /// The behaviour policy rolled out.
     pub behavior_policy: String,
@@ -153,27 +154,39 @@ pub struct SelfCheck {
 /// Rows per model call when scoring transitions: the rollout engine's batch size.
 const SCORING_BATCH: usize = RolloutConfig::DEFAULT_BATCH_SIZE;
 
-/// Runs the self-check of the model `members` (one, or a bootstrap ensemble) on the episodes
-/// `held_out` of `dataset`. `should_stop` is polled between batches; `true` cancels with
-/// [`EvaluationError::Cancelled`].
+/// Runs the self-check of the model `members` (one, or a bootstrap ensemble) on the `episodes`
+/// of `dataset` its members never trained on: the behaviour-value comparison on each member's
+/// own, the transition and termination scores on the episodes no member trained on (for an
+/// ensemble checked on [`CheckedEpisodes::PerMember`], those every list holds: the validation
+/// split, and any training episode no resample drew). `should_stop` is polled between batches;
+/// `true` cancels with [`EvaluationError::Cancelled`].
 pub fn self_check(
     members: &[&dyn TransitionModel],
     dataset: &Dataset,
-    held_out: &[usize],
+    episodes: CheckedEpisodes,
     config: &SelfCheckConfig,
     should_stop: &mut dyn FnMut() -> bool,
 ) -> Result<SelfCheck, EvaluationError> {
     let started = Instant::now();
     let invalid = |field, reason: String| EvaluationError::InvalidConfig { field, reason };
+    if let CheckedEpisodes::PerMember(lists) = episodes {
+        if lists.len() != members.len() {
+            return Err(invalid(
+                "episodes",
+                format!("{} lists of checked episodes for {} members", lists.len(), members.len()),
+            ));
+        }
+    }
+    let held_out = episodes.common();
     if held_out.is_empty() {
-        return Err(invalid("held_out", "a self-check needs at least one held-out episode".into()));
+        return Err(invalid("held_out", "a self-check needs at least one episode no member trained on".into()));
     }
     if config.samples_per_transition < 2 {
         return Err(invalid("samples_per_transition", "must be at least 2 for an energy score".into()));
     }
     let behavior = fit_behavior_policy(dataset)?;
     let mut behavior_value = Vec::with_capacity(config.horizons.len());
-    let longest = held_out.iter().map(|&e| dataset.episode_range(e).len()).max().unwrap_or(0) as u32;
+    let longest = episodes.union().iter().map(|&e| dataset.episode_range(e).len()).max().unwrap_or(0) as u32;
     let mut horizons: Vec<u32> = config.horizons.iter().map(|&h| h.min(longest)).filter(|&h| h > 0).collect();
     horizons.dedup();
     for (index, &horizon) in horizons.iter().enumerate() {
@@ -187,14 +200,9 @@ pub fn self_check(
             windows: CheckWindows::Tiled,
         };
         let mut on_progress = |_done: u64| if should_stop() { ControlFlow::Stop } else { ControlFlow::Continue };
-        if let Some(check) = behavior_value_check(
-            members,
-            dataset,
-            CheckedEpisodes::Shared(held_out),
-            &behavior.policy,
-            &check_config,
-            &mut on_progress,
-        )? {
+        if let Some(check) =
+            behavior_value_check(members, dataset, episodes, &behavior.policy, &check_config, &mut on_progress)?
+        {
             behavior_value.push(check);
         }
     }
@@ -273,6 +281,20 @@ impl CheckedEpisodes<'_> {
             CheckedEpisodes::PerMember(lists) => {
                 let all: std::collections::BTreeSet<usize> = lists.iter().flatten().copied().collect();
                 all.into_iter().collect()
+            }
+        }
+    }
+
+    /// The episodes every member is compared on (no member trained on them): a shared list as
+    /// given, else those in every per-member list, in ascending order.
+    fn common(&self) -> Vec<usize> {
+        match self {
+            CheckedEpisodes::Shared(episodes) => episodes.to_vec(),
+            CheckedEpisodes::PerMember(lists) => {
+                let in_all = |e: &usize| lists.iter().all(|list| list.contains(e));
+                let first: std::collections::BTreeSet<usize> =
+                    lists.first().into_iter().flatten().copied().filter(in_all).collect();
+                first.into_iter().collect()
             }
         }
     }
@@ -668,7 +690,14 @@ mod tests {
         let (env, dataset) = data();
         let held_out: Vec<usize> = (0..30).collect();
         let config = SelfCheckConfig { horizons: vec![5, 20], rollouts: 400, ..Default::default() };
-        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
+        let check = self_check(
+            &[&env as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &config,
+            &mut || false,
+        )
+        .unwrap();
         assert_eq!(check.held_out_episodes, 30);
         assert_eq!(check.behavior_value.iter().map(|c| c.horizon).collect::<Vec<_>>(), [5, 20]);
         for c in &check.behavior_value {
@@ -700,7 +729,14 @@ mod tests {
             assert_eq!((w.episode, w.first, w.len), (episode, dataset.episode_range(episode).start, 20));
         }
         let config = SelfCheckConfig { horizons: vec![20], rollouts: 4000, ..Default::default() };
-        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
+        let check = self_check(
+            &[&env as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &config,
+            &mut || false,
+        )
+        .unwrap();
         let c = &check.behavior_value[0];
         assert_eq!((c.episodes, c.windows), (30, windows.len()));
         // With about 67 rollouts per window the model's side adds little noise, so the paired
@@ -840,12 +876,22 @@ mod tests {
         let (env, dataset) = data();
         let held_out: Vec<usize> = (0..30).collect();
         let config = SelfCheckConfig { horizons: vec![20], rollouts: 400, ..Default::default() };
-        let truth = self_check(&[&env as &dyn TransitionModel], &dataset, &held_out, &config, &mut || false).unwrap();
-        let biased =
-            self_check(&[&Biased(env.clone(), 1.0) as &dyn TransitionModel], &dataset, &held_out, &config, &mut || {
-                false
-            })
-            .unwrap();
+        let truth = self_check(
+            &[&env as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &config,
+            &mut || false,
+        )
+        .unwrap();
+        let biased = self_check(
+            &[&Biased(env.clone(), 1.0) as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&held_out),
+            &config,
+            &mut || false,
+        )
+        .unwrap();
         let c = &biased.behavior_value[0];
         assert!(c.difference.high < 0.0 || c.difference.low > 0.0, "a shifted model's value must differ: {c:?}");
         assert!(biased.transitions.energy_score > truth.transitions.energy_score + 0.1, "{biased:?}");
@@ -856,12 +902,44 @@ mod tests {
         let (env, dataset) = data();
         let longest = dataset.episode_range(0).len() as u32;
         let config = SelfCheckConfig { horizons: vec![longest + 50], rollouts: 50, ..Default::default() };
-        let check = self_check(&[&env as &dyn TransitionModel], &dataset, &[0, 1, 2], &config, &mut || false).unwrap();
+        let check = self_check(
+            &[&env as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&[0, 1, 2]),
+            &config,
+            &mut || false,
+        )
+        .unwrap();
         // Capped at the longest held-out episode.
         assert_eq!(check.behavior_value[0].horizon, longest);
-        let stopped = self_check(&[&env as &dyn TransitionModel], &dataset, &[0, 1, 2], &config, &mut || true);
+        let stopped = self_check(
+            &[&env as &dyn TransitionModel],
+            &dataset,
+            CheckedEpisodes::Shared(&[0, 1, 2]),
+            &config,
+            &mut || true,
+        );
         assert!(matches!(stopped, Err(EvaluationError::Cancelled)), "{stopped:?}");
-        let none = self_check(&[], &dataset, &[], &config, &mut || false);
+        let none = self_check(&[], &dataset, CheckedEpisodes::Shared(&[]), &config, &mut || false);
         assert!(matches!(none, Err(EvaluationError::InvalidConfig { field: "held_out", .. })));
+    }
+
+    #[test]
+    fn an_ensembles_check_compares_each_member_on_its_own_episodes_and_scores_the_common_ones() {
+        let (env, dataset) = data();
+        let members = [&env as &dyn TransitionModel, &env as &dyn TransitionModel];
+        // A validation split 0..10 in both lists, and out-of-bag episodes 10..20 and 20..30.
+        let lists = vec![(0..20).collect::<Vec<usize>>(), (0..10).chain(20..30).collect()];
+        let config = SelfCheckConfig { horizons: vec![20], rollouts: 400, ..Default::default() };
+        let check = self_check(&members, &dataset, CheckedEpisodes::PerMember(&lists), &config, &mut || false).unwrap();
+        // Transitions and termination on the 10 episodes no member trained on; the behaviour
+        // value on all 30 some member never trained on.
+        assert_eq!(check.held_out_episodes, 10);
+        let validation_rows: usize = (0..10).map(|e| dataset.episode_range(e).len()).sum();
+        assert_eq!(check.termination.rows, validation_rows.min(config.termination_transitions));
+        assert_eq!(check.behavior_value[0].episodes, 30);
+        let mismatched =
+            self_check(&members, &dataset, CheckedEpisodes::PerMember(&lists[..1]), &config, &mut || false);
+        assert!(matches!(mismatched, Err(EvaluationError::InvalidConfig { field: "episodes", .. })), "{mismatched:?}");
     }
 }

@@ -39,6 +39,7 @@ mod stored;
 use std::sync::Arc;
 
 use ope_core::{Checkpoint, Dataset, ModelError, TrainingMonitor, TransitionModel};
+use ope_estimators::CheckedEpisodes;
 use ope_nn::EpisodeSplit;
 use ope_proto::v1::create_training_job_request::Hyperparameters;
 use serde::{Deserialize, Serialize};
@@ -138,14 +139,15 @@ pub struct TrainedModel {
     pub action_dim: usize,
 }
 
-/// For each member of an ensemble trained on `split` with `seed`, the ids of the training
-/// episodes its bootstrap resample left out: episodes that member never trained on, which the
-/// behaviour check of `include_model_error` compares it on beside the validation split.
-fn out_of_bag_episodes(split: &EpisodeSplit, dataset: &Dataset, seed: u64, members: usize) -> Vec<Vec<String>> {
+/// For each member of an ensemble trained on `split` with `seed`, the training episodes its
+/// bootstrap resample left out: episodes that member never trained on, which its behaviour
+/// checks (the self-check's, and `include_model_error`'s) compare it on beside the validation
+/// split.
+fn out_of_bag_episodes(split: &EpisodeSplit, seed: u64, members: usize) -> Vec<Vec<usize>> {
     (0..members)
         .map(|k| {
             let drawn: std::collections::BTreeSet<usize> = split.bootstrap(seed, k).train.into_iter().collect();
-            split.train.iter().filter(|e| !drawn.contains(e)).map(|&e| dataset.episode_ids[e].clone()).collect()
+            split.train.iter().copied().filter(|e| !drawn.contains(e)).collect()
         })
         .collect()
 }
@@ -167,6 +169,8 @@ pub fn train(
         |data: &ope_nn::TrainingData, seed, monitor: &mut dyn TrainingMonitor, resume: Option<&Checkpoint>| {
             kind.train(&spec.hyperparameters, data, seed, monitor, resume)
         };
+    // Per member of an ensemble, the episodes it never trained on; empty for a single model.
+    let mut checked_per_member = Vec::new();
     let (members, mut metrics) = if spec.ensemble_size == 1 {
         let member = train_one(&split.select(dataset), seed, monitor, resume)?;
         let metrics = member.metrics.clone();
@@ -174,13 +178,18 @@ pub fn train(
     } else {
         let members = ensemble::train(spec.ensemble_size, &split, dataset, seed, monitor, resume, train_one)?;
         let examples: u64 = members.iter().filter_map(|m| m.metrics["training_examples"].as_u64()).sum();
+        let out_of_bag = out_of_bag_episodes(&split, seed, spec.ensemble_size);
+        let out_of_bag_ids: Vec<Vec<&str>> =
+            out_of_bag.iter().map(|list| list.iter().map(|&e| dataset.episode_ids[e].as_str()).collect()).collect();
         let metrics = serde_json::json!({
             "ensemble_size": spec.ensemble_size,
             "bootstrap": "training episodes resampled with replacement, one resample per member; validation episodes held out first",
             "members": members.iter().map(|m| m.metrics.clone()).collect::<Vec<_>>(),
             "training_examples": examples,
-            "out_of_bag_episodes": out_of_bag_episodes(&split, dataset, seed, spec.ensemble_size),
+            "out_of_bag_episodes": out_of_bag_ids,
         });
+        checked_per_member =
+            out_of_bag.iter().map(|left_out| [split.validation.as_slice(), left_out].concat()).collect();
         (members, metrics)
     };
     if let Some(m) = metrics.as_object_mut() {
@@ -194,7 +203,17 @@ pub fn train(
     }
     let (config_json, weights) = stored::encode(&members)?;
     if let Some(m) = metrics.as_object_mut() {
-        match self_check(kind, &config_json, &weights, dataset, &split.validation, seed, monitor)? {
+        let episodes = if checked_per_member.is_empty() {
+            CheckedEpisodes::Shared(&split.validation)
+        } else {
+            CheckedEpisodes::PerMember(&checked_per_member)
+        };
+        let check = if split.validation.is_empty() {
+            Err("no validation episodes (validation_fraction is 0)".to_owned())
+        } else {
+            self_check(kind, &config_json, &weights, dataset, episodes, seed, monitor)?
+        };
+        match check {
             Ok(check) => m.insert("self_check".into(), check),
             Err(skipped) => m.insert("self_check_skipped".into(), serde_json::json!(skipped)),
         };
@@ -210,29 +229,26 @@ pub fn train(
 }
 
 /// The self-check ([`ope_estimators::self_check`]) of a freshly trained transition model on the
-/// validation episodes, run on the model as stored (so it also proves the stored form loads):
-/// `Ok(Ok(json))`, or `Ok(Err(why))` when there is nothing to check it on (a Q-function, no
-/// validation episodes, a behaviour policy that cannot be fitted, a model whose rollouts fail).
-/// A model that does not load from its stored form fails the job. A stop from `monitor` cancels
-/// the job like a stop during training.
+/// `episodes` its members never trained on (the validation split; for an ensemble, each
+/// member's out-of-bag episodes too), run on the model as stored (so it also proves the stored
+/// form loads): `Ok(Ok(json))`, or `Ok(Err(why))` when there is nothing to check it on (a
+/// Q-function, a behaviour policy that cannot be fitted, a model whose rollouts fail). A model that does not load from its stored form fails the job. A stop from
+/// `monitor` cancels the job like a stop during training.
 fn self_check(
     kind: Kind,
     config_json: &str,
     weights: &[u8],
     dataset: &Dataset,
-    validation: &[usize],
+    episodes: CheckedEpisodes,
     seed: u64,
     monitor: &mut dyn TrainingMonitor,
 ) -> Result<Result<serde_json::Value, String>, ModelError> {
-    if validation.is_empty() {
-        return Ok(Err("no validation episodes (validation_fraction is 0)".into()));
-    }
     let LoadedModel::Transition(members) = load(kind, config_json, weights, &LoadOptions::default())? else {
         return Ok(Err("a Q-function has no transitions to check".into()));
     };
     let members: Vec<&dyn TransitionModel> = members.iter().map(|m| m.as_ref()).collect();
     let config = ope_estimators::SelfCheckConfig { seed, ..Default::default() };
-    match ope_estimators::self_check(&members, dataset, validation, &config, &mut || monitor.should_stop()) {
+    match ope_estimators::self_check(&members, dataset, episodes, &config, &mut || monitor.should_stop()) {
         Ok(check) => Ok(Ok(serde_json::to_value(check).map_err(|e| ModelError::Checkpoint(e.to_string()))?)),
         Err(ope_estimators::EvaluationError::Cancelled) => Err(ModelError::Cancelled),
         // The model is trained and loads: a check that cannot finish is reported, not fatal.

@@ -155,7 +155,10 @@ fn each_member_records_the_training_episodes_its_resample_left_out() {
         Ok(TrainedMember { config_json: "{}".into(), weights: vec![], metrics: serde_json::json!({}) })
     })
     .unwrap();
-    let out_of_bag = crate::out_of_bag_episodes(&split, &d, 4, 3);
+    let out_of_bag: Vec<Vec<String>> = crate::out_of_bag_episodes(&split, 4, 3)
+        .iter()
+        .map(|list| list.iter().map(|&e| d.episode_ids[e].clone()).collect())
+        .collect();
     assert_eq!(out_of_bag.len(), 3);
     for (trained_on, left_out) in seen.iter().zip(&out_of_bag) {
         assert!(!left_out.is_empty(), "a resample of {} episodes leaves some out", split.train.len());
@@ -164,7 +167,25 @@ fn each_member_records_the_training_episodes_its_resample_left_out() {
         assert_eq!(union, training);
     }
     let trained = train(&tiny_gaussian(2), &d, 0.1, 3, &mut Recorder::default(), None).unwrap();
-    assert_eq!(trained.metrics["out_of_bag_episodes"].as_array().map(Vec::len), Some(2), "{}", trained.metrics);
+    let m = &trained.metrics;
+    assert_eq!(m["out_of_bag_episodes"].as_array().map(Vec::len), Some(2), "{m}");
+    // The stored self-check scores transitions on the validation split alone and compares the
+    // behaviour value on every episode some member never trained on as well.
+    let validation = m["validation_episodes"].as_array().unwrap().len();
+    let out_of_bag: std::collections::BTreeSet<&str> = m["out_of_bag_episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|l| l.as_array().unwrap())
+        .filter_map(|e| e.as_str())
+        .collect();
+    assert_eq!(m["self_check"]["held_out_episodes"].as_u64(), Some(validation as u64), "{m}");
+    let compared = m["self_check"]["behavior_value"][0]["episodes"].as_u64().unwrap() as usize;
+    assert!(
+        compared > validation && compared <= validation + out_of_bag.len(),
+        "{compared} of {validation} + {}",
+        out_of_bag.len()
+    );
 }
 
 #[test]
