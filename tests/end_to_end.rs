@@ -340,6 +340,8 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
             ..Default::default()
         })),
         seed: 2,
+        // One model: the bound above is a single model's (the kind's default is 5 members).
+        ensemble_size: Some(1),
         ..Default::default()
     };
     let job = service.client().training().create_training_job(request).await.expect("create job").into_inner();
@@ -389,6 +391,27 @@ async fn the_bridge_model_trains_and_evaluates_through_the_service() {
     let status = common::Failure::status(&refused);
     assert_eq!(status.code(), tonic::Code::InvalidArgument, "{}", status.message());
     assert!(status.message().contains("sampler_steps: 0 is outside [1, 1000]"), "{}", status.message());
+    service.shutdown().await.expect("shutdown");
+}
+
+/// A job that names no ensemble size gets its kind's: five members for CDSB (whose default
+/// interval needs the members' spread) and one for the Gaussian model, recorded in the
+/// job's config.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_without_an_ensemble_size_gets_its_kinds_default() {
+    // No worker: the jobs stay queued, nothing trains.
+    let service = common::start(Default::default(), None).await;
+    let uploaded = service
+        .client()
+        .upload_mcap("defaults", "", &common::mcap_bytes(&common::demo_dataset(20, 3)))
+        .await
+        .expect("upload");
+    for (kind, members) in [(pb::ModelKind::Cdsb, 5), (pb::ModelKind::Gaussian, 1)] {
+        let request = pb::CreateTrainingJobRequest { dataset_id: uploaded.id, kind: kind as i32, ..Default::default() };
+        let job = service.client().training().create_training_job(request).await.expect("job").into_inner();
+        let config: serde_json::Value = serde_json::from_str(&job.config_json).expect("job config");
+        assert_eq!(config["ensemble_size"], members, "{kind:?}: {}", job.config_json);
+    }
     service.shutdown().await.expect("shutdown");
 }
 

@@ -111,7 +111,9 @@ impl RunSettings {
     /// `estimator` is a model kind (`gaussian`, `cdsb`) or a CDSB variant (`dsm`: no bridge
     /// stages; `-linear` / `-gaussref` / `-residual`: the diffused target, as in `dsm-linear`), optionally with a
     /// bootstrap ensemble size, as in `gaussian-ensemble5`: its intervals then include model
-    /// uncertainty.
+    /// uncertainty. A name without one asks for a single model whatever the kind's default
+    /// (the service trains CDSB as an ensemble of 5 unless told otherwise), so that a row's name
+    /// says what was trained.
     pub fn training_request(
         &self,
         estimator: &str,
@@ -121,7 +123,7 @@ impl RunSettings {
             (base, Some(k)) => {
                 (base, Some(k.parse::<u32>().map_err(|_| BenchError::UnknownEstimator(estimator.to_string()))?))
             }
-            (base, None) => (base, None),
+            (base, None) => (base, Some(1)),
         };
         let (kind, hyperparameters) = match base {
             "gaussian" => (
@@ -257,7 +259,8 @@ mod tests {
     fn ensemble_estimators_ask_for_an_ensemble() {
         let settings = Mode::Quick.settings(vec![]);
         assert_eq!(settings.training_request("gaussian-ensemble5", 1).unwrap().ensemble_size, Some(5));
-        assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, None);
+        assert_eq!(settings.training_request("gaussian", 1).unwrap().ensemble_size, Some(1));
+        assert_eq!(settings.training_request("cdsb", 1).unwrap().ensemble_size, Some(1));
         assert!(settings.training_request("gaussian-ensembleX", 1).is_err());
     }
 

@@ -133,9 +133,10 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Members of a bootstrap ensemble (intervals then include model uncertainty).
-    #[arg(long, default_value_t = 1)]
-    pub ensemble: u32,
+    /// Members of a bootstrap ensemble (intervals then include model uncertainty); default: the
+    /// kind's (5 for CDSB, 1 otherwise).
+    #[arg(long)]
+    pub ensemble: Option<u32>,
     /// Follow the job until it ends.
     #[arg(long)]
     pub watch: bool,
@@ -609,7 +610,7 @@ pub async fn train(args: TrainArgs, out: Output) -> anyhow::Result<()> {
             kind: kind as i32,
             hyperparameters,
             seed: args.seed,
-            ensemble_size: Some(args.ensemble),
+            ensemble_size: args.ensemble,
             ..Default::default()
         })
         .await?;

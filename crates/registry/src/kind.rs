@@ -75,6 +75,8 @@ pub trait ModelKind: Send + Sync + 'static {
     const PROTO: pb::ModelKind;
     /// Whether it samples by a diffusion solver whose steps [`LoadOptions::sampler_steps`] sets.
     const HAS_SAMPLER_STEPS: bool = false;
+    /// Members of a model a request that names no `ensemble_size` gets.
+    const DEFAULT_ENSEMBLE_SIZE: usize = 1;
 
     /// Applies the request's hyperparameters to `config` (the defaults). Hyperparameters of
     /// another kind are an error; the error names the proto field.
@@ -98,6 +100,7 @@ trait ErasedKind: Send + Sync {
     fn name(&self) -> &'static str;
     fn proto(&self) -> pb::ModelKind;
     fn has_sampler_steps(&self) -> bool;
+    fn default_ensemble_size(&self) -> usize;
     fn resolve(&self, hyperparameters: Option<&Hyperparameters>) -> Result<serde_json::Value, ModelError>;
     fn check(&self, config: &serde_json::Value) -> Result<(), ModelError>;
     fn train(
@@ -135,6 +138,10 @@ impl<K: ModelKind> ErasedKind for Registered<K> {
 
     fn has_sampler_steps(&self) -> bool {
         K::HAS_SAMPLER_STEPS
+    }
+
+    fn default_ensemble_size(&self) -> usize {
+        K::DEFAULT_ENSEMBLE_SIZE
     }
 
     fn resolve(&self, hyperparameters: Option<&Hyperparameters>) -> Result<serde_json::Value, ModelError> {
@@ -204,6 +211,11 @@ impl Kind {
     /// ([`LoadOptions::sampler_steps`]).
     pub fn has_sampler_steps(self) -> bool {
         self.0.has_sampler_steps()
+    }
+
+    /// Members of a model trained without a given `ensemble_size` (see [`ModelKind::DEFAULT_ENSEMBLE_SIZE`]).
+    pub fn default_ensemble_size(self) -> usize {
+        self.0.default_ensemble_size()
     }
 
     /// The kind's config with the request's hyperparameters applied over the defaults, checked.

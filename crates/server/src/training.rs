@@ -31,7 +31,7 @@ fn kind_from_proto(kind: i32) -> Result<Kind, ApiError> {
 impl Training {
     async fn create(&self, r: pb::CreateTrainingJobRequest, created_by: Option<String>) -> Result<pb::Job, ApiError> {
         let kind = kind_from_proto(r.kind)?;
-        let ensemble_size = r.ensemble_size.unwrap_or(1) as usize;
+        let ensemble_size = r.ensemble_size.map_or(kind.default_ensemble_size(), |k| k as usize);
         // The kind's validation names the field (e.g. `cdsb.hidden_size`) in its message.
         let spec =
             TrainingSpec::from_request(kind, r.hyperparameters.as_ref(), ensemble_size).map_err(|e| match e {

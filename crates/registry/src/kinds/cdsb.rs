@@ -73,6 +73,11 @@ impl ModelKind for CdsbKind {
     const NAME: &'static str = ope_bridge::KIND;
     const PROTO: pb::ModelKind = pb::ModelKind::Cdsb;
     const HAS_SAMPLER_STEPS: bool = true;
+    /// A bootstrap ensemble: a single model's interval cannot count its own uncertainty about
+    /// targets that act unlike the behaviour policy, and five members with their out-of-bag
+    /// behaviour check covered every development target at under half the targets' spread
+    /// (`docs/scoring.md`, "An ensemble's behaviour check on its out-of-bag episodes").
+    const DEFAULT_ENSEMBLE_SIZE: usize = 5;
 
     fn apply_hyperparameters(c: &mut CdsbConfig, h: &Hyperparameters) -> Result<(), String> {
         let Hyperparameters::Cdsb(h) = h else { return Err(super::foreign(Self::NAME)) };
