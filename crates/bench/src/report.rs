@@ -635,7 +635,8 @@ is every `cdsb` row in quick mode, which sets no stages; only a full-mode `cdsb`
 `-residual` suffix diffuses the standardised residual `s' − s`, `-linear` what a linear-Gaussian least-squares \
 reference of it misses, `-gaussref` the residual whitened by a Gaussian dynamics model trained first \
 (`crates/bridge/README.md`, \"Reference\"); `KIND-ensembleK` is a bootstrap ensemble of K \
-members. A `-10k` suffix marks a full-mode run made when the diffusion models' default was 10 000 DSM steps \
+members, and a row without that suffix is one model (the service trains CDSB as an ensemble of 5 unless told \
+otherwise since December 25; the bench asks for `ensemble_size` 1 there). A `-10k` suffix marks a full-mode run made when the diffusion models' default was 10 000 DSM steps \
 (quick mode trains 800), or run with 10 000 DSM steps; full-mode `cdsb` and `dsm` rows without a step suffix \
 were trained at 30 000, the default from then until December 25, and a `-60k` suffix marks a run with 60 000 \
 (`--cdsb-dsm-steps 60000`, the default since: `crates/bridge/README.md`, \"Training length\"), whose rows were \
