@@ -677,6 +677,16 @@ mod tests {
         }
     }
 
+    /// The self-check of one model on the episodes `held_out`.
+    fn shared_check(
+        model: &dyn TransitionModel,
+        dataset: &Dataset,
+        held_out: &[usize],
+        config: &SelfCheckConfig,
+    ) -> SelfCheck {
+        self_check(&[model], dataset, CheckedEpisodes::Shared(held_out), config, &mut || false).unwrap()
+    }
+
     /// 60 episodes of the demo system's behaviour policy; the system itself is a perfect model.
     fn data() -> (LinearGaussian, Dataset) {
         let env = LinearGaussian::demo();
@@ -690,14 +700,7 @@ mod tests {
         let (env, dataset) = data();
         let held_out: Vec<usize> = (0..30).collect();
         let config = SelfCheckConfig { horizons: vec![5, 20], rollouts: 400, ..Default::default() };
-        let check = self_check(
-            &[&env as &dyn TransitionModel],
-            &dataset,
-            CheckedEpisodes::Shared(&held_out),
-            &config,
-            &mut || false,
-        )
-        .unwrap();
+        let check = shared_check(&env, &dataset, &held_out, &config);
         assert_eq!(check.held_out_episodes, 30);
         assert_eq!(check.behavior_value.iter().map(|c| c.horizon).collect::<Vec<_>>(), [5, 20]);
         for c in &check.behavior_value {
@@ -729,14 +732,7 @@ mod tests {
             assert_eq!((w.episode, w.first, w.len), (episode, dataset.episode_range(episode).start, 20));
         }
         let config = SelfCheckConfig { horizons: vec![20], rollouts: 4000, ..Default::default() };
-        let check = self_check(
-            &[&env as &dyn TransitionModel],
-            &dataset,
-            CheckedEpisodes::Shared(&held_out),
-            &config,
-            &mut || false,
-        )
-        .unwrap();
+        let check = shared_check(&env, &dataset, &held_out, &config);
         let c = &check.behavior_value[0];
         assert_eq!((c.episodes, c.windows), (30, windows.len()));
         // With about 67 rollouts per window the model's side adds little noise, so the paired
@@ -876,22 +872,8 @@ mod tests {
         let (env, dataset) = data();
         let held_out: Vec<usize> = (0..30).collect();
         let config = SelfCheckConfig { horizons: vec![20], rollouts: 400, ..Default::default() };
-        let truth = self_check(
-            &[&env as &dyn TransitionModel],
-            &dataset,
-            CheckedEpisodes::Shared(&held_out),
-            &config,
-            &mut || false,
-        )
-        .unwrap();
-        let biased = self_check(
-            &[&Biased(env.clone(), 1.0) as &dyn TransitionModel],
-            &dataset,
-            CheckedEpisodes::Shared(&held_out),
-            &config,
-            &mut || false,
-        )
-        .unwrap();
+        let truth = shared_check(&env, &dataset, &held_out, &config);
+        let biased = shared_check(&Biased(env.clone(), 1.0), &dataset, &held_out, &config);
         let c = &biased.behavior_value[0];
         assert!(c.difference.high < 0.0 || c.difference.low > 0.0, "a shifted model's value must differ: {c:?}");
         assert!(biased.transitions.energy_score > truth.transitions.energy_score + 0.1, "{biased:?}");
@@ -902,14 +884,7 @@ mod tests {
         let (env, dataset) = data();
         let longest = dataset.episode_range(0).len() as u32;
         let config = SelfCheckConfig { horizons: vec![longest + 50], rollouts: 50, ..Default::default() };
-        let check = self_check(
-            &[&env as &dyn TransitionModel],
-            &dataset,
-            CheckedEpisodes::Shared(&[0, 1, 2]),
-            &config,
-            &mut || false,
-        )
-        .unwrap();
+        let check = shared_check(&env, &dataset, &[0, 1, 2], &config);
         // Capped at the longest held-out episode.
         assert_eq!(check.behavior_value[0].horizon, longest);
         let stopped = self_check(
