@@ -232,8 +232,9 @@ pub fn train(
 /// `episodes` its members never trained on (the validation split; for an ensemble, each
 /// member's out-of-bag episodes too), run on the model as stored (so it also proves the stored
 /// form loads): `Ok(Ok(json))`, or `Ok(Err(why))` when there is nothing to check it on (a
-/// Q-function, a behaviour policy that cannot be fitted, a model whose rollouts fail). A model that does not load from its stored form fails the job. A stop from
-/// `monitor` cancels the job like a stop during training.
+/// Q-function, a behaviour policy that cannot be fitted, a model whose rollouts fail). A model
+/// that does not load from its stored form fails the job. A stop from `monitor` cancels the job
+/// like a stop during training.
 fn self_check(
     kind: Kind,
     config_json: &str,
